@@ -1,0 +1,276 @@
+r"""Elliptic obstacles (paper Section "Obstacle Avoidance", eq. obs).
+
+The ship (a circle of radius :math:`r_o`) at :math:`p = [x, y]` (north, east) avoids the
+ellipse with centre :math:`o = [o_x, o_y]` and radii :math:`r = [r_x, r_y]` when (eq. obs)
+
+.. math::
+
+    \Big(\frac{x - o_x}{r_x + r_o}\Big)^2 + \Big(\frac{y - o_y}{r_y + r_o}\Big)^2 \ge 1
+    \iff h(p) := 1 - \Big(\frac{x - o_x}{r_x + r_o}\Big)^2 - \Big(\frac{y - o_y}{r_y + r_o}\Big)^2
+    \le 0,
+
+so :math:`h \le 0` is safe.  The gradient is :math:`\partial h/\partial p = -2 (p - o) /
+(r + r_o)^2` (elementwise).  :math:`h` is concave, so its linearisation at any
+:math:`\bar p` over-estimates it, :math:`h(p) \le h(\bar p) + \nabla h(\bar p)^\top (p - \bar p)`:
+the linearised constraint ``<= 0`` is an *inner* convex approximation of the safe set — a point
+feasible for it is feasible for eq. obs.  This is what the SCP in ``torchship.mpc`` relies on.
+
+:meth:`Ellipse.distance` is the true signed Euclidean clearance between the ship's circle and the
+physical ellipse (radii :math:`r`): the distance from :math:`p` to the ellipse boundary (negative
+inside) minus :math:`r_o`.  It solves the point-to-ellipse problem (closest point
+:math:`x = (t I + \mathrm{diag}(e^2))^{-1}\mathrm{diag}(e^2)\, y` with the Lagrange multiplier
+:math:`t` the root of a convex decreasing secular function) by safeguarded Newton.
+
+Note: the paper's inflation :math:`r + r_o` gives an ellipse *inside* the ship-circle Minkowski
+sum of the obstacle (support function :math:`\sqrt{\sum (r_i + r_o)^2 n_i^2} \le \sqrt{\sum r_i^2
+n_i^2} + r_o`), equal on the axes.  Off the axes :math:`h \le 0` can therefore hold with a
+slightly negative clearance; :meth:`distance` is the check that does not have that gap.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchship.environment._checks import DTYPE, as_float, as_tensor, as_vector
+
+__all__ = ["Ellipse", "obstacles_h", "obstacles_h_and_grad", "obstacles_distance"]
+
+# Newton on the secular function: the root is bracketed, so these bounds only guard against
+# pathological input; ~5-8 iterations reach machine precision for ordinary points.
+_NEWTON_MAX_ITERS = 100
+_EPS = torch.finfo(DTYPE).eps
+
+
+@dataclass(frozen=True, eq=False)
+class Ellipse:
+    """An axis-aligned elliptic obstacle (eq. obs). A value: treat its tensors as read-only.
+
+    Args:
+        center: [o_x, o_y] (north, east) in m.
+        radii: [r_x, r_y] in m, > 0 (r_x along north, r_y along east).
+        vessel_radius: r_o in m, >= 0; the constraint uses the inflated radii r + r_o.
+    """
+
+    center: Tensor
+    radii: Tensor
+    vessel_radius: float = 0.0
+
+    def __post_init__(self) -> None:
+        center = as_vector(self.center, "center", 2)
+        radii = as_vector(self.radii, "radii", 2)
+        if not bool((radii > 0).all()):
+            raise ValueError(f"radii must be > 0, got {radii.tolist()}")
+        vessel_radius = as_float(self.vessel_radius, "vessel_radius", low=0.0)
+        # frozen dataclass: the validated, converted values replace the raw input once
+        object.__setattr__(self, "center", center)
+        object.__setattr__(self, "radii", radii)
+        object.__setattr__(self, "vessel_radius", vessel_radius)
+
+    # value semantics (tensors have no scalar ==, so the dataclass default cannot be used)
+    def _key(self) -> tuple[float, ...]:
+        return (*self.center.tolist(), *self.radii.tolist(), self.vessel_radius)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Ellipse) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    def __repr__(self) -> str:
+        c, r = self.center.tolist(), self.radii.tolist()
+        return f"Ellipse(center={c}, radii={r}, vessel_radius={self.vessel_radius})"
+
+    @property
+    def inflated_radii(self) -> Tensor:
+        """r + r_o: the radii the constraint h uses (eq. obs)."""
+        return self.radii + self.vessel_radius
+
+    def with_vessel_radius(self, vessel_radius: float) -> Ellipse:
+        """The same obstacle for a ship of another radius."""
+        return Ellipse(self.center, self.radii, vessel_radius)
+
+    # ------------------------------------------------------------------ eq. obs
+    def h(self, position: Tensor) -> Tensor:
+        """h(p) [...] for p [..., 2] (eq. obs): > 0 inside the inflated ellipse, <= 0 safe.
+
+        Plain torch ops, so autograd (and torch.func) differentiate it.
+        """
+        p = as_tensor(position, "position", 2)
+        z = (p - self.center) / self.inflated_radii
+        return 1.0 - (z * z).sum(-1)
+
+    def h_and_grad(self, position: Tensor) -> tuple[Tensor, Tensor]:
+        """(h [...], dh/dp [..., 2]) in closed form, for linearising eq. obs.
+
+        h is concave, so h(pbar) + grad^T (p - pbar) <= 0 is an inner convex approximation of
+        h(p) <= 0: feasible for the linearisation implies feasible for the obstacle.
+        """
+        p = as_tensor(position, "position", 2)
+        a = self.inflated_radii
+        d = p - self.center
+        z = d / a
+        return 1.0 - (z * z).sum(-1), -2.0 * d / (a * a)
+
+    # ------------------------------------------------------------------ Euclidean clearance
+    def closest_point(self, position: Tensor) -> Tensor:
+        """The point of the physical ellipse boundary (radii r) nearest to p; [..., 2]."""
+        p = as_tensor(position, "position", 2).detach()
+        return _closest_point(p - self.center, self.radii) + self.center
+
+    def distance(self, position: Tensor) -> Tensor:
+        """Signed clearance [...] between the ship's circle and the ellipse, in m.
+
+        = (distance from p to the boundary of the ellipse with radii r, negative inside) - r_o.
+        Exact to ~1e-12 m for ordinary geometry (safeguarded Newton, see module docstring).
+        Not differentiable (it is a measurement for reporting and tests, computed detached).
+        """
+        p = as_tensor(position, "position", 2).detach()
+        d = p - self.center
+        x = _closest_point(d, self.radii)
+        gap = torch.linalg.vector_norm(d - x, dim=-1)
+        z = d / self.radii
+        inside = (z * z).sum(-1) < 1.0
+        return torch.where(inside, -gap, gap) - self.vessel_radius
+
+    # ------------------------------------------------------------------ serialisation
+    def to_dict(self) -> dict[str, Any]:
+        """Plain floats (JSON-safe; Python float repr round-trips exactly)."""
+        return {
+            "center": self.center.tolist(),
+            "radii": self.radii.tolist(),
+            "vessel_radius": self.vessel_radius,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Ellipse:
+        """Inverse of :meth:`to_dict`; unknown or missing keys raise ValueError."""
+        _check_keys(data, {"center", "radii", "vessel_radius"}, "Ellipse")
+        return cls(data["center"], data["radii"], data["vessel_radius"])
+
+
+def _check_keys(data: Mapping[str, Any], keys: set[str], what: str) -> None:
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{what} data must be a mapping, got {type(data).__name__}")
+    missing, unknown = keys - set(data), set(data) - keys
+    if missing or unknown:
+        raise ValueError(f"{what} data: missing keys {sorted(missing)}, unknown keys {sorted(unknown)}")
+
+
+# ---------------------------------------------------------------------- point-to-ellipse
+def _closest_point(d: Tensor, radii: Tensor) -> Tensor:
+    """Closest boundary point [..., 2] of the centred ellipse with radii [2] to points d [..., 2].
+
+    Reduces to the first quadrant with the larger radius
+    first (the problem is symmetric in both axes), solves there, and maps back.
+    """
+    swap = bool(radii[1] > radii[0])
+    order = [1, 0] if swap else [0, 1]
+    e0, e1 = radii[order[0]], radii[order[1]]
+    y0, y1 = d[..., order[0]].abs(), d[..., order[1]].abs()
+    x0, x1 = _closest_point_quadrant(y0, y1, e0, e1)
+    # restore the signs (the closest point lies in the same quadrant as the query point)
+    x0 = torch.copysign(x0, d[..., order[0]])
+    x1 = torch.copysign(x1, d[..., order[1]])
+    return torch.stack((x1, x0) if swap else (x0, x1), dim=-1)
+
+
+def _closest_point_quadrant(
+    y0: Tensor, y1: Tensor, e0: Tensor, e1: Tensor
+) -> tuple[Tensor, Tensor]:
+    """First quadrant, e0 >= e1 > 0, y >= 0 (D. Eberly, "Distance from a point to an ellipse").
+
+    Generic case (y0, y1 > 0): with z = y / e and r0 = (e0 / e1)^2, the closest point is
+    x0 = r0 y0 / (s + r0), x1 = y1 / (s + 1) where s is the root of the convex, decreasing
+    G(s) = (r0 z0 / (s + r0))^2 + (z1 / (s + 1))^2 - 1 on s > -1, bracketed by
+    [z1 - 1, 0] inside and [0, |(r0 z0, z1)| - 1] outside.
+    Degenerate cases: y0 = 0 -> (0, e1); y1 = 0 -> on the major axis, or the "evolute" point
+    x0 = e0^2 y0 / (e0^2 - e1^2) when y0 is close enough to the centre.
+    """
+    z0, z1 = y0 / e0, y1 / e1
+    r0 = (e0 / e1) ** 2
+    g = z0 * z0 + z1 * z1 - 1.0
+    outside = g > 0
+    lo = torch.where(outside, torch.zeros_like(g), z1 - 1.0)
+    hi = torch.where(outside, torch.hypot(r0 * z0, z1) - 1.0, torch.zeros_like(g))
+    s = _secular_root(r0 * z0, z1, r0, lo, hi)
+    s = torch.where(g == 0, torch.zeros_like(s), s)  # on the boundary already
+    gx0 = r0 * y0 / (s + r0)
+    gx1 = y1 / (s + 1.0)
+
+    # y1 = 0: the secular function degenerates; use the closed form
+    denom = e0 * e0 - e1 * e1
+    near_centre = e0 * y0 < denom
+    xde0 = torch.where(near_centre, e0 * y0 / torch.where(denom > 0, denom, 1.0), torch.ones_like(y0))
+    ax0 = e0 * xde0
+    ax1 = e1 * torch.sqrt(torch.clamp(1.0 - xde0 * xde0, min=0.0))
+
+    generic = (y0 > 0) & (y1 > 0)
+    on_minor = (y0 == 0) & (y1 > 0)
+    x0 = torch.where(generic, gx0, torch.where(on_minor, torch.zeros_like(y0), ax0))
+    x1 = torch.where(generic, gx1, torch.where(on_minor, e1.expand_as(y1), ax1))
+    return x0, x1
+
+
+def _secular_root(a: Tensor, b: Tensor, r0: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    """Root of G(s) = (a / (s + r0))^2 + (b / (s + 1))^2 - 1 in [lo, hi], elementwise.
+
+    G is convex and decreasing there, so Newton from the left is monotone; the bracket is kept
+    up to date and any Newton iterate leaving it is replaced by bisection (safeguard).  Entries
+    stop moving once the step is at rounding level.  Only entries with a, b > 0 are meaningful;
+    others are iterated harmlessly (their result is discarded by the caller).
+    """
+    a, b, lo, hi = torch.broadcast_tensors(a, b, lo, hi)
+    lo, hi = lo.clone(), hi.clone()
+    s = lo.clone()
+    done = torch.zeros_like(s, dtype=torch.bool)
+    tiny = torch.finfo(DTYPE).tiny
+    for _ in range(_NEWTON_MAX_ITERS):
+        qa = a / (s + r0)
+        qb = b / torch.clamp(s + 1.0, min=tiny)
+        G = qa * qa + qb * qb - 1.0
+        dG = -2.0 * (qa * qa / (s + r0) + qb * qb / torch.clamp(s + 1.0, min=tiny))
+        lo = torch.where(G > 0, s, lo)
+        hi = torch.where(G < 0, s, hi)
+        newton = s - G / torch.where(dG < 0, dG, -1.0)
+        mid = 0.5 * (lo + hi)
+        inside = (newton > lo) & (newton < hi)
+        s_new = torch.where(inside, newton, mid)
+        s_new = torch.where(done | (G == 0), s, s_new)
+        step_small = (s_new - s).abs() <= 4.0 * _EPS * torch.clamp(s.abs(), min=1.0)
+        bracket_small = (hi - lo) <= 4.0 * _EPS * torch.clamp(s.abs(), min=1.0)
+        done = done | step_small | bracket_small | (G == 0)
+        s = s_new
+        if bool(done.all()):
+            break
+    return s
+
+
+# ---------------------------------------------------------------------- several obstacles
+def obstacles_h(obstacles: Sequence[Ellipse], position: Tensor) -> Tensor:
+    """h_j(p) stacked over obstacles: [..., N_o] (N_o may be 0)."""
+    p = as_tensor(position, "position", 2)
+    if not obstacles:
+        return p.new_zeros(p.shape[:-1] + (0,))
+    return torch.stack([o.h(p) for o in obstacles], dim=-1)
+
+
+def obstacles_h_and_grad(obstacles: Sequence[Ellipse], position: Tensor) -> tuple[Tensor, Tensor]:
+    """(h [..., N_o], dh/dp [..., N_o, 2]) for all obstacles."""
+    p = as_tensor(position, "position", 2)
+    if not obstacles:
+        return p.new_zeros(p.shape[:-1] + (0,)), p.new_zeros(p.shape[:-1] + (0, 2))
+    hs, gs = zip(*(o.h_and_grad(p) for o in obstacles))
+    return torch.stack(hs, dim=-1), torch.stack(gs, dim=-2)
+
+
+def obstacles_distance(obstacles: Sequence[Ellipse], position: Tensor) -> Tensor:
+    """Clearance to each obstacle: [..., N_o] (see :meth:`Ellipse.distance`)."""
+    p = as_tensor(position, "position", 2)
+    if not obstacles:
+        return p.new_zeros(p.shape[:-1] + (0,))
+    return torch.stack([o.distance(p) for o in obstacles], dim=-1)

@@ -1,0 +1,209 @@
+r"""The learnable parameters theta of the scenario-tree MPC (paper eq. MPC and Section "Simulation").
+
+.. math::
+
+    \theta = \{\theta^h, \Theta^l_1..\Theta^l_M, \Theta^V_1..\Theta^V_M, \omega, \omega_f, \gamma\},
+    \qquad B_{k,i}(\theta) = B^f_{k,N}(\theta) = \theta^h_k,
+
+    l_k(x, u) = (x - X_{ref})^\top \mathrm{diag}(\Theta^{l,x}_k) (x - X_{ref})
+               + u^\top \mathrm{diag}(\Theta^{l,u}_k) u,\qquad
+    V^f_k(x) = (x - X_{ref})^\top \mathrm{diag}(\Theta^V_k) (x - X_{ref}).
+
+The paper writes the costs as "weighted vector norms"; we take the squared weighted norm, which
+keeps every SCP subproblem a QP.  Positivity is kept by a *projection* (:meth:`project_`) that
+the trainer calls after each optimiser step, not by a reparametrisation, so that a plain SGD
+step is exactly the paper's update theta <- theta + alpha delta grad_theta Q (eq. Qlearning).
+
+The terminal cost is any :class:`TerminalCost` module; :class:`QuadraticTerminalCost` is the
+paper's.  A neural V^f(x) (an MLP, an input-convex network) is one line:
+``MPCParameters(..., terminal_cost=NeuralTerminalCost(my_net))``.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Sequence
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["MPCParameters", "TerminalCost", "QuadraticTerminalCost", "NeuralTerminalCost"]
+
+DTYPE = torch.float64
+
+
+class TerminalCost(nn.Module):
+    """V^f(x): maps terminal states x [M, 6] (one per scenario) to costs [M].
+
+    Subclasses may override :meth:`quadratic_model`; the default takes the exact gradient and
+    Hessian with torch.func (the SCP clips the Hessian to PSD).
+    """
+
+    def quadratic_model(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) at x [M, 6], detached."""
+        params = {k: v.detach() for k, v in self.named_parameters()}
+        buffers = dict(self.named_buffers())
+
+        def scalar(xk: Tensor) -> Tensor:
+            out = torch.func.functional_call(self, (params, buffers), (xk.unsqueeze(0),))
+            return out.reshape(-1)[0]
+
+        x = x.detach()
+        with torch.no_grad():
+            value = self.forward(x)
+        grad = torch.func.vmap(torch.func.grad(scalar))(x)
+        hess = torch.func.vmap(torch.func.hessian(scalar))(x)
+        return value, grad, hess
+
+
+class QuadraticTerminalCost(TerminalCost):
+    """The paper's V^f_k(x) = (x - X_ref)^T diag(Theta^V_k) (x - X_ref)."""
+
+    def __init__(self, weights: Tensor, x_ref: Tensor) -> None:
+        super().__init__()
+        self.weights = nn.Parameter(torch.as_tensor(weights, dtype=DTYPE).clone())
+        self.register_buffer("x_ref", torch.as_tensor(x_ref, dtype=DTYPE).clone())
+
+    def forward(self, x: Tensor) -> Tensor:
+        e = x - self.x_ref
+        return (self.weights * e * e).sum(-1)
+
+    def quadratic_model(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        w = self.weights.detach()
+        e = x.detach() - self.x_ref
+        return (w * e * e).sum(-1), 2 * w * e, torch.diag_embed(2 * w)
+
+
+class NeuralTerminalCost(TerminalCost):
+    """Wraps any ``nn.Module`` net(x [..., 6]) -> [...] or [..., 1] as a terminal cost."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net.to(DTYPE)
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = self.net(x)
+        return out.reshape(x.shape[:-1])
+
+
+def _nonneg(value: Sequence[float] | Tensor, shape: tuple[int, ...], name: str) -> Tensor:
+    t = torch.as_tensor(value, dtype=DTYPE)
+    try:
+        t = t.expand(shape).clone()
+    except RuntimeError:
+        raise ValueError(f"{name} must broadcast to shape {shape}, got {tuple(t.shape)}") from None
+    if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
+        raise ValueError(f"{name} must be finite and >= 0, got {t.tolist()}")
+    return t
+
+
+class MPCParameters(nn.Module):
+    """theta: tightening, stage/terminal weights, slack weights, discount.
+
+    Args:
+        num_scenarios: M.
+        num_obstacles: N_o.
+        x_ref: reference state X_ref [6] (the target).
+        theta_h: tightening [M, N_o] (or broadcastable), >= 0.
+        state_weights: Theta^{l,x} [M, 6], >= 0.  input_weights: Theta^{l,u} [M, 3], > 0.
+        terminal_cost: a :class:`TerminalCost`; default quadratic with ``terminal_weights``.
+        omega, omega_f: slack weights [N_o] for stages < N and the terminal stage, > 0.
+        gamma: discount in (0, 1].
+        learn: names of the learnable parts among ``theta_h``, ``state_weights``,
+            ``input_weights``, ``terminal``, ``omega``, ``omega_f``, ``gamma``.
+        min_weight: lower bound that :meth:`project_` keeps strictly positive weights at.
+    """
+
+    PARTS = ("theta_h", "state_weights", "input_weights", "terminal", "omega", "omega_f", "gamma")
+
+    def __init__(
+        self,
+        num_scenarios: int,
+        num_obstacles: int,
+        x_ref: Sequence[float] | Tensor,
+        theta_h: Sequence[float] | Tensor | float = 0.2,
+        state_weights: Sequence[float] | Tensor = (1.0, 1.0, 0.0, 0.01, 0.01, 0.01),
+        input_weights: Sequence[float] | Tensor = (0.01, 0.01, 0.01),
+        terminal_weights: Sequence[float] | Tensor = (10.0, 10.0, 0.0, 0.1, 0.1, 0.1),
+        terminal_cost: TerminalCost | None = None,
+        omega: Sequence[float] | Tensor | float = 1000.0,
+        omega_f: Sequence[float] | Tensor | float = 1000.0,
+        gamma: float = 1.0,
+        learn: Iterable[str] = ("theta_h",),
+        min_weight: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        M, No = num_scenarios, num_obstacles
+        x_ref_t = torch.as_tensor(x_ref, dtype=DTYPE)
+        if x_ref_t.shape != (6,) or not bool(torch.isfinite(x_ref_t).all()):
+            raise ValueError(f"x_ref must be a finite [6] state, got {x_ref_t.tolist()}")
+        if not 0.0 < float(gamma) <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        if not min_weight > 0:
+            raise ValueError(f"min_weight must be > 0, got {min_weight}")
+        self.num_scenarios, self.num_obstacles, self.min_weight = M, No, float(min_weight)
+        self.register_buffer("x_ref", x_ref_t.clone())
+        self.theta_h = nn.Parameter(_nonneg(theta_h, (M, No), "theta_h"))
+        self.state_weights = nn.Parameter(_nonneg(state_weights, (M, 6), "state_weights"))
+        self.input_weights = nn.Parameter(_nonneg(input_weights, (M, 3), "input_weights"))
+        if bool((self.input_weights <= 0).any()):
+            raise ValueError("input_weights must be > 0 (they keep each subproblem strictly convex)")
+        self.omega = nn.Parameter(_nonneg(omega, (No,), "omega"))
+        self.omega_f = nn.Parameter(_nonneg(omega_f, (No,), "omega_f"))
+        self.gamma = nn.Parameter(torch.tensor(float(gamma), dtype=DTYPE))
+        if terminal_cost is None:
+            terminal_cost = QuadraticTerminalCost(_nonneg(terminal_weights, (M, 6), "terminal_weights"), x_ref_t)
+        if not isinstance(terminal_cost, TerminalCost):
+            raise TypeError("terminal_cost must be a TerminalCost (wrap a plain module in NeuralTerminalCost)")
+        self.terminal_cost = terminal_cost
+        self.set_learnable(learn)
+
+    def set_learnable(self, parts: Iterable[str]) -> None:
+        """Make exactly ``parts`` learnable (requires_grad), the rest fixed."""
+        parts = set(parts)
+        unknown = parts - set(self.PARTS)
+        if unknown:
+            raise ValueError(f"unknown learnable part(s) {sorted(unknown)}; choose from {self.PARTS}")
+        for name in self.PARTS:
+            flag = name in parts
+            if name == "terminal":
+                for p in self.terminal_cost.parameters():
+                    p.requires_grad_(flag)
+            else:
+                getattr(self, name).requires_grad_(flag)
+
+    @torch.no_grad()
+    def project_(self) -> None:
+        """Project onto the feasible set: theta_h >= 0, weights >= 0 (> 0 where needed),
+        gamma in (0, 1], quadratic terminal weights >= 0.  Call after each optimiser step."""
+        self.theta_h.clamp_(min=0.0)
+        self.state_weights.clamp_(min=0.0)
+        self.input_weights.clamp_(min=self.min_weight)
+        self.omega.clamp_(min=self.min_weight)
+        self.omega_f.clamp_(min=self.min_weight)
+        self.gamma.clamp_(min=self.min_weight, max=1.0)
+        if isinstance(self.terminal_cost, QuadraticTerminalCost):
+            self.terminal_cost.weights.clamp_(min=0.0)
+
+    def check(self) -> None:
+        """Raise a ValueError naming the field if theta is not finite or out of range."""
+        checks = {
+            "theta_h": (self.theta_h, 0.0),
+            "state_weights": (self.state_weights, 0.0),
+            "input_weights": (self.input_weights, None),
+            "omega": (self.omega, None),
+            "omega_f": (self.omega_f, None),
+        }
+        for name, (t, lo) in checks.items():
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} contains NaN or inf: {t.tolist()}")
+            if lo is None and bool((t <= 0).any()):
+                raise ValueError(f"{name} must be > 0, got {t.tolist()}")
+            if lo is not None and bool((t < lo).any()):
+                raise ValueError(f"{name} must be >= {lo}, got {t.tolist()}")
+        if not 0.0 < float(self.gamma) <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {float(self.gamma)}")
+        for name, p in self.terminal_cost.named_parameters():
+            if not bool(torch.isfinite(p).all()):
+                raise ValueError(f"terminal_cost.{name} contains NaN or inf")
+        if isinstance(self.terminal_cost, QuadraticTerminalCost) and bool((self.terminal_cost.weights < 0).any()):
+            raise ValueError(f"terminal_cost.weights must be >= 0, got {self.terminal_cost.weights.tolist()}")

@@ -1,0 +1,275 @@
+r"""The convex SCP subproblem of the scenario-tree MPC, written once in cvxpy (paper eq. MPC).
+
+Around a guess (x̄, ū) the SCP replaces eq. con-e by its linearisation and eq. con-si1i /
+con-si2i by the linearisation of the concave h (an inner approximation), giving the QP
+
+.. math::
+
+    \min_{X, U, S}\ \sum W \odot X^2 + q_x^\top X + \sum W_u \odot U^2 + q_u^\top U
+        + \sum_k \|L_k x_{k,N}\|^2 + \omega^\top S \\
+    \text{s.t.}\ x_{k,i+1} = A_{k,i} x_{k,i} + B_{k,i} u_{n(k,i)} + c_{k,i},\quad
+    x_{k,0} = s,\quad G_j p_{k,i} + g_{k,i,j} \le S_{k,i,j},\quad S \ge 0,\quad
+    a_{min} \le U \le a_{max}\ [,\ u_0 = a]
+
+over the input *nodes* U of the tree (non-anticipativity by construction).  Every number is a
+cvxpy Parameter and the problem is DPP (``is_dcp(dpp=True)``): it is canonicalised once; each
+solve maps the stacked parameter vector to solver data with cvxpy's one sparse product
+(``ParamConeProg.apply_parameters``, as cvxpylayers does) and calls the solver directly,
+re-using its symbolic factorisation (fixed sparsity, ``keep_zeros``).  cvxpy's ``solve()`` is
+never called on the hot path.
+
+Weights of the quadratic terms are written as ``multiply(W, square(X))`` rather than
+``multiply(W, square(X - X_ref))``: the latter multiplies two parameter-dependent terms and is
+not DPP (a ~30x slower re-canonicalisation per solve).
+
+Duals are returned in the sign convention of the Lagrangian
+f + lambda^T (x_{+} - A x - B u - c) + nu^T (x_0 - s) + mu^T (G p + g - S) - zeta^T S
++ z_hi^T (U - a_max) + z_lo^T (a_min - U) [+ eta^T (u_0 - a)], with mu, zeta, z >= 0.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from torchship.mpc.tree import ScenarioTree
+
+__all__ = ["ConvexSubproblem", "QPResult", "SOLVERS"]
+
+SOLVERS = ("piqp", "clarabel")
+
+
+@dataclass
+class QPResult:
+    """Primal-dual solution of one subproblem (numpy, layouts as in :class:`ConvexSubproblem`)."""
+
+    X: np.ndarray  # [M*(N+1), 6]
+    U: np.ndarray  # [num_nodes, 3]
+    S: np.ndarray  # [M*(N+1), N_o]
+    lam_dyn: np.ndarray  # [M*N, 6]
+    lam_x0: np.ndarray  # [M, 6]
+    lam_a: np.ndarray | None  # [3]
+    mu_obs: np.ndarray  # [M*(N+1), N_o]
+    zeta: np.ndarray  # [M*(N+1), N_o]  slack bound duals
+    z_lo: np.ndarray  # [num_nodes, 3]
+    z_hi: np.ndarray  # [num_nodes, 3]
+    status: str
+    iterations: int
+    solve_time: float
+    info: dict = field(default_factory=dict)
+
+
+class ConvexSubproblem:
+    """One compiled QP structure: a tree, N_o obstacles, input bounds, with/without u_0 = a.
+
+    Args:
+        tree: the scenario tree.
+        num_obstacles: N_o.
+        a_min, a_max: input bounds [3].
+        fix_first_input: add u_0 = a (the Q-function problem).
+        solver: ``"piqp"`` (sparse proximal interior point, default) or ``"clarabel"``.
+        tol: solver tolerance (absolute and relative).
+        max_iter: solver iteration limit.
+    """
+
+    def __init__(
+        self,
+        tree: ScenarioTree,
+        num_obstacles: int,
+        a_min: np.ndarray,
+        a_max: np.ndarray,
+        fix_first_input: bool = False,
+        solver: str = "piqp",
+        tol: float = 1e-9,
+        max_iter: int = 200,
+    ) -> None:
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if not 0 < tol < 1e-2:
+            raise ValueError(f"tol must be in (0, 1e-2), got {tol}")
+        self.tree, self.solver, self.tol, self.max_iter = tree, solver, float(tol), int(max_iter)
+        M, N, No = tree.num_scenarios, tree.horizon, num_obstacles
+        self.M, self.N, self.No = M, N, No
+        nx, nd, nn = M * (N + 1), M * N, tree.num_nodes
+        self.nx, self.nd, self.nn = nx, nd, nn
+        #: rows of X: scenario k, stage i -> k*(N+1) + i
+        self.prev = np.array([k * (N + 1) + i for k in range(M) for i in range(N)])
+        self.next = self.prev + 1
+        self.first = np.arange(M) * (N + 1)
+        self.terminal = self.first + N
+        #: input node of each dynamics row (k, i)
+        self.node_of_row = tree.node_index.reshape(-1)
+
+        X = cp.Variable((nx, 6), name="X")
+        U = cp.Variable((nn, 3), name="U", bounds=[np.broadcast_to(a_min, (nn, 3)), np.broadcast_to(a_max, (nn, 3))])
+        S = cp.Variable((nx, No), name="S", nonneg=True) if No else None
+        P = {
+            "A": cp.Parameter((nd, 36), name="A"),
+            "B": cp.Parameter((nd, 18), name="B"),
+            "c": cp.Parameter((nd, 6), name="c"),
+            "W": cp.Parameter((nx, 6), name="W", nonneg=True),
+            "qx": cp.Parameter((nx, 6), name="qx"),
+            "Wu": cp.Parameter((nn, 3), name="Wu", nonneg=True),
+            "qu": cp.Parameter((nn, 3), name="qu"),
+            "Lt": cp.Parameter((M * 6, 6), name="Lt"),
+            "x0": cp.Parameter(6, name="x0"),
+        }
+        if No:
+            P["G"] = cp.Parameter((No * nx, 2), name="G")
+            P["g"] = cp.Parameter((nx, No), name="g")
+            P["omega"] = cp.Parameter((nx, No), name="omega", nonneg=True)
+        Xp, Up = X[self.prev, :], U[self.node_of_row, :]
+        dyn = []
+        for r in range(6):
+            rhs = sum(cp.multiply(P["A"][:, 6 * r + j], Xp[:, j]) for j in range(6))
+            rhs = rhs + sum(cp.multiply(P["B"][:, 3 * r + j], Up[:, j]) for j in range(3))
+            dyn.append(X[self.next, r] - rhs - P["c"][:, r] == 0)
+        x0 = X[self.first, :] - np.ones((M, 1)) @ cp.reshape(P["x0"], (1, 6), order="C") == 0
+        obs = []
+        for j in range(No):
+            Gj = P["G"][j * nx : (j + 1) * nx, :]
+            obs.append(cp.multiply(Gj[:, 0], X[:, 0]) + cp.multiply(Gj[:, 1], X[:, 1]) + P["g"][:, j] <= S[:, j])
+        cons = dyn + [x0] + obs
+        fix = None
+        if fix_first_input:
+            P["a"] = cp.Parameter(3, name="a")
+            fix = U[0, :] - P["a"] == 0
+            cons.append(fix)
+        cost = (
+            cp.sum(cp.multiply(P["W"], cp.square(X)))
+            + cp.sum(cp.multiply(P["qx"], X))
+            + cp.sum(cp.multiply(P["Wu"], cp.square(U)))
+            + cp.sum(cp.multiply(P["qu"], U))
+            + sum(cp.sum_squares(P["Lt"][6 * k : 6 * k + 6, :] @ X[self.terminal[k], :]) for k in range(M))
+        )
+        if No:
+            cost = cost + cp.sum(cp.multiply(P["omega"], S))
+        problem = cp.Problem(cp.Minimize(cost), cons)
+        if not problem.is_dcp(dpp=True):  # pragma: no cover - a structural bug, not user input
+            raise RuntimeError("the MPC subproblem must be DPP")
+        self.params, self.problem = P, problem
+        self.variables = {"X": X, "U": U, "S": S}
+        self._fill_defaults()
+        t0 = time.perf_counter()
+        data, _, _ = problem.get_problem_data(cp.PIQP, enforce_dpp=True)
+        self.compile_time = time.perf_counter() - t0
+        self._prog = data[cp.settings.PARAM_PROB]
+        self.n_eq, self.n_ineq, self.n_var = data["n_eq"], data["n_ineq"], data["n_var"]
+        col = self._prog.var_id_to_col
+        self._xcol = col[X.id] + np.arange(nx * 6).reshape(6, nx).T  # Fortran order
+        self._ucol = col[U.id] + np.arange(nn * 3).reshape(3, nn).T
+        self._scol = col[S.id] + np.arange(nx * No).reshape(No, nx).T if No else np.zeros((nx, 0), int)
+        rows = self._constraint_rows()
+        self._dyn_rows = np.stack([rows[c.id] for c in dyn], axis=1)  # [nd, 6], eq rows
+        self._x0_rows = rows[x0.id].reshape(6, M).T  # [M, 6] (Fortran order of [M, 6])
+        self._obs_rows = np.stack([rows[c.id] for c in obs], axis=1) if No else np.zeros((nx, 0), int)
+        self._fix_rows = rows[fix.id] if fix is not None else None
+        self._solver_obj = None
+        self._last_P_pattern = None
+
+    def _fill_defaults(self) -> None:
+        # get_problem_data needs values; any with the right signs will do.
+        for p in self.params.values():
+            p.value = np.zeros(p.shape)
+        self.params["A"].value = np.tile(np.eye(6).ravel(), (self.nd, 1))
+        self.params["Wu"].value = np.ones(self.params["Wu"].shape)
+        self.params["W"].value = np.ones(self.params["W"].shape)
+
+    def _constraint_rows(self) -> dict[int, np.ndarray]:
+        """Row indices (eq rows 0.., ineq rows 0..) of every canonical constraint, by id."""
+        rows: dict[int, np.ndarray] = {}
+        eq = ineq = 0
+        for c in self._prog.constraints:
+            if type(c).__name__ == "Zero":
+                rows[c.id] = np.arange(eq, eq + c.size)
+                eq += c.size
+            else:
+                rows[c.id] = np.arange(ineq, ineq + c.size)
+                ineq += c.size
+        return rows
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, values: dict[str, np.ndarray], warm: QPResult | None = None) -> QPResult:
+        """Solve with parameter ``values`` (name -> array of the parameter's shape)."""
+        by_id = {self.params[k].id: np.asarray(v, dtype=float) for k, v in values.items()}
+        Pm, q, _, AF, bg = self._prog.apply_parameters(by_id, keep_zeros=True, quad_obj=True)
+        A, b = AF[: self.n_eq], -bg[: self.n_eq]
+        F, g = -AF[self.n_eq :], bg[self.n_eq :]
+        lb, ub = self._prog.lower_bounds, self._prog.upper_bounds
+        t0 = time.perf_counter()
+        if self.solver == "piqp":
+            x, y, zu, zb_lo, zb_hi, status, iters = self._solve_piqp(Pm, q, A, b, F, g, lb, ub)
+        else:
+            x, y, zu, zb_lo, zb_hi, status, iters = self._solve_clarabel(Pm, q, A, b, F, g, lb, ub)
+        elapsed = time.perf_counter() - t0
+        zb_lo = np.nan_to_num(zb_lo, nan=0.0, posinf=0.0, neginf=0.0)
+        zb_hi = np.nan_to_num(zb_hi, nan=0.0, posinf=0.0, neginf=0.0)
+        return QPResult(
+            X=x[self._xcol],
+            U=x[self._ucol],
+            S=x[self._scol],
+            lam_dyn=y[self._dyn_rows],
+            lam_x0=y[self._x0_rows],
+            lam_a=y[self._fix_rows] if self._fix_rows is not None else None,
+            mu_obs=zu[self._obs_rows],
+            zeta=zb_lo[self._scol],
+            z_lo=zb_lo[self._ucol],
+            z_hi=zb_hi[self._ucol],
+            status=status,
+            iterations=iters,
+            solve_time=elapsed,
+        )
+
+    def _solve_piqp(self, Pm, q, A, b, F, g, lb, ub):
+        import piqp
+
+        Pm = sp.csc_matrix(sp.triu(Pm, format="csc"))  # PIQP reads the upper triangle
+        A, F = sp.csc_matrix(A), sp.csc_matrix(F)
+        lb = np.full(self.n_var, -np.inf) if lb is None else lb
+        ub = np.full(self.n_var, np.inf) if ub is None else ub
+        solver = self._solver_obj
+        if solver is None:
+            solver = piqp.SparseSolver()
+            s = solver.settings
+            s.eps_abs = s.eps_rel = self.tol
+            s.max_iter = self.max_iter
+            s.verbose = False
+            solver.setup(P=Pm, c=q, A=A, b=b, G=F, h_u=g, x_l=lb, x_u=ub)
+            self._solver_obj = solver
+        else:
+            solver.update(P=Pm, c=q, A=A, b=b, G=F, h_u=g, x_l=lb, x_u=ub)
+        status = solver.solve()
+        r = solver.result
+        name = getattr(status, "name", str(status))
+        ok = "solved" if name == "PIQP_SOLVED" else name
+        zu = np.asarray(r.z_u) if hasattr(r, "z_u") else np.asarray(r.z)
+        return (np.asarray(r.x), np.asarray(r.y), zu, np.asarray(r.z_bl), np.asarray(r.z_bu), ok, int(r.info.iter))
+
+    def _solve_clarabel(self, Pm, q, A, b, F, g, lb, ub):
+        import clarabel
+
+        n = self.n_var
+        eye = sp.identity(n, format="csc")
+        lo_idx = np.flatnonzero(np.isfinite(lb)) if lb is not None else np.zeros(0, int)
+        hi_idx = np.flatnonzero(np.isfinite(ub)) if ub is not None else np.zeros(0, int)
+        Acl = sp.vstack([A, F, -eye[lo_idx], eye[hi_idx]], format="csc")
+        bcl = np.concatenate([b, g, -lb[lo_idx] if lb is not None else [], ub[hi_idx] if ub is not None else []])
+        cones = [clarabel.ZeroConeT(A.shape[0]), clarabel.NonnegativeConeT(F.shape[0] + len(lo_idx) + len(hi_idx))]
+        s = clarabel.DefaultSettings()
+        s.verbose = False
+        s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = s.tol_ktratio = self.tol
+        s.max_iter = self.max_iter
+        solver = clarabel.DefaultSolver(sp.csc_matrix(sp.triu(Pm, format="csc")), q, Acl, bcl, cones, s)
+        sol = solver.solve()
+        z = np.asarray(sol.z)
+        m0, m1 = A.shape[0], A.shape[0] + F.shape[0]
+        zb_lo, zb_hi = np.zeros(n), np.zeros(n)
+        zb_lo[lo_idx] = z[m1 : m1 + len(lo_idx)]
+        zb_hi[hi_idx] = z[m1 + len(lo_idx) :]
+        status = str(sol.status)
+        ok = "solved" if status == "Solved" else status
+        return np.asarray(sol.x), z[:m0], z[m0:m1], zb_lo, zb_hi, ok, int(sol.iterations)

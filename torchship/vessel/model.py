@@ -1,0 +1,390 @@
+r"""Cybership II 3-DOF dynamics (paper eq. con-dyn), thrust allocation (eq. tau), RK4.
+
+State s = [x (north), y (east), psi, u (surge), v (sway), r (yaw rate)], thrust
+a = [f1 (tunnel), f2, f3 (mains)], SI units, batched over leading dimensions, float64.
+
+.. math::
+
+    \dot\eta = J(\psi)\nu, \qquad
+    M_{RB}\dot\nu + M_A\dot\nu_r + C_{RB}(\nu)\nu + C_A(\nu_r)\nu_r + D(\nu_r)\nu_r
+        = \tau + \tau_w,
+
+with :math:`\nu_r = \nu - \nu_c`, :math:`\nu_c = J(\psi)^\top v_c(p)` and
+:math:`\tau = T a`, :math:`T = [[0, 1, 1], [1, 0, 0], [l_x, -l_y, l_y]]` (eq. tau).  Since
+:math:`\dot\nu_r = \dot\nu - \dot\nu_c`, the acceleration solved for is
+
+.. math::
+
+    (M_{RB} + M_A)\dot\nu = \tau + \tau_w - C_{RB}(\nu)\nu - C_A(\nu_r)\nu_r - D(\nu_r)\nu_r
+        + M_A\dot\nu_c,\qquad
+    \dot\nu_c = \tfrac{dJ^\top}{d\psi} r\, v_c + J^\top \tfrac{\partial v_c}{\partial p}\dot p .
+
+The time derivative of the current in the body frame matters: the heading turns a uniform
+current, and a spatially varying current changes along the path.
+
+The MPC linearises :func:`CyberShip2.step` at 60 points per SCP iteration, so
+:meth:`CyberShip2.step_jacobian` chains an analytic Jacobian of the continuous dynamics through
+RK4 (exact to rounding; ~10x faster than ``vmap(jacrev(step))``).  With a current it falls back
+to ``torch.func`` (still exact), since only the plant, never the MPC model, sees the current.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, Union, runtime_checkable
+
+import torch
+from torch import Tensor
+
+from torchship.vessel.parameters import CyberShip2Params
+
+__all__ = ["CyberShip2", "CurrentField", "Current"]
+
+DTYPE = torch.float64
+
+
+@runtime_checkable
+class CurrentField(Protocol):
+    """An earth-frame current velocity field v_c(p) with its exact spatial Jacobian."""
+
+    def velocity_and_jacobian(self, position: Tensor) -> tuple[Tensor, Tensor]:
+        """position [..., 2] -> (v_c [..., 2], dv_c/dp [..., 2, 2])."""
+        ...
+
+
+Current = Union[None, Tensor, CurrentField]
+
+
+def _is_transformed(t: Tensor) -> bool:
+    # Under vmap/grad (torch.func) a data-dependent check like isnan(t).any() cannot run;
+    # the checks are for user input, which arrives as plain tensors.
+    return torch._C._functorch.is_functorch_wrapped_tensor(t)
+
+
+def _as_tensor(value: object, name: str, last: int) -> Tensor:
+    t = value if isinstance(value, Tensor) else torch.as_tensor(value, dtype=DTYPE)
+    if not t.is_floating_point():
+        t = t.to(DTYPE)
+    if t.ndim == 0 or t.shape[-1] != last:
+        raise ValueError(f"{name} must have shape [..., {last}], got {tuple(t.shape)}")
+    if not _is_transformed(t) and not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+    return t
+
+
+class CyberShip2:
+    """The Cybership II model ship: dynamics, allocation and RK4 (paper Section "Vessel Model").
+
+    Args:
+        params: physical parameters; defaults to Skjetne et al. (2004), see
+            :class:`~torchship.vessel.parameters.CyberShip2Params`.
+    """
+
+    state_dim = 6
+    input_dim = 3
+
+    def __init__(self, params: CyberShip2Params | None = None) -> None:
+        self.params = params if params is not None else CyberShip2Params()
+        p = self.params
+        self.mass_matrix = torch.tensor(
+            [
+                [p.m - p.X_udot, 0.0, 0.0],
+                [0.0, p.m - p.Y_vdot, p.m * p.x_g - p.Y_rdot],
+                [0.0, p.m * p.x_g - p.N_vdot, p.I_z - p.N_rdot],
+            ],
+            dtype=DTYPE,
+        )
+        self.added_mass = torch.tensor(
+            [[-p.X_udot, 0.0, 0.0], [0.0, -p.Y_vdot, -p.Y_rdot], [0.0, -p.N_vdot, -p.N_rdot]],
+            dtype=DTYPE,
+        )
+        self.mass_inv = torch.linalg.inv(self.mass_matrix)
+        self.allocation = torch.tensor(
+            [[0.0, 1.0, 1.0], [1.0, 0.0, 0.0], [p.l_x, -p.l_y, p.l_y]], dtype=DTYPE
+        )
+        self.a_min = torch.tensor(p.a_min, dtype=DTYPE)
+        self.a_max = torch.tensor(p.a_max, dtype=DTYPE)
+        # M^-1 T: the input matrix of the accelerations, constant for this model
+        self._accel_per_thrust = self.mass_inv @ self.allocation
+
+    def __repr__(self) -> str:
+        return f"CyberShip2({self.params!r})"
+
+    # ------------------------------------------------------------------ allocation (eq. tau)
+    @staticmethod
+    def health(failed: int | None) -> Tensor:
+        """Thrust multiplier [3]: ones, with a zero at the failed thruster (1, 2 or 3)."""
+        if failed is not None and (isinstance(failed, bool) or failed not in (1, 2, 3)):
+            raise ValueError(f"failed must be None or a thruster number 1, 2 or 3, got {failed!r}")
+        mask = torch.ones(3, dtype=DTYPE)
+        if failed is not None:
+            mask[failed - 1] = 0.0
+        return mask
+
+    def allocate(self, thrust: Tensor, failed: int | None = None) -> Tensor:
+        """tau = [X, Y, N] = T (a * health) (eq. tau); thrust [..., 3] -> tau [..., 3]."""
+        thrust = _as_tensor(thrust, "thrust", 3)
+        return (thrust * self.health(failed)) @ self.allocation.T
+
+    # ------------------------------------------------------------------ dynamics (eq. con-dyn)
+    def dynamics(
+        self,
+        state: Tensor,
+        thrust: Tensor,
+        current: Current = None,
+        tau_wind: Tensor | None = None,
+        failed: int | None = None,
+    ) -> Tensor:
+        """Continuous-time state derivative s_dot [..., 6] (eq. con-dyn).
+
+        Args:
+            state: [..., 6] = [x, y, psi, u, v, r].
+            thrust: [..., 3] = [f1, f2, f3] in N; not clipped (bounds are the caller's).
+            current: None, an earth-frame current velocity [..., 2] (uniform around the ship),
+                or a :class:`CurrentField` evaluated at the ship's position.
+            tau_wind: wind force and moment [..., 3] = [X, Y, N], or None.
+            failed: None or the thruster number (1, 2, 3) that gives no force.
+        """
+        state = _as_tensor(state, "state", 6)
+        thrust = _as_tensor(thrust, "thrust", 3)
+        tau = self.allocate(thrust, failed)
+        if tau_wind is not None:
+            tau = tau + _as_tensor(tau_wind, "tau_wind", 3)
+        if current is not None and not isinstance(current, CurrentField):
+            current = _as_tensor(current, "current", 2)
+        return self._dynamics(state, tau, current)
+
+    def _dynamics(self, state: Tensor, tau: Tensor, current: Current) -> Tensor:
+        psi, nu = state[..., 2], state[..., 3:]
+        c, s = torch.cos(psi), torch.sin(psi)
+        u, v, r = nu.unbind(-1)
+        eta_dot = torch.stack((c * u - s * v, s * u + c * v, r), dim=-1)
+        if current is None:
+            nu_r, nu_c_dot = nu, None
+        else:
+            if isinstance(current, CurrentField):
+                vc, dvc_dp = current.velocity_and_jacobian(state[..., :2])
+            else:
+                vc, dvc_dp = current, None
+            vcx, vcy = vc[..., 0], vc[..., 1]
+            zero = torch.zeros_like(u + vcx)
+            nu_c = torch.stack((c * vcx + s * vcy, -s * vcx + c * vcy, zero), dim=-1)
+            nu_r = nu - nu_c
+            # d/dt J^T v_c = dJ^T/dpsi r v_c + J^T (dv_c/dp) p_dot
+            dnu1 = (-s * vcx + c * vcy) * r
+            dnu2 = (-c * vcx - s * vcy) * r
+            if dvc_dp is not None:
+                vc_dot = (dvc_dp @ eta_dot[..., :2].unsqueeze(-1)).squeeze(-1)
+                dnu1 = dnu1 + c * vc_dot[..., 0] + s * vc_dot[..., 1]
+                dnu2 = dnu2 - s * vc_dot[..., 0] + c * vc_dot[..., 1]
+            nu_c_dot = torch.stack((dnu1, dnu2, zero), dim=-1)
+        rhs = tau - self._coriolis_damping(nu, nu_r)
+        if nu_c_dot is not None:
+            rhs = rhs + nu_c_dot @ self.added_mass.T
+        nu_dot = rhs @ self.mass_inv.T
+        return torch.cat((eta_dot, nu_dot), dim=-1)
+
+    def _coriolis_damping(self, nu: Tensor, nu_r: Tensor) -> Tensor:
+        """C_RB(nu) nu + C_A(nu_r) nu_r + D(nu_r) nu_r  [..., 3]."""
+        p = self.params
+        u, v, r = nu.unbind(-1)
+        ur, vr = nu_r[..., 0], nu_r[..., 1]
+        m = p.m
+        c13 = p.Y_vdot * vr + 0.5 * (p.N_vdot + p.Y_rdot) * r
+        c23 = -p.X_udot * ur
+        aur, avr, ar = ur.abs(), vr.abs(), r.abs()
+        d11 = p.X_u + p.X_uu * aur + p.X_uuu * ur * ur
+        d22 = p.Y_v + p.Y_vv * avr + p.Y_rv * ar
+        d23 = p.Y_r + p.Y_vr * avr + p.Y_rr * ar
+        d32 = p.N_v + p.N_vv * avr + p.N_rv * ar
+        d33 = p.N_r + p.N_vr * avr + p.N_rr * ar
+        n1 = -m * (p.x_g * r + v) * r + c13 * r - d11 * ur
+        n2 = m * u * r + c23 * r - (d22 * vr + d23 * r)
+        n3 = m * (p.x_g * r + v) * u - m * u * v - c13 * ur - c23 * vr - (d32 * vr + d33 * r)
+        return torch.stack((n1, n2, n3), dim=-1)
+
+    def dynamics_jacobian(
+        self, state: Tensor, thrust: Tensor, tau_wind: Tensor | None = None, failed: int | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Analytic (f, df/ds [..., 6, 6], df/da [..., 6, 3]) without current.
+
+        The derivative of |z| at z = 0 is taken as 0, as autograd does.
+        """
+        state = _as_tensor(state, "state", 6)
+        thrust = _as_tensor(thrust, "thrust", 3)
+        mask = self.health(failed)
+        tau = (thrust * mask) @ self.allocation.T
+        if tau_wind is not None:
+            tau = tau + _as_tensor(tau_wind, "tau_wind", 3)
+        f, A = self._f_and_A(state, tau)
+        B = (self._accel_per_thrust * mask).expand(*state.shape[:-1], 3, 3)
+        B = torch.cat((torch.zeros_like(B), B), dim=-2)
+        return f, A, B
+
+    def _f_and_A(self, state: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
+        """f(s, tau) and df/ds for the no-current model, sharing every intermediate."""
+        p = self.params
+        psi = state[..., 2]
+        u, v, r = state[..., 3], state[..., 4], state[..., 5]
+        c, s = torch.cos(psi), torch.sin(psi)
+        au, av, ar = u.abs(), v.abs(), r.abs()
+        sv, sr = torch.sign(v), torch.sign(r)
+        m, a = p.m, 0.5 * (p.N_vdot + p.Y_rdot)
+        d11 = p.X_u + p.X_uu * au + p.X_uuu * u * u
+        d22 = p.Y_v + p.Y_vv * av + p.Y_rv * ar
+        d23 = p.Y_r + p.Y_vr * av + p.Y_rr * ar
+        d32 = p.N_v + p.N_vv * av + p.N_rv * ar
+        d33 = p.N_r + p.N_vr * av + p.N_rr * ar
+        c13 = p.Y_vdot * v + a * r
+        c23 = -p.X_udot * u
+        n = torch.stack(
+            (
+                -m * (p.x_g * r + v) * r + c13 * r - d11 * u,
+                m * u * r + c23 * r - (d22 * v + d23 * r),
+                m * p.x_g * u * r - c13 * u - c23 * v - (d32 * v + d33 * r),
+            ),
+            dim=-1,
+        )
+        mu = m - p.X_udot
+        # dn/dnu, row by row (d/du, d/dv, d/dr)
+        dn = torch.stack(
+            (
+                -(p.X_u + 2 * p.X_uu * au + 3 * p.X_uuu * u * u),
+                (p.Y_vdot - m) * r,
+                (2 * a - 2 * m * p.x_g) * r + (p.Y_vdot - m) * v,
+                mu * r,
+                -(d22 + p.Y_vv * av + p.Y_vr * sv * r),
+                mu * u - (d23 + p.Y_rv * sr * v + p.Y_rr * ar),
+                (m * p.x_g - a) * r + (p.X_udot - p.Y_vdot) * v,
+                (p.X_udot - p.Y_vdot) * u - (d32 + p.N_vv * av + p.N_vr * sv * r),
+                (m * p.x_g - a) * u - (d33 + p.N_rv * sr * v + p.N_rr * ar),
+            ),
+            dim=-1,
+        ).reshape(*u.shape, 3, 3)
+        nu_dot = (tau - n) @ self.mass_inv.T
+        f = torch.stack((c * u - s * v, s * u + c * v, r), dim=-1)
+        f = torch.cat((f, nu_dot), dim=-1)
+        zero, one = torch.zeros_like(u), torch.ones_like(u)
+        kin = torch.stack(
+            (
+                zero, zero, -s * u - c * v, c, -s, zero,
+                zero, zero, c * u - s * v, s, c, zero,
+                zero, zero, zero, zero, zero, one,
+            ),
+            dim=-1,
+        ).reshape(*u.shape, 3, 6)
+        dyn = torch.cat((torch.zeros_like(dn), -self.mass_inv @ dn), dim=-1)
+        return f, torch.cat((kin, dyn), dim=-2)
+
+    # ------------------------------------------------------------------ integration
+    def step(
+        self,
+        state: Tensor,
+        thrust: Tensor,
+        dt: float,
+        current: Current = None,
+        tau_wind: Tensor | None = None,
+        failed: int | None = None,
+        substeps: int = 1,
+    ) -> Tensor:
+        """One explicit RK4 step of length dt (split in ``substeps``), thrust, wind and a
+        uniform current held over the step; a current field is evaluated at every stage."""
+        dt, substeps = _check_dt(dt, substeps)
+        state = _as_tensor(state, "state", 6)
+        thrust = _as_tensor(thrust, "thrust", 3)
+        tau = self.allocate(thrust, failed)
+        if tau_wind is not None:
+            tau = tau + _as_tensor(tau_wind, "tau_wind", 3)
+        if current is not None and not isinstance(current, CurrentField):
+            current = _as_tensor(current, "current", 2)
+        h = dt / substeps
+        for _ in range(substeps):
+            k1 = self._dynamics(state, tau, current)
+            k2 = self._dynamics(state + 0.5 * h * k1, tau, current)
+            k3 = self._dynamics(state + 0.5 * h * k2, tau, current)
+            k4 = self._dynamics(state + h * k3, tau, current)
+            state = state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return state
+
+    def step_jacobian(
+        self,
+        state: Tensor,
+        thrust: Tensor,
+        dt: float,
+        current: Current = None,
+        tau_wind: Tensor | None = None,
+        failed: int | None = None,
+        substeps: int = 1,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """(s_next, ds_next/ds [..., 6, 6], ds_next/da [..., 6, 3]) of :meth:`step`, exact.
+
+        Without a current the analytic Jacobian of the dynamics is chained through the RK4
+        stages: with k_j = f(s_j) and s_j = s + c_j h k_{j-1}, dk_j/dz = A_j ds_j/dz + [0, B].
+        With a current, ``torch.func.jacrev`` under ``vmap`` differentiates :meth:`step`.
+        """
+        if current is not None:
+            return self._step_jacobian_autograd(state, thrust, dt, current, tau_wind, failed, substeps)
+        dt, substeps = _check_dt(dt, substeps)
+        state = _as_tensor(state, "state", 6)
+        thrust = _as_tensor(thrust, "thrust", 3)
+        mask = self.health(failed)
+        tau = (thrust * mask) @ self.allocation.T
+        if tau_wind is not None:
+            tau = tau + _as_tensor(tau_wind, "tau_wind", 3)
+        batch = torch.broadcast_shapes(state.shape[:-1], thrust.shape[:-1], tau.shape[:-1])
+        state = state.expand(*batch, 6)
+        B = torch.zeros(*batch, 6, 3, dtype=DTYPE)
+        B[..., 3:, :] = self._accel_per_thrust * mask
+        # T = d state / d[s0, a]: [..., 6, 9]; starts as [I, 0]
+        T = torch.zeros(*batch, 6, 9, dtype=DTYPE)
+        T[..., :, :6] = torch.eye(6, dtype=DTYPE)
+        h = dt / substeps
+        for _ in range(substeps):
+            k1, A1 = self._f_and_A(state, tau)
+            K1 = A1 @ T
+            K1[..., 6:] += B
+            k2, A2 = self._f_and_A(state + 0.5 * h * k1, tau)
+            K2 = A2 @ (T + 0.5 * h * K1)
+            K2[..., 6:] += B
+            k3, A3 = self._f_and_A(state + 0.5 * h * k2, tau)
+            K3 = A3 @ (T + 0.5 * h * K2)
+            K3[..., 6:] += B
+            k4, A4 = self._f_and_A(state + h * k3, tau)
+            K4 = A4 @ (T + h * K3)
+            K4[..., 6:] += B
+            state = state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            T = T + (h / 6.0) * (K1 + 2.0 * K2 + 2.0 * K3 + K4)
+        return state, T[..., :6], T[..., 6:]
+
+    def _step_jacobian_autograd(self, state, thrust, dt, current, tau_wind, failed, substeps):
+        state = _as_tensor(state, "state", 6)
+        thrust = _as_tensor(thrust, "thrust", 3)
+        batch = torch.broadcast_shapes(state.shape[:-1], thrust.shape[:-1])
+        s = state.expand(*batch, 6).reshape(-1, 6)
+        a = thrust.expand(*batch, 3).reshape(-1, 3)
+        extra = {}
+        if isinstance(current, Tensor):
+            extra["current"] = current.expand(*batch, 2).reshape(-1, 2)
+        if tau_wind is not None:
+            extra["tau_wind"] = torch.as_tensor(tau_wind, dtype=DTYPE).expand(*batch, 3).reshape(-1, 3)
+        field = current if isinstance(current, CurrentField) else None
+
+        def one(s1, a1, kw):
+            cur = kw.get("current", field)
+            return self.step(s1, a1, dt, cur, kw.get("tau_wind"), failed, substeps)
+
+        nxt = torch.func.vmap(one)(s, a, extra)
+        A, B = torch.func.vmap(torch.func.jacrev(one, argnums=(0, 1)))(s, a, extra)
+        return nxt.reshape(*batch, 6), A.reshape(*batch, 6, 6), B.reshape(*batch, 6, 3)
+
+    def kinetic_energy(self, state: Tensor) -> Tensor:
+        """0.5 nu^T (M_RB + M_A) nu  [...]: with no current, d/dt = nu^T (tau - D(nu) nu)."""
+        nu = _as_tensor(state, "state", 6)[..., 3:]
+        return 0.5 * ((nu @ self.mass_matrix) * nu).sum(-1)
+
+
+def _check_dt(dt: float, substeps: int) -> tuple[float, int]:
+    if not (isinstance(dt, (int, float)) and 0 < float(dt) < float("inf")):
+        raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+    return float(dt), substeps

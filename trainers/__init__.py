@@ -1,0 +1,1 @@
+"""Trainers built on torchship (Q-learning over missions); torchship never imports this."""
