@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -24,6 +25,7 @@ __all__ = [
     "as_int",
     "as_pair",
     "as_generator",
+    "check_keys",
 ]
 
 
@@ -107,3 +109,12 @@ def as_generator(generator_or_seed: torch.Generator | int, name: str = "generato
         return generator_or_seed
     seed = as_int(generator_or_seed, name, low=0)
     return torch.Generator().manual_seed(seed)
+
+
+def check_keys(data: Mapping[str, Any], keys: set[str], what: str) -> None:
+    """A from_dict guard: exactly ``keys``, naming the missing or unknown ones."""
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{what} data must be a mapping, got {type(data).__name__}")
+    missing, unknown = keys - set(data), set(data) - keys
+    if missing or unknown:
+        raise ValueError(f"{what} data: missing keys {sorted(missing)}, unknown keys {sorted(unknown)}")

@@ -36,7 +36,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.environment._checks import DTYPE, as_float, as_tensor, as_vector
+from torchship.environment._checks import DTYPE, as_float, as_tensor, as_vector, check_keys
 
 __all__ = ["Ellipse", "obstacles_h", "obstacles_h_and_grad", "obstacles_distance"]
 
@@ -149,16 +149,8 @@ class Ellipse:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Ellipse:
         """Inverse of :meth:`to_dict`; unknown or missing keys raise ValueError."""
-        _check_keys(data, {"center", "radii", "vessel_radius"}, "Ellipse")
+        check_keys(data, {"center", "radii", "vessel_radius"}, "Ellipse")
         return cls(data["center"], data["radii"], data["vessel_radius"])
-
-
-def _check_keys(data: Mapping[str, Any], keys: set[str], what: str) -> None:
-    if not isinstance(data, Mapping):
-        raise ValueError(f"{what} data must be a mapping, got {type(data).__name__}")
-    missing, unknown = keys - set(data), set(data) - keys
-    if missing or unknown:
-        raise ValueError(f"{what} data: missing keys {sorted(missing)}, unknown keys {sorted(unknown)}")
 
 
 # ---------------------------------------------------------------------- point-to-ellipse

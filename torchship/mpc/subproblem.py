@@ -168,8 +168,47 @@ class ConvexSubproblem:
         self._x0_rows = rows[x0.id].reshape(6, M).T  # [M, 6] (Fortran order of [M, 6])
         self._obs_rows = np.stack([rows[c.id] for c in obs], axis=1) if No else np.zeros((nx, 0), int)
         self._fix_rows = rows[fix.id] if fix is not None else None
+        self._build_hessian_pattern()
         self._solver_obj = None
-        self._last_P_pattern = None
+
+    def _build_hessian_pattern(self) -> None:
+        """Upper-triangular pattern of P = P_cvxpy + Lagrangian Hessian blocks, fixed forever.
+
+        cvxpy cannot take a parametric dense 9x9 block per stage in DPP form without an
+        auxiliary variable per entry (quad_form with a Parameter matrix is not DPP), so the
+        SQP curvature of the dynamics is scattered into the solver's P directly, at positions
+        computed once here.  The solver then sees one fixed sparsity pattern.
+        """
+        P0 = self._prog.apply_parameters(keep_zeros=True, quad_obj=True)[0].tocoo()
+        cols9 = np.concatenate((self._xcol[self.prev], self._ucol[self.node_of_row]), axis=1)  # [nd, 9]
+        rb = np.repeat(cols9[:, :, None], 9, axis=2).ravel()
+        cb = np.repeat(cols9[:, None, :], 9, axis=1).ravel()
+        n = self.n_var
+        r = np.concatenate((P0.row, rb))
+        c = np.concatenate((P0.col, cb))
+        keep = r <= c
+        keys = c[keep].astype(np.int64) * n + r[keep]
+        uniq, inverse = np.unique(keys, return_inverse=True)
+        pos = np.full(len(r), -1, dtype=np.int64)
+        pos[keep] = inverse
+        self._P_nnz0 = P0.nnz
+        self._P_pos0, self._P_posb = pos[: P0.nnz], pos[P0.nnz :]
+        self._P_keep0, self._P_keepb = keep[: P0.nnz], keep[P0.nnz :]
+        self._P_indices = (uniq % n).astype(np.int32)
+        counts = np.bincount((uniq // n).astype(np.int64), minlength=n)
+        self._P_indptr = np.concatenate(([0], np.cumsum(counts))).astype(np.int32)
+        self._P_size = len(uniq)
+
+    def _assemble_P(self, P0: sp.spmatrix, hess: np.ndarray | None) -> sp.csc_matrix:
+        P0 = P0.tocoo()
+        if P0.nnz != self._P_nnz0:  # pragma: no cover - guards the fixed-pattern assumption
+            raise RuntimeError("cvxpy changed the sparsity pattern of P between solves")
+        data = np.bincount(self._P_pos0[self._P_keep0], weights=P0.data[self._P_keep0], minlength=self._P_size)
+        if hess is not None:
+            data += np.bincount(
+                self._P_posb[self._P_keepb], weights=hess.ravel()[self._P_keepb], minlength=self._P_size
+            )
+        return sp.csc_matrix((data, self._P_indices, self._P_indptr), shape=(self.n_var, self.n_var))
 
     def _fill_defaults(self) -> None:
         # get_problem_data needs values; any with the right signs will do.
@@ -193,10 +232,15 @@ class ConvexSubproblem:
         return rows
 
     # ------------------------------------------------------------------ solve
-    def solve(self, values: dict[str, np.ndarray], warm: QPResult | None = None) -> QPResult:
-        """Solve with parameter ``values`` (name -> array of the parameter's shape)."""
+    def solve(self, values: dict[str, np.ndarray], hessian: np.ndarray | None = None) -> QPResult:
+        """Solve with parameter ``values`` (name -> array of the parameter's shape).
+
+        ``hessian`` [M*N, 9, 9]: PSD curvature blocks on (x_{k,i}, u_{k,i}) added to the cost
+        as 0.5 z^T H z (the linear term that centres them is the caller's, in ``qx``/``qu``).
+        """
         by_id = {self.params[k].id: np.asarray(v, dtype=float) for k, v in values.items()}
-        Pm, q, _, AF, bg = self._prog.apply_parameters(by_id, keep_zeros=True, quad_obj=True)
+        P0, q, _, AF, bg = self._prog.apply_parameters(by_id, keep_zeros=True, quad_obj=True)
+        Pm = self._assemble_P(P0, hessian)
         A, b = AF[: self.n_eq], -bg[: self.n_eq]
         F, g = -AF[self.n_eq :], bg[self.n_eq :]
         lb, ub = self._prog.lower_bounds, self._prog.upper_bounds
@@ -227,7 +271,6 @@ class ConvexSubproblem:
     def _solve_piqp(self, Pm, q, A, b, F, g, lb, ub):
         import piqp
 
-        Pm = sp.csc_matrix(sp.triu(Pm, format="csc"))  # PIQP reads the upper triangle
         A, F = sp.csc_matrix(A), sp.csc_matrix(F)
         lb = np.full(self.n_var, -np.inf) if lb is None else lb
         ub = np.full(self.n_var, np.inf) if ub is None else ub
@@ -263,7 +306,7 @@ class ConvexSubproblem:
         s.verbose = False
         s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = s.tol_ktratio = self.tol
         s.max_iter = self.max_iter
-        solver = clarabel.DefaultSolver(sp.csc_matrix(sp.triu(Pm, format="csc")), q, Acl, bcl, cones, s)
+        solver = clarabel.DefaultSolver(Pm, q, Acl, bcl, cones, s)
         sol = solver.solve()
         z = np.asarray(sol.z)
         m0, m1 = A.shape[0], A.shape[0] + F.shape[0]

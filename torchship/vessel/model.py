@@ -62,7 +62,7 @@ def _is_transformed(t: Tensor) -> bool:
 
 def _as_tensor(value: object, name: str, last: int) -> Tensor:
     t = value if isinstance(value, Tensor) else torch.as_tensor(value, dtype=DTYPE)
-    if not t.is_floating_point():
+    if t.dtype != DTYPE:  # float32 input would silently lose the solver's precision
         t = t.to(DTYPE)
     if t.ndim == 0 or t.shape[-1] != last:
         raise ValueError(f"{name} must have shape [..., {last}], got {tuple(t.shape)}")
@@ -77,13 +77,20 @@ class CyberShip2:
     Args:
         params: physical parameters; defaults to Skjetne et al. (2004), see
             :class:`~torchship.vessel.parameters.CyberShip2Params`.
+        abs_smoothing: eps >= 0.  The damping's |z| terms make the model C^1 but not C^2
+            (|r| v has a kink at r = 0, where a straight course lives), which stalls SQP.
+            With eps > 0 every |z| is replaced by sqrt(z^2 + eps^2) - eps (error <= eps,
+            exact at 0): the MPC's prediction model uses eps = 0.01; the plant keeps eps = 0.
     """
 
     state_dim = 6
     input_dim = 3
 
-    def __init__(self, params: CyberShip2Params | None = None) -> None:
+    def __init__(self, params: CyberShip2Params | None = None, abs_smoothing: float = 0.0) -> None:
+        if not (isinstance(abs_smoothing, (int, float)) and 0.0 <= abs_smoothing < 1.0):
+            raise ValueError(f"abs_smoothing must be in [0, 1) (m/s, rad/s), got {abs_smoothing!r}")
         self.params = params if params is not None else CyberShip2Params()
+        self.abs_smoothing = float(abs_smoothing)
         p = self.params
         self.mass_matrix = torch.tensor(
             [
@@ -107,13 +114,21 @@ class CyberShip2:
         self._accel_per_thrust = self.mass_inv @ self.allocation
 
     def __repr__(self) -> str:
-        return f"CyberShip2({self.params!r})"
+        return f"CyberShip2({self.params!r}, abs_smoothing={self.abs_smoothing})"
+
+    def _abs(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """|z| (or its smoothing) with its first and second derivatives."""
+        eps = self.abs_smoothing
+        if eps == 0.0:
+            return z.abs(), torch.sign(z), torch.zeros_like(z)
+        root = torch.sqrt(z * z + eps * eps)
+        return root - eps, z / root, (eps * eps) / (root * root * root)
 
     # ------------------------------------------------------------------ allocation (eq. tau)
     @staticmethod
     def health(failed: int | None) -> Tensor:
         """Thrust multiplier [3]: ones, with a zero at the failed thruster (1, 2 or 3)."""
-        if failed is not None and (isinstance(failed, bool) or failed not in (1, 2, 3)):
+        if failed is not None and (isinstance(failed, bool) or not isinstance(failed, int) or failed not in (1, 2, 3)):
             raise ValueError(f"failed must be None or a thruster number 1, 2 or 3, got {failed!r}")
         mask = torch.ones(3, dtype=DTYPE)
         if failed is not None:
@@ -144,14 +159,19 @@ class CyberShip2:
             tau_wind: wind force and moment [..., 3] = [X, Y, N], or None.
             failed: None or the thruster number (1, 2, 3) that gives no force.
         """
-        state = _as_tensor(state, "state", 6)
-        thrust = _as_tensor(thrust, "thrust", 3)
+        state, tau, current = self._prepare(state, thrust, current, tau_wind, failed)
+        return self._dynamics(state, tau, current)
+
+    def _prepare(self, state, thrust, current, tau_wind, failed) -> tuple[Tensor, Tensor, Current]:
+        """Validated, broadcast (state, tau incl. wind, current) of a public call."""
+        state, thrust = _broadcast(_as_tensor(state, "state", 6), _as_tensor(thrust, "thrust", 3))
         tau = self.allocate(thrust, failed)
         if tau_wind is not None:
             tau = tau + _as_tensor(tau_wind, "tau_wind", 3)
         if current is not None and not isinstance(current, CurrentField):
             current = _as_tensor(current, "current", 2)
-        return self._dynamics(state, tau, current)
+        state = state.expand(*tau.shape[:-1], 6)
+        return state, tau, current
 
     def _dynamics(self, state: Tensor, tau: Tensor, current: Current) -> Tensor:
         psi, nu = state[..., 2], state[..., 3:]
@@ -191,7 +211,7 @@ class CyberShip2:
         m = p.m
         c13 = p.Y_vdot * vr + 0.5 * (p.N_vdot + p.Y_rdot) * r
         c23 = -p.X_udot * ur
-        aur, avr, ar = ur.abs(), vr.abs(), r.abs()
+        aur, avr, ar = self._abs(ur)[0], self._abs(vr)[0], self._abs(r)[0]
         d11 = p.X_u + p.X_uu * aur + p.X_uuu * ur * ur
         d22 = p.Y_v + p.Y_vv * avr + p.Y_rv * ar
         d23 = p.Y_r + p.Y_vr * avr + p.Y_rr * ar
@@ -209,12 +229,8 @@ class CyberShip2:
 
         The derivative of |z| at z = 0 is taken as 0, as autograd does.
         """
-        state = _as_tensor(state, "state", 6)
-        thrust = _as_tensor(thrust, "thrust", 3)
+        state, tau, _ = self._prepare(state, thrust, None, tau_wind, failed)
         mask = self.health(failed)
-        tau = (thrust * mask) @ self.allocation.T
-        if tau_wind is not None:
-            tau = tau + _as_tensor(tau_wind, "tau_wind", 3)
         f, A = self._f_and_A(state, tau)
         B = (self._accel_per_thrust * mask).expand(*state.shape[:-1], 3, 3)
         B = torch.cat((torch.zeros_like(B), B), dim=-2)
@@ -226,8 +242,7 @@ class CyberShip2:
         psi = state[..., 2]
         u, v, r = state[..., 3], state[..., 4], state[..., 5]
         c, s = torch.cos(psi), torch.sin(psi)
-        au, av, ar = u.abs(), v.abs(), r.abs()
-        sv, sr = torch.sign(v), torch.sign(r)
+        (au, su, _), (av, sv, _), (ar, sr, _) = self._abs(u), self._abs(v), self._abs(r)
         m, a = p.m, 0.5 * (p.N_vdot + p.Y_rdot)
         d11 = p.X_u + p.X_uu * au + p.X_uuu * u * u
         d22 = p.Y_v + p.Y_vv * av + p.Y_rv * ar
@@ -245,18 +260,23 @@ class CyberShip2:
             dim=-1,
         )
         mu = m - p.X_udot
+        # d(d22 v + d23 r)/dv etc.: the |.| terms differentiate to A'(z) (sign(z) when exact)
+        dT2v = d22 + (p.Y_vv * v + p.Y_vr * r) * sv
+        dT2r = d23 + (p.Y_rv * v + p.Y_rr * r) * sr
+        dT3v = d32 + (p.N_vv * v + p.N_vr * r) * sv
+        dT3r = d33 + (p.N_rv * v + p.N_rr * r) * sr
         # dn/dnu, row by row (d/du, d/dv, d/dr)
         dn = torch.stack(
             (
-                -(p.X_u + 2 * p.X_uu * au + 3 * p.X_uuu * u * u),
+                -(d11 + p.X_uu * u * su + 2 * p.X_uuu * u * u),
                 (p.Y_vdot - m) * r,
                 (2 * a - 2 * m * p.x_g) * r + (p.Y_vdot - m) * v,
                 mu * r,
-                -(d22 + p.Y_vv * av + p.Y_vr * sv * r),
-                mu * u - (d23 + p.Y_rv * sr * v + p.Y_rr * ar),
+                -dT2v,
+                mu * u - dT2r,
                 (m * p.x_g - a) * r + (p.X_udot - p.Y_vdot) * v,
-                (p.X_udot - p.Y_vdot) * u - (d32 + p.N_vv * av + p.N_vr * sv * r),
-                (m * p.x_g - a) * u - (d33 + p.N_rv * sr * v + p.N_rr * ar),
+                (p.X_udot - p.Y_vdot) * u - dT3v,
+                (m * p.x_g - a) * u - dT3r,
             ),
             dim=-1,
         ).reshape(*u.shape, 3, 3)
@@ -275,6 +295,51 @@ class CyberShip2:
         dyn = torch.cat((torch.zeros_like(dn), -self.mass_inv @ dn), dim=-1)
         return f, torch.cat((kin, dyn), dim=-2)
 
+    def dynamics_hessian(self, state: Tensor, weights: Tensor) -> Tensor:
+        """sum_r weights_r * d2 f_r / d(s, a)^2  [..., 9, 9] without current, analytic.
+
+        Thrust enters f linearly, so only the (psi, u, v, r) block is non-zero.  The SCP uses
+        dt times this as the curvature of the RK4 step in its Lagrangian Hessian.  Second
+        derivatives of |z| at 0 (Dirac terms) are dropped.
+        """
+        state = _as_tensor(state, "state", 6)
+        lam = _as_tensor(weights, "weights", 6)
+        p = self.params
+        psi, u, v, r = state[..., 2], state[..., 3], state[..., 4], state[..., 5]
+        c, s = torch.cos(psi), torch.sin(psi)
+        l1, l2 = lam[..., 0], lam[..., 1]
+        # d2/dnu2 of mu^T(tau - n), mu = M^-T lam_nu
+        mu = lam[..., 3:] @ self.mass_inv
+        m1, m2, m3 = mu.unbind(-1)
+        (_, su, ssu), (_, sv, ssv), (_, sr, ssr) = self._abs(u), self._abs(v), self._abs(r)
+        m, a = p.m, 0.5 * (p.N_vdot + p.Y_rdot)
+        # Hessians of n1, n2, n3 (entries uu, uv, ur, vv, vr, rr); T = d_22 v + d_23 r etc.
+        n1 = (-(p.X_uu * (2 * su + u * ssu) + 6 * p.X_uuu * u), 0.0, 0.0, 0.0, p.Y_vdot - m, 2 * a - 2 * m * p.x_g)
+        n2 = (
+            0.0, 0.0, m - p.X_udot,
+            -(p.Y_vv * (2 * sv + v * ssv) + p.Y_vr * ssv * r),
+            -(p.Y_rv * sr + p.Y_vr * sv),
+            -(p.Y_rr * (2 * sr + r * ssr) + p.Y_rv * ssr * v),
+        )
+        n3 = (
+            0.0, p.X_udot - p.Y_vdot, m * p.x_g - a,
+            -(p.N_vv * (2 * sv + v * ssv) + p.N_vr * ssv * r),
+            -(p.N_rv * sr + p.N_vr * sv),
+            -(p.N_rr * (2 * sr + r * ssr) + p.N_rv * ssr * v),
+        )
+        huu, huv, hur, hvv, hvr, hrr = (-(m1 * e1 + m2 * e2 + m3 * e3) for e1, e2, e3 in zip(n1, n2, n3))
+        H = torch.zeros(*psi.shape, 9, 9, dtype=DTYPE)
+        H[..., 2, 2] = l1 * (-c * u + s * v) + l2 * (-s * u - c * v)
+        H[..., 2, 3] = H[..., 3, 2] = -l1 * s + l2 * c
+        H[..., 2, 4] = H[..., 4, 2] = -l1 * c - l2 * s
+        H[..., 3, 3] = huu
+        H[..., 3, 4] = H[..., 4, 3] = huv
+        H[..., 3, 5] = H[..., 5, 3] = hur
+        H[..., 4, 4] = hvv
+        H[..., 4, 5] = H[..., 5, 4] = hvr
+        H[..., 5, 5] = hrr
+        return H
+
     # ------------------------------------------------------------------ integration
     def step(
         self,
@@ -289,13 +354,7 @@ class CyberShip2:
         """One explicit RK4 step of length dt (split in ``substeps``), thrust, wind and a
         uniform current held over the step; a current field is evaluated at every stage."""
         dt, substeps = _check_dt(dt, substeps)
-        state = _as_tensor(state, "state", 6)
-        thrust = _as_tensor(thrust, "thrust", 3)
-        tau = self.allocate(thrust, failed)
-        if tau_wind is not None:
-            tau = tau + _as_tensor(tau_wind, "tau_wind", 3)
-        if current is not None and not isinstance(current, CurrentField):
-            current = _as_tensor(current, "current", 2)
+        state, tau, current = self._prepare(state, thrust, current, tau_wind, failed)
         h = dt / substeps
         for _ in range(substeps):
             k1 = self._dynamics(state, tau, current)
@@ -356,6 +415,8 @@ class CyberShip2:
         return state, T[..., :6], T[..., 6:]
 
     def _step_jacobian_autograd(self, state, thrust, dt, current, tau_wind, failed, substeps):
+        _check_dt(dt, substeps)
+        self._prepare(state, thrust, current, tau_wind, failed)  # validates every argument
         state = _as_tensor(state, "state", 6)
         thrust = _as_tensor(thrust, "thrust", 3)
         batch = torch.broadcast_shapes(state.shape[:-1], thrust.shape[:-1])
@@ -380,6 +441,11 @@ class CyberShip2:
         """0.5 nu^T (M_RB + M_A) nu  [...]: with no current, d/dt = nu^T (tau - D(nu) nu)."""
         nu = _as_tensor(state, "state", 6)[..., 3:]
         return 0.5 * ((nu @ self.mass_matrix) * nu).sum(-1)
+
+
+def _broadcast(state: Tensor, thrust: Tensor) -> tuple[Tensor, Tensor]:
+    batch = torch.broadcast_shapes(state.shape[:-1], thrust.shape[:-1])
+    return state.expand(*batch, 6), thrust.expand(*batch, 3)
 
 
 def _check_dt(dt: float, substeps: int) -> tuple[float, int]:

@@ -1,0 +1,114 @@
+"""Time the Cybership II simulator and its Jacobians (what the MPC linearises per SCP iteration).
+
+For batch 1 and batch 60 (3 scenarios x 20 stages) it measures ``dynamics``, ``step`` (RK4,
+dt = 0.5 s), the analytic ``step_jacobian`` and its torch.func peers ``vmap(jacrev(step))`` and
+``vmap(jacfwd(step))`` in the same process, and the max abs difference of the analytic Jacobian
+against ``vmap(jacrev)``.  Prints one JSON object (ms: median, p10, p90).
+
+    python scripts/bench_sim.py [--repeats 200] [--threads N] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from torchship.vessel import CyberShip2
+
+DT = 0.5  # the paper's sampling time
+BATCHES = {"batch_1": 1, "batch_60": 60}  # 60 = 3 scenarios x 20 stages
+
+
+def time_ms(fn, repeats: int, warmup: int = 10) -> dict[str, float]:
+    """Run fn warmup times, then time it repeats times: median, p10, p90 in ms."""
+    for _ in range(warmup):
+        fn()
+    times = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times[i] = time.perf_counter() - t0
+    p10, med, p90 = np.percentile(times * 1e3, [10, 50, 90])
+    return {"median": float(med), "p10": float(p10), "p90": float(p90)}
+
+
+def inputs(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """n realistic (state, thrust) pairs: moving ship, thrust within the paper's bounds."""
+    g = torch.Generator().manual_seed(seed)
+    lo = torch.tensor([-5.0, -5.0, -3.1, 0.2, -0.3, -0.3], dtype=torch.float64)
+    hi = torch.tensor([5.0, 5.0, 3.1, 1.2, 0.3, 0.3], dtype=torch.float64)
+    s = lo + (hi - lo) * torch.rand(n, 6, generator=g, dtype=torch.float64)
+    a_lo = torch.tensor([-2.0, 0.0, 0.0], dtype=torch.float64)
+    a_hi = torch.tensor([2.0, 8.0, 8.0], dtype=torch.float64)
+    a = a_lo + (a_hi - a_lo) * torch.rand(n, 3, generator=g, dtype=torch.float64)
+    return s, a
+
+
+def bench(ship: CyberShip2, n: int, repeats: int) -> dict:
+    s, a = inputs(n)
+    step = lambda s_, a_: ship.step(s_, a_, DT)  # noqa: E731
+    jacrev = torch.func.vmap(torch.func.jacrev(step, argnums=(0, 1)))
+    jacfwd = torch.func.vmap(torch.func.jacfwd(step, argnums=(0, 1)))
+    _, A, B = ship.step_jacobian(s, a, DT)
+    A_ref, B_ref = jacrev(s, a)
+    return {
+        "ms": {
+            "dynamics": time_ms(lambda: ship.dynamics(s, a), repeats),
+            "step": time_ms(lambda: step(s, a), repeats),
+            "step_jacobian_analytic": time_ms(lambda: ship.step_jacobian(s, a, DT), repeats),
+            "vmap_jacrev_step": time_ms(lambda: jacrev(s, a), repeats),
+            "vmap_jacfwd_step": time_ms(lambda: jacfwd(s, a), repeats),
+        },
+        "max_abs_diff_analytic_vs_jacrev": {
+            "dstate": float((A - A_ref).abs().max()),
+            "dthrust": float((B - B_ref).abs().max()),
+        },
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=200, help="timed calls per measurement")
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    ap.add_argument("--json", metavar="FILE", default=None, help="also write the JSON here")
+    args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error("--repeats must be >= 1")
+    if args.threads is not None:
+        if args.threads < 1:
+            ap.error("--threads must be >= 1")
+        torch.set_num_threads(args.threads)
+    # jacfwd loads torch's JVP decompositions, which call the deprecated torch.jit.script
+    warnings.filterwarnings("ignore", message="`torch.jit.script` is deprecated")
+
+    ship = CyberShip2()
+    result = {
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(),
+            "python": platform.python_version(),
+        },
+        "dt": DT,
+        "repeats": args.repeats,
+        **{name: bench(ship, n, args.repeats) for name, n in BATCHES.items()},
+    }
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as fh:
+            fh.write(text + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    main()

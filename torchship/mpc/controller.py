@@ -1,0 +1,379 @@
+r"""ScenarioTreeMPC: V_theta(s), Q_theta(s, a) and pi_theta(s) with autograd to theta (eq. MPC).
+
+.. math::
+
+    Q_\theta(s, a) = \min_{x, u, \sigma}\ \sum_{k=1}^M \Big(\gamma^N V^f_k(x_{k,N})
+        + \omega_f^\top\sigma_{k,N} + \sum_{i=0}^{N-1} \gamma^i l_k(x_{k,i}, u_{k,i})
+        + \omega^\top\sigma_{k,i}\Big)
+
+subject to eq. con-e (branch models), con-si1i/con-si2i (h + theta^h <= sigma), con-ii (input
+bounds), non-ant, state-cons (x_{k,0} = s) and action-cons (u_{k,0} = a); V_theta(s) drops
+action-cons and pi_theta(s) = u*_{k,0}.
+
+Gradients:
+
+* ``Solution.value`` is the Lagrangian of eq. MPC evaluated in torch at the SCP's converged
+  primal-dual point, with the point detached: its value is the optimal cost (complementarity)
+  and its gradient is :math:`\nabla_\theta Q = \nabla_\theta \mathcal{L}_\theta(s, a, y^\star)`
+  (the paper's sensitivity, envelope theorem) -- no backward solve, and it works for any
+  parametrisation, a neural terminal cost included.
+* ``Solution.states`` / ``inputs`` / ``action`` carry autograd through
+  :class:`~torchship.mpc.sensitivity.KKTSensitivity`: implicit differentiation of the NLP's KKT
+  conditions at the converged point.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Literal, Sequence, Union
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from torchship.mpc.parameters import MPCParameters
+from torchship.mpc.scp import Iterate, SCPProblem, SCPSettings, run_scp
+from torchship.mpc.subproblem import SOLVERS, ConvexSubproblem
+from torchship.mpc.tree import Branch, ScenarioTree
+from torchship.vessel import CyberShip2
+
+__all__ = ["ScenarioTreeMPC", "Solution", "MPCSolveError", "MPCSolveWarning"]
+
+DTYPE = torch.float64
+
+
+class MPCSolveError(RuntimeError):
+    """Raised (with ``raise_on_failure=True``) when SCP does not converge."""
+
+
+class MPCSolveWarning(RuntimeWarning):
+    """Warned when SCP does not converge; the Solution's status says why."""
+
+
+@dataclass
+class Solution:
+    """One MPC solution (or a batch of them, with a leading B dimension on every tensor).
+
+    ``value`` has autograd to every parameter of the MPC when ``status == "converged"``; a
+    failed solve returns a detached value, so that no gradient flows from it silently.
+    """
+
+    value: Tensor
+    action: Tensor
+    states: Tensor
+    inputs: Tensor
+    slacks: Tensor
+    duals: dict[str, Tensor]
+    status: Union[str, list[str]]
+    iterations: Union[int, list[int]]
+    kkt_residual: Union[float, list[float]]
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """True when every solve converged."""
+        statuses = self.status if isinstance(self.status, list) else [self.status]
+        return all(s == "converged" for s in statuses)
+
+
+WarmStart = Union[Literal["auto"], None, Solution]
+
+
+class ScenarioTreeMPC(nn.Module):
+    """The differentiable scenario-tree robust MPC (paper eq. MPC), solved by SCP.
+
+    Args:
+        vessel: the prediction model (:class:`~torchship.vessel.CyberShip2`).
+        tree: the scenario tree (branch models, robust horizon, horizon).
+        obstacles: elliptic obstacles (``torchship.environment.Ellipse``: ``h_and_grad``).
+        x_ref: reference state X_ref [6].
+        dt: sampling time of the prediction model (s).
+        theta: the parameters; defaults to :class:`~torchship.mpc.parameters.MPCParameters`.
+        solver: QP solver, ``"piqp"`` or ``"clarabel"``.
+        qp_tol: QP solver tolerance.
+        scp: SCP options (:class:`~torchship.mpc.scp.SCPSettings`).
+        raise_on_failure: raise :class:`MPCSolveError` instead of warning.
+    """
+
+    def __init__(
+        self,
+        vessel: CyberShip2,
+        tree: ScenarioTree,
+        obstacles: Sequence[Any],
+        x_ref: Sequence[float] | Tensor,
+        dt: float = 0.5,
+        theta: MPCParameters | None = None,
+        solver: str = "piqp",
+        qp_tol: float = 1e-9,
+        scp: SCPSettings | None = None,
+        raise_on_failure: bool = False,
+    ) -> None:
+        super().__init__()
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if not (isinstance(dt, (int, float)) and dt > 0):
+            raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
+        self.vessel, self.tree, self.dt = vessel, tree, float(dt)
+        self.obstacles = list(obstacles)
+        x_ref_t = torch.as_tensor(x_ref, dtype=DTYPE)
+        if x_ref_t.shape != (6,):
+            raise ValueError(f"x_ref must have shape [6], got {tuple(x_ref_t.shape)}")
+        self.register_buffer("x_ref", x_ref_t.clone())
+        if theta is None:
+            theta = MPCParameters(tree.num_scenarios, len(self.obstacles), x_ref_t)
+        if theta.theta_h.shape != (tree.num_scenarios, len(self.obstacles)):
+            raise ValueError(
+                f"theta.theta_h must have shape [M={tree.num_scenarios}, N_o={len(self.obstacles)}], "
+                f"got {tuple(theta.theta_h.shape)}"
+            )
+        self.theta = theta
+        self.solver, self.qp_tol = solver, float(qp_tol)
+        self.settings = scp if scp is not None else SCPSettings()
+        self.raise_on_failure = raise_on_failure
+        self.health = torch.stack([vessel.health(b.failed) for b in tree.branches])  # [m_d, 3]
+        self._subproblems: dict[bool, ConvexSubproblem] = {}
+        self._last: dict[str, Any] | None = None
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def paper(cls, mission: Any, **kwargs: Any) -> ScenarioTreeMPC:
+        """The paper's set-up: N = 20, dt = 0.5, N_r = 1, M = 3 (nominal, f2 dead, f3 dead),
+        the mission's obstacles, X_ref = [target, 0, 0, 0, 0]."""
+        theta_kwargs = kwargs.pop("theta_kwargs", {})
+        vessel = kwargs.pop("vessel", None) or CyberShip2(abs_smoothing=0.01)
+        tree = ScenarioTree(3, robust_horizon=1, horizon=kwargs.pop("horizon", 20))
+        target = torch.as_tensor(mission.target, dtype=DTYPE)
+        x_ref = torch.cat((target, torch.zeros(4, dtype=DTYPE)))
+        theta = kwargs.pop("theta", None) or MPCParameters(
+            tree.num_scenarios, len(mission.obstacles), x_ref, **theta_kwargs
+        )
+        return cls(vessel, tree, mission.obstacles, x_ref, dt=kwargs.pop("dt", mission.dt), theta=theta, **kwargs)
+
+    # ------------------------------------------------------------------ public API
+    def value(self, state: Tensor, warm_start: WarmStart = "auto") -> Solution:
+        """V_theta(s): the MPC without eq. action-cons; ``state`` [6] or [B, 6]."""
+        return self._batched(state, None, warm_start)
+
+    def q_value(self, state: Tensor, action: Tensor, warm_start: WarmStart = "auto") -> Solution:
+        """Q_theta(s, a): the MPC with u_{k,0} = a for all k (eq. action-cons)."""
+        return self._batched(state, action, warm_start)
+
+    def policy(self, state: Tensor) -> Tensor:
+        """pi_theta(s) = u*_{k,0} (detached; use ``value(s).action`` for its gradient)."""
+        return self.value(state).action.detach()
+
+    # ------------------------------------------------------------------ geometry
+    def obstacle_h_and_grad(self, p: Tensor) -> tuple[Tensor, Tensor]:
+        """h_j(p) [n, N_o] and dh_j/dp [n, N_o, 2] for all obstacles."""
+        if not self.obstacles:
+            return p.new_zeros(p.shape[0], 0), p.new_zeros(p.shape[0], 0, 2)
+        hs, gs = zip(*(ob.h_and_grad(p) for ob in self.obstacles))
+        return torch.stack(hs, -1), torch.stack(gs, -2)
+
+    def obstacle_h(self, p: Tensor) -> Tensor:
+        if not self.obstacles:
+            return p.new_zeros(*p.shape[:-1], 0)
+        return torch.stack([ob.h(p) for ob in self.obstacles], -1)
+
+    # ------------------------------------------------------------------ internals
+    def _check_state(self, state: Tensor) -> Tensor:
+        s = torch.as_tensor(state, dtype=DTYPE)
+        if s.ndim not in (1, 2) or s.shape[-1] != 6:
+            raise ValueError(f"state must have shape [6] or [B, 6], got {tuple(s.shape)}")
+        if not bool(torch.isfinite(s).all()):
+            raise ValueError("state contains NaN or inf")
+        return s.detach()
+
+    def _check_action(self, action: Tensor, batch: tuple[int, ...]) -> Tensor:
+        a = torch.as_tensor(action, dtype=DTYPE).detach()
+        if a.shape != (*batch, 3):
+            raise ValueError(f"action must have shape {(*batch, 3)}, got {tuple(a.shape)}")
+        if not bool(torch.isfinite(a).all()):
+            raise ValueError("action contains NaN or inf")
+        lo, hi = self.vessel.a_min, self.vessel.a_max
+        if bool((a < lo - 1e-9).any()) or bool((a > hi + 1e-9).any()):
+            raise ValueError(f"action must lie in [a_min, a_max] = [{lo.tolist()}, {hi.tolist()}], got {a.tolist()}")
+        return torch.minimum(torch.maximum(a, lo), hi)
+
+    def _subproblem(self, fix: bool) -> ConvexSubproblem:
+        if fix not in self._subproblems:
+            self._subproblems[fix] = ConvexSubproblem(
+                self.tree, len(self.obstacles), self.vessel.a_min.numpy(), self.vessel.a_max.numpy(),
+                fix_first_input=fix, solver=self.solver, tol=self.qp_tol,
+            )
+        return self._subproblems[fix]
+
+    def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStart) -> Solution:
+        s = self._check_state(state)
+        self.theta.check()
+        if s.ndim == 1:
+            a = None if action is None else self._check_action(action, ())
+            return self._solve(s, a, warm_start)
+        acts = None if action is None else self._check_action(action, (s.shape[0],))
+        sols = [self._solve(s[b], None if acts is None else acts[b], warm_start) for b in range(s.shape[0])]
+        return _stack(sols)
+
+    def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStart) -> Solution:
+        t_start = time.perf_counter()
+        sub = self._subproblem(a is not None)
+        theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
+        problem = SCPProblem(self, sub, theta)
+        init = self._initial_guess(problem, s, a, warm_start)
+        res = run_scp(problem, init, s, a, self.settings)
+        self._last = {"state": s, "X": res.X, "U": res.U, "fix": a is not None, "action": a, "duals": res.duals}
+        timings = dict(res.timings, total=time.perf_counter() - t_start)
+        sol = self._make_solution(problem, s, a, res, timings)
+        if res.status != "converged":
+            msg = f"MPC did not converge: status {res.status}, KKT residual {res.kkt_residual:.3g} after {res.iterations} SCP iterations"
+            if self.raise_on_failure:
+                raise MPCSolveError(msg)
+            warnings.warn(msg, MPCSolveWarning, stacklevel=3)
+        return sol
+
+    def _initial_guess(self, problem: SCPProblem, s: Tensor, a: Tensor | None, warm_start: WarmStart) -> Iterate:
+        sub = problem.sub
+        last = None
+        if isinstance(warm_start, Solution):
+            last = {"state": warm_start.states[0, 0].detach(), "U": _nodes_from_inputs(self.tree, warm_start.inputs.detach()),
+                    "X": warm_start.states.detach().reshape(-1, 6), "fix": None, "duals": None}
+        elif warm_start == "auto":
+            last = self._last
+        elif warm_start is not None:
+            raise ValueError(f"warm_start must be 'auto', None or a Solution, got {warm_start!r}")
+        if last is None:
+            return self._cold_start(problem, s, a)
+        same = torch.equal(last["state"], s)
+        X, U = last["X"].clone(), last["U"].clone()
+        if not same:
+            X, U = self._shift(problem, X, U)
+        X[sub.first] = s
+        duals = None
+        if same and last["fix"] == (a is not None) and (a is None or torch.equal(last["action"], a)):
+            duals = last["duals"]
+        if a is not None:
+            U[0] = a
+        return Iterate(X, U, duals)
+
+    def _shift(self, problem: SCPProblem, X: Tensor, U: Tensor) -> tuple[Tensor, Tensor]:
+        """Shift a solution one stage ahead; the last stage is extrapolated with the model."""
+        M, N = self.tree.num_scenarios, self.tree.horizon
+        node = torch.as_tensor(self.tree.node_index)
+        Xs = X.reshape(M, N + 1, 6)
+        U_sc = U[node]  # [M, N, 3]
+        U_new = torch.cat((U_sc[:, 1:], U_sc[:, -1:]), dim=1)
+        X_last = self.vessel.step(Xs[:, -1], U_sc[:, -1] * self.health[torch.as_tensor(self.tree.branch_index[:, -1])], self.dt)
+        X_new = torch.cat((Xs[:, 1:], X_last[:, None]), dim=1)
+        return X_new.reshape(-1, 6), _nodes_from_inputs(self.tree, U_new)
+
+    def _cold_start(self, problem: SCPProblem, s: Tensor, a: Tensor | None) -> Iterate:
+        """Roll out a heading controller towards X_ref on every scenario's model."""
+        M, N = self.tree.num_scenarios, self.tree.horizon
+        lo, hi = self.vessel.a_min, self.vessel.a_max
+        mean = 0.5 * (lo + hi)
+        x = s.expand(M, 6).clone()
+        X = [x]
+        U_sc = torch.empty(M, N, 3, dtype=DTYPE)
+        branch = torch.as_tensor(self.tree.branch_index)
+        for i in range(N):
+            d = self.x_ref[:2] - x[0, :2]
+            err = torch.atan2(d[1], d[0]) - x[0, 2]
+            err = torch.atan2(torch.sin(err), torch.cos(err))
+            u = mean.clone()
+            u[0] = torch.clamp(2.0 * err - 1.0 * x[0, 5], lo[0], hi[0])
+            if i == 0 and a is not None:
+                u = a
+            U_sc[:, i] = u
+            x = self.vessel.step(x, u * self.health[branch[:, i]], self.dt)
+            X.append(x)
+        Xs = torch.stack(X, dim=1)
+        return Iterate(Xs.reshape(-1, 6), _nodes_from_inputs(self.tree, U_sc), None)
+
+    def _make_solution(self, problem: SCPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:
+        M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
+        d = res.duals
+        duals = {
+            "dynamics": torch.as_tensor(d.lam_dyn).reshape(M, N, 6),
+            "initial_state": torch.as_tensor(d.lam_x0),
+            "obstacles": torch.as_tensor(d.mu_obs).reshape(M, N + 1, No),
+            "slack_bounds": torch.as_tensor(d.zeta).reshape(M, N + 1, No),
+            "input_lower": torch.as_tensor(d.z_lo),
+            "input_upper": torch.as_tensor(d.z_hi),
+        }
+        if d.lam_a is not None:
+            duals["action"] = torch.as_tensor(d.lam_a)
+        X, U, S = res.X.detach(), res.U.detach(), res.S.detach()
+        converged = res.status == "converged"
+        value = self._lagrangian(problem, X, U, S, duals["obstacles"].reshape(M * (N + 1), No))
+        if not converged:
+            value = value.detach()
+        states = X.reshape(M, N + 1, 6)
+        inputs = U[torch.as_tensor(self.tree.node_index)]
+        if converged and any(p.requires_grad for p in self.theta.parameters()):
+            from torchship.mpc.sensitivity import attach_sensitivity
+
+            states, inputs = attach_sensitivity(self, problem, s, a, res, states, inputs)
+        return Solution(
+            value=value,
+            action=inputs[0, 0],
+            states=states,
+            inputs=inputs,
+            slacks=S.reshape(M, N + 1, No),
+            duals=duals,
+            status=res.status,
+            iterations=res.iterations,
+            kkt_residual=res.kkt_residual,
+            timings=timings,
+        )
+
+    def _lagrangian(self, problem: SCPProblem, X: Tensor, U: Tensor, S: Tensor, mu: Tensor) -> Tensor:
+        """The Lagrangian of eq. MPC at a detached primal-dual point, as a function of theta.
+
+        Only theta-dependent terms matter for the gradient; the dynamics, initial-state,
+        action and bound terms vanish at a feasible point and do not depend on theta.
+        """
+        th = self.theta
+        M, N = self.tree.num_scenarios, self.tree.horizon
+        disc = th.gamma ** torch.arange(N + 1, dtype=DTYPE)
+        Xs = X.reshape(M, N + 1, 6)
+        e = Xs[:, :N] - self.x_ref
+        Us = U[torch.as_tensor(self.tree.node_index)]
+        stage = (disc[:N, None] * (th.state_weights[:, None, :] * e * e)).sum() + (
+            disc[:N, None] * (th.input_weights[:, None, :] * Us * Us)
+        ).sum()
+        terminal = disc[N] * th.terminal_cost(Xs[:, N]).sum()
+        lagr = stage + terminal
+        if S.numel():
+            Ss = S.reshape(M, N + 1, -1)
+            slack = (th.omega * Ss[:, :N]).sum() + (th.omega_f * Ss[:, N]).sum()
+            h = self.obstacle_h(X[:, :2]).reshape(M, N + 1, -1)
+            mus = mu.reshape(M, N + 1, -1)
+            tight = (mus * (h + th.theta_h[:, None, :] - Ss)).sum()
+            lagr = lagr + slack + tight
+        return lagr
+
+
+def _nodes_from_inputs(tree: ScenarioTree, inputs: Tensor) -> Tensor:
+    """Input nodes [num_nodes, 3] from per-scenario inputs [M, N, 3]; shared nodes take the
+    lowest scenario index (the nominal one at stage 0)."""
+    U = torch.empty(tree.num_nodes, 3, dtype=DTYPE)
+    node = tree.node_index
+    for k in reversed(range(tree.num_scenarios)):
+        U[torch.as_tensor(node[k])] = inputs[k]
+    return U
+
+
+def _stack(sols: list[Solution]) -> Solution:
+    return Solution(
+        value=torch.stack([s.value for s in sols]),
+        action=torch.stack([s.action for s in sols]),
+        states=torch.stack([s.states for s in sols]),
+        inputs=torch.stack([s.inputs for s in sols]),
+        slacks=torch.stack([s.slacks for s in sols]),
+        duals={k: torch.stack([s.duals[k] for s in sols]) for k in sols[0].duals},
+        status=[s.status for s in sols],
+        iterations=[s.iterations for s in sols],
+        kkt_residual=[s.kkt_residual for s in sols],
+        timings={k: float(sum(s.timings.get(k, 0.0) for s in sols)) for k in sols[0].timings},
+    )

@@ -1,0 +1,3 @@
+"""placeholder"""
+def attach_sensitivity(mpc, problem, s, a, res, states, inputs):
+    return states, inputs
