@@ -14,8 +14,9 @@ Everything is float64.  The physics tests use hand-derived facts, not the implem
 * Galilean invariance in a uniform current: nu_r obeys the no-current dynamics;
 * RK4 has global order 4.
 
-Derivative tests compare autograd / torch.func / the analytic Jacobians with central finite
-differences at points where |u_r|, |v_r|, |r| are away from 0 (the |.| kinks).
+Derivative tests compare autograd / torch.func / the analytic Jacobians (and the analytic
+dynamics Hessian) with central finite differences at points where |u_r|, |v_r|, |r| are away
+from 0 (the |.| kinks) -- or, for the smoothed model (abs_smoothing > 0), at rest too.
 """
 
 from __future__ import annotations
@@ -121,13 +122,15 @@ def _paper_C_A(nu_r: np.ndarray) -> np.ndarray:
     return np.array([[0, 0, c13], [0, 0, c23], [-c13, -c23, 0]])
 
 
-def _paper_D(nu_r: np.ndarray) -> np.ndarray:
+def _paper_D(nu_r: np.ndarray, eps: float = 0.0) -> np.ndarray:
+    """D(nu_r); eps > 0 replaces every |z| by sqrt(z^2 + eps^2) - eps (the MPC's smoothing)."""
     ur, vr, r = nu_r
-    d11 = P.X_u + P.X_uu * abs(ur) + P.X_uuu * ur**2
-    d22 = P.Y_v + P.Y_vv * abs(vr) + P.Y_rv * abs(r)
-    d23 = P.Y_r + P.Y_vr * abs(vr) + P.Y_rr * abs(r)
-    d32 = P.N_v + P.N_vv * abs(vr) + P.N_rv * abs(r)
-    d33 = P.N_r + P.N_vr * abs(vr) + P.N_rr * abs(r)
+    A = abs if eps == 0 else (lambda z: math.sqrt(z * z + eps * eps) - eps)  # noqa: E731
+    d11 = P.X_u + P.X_uu * A(ur) + P.X_uuu * ur**2
+    d22 = P.Y_v + P.Y_vv * A(vr) + P.Y_rv * A(r)
+    d23 = P.Y_r + P.Y_vr * A(vr) + P.Y_rr * A(r)
+    d32 = P.N_v + P.N_vv * A(vr) + P.N_rv * A(r)
+    d33 = P.N_r + P.N_vr * A(vr) + P.N_rr * A(r)
     return -np.array([[d11, 0, 0], [0, d22, d23], [0, d32, d33]])
 
 
@@ -136,7 +139,7 @@ def _paper_tau(a: np.ndarray) -> np.ndarray:
     return np.array([f2 + f3, f1, P.l_x * f1 - P.l_y * f2 + P.l_y * f3])
 
 
-def _paper_dynamics(s: np.ndarray, a: np.ndarray, vc=None, dvc_dp=None) -> np.ndarray:
+def _paper_dynamics(s: np.ndarray, a: np.ndarray, vc=None, dvc_dp=None, eps=0.0) -> np.ndarray:
     """eq. con-dyn by hand: (M_RB + M_A) nu_dot = tau - C_RB nu - C_A nu_r - D nu_r + M_A nu_c_dot."""
     psi, nu = s[2], s[3:]
     c, sn = math.cos(psi), math.sin(psi)
@@ -151,7 +154,7 @@ def _paper_dynamics(s: np.ndarray, a: np.ndarray, vc=None, dvc_dp=None) -> np.nd
     nu_c_dot = dJT @ vc3 * nu[2] + J.T @ vc_dot
     nu_r = nu - nu_c
     M_RB, M_A = _paper_M()
-    rhs = _paper_tau(a) - _paper_C_RB(nu) @ nu - _paper_C_A(nu_r) @ nu_r - _paper_D(nu_r) @ nu_r
+    rhs = _paper_tau(a) - _paper_C_RB(nu) @ nu - _paper_C_A(nu_r) @ nu_r - _paper_D(nu_r, eps) @ nu_r
     nu_dot = np.linalg.solve(M_RB + M_A, rhs + M_A @ nu_c_dot)
     return np.concatenate((eta_dot, nu_dot))
 
@@ -224,9 +227,13 @@ def test_allocation_is_eq_tau(ship):
     assert torch.allclose(ship.allocate(a), expected, rtol=0, atol=1e-14)
 
 
+@pytest.mark.parametrize("eps", [0.0, 0.01])
 @pytest.mark.parametrize("current", ["none", "uniform", "field"])
-def test_dynamics_matches_hand_written_paper_equations(ship, current):
+def test_dynamics_matches_hand_written_paper_equations(current, eps):
+    ship = CyberShip2(abs_smoothing=eps)
     s = random_states(8, seed=2, vmin=0.0, vmax=1.0)
+    s[0, 3:] = 0.0  # at rest, where the smoothing matters most
+    s[1, 4] = 0.003
     a = random_thrust(8, seed=3)
     got = ship.dynamics(s, a, current=CURRENTS[current])
     for i in range(8):
@@ -237,8 +244,11 @@ def test_dynamics_matches_hand_written_paper_equations(ship, current):
         else:
             v, j = FIELD.velocity_and_jacobian(s[i, :2])
             vc, dvc = v.numpy(), j.numpy()
-        ref = _paper_dynamics(s[i].numpy(), a[i].numpy(), vc, dvc)
+        ref = _paper_dynamics(s[i].numpy(), a[i].numpy(), vc, dvc, eps)
         np.testing.assert_allclose(got[i].numpy(), ref, rtol=0, atol=1e-12)
+    if eps > 0:  # a small, but real, model change
+        diff = (got - CyberShip2().dynamics(s, a, current=CURRENTS[current])).abs().max()
+        assert 1e-6 < float(diff) < 0.1
 
 
 def test_work_energy_identity_pointwise(ship):
@@ -403,7 +413,7 @@ def test_failed_thruster_gives_no_force(ship, k):
     assert bool((B[..., k - 1] == 0).all()) and B.abs().max() > 0
 
 
-@pytest.mark.parametrize("bad", [0, 4, -1, "a", True, False])
+@pytest.mark.parametrize("bad", [0, 4, -1, "a", True, False, 1.0, 2.0])
 def test_unknown_failed_raises(ship, bad):
     s, a = random_states(1, 0)[0], random_thrust(1, 0)[0]
     with pytest.raises(ValueError, match="failed"):
@@ -416,12 +426,6 @@ def test_unknown_failed_raises(ship, bad):
         ship.step_jacobian(s, a, 0.5, failed=bad)
     with pytest.raises(ValueError, match="failed"):
         ship.dynamics_jacobian(s, a, failed=bad)
-
-
-@pytest.mark.parametrize("bad", [1.0, 2.0])
-def test_float_failed_raises_valueerror(ship, bad):
-    with pytest.raises(ValueError, match="failed"):
-        ship.allocate(random_thrust(1, 0)[0], failed=bad)
 
 
 @pytest.mark.parametrize("current", ["none", "uniform"])
@@ -575,6 +579,57 @@ def test_step_jacobian_with_current_matches_fd(ship, current, substeps, failed):
     assert rel_err(A, A0) > 1e-4  # the current is not ignored
 
 
+SMOOTH = CyberShip2(abs_smoothing=0.01)  # the MPC's prediction model
+
+
+def _states_incl_rest(n: int, seed: int) -> torch.Tensor:
+    s = random_states(n, seed=seed)
+    s[0, 3:] = 0.0  # at rest: |.| kinks of the exact model, smooth here
+    s[1, 4:] = 0.0  # surge only (straight course)
+    s[2, 3:] = t64(0.0, 1e-3, -2e-3)  # inside the smoothing band
+    return s
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_smoothed_model_analytic_jacobians_are_exact_even_at_rest(substeps):
+    s, a = _states_incl_rest(6, seed=29), random_thrust(6, seed=30)
+    _, A, B = SMOOTH.dynamics_jacobian(s, a)
+    As, Bs = torch.func.vmap(torch.func.jacrev(SMOOTH.dynamics, argnums=(0, 1)))(s, a)
+    assert rel_err(A, As) <= EXACT_TOL and rel_err(B, Bs) <= EXACT_TOL
+    fd_s, fd_a = _fd_both(SMOOTH.dynamics, s, a)
+    assert rel_err(A, fd_s) <= FD_TOL and rel_err(B, fd_a) <= FD_TOL
+    g = lambda s_, a_: SMOOTH.step(s_, a_, 0.5, substeps=substeps)  # noqa: E731
+    _, A, B = SMOOTH.step_jacobian(s, a, 0.5, substeps=substeps)
+    As, Bs = torch.func.vmap(torch.func.jacrev(g, argnums=(0, 1)))(s, a)
+    assert rel_err(A, As) <= EXACT_TOL and rel_err(B, Bs) <= EXACT_TOL
+    fd_s, fd_a = _fd_both(g, s, a)
+    assert rel_err(A, fd_s) <= FD_TOL and rel_err(B, fd_a) <= FD_TOL
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.01])
+def test_dynamics_hessian_matches_autograd_and_fd_of_the_jacobian(eps):
+    """H = d2 (w^T f) / d(s, a)^2: vs torch.func.hessian and vs central FD of w^T [A, B]."""
+    ship = CyberShip2(abs_smoothing=eps)
+    s = _states_incl_rest(6, seed=31) if eps > 0 else random_states(6, seed=31)
+    a, w = random_thrust(6, seed=32), random_states(6, seed=33)
+    H = ship.dynamics_hessian(s, w)
+    assert H.shape == (6, 9, 9)
+    assert torch.equal(H, H.transpose(-1, -2)) and bool((H[:, 6:] == 0).all())
+
+    def lagrangian(z, w_):
+        return (w_ * ship.dynamics(z[:6], z[6:])).sum()
+
+    z = torch.cat((s, a), dim=-1)
+    H_ad = torch.func.vmap(torch.func.hessian(lagrangian))(z, w)
+    assert rel_err(H, H_ad) <= EXACT_TOL
+
+    def weighted_jacobian(z_):
+        _, A, B = ship.dynamics_jacobian(z_[..., :6], z_[..., 6:])
+        return (w.unsqueeze(-1) * torch.cat((A, B), dim=-1)).sum(-2)
+
+    assert rel_err(H, fd_jacobian(weighted_jacobian, z)) <= FD_TOL
+
+
 # =========================================================================== bad input
 S6, A3 = t64(0.0, 0.0, 0.1, 0.5, 0.2, 0.1), t64(0.5, 3.0, 4.0)
 NAN_STATE = t64(0.0, float("nan"), 0.0, 0.5, 0.0, 0.0)
@@ -612,18 +667,9 @@ BAD_INPUTS = {
     "substeps=1.5": (lambda sh: sh.step(S6, A3, 0.5, substeps=1.5), "substeps"),
     "substeps=True": (lambda sh: sh.step(S6, A3, 0.5, substeps=True), "substeps"),
     "substeps=0 step_jacobian": (lambda sh: sh.step_jacobian(S6, A3, 0.5, substeps=0), "substeps"),
-}
-
-
-@pytest.mark.parametrize("case", list(BAD_INPUTS))
-def test_bad_input_raises_valueerror_naming_argument(ship, case):
-    call, name = BAD_INPUTS[case]
-    with pytest.raises(ValueError, match=name):
-        call(ship)
-
-
-# The torch.func fallback of step_jacobian (used with a current) validates like the rest.
-KNOWN_BAD = {
+    "substeps=0 step_jacobian current": (
+        lambda sh: sh.step_jacobian(S6, A3, 0.5, current=UNIFORM, substeps=0), "substeps"),
+    # step_jacobian's torch.func fallback (with a current) validates like step does
     "nan current step_jacobian": (
         lambda sh: sh.step_jacobian(S6, A3, 0.5, current=t64(float("nan"), 0.0)), "current"),
     "current[3] step_jacobian": (
@@ -631,12 +677,17 @@ KNOWN_BAD = {
     "nan tau_wind step_jacobian current": (
         lambda sh: sh.step_jacobian(S6, A3, 0.5, current=UNIFORM, tau_wind=t64(float("nan"), 0, 0)),
         "tau_wind"),
+    "tau_wind[2] step_jacobian current": (
+        lambda sh: sh.step_jacobian(S6, A3, 0.5, current=UNIFORM, tau_wind=torch.zeros(2, dtype=DT)),
+        "tau_wind"),
+    "abs_smoothing<0": (lambda sh: CyberShip2(abs_smoothing=-0.01), "abs_smoothing"),
+    "abs_smoothing nan": (lambda sh: CyberShip2(abs_smoothing=float("nan")), "abs_smoothing"),
 }
 
 
-@pytest.mark.parametrize("case", list(KNOWN_BAD))
-def test_step_jacobian_with_current_validates_input(ship, case):
-    call, name = KNOWN_BAD[case]
+@pytest.mark.parametrize("case", list(BAD_INPUTS))
+def test_bad_input_raises_valueerror_naming_argument(ship, case):
+    call, name = BAD_INPUTS[case]
     with pytest.raises(ValueError, match=name):
         call(ship)
 
@@ -677,22 +728,46 @@ def test_batched_thrust_per_state(ship):
             assert torch.allclose(f[i, j], ship.dynamics(s[i, j], a[i, j]), rtol=0, atol=1e-15)
 
 
-@pytest.mark.parametrize("fn", ["dynamics", "step", "dynamics_jacobian"])
+@pytest.mark.parametrize(
+    "fn", ["dynamics", "step", "dynamics_jacobian", "step_jacobian", "step_jacobian_current"]
+)
 def test_single_state_broadcasts_with_batched_thrust(ship, fn):
     a = random_thrust(4, seed=26)
-    # step_jacobian already broadcasts this way:
-    nxt, _, _ = ship.step_jacobian(S6, a, 0.5)
-    assert nxt.shape == (4, 6)
-    out = {
-        "dynamics": lambda: ship.dynamics(S6, a),
-        "step": lambda: ship.step(S6, a, 0.5),
-        "dynamics_jacobian": lambda: ship.dynamics_jacobian(S6, a)[1],
-    }[fn]()
+    call = {
+        "dynamics": lambda a_: ship.dynamics(S6, a_),
+        "step": lambda a_: ship.step(S6, a_, 0.5),
+        "dynamics_jacobian": lambda a_: torch.cat(ship.dynamics_jacobian(S6, a_)[1:], dim=-1),
+        "step_jacobian": lambda a_: torch.cat(ship.step_jacobian(S6, a_, 0.5)[1:], dim=-1),
+        "step_jacobian_current": lambda a_: torch.cat(
+            ship.step_jacobian(S6, a_, 0.5, current=UNIFORM)[1:], dim=-1
+        ),
+    }[fn]
+    out = call(a)
     assert out.shape[0] == 4
+    for i in range(4):
+        assert torch.allclose(out[i], call(a[i]), rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("fn", ["dynamics", "step", "step_jacobian", "step_jacobian_wind"])
+def test_single_state_broadcasts_with_batched_current(ship, fn):
+    scale = torch.linspace(0.5, 2.0, 4, dtype=DT)[:, None]
+    cur, wind = UNIFORM * scale, t64(0.2, -0.3, 0.1) * scale  # [4, 2], [4, 3]
+    call = {
+        "dynamics": lambda i: ship.dynamics(S6, A3, current=cur[i]),
+        "step": lambda i: ship.step(S6, A3, 0.5, current=cur[i]),
+        "step_jacobian": lambda i: ship.step_jacobian(S6, A3, 0.5, current=cur[i])[1],
+        "step_jacobian_wind": lambda i: ship.step_jacobian(
+            S6, A3, 0.5, current=UNIFORM, tau_wind=wind[i])[1],
+    }[fn]
+    out = call(slice(None))
+    assert out.shape[0] == 4
+    for i in range(4):
+        assert torch.allclose(out[i], call(i), rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("fn", ["dynamics", "step", "dynamics_jacobian", "step_jacobian"])
 def test_float32_input_is_computed_in_float64(ship, fn):
+    """float32 input is cast first (not computed partly in float32, nor a dtype error)."""
     s, a = random_states(3, seed=27), random_thrust(3, seed=28)
     s32, a32 = s.float(), a.float()
     call = {

@@ -19,8 +19,10 @@ from typing import Any, Union
 
 import numpy as np
 import torch
+from matplotlib import colormaps
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import LinearSegmentedColormap
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Ellipse as EllipsePatch
 from torch import Tensor
@@ -42,6 +44,8 @@ ArrayLike = Union[Tensor, np.ndarray, Sequence[Sequence[float]]]
 Trajectories = Union[None, ArrayLike, Sequence[ArrayLike], Mapping[str, ArrayLike]]
 
 _OBSTACLE_COLOR = "0.45"
+# Blues without its near-white end, so slow-current arrows stay visible on a white background
+_CURRENT_CMAP = LinearSegmentedColormap.from_list("current", colormaps["Blues"](np.linspace(0.3, 1.0, 256)))
 _TRAJECTORY_COLORS = ("black", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
 
@@ -104,7 +108,7 @@ def draw_current(ax: Axes, current: CurrentField, extent: tuple[float, float, fl
     top = max(float(speed.max()), 1e-12)
     spacing = min(e1 - e0, n1 - n0) / max(n - 1, 1)
     # the fastest arrow spans 90 % of a grid cell, so arrows never overlap and scale is readable
-    q = ax.quiver(east, north, v[..., 1], v[..., 0], speed, cmap="Blues", angles="xy", scale_units="xy",
+    q = ax.quiver(east, north, v[..., 1], v[..., 0], speed, cmap=_CURRENT_CMAP, angles="xy", scale_units="xy",
                   scale=top / (0.9 * spacing), width=0.003, zorder=1, clim=(0.0, top))
     if colorbar:
         ax.figure.colorbar(q, ax=ax, shrink=0.7, label="current speed [m/s]")
@@ -189,7 +193,8 @@ def plot_mission(
     ax.set_ylabel("North x [m]")
     ax.set_title(title if title is not None else f"mission (seed {mission.seed})")
     ax.grid(True, linewidth=0.3, alpha=0.5)
-    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    # below the map: inside it would hide the target or a path on some missions
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, fontsize=8, frameon=False)
     if path is not None:
         save_figure(fig, path)
     return fig

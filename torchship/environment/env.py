@@ -96,11 +96,6 @@ class ShipEnv(gym.Env[np.ndarray, np.ndarray]):
         """The current state [6] (float64 torch, a copy)."""
         return self._require_state().clone()
 
-    @property
-    def wind(self) -> GaussMarkovWind:
-        """The env's wind process (its value is the wind the next step applies)."""
-        return self._wind
-
     def _require_state(self) -> Tensor:
         if self._state is None:
             raise RuntimeError("call reset() before using the environment")
@@ -113,6 +108,7 @@ class ShipEnv(gym.Env[np.ndarray, np.ndarray]):
         """Start state, wind re-seeded (``seed`` or ``mission.seed``). Returns (obs, info).
 
         options: ``{"start": state (6,)}`` starts elsewhere than ``mission.start``.
+        info: as in :meth:`step` without ``cost``; ``tau_wind`` is the wind the first step applies.
         """
         if seed is not None:
             seed = as_int(seed, "seed", low=0)  # before gymnasium, for a ValueError naming it

@@ -21,8 +21,9 @@ description and figure):
 - target (40, 10) m, 41.2 m away: well beyond the MPC's reach (N = 20 x dt = 0.5 s = 10 s,
   ~13 m at the ~1.3 m/s top speed), so the learned terminal cost matters;
 - obstacle 1 centre (13, 4.5), radii (2.5, 3.5): the straight route crosses it;
-  obstacle 2 centre (26, 4), radii (3, 2): the straight route grazes it (inside its danger
-  zone h + d > 0), on the other side; the ship weaves between them or goes around;
+  obstacle 2 centre (26, 4), radii (3, 2), on the other side of the route: the straight route
+  clips its edge (h up to 0.2: the ship's circle would overlap it by 0.3 m); the ship weaves
+  between them (west of 1, east of 2) or goes around both;
 - vessel radius 0.65 m (half the 1.255 m hull length: a circle covering the hull);
 - target radius 1 m; time limit 120 s (~3.5x the 32 s straight run at top speed);
 - time penalty T = 20 per step, comparable to the ~21 W power of full ahead (16 N at 1.3 m/s),

@@ -157,8 +157,8 @@ class Ellipse:
 def _closest_point(d: Tensor, radii: Tensor) -> Tensor:
     """Closest boundary point [..., 2] of the centred ellipse with radii [2] to points d [..., 2].
 
-    Reduces to the first quadrant with the larger radius
-    first (the problem is symmetric in both axes), solves there, and maps back.
+    Reduces to the first quadrant with the larger radius first (the problem is symmetric in
+    both axes), solves there, and maps back.
     """
     swap = bool(radii[1] > radii[0])
     order = [1, 0] if swap else [0, 1]
@@ -214,12 +214,12 @@ def _secular_root(a: Tensor, b: Tensor, r0: Tensor, lo: Tensor, hi: Tensor) -> T
     G is convex and decreasing there, so Newton from the left is monotone; the bracket is kept
     up to date and any Newton iterate leaving it is replaced by bisection (safeguard).  Entries
     stop moving once the step is at rounding level.  Only entries with a, b > 0 are meaningful;
-    others are iterated harmlessly (their result is discarded by the caller).
+    the others are frozen from the start (the caller uses closed forms for them).
     """
     a, b, lo, hi = torch.broadcast_tensors(a, b, lo, hi)
     lo, hi = lo.clone(), hi.clone()
     s = lo.clone()
-    done = torch.zeros_like(s, dtype=torch.bool)
+    done = ~((a > 0) & (b > 0))
     tiny = torch.finfo(DTYPE).tiny
     for _ in range(_NEWTON_MAX_ITERS):
         qa = a / (s + r0)

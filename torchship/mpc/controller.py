@@ -17,9 +17,8 @@ Gradients:
   and its gradient is :math:`\nabla_\theta Q = \nabla_\theta \mathcal{L}_\theta(s, a, y^\star)`
   (the paper's sensitivity, envelope theorem) -- no backward solve, and it works for any
   parametrisation, a neural terminal cost included.
-* ``Solution.states`` / ``inputs`` / ``action`` carry autograd through
-  :class:`~torchship.mpc.sensitivity.KKTSensitivity`: implicit differentiation of the NLP's KKT
-  conditions at the converged point.
+* ``Solution.states`` / ``inputs`` / ``action`` are detached for now; their sensitivities
+  (implicit differentiation of the KKT conditions) are still to be built (issue 3).
 """
 
 from __future__ import annotations
@@ -310,10 +309,6 @@ class ScenarioTreeMPC(nn.Module):
             value = value.detach()
         states = X.reshape(M, N + 1, 6)
         inputs = U[torch.as_tensor(self.tree.node_index)]
-        if converged and any(p.requires_grad for p in self.theta.parameters()):
-            from torchship.mpc.sensitivity import attach_sensitivity
-
-            states, inputs = attach_sensitivity(self, problem, s, a, res, states, inputs)
         return Solution(
             value=value,
             action=inputs[0, 0],

@@ -61,7 +61,7 @@ class SCPSettings:
     prox: float = 1e-6
     ls_max: int = 8
     curvature: bool = False
-    nonmonotone: float = 1000
+    nonmonotone: float = 0.0
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:
@@ -316,7 +316,7 @@ def run_scp(
             if ratio >= -settings.nonmonotone:
                 rho = max(rho / 10.0, settings.prox) if ratio > 0.25 else rho
                 break
-            rho = max(10.0 * rho, 1e-4)
+            rho = max(10.0 * rho, 1e-2)
         else:
             status = "no_progress"
             break

@@ -1,3 +1,0 @@
-"""placeholder"""
-def attach_sensitivity(mpc, problem, s, a, res, states, inputs):
-    return states, inputs

@@ -1,0 +1,5 @@
+"""``python -m trainers`` == ``torchship-train``."""
+
+from trainers.cli import main
+
+raise SystemExit(main())
