@@ -23,6 +23,7 @@ Gradients:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -34,7 +35,7 @@ from torch import Tensor, nn
 
 from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.scp import Iterate, SCPProblem, SCPSettings, run_scp
-from torchship.mpc.subproblem import SOLVERS, ConvexSubproblem
+from torchship.mpc.subproblem import SOLVERS, ConvexSubproblem, QPResult
 from torchship.mpc.tree import Branch, ScenarioTree
 from torchship.vessel import CyberShip2
 
@@ -200,7 +201,7 @@ class ScenarioTreeMPC(nn.Module):
         if fix not in self._subproblems:
             self._subproblems[fix] = ConvexSubproblem(
                 self.tree, len(self.obstacles), self.vessel.a_min.numpy(), self.vessel.a_max.numpy(),
-                fix_first_input=fix, solver=self.solver, tol=self.qp_tol,
+                fix_first_input=fix, dead_inputs=self._dead_inputs(), solver=self.solver, tol=self.qp_tol,
             )
         return self._subproblems[fix]
 
@@ -221,7 +222,9 @@ class ScenarioTreeMPC(nn.Module):
         problem = SCPProblem(self, sub, theta)
         init = self._initial_guess(problem, s, a, warm_start)
         res = run_scp(problem, init, s, a, self.settings)
-        self._last = {"state": s, "X": res.X, "U": res.U, "fix": a is not None, "action": a, "duals": res.duals}
+        # a failed solve is no warm start: the next one starts cold
+        ok = res.status == "converged"
+        self._last = {"state": s, "X": res.X, "U": res.U, "duals": res.duals} if ok else None
         timings = dict(res.timings, total=time.perf_counter() - t_start)
         sol = self._make_solution(problem, s, a, res, timings)
         if res.status != "converged":
@@ -231,12 +234,21 @@ class ScenarioTreeMPC(nn.Module):
             warnings.warn(msg, MPCSolveWarning, stacklevel=3)
         return sol
 
+    def _dead_inputs(self) -> np.ndarray:
+        """[num_nodes, 3]: True where every scenario through the node has that thruster dead."""
+        dead = np.ones((self.tree.num_nodes, 3), dtype=bool)
+        health = self.health.numpy() > 0  # [m_d, 3]
+        for k in range(self.tree.num_scenarios):
+            for i in range(self.tree.horizon):
+                dead[self.tree.node_index[k, i]] &= ~health[self.tree.branch_index[k, i]]
+        return dead
+
     def _initial_guess(self, problem: SCPProblem, s: Tensor, a: Tensor | None, warm_start: WarmStart) -> Iterate:
         sub = problem.sub
         last = None
         if isinstance(warm_start, Solution):
             last = {"state": warm_start.states[0, 0].detach(), "U": _nodes_from_inputs(self.tree, warm_start.inputs.detach()),
-                    "X": warm_start.states.detach().reshape(-1, 6), "fix": None, "duals": None}
+                    "X": warm_start.states.detach().reshape(-1, 6), "duals": None}
         elif warm_start == "auto":
             last = self._last
         elif warm_start is not None:
@@ -244,13 +256,13 @@ class ScenarioTreeMPC(nn.Module):
         if last is None:
             return self._cold_start(problem, s, a)
         same = torch.equal(last["state"], s)
-        X, U = last["X"].clone(), last["U"].clone()
+        X, U, duals = last["X"].clone(), last["U"].clone(), last["duals"]
         if not same:
             X, U = self._shift(problem, X, U)
+            duals = None if duals is None else self._shift_duals(duals)
         X[sub.first] = s
-        duals = None
-        if same and last["fix"] == (a is not None) and (a is None or torch.equal(last["action"], a)):
-            duals = last["duals"]
+        if duals is not None and (duals.lam_a is None) != (a is None):
+            duals = dataclasses.replace(duals, lam_a=None if a is None else np.zeros(3))
         if a is not None:
             U[0] = a
         return Iterate(X, U, duals)
@@ -265,6 +277,28 @@ class ScenarioTreeMPC(nn.Module):
         X_last = self.vessel.step(Xs[:, -1], U_sc[:, -1] * self.health[torch.as_tensor(self.tree.branch_index[:, -1])], self.dt)
         X_new = torch.cat((Xs[:, 1:], X_last[:, None]), dim=1)
         return X_new.reshape(-1, 6), _nodes_from_inputs(self.tree, U_new)
+
+    def _shift_duals(self, d: QPResult) -> QPResult:
+        """Shift multipliers one stage like the primal guess: the first SQP iteration then
+        already has the Lagrangian's curvature (Gauss-Newton from a near solution overshoots)."""
+        M, N = self.tree.num_scenarios, self.tree.horizon
+
+        def shift_rows(a: np.ndarray, length: int) -> np.ndarray:
+            a = a.reshape(M, length, *a.shape[1:])
+            return np.concatenate((a[:, 1:], a[:, -1:]), axis=1).reshape(M * length, *a.shape[2:])
+
+        def shift_nodes(z: np.ndarray) -> np.ndarray:
+            per = torch.as_tensor(z)[torch.as_tensor(self.tree.node_index)]
+            return _nodes_from_inputs(self.tree, torch.cat((per[:, 1:], per[:, -1:]), dim=1)).numpy()
+
+        return dataclasses.replace(
+            d,
+            lam_dyn=shift_rows(d.lam_dyn, N),
+            mu_obs=shift_rows(d.mu_obs, N + 1),
+            zeta=shift_rows(d.zeta, N + 1),
+            z_lo=shift_nodes(d.z_lo),
+            z_hi=shift_nodes(d.z_hi),
+        )
 
     def _cold_start(self, problem: SCPProblem, s: Tensor, a: Tensor | None) -> Iterate:
         """Roll out a heading controller towards X_ref on every scenario's model."""

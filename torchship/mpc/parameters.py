@@ -111,6 +111,10 @@ class MPCParameters(nn.Module):
         learn: names of the learnable parts among ``theta_h``, ``state_weights``,
             ``input_weights``, ``terminal``, ``omega``, ``omega_f``, ``gamma``.
         min_weight: lower bound that :meth:`project_` keeps strictly positive weights at.
+
+    The default weights balance a 1e-3 m^-2 position weight against 1e-2 N^-2 on the thrusts:
+    with inputs nearly free (1e-3 against 1e-2 on positions) the optimum is bang-bang on an
+    open-loop unstable ship and warm-started SQP needed 20-100 iterations instead of ~5.
     """
 
     PARTS = ("theta_h", "state_weights", "input_weights", "terminal", "omega", "omega_f", "gamma")
@@ -121,9 +125,9 @@ class MPCParameters(nn.Module):
         num_obstacles: int,
         x_ref: Sequence[float] | Tensor,
         theta_h: Sequence[float] | Tensor | float = 0.2,
-        state_weights: Sequence[float] | Tensor = (1.0, 1.0, 0.0, 0.01, 0.01, 0.01),
-        input_weights: Sequence[float] | Tensor = (0.01, 0.01, 0.01),
-        terminal_weights: Sequence[float] | Tensor = (10.0, 10.0, 0.0, 0.1, 0.1, 0.1),
+        state_weights: Sequence[float] | Tensor = (1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4),
+        input_weights: Sequence[float] | Tensor = (1e-2, 1e-2, 1e-2),
+        terminal_weights: Sequence[float] | Tensor = (1e-2, 1e-2, 0.0, 1e-3, 1e-3, 1e-3),
         terminal_cost: TerminalCost | None = None,
         omega: Sequence[float] | Tensor | float = 1000.0,
         omega_f: Sequence[float] | Tensor | float = 1000.0,

@@ -11,9 +11,10 @@ Each iteration, at the guess z̄ = (x̄, ū) of every scenario's trajectory:
    Lagrangian of eq. MPC, primal feasibility, complementarity); stop when below tolerance;
 3. solve the QP (:class:`~torchship.mpc.subproblem.ConvexSubproblem`) with a proximal
    term rho |z - z̄|^2 (vanishes at a fixed point, so it does not move the optimum); the QP's
-   Hessian is the cost's (Gauss-Newton);
-4. globalise by a proximal trust region on the exact-penalty merit function
-   :math:`\phi = \Phi + \nu_{pen}\|x_{+} - f(x, u)\|_1 + \omega^\top \max(0, h + \theta^h)`
+   Hessian is the exact Hessian of the Lagrangian (SQP; the dynamics' curvature from
+   :meth:`~torchship.vessel.CyberShip2.step_hessian` with the current multipliers);
+4. globalise by a proximal trust region on the augmented-Lagrangian merit function
+   :math:`\phi = \Phi + \lambda^\top c + \tfrac{\mu}{2}\|c\|^2`, :math:`c = x_{+} - f(x, u)`
    (slacks eliminated at their optimal value): a step that increases it is rejected and rho
    grows (see :func:`run_scp`).
 
@@ -47,21 +48,16 @@ class SCPSettings:
         kkt_tol: tolerance on the NLP's scaled KKT residual.
         prox: smallest proximal weight rho (the trust region's; no effect on the optimum).
         ls_max: QP re-solves with a larger rho per iteration before giving up.
-        nonmonotone: accept a step whose merit rises by up to this multiple of the model's
-            predicted decrease: the L1 merit rejects good full steps near curved constraints
-            (the Maratos effect); a bounded rise keeps plain SCP steps.
-        curvature: add the PSD-clipped dynamics curvature -dt sum lam d2f to the QP (SQP).
-            Off by default: on the paper problem the blocks are strongly indefinite
-            (eigenvalues ~ -0.9 against cost curvature ~ 0.02), the clipping removes most of
-            the information and Gauss-Newton converged as fast or faster (measured).
+        hessian: ``"exact"`` (SQP with the exact Lagrangian Hessian of the dynamics, the
+            default: quadratic convergence, measured) or ``"gauss-newton"`` (cost Hessian
+            only; linear convergence at a rate ~0.5 on the paper problem).
     """
 
     max_iter: int = 100
     kkt_tol: float = 1e-6
-    prox: float = 1e-6
+    prox: float = 1e-3
     ls_max: int = 8
-    curvature: bool = False
-    nonmonotone: float = 0.0
+    hessian: str = "exact"
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:
@@ -70,6 +66,8 @@ class SCPSettings:
             raise ValueError(f"kkt_tol must be in (0, 1), got {self.kkt_tol}")
         if not self.prox >= 0:
             raise ValueError(f"prox must be >= 0, got {self.prox}")
+        if self.hessian not in ("exact", "gauss-newton"):
+            raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {self.hessian!r}")
 
 
 @dataclass
@@ -170,8 +168,13 @@ class SCPProblem:
         Vm = lin.Vf + (lin.dVf * dx).sum(-1) + 0.5 * (dx * (Hpsd @ dx.unsqueeze(-1)).squeeze(-1)).sum(-1)
         return self.stage_cost(X, U) + self.gamma_N * Vm.sum() + (self.omega_row * S).sum()
 
-    def merit(self, X: Tensor, U: Tensor, nu_pen: float) -> tuple[float, Tensor]:
-        """Exact-penalty merit phi and the dynamics defects."""
+    def merit(self, X: Tensor, U: Tensor, lam: Tensor, penalty: float) -> float:
+        """Augmented-Lagrangian merit Phi + lam^T c + penalty/2 |c|^2 of the dynamics defects c.
+
+        The exact L1 penalty rejected full SQP steps near the solution here (the Maratos
+        effect: defects grow as O(step^2) on the curved kinematics); the smooth augmented
+        Lagrangian with the QP's multipliers accepts them.  Slacks enter at their optimum.
+        """
         F = self.rollout_rows(X, U)
         defect = X[self.sub.next] - F
         h, _ = self.mpc.obstacle_h_and_grad(X[:, :2])
@@ -179,25 +182,36 @@ class SCPProblem:
         with torch.no_grad():
             Vf = self.mpc.theta.terminal_cost(X[self.sub.terminal])
         phi = self.stage_cost(X, U) + self.gamma_N * Vf.sum() + (self.omega_row * slack).sum()
-        return float(phi + nu_pen * defect.abs().sum()), defect
+        return float(phi + (lam * defect).sum() + 0.5 * penalty * (defect * defect).sum())
 
     # ---------------------------------------------------------------- QP data
-    def curvature(self, X: Tensor, duals: QPResult | None) -> Tensor | None:
-        """PSD-clipped Lagrangian Hessian blocks of the dynamics, -dt sum_r lam_r d2f_r [nd, 9, 9].
+    def curvature(self, X: Tensor, U: Tensor, duals: QPResult | None) -> Tensor | None:
+        """Lagrangian Hessian of the dynamics terms, -d2(lam^T F)/d(x, u)^2  [nd, 9, 9] (exact).
 
-        Exact Gauss-Newton ignores these and converges slowly here: tracking a target tens of
-        metres away gives multipliers of order 10-100 on curved (rotating) kinematics.
+        Not convexified: near a solution satisfying the second-order sufficient conditions the
+        reduced Hessian is positive definite and the interior-point QP solver handles the
+        indefinite blocks; far from it the trust region's rho makes the QP convex.  Gauss-Newton
+        (dropping this term) converges only linearly here: tracking a target tens of metres
+        away gives multipliers of 10-100 on the rotating kinematics.
         """
         if duals is None:
             return None
         lam = torch.as_tensor(duals.lam_dyn)
-        H = -self.mpc.dt * self.mpc.vessel.dynamics_hessian(X[self.sub.prev], lam)
-        evals, evecs = torch.linalg.eigh(H)
-        return (evecs * evals.clamp(min=0.0)[..., None, :]) @ evecs.transpose(-1, -2)
+        mask = self.mask_row
+        H = -self.mpc.vessel.step_hessian(X[self.sub.prev], U[self.node_of_row] * mask, self.mpc.dt, lam)
+        scale = torch.cat((torch.ones_like(X[self.sub.prev]), mask), dim=1)  # d(u*mask)/du
+        return H * scale[:, :, None] * scale[:, None, :]
+
+    def obstacle_curvature(self, duals: QPResult | None) -> Tensor | None:
+        """sum_j mu_j d2h_j/dp2 on every state row [nx, 2] (h_j is a quadratic: a diagonal)."""
+        if duals is None or not self.sub.No:
+            return None
+        a = torch.stack([ob.inflated_radii for ob in self.mpc.obstacles])  # [No, 2]
+        return (torch.as_tensor(duals.mu_obs)[..., None] * (-2.0 / (a * a))).sum(1)
 
     def qp_values(
         self, X: Tensor, U: Tensor, lin: _Linearisation, x0: Tensor, a: Tensor | None, prox: float,
-        hess: Tensor | None = None,
+        hess: Tensor | None = None, pos_diag: Tensor | None = None,
     ):
         sub, M = self.sub, self.M
         Xp = X[sub.prev]
@@ -216,6 +230,8 @@ class SCPProblem:
         qx[sub.terminal] += self.gamma_N * (lin.dVf - (Hpsd @ XN.unsqueeze(-1)).squeeze(-1))
         Wu = self.Wu_node + prox
         qu = -2.0 * prox * U
+        if pos_diag is not None:
+            qx[:, :2] -= pos_diag * X[:, :2]
         if hess is not None:  # centre 0.5 (z - z̄)^T H (z - z̄) at the guess
             Hz = (hess @ torch.cat((Xp, Up), dim=1).unsqueeze(-1)).squeeze(-1)
             qx.index_add_(0, torch.as_tensor(sub.prev), -Hz[:, :6])
@@ -264,7 +280,21 @@ class SCPProblem:
         defect = float((X[sub.next] - lin.F).abs().max())
         viol = lin.h + self.theta_h_row - S
         prim = max(defect, float(viol.clamp(min=0).max()) if S.numel() else 0.0)
-        comp = float((mu * viol).abs().max()) if S.numel() else 0.0
+        comp = 0.0
+        if S.numel():  # mu (h + theta - S) = 0 and zeta S = 0, with the multipliers >= 0
+            zeta = torch.as_tensor(d.zeta)
+            comp = max(float((mu * viol).abs().max()), float((zeta * S).abs().max()))
+            prim = max(prim, float((-S).clamp(min=0).max()))
+            stat = max(stat, float((-mu).clamp(min=0).max()), float((-zeta).clamp(min=0).max()))
+        lo, hi = self.mpc.vessel.a_min, self.mpc.vessel.a_max
+        z_lo, z_hi = torch.as_tensor(d.z_lo), torch.as_tensor(d.z_hi)
+        free = slice(1, None) if d.lam_a is not None else slice(None)  # u_0 = a makes its bounds redundant
+        comp = max(
+            comp,
+            float((z_lo * (U - lo))[free].abs().max()),
+            float((z_hi * (hi - U))[free].abs().max()),
+        )
+        prim = max(prim, float((lo - U).clamp(min=0).max()), float((U - hi).clamp(min=0).max()))
         scale = 1.0 + float(self.Wx.abs().max() * (X - self.x_ref).abs().max())
         return max(stat / scale, prim, comp / scale)
 
@@ -279,8 +309,8 @@ def run_scp(
     """Run SCP from ``init`` until the NLP's KKT residual is below ``settings.kkt_tol``.
 
     Globalisation is a proximal trust region (Levenberg-Marquardt): a QP step is accepted when
-    the exact-penalty merit does not rise by more than ``nonmonotone`` times the predicted
-    decrease; otherwise rho grows tenfold and the QP is solved
+    the augmented-Lagrangian merit falls by at least 1e-4 of the model's predicted decrease;
+    otherwise (or when the QP solver fails) rho grows tenfold and the QP is solved
     again.  Good steps shrink rho, so near the solution
     the iteration is plain SCP.
     """
@@ -301,29 +331,36 @@ def run_scp(
                 break
         if it == settings.max_iter:
             break
-        hess = problem.curvature(X, duals) if settings.curvature else None
+        exact = settings.hessian == "exact"
+        hess = problem.curvature(X, U, duals) if exact else None
+        pos_diag = problem.obstacle_curvature(duals) if exact else None
         hess_np = None if hess is None else hess.numpy()
+        diag_np = None if pos_diag is None else pos_diag.numpy()
         for _ in range(settings.ls_max):
             t0 = time.perf_counter()
-            qp = sub.solve(problem.qp_values(X, U, lin, x0, a, rho, hess), hess_np)
+            qp = sub.solve(problem.qp_values(X, U, lin, x0, a, rho, hess, pos_diag), hess_np, diag_np)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
-            if qp.status != "solved":
-                break
-            t0 = time.perf_counter()
-            ratio, Xq, Uq = _step_quality(problem, X, U, S, lin, qp)
-            timings["globalise"] += time.perf_counter() - t0
-            if ratio >= -settings.nonmonotone:
-                rho = max(rho / 10.0, settings.prox) if ratio > 0.25 else rho
-                break
+            if qp.status == "solved":
+                t0 = time.perf_counter()
+                ratio, Xq, Uq = _step_quality(problem, X, U, S, lin, qp, hess, pos_diag)
+                timings["globalise"] += time.perf_counter() - t0
+                if ratio >= 1e-4:
+                    rho = max(rho / 3.0, settings.prox) if ratio > 0.75 else rho
+                    break
+            # a rejected step, or a QP the indefinite curvature made too hard: shrink the region
             rho = max(10.0 * rho, 1e-2)
         else:
-            status = "no_progress"
+            status = "no_progress" if qp.status == "solved" else f"qp_failed:{qp.status}"
             break
-        if qp.status != "solved":
-            status = f"qp_failed:{qp.status}"
-            break
-        X, U, S, duals = Xq, Uq, torch.as_tensor(qp.S), qp
+        # Hold what is exactly known exactly, not to the interior-point solver's tolerance
+        # (a slack of 1e-11 against its multiplier omega = 1e3 alone is a 1e-8 residual):
+        # x_{k,0} = s, u_0 = a, the bounds, and the slacks at their optimum max(0, h + theta).
+        Xq[sub.first] = x0
+        Uq = torch.minimum(torch.maximum(Uq, problem.mpc.vessel.a_min), problem.mpc.vessel.a_max)
+        if a is not None:
+            Uq[0] = a
+        X, U, S, duals = Xq, Uq, _exact_slack(problem, Xq), qp
     if duals is None:  # the QP failed on the first iteration: no multipliers at all
         duals = qp
     timings["qp_solves"] = qp_solves
@@ -335,15 +372,31 @@ def _exact_slack(problem: SCPProblem, X: Tensor) -> Tensor:
     return torch.clamp(h + problem.theta_h_row, min=0.0)
 
 
-def _step_quality(problem: SCPProblem, X, U, S, lin, qp: QPResult) -> tuple[float, Tensor, Tensor]:
+def _step_quality(
+    problem: SCPProblem, X, U, S, lin, qp: QPResult, hess: Tensor | None, pos_diag: Tensor | None = None
+) -> tuple[float, Tensor, Tensor]:
     """Ratio of the actual to the predicted decrease of the merit function for a QP step."""
     Xq, Uq, Sq = torch.as_tensor(qp.X), torch.as_tensor(qp.U), torch.as_tensor(qp.S)
-    nu_pen = 10.0 + 2.0 * float(np.abs(qp.lam_dyn).max())
-    phi0, _ = problem.merit(X, U, nu_pen)
-    phi1, _ = problem.merit(Xq, Uq, nu_pen)
+    if not (torch.isfinite(Xq).all() and torch.isfinite(Uq).all()):
+        return -1.0, Xq, Uq
+    lam = torch.as_tensor(qp.lam_dyn)
+    penalty = 10.0 + float(lam.abs().max())
+    phi0 = problem.merit(X, U, lam, penalty)
+    phi1 = problem.merit(Xq, Uq, lam, penalty)
     model1 = float(problem.model_cost(Xq, Uq, Sq, X, lin))
+    if hess is not None:
+        dz = torch.cat((Xq[problem.sub.prev] - X[problem.sub.prev], (Uq - U)[problem.node_of_row]), dim=1)
+        model1 += 0.5 * float((dz * (hess @ dz.unsqueeze(-1)).squeeze(-1)).sum())
+    if pos_diag is not None:
+        dp = Xq[:, :2] - X[:, :2]
+        model1 += 0.5 * float((pos_diag * dp * dp).sum())
     predicted = phi0 - model1
-    if predicted <= 1e-14 * max(1.0, abs(phi0)):
-        # nothing left to gain by the model: a converged step (accept, KKT check decides)
-        return 1.0, Xq, Uq
+    noise = 1e-9 * max(1.0, abs(phi0))
+    if abs(predicted) <= noise and abs(phi0 - phi1) <= noise:
+        return 1.0, Xq, Uq  # both changes are rounding: the KKT check decides
+    if predicted <= noise:
+        # The model predicts no decrease: at a fixed point (tiny step) accept and let the KKT
+        # check decide; otherwise the (nonconvex) QP found a useless point: reject it.
+        tiny = float((Xq - X).abs().max()) <= 1e-9 and float((Uq - U).abs().max()) <= 1e-9
+        return (1.0 if tiny else -1.0), Xq, Uq
     return (phi0 - phi1) / predicted, Xq, Uq

@@ -70,7 +70,12 @@ class ConvexSubproblem:
         tree: the scenario tree.
         num_obstacles: N_o.
         a_min, a_max: input bounds [3].
-        fix_first_input: add u_0 = a (the Q-function problem).
+        fix_first_input: add u_0 = a (the Q-function problem); u_0's bounds are then dropped
+            (a is checked against them) so that no bound is active together with u_0 = a.
+        dead_inputs: [num_nodes, 3] bool, inputs that no scenario of their node can use (a
+            failed thruster after the branching): fixed to 0 by an equality instead of sitting
+            on the bound 0 with a zero multiplier -- a degenerate, weakly active bound on which
+            the interior-point solver stalls at sqrt(tol).
         solver: ``"piqp"`` (sparse proximal interior point, default) or ``"clarabel"``.
         tol: solver tolerance (absolute and relative).
         max_iter: solver iteration limit.
@@ -83,6 +88,7 @@ class ConvexSubproblem:
         a_min: np.ndarray,
         a_max: np.ndarray,
         fix_first_input: bool = False,
+        dead_inputs: np.ndarray | None = None,
         solver: str = "piqp",
         tol: float = 1e-9,
         max_iter: int = 200,
@@ -104,8 +110,17 @@ class ConvexSubproblem:
         #: input node of each dynamics row (k, i)
         self.node_of_row = tree.node_index.reshape(-1)
 
+        dead = np.zeros((nn, 3), dtype=bool) if dead_inputs is None else np.asarray(dead_inputs, dtype=bool)
+        if dead.shape != (nn, 3):
+            raise ValueError(f"dead_inputs must have shape {(nn, 3)}, got {dead.shape}")
+        lb = np.array(np.broadcast_to(a_min, (nn, 3)), dtype=float)
+        ub = np.array(np.broadcast_to(a_max, (nn, 3)), dtype=float)
+        free_bounds = dead.copy()
+        if fix_first_input:
+            free_bounds[0] = True
+        lb[free_bounds], ub[free_bounds] = -np.inf, np.inf
         X = cp.Variable((nx, 6), name="X")
-        U = cp.Variable((nn, 3), name="U", bounds=[np.broadcast_to(a_min, (nn, 3)), np.broadcast_to(a_max, (nn, 3))])
+        U = cp.Variable((nn, 3), name="U", bounds=[lb, ub])
         S = cp.Variable((nx, No), name="S", nonneg=True) if No else None
         P = {
             "A": cp.Parameter((nd, 36), name="A"),
@@ -134,6 +149,10 @@ class ConvexSubproblem:
             Gj = P["G"][j * nx : (j + 1) * nx, :]
             obs.append(cp.multiply(Gj[:, 0], X[:, 0]) + cp.multiply(Gj[:, 1], X[:, 1]) + P["g"][:, j] <= S[:, j])
         cons = dyn + [x0] + obs
+        for j in range(3):
+            rows = np.flatnonzero(dead[:, j])
+            if rows.size:
+                cons.append(U[rows, j] == 0)
         fix = None
         if fix_first_input:
             P["a"] = cp.Parameter(3, name="a")
@@ -183,6 +202,10 @@ class ConvexSubproblem:
         cols9 = np.concatenate((self._xcol[self.prev], self._ucol[self.node_of_row]), axis=1)  # [nd, 9]
         rb = np.repeat(cols9[:, :, None], 9, axis=2).ravel()
         cb = np.repeat(cols9[:, None, :], 9, axis=1).ravel()
+        # and the (x, y) diagonal of every state row, for the obstacles' curvature
+        rd = self._xcol[:, :2].ravel()
+        rb, cb = np.concatenate((rb, rd)), np.concatenate((cb, rd))
+        self._n_block = cols9.shape[0] * 81
         n = self.n_var
         r = np.concatenate((P0.row, rb))
         c = np.concatenate((P0.col, cb))
@@ -199,15 +222,17 @@ class ConvexSubproblem:
         self._P_indptr = np.concatenate(([0], np.cumsum(counts))).astype(np.int32)
         self._P_size = len(uniq)
 
-    def _assemble_P(self, P0: sp.spmatrix, hess: np.ndarray | None) -> sp.csc_matrix:
+    def _assemble_P(self, P0: sp.spmatrix, hess: np.ndarray | None, pos_diag: np.ndarray | None) -> sp.csc_matrix:
         P0 = P0.tocoo()
         if P0.nnz != self._P_nnz0:  # pragma: no cover - guards the fixed-pattern assumption
             raise RuntimeError("cvxpy changed the sparsity pattern of P between solves")
         data = np.bincount(self._P_pos0[self._P_keep0], weights=P0.data[self._P_keep0], minlength=self._P_size)
-        if hess is not None:
-            data += np.bincount(
-                self._P_posb[self._P_keepb], weights=hess.ravel()[self._P_keepb], minlength=self._P_size
-            )
+        if hess is not None or pos_diag is not None:
+            extra = np.concatenate((
+                np.zeros(self._n_block) if hess is None else hess.ravel(),
+                np.zeros(self.nx * 2) if pos_diag is None else pos_diag.ravel(),
+            ))
+            data += np.bincount(self._P_posb[self._P_keepb], weights=extra[self._P_keepb], minlength=self._P_size)
         return sp.csc_matrix((data, self._P_indices, self._P_indptr), shape=(self.n_var, self.n_var))
 
     def _fill_defaults(self) -> None:
@@ -232,15 +257,18 @@ class ConvexSubproblem:
         return rows
 
     # ------------------------------------------------------------------ solve
-    def solve(self, values: dict[str, np.ndarray], hessian: np.ndarray | None = None) -> QPResult:
+    def solve(
+        self, values: dict[str, np.ndarray], hessian: np.ndarray | None = None, pos_diag: np.ndarray | None = None
+    ) -> QPResult:
         """Solve with parameter ``values`` (name -> array of the parameter's shape).
 
-        ``hessian`` [M*N, 9, 9]: PSD curvature blocks on (x_{k,i}, u_{k,i}) added to the cost
-        as 0.5 z^T H z (the linear term that centres them is the caller's, in ``qx``/``qu``).
+        ``hessian`` [M*N, 9, 9]: curvature blocks on (x_{k,i}, u_{k,i}) and ``pos_diag``
+        [M*(N+1), 2]: a diagonal on every state row's (x, y), both added to the cost as
+        0.5 z^T H z (the linear terms that centre them are the caller's, in ``qx``/``qu``).
         """
         by_id = {self.params[k].id: np.asarray(v, dtype=float) for k, v in values.items()}
         P0, q, _, AF, bg = self._prog.apply_parameters(by_id, keep_zeros=True, quad_obj=True)
-        Pm = self._assemble_P(P0, hessian)
+        Pm = self._assemble_P(P0, hessian, pos_diag)
         A, b = AF[: self.n_eq], -bg[: self.n_eq]
         F, g = -AF[self.n_eq :], bg[self.n_eq :]
         lb, ub = self._prog.lower_bounds, self._prog.upper_bounds
@@ -279,6 +307,9 @@ class ConvexSubproblem:
             solver = piqp.SparseSolver()
             s = solver.settings
             s.eps_abs = s.eps_rel = self.tol
+            # the duality gap too: an interior input 1e-2 from its bound kept a 1e-5 multiplier
+            s.check_duality_gap = True
+            s.eps_duality_gap_abs = s.eps_duality_gap_rel = self.tol
             s.max_iter = self.max_iter
             s.verbose = False
             solver.setup(P=Pm, c=q, A=A, b=b, G=F, h_u=g, x_l=lb, x_u=ub)

@@ -1,0 +1,202 @@
+"""ScenarioTreeMPC: the converged SCP against the NLP (eq. MPC), value gradients by finite differences."""
+
+import warnings
+
+import pytest
+import torch
+
+import torchship as ts
+from torchship.mpc import MPCSolveError, MPCSolveWarning, SCPSettings
+
+DT = torch.float64
+
+
+def make_mpc(horizon: int = 8, learn=("theta_h", "state_weights", "input_weights", "terminal", "omega", "omega_f"),
+             **kwargs) -> ts.ScenarioTreeMPC:
+    mission = ts.Mission.paper(0)
+    scp = SCPSettings(kkt_tol=1e-9, max_iter=200)
+    return ts.ScenarioTreeMPC.paper(mission, horizon=horizon, scp=scp, qp_tol=1e-11,
+                                    theta_kwargs={"learn": learn, "theta_h": 0.3}, **kwargs)
+
+
+# 3 m south-west of obstacle 1, heading at it: the tightened constraint is strictly active
+# (0 < mu < omega, no slack) -- the value is smooth there, so finite differences apply
+NEAR_OBSTACLE = torch.tensor([7.0, 3.0, 0.1, 0.8, 0.0, 0.0], dtype=DT)
+START = torch.tensor([0.0, 0.0, 0.245, 0.3, 0.0, 0.0], dtype=DT)
+
+
+@pytest.fixture(scope="module")
+def mpc():
+    return make_mpc()
+
+
+def test_solution_satisfies_the_nlp(mpc):
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    assert sol.status == "converged" and sol.kkt_residual <= 1e-9
+    M, N = mpc.tree.num_scenarios, mpc.tree.horizon
+    assert sol.states.shape == (M, N + 1, 6) and sol.inputs.shape == (M, N, 3)
+    # non-anticipativity: every scenario applies the same first input
+    assert torch.equal(sol.inputs[0, 0], sol.inputs[1, 0]) and torch.equal(sol.inputs[0, 0], sol.inputs[2, 0])
+    # each scenario follows the nonlinear dynamics of its branch model
+    for k, branch in enumerate(mpc.tree.branches):
+        nxt = mpc.vessel.step(sol.states[k, :-1], sol.inputs[k], mpc.dt, failed=branch.failed)
+        assert (nxt - sol.states[k, 1:]).abs().max() < 1e-8
+    assert torch.equal(sol.states[:, 0], NEAR_OBSTACLE.expand(M, 6))
+    # tightened obstacle constraints hold up to the slacks, which are >= 0
+    h = mpc.obstacle_h(sol.states[..., :2])
+    assert (h + mpc.theta.theta_h[:, None, :] - sol.slacks).max() < 1e-8
+    assert sol.slacks.min() >= -1e-9
+    # inputs within bounds
+    assert (sol.inputs >= mpc.vessel.a_min - 1e-9).all() and (sol.inputs <= mpc.vessel.a_max + 1e-9).all()
+    # the obstacle constraint is active somewhere here (so the gradient test below covers it)
+    assert sol.duals["obstacles"].max() > 1e-6
+
+
+def test_q_of_policy_equals_v_and_q_is_larger_elsewhere(mpc):
+    v = mpc.value(START, warm_start=None)
+    q = mpc.q_value(START, v.action.detach())
+    assert q.status == "converged"
+    assert abs(float(q.value.detach()) - float(v.value.detach())) <= 1e-7 * abs(float(v.value.detach()))
+    other = torch.tensor([0.0, 2.0, 6.0], dtype=DT)
+    q2 = mpc.q_value(START, other)
+    assert float(q2.value.detach()) > float(v.value.detach()) + 1e-6
+    assert torch.allclose(q2.action, other)
+
+
+def test_warm_and_cold_start_reach_the_same_optimum(mpc):
+    cold = mpc.value(START, warm_start=None)
+    nxt = mpc.vessel.step(START, cold.action.detach(), mpc.dt)
+    warm = mpc.value(nxt)  # warm-started from the shifted previous solution
+    cold2 = mpc.value(nxt, warm_start=None)
+    assert warm.status == cold2.status == "converged"
+    assert abs(float(warm.value.detach()) - float(cold2.value.detach())) <= 1e-8 * abs(float(cold2.value.detach()))
+    assert (warm.states - cold2.states).abs().max() < 1e-6
+
+
+def _flat_params(mpc):
+    return [p for p in mpc.parameters() if p.requires_grad]
+
+
+@pytest.mark.parametrize("state,action", [(START, None), (NEAR_OBSTACLE, None), (NEAR_OBSTACLE, (2.0, 8.0, 8.0))],
+                         ids=["V start", "V near obstacle", "Q near obstacle, bound active"])
+def test_value_gradient_matches_finite_differences(mpc, state, action):
+    """Envelope theorem: d value / d theta == central finite differences of the optimal value."""
+    def solve(warm="auto"):
+        # perturbed problems start from the nominal optimum (same state: no shift)
+        if action is None:
+            return mpc.value(state, warm_start=warm)
+        return mpc.q_value(state, torch.tensor(action, dtype=DT), warm_start=warm)
+
+    sol = solve(None)
+    assert sol.status == "converged"
+    # the case covers what it claims: active obstacle constraints and (for Q) active input bounds
+    if state is NEAR_OBSTACLE:
+        assert sol.duals["obstacles"].max() > 1e-3
+    if action is not None:
+        assert sol.duals["input_upper"].max() > 1e-3 and sol.duals["input_lower"].max() > 1e-3
+    params = _flat_params(mpc)
+    grads = torch.autograd.grad(sol.value, params, allow_unused=True)
+    checked = 0
+    for p, g in zip(params, grads):
+        g = torch.zeros_like(p) if g is None else g
+        for idx in range(p.numel()):
+            base = p.detach().reshape(-1)[idx].item()
+            eps = 1e-6 * max(1.0, abs(base))
+            if base - eps < 0:  # stay inside the feasible set of theta
+                continue
+            with torch.no_grad():
+                p.view(-1)[idx] = base + eps
+            sp = solve()
+            assert sp.status == "converged"
+            vp = float(sp.value.detach())
+            with torch.no_grad():
+                p.view(-1)[idx] = base - eps
+            vm = float(solve().value.detach())
+            with torch.no_grad():
+                p.view(-1)[idx] = base
+            fd = (vp - vm) / (2 * eps)
+            an = float(g.reshape(-1)[idx])
+            assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0) + 1e-6 * abs(float(sol.value.detach())), (p.shape, idx, an, fd)
+            checked += 1
+    assert checked > 20
+
+
+def test_neural_terminal_cost_gradient():
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(6, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1)).to(DT)
+    mission = ts.Mission.paper(0)
+    x_ref = torch.tensor([40.0, 10.0, 0, 0, 0, 0], dtype=DT)
+
+    class Shifted(torch.nn.Module):  # a positive, smooth cost around the target
+        def __init__(self):
+            super().__init__()
+            self.net = net
+
+        def forward(self, x):
+            e = (x - x_ref) / 40.0
+            return 10.0 * (e[..., :2] ** 2).sum(-1, keepdim=True) + 0.1 * self.net(e) ** 2
+
+    theta = ts.MPCParameters(3, 2, x_ref, theta_h=0.3, terminal_cost=ts.NeuralTerminalCost(Shifted()),
+                             learn=("terminal",))
+    mpc = ts.ScenarioTreeMPC.paper(mission, horizon=6, theta=theta, scp=SCPSettings(kkt_tol=1e-9, max_iter=200),
+                                   qp_tol=1e-11)
+    sol = mpc.value(START, warm_start=None)
+    assert sol.status == "converged"
+    w = net[2].weight
+    g = torch.autograd.grad(sol.value, w)[0]
+    for idx in (0, 3, 7):
+        base = w.detach().view(-1)[idx].item()
+        eps = 1e-6
+        with torch.no_grad():
+            w.view(-1)[idx] = base + eps
+        vp = float(mpc.value(START).value.detach())
+        with torch.no_grad():
+            w.view(-1)[idx] = base - eps
+        vm = float(mpc.value(START).value.detach())
+        with torch.no_grad():
+            w.view(-1)[idx] = base
+        fd = (vp - vm) / (2 * eps)
+        assert abs(float(g.view(-1)[idx]) - fd) <= 1e-6 * max(1.0, abs(fd))
+
+
+def test_batched_states(mpc):
+    states = torch.stack((START, NEAR_OBSTACLE))
+    sol = mpc.value(states, warm_start=None)
+    assert sol.value.shape == (2,) and sol.action.shape == (2, 3) and sol.states.shape[0] == 2
+    single = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    assert abs(float(sol.value[1].detach()) - float(single.value.detach())) <= 1e-8 * abs(float(single.value.detach()))
+
+
+def test_failure_is_a_status_and_a_warning_never_a_gradient():
+    mpc = make_mpc(horizon=8)
+    mpc.settings = SCPSettings(max_iter=1, kkt_tol=1e-12)
+    with pytest.warns(MPCSolveWarning, match="status"):
+        sol = mpc.value(START, warm_start=None)
+    assert sol.status == "max_iter" and not sol.ok
+    assert not sol.value.requires_grad
+    mpc.raise_on_failure = True
+    with pytest.raises(MPCSolveError, match="max_iter"):
+        mpc.value(START, warm_start=None)
+
+
+def test_bad_input(mpc):
+    with pytest.raises(ValueError, match="state"):
+        mpc.value(torch.zeros(5, dtype=DT))
+    with pytest.raises(ValueError, match="state"):
+        mpc.value(torch.tensor([0, 0, float("nan"), 0, 0, 0], dtype=DT))
+    with pytest.raises(ValueError, match="action"):
+        mpc.q_value(START, torch.tensor([0.0, 9.0, 1.0], dtype=DT))
+    with pytest.raises(ValueError, match="action"):
+        mpc.q_value(START, torch.zeros(2, dtype=DT))
+    with pytest.raises(ValueError, match="input_weights"):
+        ts.MPCParameters(3, 2, torch.zeros(6), input_weights=(-1.0, 1.0, 1.0))
+    with torch.no_grad():
+        mpc.theta.theta_h[0, 0] = -0.5
+    try:
+        with pytest.raises(ValueError, match="theta_h"):
+            mpc.value(START)
+    finally:
+        with torch.no_grad():
+            mpc.theta.theta_h[0, 0] = 0.3
+    with pytest.raises(ValueError, match="learnable"):
+        mpc.theta.set_learnable(["nonsense"])
