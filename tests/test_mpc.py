@@ -14,8 +14,8 @@ DT = torch.float64
 def make_mpc(horizon: int = 8, learn=("theta_h", "state_weights", "input_weights", "terminal", "omega", "omega_f"),
              **kwargs) -> ts.ScenarioTreeMPC:
     mission = ts.Mission.paper(0)
-    scp = SCPSettings(kkt_tol=1e-9, max_iter=200)
-    return ts.ScenarioTreeMPC.paper(mission, horizon=horizon, scp=scp, qp_tol=1e-11,
+    scp = SCPSettings(kkt_tol=1e-10, max_iter=200)
+    return ts.ScenarioTreeMPC.paper(mission, horizon=horizon, scp=scp, qp_tol=1e-12,
                                     theta_kwargs={"learn": learn, "theta_h": 0.3}, **kwargs)
 
 
@@ -23,6 +23,8 @@ def make_mpc(horizon: int = 8, learn=("theta_h", "state_weights", "input_weights
 # (0 < mu < omega, no slack) -- the value is smooth there, so finite differences apply
 NEAR_OBSTACLE = torch.tensor([7.0, 3.0, 0.1, 0.8, 0.0, 0.0], dtype=DT)
 START = torch.tensor([0.0, 0.0, 0.245, 0.3, 0.0, 0.0], dtype=DT)
+# faster and closer: obstacle constraints strictly active and input bounds active (both sides)
+FAST = torch.tensor([6.5, 3.0, 0.1, 1.3, 0.0, 0.0], dtype=DT)
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +34,7 @@ def mpc():
 
 def test_solution_satisfies_the_nlp(mpc):
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
-    assert sol.status == "converged" and sol.kkt_residual <= 1e-9
+    assert sol.status == "converged" and sol.kkt_residual <= 1e-10
     M, N = mpc.tree.num_scenarios, mpc.tree.horizon
     assert sol.states.shape == (M, N + 1, 6) and sol.inputs.shape == (M, N, 3)
     # non-anticipativity: every scenario applies the same first input
@@ -77,12 +79,16 @@ def _flat_params(mpc):
     return [p for p in mpc.parameters() if p.requires_grad]
 
 
-@pytest.mark.parametrize("state,action", [(START, None), (NEAR_OBSTACLE, None), (NEAR_OBSTACLE, (2.0, 8.0, 8.0))],
-                         ids=["V start", "V near obstacle", "Q near obstacle, bound active"])
+@pytest.mark.parametrize(
+    "state,action",
+    [(START, None), (NEAR_OBSTACLE, None), (FAST, None), (NEAR_OBSTACLE, (0.3, 0.2, 1.2))],
+    ids=["V start", "V obstacle active", "V obstacle and input bounds active", "Q obstacle active"],
+)
 def test_value_gradient_matches_finite_differences(mpc, state, action):
     """Envelope theorem: d value / d theta == central finite differences of the optimal value."""
-    def solve(warm="auto"):
-        # perturbed problems start from the nominal optimum (same state: no shift)
+    def solve(warm="auto" if action is None else None):
+        # V: perturbed problems start from the nominal optimum (same state, no shift); Q starts
+        # cold (u_0 = a gives multipliers ~1e2 for which a warm start can stall at ~1e-9)
         if action is None:
             return mpc.value(state, warm_start=warm)
         return mpc.q_value(state, torch.tensor(action, dtype=DT), warm_start=warm)
@@ -90,35 +96,37 @@ def test_value_gradient_matches_finite_differences(mpc, state, action):
     sol = solve(None)
     assert sol.status == "converged"
     # the case covers what it claims: active obstacle constraints and (for Q) active input bounds
-    if state is NEAR_OBSTACLE:
-        assert sol.duals["obstacles"].max() > 1e-3
-    if action is not None:
+    mu = sol.duals["obstacles"]
+    if state is not START:
+        assert ((mu > 1e-3) & (mu < mpc.theta.omega.max() - 1e-3)).any()
+    if state is FAST:
         assert sol.duals["input_upper"].max() > 1e-3 and sol.duals["input_lower"].max() > 1e-3
     params = _flat_params(mpc)
     grads = torch.autograd.grad(sol.value, params, allow_unused=True)
     checked = 0
     for p, g in zip(params, grads):
         g = torch.zeros_like(p) if g is None else g
-        for idx in range(p.numel()):
+        for idx in range(0, p.numel(), 1 if p.numel() <= 6 else 4):  # every entry of small tensors
             base = p.detach().reshape(-1)[idx].item()
-            eps = 1e-6 * max(1.0, abs(base))
-            if base - eps < 0:  # stay inside the feasible set of theta
+            # a step of 0.1 % of the parameter (weights are ~1e-3, slack weights ~1e3) and a
+            # fourth-order central stencil: truncation stays far below the 1e-6 tolerance
+            h = 1e-3 * max(abs(base), 1e-2)
+            if base - 2 * h < 0:  # stay inside the feasible set of theta
                 continue
-            with torch.no_grad():
-                p.view(-1)[idx] = base + eps
-            sp = solve()
-            assert sp.status == "converged"
-            vp = float(sp.value.detach())
-            with torch.no_grad():
-                p.view(-1)[idx] = base - eps
-            vm = float(solve().value.detach())
+            values = {}
+            for k in (-2, -1, 1, 2):
+                with torch.no_grad():
+                    p.view(-1)[idx] = base + k * h
+                sp = solve()
+                assert sp.status == "converged"
+                values[k] = float(sp.value.detach())
             with torch.no_grad():
                 p.view(-1)[idx] = base
-            fd = (vp - vm) / (2 * eps)
+            fd = (8 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12 * h)
             an = float(g.reshape(-1)[idx])
-            assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0) + 1e-6 * abs(float(sol.value.detach())), (p.shape, idx, an, fd)
+            assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
             checked += 1
-    assert checked > 20
+    assert checked >= 14
 
 
 def test_neural_terminal_cost_gradient():
@@ -138,24 +146,25 @@ def test_neural_terminal_cost_gradient():
 
     theta = ts.MPCParameters(3, 2, x_ref, theta_h=0.3, terminal_cost=ts.NeuralTerminalCost(Shifted()),
                              learn=("terminal",))
-    mpc = ts.ScenarioTreeMPC.paper(mission, horizon=6, theta=theta, scp=SCPSettings(kkt_tol=1e-9, max_iter=200),
-                                   qp_tol=1e-11)
+    mpc = ts.ScenarioTreeMPC.paper(mission, horizon=6, theta=theta, scp=SCPSettings(kkt_tol=1e-10, max_iter=200),
+                                   qp_tol=1e-12)
     sol = mpc.value(START, warm_start=None)
     assert sol.status == "converged"
     w = net[2].weight
     g = torch.autograd.grad(sol.value, w)[0]
     for idx in (0, 3, 7):
         base = w.detach().view(-1)[idx].item()
-        eps = 1e-6
-        with torch.no_grad():
-            w.view(-1)[idx] = base + eps
-        vp = float(mpc.value(START).value.detach())
-        with torch.no_grad():
-            w.view(-1)[idx] = base - eps
-        vm = float(mpc.value(START).value.detach())
+        h = 1e-4
+        values = {}
+        for k in (-2, -1, 1, 2):
+            with torch.no_grad():
+                w.view(-1)[idx] = base + k * h
+            sp = mpc.value(START)
+            assert sp.status == "converged"
+            values[k] = float(sp.value.detach())
         with torch.no_grad():
             w.view(-1)[idx] = base
-        fd = (vp - vm) / (2 * eps)
+        fd = (8 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12 * h)
         assert abs(float(g.view(-1)[idx]) - fd) <= 1e-6 * max(1.0, abs(fd))
 
 

@@ -51,13 +51,17 @@ class SCPSettings:
         hessian: ``"exact"`` (SQP with the exact Lagrangian Hessian of the dynamics, the
             default: quadratic convergence, measured) or ``"gauss-newton"`` (cost Hessian
             only; linear convergence at a rate ~0.5 on the paper problem).
+        inexact_qp: solve each QP to min(1e-6, 1e-2 residual^2) (the merit decrease a step
+            can show is of order residual^2; a looser QP drowns it), never
+            tighter than the MPC's ``qp_tol``: early iterates need no 1e-9 QP.
     """
 
     max_iter: int = 100
     kkt_tol: float = 1e-6
-    prox: float = 1e-3
+    prox: float = 1e-5
     ls_max: int = 8
     hessian: str = "exact"
+    inexact_qp: bool = True
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:
@@ -101,6 +105,8 @@ class _Linearisation:
     Vf: Tensor  # [M]
     dVf: Tensor  # [M, 6]
     d2Vf: Tensor  # [M, 6, 6]
+    H: Tensor | None = None  # dynamics curvature [nd, 9, 9] (exact Hessian mode with duals)
+    pos_diag: Tensor | None = None  # obstacles' curvature on (x, y) [nx, 2]
 
 
 class SCPProblem:
@@ -145,14 +151,25 @@ class SCPProblem:
         Up = U[self.node_of_row] * self.mask_row
         return self.mpc.vessel.step(X[sub.prev], Up, self.mpc.dt)
 
-    def linearise(self, X: Tensor, U: Tensor) -> _Linearisation:
+    def linearise(self, X: Tensor, U: Tensor, duals: QPResult | None = None, exact: bool = False) -> _Linearisation:
+        """Dynamics, obstacles and terminal cost to first order at (X, U) -- and, in exact
+        mode with multipliers, the Lagrangian's curvature from the same RK4 pass."""
         sub = self.sub
         Up = U[self.node_of_row] * self.mask_row
-        F, A, B = self.mpc.vessel.step_jacobian(X[sub.prev], Up, self.mpc.dt)
+        H = pos_diag = None
+        if exact and duals is not None:
+            lam = torch.as_tensor(duals.lam_dyn)
+            F, A, B, H = self.mpc.vessel.step_derivatives(X[sub.prev], Up, self.mpc.dt, lam)
+            # sign: the Lagrangian has +lam^T (x_+ - F); d(u*mask)/du scales the thrust rows
+            scale = torch.cat((torch.ones_like(X[sub.prev]), self.mask_row), dim=1)
+            H = -H * scale[:, :, None] * scale[:, None, :]
+            pos_diag = self.obstacle_curvature(duals)
+        else:
+            F, A, B = self.mpc.vessel.step_jacobian(X[sub.prev], Up, self.mpc.dt)
         B = B * self.mask_row[:, None, :]
         h, dh = self.mpc.obstacle_h_and_grad(X[:, :2])
         Vf, dVf, d2Vf = self.mpc.theta.terminal_cost.quadratic_model(X[sub.terminal])
-        return _Linearisation(F, A, B, h, dh, Vf, dVf, d2Vf)
+        return _Linearisation(F, A, B, h, dh, Vf, dVf, d2Vf, H, pos_diag)
 
     def stage_cost(self, X: Tensor, U: Tensor) -> Tensor:
         """sum_k sum_{i<N} gamma^i l_k (stage 0 included), without terminal and slacks."""
@@ -168,14 +185,14 @@ class SCPProblem:
         Vm = lin.Vf + (lin.dVf * dx).sum(-1) + 0.5 * (dx * (Hpsd @ dx.unsqueeze(-1)).squeeze(-1)).sum(-1)
         return self.stage_cost(X, U) + self.gamma_N * Vm.sum() + (self.omega_row * S).sum()
 
-    def merit(self, X: Tensor, U: Tensor, lam: Tensor, penalty: float) -> float:
+    def merit(self, X: Tensor, U: Tensor, lam: Tensor, penalty: float, F: Tensor | None = None) -> float:
         """Augmented-Lagrangian merit Phi + lam^T c + penalty/2 |c|^2 of the dynamics defects c.
 
         The exact L1 penalty rejected full SQP steps near the solution here (the Maratos
         effect: defects grow as O(step^2) on the curved kinematics); the smooth augmented
         Lagrangian with the QP's multipliers accepts them.  Slacks enter at their optimum.
         """
-        F = self.rollout_rows(X, U)
+        F = self.rollout_rows(X, U) if F is None else F
         defect = X[self.sub.next] - F
         h, _ = self.mpc.obstacle_h_and_grad(X[:, :2])
         slack = torch.clamp(h + self.theta_h_row, min=0.0)
@@ -185,26 +202,14 @@ class SCPProblem:
         return float(phi + (lam * defect).sum() + 0.5 * penalty * (defect * defect).sum())
 
     # ---------------------------------------------------------------- QP data
-    def curvature(self, X: Tensor, U: Tensor, duals: QPResult | None) -> Tensor | None:
-        """Lagrangian Hessian of the dynamics terms, -d2(lam^T F)/d(x, u)^2  [nd, 9, 9] (exact).
+    def obstacle_curvature(self, duals: QPResult) -> Tensor | None:
+        """sum_j mu_j d2h_j/dp2 on every state row [nx, 2] (h_j is a quadratic: a diagonal).
 
-        Not convexified: near a solution satisfying the second-order sufficient conditions the
-        reduced Hessian is positive definite and the interior-point QP solver handles the
-        indefinite blocks; far from it the trust region's rho makes the QP convex.  Gauss-Newton
-        (dropping this term) converges only linearly here: tracking a target tens of metres
-        away gives multipliers of 10-100 on the rotating kinematics.
+        Like the dynamics' curvature it is not convexified (h is concave, so this is
+        negative); the trust region's rho keeps each QP convex enough.  Dropping it (the
+        classic inner-convexification SCP) made convergence linear where obstacles are active.
         """
-        if duals is None:
-            return None
-        lam = torch.as_tensor(duals.lam_dyn)
-        mask = self.mask_row
-        H = -self.mpc.vessel.step_hessian(X[self.sub.prev], U[self.node_of_row] * mask, self.mpc.dt, lam)
-        scale = torch.cat((torch.ones_like(X[self.sub.prev]), mask), dim=1)  # d(u*mask)/du
-        return H * scale[:, :, None] * scale[:, None, :]
-
-    def obstacle_curvature(self, duals: QPResult | None) -> Tensor | None:
-        """sum_j mu_j d2h_j/dp2 on every state row [nx, 2] (h_j is a quadratic: a diagonal)."""
-        if duals is None or not self.sub.No:
+        if not self.sub.No:
             return None
         a = torch.stack([ob.inflated_radii for ob in self.mpc.obstacles])  # [No, 2]
         return (torch.as_tensor(duals.mu_obs)[..., None] * (-2.0 / (a * a))).sum(1)
@@ -260,9 +265,21 @@ class SCPProblem:
     # ---------------------------------------------------------------- KKT of the NLP
     def kkt_residual(self, X: Tensor, U: Tensor, S: Tensor, d: QPResult, lin: _Linearisation) -> float:
         """Scaled max-norm of the NLP's KKT residual at (X, U, S) with multipliers d."""
+        parts = self.kkt_components(X, U, S, d, lin)
+        return max(parts["stationarity"] / parts["scale"], parts["primal"], parts["complementarity"] / parts["scale"])
+
+    def kkt_components(self, X: Tensor, U: Tensor, S: Tensor, d: QPResult, lin: _Linearisation) -> dict[str, float]:
+        """Max-norms of the NLP's KKT conditions (eq. MPC) and the dual scale.
+
+        Stationarity of the Lagrangian in x, u and sigma; primal feasibility (dynamics
+        defects, tightened obstacle constraints, bounds, sigma >= 0); complementarity of the
+        obstacle, slack and input-bound multipliers, which must be >= 0.
+        """
         sub = self.sub
         lam = torch.as_tensor(d.lam_dyn)
         mu = torch.as_tensor(d.mu_obs)
+        zeta = torch.as_tensor(d.zeta)
+        z_lo, z_hi = torch.as_tensor(d.z_lo), torch.as_tensor(d.z_hi)
         gX = 2.0 * self.Wx * (X - self.x_ref)
         gX[sub.terminal] += self.gamma_N * lin.dVf
         gX.index_add_(0, torch.as_tensor(sub.next), lam)
@@ -272,31 +289,25 @@ class SCPProblem:
         Up = U[self.node_of_row]
         gU = torch.zeros_like(U).index_add_(0, self.node_of_row, 2.0 * self.Wu_row * Up)
         gU.index_add_(0, self.node_of_row, -(lin.B.transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1))
-        gU += torch.as_tensor(d.z_hi) - torch.as_tensor(d.z_lo)
+        gU += z_hi - z_lo
         if d.lam_a is not None:
             gU[0] += torch.as_tensor(d.lam_a)
-        gS = self.omega_row - mu - torch.as_tensor(d.zeta)
-        stat = max(float(gX.abs().max()), float(gU.abs().max()), float(gS.abs().max()) if S.numel() else 0.0)
-        defect = float((X[sub.next] - lin.F).abs().max())
-        viol = lin.h + self.theta_h_row - S
-        prim = max(defect, float(viol.clamp(min=0).max()) if S.numel() else 0.0)
-        comp = 0.0
-        if S.numel():  # mu (h + theta - S) = 0 and zeta S = 0, with the multipliers >= 0
-            zeta = torch.as_tensor(d.zeta)
-            comp = max(float((mu * viol).abs().max()), float((zeta * S).abs().max()))
-            prim = max(prim, float((-S).clamp(min=0).max()))
-            stat = max(stat, float((-mu).clamp(min=0).max()), float((-zeta).clamp(min=0).max()))
         lo, hi = self.mpc.vessel.a_min, self.mpc.vessel.a_max
-        z_lo, z_hi = torch.as_tensor(d.z_lo), torch.as_tensor(d.z_hi)
+        viol = lin.h + self.theta_h_row - S
         free = slice(1, None) if d.lam_a is not None else slice(None)  # u_0 = a makes its bounds redundant
-        comp = max(
-            comp,
-            float((z_lo * (U - lo))[free].abs().max()),
-            float((z_hi * (hi - U))[free].abs().max()),
-        )
-        prim = max(prim, float((lo - U).clamp(min=0).max()), float((U - hi).clamp(min=0).max()))
-        scale = 1.0 + float(self.Wx.abs().max() * (X - self.x_ref).abs().max())
-        return max(stat / scale, prim, comp / scale)
+        stat = [gX, gU, self.omega_row - mu - zeta, (-mu).clamp(min=0), (-zeta).clamp(min=0)]
+        prim = [X[sub.next] - lin.F, viol.clamp(min=0), (-S).clamp(min=0), (lo - U).clamp(min=0), (U - hi).clamp(min=0)]
+        # mu + zeta = omega: the obstacle and slack multipliers are measured as fractions of
+        # omega, so a 1e-12 rounding of an active slack is not inflated by omega = 1e3
+        w = self.omega_row.clamp(min=1e-12)
+        comp = [mu / w * viol, zeta / w * S, (z_lo * (U - lo))[free], (z_hi * (hi - U))[free]]
+        # IPOPT's scaling of dual infeasibility and complementarity by the multipliers' mean
+        # size: with u_0 = a the multiplier of a reaches 1e4, and rounding alone is 1e-12 of it
+        duals = [d.lam_dyn, d.mu_obs, d.zeta, d.z_lo, d.z_hi] + ([d.lam_a] if d.lam_a is not None else [])
+        mean = sum(float(np.abs(v).sum()) for v in duals) / max(1, sum(v.size for v in duals))
+        amax = lambda ts: max((float(t.abs().max()) for t in ts if t.numel()), default=0.0)  # noqa: E731
+        return {"stationarity": amax(stat), "primal": amax(prim), "complementarity": amax(comp),
+                "scale": max(100.0, mean) / 100.0}
 
 
 def run_scp(
@@ -322,7 +333,7 @@ def run_scp(
     rho = settings.prox
     for it in range(settings.max_iter + 1):
         t0 = time.perf_counter()
-        lin = problem.linearise(X, U)
+        lin = problem.linearise(X, U, duals, exact=settings.hessian == "exact")
         timings["linearise"] += time.perf_counter() - t0
         if duals is not None:
             residual = problem.kkt_residual(X, U, S, duals, lin)
@@ -331,14 +342,14 @@ def run_scp(
                 break
         if it == settings.max_iter:
             break
-        exact = settings.hessian == "exact"
-        hess = problem.curvature(X, U, duals) if exact else None
-        pos_diag = problem.obstacle_curvature(duals) if exact else None
+        hess, pos_diag = lin.H, lin.pos_diag
         hess_np = None if hess is None else hess.numpy()
         diag_np = None if pos_diag is None else pos_diag.numpy()
         for _ in range(settings.ls_max):
             t0 = time.perf_counter()
-            qp = sub.solve(problem.qp_values(X, U, lin, x0, a, rho, hess, pos_diag), hess_np, diag_np)
+            # inexact SQP: the QP tolerance follows the NLP's residual down to qp_tol
+            qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
+            qp = sub.solve(problem.qp_values(X, U, lin, x0, a, rho, hess, pos_diag), hess_np, diag_np, qp_tol)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
             if qp.status == "solved":
@@ -381,7 +392,7 @@ def _step_quality(
         return -1.0, Xq, Uq
     lam = torch.as_tensor(qp.lam_dyn)
     penalty = 10.0 + float(lam.abs().max())
-    phi0 = problem.merit(X, U, lam, penalty)
+    phi0 = problem.merit(X, U, lam, penalty, lin.F)
     phi1 = problem.merit(Xq, Uq, lam, penalty)
     model1 = float(problem.model_cost(Xq, Uq, Sq, X, lin))
     if hess is not None:
@@ -392,11 +403,15 @@ def _step_quality(
         model1 += 0.5 * float((pos_diag * dp * dp).sum())
     predicted = phi0 - model1
     noise = 1e-9 * max(1.0, abs(phi0))
-    if abs(predicted) <= noise and abs(phi0 - phi1) <= noise:
-        return 1.0, Xq, Uq  # both changes are rounding: the KKT check decides
+    tiny = float((Xq - X).abs().max()) <= 1e-9 and float((Uq - U).abs().max()) <= 1e-9
+    if tiny or (abs(predicted) <= noise and abs(phi0 - phi1) <= noise):
+        # A (near) fixed point of the primal: the step only moves the multipliers, and merit
+        # changes are rounding.  Accept; the KKT check decides.
+        return 1.0, Xq, Uq
     if predicted <= noise:
-        # The model predicts no decrease: at a fixed point (tiny step) accept and let the KKT
-        # check decide; otherwise the (nonconvex) QP found a useless point: reject it.
-        tiny = float((Xq - X).abs().max()) <= 1e-9 and float((Uq - U).abs().max()) <= 1e-9
-        return (1.0 if tiny else -1.0), Xq, Uq
+        # The model sees nothing to gain: a step driven by the multipliers (a changed theta
+        # at the old optimum).  Small ones are accepted for the KKT check to judge; large
+        # ones mean the nonconvex QP found a saddle: reject and enlarge rho.
+        small = float((Xq - X).abs().max()) <= 1e-2 and float((Uq - U).abs().max()) <= 1e-2
+        return (1.0 if small else -1.0), Xq, Uq
     return (phi0 - phi1) / predicted, Xq, Uq

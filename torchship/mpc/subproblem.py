@@ -187,8 +187,58 @@ class ConvexSubproblem:
         self._x0_rows = rows[x0.id].reshape(6, M).T  # [M, 6] (Fortran order of [M, 6])
         self._obs_rows = np.stack([rows[c.id] for c in obs], axis=1) if No else np.zeros((nx, 0), int)
         self._fix_rows = rows[fix.id] if fix is not None else None
+        self._build_data_maps()
         self._build_hessian_pattern()
         self._solver_obj = None
+
+    def _build_data_maps(self) -> None:
+        """Positions of every solver-data entry in cvxpy's flat problem-data vector.
+
+        cvxpy maps the stacked parameter vector to all problem data with one sparse product
+        (``reduced_mat @ param_vec``); ``apply_parameters`` then builds and slices scipy
+        matrices on every call (~2.5 ms here).  Running that slicing once on a probe vector
+        (entry ids as values) tells where each entry lands, so a solve is one product and a
+        few gathers into fixed CSC patterns -- cvxpylayers' idea, taken to the solver's layout.
+        """
+        prog = self._prog
+        prog.reduced_A.cache(keep_zeros=True)
+        prog.reduced_P.cache(keep_zeros=True)
+        indices, indptr, shape = prog.reduced_A.problem_data_index
+        nnz = prog.reduced_A.reduced_mat.shape[0]
+        probe = sp.csc_matrix((np.arange(1, nnz + 1, dtype=float), indices, indptr), shape=shape)
+        AF, bg = probe[:, :-1].tocsc(), probe[:, -1].toarray().ravel()
+        A, F = AF[: self.n_eq].tocsc(), AF[self.n_eq :].tocsc()
+        A.sort_indices()
+        F.sort_indices()
+        self._A_pat = (A.indices.copy(), A.indptr.copy(), A.shape)
+        self._F_pat = (F.indices.copy(), F.indptr.copy(), F.shape)
+        self._A_src = A.data.astype(np.int64) - 1
+        self._F_src = F.data.astype(np.int64) - 1
+        self._bg_src = bg.astype(np.int64) - 1  # -1: structurally zero
+        self._lb = prog.lower_bounds if prog.lower_bounds is not None else np.full(self.n_var, -np.inf)
+        self._ub = prog.upper_bounds if prog.upper_bounds is not None else np.full(self.n_var, np.inf)
+
+    def _param_vector(self, values: dict[str, np.ndarray]) -> np.ndarray:
+        prog = self._prog
+        vec = np.zeros(prog.total_param_size + 1)
+        for name, value in values.items():
+            p = self.params[name]
+            col = prog.param_id_to_col[p.id]
+            vec[col : col + p.size] = np.asarray(value, dtype=float).reshape(-1, order="F")
+        vec[-1] = 1.0  # the constant column
+        return vec
+
+    def _problem_data(self, values: dict[str, np.ndarray]):
+        """(P data in cvxpy's order, q, A, b, F, g) with one sparse product per block."""
+        prog = self._prog
+        vec = self._param_vector(values)
+        flat = prog.reduced_A.reduced_mat @ vec
+        bg = np.where(self._bg_src >= 0, flat[np.maximum(self._bg_src, 0)], 0.0)
+        A = sp.csc_matrix((flat[self._A_src], *self._A_pat[:2]), shape=self._A_pat[2])
+        F = sp.csc_matrix((-flat[self._F_src], *self._F_pat[:2]), shape=self._F_pat[2])
+        q = (prog.q @ vec)[:-1]
+        P_data = prog.reduced_P.reduced_mat @ vec
+        return P_data, np.asarray(q).ravel(), A, -bg[: self.n_eq], F, bg[self.n_eq :]
 
     def _build_hessian_pattern(self) -> None:
         """Upper-triangular pattern of P = P_cvxpy + Lagrangian Hessian blocks, fixed forever.
@@ -198,7 +248,9 @@ class ConvexSubproblem:
         SQP curvature of the dynamics is scattered into the solver's P directly, at positions
         computed once here.  The solver then sees one fixed sparsity pattern.
         """
-        P0 = self._prog.apply_parameters(keep_zeros=True, quad_obj=True)[0].tocoo()
+        indices, indptr, shape = self._prog.reduced_P.problem_data_index
+        nnzP = self._prog.reduced_P.reduced_mat.shape[0]
+        P0 = sp.csc_matrix((np.ones(nnzP), indices, indptr), shape=shape).tocoo()  # cvxpy's data order
         cols9 = np.concatenate((self._xcol[self.prev], self._ucol[self.node_of_row]), axis=1)  # [nd, 9]
         rb = np.repeat(cols9[:, :, None], 9, axis=2).ravel()
         cb = np.repeat(cols9[:, None, :], 9, axis=1).ravel()
@@ -222,11 +274,8 @@ class ConvexSubproblem:
         self._P_indptr = np.concatenate(([0], np.cumsum(counts))).astype(np.int32)
         self._P_size = len(uniq)
 
-    def _assemble_P(self, P0: sp.spmatrix, hess: np.ndarray | None, pos_diag: np.ndarray | None) -> sp.csc_matrix:
-        P0 = P0.tocoo()
-        if P0.nnz != self._P_nnz0:  # pragma: no cover - guards the fixed-pattern assumption
-            raise RuntimeError("cvxpy changed the sparsity pattern of P between solves")
-        data = np.bincount(self._P_pos0[self._P_keep0], weights=P0.data[self._P_keep0], minlength=self._P_size)
+    def _assemble_P(self, P_data: np.ndarray, hess: np.ndarray | None, pos_diag: np.ndarray | None) -> sp.csc_matrix:
+        data = np.bincount(self._P_pos0[self._P_keep0], weights=P_data[self._P_keep0], minlength=self._P_size)
         if hess is not None or pos_diag is not None:
             extra = np.concatenate((
                 np.zeros(self._n_block) if hess is None else hess.ravel(),
@@ -258,25 +307,30 @@ class ConvexSubproblem:
 
     # ------------------------------------------------------------------ solve
     def solve(
-        self, values: dict[str, np.ndarray], hessian: np.ndarray | None = None, pos_diag: np.ndarray | None = None
+        self,
+        values: dict[str, np.ndarray],
+        hessian: np.ndarray | None = None,
+        pos_diag: np.ndarray | None = None,
+        tol: float | None = None,
     ) -> QPResult:
         """Solve with parameter ``values`` (name -> array of the parameter's shape).
+
+        ``tol`` (>= the structure's tolerance) loosens this one solve: an SQP iterate far
+        from the solution gains nothing from a QP solved to 1e-9.
 
         ``hessian`` [M*N, 9, 9]: curvature blocks on (x_{k,i}, u_{k,i}) and ``pos_diag``
         [M*(N+1), 2]: a diagonal on every state row's (x, y), both added to the cost as
         0.5 z^T H z (the linear terms that centre them are the caller's, in ``qx``/``qu``).
         """
-        by_id = {self.params[k].id: np.asarray(v, dtype=float) for k, v in values.items()}
-        P0, q, _, AF, bg = self._prog.apply_parameters(by_id, keep_zeros=True, quad_obj=True)
-        Pm = self._assemble_P(P0, hessian, pos_diag)
-        A, b = AF[: self.n_eq], -bg[: self.n_eq]
-        F, g = -AF[self.n_eq :], bg[self.n_eq :]
-        lb, ub = self._prog.lower_bounds, self._prog.upper_bounds
+        P_data, q, A, b, F, g = self._problem_data(values)
+        Pm = self._assemble_P(P_data, hessian, pos_diag)
+        lb, ub = self._lb, self._ub
+        tol = self.tol if tol is None else max(float(tol), self.tol)
         t0 = time.perf_counter()
         if self.solver == "piqp":
-            x, y, zu, zb_lo, zb_hi, status, iters = self._solve_piqp(Pm, q, A, b, F, g, lb, ub)
+            x, y, zu, zb_lo, zb_hi, status, iters = self._solve_piqp(Pm, q, A, b, F, g, lb, ub, tol)
         else:
-            x, y, zu, zb_lo, zb_hi, status, iters = self._solve_clarabel(Pm, q, A, b, F, g, lb, ub)
+            x, y, zu, zb_lo, zb_hi, status, iters = self._solve_clarabel(Pm, q, A, b, F, g, lb, ub, tol)
         elapsed = time.perf_counter() - t0
         zb_lo = np.nan_to_num(zb_lo, nan=0.0, posinf=0.0, neginf=0.0)
         zb_hi = np.nan_to_num(zb_hi, nan=0.0, posinf=0.0, neginf=0.0)
@@ -296,26 +350,23 @@ class ConvexSubproblem:
             solve_time=elapsed,
         )
 
-    def _solve_piqp(self, Pm, q, A, b, F, g, lb, ub):
+    def _solve_piqp(self, Pm, q, A, b, F, g, lb, ub, tol):
         import piqp
 
-        A, F = sp.csc_matrix(A), sp.csc_matrix(F)
-        lb = np.full(self.n_var, -np.inf) if lb is None else lb
-        ub = np.full(self.n_var, np.inf) if ub is None else ub
         solver = self._solver_obj
         if solver is None:
             solver = piqp.SparseSolver()
             s = solver.settings
-            s.eps_abs = s.eps_rel = self.tol
             # the duality gap too: an interior input 1e-2 from its bound kept a 1e-5 multiplier
             s.check_duality_gap = True
-            s.eps_duality_gap_abs = s.eps_duality_gap_rel = self.tol
             s.max_iter = self.max_iter
             s.verbose = False
             solver.setup(P=Pm, c=q, A=A, b=b, G=F, h_u=g, x_l=lb, x_u=ub)
             self._solver_obj = solver
         else:
             solver.update(P=Pm, c=q, A=A, b=b, G=F, h_u=g, x_l=lb, x_u=ub)
+        s = solver.settings
+        s.eps_abs = s.eps_rel = s.eps_duality_gap_abs = s.eps_duality_gap_rel = tol
         status = solver.solve()
         r = solver.result
         name = getattr(status, "name", str(status))
@@ -323,7 +374,7 @@ class ConvexSubproblem:
         zu = np.asarray(r.z_u) if hasattr(r, "z_u") else np.asarray(r.z)
         return (np.asarray(r.x), np.asarray(r.y), zu, np.asarray(r.z_bl), np.asarray(r.z_bu), ok, int(r.info.iter))
 
-    def _solve_clarabel(self, Pm, q, A, b, F, g, lb, ub):
+    def _solve_clarabel(self, Pm, q, A, b, F, g, lb, ub, tol):
         import clarabel
 
         n = self.n_var
@@ -335,7 +386,7 @@ class ConvexSubproblem:
         cones = [clarabel.ZeroConeT(A.shape[0]), clarabel.NonnegativeConeT(F.shape[0] + len(lo_idx) + len(hi_idx))]
         s = clarabel.DefaultSettings()
         s.verbose = False
-        s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = s.tol_ktratio = self.tol
+        s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = s.tol_ktratio = tol
         s.max_iter = self.max_iter
         solver = clarabel.DefaultSolver(Pm, q, Acl, bcl, cones, s)
         sol = solver.solve()

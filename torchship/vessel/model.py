@@ -299,8 +299,9 @@ class CyberShip2:
         dyn = torch.cat((torch.zeros_like(dn), -self.mass_inv @ dn), dim=-1)
         return f, torch.cat((kin, dyn), dim=-2)
 
-    def dynamics_hessian(self, state: Tensor, weights: Tensor) -> Tensor:
-        """sum_r weights_r * d2 f_r / d(s, a)^2  [..., 9, 9] without current, analytic.
+    def dynamics_hessian(self, state: Tensor, weights: Tensor, compact: bool = False) -> Tensor:
+        """sum_r weights_r * d2 f_r / d(s, a)^2  [..., 9, 9] without current, analytic
+        (``compact``: only its non-zero (psi, u, v, r) block [..., 4, 4]).
 
         Thrust enters f linearly, so only the (psi, u, v, r) block is non-zero.  The SCP uses
         dt times this as the curvature of the RK4 step in its Lagrangian Hessian.  Second
@@ -332,16 +333,19 @@ class CyberShip2:
             -(p.N_rr * (2 * sr + r * ssr) + p.N_rv * ssr * v),
         )
         huu, huv, hur, hvv, hvr, hrr = (-(m1 * e1 + m2 * e2 + m3 * e3) for e1, e2, e3 in zip(n1, n2, n3))
+        hpp = l1 * (-c * u + s * v) + l2 * (-s * u - c * v)
+        hpu = -l1 * s + l2 * c
+        hpv = -l1 * c - l2 * s
+        zero = torch.zeros_like(psi)
+        huu, huv, hur, hvv, hvr, hrr = (t + zero for t in (huu, huv, hur, hvv, hvr, hrr))
+        # the (psi, u, v, r) block, the only non-zero one; one stack keeps this to a few kernels
+        H4 = torch.stack(
+            (hpp, hpu, hpv, zero, hpu, huu, huv, hur, hpv, huv, hvv, hvr, zero, hur, hvr, hrr), dim=-1
+        ).reshape(*psi.shape, 4, 4)
+        if compact:
+            return H4
         H = torch.zeros(*psi.shape, 9, 9, dtype=DTYPE)
-        H[..., 2, 2] = l1 * (-c * u + s * v) + l2 * (-s * u - c * v)
-        H[..., 2, 3] = H[..., 3, 2] = -l1 * s + l2 * c
-        H[..., 2, 4] = H[..., 4, 2] = -l1 * c - l2 * s
-        H[..., 3, 3] = huu
-        H[..., 3, 4] = H[..., 4, 3] = huv
-        H[..., 3, 5] = H[..., 5, 3] = hur
-        H[..., 4, 4] = hvv
-        H[..., 4, 5] = H[..., 5, 4] = hvr
-        H[..., 5, 5] = hrr
+        H[..., 2:6, 2:6] = H4
         return H
 
     # ------------------------------------------------------------------ integration
@@ -387,84 +391,77 @@ class CyberShip2:
         if current is not None:
             return self._step_jacobian_autograd(state, thrust, dt, current, tau_wind, failed, substeps)
         dt, substeps = _check_dt(dt, substeps)
-        state = _as_tensor(state, "state", 6)
-        thrust = _as_tensor(thrust, "thrust", 3)
+        state, tau, _ = self._prepare(state, thrust, None, tau_wind, failed)
         mask = self.health(failed)
-        tau = (thrust * mask) @ self.allocation.T
-        if tau_wind is not None:
-            tau = tau + _as_tensor(tau_wind, "tau_wind", 3)
-        batch = torch.broadcast_shapes(state.shape[:-1], thrust.shape[:-1], tau.shape[:-1])
-        state = state.expand(*batch, 6)
-        B = torch.zeros(*batch, 6, 3, dtype=DTYPE)
-        B[..., 3:, :] = self._accel_per_thrust * mask
-        # T = d state / d[s0, a]: [..., 6, 9]; starts as [I, 0]
-        T = torch.zeros(*batch, 6, 9, dtype=DTYPE)
-        T[..., :, :6] = torch.eye(6, dtype=DTYPE)
-        h = dt / substeps
+        T = None
         for _ in range(substeps):
-            k1, A1 = self._f_and_A(state, tau)
-            K1 = A1 @ T
-            K1[..., 6:] += B
-            k2, A2 = self._f_and_A(state + 0.5 * h * k1, tau)
-            K2 = A2 @ (T + 0.5 * h * K1)
-            K2[..., 6:] += B
-            k3, A3 = self._f_and_A(state + 0.5 * h * k2, tau)
-            K3 = A3 @ (T + 0.5 * h * K2)
-            K3[..., 6:] += B
-            k4, A4 = self._f_and_A(state + h * k3, tau)
-            K4 = A4 @ (T + h * K3)
-            K4[..., 6:] += B
-            state = state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            T = T + (h / 6.0) * (K1 + 2.0 * K2 + 2.0 * K3 + K4)
+            state, T, _ = self._rk4_derivatives(state, tau, mask, dt / substeps, T)
         return state, T[..., :6], T[..., 6:]
 
-    def step_hessian(
+    def step_derivatives(
         self, state: Tensor, thrust: Tensor, dt: float, weights: Tensor, tau_wind: Tensor | None = None
-    ) -> Tensor:
-        """sum_r weights_r d2 step_r / d(s, a)^2  [..., 9, 9] of one RK4 step, exact, no current.
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(s_next, A, B, sum_r weights_r d2 step_r/d(s, a)^2) of one RK4 step in one pass.
 
-        RK4 is a feed-forward graph whose only nonlinear nodes are the four evaluations
-        k_j = f(s_j, a), so the Hessian of w^T step is sum_j T_j^T (sum_r kbar_{j,r} d2f_r) T_j,
-        with T_j = d s_j / d(s, a) (forward tangents) and kbar_j = d(w^T step)/d k_j (adjoints).
-        Used as the Lagrangian curvature of the SQP iteration (10-40x faster than
-        ``vmap(hessian(step))``).
+        The SQP needs the Jacobian and the Lagrangian's curvature at the same points every
+        iteration: sharing the four stage evaluations halves the cost of computing both.
         """
         dt, _ = _check_dt(dt, 1)
         state, tau, _ = self._prepare(state, thrust, None, tau_wind, None)
         w = _as_tensor(weights, "weights", 6).expand(*state.shape)
+        nxt, T, H = self._rk4_derivatives(state, tau, torch.ones(3, dtype=DTYPE), dt, None, w)
+        return nxt, T[..., :6], T[..., 6:], H
+
+    def _rk4_derivatives(
+        self, state: Tensor, tau: Tensor, mask: Tensor, h: float, T: Tensor | None, weights: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """One RK4 step with its tangent T = d state/d(s0, a) [..., 6, 9] and, given weights w,
+        the Hessian of w^T step (only for T = None, i.e. one step from (s0, a)).
+
+        Forward: k_j = f(s_j), s_j = s + c_j h k_{j-1}, dk_j/dz = A_j ds_j/dz + [0, B].
+        Hessian: RK4's only nonlinear nodes are the k_j, so d2(w^T step) =
+        sum_j (ds_j/dz)^T (sum_r kbar_{j,r} d2f_r) (ds_j/dz) with the adjoints kbar_j.
+        """
         batch = state.shape[:-1]
-        h = dt
         B = torch.zeros(*batch, 6, 3, dtype=DTYPE)
-        B[..., 3:, :] = self._accel_per_thrust
-        I9 = torch.zeros(*batch, 6, 9, dtype=DTYPE)
-        I9[..., :, :6] = torch.eye(6, dtype=DTYPE)
-        # forward: stage states s_j, their tangents Ts_j = ds_j/dz, Jacobians A_j, dk_j/dz
+        B[..., 3:, :] = self._accel_per_thrust * mask
+        if T is None:
+            T = torch.zeros(*batch, 6, 9, dtype=DTYPE)
+            T[..., :, :6] = torch.eye(6, dtype=DTYPE)
         coef = (0.0, 0.5 * h, 0.5 * h, h)
-        s_j, Ts_j, A_j = [], [], []
-        x, Tx = state, I9
-        K = None
+        b = (h / 6.0, h / 3.0, h / 3.0, h / 6.0)
+        stages, tangents, jacs = [], [], []
+        nxt, Tn = state, T
+        k = K = None
         for j in range(4):
-            if j:
-                x = state + coef[j] * k
-                Tx = I9 + coef[j] * K
+            x = state if j == 0 else state + coef[j] * k
+            Tx = T if j == 0 else T + coef[j] * K
             k, A = self._f_and_A(x, tau)
             K = A @ Tx
             K[..., 6:] += B
-            s_j.append(x)
-            Ts_j.append(Tx)
-            A_j.append(A)
-        # backward: adjoints of k_j
-        b = (h / 6.0, h / 3.0, h / 3.0, h / 6.0)
-        kbar = [None] * 4
-        kbar[3] = b[3] * w
+            nxt = nxt + b[j] * k
+            Tn = Tn + b[j] * K
+            stages.append(x)
+            tangents.append(Tx)
+            jacs.append(A)
+        if weights is None:
+            return nxt, Tn, None
+        kbar = [b[3] * weights]
         for j in (2, 1, 0):
-            xbar_next = (A_j[j + 1].transpose(-1, -2) @ kbar[j + 1].unsqueeze(-1)).squeeze(-1)
-            kbar[j] = b[j] * w + coef[j + 1] * xbar_next
-        H = torch.zeros(*batch, 9, 9, dtype=DTYPE)
-        for j in range(4):
-            Hf = self.dynamics_hessian(s_j[j], kbar[j])[..., :6, :6]  # thrust enters f linearly
-            H = H + Ts_j[j].transpose(-1, -2) @ Hf @ Ts_j[j]
-        return H
+            xbar = (jacs[j + 1].transpose(-1, -2) @ kbar[0].unsqueeze(-1)).squeeze(-1)
+            kbar.insert(0, b[j] * weights + coef[j + 1] * xbar)
+        # f is linear in thrust and in (x, y): only rows psi..r of the tangents meet d2f
+        St = torch.stack([t[..., 2:6, :] for t in tangents])  # [4, ..., 4, 9]
+        Hf = self.dynamics_hessian(torch.stack(stages), torch.stack(kbar), compact=True)  # [4, ..., 4, 4]
+        H = (St.transpose(-1, -2) @ Hf @ St).sum(0)
+        return nxt, Tn, H
+
+    def step_hessian(
+        self, state: Tensor, thrust: Tensor, dt: float, weights: Tensor, tau_wind: Tensor | None = None
+    ) -> Tensor:
+        """sum_r weights_r d2 step_r / d(s, a)^2  [..., 9, 9] of one RK4 step, exact, no current
+        (the SQP's Lagrangian curvature; 10-40x faster than ``vmap(hessian(step))``)."""
+        return self.step_derivatives(state, thrust, dt, weights, tau_wind)[3]
 
     def _step_jacobian_autograd(self, state, thrust, dt, current, tau_wind, failed, substeps):
         _check_dt(dt, substeps)
