@@ -209,3 +209,45 @@ def test_bad_input(mpc):
             mpc.theta.theta_h[0, 0] = 0.3
     with pytest.raises(ValueError, match="learnable"):
         mpc.theta.set_learnable(["nonsense"])
+
+
+@pytest.mark.parametrize("state", [START, NEAR_OBSTACLE, FAST], ids=["start", "obstacle active", "obstacle and bounds"])
+def test_solution_sensitivities_match_finite_differences(mpc, state):
+    """d pi/d theta and d x*/d theta by implicit differentiation of the KKT conditions."""
+    probe = torch.tensor([1.0, -2.0, 3.0], dtype=DT)
+
+    def loss(sol):  # the first input (the policy) and a predicted failure-scenario state
+        return (sol.action * probe).sum() + sol.states[1, -1, 0] - 0.5 * sol.states[2, 4, 1]
+
+    sol = mpc.value(state, warm_start=None)
+    assert sol.status == "converged" and sol.action.requires_grad
+    # a perturbation of 1e-3 of a 1e-4 weight moves the KKT residual less than the tolerance:
+    # polish every perturbed solve with two SQP steps from the nominal optimum
+    mpc.settings = SCPSettings(kkt_tol=1e-10, max_iter=200, min_iter=2)
+    params = _flat_params(mpc)
+    grads = torch.autograd.grad(loss(sol), params, allow_unused=True)
+    checked = 0
+    for p, g in zip(params, grads):
+        g = torch.zeros_like(p) if g is None else g
+        for idx in range(0, p.numel(), 1 if p.numel() <= 6 else 5):
+            base = p.detach().reshape(-1)[idx].item()
+            if base <= 0:  # zero weights sit on the boundary of theta's feasible set
+                continue
+            h = 1e-3 * base  # relative: weights span 1e-4 .. 1e3
+            values = {}
+            for k in (-2, -1, 1, 2):
+                with torch.no_grad():
+                    p.view(-1)[idx] = base + k * h
+                sp = mpc.value(state)
+                assert sp.status == "converged"
+                values[k] = float(loss(sp).detach())
+            with torch.no_grad():
+                p.view(-1)[idx] = base
+            # compare d loss / d log(theta_i) = theta_i d loss / d theta_i: the unit in which
+            # a 1e-4 weight and a 1e3 slack weight are alike (and FD noise is 1e-11 / 1e-3)
+            fd = base * (8 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12 * h)
+            an = base * float(g.reshape(-1)[idx])
+            assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
+            checked += 1
+    mpc.settings = SCPSettings(kkt_tol=1e-10, max_iter=200)
+    assert checked >= 12

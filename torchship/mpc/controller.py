@@ -17,8 +17,9 @@ Gradients:
   and its gradient is :math:`\nabla_\theta Q = \nabla_\theta \mathcal{L}_\theta(s, a, y^\star)`
   (the paper's sensitivity, envelope theorem) -- no backward solve, and it works for any
   parametrisation, a neural terminal cost included.
-* ``Solution.states`` / ``inputs`` / ``action`` are detached for now; their sensitivities
-  (implicit differentiation of the KKT conditions) are still to be built (issue 3).
+* ``Solution.states`` / ``inputs`` / ``action`` carry autograd through
+  :mod:`torchship.mpc.sensitivity`: implicit differentiation of the NLP's KKT conditions at
+  the converged point (one sparse LU of the KKT matrix, only when backward is called).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from torch import Tensor, nn
 
 from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.scp import Iterate, SCPProblem, SCPSettings, run_scp
+from torchship.mpc.sensitivity import attach_sensitivity
 from torchship.mpc.subproblem import SOLVERS, ConvexSubproblem, QPResult
 from torchship.mpc.tree import Branch, ScenarioTree
 from torchship.vessel import CyberShip2
@@ -95,6 +97,10 @@ class ScenarioTreeMPC(nn.Module):
         qp_tol: QP solver tolerance.
         scp: SCP options (:class:`~torchship.mpc.scp.SCPSettings`).
         raise_on_failure: raise :class:`MPCSolveError` instead of warning.
+        num_threads: torch intra-op threads during a solve (restored after).  The SQP works
+            on many tiny tensors, for which a second thread only adds synchronisation: on this
+            2-core machine, under load, one RK4 derivative pass took 2.4 ms with 1 thread and
+            56 ms with 2 (measured).  ``None`` leaves torch's setting alone.
     """
 
     def __init__(
@@ -109,8 +115,12 @@ class ScenarioTreeMPC(nn.Module):
         qp_tol: float = 1e-9,
         scp: SCPSettings | None = None,
         raise_on_failure: bool = False,
+        num_threads: int | None = 1,
     ) -> None:
         super().__init__()
+        if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1):
+            raise ValueError(f"num_threads must be None or an integer >= 1, got {num_threads!r}")
+        self.num_threads = num_threads
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if not (isinstance(dt, (int, float)) and dt > 0):
@@ -216,6 +226,16 @@ class ScenarioTreeMPC(nn.Module):
         return _stack(sols)
 
     def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStart) -> Solution:
+        if self.num_threads is None or self.num_threads == torch.get_num_threads():
+            return self._solve_unthreaded(s, a, warm_start)
+        previous = torch.get_num_threads()
+        torch.set_num_threads(self.num_threads)
+        try:
+            return self._solve_unthreaded(s, a, warm_start)
+        finally:
+            torch.set_num_threads(previous)
+
+    def _solve_unthreaded(self, s: Tensor, a: Tensor | None, warm_start: WarmStart) -> Solution:
         t_start = time.perf_counter()
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
@@ -341,6 +361,8 @@ class ScenarioTreeMPC(nn.Module):
         value = self._lagrangian(problem, X, U, S, duals["obstacles"].reshape(M * (N + 1), No))
         if not converged:
             value = value.detach()
+        if converged and any(p.requires_grad for p in self.theta.parameters()):
+            X, U = attach_sensitivity(self, problem, res, a is not None)
         states = X.reshape(M, N + 1, 6)
         inputs = U[torch.as_tensor(self.tree.node_index)]
         return Solution(
@@ -356,12 +378,9 @@ class ScenarioTreeMPC(nn.Module):
             timings=timings,
         )
 
-    def _lagrangian(self, problem: SCPProblem, X: Tensor, U: Tensor, S: Tensor, mu: Tensor) -> Tensor:
-        """The Lagrangian of eq. MPC at a detached primal-dual point, as a function of theta.
-
-        Only theta-dependent terms matter for the gradient; the dynamics, initial-state,
-        action and bound terms vanish at a feasible point and do not depend on theta.
-        """
+    def cost(self, X: Tensor, U: Tensor, S: Tensor) -> Tensor:
+        """The objective Phi of eq. MPC (cost) at X [M*(N+1), 6], input nodes U, slacks S,
+        differentiable in theta and in (X, U, S)."""
         th = self.theta
         M, N = self.tree.num_scenarios, self.tree.horizon
         disc = th.gamma ** torch.arange(N + 1, dtype=DTYPE)
@@ -371,15 +390,25 @@ class ScenarioTreeMPC(nn.Module):
         stage = (disc[:N, None] * (th.state_weights[:, None, :] * e * e)).sum() + (
             disc[:N, None] * (th.input_weights[:, None, :] * Us * Us)
         ).sum()
-        terminal = disc[N] * th.terminal_cost(Xs[:, N]).sum()
-        lagr = stage + terminal
+        phi = stage + disc[N] * th.terminal_cost(Xs[:, N]).sum()
         if S.numel():
             Ss = S.reshape(M, N + 1, -1)
-            slack = (th.omega * Ss[:, :N]).sum() + (th.omega_f * Ss[:, N]).sum()
+            phi = phi + (th.omega * Ss[:, :N]).sum() + (th.omega_f * Ss[:, N]).sum()
+        return phi
+
+    def _lagrangian(self, problem: SCPProblem, X: Tensor, U: Tensor, S: Tensor, mu: Tensor) -> Tensor:
+        """The Lagrangian of eq. MPC at a detached primal-dual point, as a function of theta.
+
+        Only theta-dependent terms matter for the gradient: Phi and the tightened obstacle
+        constraints mu^T (h + theta^h - sigma); the dynamics, initial-state, action and bound
+        terms vanish at a feasible point and do not depend on theta.
+        """
+        lagr = self.cost(X, U, S)
+        if S.numel():
+            M, N = self.tree.num_scenarios, self.tree.horizon
             h = self.obstacle_h(X[:, :2]).reshape(M, N + 1, -1)
-            mus = mu.reshape(M, N + 1, -1)
-            tight = (mus * (h + th.theta_h[:, None, :] - Ss)).sum()
-            lagr = lagr + slack + tight
+            tight = (mu.reshape(M, N + 1, -1) * (h + self.theta.theta_h[:, None, :] - S.reshape(M, N + 1, -1))).sum()
+            lagr = lagr + tight
         return lagr
 
 

@@ -51,6 +51,8 @@ class SCPSettings:
         hessian: ``"exact"`` (SQP with the exact Lagrangian Hessian of the dynamics, the
             default: quadratic convergence, measured) or ``"gauss-newton"`` (cost Hessian
             only; linear convergence at a rate ~0.5 on the paper problem).
+        min_iter: SQP iterations to take before the convergence check may stop (polishing a
+            warm start, e.g. for finite differences of a slightly perturbed theta).
         inexact_qp: solve each QP to min(1e-6, 1e-2 residual^2) (the merit decrease a step
             can show is of order residual^2; a looser QP drowns it), never
             tighter than the MPC's ``qp_tol``: early iterates need no 1e-9 QP.
@@ -62,6 +64,7 @@ class SCPSettings:
     ls_max: int = 8
     hessian: str = "exact"
     inexact_qp: bool = True
+    min_iter: int = 0
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:
@@ -337,7 +340,7 @@ def run_scp(
         timings["linearise"] += time.perf_counter() - t0
         if duals is not None:
             residual = problem.kkt_residual(X, U, S, duals, lin)
-            if residual <= settings.kkt_tol:
+            if residual <= settings.kkt_tol and it >= settings.min_iter:
                 status = "converged"
                 break
         if it == settings.max_iter:

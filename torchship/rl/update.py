@@ -1,0 +1,158 @@
+r"""One guarded Q-learning step on theta (paper eq. Qlearning) with any ``torch.optim`` optimiser.
+
+.. math::
+
+    \ell(\theta) = \tfrac12 \delta^2,\quad
+    \delta = L + \gamma\,\mathrm{sg}[V_\theta(s_+)] - Q_\theta(s, a)
+    \ \Rightarrow\ \nabla_\theta \ell = -\delta\, \nabla_\theta Q_\theta(s, a),
+
+so ``SGD(lr=alpha)`` gives exactly :math:`\theta \leftarrow \theta + \alpha \delta \nabla_\theta Q`;
+Adam, RMSprop, momentum ... use the same gradient.  After the optimiser step the parameters are
+projected onto their feasible set (``MPCParameters.project_``: theta^h >= 0, weights > 0): the
+paper's update with positivity kept by projection rather than reparametrisation.
+
+Every step is guarded, and a guarded-out step changes nothing (theta and the optimiser's state
+are untouched) and is counted by reason:
+
+- ``solve_failed``: an MPC solve behind Q or V did not converge (its value is no KKT point, so
+  neither delta nor the envelope gradient means anything);
+- ``nonfinite_delta`` / ``nonfinite_grad``: NaN or inf in delta or in any gradient;
+- ``no_gradient``: Q has no autograd path to the optimiser's parameters;
+- ``nonfinite_theta``: the step itself produced NaN/inf (e.g. a diverging learning rate);
+  theta and the optimiser state are rolled back.
+
+Optional gradient-norm clipping (``max_grad_norm``) rescales the whole gradient to that norm.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchship.rl.td import td_error, td_loss
+
+__all__ = ["QLearningUpdate", "UpdateResult", "SKIP_REASONS"]
+
+SKIP_REASONS = ("solve_failed", "nonfinite_delta", "nonfinite_grad", "no_gradient", "nonfinite_theta")
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """What one call did. ``delta`` is NaN when it could not be formed; ``grad_norm`` is the
+    norm before clipping (NaN when no gradient was taken)."""
+
+    delta: float
+    applied: bool
+    skipped: str | None
+    grad_norm: float
+    clipped: bool
+
+
+class QLearningUpdate:
+    """theta <- optimiser step on 0.5 delta^2, then ``project()``; unsafe steps are skipped.
+
+    Args:
+        optimizer: any ``torch.optim.Optimizer`` over (a part of) theta.
+        project: called after each applied step (e.g. ``mpc.theta.project_``), or None.
+        gamma: the MDP discount in (0, 1].
+        max_grad_norm: clip the gradient's 2-norm to this (> 0), or None for no clipping.
+    """
+
+    def __init__(
+        self,
+        optimizer: torch.optim.Optimizer,
+        *,
+        project: Callable[[], None] | None = None,
+        gamma: float = 1.0,
+        max_grad_norm: float | None = None,
+    ) -> None:
+        if not isinstance(optimizer, torch.optim.Optimizer):
+            raise ValueError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
+        if not 0.0 < float(gamma) <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
+            raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
+        self.optimizer, self.project = optimizer, project
+        self.gamma = float(gamma)
+        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
+        self.counts: dict[str, int] = {"applied": 0, **{r: 0 for r in SKIP_REASONS}}
+
+    @property
+    def params(self) -> list[Tensor]:
+        return [p for g in self.optimizer.param_groups for p in g["params"]]
+
+    def __call__(
+        self,
+        cost: Tensor | float,
+        q: Tensor,
+        v_next: Tensor | float,
+        *,
+        ok: bool = True,
+        terminal: bool = False,
+    ) -> UpdateResult:
+        """One step from the transition's L(s, a), Q_theta(s, a) and V_theta(s+).
+
+        ``ok``: every solve behind ``q`` and ``v_next`` converged.  ``terminal``: s+ ends the
+        episode (V(s+) = 0).
+        """
+        with torch.no_grad():
+            delta_value = float(td_error(cost, v_next, q.detach(), self.gamma, terminal))
+        if not ok:
+            return self._skip("solve_failed", delta_value)
+        if not math.isfinite(delta_value):
+            return self._skip("nonfinite_delta", delta_value)
+        params = [p for p in self.params if p.requires_grad]
+        if not q.requires_grad or not params:
+            return self._skip("no_gradient", delta_value)
+        loss = td_loss(td_error(cost, v_next, q, self.gamma, terminal))
+        grads = torch.autograd.grad(loss, params, allow_unused=True)
+        if all(g is None for g in grads):
+            return self._skip("no_gradient", delta_value)
+        grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads)]
+        norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+        if not math.isfinite(norm):
+            return self._skip("nonfinite_grad", delta_value, norm)
+        clipped = self.max_grad_norm is not None and norm > self.max_grad_norm
+        if clipped:
+            scale = self.max_grad_norm / norm
+            grads = [g * scale for g in grads]
+
+        # a step that yields NaN/inf is rolled back: theta and the optimiser state as they were
+        saved_params = [p.detach().clone() for p in params]
+        saved_opt = copy.deepcopy(self.optimizer.state_dict())
+        self.optimizer.zero_grad(set_to_none=True)
+        for p, g in zip(params, grads):
+            p.grad = g
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.project is not None:
+            self.project()
+        if not all(bool(torch.isfinite(p).all()) for p in self.params):
+            with torch.no_grad():
+                for p, s in zip(params, saved_params):
+                    p.copy_(s)
+            self.optimizer.load_state_dict(saved_opt)
+            return self._skip("nonfinite_theta", delta_value, norm)
+        self.counts["applied"] += 1
+        return UpdateResult(delta_value, True, None, norm, clipped)
+
+    def _skip(self, reason: str, delta: float, norm: float = math.nan) -> UpdateResult:
+        self.counts[reason] += 1
+        return UpdateResult(delta, False, reason, norm, False)
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        """The counters (the optimiser checkpoints itself)."""
+        return {"counts": dict(self.counts)}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        counts = dict(state["counts"])
+        if set(counts) != set(self.counts):
+            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
+        self.counts = {k: int(v) for k, v in counts.items()}
