@@ -498,7 +498,7 @@ def _broadcast(state: Tensor, thrust: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _check_dt(dt: float, substeps: int) -> tuple[float, int]:
-    if not (isinstance(dt, (int, float)) and 0 < float(dt) < float("inf")):
+    if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and 0 < float(dt) < float("inf")):
         raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
     if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
         raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
