@@ -60,6 +60,12 @@ class Solution:
 
     ``value`` has autograd to every parameter of the MPC when ``status == "converged"``; a
     failed solve returns a detached value, so that no gradient flows from it silently.
+
+    Accuracy: the value gradient is first-order accurate in the KKT residual and fine at the
+    default ``kkt_tol = 1e-6``; the sensitivities of ``states``/``inputs``/``action`` are
+    evaluated at the returned point and can be off by percent at 1e-6 (measured at one closed
+    -loop state: 7 % at 1e-6, 1e-7 relative at 1e-10).  For policy gradients, tighten
+    ``SCPSettings(kkt_tol=1e-10)`` and ``qp_tol=1e-12``.
     """
 
     value: Tensor
@@ -222,7 +228,12 @@ class ScenarioTreeMPC(nn.Module):
             a = None if action is None else self._check_action(action, ())
             return self._solve(s, a, warm_start)
         acts = None if action is None else self._check_action(action, (s.shape[0],))
-        sols = [self._solve(s[b], None if acts is None else acts[b], warm_start) for b in range(s.shape[0])]
+        # The states of a batch are not a closed loop: "auto" must not chain them (nor leave
+        # the last one as this instance's warm start), so each starts cold unless told otherwise.
+        last = self._last
+        per = None if warm_start == "auto" else warm_start
+        sols = [self._solve(s[b], None if acts is None else acts[b], per) for b in range(s.shape[0])]
+        self._last = last
         return _stack(sols)
 
     def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStart) -> Solution:
@@ -334,7 +345,10 @@ class ScenarioTreeMPC(nn.Module):
             err = torch.atan2(d[1], d[0]) - x[0, 2]
             err = torch.atan2(torch.sin(err), torch.cos(err))
             u = mean.clone()
-            u[0] = torch.clamp(2.0 * err - 1.0 * x[0, 5], lo[0], hi[0])
+            # + 1e-3 N: exact-Hessian SQP keeps a mirror-symmetric guess symmetric, and on a
+            # symmetric course that point is a saddle between two mirror minima (found by the
+            # IPOPT cross-check); a tiny bias breaks the tie
+            u[0] = torch.clamp(2.0 * err - 1.0 * x[0, 5] + 1e-3, lo[0], hi[0])
             if i == 0 and a is not None:
                 u = a
             U_sc[:, i] = u

@@ -204,8 +204,9 @@ class MPCParameters(nn.Module):
                 raise ValueError(f"{name} must be > 0, got {t.tolist()}")
             if lo is not None and bool((t < lo).any()):
                 raise ValueError(f"{name} must be >= {lo}, got {t.tolist()}")
-        if not 0.0 < float(self.gamma) <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {float(self.gamma)}")
+        gamma = float(self.gamma.detach())
+        if not 0.0 < gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
         for name, p in self.terminal_cost.named_parameters():
             if not bool(torch.isfinite(p).all()):
                 raise ValueError(f"terminal_cost.{name} contains NaN or inf")

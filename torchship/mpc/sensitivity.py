@@ -35,7 +35,11 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = ["attach_sensitivity"]
 
-ACTIVE = 1e-9  # a multiplier above this marks its constraint strongly active
+# A constraint is strongly active when its multiplier is clearly positive AND it holds with
+# equality: interior-point multipliers of inactive constraints are 1e-9..1e-8, not zero, and
+# making those rows equalities gave wrong sensitivities (found by the IPOPT cross-check).
+ACTIVE_MULTIPLIER = 1e-6  # relative to the multiplier's scale (omega, or 1 for bounds)
+ACTIVE_RESIDUAL = 1e-7
 
 
 class _KKTSystem:
@@ -106,17 +110,25 @@ class _KKTSystem:
         con(np.arange(f_idx.size), f_idx, np.ones(f_idx.size), f_idx.size)
         # strongly active inequalities become equalities
         lo, hi = self.mpc.vessel.a_min.numpy(), self.mpc.vessel.a_max.numpy()
-        z_act = ((d.z_lo > ACTIVE) | (d.z_hi > ACTIVE)) & ~fixed
+        Un = self.U.numpy()
+        z_act = (
+            ((d.z_lo > ACTIVE_MULTIPLIER) & (np.abs(Un - lo) < ACTIVE_RESIDUAL))
+            | ((d.z_hi > ACTIVE_MULTIPLIER) & (np.abs(hi - Un) < ACTIVE_RESIDUAL))
+        ) & ~fixed
         b_idx = ui[z_act]
         con(np.arange(b_idx.size), b_idx, np.ones(b_idx.size), b_idx.size)
-        self.obs_active = np.argwhere(d.mu_obs > ACTIVE)  # [n_a, 2]: (row, obstacle)
+        omega = pb.omega_row.numpy()
+        viol = (lin.h + pb.theta_h_row - self.S).numpy()
+        self.obs_active = np.argwhere(
+            (d.mu_obs > ACTIVE_MULTIPLIER * omega) & (np.abs(viol) < ACTIVE_RESIDUAL)
+        )  # [n_a, 2]: (row, obstacle)
         r_, j_ = self.obs_active[:, 0], self.obs_active[:, 1]
         na = len(r_)
         dh = lin.dh.numpy()
         loc = np.arange(na)
         con(np.repeat(loc[:, None], 2, 1), xi[r_, :2], dh[r_, j_], 0)
         con(loc, si[r_, j_], -np.ones(na), na)
-        s_idx = si[d.zeta > ACTIVE]
+        s_idx = si[(d.zeta > ACTIVE_MULTIPLIER * omega) & (self.S.numpy() < ACTIVE_RESIDUAL)]
         con(np.arange(s_idx.size), s_idx, np.ones(s_idx.size), s_idx.size)
         J = sp.csc_matrix((np.concatenate(jv), (np.concatenate(jr), np.concatenate(jc))), shape=(m, n))
         self.n, self.m = n, m
