@@ -1,0 +1,396 @@
+r"""CasADi + IPOPT peer of :class:`torchship.ScenarioTreeMPC` (benchmark-only code).
+
+The same NLP as the MPC (controller._lagrangian / scp.SCPProblem), written independently:
+
+.. math::
+
+    \min \sum_k \Big[\sum_{i<N} \gamma^i \big(\|x_{k,i} - x_{ref}\|^2_{W_k} + \|u_{k,i}\|^2_{R_k}\big)
+        + \gamma^N \|x_{k,N} - x_{ref}\|^2_{P_k}\Big]
+        + \sum_{k, i<N, j} \omega_j \sigma_{k,i,j} + \sum_{k,j} \omega_{f,j} \sigma_{k,N,j}
+
+s.t. :math:`x_{k,0} = s`, :math:`x_{k,i+1} = \mathrm{RK4}(x_{k,i}, u_{n(k,i)} \odot m_{k,i})` (the
+smoothed-|z| model, multiple shooting), :math:`h_j(p_{k,i}) + \theta^h_{k,j} \le \sigma_{k,i,j}`,
+:math:`\sigma \ge 0`, :math:`a_{min} \le u \le a_{max}` and, for Q(s, a), :math:`u_0 = a` (fixed
+variable bounds).  Non-anticipativity by shared input nodes, as the MPC.  SX-expanded, exact
+Hessian, IPOPT with MUMPS.  theta is an NLP parameter; the gradient of the optimal value w.r.t.
+theta is :math:`\partial_\theta (f + \lambda_g^\top g)` at the solution (envelope theorem; the
+bounds do not depend on theta).
+
+The continuous dynamics are re-written in CasADi from the same :class:`CyberShip2Params` and
+checked against ``CyberShip2.dynamics`` / ``CyberShip2.step`` by :func:`verify_model`
+(raises if they differ by more than 1e-12).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+import torch
+
+from torchship.mpc.parameters import QuadraticTerminalCost
+
+__all__ = [
+    "IpoptPeer", "IpoptSolution", "casadi_dynamics", "verify_model", "theta_vector", "torch_grad_vector", "THETA_PARTS",
+]
+
+# order of theta in the NLP parameter vector (after the state s); names as MPCParameters'
+THETA_PARTS = ("theta_h", "state_weights", "input_weights", "terminal_cost.weights", "omega", "omega_f", "gamma")
+
+
+# ---------------------------------------------------------------------------- model
+def casadi_dynamics(vessel) -> ca.Function:
+    """f(x [6], tau [3]) -> x_dot [6]: CyberShip2._dynamics without current, in SX."""
+    p = vessel.params
+    eps = vessel.abs_smoothing
+    x, tau = ca.SX.sym("x", 6), ca.SX.sym("tau", 3)
+    psi, u, v, r = x[2], x[3], x[4], x[5]
+    c, s = ca.cos(psi), ca.sin(psi)
+
+    def sabs(z):
+        return ca.fabs(z) if eps == 0.0 else ca.sqrt(z * z + eps * eps) - eps
+
+    m = p.m
+    c13 = p.Y_vdot * v + 0.5 * (p.N_vdot + p.Y_rdot) * r
+    c23 = -p.X_udot * u
+    au, av, ar = sabs(u), sabs(v), sabs(r)
+    d11 = p.X_u + p.X_uu * au + p.X_uuu * u * u
+    d22 = p.Y_v + p.Y_vv * av + p.Y_rv * ar
+    d23 = p.Y_r + p.Y_vr * av + p.Y_rr * ar
+    d32 = p.N_v + p.N_vv * av + p.N_rv * ar
+    d33 = p.N_r + p.N_vr * av + p.N_rr * ar
+    n1 = -m * (p.x_g * r + v) * r + c13 * r - d11 * u
+    n2 = m * u * r + c23 * r - (d22 * v + d23 * r)
+    n3 = m * (p.x_g * r + v) * u - m * u * v - c13 * u - c23 * v - (d32 * v + d33 * r)
+    minv = ca.DM(vessel.mass_inv.numpy())
+    nu_dot = minv @ (tau - ca.vertcat(n1, n2, n3))
+    xdot = ca.vertcat(c * u - s * v, s * u + c * v, r, nu_dot)
+    return ca.Function("f", [x, tau], [xdot])
+
+
+def casadi_step(vessel, dt: float) -> ca.Function:
+    """F(x [6], a [3], mask [3]) -> one RK4 step of length dt with thrust a * mask held."""
+    f = casadi_dynamics(vessel)
+    x, a, mask = ca.SX.sym("x", 6), ca.SX.sym("a", 3), ca.SX.sym("mask", 3)
+    tau = ca.DM(vessel.allocation.numpy()) @ (a * mask)
+    k1 = f(x, tau)
+    k2 = f(x + 0.5 * dt * k1, tau)
+    k3 = f(x + 0.5 * dt * k2, tau)
+    k4 = f(x + dt * k3, tau)
+    return ca.Function("F", [x, a, mask], [x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)])
+
+
+def verify_model(vessel, dt: float, n: int = 500, tol: float = 1e-12, seed: int = 0) -> dict[str, float]:
+    """Max abs difference of the CasADi dynamics / RK4 step against CyberShip2 at random points
+    (including |z| near 0, where the smoothing matters); raises AssertionError above ``tol``."""
+    rng = np.random.default_rng(seed)
+    lo = np.array([-50.0, -50.0, -7.0, -0.5, -0.5, -0.6])
+    hi = np.array([50.0, 50.0, 7.0, 1.5, 0.5, 0.6])
+    X = lo + (hi - lo) * rng.random((n, 6))
+    X[: n // 5, 3:] *= 1e-2  # near the smoothing's kink
+    A = np.array(vessel.a_min) + (np.array(vessel.a_max) - np.array(vessel.a_min)) * rng.random((n, 3))
+    masks = np.stack([vessel.health(None).numpy(), vessel.health(2).numpy(), vessel.health(3).numpy()])
+    Mk = masks[rng.integers(0, 3, n)]
+    f, F = casadi_dynamics(vessel).map(n), casadi_step(vessel, dt).map(n)
+    tau = A * Mk @ vessel.allocation.numpy().T
+    ref_f = vessel.dynamics(torch.as_tensor(X), torch.as_tensor(A * Mk)).numpy()
+    ref_F = vessel.step(torch.as_tensor(X), torch.as_tensor(A * Mk), dt).numpy()
+    err_f = float(np.abs(np.asarray(f(X.T, tau.T)).T - ref_f).max())
+    err_F = float(np.abs(np.asarray(F(X.T, A.T, Mk.T)).T - ref_F).max())
+    if not (err_f <= tol and err_F <= tol):
+        raise AssertionError(
+            f"CasADi model differs from CyberShip2: dynamics {err_f:.3g}, RK4 step {err_F:.3g} (tol {tol:g})"
+        )
+    return {"dynamics_max_abs_diff": err_f, "step_max_abs_diff": err_F}
+
+
+# ---------------------------------------------------------------------------- theta
+def theta_vector(theta) -> np.ndarray:
+    """theta flattened in THETA_PARTS order (row-major), float64."""
+    if not isinstance(theta.terminal_cost, QuadraticTerminalCost):
+        raise TypeError("the IPOPT peer models the quadratic terminal cost only")
+    named = dict(theta.named_parameters())
+    return np.concatenate([named[k].detach().numpy().ravel() for k in THETA_PARTS])
+
+
+def torch_grad_vector(theta, grads: dict[str, torch.Tensor]) -> np.ndarray:
+    """Gradients {name: tensor} in THETA_PARTS order; missing entries are zeros."""
+    named = dict(theta.named_parameters())
+    return np.concatenate([
+        (grads[k].detach() if k in grads else torch.zeros_like(named[k])).numpy().ravel() for k in THETA_PARTS
+    ])
+
+
+# ---------------------------------------------------------------------------- NLP
+@dataclass
+class IpoptSolution:
+    value: float
+    w: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    status: str
+    success: bool
+    iterations: int
+    seconds: float  # wall time of the solve, initial guess (rollout or shift) included
+    cpu_seconds: float
+    state: np.ndarray
+    action: np.ndarray | None  # the fixed u_0 (Q) or None (V)
+    p: np.ndarray  # the NLP parameter [s, theta]
+
+
+class IpoptPeer:
+    """The MPC's NLP in CasADi, solved by IPOPT; see the module docstring.
+
+    Args:
+        mpc: the ScenarioTreeMPC whose tree, obstacles, vessel, dt and x_ref are used (theta is
+            passed per solve, so the peer follows a theta that training changes).
+        tol: IPOPT tol.  max_iter: IPOPT iteration limit.
+        warm_mu: mu_init of the warm-started solver (primal-dual warm start).
+    """
+
+    def __init__(self, mpc, tol: float = 1e-10, max_iter: int = 1000, warm_mu: float = 1e-6) -> None:
+        tree = mpc.tree
+        self.M, self.N, self.No = M, N, No = tree.num_scenarios, tree.horizon, len(mpc.obstacles)
+        self.nn = nn = tree.num_nodes
+        self.node_index, self.branch_index = tree.node_index, tree.branch_index
+        self.health = mpc.health.numpy()
+        self.a_min, self.a_max = mpc.vessel.a_min.numpy(), mpc.vessel.a_max.numpy()
+        self.x_ref = mpc.x_ref.numpy()
+        self.dt = mpc.dt
+        self.F = casadi_step(mpc.vessel, mpc.dt)
+        self.centers = np.stack([ob.center.numpy() for ob in mpc.obstacles]) if No else np.zeros((0, 2))
+        self.radii = np.stack([ob.inflated_radii.numpy() for ob in mpc.obstacles]) if No else np.zeros((0, 2))
+        # variable layout: X [M, N+1, 6], U [nn, 3], S [M, N+1, No] (row-major)
+        nX, nU, nS = M * (N + 1) * 6, nn * 3, M * (N + 1) * No
+        self.iX = np.arange(nX).reshape(M, N + 1, 6)
+        self.iU = nX + np.arange(nU).reshape(nn, 3)
+        self.iS = nX + nU + np.arange(nS).reshape(M, N + 1, No)
+        # constraint layout: eq [M, N+1, 6] (row 0: x_0 = s, row i+1: dynamics of stage i), obs [M, N+1, No]
+        nE = M * (N + 1) * 6
+        self.gE = np.arange(nE).reshape(M, N + 1, 6)
+        self.gO = nE + np.arange(M * (N + 1) * No).reshape(M, N + 1, No)
+        self.n_w, self.n_g = nX + nU + nS, nE + M * (N + 1) * No
+        self.n_theta = M * No + M * 6 + M * 3 + M * 6 + No + No + 1
+        self._build(mpc.theta.terminal_cost.x_ref.numpy())
+        base = {"ipopt.tol": tol, "ipopt.max_iter": max_iter, "ipopt.linear_solver": "mumps",
+                "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                # IPOPT relaxes bounds by 1e-8 by default: 126 slacks at -1e-8 times omega = 1e3
+                # would lower the optimal value by 1.3e-3 (1e-5 relative) -- hold them exactly
+                "ipopt.bound_relax_factor": 0.0}
+        warm = dict(base, **{
+            "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": warm_mu,
+            "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_bound_frac": 1e-9,
+            "ipopt.warm_start_slack_bound_push": 1e-9, "ipopt.warm_start_slack_bound_frac": 1e-9,
+            "ipopt.warm_start_mult_bound_push": 1e-9,
+        })
+        self.solver_cold = ca.nlpsol("mpc_cold", "ipopt", self._nlp, base)
+        self.solver_warm = ca.nlpsol("mpc_warm", "ipopt", self._nlp, warm)
+        self.lbg = np.concatenate((np.zeros(self.gE.size), np.full(self.gO.size, -np.inf)))
+        self.ubg = np.zeros(self.n_g)
+
+    # ------------------------------------------------------------------ construction
+    def _build(self, x_ref_terminal: np.ndarray) -> None:
+        M, N, No, nn = self.M, self.N, self.No, self.nn
+        w = ca.SX.sym("w", self.n_w)
+        s = ca.SX.sym("s", 6)
+        th = ca.SX.sym("theta", self.n_theta)
+        o = 0
+        parts = {}
+        for name, size in (("theta_h", M * No), ("W", M * 6), ("R", M * 3), ("P", M * 6),
+                           ("omega", No), ("omega_f", No), ("gamma", 1)):
+            parts[name] = th[o:o + size]
+            o += size
+        theta_h = ca.reshape(parts["theta_h"], No, M).T if No else None  # row-major [M, No]
+        W = ca.reshape(parts["W"], 6, M).T
+        R = ca.reshape(parts["R"], 3, M).T
+        P = ca.reshape(parts["P"], 6, M).T
+        gamma = parts["gamma"]
+        X = lambda k, i: w[self.iX[k, i].tolist()]  # noqa: E731
+        U = lambda n: w[self.iU[n].tolist()]  # noqa: E731
+        xr, xrT = ca.DM(self.x_ref), ca.DM(x_ref_terminal)
+        f = 0
+        geq, gobs = [], []
+        for k in range(M):
+            geq.append(X(k, 0) - s)
+            for i in range(N):
+                x, u = X(k, i), U(self.node_index[k, i])
+                e = x - xr
+                f += gamma ** i * (ca.dot(W[k, :].T * e, e) + ca.dot(R[k, :].T * u, u))
+                mask = ca.DM(self.health[self.branch_index[k, i]])
+                geq.append(X(k, i + 1) - self.F(x, u, mask))
+            eN = X(k, N) - xrT
+            f += gamma ** N * ca.dot(P[k, :].T * eN, eN)
+        for k in range(M):
+            for i in range(N + 1):
+                x = X(k, i)
+                for j in range(No):
+                    z0 = (x[0] - self.centers[j, 0]) / self.radii[j, 0]
+                    z1 = (x[1] - self.centers[j, 1]) / self.radii[j, 1]
+                    sig = w[int(self.iS[k, i, j])]
+                    gobs.append(1 - z0 * z0 - z1 * z1 + theta_h[k, j] - sig)
+                    f += (parts["omega_f"][j] if i == N else parts["omega"][j]) * sig
+        g = ca.vertcat(*geq, *gobs)
+        p = ca.vertcat(s, th)
+        self._nlp = {"x": w, "p": p, "f": f, "g": g}
+        lam_g = ca.SX.sym("lam_g", self.n_g)
+        lagr = f + ca.dot(lam_g, g)
+        self._grad = ca.Function("dL_dtheta", [w, p, lam_g], [ca.jacobian(lagr, th)])
+
+    # ------------------------------------------------------------------ guesses
+    def bounds(self, a: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        lbx, ubx = np.full(self.n_w, -np.inf), np.full(self.n_w, np.inf)
+        lbx[self.iU], ubx[self.iU] = self.a_min, self.a_max
+        lbx[self.iS], ubx[self.iS] = 0.0, np.inf
+        if a is not None:
+            lbx[self.iU[0]] = ubx[self.iU[0]] = a
+        return lbx, ubx
+
+    def _step(self, x: np.ndarray, u: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        return np.asarray(self.F(x, u, mask)).ravel()
+
+    def _slacks(self, X: np.ndarray, theta_h: np.ndarray) -> np.ndarray:
+        """max(0, h + theta_h) for X [M, N+1, 6] -> [M, N+1, No]."""
+        z = (X[:, :, None, :2] - self.centers) / self.radii
+        return np.maximum(0.0, 1.0 - (z * z).sum(-1) + theta_h[:, None, :])
+
+    def _theta_h(self, theta: np.ndarray) -> np.ndarray:
+        return theta[: self.M * self.No].reshape(self.M, self.No)
+
+    def cold_guess(self, s: np.ndarray, a: np.ndarray | None, theta: np.ndarray) -> np.ndarray:
+        """Heading-controller rollout on every scenario's model (as the MPC's cold start)."""
+        M, N = self.M, self.N
+        mean = 0.5 * (self.a_min + self.a_max)
+        X = np.empty((M, N + 1, 6))
+        X[:, 0] = s
+        Usc = np.empty((M, N, 3))
+        for i in range(N):
+            d = self.x_ref[:2] - X[0, i, :2]
+            err = np.arctan2(d[1], d[0]) - X[0, i, 2]
+            err = np.arctan2(np.sin(err), np.cos(err))
+            u = mean.copy()
+            u[0] = np.clip(2.0 * err - 1.0 * X[0, i, 5], self.a_min[0], self.a_max[0])
+            if i == 0 and a is not None:
+                u = np.asarray(a, dtype=float)
+            Usc[:, i] = u
+            for k in range(M):
+                X[k, i + 1] = self._step(X[k, i], u, self.health[self.branch_index[k, i]])
+        return self._pack(X, self._nodes(Usc), self._slacks(X, self._theta_h(theta)))
+
+    def _nodes(self, per_scenario: np.ndarray) -> np.ndarray:
+        """Node values [nn, ...] from per-scenario values [M, N, ...]; lowest scenario wins."""
+        out = np.empty((self.nn, *per_scenario.shape[2:]))
+        for k in reversed(range(self.M)):
+            out[self.node_index[k]] = per_scenario[k]
+        return out
+
+    def _pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray) -> np.ndarray:
+        w = np.empty(self.n_w)
+        w[self.iX], w[self.iU], w[self.iS] = X, U, S
+        return w
+
+    def shifted(self, sol: IpoptSolution, s: np.ndarray, a: np.ndarray | None, theta: np.ndarray):
+        """Primal-dual guess from a previous solution, shifted one stage when the state changed
+        (last stage extrapolated with the model and the last input), as the MPC's warm start."""
+        w, lam_g, lam_x = sol.w.copy(), sol.lam_g.copy(), sol.lam_x.copy()
+        if not np.array_equal(sol.state, s):
+            X, Usc = w[self.iX], w[self.iU][self.node_index]
+            last = np.stack([self._step(X[k, -1], Usc[k, -1], self.health[self.branch_index[k, -1]])
+                             for k in range(self.M)])
+            Xn = np.concatenate((X[:, 1:], last[:, None]), axis=1)
+            Un = np.concatenate((Usc[:, 1:], Usc[:, -1:]), axis=1)
+            w = self._pack(Xn, self._nodes(Un), self._slacks(Xn, self._theta_h(theta)))
+            lx = lam_x[self.iU][self.node_index]
+            lam_x = np.zeros(self.n_w)
+            lam_x[self.iU] = self._nodes(np.concatenate((lx[:, 1:], lx[:, -1:]), axis=1))
+            lS = sol.lam_x[self.iS]
+            lam_x[self.iS] = np.concatenate((lS[:, 1:], lS[:, -1:]), axis=1)
+            lE, lO = lam_g[self.gE], lam_g[self.gO]
+            lE = np.concatenate((lE[:, :1], lE[:, 2:], lE[:, -1:]), axis=1)  # keep the x_0 row
+            lO = np.concatenate((lO[:, 1:], lO[:, -1:]), axis=1)
+            lam_g = np.concatenate((lE.ravel(), lO.ravel()))
+        X = w[self.iX]
+        X[:, 0] = s
+        w[self.iX] = X
+        w[self.iS] = self._slacks(X, self._theta_h(theta))
+        if a is not None:
+            w[self.iU[0]] = a
+        elif sol.action is not None:
+            lam_x[self.iU[0]] = 0.0  # the fixed u_0's multiplier is no bound multiplier of V
+        return w, lam_g, lam_x
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, s, theta: np.ndarray, a=None, warm: IpoptSolution | None = None) -> IpoptSolution:
+        """V(s) (a None) or Q(s, a); cold from the rollout guess, or warm from ``warm``."""
+        s = np.asarray(s, dtype=float)
+        a = None if a is None else np.asarray(a, dtype=float)
+        p = np.concatenate((s, theta))
+        lbx, ubx = self.bounds(a)
+        t0, c0 = time.perf_counter(), time.process_time()  # the guess (rollout or shift) included, as in the MPC
+        if warm is None:
+            x0 = self.cold_guess(s, a, theta)
+            out = self.solver_cold(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+            stats = self.solver_cold.stats()
+        else:
+            x0, lam_g0, lam_x0 = self.shifted(warm, s, a, theta)
+            out = self.solver_warm(x0=x0, lam_g0=lam_g0, lam_x0=lam_x0, p=p, lbx=lbx, ubx=ubx,
+                                   lbg=self.lbg, ubg=self.ubg)
+            stats = self.solver_warm.stats()
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+        return IpoptSolution(
+            value=float(out["f"]), w=np.asarray(out["x"]).ravel(), lam_g=np.asarray(out["lam_g"]).ravel(),
+            lam_x=np.asarray(out["lam_x"]).ravel(), status=stats["return_status"], success=bool(stats["success"]),
+            iterations=int(stats["iter_count"]), seconds=seconds, cpu_seconds=cpu, state=s, action=a, p=p,
+        )
+
+    def gradient(self, sol: IpoptSolution) -> np.ndarray:
+        """d/dtheta [f + lam_g^T g] at the solution, in THETA_PARTS order."""
+        return np.asarray(self._grad(sol.w, sol.p, sol.lam_g)).ravel()
+
+    def first_input(self, sol: IpoptSolution) -> np.ndarray:
+        return sol.w[self.iU[0]]
+
+    def action_jacobian_fd(self, sol: IpoptSolution, index, h: float = 1e-5) -> np.ndarray:
+        """d u_0 / d theta[index] [3, len(index)] by central differences of warm re-solves."""
+        theta = sol.p[6:]
+        cols = []
+        for j in index:
+            d = np.zeros_like(theta)
+            d[j] = h
+            up, dn = (self.solve(sol.state, theta + sg * d, sol.action, warm=sol) for sg in (1.0, -1.0))
+            cols.append((self.first_input(up) - self.first_input(dn)) / (2 * h))
+        return np.stack(cols, axis=1)
+
+    # ------------------------------------------------------------------ second order
+    def from_mpc(self, sol) -> tuple[np.ndarray, np.ndarray]:
+        """(w, lam_g) of a torchship ``Solution`` in this NLP's layout (same sign convention)."""
+        U = np.empty((self.nn, 3))
+        for k in reversed(range(self.M)):
+            U[self.node_index[k]] = sol.inputs[k].detach().numpy()
+        w = self._pack(sol.states.detach().numpy(), U, sol.slacks.detach().numpy())
+        lam = np.zeros(self.n_g)
+        lam[self.gE[:, 0].ravel()] = sol.duals["initial_state"].numpy().ravel()
+        lam[self.gE[:, 1:].ravel()] = sol.duals["dynamics"].numpy().ravel()
+        lam[self.gO.ravel()] = sol.duals["obstacles"].numpy().ravel()
+        return w, lam
+
+    def reduced_hessian_min_eig(self, w: np.ndarray, p: np.ndarray, lam_g: np.ndarray, a=None,
+                                tol: float = 1e-7) -> float:
+        """Smallest eigenvalue of the Lagrangian Hessian on the null space of the equality and
+        active (within ``tol``) constraints and bounds: < 0 at a saddle point, > 0 at a strict
+        local minimum (strict complementarity assumed)."""
+        if not hasattr(self, "_second"):
+            nlp, lam = self._nlp, ca.SX.sym("lam", self.n_g)
+            H, _ = ca.hessian(nlp["f"] + ca.dot(lam, nlp["g"]), nlp["x"])
+            self._second = ca.Function("H", [nlp["x"], nlp["p"], lam], [H, ca.jacobian(nlp["g"], nlp["x"]), nlp["g"]])
+        H, J, g = (np.asarray(v) for v in self._second(w, p, lam_g))
+        g = g.ravel()
+        rows = np.concatenate((self.gE.ravel(), [i for i in self.gO.ravel() if g[i] > -tol])).astype(int)
+        lbx, ubx = self.bounds(a)
+        on_bound = np.flatnonzero((w - lbx < tol) | (ubx - w < tol))
+        E = np.zeros((on_bound.size, self.n_w))
+        E[np.arange(on_bound.size), on_bound] = 1.0
+        Z = scipy.linalg.null_space(np.vstack((J[rows], E)))
+        return float(np.linalg.eigvalsh(Z.T @ H @ Z)[0]) if Z.shape[1] else float("inf")
