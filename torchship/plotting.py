@@ -1,4 +1,15 @@
-"""Figures: the mission map (paper Fig. "result1": path, obstacles, current map) and helpers.
+"""Figures: the mission map and the trainer's figures (paper Figs. "result1" .. "result5").
+
+- :func:`plot_mission`: the mission map (current, obstacles, start, target, paths);
+- :func:`plot_learning_mission` (Fig. result1): a mission's path over its current map with the
+  nominal (green) and failure (red) predictions along the way, dashed where learning stopped;
+- :func:`plot_paths` (Fig. result2): several missions' paths with the obstacles;
+- :func:`plot_velocities` (Fig. result3): u, v, r and the sideslip angle beta = atan2(v, u);
+- :func:`plot_thrusts` (Fig. result4): f1, f2, f3 with their bounds;
+- :func:`plot_theta_h` (Fig. result4.5): the tightening theta^h over learning;
+- :func:`plot_performance` (Fig. result5): closed-loop performance J per mission (bars).
+
+They take plain arrays (no trainer types), so ``torchship`` never imports ``trainers``.
 
 Ship-plot convention: north x is the vertical axis, east y the horizontal one, so a trajectory
 is drawn as ``ax.plot(y, x)``; keep that in every figure (use :func:`to_plot_coords`).
@@ -38,6 +49,13 @@ __all__ = [
     "draw_start_target",
     "draw_trajectories",
     "plot_mission",
+    "plot_learning_mission",
+    "plot_paths",
+    "plot_velocities",
+    "plot_thrusts",
+    "plot_theta_h",
+    "plot_performance",
+    "mission_colors",
 ]
 
 ArrayLike = Union[Tensor, np.ndarray, Sequence[Sequence[float]]]
@@ -198,3 +216,205 @@ def plot_mission(
     if path is not None:
         save_figure(fig, path)
     return fig
+
+
+# ---------------------------------------------------------------------- trainer figures
+# the paper's Fig. result4.5 colours for missions 1, 3, 5, 7, then matplotlib's cycle
+_MISSION_COLORS = ("tab:red", "tab:green", "tab:blue", "m", "tab:orange", "tab:brown", "tab:olive", "tab:cyan")
+_NOMINAL_COLOR, _FAILURE_COLOR = "tab:green", "tab:red"
+
+
+def mission_colors(n: int) -> list[str]:
+    """n distinguishable colours, the paper's red, green, blue, magenta first."""
+    return [_MISSION_COLORS[i % len(_MISSION_COLORS)] for i in range(n)]
+
+
+def _np(a: ArrayLike) -> np.ndarray:
+    return a.detach().cpu().numpy() if isinstance(a, Tensor) else np.asarray(a, dtype=float)
+
+
+def _finish(fig: Figure, path: str | Path | None) -> Figure:
+    if path is not None:
+        save_figure(fig, path)
+    return fig
+
+
+def plot_learning_mission(
+    mission: Mission,
+    states: ArrayLike,
+    predictions: ArrayLike | None = None,
+    stop_step: int | None = None,
+    stop_prediction: ArrayLike | None = None,
+    every: int = 8,
+    path: str | Path | None = None,
+    title: str | None = None,
+) -> Figure:
+    """Fig. result1: the ship's path (black) over the mission's current map, with the MPC's
+    predictions every ``every`` steps while learning -- nominal scenario k = 1 green, failure
+    scenarios red -- and the prediction where learning stopped dashed.
+
+    Args:
+        states: the closed-loop states [T+1, >=2].
+        predictions: per step, every scenario's predicted positions [T, M, N+1, 2] (or None).
+        stop_step: the step where learning stopped (None: it never did).
+        stop_prediction: the prediction at that step [M, N+1, 2].
+    """
+    states = _np(states)
+    fig, ax = new_figure(7.0, 7.0)
+    plot_mission(mission, trajectories={"ship path": states}, ax=ax,
+                 title=title if title is not None else f"mission 1 (seed {mission.seed}): path and RMPC predictions")
+    last = stop_step if stop_step is not None else len(states) - 1
+    if predictions is not None:
+        pred = _np(predictions)
+        for k in range(0, min(last, len(pred)), max(1, every)):
+            for j in range(pred.shape[1] - 1, -1, -1):
+                east, north = to_plot_coords(pred[k, j])
+                ax.plot(east, north, color=_NOMINAL_COLOR if j == 0 else _FAILURE_COLOR, linewidth=0.8,
+                        alpha=0.7, zorder=4)
+        ax.plot([], [], color=_NOMINAL_COLOR, linewidth=0.8, label="nominal prediction (k = 1)")
+        ax.plot([], [], color=_FAILURE_COLOR, linewidth=0.8, label="failure predictions (k = 2, 3)")
+    if stop_prediction is not None and stop_step is not None:
+        sp = _np(stop_prediction)
+        for j in range(sp.shape[0] - 1, -1, -1):
+            east, north = to_plot_coords(sp[j])
+            ax.plot(east, north, color=_NOMINAL_COLOR if j == 0 else _FAILURE_COLOR, linestyle="--",
+                    linewidth=1.8, zorder=6, label="prediction where learning stopped" if j == 0 else None)
+        east, north = to_plot_coords(states[stop_step])
+        ax.plot([east], [north], marker="D", color="black", markersize=5, zorder=7, linestyle="none",
+                label=f"learning stops (t = {stop_step * mission.dt:g} s)")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, fontsize=8, frameon=False)
+    return _finish(fig, path)
+
+
+def plot_paths(mission: Mission, paths: Mapping[str, ArrayLike], path: str | Path | None = None,
+               title: str = "ship paths over the missions") -> Figure:
+    """Fig. result2: the closed-loop paths of several missions ({label: states [T+1, >=2]})
+    with the obstacles, start and target (the current differs per mission and is not drawn)."""
+    fig, ax = new_figure(6.4, 7.0)
+    named = {k: _np(v) for k, v in paths.items()}
+    extent = _extent(mission, named)
+    draw_obstacles(ax, mission)
+    draw_start_target(ax, mission)
+    for (label, states), color in zip(named.items(), mission_colors(len(named))):
+        east, north = to_plot_coords(states)
+        ax.plot(east, north, color=color, linewidth=1.5, zorder=5, label=label)
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_aspect("equal")
+    ax.set_xlabel("East y [m]")
+    ax.set_ylabel("North x [m]")
+    ax.set_title(title)
+    ax.grid(True, linewidth=0.3, alpha=0.5)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, fontsize=8, frameon=False)
+    return _finish(fig, path)
+
+
+def plot_velocities(series: Mapping[str, ArrayLike], dt: float, path: str | Path | None = None) -> Figure:
+    """Fig. result3: surge u, sway v, yaw rate r and the sideslip angle beta = atan2(v, u)
+    against time, one line per entry of ``series`` ({label: states [T+1, 6]})."""
+    fig, axes = new_figure(7.0, 8.0, nrows=4)
+    names = (("surge u [m/s]", 3), ("sway v [m/s]", 4), ("yaw rate r [rad/s]", 5))
+    for (label, states), color in zip(series.items(), mission_colors(len(series))):
+        s = _np(states)
+        t = np.arange(len(s)) * dt
+        for ax, (_, col) in zip(axes[:3], names):
+            ax.plot(t, s[:, col], color=color, linewidth=1.2, label=label)
+        axes[3].plot(t, np.degrees(np.arctan2(s[:, 4], s[:, 3])), color=color, linewidth=1.2, label=label)
+    for ax, (ylabel, _) in zip(axes[:3], names):
+        ax.set_ylabel(ylabel)
+    axes[3].set_ylabel("sideslip beta [deg]")
+    axes[3].set_xlabel("time [s]")
+    for ax in axes:
+        ax.grid(True, linewidth=0.3, alpha=0.5)
+    axes[0].set_title("velocities and sideslip angle beta = atan2(v, u)")
+    axes[0].legend(loc="best", fontsize=8, ncol=min(4, max(1, len(series))))
+    return _finish(fig, path)
+
+
+def plot_thrusts(series: Mapping[str, ArrayLike], dt: float, a_min: ArrayLike, a_max: ArrayLike,
+                 path: str | Path | None = None) -> Figure:
+    """Fig. result4: the applied thrusts f1 (tunnel), f2, f3 (mains) against time with their
+    bounds (dashed), one line per entry of ``series`` ({label: actions [T, 3]})."""
+    lo, hi = _np(a_min), _np(a_max)
+    fig, axes = new_figure(7.0, 7.0, nrows=3)
+    names = ("f1 (tunnel) [N]", "f2 (main) [N]", "f3 (main) [N]")
+    for (label, actions), color in zip(series.items(), mission_colors(len(series))):
+        a = _np(actions)
+        t = np.arange(len(a)) * dt
+        for i, ax in enumerate(axes):
+            ax.step(t, a[:, i], where="post", color=color, linewidth=1.0, label=label)
+    for i, ax in enumerate(axes):
+        ax.axhline(lo[i], color="0.3", linestyle="--", linewidth=1.0, label="bounds" if i == 0 else None)
+        ax.axhline(hi[i], color="0.3", linestyle="--", linewidth=1.0)
+        ax.set_ylabel(names[i])
+        ax.grid(True, linewidth=0.3, alpha=0.5)
+        pad = 0.05 * (hi[i] - lo[i])
+        ax.set_ylim(lo[i] - pad, hi[i] + pad)
+    axes[-1].set_xlabel("time [s]")
+    axes[0].set_title("thruster forces")
+    axes[0].legend(loc="best", fontsize=8, ncol=min(5, len(series) + 1))
+    return _finish(fig, path)
+
+
+def plot_theta_h(series: Mapping[str, ArrayLike], dt: float, path: str | Path | None = None,
+                 scenario_names: Sequence[str] = ("nominal", "f2 failed", "f3 failed")) -> Figure:
+    """Fig. result4.5: the tightening theta^h_{k,j} against time within each mission, one panel
+    per (scenario k, obstacle j), one line per entry of ``series`` ({label: theta_h [T, M, N_o]})."""
+    first = _np(next(iter(series.values())))
+    M, No = first.shape[1], first.shape[2]
+    fig, axes = new_figure(3.4 * No, 2.2 * M + 0.6, nrows=M, ncols=No)
+    axes = np.asarray(axes).reshape(M, No)
+    for (label, th), color in zip(series.items(), mission_colors(len(series))):
+        th = _np(th)
+        t = np.arange(len(th)) * dt
+        for k in range(M):
+            for j in range(No):
+                axes[k, j].plot(t, th[:, k, j], color=color, linewidth=1.2, label=label)
+    for k in range(M):
+        for j in range(No):
+            ax = axes[k, j]
+            name = scenario_names[k] if k < len(scenario_names) else f"scenario {k + 1}"
+            ax.set_title(f"theta^h, {name}, obstacle {j + 1}", fontsize=9)
+            ax.set_ylabel("theta^h [-]")
+            ax.grid(True, linewidth=0.3, alpha=0.5)
+            ax.ticklabel_format(axis="y", useOffset=False)
+            lo, hi = ax.get_ylim()
+            if hi - lo < 0.02:  # an entry that barely moved: show it flat, not its rounding noise
+                mid = 0.5 * (lo + hi)
+                ax.set_ylim(mid - 0.01, mid + 0.01)
+        axes[M - 1, 0].set_xlabel("time in mission [s]")
+        axes[M - 1, No - 1].set_xlabel("time in mission [s]")
+    axes[0, 0].legend(loc="best", fontsize=8)
+    return _finish(fig, path)
+
+
+def plot_performance(costs: Sequence[float], path: str | Path | None = None,
+                     evaluation: Mapping[str, Sequence[float]] | None = None) -> Figure:
+    """Fig. result5: closed-loop performance J = sum_k L(s_k, a_k) per training mission (bars);
+    with ``evaluation`` ({label: J per evaluation mission}) a second panel compares them."""
+    ncols = 2 if evaluation else 1
+    fig, axes = new_figure(5.0 * ncols, 4.2, ncols=ncols)
+    ax = axes[0] if ncols == 2 else axes
+    x = np.arange(1, len(costs) + 1)
+    ax.bar(x, costs, color="tab:blue", label="training mission")
+    for xi, c in zip(x, costs):
+        ax.annotate(f"{c:.0f}", (xi, c), ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(x)
+    ax.set_xlabel("mission")
+    ax.set_ylabel("J = sum_k L(s_k, a_k) [W step]")
+    ax.set_title("closed-loop performance per training mission")
+    if evaluation:
+        ax2 = axes[1]
+        names = list(evaluation)
+        n = max(len(v) for v in evaluation.values())
+        width = 0.8 / len(names)
+        for i, (name, color) in enumerate(zip(names, ("0.5", "tab:green", "tab:orange", "tab:purple"))):
+            vals = list(evaluation[name])
+            ax2.bar(np.arange(1, len(vals) + 1) + (i - (len(names) - 1) / 2) * width, vals, width=width,
+                    color=color, label=f"{name} (mean {np.mean(vals):.0f})")
+        ax2.set_xticks(np.arange(1, n + 1))
+        ax2.set_xlabel("evaluation mission (learning off)")
+        ax2.set_ylabel("J = sum_k L(s_k, a_k) [W step]")
+        ax2.set_title("initial vs learned theta")
+        ax2.legend(loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=len(names), fontsize=8, frameon=False)
+    return _finish(fig, path)

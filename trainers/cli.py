@@ -1,79 +1,85 @@
-"""Command-line entry points: ``torchship-train`` and ``torchship-plot``.
+"""Command-line entry points: ``torchship-train`` (also ``python -m trainers``) and ``torchship-plot``.
 
-Until the Q-learning trainer lands (issue 4), ``torchship-train`` rolls out the paper's mission
-(``Mission.paper(seed)``) in :class:`~torchship.environment.ShipEnv` with a simple
-line-of-sight heading controller and writes ``mission.png`` and ``rollout.json`` to ``--out``.
+``torchship-train`` runs the paper's experiment from its embedded default configuration
+(``--print-config`` shows every value): Q-learning of the scenario-tree RMPC's tightening over
+7 missions of ``Mission.paper(seed_i)``, then an evaluation of the initial and the learned
+theta on separate missions, into a run folder (see :mod:`trainers.run`).
+
+Examples::
+
+    torchship-train --out runs/paper                 # the paper's experiment
+    torchship-train --print-config > my.yaml         # every default, editable
+    torchship-train --config my.yaml --seed 3 --missions 2 --out runs/try
+    torchship-train --resume runs/paper              # continue after an interruption
+    torchship-plot runs/paper                        # redraw the figures
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
+import sys
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
-
-from torchship.environment import Mission, ShipEnv
-from torchship.plotting import plot_mission
+from trainers.config import ConfigError, deep_merge, dump_config, load_config, validate_config
 
 
-def line_of_sight_thrust(state: np.ndarray, target: np.ndarray, a_min: np.ndarray, a_max: np.ndarray) -> np.ndarray:
-    """Heading P-D towards the target by differential main thrust (N = l_y (f3 - f2)).
-
-    The tunnel thruster is left idle: at speed its sway force induces a Munk moment
-    (X_udot - Y_vdot) u v that outweighs its own yaw moment l_x f1 on Cybership II.
-    """
-    dx, dy = target[0] - state[0], target[1] - state[1]
-    err = math.atan2(dy, dx) - state[2]
-    err = math.atan2(math.sin(err), math.cos(err))
-    mean = 0.5 * (a_min + a_max)
-    diff = float(np.clip(4.0 * err - 4.0 * state[5], -mean[1], mean[1]))
-    return np.clip(np.array([0.0, mean[1] - 0.5 * diff, mean[2] + 0.5 * diff]), a_min, a_max)
-
-
-def rollout(mission: Mission, seed: int) -> dict:
-    env = ShipEnv(mission)
-    obs, _ = env.reset(seed=seed)
-    lo, hi = env.action_space.low, env.action_space.high
-    target = np.asarray(mission.target, dtype=float)
-    states, cost, collisions, clearance = [obs.tolist()], 0.0, 0, float("inf")
-    terminated = truncated = False
-    while not (terminated or truncated):
-        obs, reward, terminated, truncated, info = env.step(line_of_sight_thrust(obs, target, lo, hi))
-        states.append(obs.tolist())
-        cost -= reward
-        collisions += int(info["collision"])
-        clearance = min(clearance, float(info["clearance"]))
-    return {
-        "seed": seed, "steps": len(states) - 1, "closed_loop_cost": cost, "reached_target": bool(terminated),
-        "collisions": collisions, "min_clearance": clearance, "states": states,
-    }
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="torchship-train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", type=Path, help="configuration file (.toml, .yaml or .yml) over the defaults")
+    p.add_argument("--print-config", action="store_true", help="print the full configuration (YAML) and exit")
+    p.add_argument("--seed", type=int, help="seed of the missions (current, wind) and the exploration")
+    p.add_argument("--missions", type=int, help="number of training missions")
+    p.add_argument("--out", type=Path, default=Path("runs/paper"), help="run folder (default: runs/paper)")
+    p.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its last checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="torchship-train", description=__doc__)
-    parser.add_argument("--seed", type=int, default=0, help="mission seed (current and wind)")
-    parser.add_argument("--out", type=Path, default=Path("runs/paper"), help="output folder")
-    args = parser.parse_args(argv)
-    mission = Mission.paper(args.seed)
-    args.out.mkdir(parents=True, exist_ok=True)
-    result = rollout(mission, args.seed)
-    (args.out / "rollout.json").write_text(json.dumps({"mission": mission.to_dict(), **result}, indent=2))
-    plot_mission(mission, trajectories={"line of sight": np.asarray(result["states"])},
-                 path=args.out / "mission.png", title=f"Mission.paper(seed={args.seed})")
-    summary = {k: v for k, v in result.items() if k != "states"}
-    print(json.dumps(summary))
+    args = _parser().parse_args(argv)
+    try:
+        overrides = {k: v for k, v in (("seed", args.seed), ("missions", args.missions)) if v is not None}
+        if args.resume is not None:
+            from trainers.run import resume_config
+
+            if args.config is not None or args.seed is not None:
+                raise ConfigError("--resume takes the run's own configuration: --config and --seed cannot change it")
+            cfg = validate_config(deep_merge(resume_config(args.resume), overrides))
+            out = args.resume
+        else:
+            base = load_config(args.config) if args.config is not None else validate_config()
+            cfg = validate_config(deep_merge(base, overrides))
+            out = args.out
+        if args.print_config:
+            sys.stdout.write(dump_config(cfg))
+            return 0
+        from trainers.run import run_experiment
+
+        summary = run_experiment(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
+    except ConfigError as err:
+        print(f"torchship-train: error: {err}", file=sys.stderr)
+        return 2
+    keys = ("mission_costs", "improvement_paper", "eval_cost_initial_mean", "eval_cost_final_mean",
+            "improvement_eval", "solves_per_step", "solve_failures", "collisions", "min_clearance", "theta_h_final")
+    print(json.dumps({k: summary[k] for k in keys}, indent=2))
+    print(f"run folder: {out}")
     return 0
 
 
 def plot_main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="torchship-plot", description="Redraw a run folder's mission map.")
-    parser.add_argument("run_dir", type=Path)
-    args = parser.parse_args(argv)
-    data = json.loads((args.run_dir / "rollout.json").read_text())
-    mission = Mission.from_dict(data["mission"])
-    plot_mission(mission, trajectories={"line of sight": np.asarray(data["states"])},
-                 path=args.run_dir / "mission.png")
+    p = argparse.ArgumentParser(prog="torchship-plot", description="Redraw a run folder's figures into RUN_DIR/figures.")
+    p.add_argument("run_dir", type=Path)
+    args = p.parse_args(argv)
+    from trainers.run import plot_run
+
+    try:
+        paths = plot_run(args.run_dir)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"torchship-plot: error: {err}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
     return 0

@@ -180,6 +180,17 @@ class ScenarioTreeMPC(nn.Module):
         """pi_theta(s) = u*_{k,0} (detached; use ``value(s).action`` for its gradient)."""
         return self.value(state).action.detach()
 
+    def reset(self) -> None:
+        """Forget every earlier solve: no warm start, fresh QP solver objects.
+
+        PIQP's ``update`` after a history of solves differs from a fresh ``setup`` in the last
+        bits; after ``reset()`` the next solves depend on (state, theta) alone, which is what
+        makes a resumed training run bit-identical to an uninterrupted one.
+        """
+        self._last = None
+        for sub in self._subproblems.values():
+            sub.reset()
+
     # ------------------------------------------------------------------ geometry
     def obstacle_h_and_grad(self, p: Tensor) -> tuple[Tensor, Tensor]:
         """h_j(p) [n, N_o] and dh_j/dp [n, N_o, 2] for all obstacles."""

@@ -284,6 +284,10 @@ class ConvexSubproblem:
             data += np.bincount(self._P_posb[self._P_keepb], weights=extra[self._P_keepb], minlength=self._P_size)
         return sp.csc_matrix((data, self._P_indices, self._P_indptr), shape=(self.n_var, self.n_var))
 
+    def reset(self) -> None:
+        """Drop the solver object: the next solve sets it up afresh."""
+        self._solver_obj = None
+
     def _fill_defaults(self) -> None:
         # get_problem_data needs values; any with the right signs will do.
         for p in self.params.values():

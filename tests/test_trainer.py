@@ -1,0 +1,312 @@
+"""trainers: the Q-learning loop, the run folder (resume, determinism, figures) and the config."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+import torchship as ts
+from torchship.mpc import SCPSettings
+from torchship.rl import GaussianExploration
+from trainers import cli
+from trainers.config import ConfigError, build_missions, load_config, mission_seeds, validate_config
+from trainers.run import RunFolder, run_experiment
+from trainers.trainer import QLearningTrainer
+
+DT = torch.float64
+# 6 m south-west of obstacle 1, heading north-east at 0.8 m/s: the tightened constraints are
+# active from the first step, so theta^h learns within a few steps
+NEAR_OBSTACLE = [4.0, 1.0, 0.3, 0.8, 0.0, 0.0]
+# 2.5 m short of the target, heading at it: the MPC's prediction reaches it at once
+NEAR_TARGET = [37.6, 9.4, 0.245, 0.5, 0.0, 0.0]
+HORIZON = 6
+
+
+def mission(seed: int = 0, start=NEAR_OBSTACLE, time_limit: float = 3.0) -> ts.Mission:
+    return ts.Mission.paper(seed, start=torch.tensor(start, dtype=DT), time_limit=time_limit)
+
+
+def make_trainer(missions, lr=3e-3, **kwargs) -> QLearningTrainer:
+    mpc = ts.ScenarioTreeMPC.paper(missions[0], horizon=HORIZON, scp=SCPSettings(kkt_tol=1e-6, max_iter=50),
+                                   theta_kwargs={"theta_h": 1.0})
+    opt = torch.optim.SGD([mpc.theta.theta_h], lr=lr)
+    ex = GaussianExploration(mpc.vessel.a_min, mpc.vessel.a_max, [0.1, 0.3, 0.3], seed=5)
+    return QLearningTrainer(mpc, missions, opt, ex, cost_scale=0.15, max_grad_norm=50.0, **kwargs)
+
+
+class Recorder:
+    def __init__(self):
+        self.steps, self.ends, self.starts = [], [], []
+
+    def on_mission_start(self, trainer, index, mission):
+        self.starts.append(index)
+
+    def on_step(self, trainer, rec):
+        self.steps.append(rec)
+
+    def on_mission_end(self, trainer, rec):
+        self.ends.append(rec)
+
+
+# ---------------------------------------------------------------------- the loop
+def test_short_mission_trains_end_to_end():
+    cb = Recorder()
+    trainer = make_trainer([mission()], callbacks=[cb])
+    theta0 = trainer.mpc.theta.theta_h.detach().clone()
+    (rec,) = trainer.train()
+    m = trainer.missions[0]
+    assert rec.num_steps == m.max_steps == 6 and rec.truncated and not rec.terminated
+    assert cb.starts == [0] and cb.ends == [rec] and len(cb.steps) == rec.num_steps
+    # two solves per learning step (Q(s, a) and V(s+), reused as the next V(s)) + the first V(s_0)
+    assert rec.solves == {"value": rec.num_steps + 1, "q": rec.num_steps, "terminal": 0}
+    assert [s.solves for s in rec.steps] == [3] + [2] * (rec.num_steps - 1)
+    assert rec.updates["applied"] + rec.updates["solve_failed"] == rec.num_steps and rec.updates["applied"] >= 4
+    # theta^h learned, stayed >= 0 (projection) and finite; the record's theta is the live one
+    th = trainer.mpc.theta.theta_h.detach()
+    assert not torch.equal(th, theta0) and bool((th >= 0).all() and th.isfinite().all())
+    assert rec.theta_end["theta_h"] == th.tolist() == rec.steps[-1].theta_h
+    # J is the sum of the stage costs, whose parts add up; the state log is the env's
+    assert rec.cost == pytest.approx(sum(s.cost for s in rec.steps), rel=1e-14)
+    for s in rec.steps:
+        assert s.cost == pytest.approx(s.cost_power + s.cost_time + s.cost_obstacle, rel=1e-14)
+        assert s.phase == "learn" and s.update_applied == (s.update_skipped == "")
+        a, lo, hi = torch.tensor(s.action), trainer.mpc.vessel.a_min, trainer.mpc.vessel.a_max
+        assert bool((a >= lo).all() and (a <= hi).all())
+    assert any(s.action != s.policy_action for s in rec.steps)  # exploration acted
+    arr = rec.arrays()
+    M, N = trainer.mpc.tree.num_scenarios, HORIZON
+    assert arr["states"].shape == (7, 6) and arr["predictions"].shape == (6, M, N + 1, 2)
+    assert arr["states"][0].tolist() == NEAR_OBSTACLE
+    assert 0 < rec.min_clearance < 6
+
+
+def test_learning_stops_when_the_prediction_reaches_the_target():
+    trainer = make_trainer([mission(start=NEAR_TARGET, time_limit=20.0)])
+    (rec,) = trainer.train()
+    assert rec.learning_stop_step is not None and rec.terminated  # the terminal controller brought it in
+    k = rec.learning_stop_step
+    assert all(s.phase == "learn" for s in rec.steps[:k]) and all(s.phase == "terminal" for s in rec.steps[k:])
+    after = rec.steps[k:]
+    assert all(not s.update_applied and math.isnan(s.delta) for s in after)
+    assert all(s.theta_h == rec.steps[k - 1].theta_h if k else True for s in after)
+    assert all(s.action == s.policy_action for s in after)  # no exploration after learning
+    # the hand-over solve + one per terminal step (none after the last)
+    assert rec.solves["terminal"] == len(after)
+    pred = np.asarray(rec.stop_prediction)
+    assert np.linalg.norm(pred[0, -1] - trainer.missions[0].target.numpy()) < trainer.missions[0].target_radius
+
+
+def test_three_solves_per_step_without_reuse():
+    trainer = make_trainer([mission(time_limit=1.5)], reuse_value_solve=False)
+    (rec,) = trainer.train()
+    assert [s.solves for s in rec.steps] == [4, 3, 2]  # the last step needs no policy re-solve
+
+
+def test_evaluation_learns_nothing_and_checks_missions():
+    trainer = make_trainer([mission()])
+    before = {k: v.clone() for k, v in trainer.mpc.theta.state_dict().items()}
+    (ev,) = trainer.evaluate([mission(seed=4)])
+    assert all(s.phase == "eval" and not s.update_applied for s in ev.steps)
+    assert all(s.action == s.policy_action for s in ev.steps)
+    assert sum(ev.solves.values()) == ev.num_steps  # one solve per step, the last step none + the first
+    assert all(torch.equal(v, before[k]) for k, v in trainer.mpc.theta.state_dict().items())
+    other = ts.Mission.paper(0, target=torch.tensor([30.0, 10.0], dtype=DT))
+    with pytest.raises(ValueError, match="target"):
+        trainer.evaluate([other])
+    with pytest.raises(ValueError, match="target"):
+        make_trainer([mission(), other])
+
+
+# ---------------------------------------------------------------------- run folders
+SMALL = {
+    "missions": 2,
+    "mission": {"time_limit": 2.5},
+    "mpc": {"horizon": HORIZON, "kkt_tol": 1e-6},
+    "optimizer": {"lr": 3e-3},
+    "evaluation": {"missions": 1},
+}
+
+
+def small_config(**changes) -> dict:
+    return validate_config({**SMALL, **changes})
+
+
+def _no_wall_time(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k != "wall_time"}
+
+
+TIMING_COLUMNS = {"v_time", "q_time"}
+
+
+def _steps_without_timing(folder: RunFolder) -> list[dict]:
+    import csv
+
+    rows = list(csv.DictReader((folder.metrics / "steps.csv").open()))
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+def _missions_without_timing(folder: RunFolder) -> list[dict]:
+    return [{k: v for k, v in m.items() if k != "wall_time"}
+            for m in json.loads((folder.metrics / "missions.json").read_text())]
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs") / "reference"
+    run_experiment(small_config(), out, progress=False)
+    return out
+
+
+def test_run_folder_has_everything(reference_run):
+    f = RunFolder(reference_run)
+    summary = json.loads(f.summary.read_text())
+    for key in ("mission_costs", "improvement_paper", "eval_cost_initial", "eval_cost_final", "improvement_eval",
+                "wall_time", "solves_per_step", "collisions", "min_clearance"):
+        assert key in summary
+    assert len(summary["mission_costs"]) == 2
+    assert summary["improvement_paper"] == pytest.approx(1 - summary["mission_costs"][1] / summary["mission_costs"][0])
+    assert summary["improvement_eval"] == pytest.approx(
+        1 - np.mean(summary["eval_cost_final"]) / np.mean(summary["eval_cost_initial"]))
+    assert 2.0 <= summary["solves_per_step"] <= 2.5
+    assert validate_config(yaml.safe_load(f.config.read_text())) == small_config()
+    assert sorted(p.name for p in f.checkpoints.glob("*.pt")) == ["mission_001.pt", "mission_002.pt"]
+    assert not list(f.root.rglob("*.tmp*"))  # atomic writes leave no temporaries
+    assert list(f.tb.glob("events.out.tfevents.*"))
+    rows = _steps_without_timing(f)
+    assert len(rows) == sum(summary["mission_steps"])
+    assert {"delta", "theta_h_1_1", "v_status", "v_iterations", "cost_power", "s_x", "action_f1"} <= set(rows[0])
+    ckpt = f.load_checkpoint(f.latest_checkpoint())
+    assert {"theta", "optimizer", "exploration", "update", "records", "torch_rng", "env", "config"} <= set(ckpt)
+    assert ckpt["env"]["wind"]["generator"].dtype == torch.uint8  # the plant's wind process state
+    assert (f.records / "eval_initial_001.npz").exists() and (f.records / "eval_final_001.npz").exists()
+    assert ckpt["theta"]["theta_h"].tolist() == summary["theta_h_final"]
+
+
+def test_figures_are_written_and_not_blank(reference_run, tmp_path):
+    from matplotlib.image import imread
+
+    figs = sorted((reference_run / "figures").glob("*.png"))
+    assert [p.name[0] for p in figs] == list("abcdef")
+    for p in figs:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 20_000
+        img = imread(p)
+        assert img.shape[0] > 300 and img.shape[1] > 300
+        assert float(img[..., :3].std()) > 0.05  # something is drawn
+    # torchship-plot redraws them
+    for p in figs:
+        p.unlink()
+    assert cli.plot_main([str(reference_run)]) == 0
+    assert len(list((reference_run / "figures").glob("*.png"))) == 6
+
+
+def test_same_seed_gives_the_same_summary(reference_run, tmp_path):
+    run_experiment(small_config(), tmp_path / "again", progress=False, figures=False)
+    a = json.loads((reference_run / "summary.json").read_text())
+    b = json.loads((tmp_path / "again" / "summary.json").read_text())
+    assert _no_wall_time(a) == _no_wall_time(b)
+    assert _steps_without_timing(RunFolder(reference_run)) == _steps_without_timing(RunFolder(tmp_path / "again"))
+    # ... and a different seed does not
+    run_experiment(small_config(seed=1), tmp_path / "other", progress=False, figures=False)
+    c = json.loads((tmp_path / "other" / "summary.json").read_text())
+    assert c["mission_seeds"] != a["mission_seeds"] and c["mission_costs"] != a["mission_costs"]
+
+
+def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypatch):
+    import trainers.run as run_mod
+
+    out = tmp_path / "crashed"
+
+    class Crash(RuntimeError):
+        pass
+
+    log_step = run_mod.TensorBoardLogger.on_step
+
+    def crash_in_mission_2(self, trainer, rec):  # an interruption mid-mission, after a checkpoint
+        log_step(self, trainer, rec)
+        if trainer.next_mission == 1 and rec.step == 2:
+            raise Crash
+
+    monkeypatch.setattr(run_mod.TensorBoardLogger, "on_step", crash_in_mission_2)
+    with pytest.raises(Crash):
+        run_experiment(small_config(), out, progress=False, figures=False)
+    monkeypatch.undo()
+    f = RunFolder(out)
+    assert f.latest_checkpoint().name == "mission_001.pt" and not f.summary.exists()
+    # a second start without --resume refuses to overwrite the run
+    with pytest.raises(ConfigError, match="resume"):
+        run_experiment(small_config(), out, progress=False)
+    run_experiment(small_config(), out, resume=True, progress=False, figures=False)
+    ref = RunFolder(reference_run)
+    a, b = json.loads(ref.summary.read_text()), json.loads(f.summary.read_text())
+    assert _no_wall_time(a) == _no_wall_time(b)
+    assert _steps_without_timing(ref) == _steps_without_timing(f)
+    assert _missions_without_timing(ref) == _missions_without_timing(f)
+    ta = ref.load_checkpoint(ref.latest_checkpoint())["theta"]
+    tb = f.load_checkpoint(f.latest_checkpoint())["theta"]
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)
+    # the resumed run must not change its configuration (except growing 'missions')
+    with pytest.raises(ConfigError, match="differs"):
+        run_experiment(small_config(seed=3), out, resume=True, progress=False)
+
+
+# ---------------------------------------------------------------------- configuration
+@pytest.mark.parametrize("raw,field,allowed", [
+    ({"optimizer": {"lr": -1.0}}, "optimizer.lr", "> 0"),
+    ({"optimizer": {"name": "adagrad"}}, "optimizer.name", "'sgd'"),
+    ({"missions": 0}, "missions", ">= 1"),
+    ({"mpc": {"horizon": 1.5}}, "mpc.horizon", "integer >= 2"),
+    ({"theta": {"theta_h": -0.1}}, "theta.theta_h", ">= 0"),
+    ({"theta": {"input_weights": [1.0, 0.0, 1.0]}}, "theta.input_weights", "> 0"),
+    ({"theta": {"state_weights": [1.0, 2.0]}}, "theta.state_weights", "6 numbers"),
+    ({"theta": {"learn": ["theta_h", "speed"]}}, "theta.learn", "distinct names"),
+    ({"trainer": {"gamma": 1.5}}, "trainer.gamma", "<= 1"),
+    ({"trainer": {"reuse_value_solve": "yes"}}, "trainer.reuse_value_solve", "true or false"),
+    ({"exploration": {"decay": 0.0}}, "exploration.decay", "> 0"),
+    ({"optimizer": {"max_grad_norm": -2}}, "optimizer.max_grad_norm", "null"),
+    ({"mission": {"time_limit": float("nan")}}, "mission.time_limit", "number >= 0.5"),
+    ({"optimizer": {"learning_rate": 0.1}}, "optimizer.learning_rate", "optimizer.lr"),
+    ({"mpc": 3}, "mpc", "mapping"),
+])
+def test_bad_config_values_name_the_field(raw, field, allowed):
+    with pytest.raises(ConfigError) as err:
+        validate_config(raw)
+    msg = str(err.value)
+    assert field in msg and allowed in msg, msg
+
+
+def test_config_files_and_cli(tmp_path, capsys):
+    (tmp_path / "c.toml").write_text('missions = 3\n[optimizer]\nname = "adam"\nlr = 0.01\n')
+    (tmp_path / "c.yaml").write_text("missions: 3\noptimizer: {name: adam, lr: 0.01}\n")
+    assert load_config(tmp_path / "c.toml") == load_config(tmp_path / "c.yaml") == validate_config(
+        {"missions": 3, "optimizer": {"name": "adam", "lr": 0.01}})
+    assert cli.main(["--print-config"]) == 0
+    printed = capsys.readouterr().out
+    assert validate_config(yaml.safe_load(printed)) == validate_config()  # every default, loadable
+    assert cli.main(["--config", str(tmp_path / "c.toml"), "--seed", "4", "--print-config"]) == 0
+    cfg = yaml.safe_load(capsys.readouterr().out)
+    assert cfg["seed"] == 4 and cfg["missions"] == 3 and cfg["optimizer"]["name"] == "adam"
+    (tmp_path / "bad.yaml").write_text("optimizer: {lr: -1}\n")
+    assert cli.main(["--config", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "optimizer.lr" in err and "> 0" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_mission_seeds_follow_the_seed_and_the_paper_setup():
+    train, evals = mission_seeds(0, 7, 3)
+    assert len(set(train)) == 7 and len(evals) == 3 and not set(train) & set(evals)
+    assert mission_seeds(0, 9, 3)[0][:7] == train and mission_seeds(0, 7, 3)[1] == evals  # prefix-stable
+    assert mission_seeds(1, 7, 3)[0] != train
+    missions, _ = build_missions(validate_config())
+    assert len(missions) == 7
+    p = ts.Mission.paper(0)
+    for m in missions:  # same start, target and obstacles; current and wind per mission
+        assert torch.equal(m.start, p.start) and torch.equal(m.target, p.target)
+        assert list(m.obstacles) == list(p.obstacles)
+    assert len({json.dumps(m.current.to_dict()) for m in missions}) == 7

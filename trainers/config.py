@@ -1,0 +1,396 @@
+r"""The experiment's configuration: defaults (the paper's experiment), validation, files, and
+the objects it builds (missions, MPC, optimiser, exploration, trainer).
+
+A configuration is a plain nested dict (sections of scalars and lists), read from TOML or YAML
+(by suffix) and merged over :func:`default_config`; every value is checked and a bad one raises
+:class:`ConfigError` naming the field and its allowed range, e.g.
+``optimizer.lr = -1.0: must be a number > 0``.
+
+The default is the paper's experiment (Section "Simulation"): 7 missions of
+``Mission.paper(seed_i)`` (same start, target and obstacles; a new random current map and wind
+per mission, the seeds drawn from ``seed``), the scenario-tree RMPC with N = 20, M = 3, and
+Q-learning of the tightening theta^h only (the paper's Fig. "result4.5"), starting conservative.
+
+Choices the paper leaves open, and why (measured on ``Mission.paper(0)``, N = 20):
+
+- ``theta.theta_h = 1.0``: every tightened obstacle is the inflated ellipse scaled by
+  sqrt(2), i.e. 1.1-1.7 m of extra clearance on the ellipses' axes (see
+  :func:`tightening_clearance`; the danger zone of L, h + d > 0 with d = 0.3, is 0.4-0.6 m).
+  RL is left to reduce it.
+- Cost weights: the failure scenarios (k = 2, 3) weigh 0.1 of the nominal one.  With equal
+  weights the shared first input hedges against a thruster dying *in this step* so much that
+  the closed loop crawled at ~0.4 m/s and drifted off with the current (no arrival in 240 s);
+  with 0.1 it arrives in 55-95 s.  Positions weigh 1e-2 m^-2 per stage and 1e-1 m^-2 at the end
+  of the horizon (the default 1e-3 / 1e-2 pulled too weakly to arrive).
+- ``mission.time_limit = 240`` s: the robust closed loop needs 80-100 s for the 41 m.
+- ``trainer.cost_scale = 0.15``: L is ~20-30 W per step while the MPC's value drops by ~1-12
+  per step (its cost is quadratic, in its own units); kappa ~ V_theta0(s_0) / J_theta0 = 476 /
+  3866 on Mission.paper(0), so that delta is not dominated by the unit mismatch (with kappa = 1 every
+  delta is ~ +20, and theta^h can only grow).  kappa = 1 is the paper's literal rule.
+- ``optimizer.max_grad_norm = 50``: when a slack is active its multiplier is omega = 1000 and
+  grad Q w.r.t. theta^h reaches ~1e4; clipping bounds one step to lr * 50 = 0.015.
+- ``mpc.kkt_tol = 1e-5``, ``mpc.max_iter = 50``: most failed solves stalled with a KKT
+  residual of 1e-6..1e-5; converged solves take a median 7 SQP iterations (99 % < 65).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import numbers
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from torchship.environment import Mission
+from torchship.mpc import ScenarioTreeMPC, SCPSettings
+from torchship.rl import GaussianExploration, NoExploration, OrnsteinUhlenbeckExploration
+from trainers.trainer import QLearningTrainer
+
+__all__ = [
+    "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
+    "build_missions", "build_mpc", "build_optimizer", "build_exploration", "build_trainer", "tightening_clearance",
+]
+
+NUM_SCENARIOS = 3  # the paper's tree: nominal, f2 dead, f3 dead
+NUM_OBSTACLES = 2
+_FAILURE_DIVISOR = 10.0  # the failure scenarios' cost weights are the nominal ones / 10
+
+
+def _per_scenario(nominal: Sequence[float]) -> list[list[float]]:
+    return [list(nominal)] + [[w / _FAILURE_DIVISOR for w in nominal] for _ in range(NUM_SCENARIOS - 1)]
+
+
+def default_config() -> dict[str, Any]:
+    """Every default (the paper's experiment; see the module docstring for the reasons)."""
+    return {
+        "seed": 0,
+        "missions": 7,
+        "mission": {"time_limit": 240.0, "substeps": 10, "target_radius": 1.0, "time_penalty": 20.0,
+                    "danger_distance": 0.3},
+        "mpc": {"horizon": 20, "solver": "piqp", "qp_tol": 1e-9, "kkt_tol": 1e-5, "max_iter": 50},
+        "theta": {
+            "theta_h": 1.0,
+            "state_weights": _per_scenario([1e-2, 1e-2, 0.0, 1e-4, 1e-4, 1e-4]),
+            "input_weights": _per_scenario([1e-2, 1e-2, 1e-2]),
+            "terminal_weights": _per_scenario([1e-1, 1e-1, 0.0, 1e-2, 1e-2, 1e-2]),
+            "omega": 1000.0,
+            "omega_f": 1000.0,
+            "learn": ["theta_h"],
+        },
+        "optimizer": {"name": "sgd", "lr": 3e-4, "momentum": 0.0, "max_grad_norm": 50.0},
+        "exploration": {"kind": "gaussian", "sigma": [0.1, 0.3, 0.3], "decay": 0.9995, "sigma_min": 0.0,
+                        "time_constant": 2.0},
+        "trainer": {"gamma": 1.0, "cost_scale": 0.15, "terminal_weight_scale": 10.0, "reuse_value_solve": True,
+                    "record_predictions": True},
+        "evaluation": {"missions": 3},
+    }
+
+
+# ---------------------------------------------------------------------- validation
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown or out of range (the message names it)."""
+
+
+Checker = Callable[[str, Any], Any]
+
+
+def _fail(path: str, value: Any, want: str) -> ConfigError:
+    return ConfigError(f"{path} = {value!r}: must be {want}")
+
+
+def _real(low: float | None = None, high: float | None = None, strict: bool = False) -> Checker:
+    parts = []
+    if low is not None:
+        parts.append(f"{'>' if strict else '>='} {low:g}")
+    if high is not None:
+        parts.append(f"<= {high:g}")
+    want = "a number" + (" " + " and ".join(parts) if parts else "")
+
+    def check(path: str, v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(float(v)):
+            raise _fail(path, v, want)
+        x = float(v)
+        if low is not None and (x <= low if strict else x < low) or high is not None and x > high:
+            raise _fail(path, v, want)
+        return x
+
+    return check
+
+
+def _integer(low: int, high: int | None = None) -> Checker:
+    want = f"an integer >= {low}" + (f" and <= {high}" if high is not None else "")
+
+    def check(path: str, v: Any) -> int:
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low or (high is not None and v > high):
+            raise _fail(path, v, want)
+        return int(v)
+
+    return check
+
+
+def _optional(inner: Checker, want: str) -> Checker:
+    def check(path: str, v: Any) -> Any:
+        if v is None:
+            return None
+        try:
+            return inner(path, v)
+        except ConfigError:
+            raise _fail(path, v, f"{want} or null (off)") from None
+
+    return check
+
+
+def _boolean(path: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise _fail(path, v, "true or false")
+    return v
+
+
+def _choice(*options: str) -> Checker:
+    def check(path: str, v: Any) -> str:
+        if v not in options:
+            raise _fail(path, v, f"one of {list(options)}")
+        return v
+
+    return check
+
+
+def _weights(n: int, low: float, strict: bool = False, per_scenario: bool = True) -> Checker:
+    """A number, n numbers, or (``per_scenario``) NUM_SCENARIOS rows of n numbers, each >= low (> low)."""
+    bound = f"{'>' if strict else '>='} {low:g}"
+    rows = f" or {NUM_SCENARIOS} lists of {n} numbers (one per scenario)" if per_scenario else ""
+    want = f"a number or a list of {n} numbers{rows}, each {bound}"
+    shapes = ((), (n,), (NUM_SCENARIOS, n)) if per_scenario else ((), (n,))
+
+    def check(path: str, v: Any) -> Any:
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            raise _fail(path, v, want) from None
+        if isinstance(v, bool) or a.shape not in shapes or not np.isfinite(a).all():
+            raise _fail(path, v, want)
+        if (a <= low).any() if strict else (a < low).any():
+            raise _fail(path, v, want)
+        return a.tolist()
+
+    return check
+
+
+def _learn(path: str, v: Any) -> list[str]:
+    from torchship.mpc import MPCParameters
+
+    parts = MPCParameters.PARTS
+    if isinstance(v, str) or not isinstance(v, Sequence) or any(p not in parts for p in v) or len(set(v)) != len(v):
+        raise _fail(path, v, f"a list of distinct names from {list(parts)}")
+    return list(v)
+
+
+_SCHEMA: dict[str, Any] = {
+    "seed": _integer(0, 2**32 - 1),
+    "missions": _integer(1),
+    "mission": {
+        "time_limit": _real(0.5),
+        "substeps": _integer(1),
+        "target_radius": _real(0.0, strict=True),
+        "time_penalty": _real(0.0),
+        "danger_distance": _real(0.0),
+    },
+    "mpc": {
+        "horizon": _integer(2),
+        "solver": _choice("piqp", "clarabel"),
+        "qp_tol": _real(0.0, 1e-3, strict=True),
+        "kkt_tol": _real(0.0, 0.1, strict=True),
+        "max_iter": _integer(1),
+    },
+    "theta": {
+        "theta_h": _weights(NUM_OBSTACLES, 0.0),
+        "state_weights": _weights(6, 0.0),
+        "input_weights": _weights(3, 0.0, strict=True),
+        "terminal_weights": _weights(6, 0.0),
+        "omega": _weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False),
+        "omega_f": _weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False),
+        "learn": _learn,
+    },
+    "optimizer": {
+        "name": _choice("sgd", "adam", "rmsprop"),
+        "lr": _real(0.0, strict=True),
+        "momentum": _real(0.0, 1.0),
+        "max_grad_norm": _optional(_real(0.0, strict=True), "a number > 0"),
+    },
+    "exploration": {
+        "kind": _choice("gaussian", "ou", "none"),
+        "sigma": _weights(3, 0.0, per_scenario=False),
+        "decay": _real(0.0, 1.0, strict=True),
+        "sigma_min": _weights(3, 0.0, per_scenario=False),
+        "time_constant": _real(0.0, strict=True),
+    },
+    "trainer": {
+        "gamma": _real(0.0, 1.0, strict=True),
+        "cost_scale": _real(0.0, strict=True),
+        "terminal_weight_scale": _real(1.0),
+        "reuse_value_solve": _boolean,
+        "record_predictions": _boolean,
+    },
+    "evaluation": {"missions": _integer(0)},
+}
+
+
+def _validate(schema: Mapping[str, Any], raw: Mapping[str, Any], defaults: Mapping[str, Any], prefix: str) -> dict:
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'} must be a table/mapping, got {type(raw).__name__}")
+    unknown = sorted(set(raw) - set(schema))
+    if unknown:
+        raise ConfigError(f"unknown config field(s) {[prefix + k for k in unknown]}; allowed: "
+                          f"{[prefix + k for k in schema]}")
+    out = {}
+    for key, check in schema.items():
+        path = prefix + key
+        value = raw.get(key, defaults[key])
+        if isinstance(check, Mapping):
+            out[key] = _validate(check, value, defaults[key], path + ".")
+        else:
+            out[key] = check(path, value)
+    return out
+
+
+def validate_config(raw: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """``raw`` merged over the defaults and checked; raises :class:`ConfigError` naming the field."""
+    cfg = _validate(_SCHEMA, raw or {}, default_config(), "")
+    ex = cfg["exploration"]
+    if np.any(np.asarray(ex["sigma_min"]) > np.max(np.asarray(ex["sigma"]))):
+        raise ConfigError(f"exploration.sigma_min = {ex['sigma_min']!r}: must be <= exploration.sigma")
+    return cfg
+
+
+def load_config(path: str | Path) -> dict[str, Any]:
+    """Read a TOML (.toml) or YAML (.yaml/.yml) file and validate it."""
+    path = Path(path)
+    text = path.read_text()
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        if sys.version_info >= (3, 11):
+            import tomllib
+        else:  # pragma: no cover
+            import tomli as tomllib
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"{path}: invalid TOML: {err}") from None
+    elif suffix in (".yaml", ".yml"):
+        try:
+            raw = yaml.safe_load(text) or {}
+        except yaml.YAMLError as err:
+            raise ConfigError(f"{path}: invalid YAML: {err}") from None
+    else:
+        raise ConfigError(f"{path}: config files must end in .toml, .yaml or .yml")
+    return validate_config(raw)
+
+
+def dump_config(cfg: Mapping[str, Any]) -> str:
+    """YAML text of a configuration (valid input for ``--config``)."""
+    class Dumper(yaml.SafeDumper):
+        pass
+
+    # tables in block style, lists (vectors, weight rows) inline
+    Dumper.add_representer(list, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True))
+    header = "# torchship-train configuration (YAML; TOML with the same tables works too)\n"
+    return header + yaml.dump(dict(cfg), Dumper=Dumper, sort_keys=False, default_flow_style=False, width=1000)
+
+
+# ---------------------------------------------------------------------- building
+def mission_seeds(seed: int, n_train: int, n_eval: int) -> tuple[list[int], list[int]]:
+    """Training and evaluation mission seeds from one seed: two independent streams (a
+    SeedSequence spawn), each prefix-stable (more missions keep the first ones); evaluation seeds
+    never repeat a training seed."""
+    train_ss, eval_ss = np.random.SeedSequence(seed).spawn(2)
+    train = [int(x) for x in train_ss.generate_state(n_train)]
+    pool = [int(x) for x in eval_ss.generate_state(n_eval + n_train)]
+    evals = [x for x in pool if x not in set(train)][:n_eval]
+    return train, evals
+
+
+def exploration_seed(seed: int) -> int:
+    return int(np.random.SeedSequence(seed).spawn(3)[2].generate_state(1)[0])
+
+
+def build_missions(cfg: Mapping[str, Any]) -> tuple[list[Mission], list[Mission]]:
+    """(training missions, evaluation missions): ``Mission.paper(seed_i, **cfg["mission"])``."""
+    train, evals = mission_seeds(cfg["seed"], cfg["missions"], cfg["evaluation"]["missions"])
+    make = lambda s: Mission.paper(s, **cfg["mission"])  # noqa: E731
+    return [make(s) for s in train], [make(s) for s in evals]
+
+
+def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
+    m, th = cfg["mpc"], cfg["theta"]
+    theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th.items() if k != "learn"}
+    theta_kwargs["learn"] = tuple(th["learn"])
+    scp = SCPSettings(kkt_tol=m["kkt_tol"], max_iter=m["max_iter"])
+    return ScenarioTreeMPC.paper(mission, horizon=m["horizon"], solver=m["solver"], qp_tol=m["qp_tol"], scp=scp,
+                                 theta_kwargs=theta_kwargs)
+
+
+def build_optimizer(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC) -> torch.optim.Optimizer:
+    o = cfg["optimizer"]
+    params = [p for p in mpc.theta.parameters() if p.requires_grad]
+    if not params:
+        raise ConfigError("theta.learn = []: nothing to learn (name at least one part)")
+    if o["name"] == "sgd":
+        return torch.optim.SGD(params, lr=o["lr"], momentum=o["momentum"])
+    if o["name"] == "rmsprop":
+        return torch.optim.RMSprop(params, lr=o["lr"], momentum=o["momentum"])
+    return torch.optim.Adam(params, lr=o["lr"])
+
+
+def build_exploration(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC, dt: float):
+    e = cfg["exploration"]
+    lo, hi, seed = mpc.vessel.a_min, mpc.vessel.a_max, exploration_seed(cfg["seed"])
+    if e["kind"] == "none":
+        return NoExploration(lo, hi, seed=seed)
+    kw = dict(decay=e["decay"], sigma_min=e["sigma_min"], seed=seed)
+    if e["kind"] == "ou":
+        return OrnsteinUhlenbeckExploration(lo, hi, e["sigma"], dt=dt, time_constant=e["time_constant"], **kw)
+    return GaussianExploration(lo, hi, e["sigma"], **kw)
+
+
+def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tuple[QLearningTrainer, list[Mission]]:
+    """The trainer on the configured training missions, and the evaluation missions."""
+    train, evals = build_missions(cfg)
+    mpc = build_mpc(cfg, train[0])
+    t = cfg["trainer"]
+    trainer = QLearningTrainer(
+        mpc, train, build_optimizer(cfg, mpc), build_exploration(cfg, mpc, train[0].dt),
+        gamma=t["gamma"], cost_scale=t["cost_scale"], max_grad_norm=cfg["optimizer"]["max_grad_norm"],
+        terminal_weight_scale=t["terminal_weight_scale"], reuse_value_solve=t["reuse_value_solve"],
+        record_predictions=t["record_predictions"], callbacks=callbacks,
+    )
+    return trainer, evals
+
+
+def tightening_clearance(mission: Mission, theta_h: Any) -> list[dict[str, float]]:
+    """Extra clearance the tightening h + theta^h <= 0 keeps on each obstacle's axes (m).
+
+    h + theta <= 0 is the inflated ellipse (radii r + r_o) scaled by sqrt(1 + theta), so on the
+    axes the ship's circle stays (r + r_o)(sqrt(1 + theta) - 1) off the obstacle.  Uses the
+    nominal scenario's theta^h (row 0 when per scenario).
+    """
+    th = np.broadcast_to(np.asarray(theta_h, dtype=float), (NUM_SCENARIOS, len(mission.obstacles)))[0]
+    out = []
+    for t, obs in zip(th, mission.obstacles):
+        grow = math.sqrt(1.0 + t) - 1.0
+        rx, ry = obs.inflated_radii.tolist()
+        out.append({"theta_h": float(t), "north_axis": rx * grow, "east_axis": ry * grow})
+    return out
+
+
+def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of ``base`` with ``override``'s entries (recursively for tables)."""
+    out = copy.deepcopy(dict(base))
+    for k, v in override.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+    return out

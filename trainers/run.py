@@ -1,0 +1,444 @@
+"""A run folder: one experiment from a configuration, written as it goes.
+
+::
+
+    OUT/
+      config.yaml              the configuration used (valid --config input)
+      summary.json             results (see make_summary)
+      metrics/steps.csv        one row per control step of every training mission
+      metrics/missions.csv     one row per training mission
+      metrics/missions.json    the same with each mission's definition and final theta
+      metrics/evaluation.json  the evaluation missions, initial and learned theta
+      records/mission_NNN.npz  per training mission: states, actions, predictions, theta_h, ...
+      records/eval_{initial,final}_NNN.npz   the same for the evaluation missions
+      checkpoints/mission_NNN.pt   after each training mission (atomic: tmp file + os.replace)
+      tb/                      TensorBoard event files
+      figures/*.png            the paper's figures (also: torchship-plot OUT)
+
+Checkpoints are taken between missions (every mission starts with a cold MPC solve), so a
+resumed run continues bit-identically; the metric files are rewritten from the records in
+the checkpoint, so they always agree with it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchship import plotting
+from torchship.environment import Mission
+from trainers.config import (
+    ConfigError,
+    build_trainer,
+    dump_config,
+    tightening_clearance,
+    validate_config,
+)
+from trainers.trainer import MissionRecord, QLearningTrainer, StepRecord
+
+__all__ = ["RunFolder", "run_experiment", "make_summary", "plot_run", "PAPER_MISSIONS"]
+
+CHECKPOINT_FORMAT = "torchship.checkpoint/1"
+PAPER_MISSIONS = (1, 3, 5, 7)  # the missions the paper's figures show
+
+
+# ---------------------------------------------------------------------- atomic files
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def _json(obj: Any) -> str:
+    def clean(x: Any) -> Any:  # JSON has no NaN/inf: write them as null
+        if isinstance(x, float):
+            return x if math.isfinite(x) else None
+        if isinstance(x, Mapping):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(obj), indent=2) + "\n"
+
+
+# ---------------------------------------------------------------------- the folder
+class RunFolder:
+    """Paths and writers of a run folder (see the module docstring)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.config = self.root / "config.yaml"
+        self.summary = self.root / "summary.json"
+        self.metrics = self.root / "metrics"
+        self.records = self.root / "records"
+        self.checkpoints = self.root / "checkpoints"
+        self.tb = self.root / "tb"
+        self.figures = self.root / "figures"
+
+    def checkpoint_path(self, missions_done: int) -> Path:
+        return self.checkpoints / f"mission_{missions_done:03d}.pt"
+
+    def latest_checkpoint(self) -> Path | None:
+        found = sorted(self.checkpoints.glob("mission_*.pt"))
+        return found[-1] if found else None
+
+    def save_checkpoint(self, state: Mapping[str, Any], missions_done: int) -> Path:
+        buf = io.BytesIO()
+        torch.save(dict(state), buf)
+        path = self.checkpoint_path(missions_done)
+        atomic_write_bytes(path, buf.getvalue())
+        return path
+
+    @staticmethod
+    def load_checkpoint(path: Path) -> dict[str, Any]:
+        state = torch.load(path, weights_only=True)
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
+        return state
+
+    def write_mission_arrays(self, rec: MissionRecord, prefix: str = "mission") -> None:
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **rec.arrays())
+        atomic_write_bytes(self.records / f"{prefix}_{rec.index + 1:03d}.npz", buf.getvalue())
+
+    def read_mission_arrays(self, number: int) -> dict[str, np.ndarray]:
+        with np.load(self.records / f"mission_{number:03d}.npz") as data:
+            return {k: data[k] for k in data.files}
+
+    def write_metrics(self, records: Sequence[MissionRecord]) -> None:
+        rows = [s.scalars() for r in records for s in r.steps]
+        atomic_write_text(self.metrics / "steps.csv", _csv(rows))
+        summaries = [r.summary() for r in records]
+        flat = [{k: v for k, v in s.items() if not isinstance(v, (dict, list))} for s in summaries]
+        for s, f in zip(summaries, flat):
+            f["solves_total"] = sum(s["solves"].values())
+            f["updates_applied"] = s["updates"].get("applied", 0)
+            f.update({f"theta_h_end_{i + 1}_{j + 1}": x for i, row in enumerate(s["theta_end"]["theta_h"])
+                      for j, x in enumerate(row)})
+        atomic_write_text(self.metrics / "missions.csv", _csv(flat))
+        atomic_write_text(self.metrics / "missions.json",
+                          _json([{**s, "mission": r.mission} for s, r in zip(summaries, records)]))
+
+
+def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
+    buf = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()})
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------------- callbacks
+class ProgressBar:
+    """A tqdm bar per mission: mission, step, J so far, last delta, theta^h range."""
+
+    def __init__(self, total: int, enabled: bool = True, label: str = "mission") -> None:
+        self.total, self.enabled, self.label, self.bar, self.J = total, enabled, label, None, 0.0
+
+    def on_mission_start(self, trainer: QLearningTrainer, index: int, mission: Mission) -> None:
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+
+        self.J = 0.0
+        self.bar = tqdm(total=mission.max_steps, desc=f"{self.label} {index + 1}/{self.total}", unit="step",
+                        dynamic_ncols=True, leave=True)
+
+    def on_step(self, trainer: QLearningTrainer, rec: StepRecord) -> None:
+        if self.bar is None:
+            return
+        self.J += rec.cost
+        th = np.asarray(rec.theta_h)
+        delta = f" delta {rec.delta:+.3g}" if math.isfinite(rec.delta) else ""
+        self.bar.set_postfix_str(f"step {rec.step} {rec.phase} J {self.J:.0f}{delta} "
+                                 f"theta_h [{th.min():.3f}, {th.max():.3f}]", refresh=False)
+        self.bar.update(1)
+
+    def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"J {rec.cost:.0f} steps {rec.num_steps} "
+                                     f"{'arrived' if rec.terminated else 'time limit'}")
+            self.bar.close()
+            self.bar = None
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+class TensorBoardLogger:
+    """Scalars per step (delta, cost, theta^h, solver) and per mission (J, steps, clearance)."""
+
+    def __init__(self, log_dir: Path, global_step: int) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        # purge_step drops events a crashed run wrote after its last checkpoint
+        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=global_step)
+        self.step = global_step
+
+    def on_step(self, trainer: QLearningTrainer, rec: StepRecord) -> None:
+        w, g = self.writer, self.step
+        w.add_scalar("step/cost", rec.cost, g)
+        if math.isfinite(rec.delta):
+            w.add_scalar("step/delta", rec.delta, g)
+        for i, row in enumerate(rec.theta_h):
+            for j, x in enumerate(row):
+                w.add_scalar(f"theta_h/scenario{i + 1}_obstacle{j + 1}", x, g)
+        w.add_scalar("solver/v_iterations", rec.v_iterations, g)
+        w.add_scalar("solver/v_time_ms", 1e3 * rec.v_time, g)
+        w.add_scalar("solver/solves", rec.solves, g)
+        w.add_scalar("step/clearance", rec.clearance, g)
+        self.step += 1
+
+    def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
+        w, n = self.writer, rec.index + 1
+        w.add_scalar("mission/J", rec.cost, n)
+        w.add_scalar("mission/steps", rec.num_steps, n)
+        w.add_scalar("mission/min_clearance", rec.min_clearance, n)
+        w.add_scalar("mission/solves_per_step", sum(rec.solves.values()) / max(rec.num_steps, 1), n)
+        w.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class Checkpointer:
+    """After each mission: its arrays, then the checkpoint, then the metric files."""
+
+    def __init__(self, folder: RunFolder, config: Mapping[str, Any], elapsed: float) -> None:
+        self.folder, self.config = folder, config
+        self.elapsed0, self.t0 = elapsed, time.perf_counter()
+
+    def elapsed(self) -> float:
+        return self.elapsed0 + time.perf_counter() - self.t0
+
+    def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
+        self.folder.write_mission_arrays(rec)
+        state = trainer.state_dict()
+        for r in state["records"]:  # the predictions live in the .npz files
+            for s in r["steps"]:
+                s["prediction"] = None
+        state.update(format=CHECKPOINT_FORMAT, config=dict(self.config), train_wall_time=self.elapsed())
+        self.folder.save_checkpoint(state, trainer.next_mission)
+        self.folder.write_metrics(trainer.records)
+
+
+# ---------------------------------------------------------------------- summary
+def make_summary(
+    config: Mapping[str, Any],
+    records: Sequence[MissionRecord],
+    eval_initial: Sequence[MissionRecord],
+    eval_final: Sequence[MissionRecord],
+    counts: Mapping[str, int],
+    wall_time: Mapping[str, float],
+) -> dict[str, Any]:
+    """summary.json: the paper's numbers and a fair evaluation.
+
+    ``improvement_paper`` = 1 - J_last / J_first over the training missions (each mission has
+    its own current and wind, so it mixes learning with the missions' difficulty);
+    ``improvement_eval`` = 1 - mean J(learned theta) / mean J(initial theta) on the same K
+    evaluation missions (own seeds) with learning and exploration off.
+    """
+    costs = [r.cost for r in records]
+    steps = sum(r.num_steps for r in records)
+    solves = {k: sum(r.solves[k] for r in records) for k in ("value", "q", "terminal")}
+    learn_steps = sum(1 for r in records for s in r.steps if s.phase == "learn")
+    term_steps = steps - learn_steps
+    learn_solves = sum(s.solves for r in records for s in r.steps if s.phase == "learn")
+    ev_i, ev_f = [r.cost for r in eval_initial], [r.cost for r in eval_final]
+    theta0 = records[0].steps[0].theta_h if records and records[0].steps else None
+
+    def mean(xs: Sequence[float]) -> float | None:
+        return float(np.mean(xs)) if xs else None
+
+    def min_clear(rs: Sequence[MissionRecord]) -> float | None:
+        return float(min(r.min_clearance for r in rs)) if rs else None
+
+    out: dict[str, Any] = {
+        "missions": len(records),
+        "mission_seeds": [r.mission["seed"] for r in records],
+        "mission_costs": costs,
+        "mission_steps": [r.num_steps for r in records],
+        "mission_arrived": [r.terminated for r in records],
+        "learning_stop_steps": [r.learning_stop_step for r in records],
+        "improvement_paper": (1.0 - costs[-1] / costs[0]) if len(costs) >= 2 else None,
+        "eval_seeds": [r.mission["seed"] for r in eval_initial],
+        "eval_cost_initial": ev_i,
+        "eval_cost_final": ev_f,
+        "eval_cost_initial_mean": mean(ev_i),
+        "eval_cost_final_mean": mean(ev_f),
+        "improvement_eval": (1.0 - float(np.mean(ev_f)) / float(np.mean(ev_i))) if ev_i and ev_f else None,
+        "eval_arrived_initial": [r.terminated for r in eval_initial],
+        "eval_arrived_final": [r.terminated for r in eval_final],
+        "solves": solves,
+        "solves_per_step": sum(solves.values()) / max(steps, 1),
+        "solves_per_learning_step": learn_solves / max(learn_steps, 1),
+        "solves_per_terminal_step": solves["terminal"] / max(term_steps, 1),
+        "solve_failures": sum(r.solve_failures for r in records),
+        "eval_solves_per_step": (sum(sum(r.solves.values()) for r in [*eval_initial, *eval_final])
+                                 / max(sum(r.num_steps for r in [*eval_initial, *eval_final]), 1)),
+        "eval_solve_failures": sum(r.solve_failures for r in [*eval_initial, *eval_final]),
+        "updates": dict(counts),
+        "collisions": sum(r.collisions for r in records),
+        "collisions_per_mission": [r.collisions for r in records],
+        "eval_collisions": {"initial": sum(r.collisions for r in eval_initial),
+                            "final": sum(r.collisions for r in eval_final)},
+        "min_clearance": min_clear(records),
+        "min_clearance_per_mission": [r.min_clearance for r in records],
+        "eval_min_clearance": {"initial": min_clear(eval_initial), "final": min_clear(eval_final)},
+        "theta_h_initial": theta0,
+        "theta_h_final": records[-1].theta_end["theta_h"] if records else None,
+        "theta_final": records[-1].theta_end if records else None,
+        "wall_time": dict(wall_time),
+    }
+    if records:
+        mission = Mission.from_dict(records[0].mission)
+        out["initial_tightening_clearance_m"] = tightening_clearance(mission, config["theta"]["theta_h"])
+        if out["theta_h_final"] is not None:
+            out["final_tightening_clearance_m"] = tightening_clearance(mission, out["theta_h_final"])
+    return out
+
+
+# ---------------------------------------------------------------------- figures
+def plot_run(root: str | Path) -> list[Path]:
+    """Draw the paper's figures (a)-(f) from a run folder's files into ``figures/``."""
+    folder = RunFolder(root)
+    missions = json.loads((folder.metrics / "missions.json").read_text())
+    if not missions:
+        raise ValueError(f"{root}: no completed training mission to plot")
+    n = len(missions)
+    chosen = [i for i in PAPER_MISSIONS if i <= n] or [1]
+    arrays = {i: folder.read_mission_arrays(i) for i in sorted(set(chosen) | {1})}
+    mission1 = Mission.from_dict(missions[0]["mission"])
+    dt = mission1.dt
+    a = arrays[1]
+    out = folder.figures
+    paths = [
+        out / "a_mission1_predictions.png",
+        out / "b_paths.png",
+        out / "c_velocities.png",
+        out / "d_thrusts.png",
+        out / "e_theta_h.png",
+        out / "f_performance.png",
+    ]
+    plotting.plot_learning_mission(mission1, a["states"], a.get("predictions"), missions[0]["learning_stop_step"],
+                                   a.get("stop_prediction"), path=paths[0])
+    label = lambda i: f"mission {i}"  # noqa: E731
+    plotting.plot_paths(mission1, {label(i): arrays[i]["states"] for i in chosen}, path=paths[1])
+    plotting.plot_velocities({label(i): arrays[i]["states"] for i in chosen}, dt, path=paths[2])
+    from torchship.vessel import CyberShip2
+
+    vessel = CyberShip2()
+    plotting.plot_thrusts({label(i): arrays[i]["actions"] for i in chosen}, dt, vessel.a_min, vessel.a_max,
+                          path=paths[3])
+    plotting.plot_theta_h({label(i): arrays[i]["theta_h"] for i in chosen}, dt, path=paths[4])
+    evaluation = None
+    ev_path = folder.metrics / "evaluation.json"
+    if ev_path.exists():
+        ev = json.loads(ev_path.read_text())
+        if ev["initial"] and ev["final"]:
+            evaluation = {"initial theta": [r["cost"] for r in ev["initial"]],
+                          "learned theta": [r["cost"] for r in ev["final"]]}
+    plotting.plot_performance([m["cost"] for m in missions], path=paths[5], evaluation=evaluation)
+    return paths
+
+
+# ---------------------------------------------------------------------- the experiment
+def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool = False,
+                   progress: bool = True, figures: bool = True) -> dict[str, Any]:
+    """Train on the configured missions, evaluate, write everything into ``out``; returns the
+    summary.  ``resume``: continue ``out``'s run from its latest checkpoint (the configuration
+    given must be the folder's, except ``missions``, which may grow)."""
+    t_start = time.perf_counter()
+    cfg = validate_config(config)
+    folder = RunFolder(out)
+    state = None
+    if resume:
+        ckpt = folder.latest_checkpoint()
+        if ckpt is not None:
+            state = folder.load_checkpoint(ckpt)
+            saved = validate_config(state["config"])
+            if {**saved, "missions": 0} != {**cfg, "missions": 0}:
+                raise ConfigError(f"{out}: the configuration differs from the one the run was started with "
+                                  "(only 'missions' may change on --resume)")
+            if cfg["missions"] < len(state["records"]):
+                raise ConfigError(f"missions = {cfg['missions']}: must be >= the {len(state['records'])} "
+                                  "missions already run")
+    elif folder.config.exists():
+        raise ConfigError(f"{out} already holds a run (config.yaml); use --resume {out} or another --out")
+    folder.root.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(folder.config, dump_config(cfg))
+
+    done_steps = sum(len(r["steps"]) for r in state["records"]) if state else 0
+    elapsed = float(state["train_wall_time"]) if state else 0.0
+    bar = ProgressBar(cfg["missions"], enabled=progress)
+    tb = TensorBoardLogger(folder.tb, done_steps)
+    ckpt_cb = Checkpointer(folder, cfg, elapsed)
+    trainer, eval_missions = build_trainer(cfg, callbacks=[bar, tb, ckpt_cb])
+    theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
+    if state is not None:
+        trainer.load_state_dict(state)
+    try:
+        trainer.train()
+    finally:
+        bar.close()
+    train_time = ckpt_cb.elapsed()
+    if not trainer.records:
+        raise RuntimeError("no training mission was run")
+    folder.write_metrics(trainer.records)  # also when resuming a finished run
+
+    t_eval = time.perf_counter()
+    k = len(eval_missions)
+    ev_initial = trainer.evaluate(eval_missions, theta_initial,
+                                  callbacks=[ProgressBar(k, progress, "evaluation, initial theta")])
+    ev_final = trainer.evaluate(eval_missions, callbacks=[ProgressBar(k, progress, "evaluation, learned theta")])
+    eval_time = time.perf_counter() - t_eval
+    for name, recs in (("initial", ev_initial), ("final", ev_final)):
+        for r in recs:
+            tb.writer.add_scalar(f"eval/J_{name}", r.cost, r.index + 1)
+            folder.write_mission_arrays(r, prefix=f"eval_{name}")
+    tb.close()
+    atomic_write_text(folder.metrics / "evaluation.json", _json({
+        "initial": [{**r.summary(), "mission": r.mission} for r in ev_initial],
+        "final": [{**r.summary(), "mission": r.mission} for r in ev_final],
+    }))
+    wall = {"train_s": train_time, "eval_s": eval_time,
+            "this_invocation_s": time.perf_counter() - t_start,
+            "train_per_mission_s": [r.wall_time for r in trainer.records]}
+    summary = make_summary(cfg, trainer.records, ev_initial, ev_final, trainer.update.counts, wall)
+    atomic_write_text(folder.summary, _json(summary))
+    if figures:
+        plot_run(folder.root)
+    return summary
+
+
+def resume_config(out: str | Path) -> dict[str, Any]:
+    """The configuration a run folder was started with."""
+    import yaml
+
+    path = RunFolder(out).config
+    if not path.exists():
+        raise ConfigError(f"{out}: no config.yaml; not a run folder")
+    return validate_config(yaml.safe_load(path.read_text()))

@@ -1,0 +1,500 @@
+r"""Q-learning over missions with the scenario-tree RMPC as function approximator (paper
+Sections "Reinforcement Learning" and "Simulation", eq. Qlearning).
+
+One learning step at state :math:`s_k` (MPC solves in brackets):
+
+1. [V] :math:`V_\theta(s_k)` gives :math:`\pi_\theta(s_k)`; the applied action is
+   :math:`a_k = \mathrm{clip}(\pi_\theta(s_k) + \text{noise})`;
+2. the plant steps to :math:`s_{k+1}` and returns :math:`L(s_k, a_k)`;
+3. [Q] :math:`Q_\theta(s_k, a_k)` (warm-started from the V solve at the same state) and
+   [V] :math:`V_\theta(s_{k+1})` (warm-started from the Q solve, shifted one stage);
+4. :math:`\delta_k = \kappa L + \gamma V_\theta(s_{k+1}) - Q_\theta(s_k, a_k)` and one guarded
+   optimiser step (:class:`torchship.rl.QLearningUpdate`: semi-gradient, projection, skip on
+   failed solves).  :math:`\kappa` (``cost_scale``, default 1 = the paper's rule) converts L's
+   unit (W per step) into the MPC's cost unit, see the constructor.
+
+The V solve of step 3 is step k+1's V solve of step 1, so a step costs **two** solves
+(``reuse_value_solve=True``, the default).  The price: the action at :math:`s_{k+1}` is the
+policy of the parameters *before* update k (one update behind); ``reuse_value_solve=False``
+re-solves V after the update (three solves per step) for the exact on-policy action.
+
+Learning on a mission stops the first time the RMPC predicts the target as its terminal state
+(the nominal scenario's :math:`x_{1,N}` within the target radius, as in the paper); from then on
+a *terminal controller* -- the same MPC without updates, with its terminal weights raised by
+``terminal_weight_scale`` -- brings the ship in, one solve per step and no exploration.
+
+Every mission starts with a cold solve, so a mission is a function of (theta, optimiser state,
+exploration state, mission) alone; checkpoints are therefore taken between missions and a
+resumed run is bit-identical to an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchship.environment import Mission, ShipEnv
+from torchship.mpc import MPCSolveWarning, QuadraticTerminalCost, ScenarioTreeMPC, Solution
+from torchship.rl import Exploration, NoExploration, QLearningUpdate
+
+__all__ = [
+    "QLearningTrainer", "StepRecord", "MissionRecord", "Callback", "clone_mpc", "reset_solver_state",
+    "theta_snapshot",
+]
+
+DTYPE = torch.float64
+
+
+# ---------------------------------------------------------------------- records
+@dataclass
+class StepRecord:
+    """One control step. ``state`` is s_k (where a_k is applied); costs are L(s_k, a_k)'s parts.
+
+    ``delta`` is NaN where no TD error was formed (terminal phase, evaluation); ``theta_h`` is
+    after this step's update.  ``prediction`` is the acting solve's scenario positions
+    [M, N+1, 2] (None when predictions are not recorded).
+    """
+
+    mission: int
+    step: int
+    time: float
+    phase: str  # "learn" | "eval" | "terminal"
+    state: list[float]
+    policy_action: list[float]
+    action: list[float]
+    cost: float
+    cost_power: float
+    cost_time: float
+    cost_obstacle: float
+    delta: float
+    update_applied: bool
+    update_skipped: str
+    grad_norm: float
+    theta_h: list[list[float]]
+    v_status: str
+    v_iterations: int
+    v_time: float
+    q_status: str
+    q_iterations: int
+    q_time: float
+    solves: int
+    clearance: float
+    collision: bool
+    prediction: list | None = None
+
+    def scalars(self) -> dict[str, Any]:
+        """Flat scalar columns (for CSV / TensorBoard)."""
+        out: dict[str, Any] = {}
+        for k, v in asdict(self).items():
+            if k == "prediction":
+                continue
+            if k == "state":
+                out.update({f"s_{n}": x for n, x in zip(("x", "y", "psi", "u", "v", "r"), v)})
+            elif k in ("action", "policy_action"):
+                out.update({f"{k}_f{i + 1}": x for i, x in enumerate(v)})
+            elif k == "theta_h":
+                out.update({f"theta_h_{i + 1}_{j + 1}": x for i, row in enumerate(v) for j, x in enumerate(row)})
+            else:
+                out[k] = v
+        return out
+
+
+@dataclass
+class MissionRecord:
+    """One mission's closed loop: summary numbers and its steps.
+
+    ``cost`` is the closed-loop performance J = sum_k L(s_k, a_k) over the whole mission
+    (learning and terminal phases).  ``final_state`` is the last state reached.
+    """
+
+    index: int
+    kind: str  # "train" | "eval"
+    mission: dict[str, Any]
+    steps: list[StepRecord]
+    final_state: list[float]
+    cost: float
+    terminated: bool
+    truncated: bool
+    collisions: int
+    min_clearance: float
+    learning_stop_step: int | None
+    stop_prediction: list | None
+    theta_end: dict[str, Any]
+    solves: dict[str, int]
+    solve_failures: int
+    updates: dict[str, int]
+    wall_time: float
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.steps)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready numbers (no per-step data)."""
+        n = max(self.num_steps, 1)
+        return {
+            "index": self.index, "kind": self.kind, "seed": self.mission["seed"], "cost": self.cost,
+            "steps": self.num_steps, "terminated": self.terminated, "truncated": self.truncated,
+            "collisions": self.collisions, "min_clearance": self.min_clearance,
+            "learning_stop_step": self.learning_stop_step, "solves": dict(self.solves),
+            "solves_per_step": sum(self.solves.values()) / n, "solve_failures": self.solve_failures,
+            "updates": dict(self.updates), "theta_end": self.theta_end, "final_state": self.final_state,
+            "wall_time": self.wall_time,
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Stacked per-step arrays (states include the final one: [T+1, 6])."""
+        st = self.steps
+        out = {
+            "states": np.array([s.state for s in st] + [self.final_state], dtype=float).reshape(-1, 6),
+            "actions": np.array([s.action for s in st], dtype=float).reshape(-1, 3),
+            "policy_actions": np.array([s.policy_action for s in st], dtype=float).reshape(-1, 3),
+            "time": np.array([s.time for s in st], dtype=float),
+            "cost": np.array([s.cost for s in st], dtype=float),
+            "delta": np.array([s.delta for s in st], dtype=float),
+            "theta_h": np.array([s.theta_h for s in st], dtype=float),
+            "phase": np.array([s.phase for s in st]),
+        }
+        if st and st[0].prediction is not None:
+            out["predictions"] = np.array([s.prediction for s in st], dtype=float)
+        if self.stop_prediction is not None:
+            out["stop_prediction"] = np.array(self.stop_prediction, dtype=float)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> MissionRecord:
+        d = dict(d)
+        d["steps"] = [StepRecord(**s) for s in d["steps"]]
+        return cls(**d)
+
+
+class Callback(Protocol):
+    """Optional hooks; any subset of these methods may be defined."""
+
+    def on_mission_start(self, trainer: QLearningTrainer, index: int, mission: Mission) -> None: ...
+    def on_step(self, trainer: QLearningTrainer, record: StepRecord) -> None: ...
+    def on_mission_end(self, trainer: QLearningTrainer, record: MissionRecord) -> None: ...
+
+
+# ---------------------------------------------------------------------- MPC helpers
+def clone_mpc(mpc: ScenarioTreeMPC, theta_state: Mapping[str, Tensor] | None = None) -> ScenarioTreeMPC:
+    """A new MPC with the same model, tree, obstacles, solver settings and a *copy* of theta
+    (optionally loaded from ``theta_state``); it has its own warm-start memory and QP solvers."""
+    theta = copy.deepcopy(mpc.theta)
+    if theta_state is not None:
+        theta.load_state_dict(theta_state)
+    return ScenarioTreeMPC(mpc.vessel, mpc.tree, mpc.obstacles, mpc.x_ref, dt=mpc.dt, theta=theta,
+                           solver=mpc.solver, qp_tol=mpc.qp_tol, scp=mpc.settings)
+
+
+def reset_solver_state(mpc: ScenarioTreeMPC) -> None:
+    """Make the next solve independent of every earlier one: no warm start and fresh QP solver
+    objects (PIQP's ``update`` after a history differs from a fresh ``setup`` in the last bits).
+    A mission starting from here is a function of theta alone, which is what makes a resumed
+    run bit-identical."""
+    mpc.reset()
+
+
+@torch.no_grad()
+def _sync_terminal(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale: float) -> None:
+    term.theta.load_state_dict(mpc.theta.state_dict())
+    if scale != 1.0 and isinstance(term.theta.terminal_cost, QuadraticTerminalCost):
+        term.theta.terminal_cost.weights.mul_(scale)
+
+
+def theta_snapshot(theta: torch.nn.Module) -> dict[str, Any]:
+    """All of theta as nested lists, named as in ``theta.named_parameters()``."""
+    return {name: p.detach().tolist() for name, p in theta.named_parameters()}
+
+
+def _check_compatible(mpc: ScenarioTreeMPC, mission: Mission, index: int) -> None:
+    """The MPC is built for one target and one set of obstacles: missions must share them."""
+    if not torch.equal(mpc.x_ref[:2], mission.target):
+        raise ValueError(f"missions[{index}].target {mission.target.tolist()} differs from the MPC's "
+                         f"x_ref {mpc.x_ref[:2].tolist()}")
+    if list(mpc.obstacles) != list(mission.obstacles):
+        raise ValueError(f"missions[{index}] has other obstacles than the MPC")
+    if abs(mpc.dt - mission.dt) > 1e-12:
+        raise ValueError(f"missions[{index}].dt = {mission.dt} differs from the MPC's dt = {mpc.dt}")
+
+
+# ---------------------------------------------------------------------- the trainer
+class QLearningTrainer:
+    """Q-learning of the MPC's theta over a list of missions (see the module docstring).
+
+    Args:
+        mpc: the learning MPC (its ``theta`` is what the optimiser updates).
+        missions: the training missions, run in order (same target and obstacles as ``mpc``).
+        optimizer: a ``torch.optim`` optimiser over (part of) ``mpc.theta``.
+        exploration: noise on the policy (:mod:`torchship.rl.exploration`); None for none.
+        gamma: the MDP discount in (0, 1] (paper: 1).
+        cost_scale: kappa > 0 in delta = kappa L + gamma V(s+) - Q: the unit of L (W per step)
+            in the MPC's cost units.  A positive factor on L leaves the RL problem's optimal
+            policy unchanged (it scales Q* and V*), so it only says which Q_theta the MPC's
+            cost scale can fit; J is always reported in L's own units.
+        max_grad_norm: gradient-norm clipping (> 0), or None.
+        terminal_weight_scale: factor (>= 1) on the terminal controller's quadratic terminal
+            weights; 1 gives the plain learned MPC.
+        reuse_value_solve: V(s+) of the TD error is also the next step's acting solve (two solves
+            per step); False re-solves V after each update (three).
+        record_predictions: keep each step's predicted scenario positions (for the figures).
+        callbacks: objects with any of ``on_mission_start``, ``on_step``, ``on_mission_end``.
+
+    Attributes:
+        records: completed training missions (:class:`MissionRecord`), in order.
+        update: the :class:`~torchship.rl.QLearningUpdate` (its ``counts`` are the skip counts).
+    """
+
+    def __init__(
+        self,
+        mpc: ScenarioTreeMPC,
+        missions: Sequence[Mission],
+        optimizer: torch.optim.Optimizer,
+        exploration: Exploration | None = None,
+        *,
+        gamma: float = 1.0,
+        cost_scale: float = 1.0,
+        max_grad_norm: float | None = None,
+        terminal_weight_scale: float = 10.0,
+        reuse_value_solve: bool = True,
+        record_predictions: bool = True,
+        callbacks: Sequence[Any] = (),
+    ) -> None:
+        if not isinstance(mpc, ScenarioTreeMPC):
+            raise ValueError(f"mpc must be a ScenarioTreeMPC, got {type(mpc).__name__}")
+        missions = list(missions)
+        for i, m in enumerate(missions):
+            if not isinstance(m, Mission):
+                raise ValueError(f"missions[{i}] must be a Mission, got {type(m).__name__}")
+            _check_compatible(mpc, m, i)
+        if not (math.isfinite(cost_scale) and cost_scale > 0):
+            raise ValueError(f"cost_scale must be > 0, got {cost_scale}")
+        if not (math.isfinite(terminal_weight_scale) and terminal_weight_scale >= 1.0):
+            raise ValueError(f"terminal_weight_scale must be >= 1, got {terminal_weight_scale}")
+        self.mpc, self.missions = mpc, missions
+        self.optimizer = optimizer
+        lo, hi = mpc.vessel.a_min, mpc.vessel.a_max
+        self.exploration = exploration if exploration is not None else NoExploration(lo, hi)
+        self.update = QLearningUpdate(optimizer, project=mpc.theta.project_, gamma=gamma, max_grad_norm=max_grad_norm)
+        self.cost_scale = float(cost_scale)
+        self.terminal_weight_scale = float(terminal_weight_scale)
+        self.reuse_value_solve = bool(reuse_value_solve)
+        self.record_predictions = bool(record_predictions)
+        self.callbacks = list(callbacks)
+        self.terminal = clone_mpc(mpc)  # its theta is synchronised at each hand-over
+        self.env_state: dict[str, Any] | None = None
+        self.records: list[MissionRecord] = []
+        self._solves: dict[str, int] = {}
+        self._failures = 0
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def next_mission(self) -> int:
+        """Index of the next training mission to run."""
+        return len(self.records)
+
+    @property
+    def done(self) -> bool:
+        return self.next_mission >= len(self.missions)
+
+    def train(self, max_missions: int | None = None) -> list[MissionRecord]:
+        """Run the remaining training missions (at most ``max_missions``); returns their records."""
+        out = []
+        while not self.done and (max_missions is None or len(out) < max_missions):
+            out.append(self.run_mission())
+        return out
+
+    def run_mission(self) -> MissionRecord:
+        """Run (and learn on) the next training mission; appends and returns its record."""
+        if self.done:
+            raise RuntimeError("all training missions have been run")
+        index = self.next_mission
+        rec = self._rollout(self.mpc, self.terminal, self.missions[index], index, "train", learn=True,
+                            exploration=self.exploration, record_predictions=self.record_predictions,
+                            callbacks=self.callbacks)
+        self.records.append(rec)
+        self._emit("on_mission_end", rec)
+        return rec
+
+    def evaluate(self, missions: Sequence[Mission], theta_state: Mapping[str, Tensor] | None = None,
+                 record_predictions: bool = False, callbacks: Sequence[Any] = ()) -> list[MissionRecord]:
+        """Closed loop with learning and exploration off, on fresh copies of the MPC with
+        ``theta_state`` (default: the current theta); same hand-over to the terminal controller.
+        ``callbacks`` (not the trainer's) see these missions."""
+        mpc = clone_mpc(self.mpc, theta_state)
+        term = clone_mpc(mpc)
+        out = []
+        for i, m in enumerate(missions):
+            _check_compatible(self.mpc, m, i)
+            rec = self._rollout(mpc, term, m, i, "eval", learn=False, exploration=None,
+                                record_predictions=record_predictions, callbacks=callbacks)
+            self._emit("on_mission_end", rec, callbacks=callbacks)
+            out.append(rec)
+        return out
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        """theta, optimiser, exploration (RNG included), update counters, the records so far and
+        torch's global RNG: everything a bit-identical resume between missions needs.  ``env``
+        is where the last mission's plant and wind ended (for inspection: the next mission's
+        env is reset from its own seed)."""
+        return {
+            "env": self.env_state,
+            "theta": {k: v.detach().clone() for k, v in self.mpc.theta.state_dict().items()},
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "exploration": self.exploration.state_dict(),
+            "update": self.update.state_dict(),
+            "records": [r.to_dict() for r in self.records],
+            "missions": [m.to_dict() for m in self.missions[: self.next_mission]],
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`; the completed missions must be this trainer's first ones."""
+        done = [Mission.from_dict(m) for m in state["missions"]]
+        if len(done) > len(self.missions) or any(a != b for a, b in zip(done, self.missions)):
+            raise ValueError("the checkpoint's completed missions are not this trainer's first missions")
+        with torch.no_grad():
+            self.mpc.theta.load_state_dict(state["theta"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.exploration.load_state_dict(state["exploration"])
+        self.update.load_state_dict(state["update"])
+        self.records = [MissionRecord.from_dict(r) for r in state["records"]]
+        self.env_state = state.get("env")
+        torch.set_rng_state(state["torch_rng"])
+
+    # ------------------------------------------------------------------ internals
+    def _emit(self, hook: str, *args: Any, callbacks: Sequence[Any] | None = None) -> None:
+        for cb in self.callbacks if callbacks is None else callbacks:
+            fn = getattr(cb, hook, None)
+            if fn is not None:
+                fn(self, *args)
+
+    def _solve(self, mpc: ScenarioTreeMPC, state: Tensor, action: Tensor | None = None,
+               warm_start: Any = "auto", kind: str = "value") -> Solution:
+        """One solve, counted under ``kind`` (failures too).  ``"auto"`` is the MPC's own warm
+        start: the previous converged solve of this MPC, shifted; cold after a failed one.
+        (Passing the last converged Solution instead was measured worse: without multipliers
+        the first SQP steps overshoot and failures cascade.)"""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", MPCSolveWarning)
+            sol = mpc.value(state, warm_start) if action is None else mpc.q_value(state, action, warm_start)
+        self._solves[kind] += 1
+        self._failures += not sol.ok
+        return sol
+
+    def _act(self, sol: Solution, fallback: Tensor) -> Tensor:
+        """pi(s) from a solve; a failed solve's last iterate is used if it is finite (the env
+        needs an action every step), else the fallback (the previous plan's next input)."""
+        a = sol.action.detach()
+        if not bool(torch.isfinite(a).all()):
+            a = fallback
+        lo, hi = self.mpc.vessel.a_min, self.mpc.vessel.a_max
+        return torch.minimum(torch.maximum(a, lo), hi)
+
+    def _rollout(self, mpc: ScenarioTreeMPC, term: ScenarioTreeMPC, mission: Mission, index: int, kind: str,
+                 *, learn: bool, exploration: Exploration | None, record_predictions: bool,
+                 callbacks: Sequence[Any]) -> MissionRecord:
+        t_start = time.perf_counter()
+        self._emit("on_mission_start", index, mission, callbacks=callbacks)
+        env = ShipEnv(mission)
+        env.reset()
+        if exploration is not None:
+            exploration.reset()
+        self._solves = {"value": 0, "q": 0, "terminal": 0}
+        self._failures = 0
+        reset_solver_state(mpc)
+        reset_solver_state(term)
+        counts_before = dict(self.update.counts)
+        steps: list[StepRecord] = []
+        phase = "learn" if learn else "eval"
+        stop_step, stop_prediction = None, None
+        J, collisions, min_clear = 0.0, 0, math.inf
+        nan = math.nan
+        terminated = truncated = False
+        s = env.state
+        v = self._solve(mpc, s, warm_start=None)  # cold: nothing carries over from another mission
+        fallback = 0.5 * (mpc.vessel.a_min + mpc.vessel.a_max)
+        k = 0
+        while not (terminated or truncated):
+            solves_before = sum(self._solves.values()) if k else 0
+            # hand-over: the RMPC predicts the target as its terminal state
+            if phase != "terminal" and v.ok and self._predicts_target(v, mission):
+                stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
+                phase = "terminal"
+                _sync_terminal(term, mpc, self.terminal_weight_scale)
+                v = self._solve(term, s, warm_start=v, kind="terminal")
+            ctrl = term if phase == "terminal" else mpc
+            solve_kind = "terminal" if phase == "terminal" else "value"
+            pi = self._act(v, fallback)
+            a = exploration(pi) if (phase == "learn" and exploration is not None) else pi
+            _, _, terminated, truncated, info = env.step(a)
+            s_next = env.state
+            cost = info["cost"]
+            delta, applied, skipped, gnorm = nan, False, "", nan
+            q_status, q_iters, q_time = "", 0, 0.0
+            v_status, v_iters, v_time = v.status, v.iterations, v.timings.get("total", nan)
+            prediction = v.states[..., :2].detach().tolist() if record_predictions else None
+            next_plan = v.inputs[0, 1].detach() if v.inputs.shape[1] > 1 else pi
+            v_next = None
+            if phase == "learn":
+                q = self._solve(mpc, s, a, kind="q")
+                q_status, q_iters, q_time = q.status, q.iterations, q.timings.get("total", nan)
+                ok = q.ok
+                if not terminated:  # on the target set V(s+) = 0: no solve needed
+                    v_next = self._solve(mpc, s_next)
+                    ok = ok and v_next.ok
+                res = self.update(self.cost_scale * cost["total"], q.value, 0.0 if v_next is None else v_next.value,
+                                  ok=ok, terminal=terminated)
+                delta, applied, skipped, gnorm = res.delta, res.applied, res.skipped or "", res.grad_norm
+                if v_next is not None and not self.reuse_value_solve and not truncated:
+                    v_next = self._solve(mpc, s_next)  # the updated theta's own policy
+            elif not (terminated or truncated):
+                v_next = self._solve(ctrl, s_next, kind=solve_kind)
+            J += cost["total"]
+            collisions += int(info["collision"])
+            min_clear = min(min_clear, float(info["clearance"]))
+            rec = StepRecord(
+                mission=index, step=k, time=k * mission.dt, phase=phase, state=s.tolist(),
+                policy_action=pi.tolist(), action=a.tolist(), cost=cost["total"], cost_power=cost["power"],
+                cost_time=cost["time"], cost_obstacle=cost["obstacle"], delta=delta, update_applied=applied,
+                update_skipped=skipped, grad_norm=gnorm, theta_h=mpc.theta.theta_h.detach().tolist(),
+                v_status=v_status, v_iterations=int(v_iters), v_time=float(v_time), q_status=q_status,
+                q_iterations=int(q_iters), q_time=float(q_time),
+                solves=sum(self._solves.values()) - solves_before,
+                clearance=float(info["clearance"]), collision=bool(info["collision"]), prediction=prediction,
+            )
+            steps.append(rec)
+            self._emit("on_step", rec, callbacks=callbacks)
+            s = s_next
+            if v_next is not None:
+                v, fallback = v_next, next_plan
+            k += 1
+        counts = {key: self.update.counts[key] - counts_before[key] for key in self.update.counts}
+        if kind == "train":
+            self.env_state = env.get_state()
+        return MissionRecord(
+            index=index, kind=kind, mission=mission.to_dict(), steps=steps, final_state=s.tolist(), cost=J,
+            terminated=bool(terminated), truncated=bool(truncated), collisions=collisions, min_clearance=min_clear,
+            learning_stop_step=stop_step, stop_prediction=stop_prediction, theta_end=theta_snapshot(mpc.theta),
+            solves=dict(self._solves), solve_failures=self._failures, updates=counts if learn else {},
+            wall_time=time.perf_counter() - t_start,
+        )
+
+    @staticmethod
+    def _predicts_target(sol: Solution, mission: Mission) -> bool:
+        """The nominal scenario's terminal position lies within the target radius."""
+        p = sol.states[0, -1, :2].detach()
+        return float(torch.linalg.vector_norm(p - mission.target)) < mission.target_radius
