@@ -75,6 +75,31 @@ def test_warm_and_cold_start_reach_the_same_optimum(mpc):
     assert (warm.states - cold2.states).abs().max() < 1e-6
 
 
+def central_difference(f, p, idx, h):
+    """Fourth-order central difference of the scalar f() in entry idx of parameter p.
+
+    f must solve and assert convergence itself; p is restored afterwards.
+    """
+    base = p.detach().reshape(-1)[idx].item()
+    values = {}
+    for k in (-2, -1, 1, 2):
+        with torch.no_grad():
+            p.view(-1)[idx] = base + k * h
+        values[k] = f()
+    with torch.no_grad():
+        p.view(-1)[idx] = base
+    return (8 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12 * h)
+
+
+def _converged_value(solve, of=lambda sol: sol.value):
+    def f():
+        sol = solve()
+        assert sol.status == "converged"
+        return float(of(sol).detach())
+
+    return f
+
+
 def _flat_params(mpc):
     return [p for p in mpc.parameters() if p.requires_grad]
 
@@ -113,16 +138,7 @@ def test_value_gradient_matches_finite_differences(mpc, state, action):
             h = 1e-3 * max(abs(base), 1e-2)
             if base - 2 * h < 0:  # stay inside the feasible set of theta
                 continue
-            values = {}
-            for k in (-2, -1, 1, 2):
-                with torch.no_grad():
-                    p.view(-1)[idx] = base + k * h
-                sp = solve()
-                assert sp.status == "converged"
-                values[k] = float(sp.value.detach())
-            with torch.no_grad():
-                p.view(-1)[idx] = base
-            fd = (8 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12 * h)
+            fd = central_difference(_converged_value(solve), p, idx, h)
             an = float(g.reshape(-1)[idx])
             assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
             checked += 1
@@ -153,18 +169,7 @@ def test_neural_terminal_cost_gradient():
     w = net[2].weight
     g = torch.autograd.grad(sol.value, w)[0]
     for idx in (0, 3, 7):
-        base = w.detach().view(-1)[idx].item()
-        h = 1e-4
-        values = {}
-        for k in (-2, -1, 1, 2):
-            with torch.no_grad():
-                w.view(-1)[idx] = base + k * h
-            sp = mpc.value(START)
-            assert sp.status == "converged"
-            values[k] = float(sp.value.detach())
-        with torch.no_grad():
-            w.view(-1)[idx] = base
-        fd = (8 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12 * h)
+        fd = central_difference(_converged_value(lambda: mpc.value(START)), w, idx, 1e-4)
         assert abs(float(g.view(-1)[idx]) - fd) <= 1e-6 * max(1.0, abs(fd))
 
 
@@ -234,18 +239,10 @@ def test_solution_sensitivities_match_finite_differences(mpc, state):
             if base <= 0:  # zero weights sit on the boundary of theta's feasible set
                 continue
             h = 1e-3 * base  # relative: weights span 1e-4 .. 1e3
-            values = {}
-            for k in (-2, -1, 1, 2):
-                with torch.no_grad():
-                    p.view(-1)[idx] = base + k * h
-                sp = mpc.value(state)
-                assert sp.status == "converged"
-                values[k] = float(loss(sp).detach())
-            with torch.no_grad():
-                p.view(-1)[idx] = base
+            d_loss = central_difference(_converged_value(lambda: mpc.value(state), of=loss), p, idx, h)
             # compare d loss / d log(theta_i) = theta_i d loss / d theta_i: the unit in which
             # a 1e-4 weight and a 1e3 slack weight are alike (and FD noise is 1e-11 / 1e-3)
-            fd = base * (8 * (values[1] - values[-1]) - (values[2] - values[-2])) / (12 * h)
+            fd = base * d_loss
             an = base * float(g.reshape(-1)[idx])
             assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
             checked += 1
