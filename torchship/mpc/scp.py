@@ -152,23 +152,27 @@ class SCPProblem:
         """f(x_{k,i}, u_{k,i}) for every dynamics row."""
         sub = self.sub
         Up = U[self.node_of_row] * self.mask_row
-        return self.mpc.vessel.step(X[sub.prev], Up, self.mpc.dt)
+        return torch.from_numpy(self.mpc.vessel.step_np(X[sub.prev].numpy(), Up.numpy(), self.mpc.dt))
 
     def linearise(self, X: Tensor, U: Tensor, duals: QPResult | None = None, exact: bool = False) -> _Linearisation:
         """Dynamics, obstacles and terminal cost to first order at (X, U) -- and, in exact
         mode with multipliers, the Lagrangian's curvature from the same RK4 pass."""
         sub = self.sub
-        Up = U[self.node_of_row] * self.mask_row
-        H = pos_diag = None
-        if exact and duals is not None:
-            lam = torch.as_tensor(duals.lam_dyn)
-            F, A, B, H = self.mpc.vessel.step_derivatives(X[sub.prev], Up, self.mpc.dt, lam)
+        Up = (U[self.node_of_row] * self.mask_row).numpy()
+        curvature = exact and duals is not None
+        # numpy on the hot path: the same vessel code, ~3x cheaper than torch on 60 rows
+        F, A, B, H = (
+            torch.from_numpy(t) if t is not None else None
+            for t in self.mpc.vessel.step_derivatives_np(
+                X[sub.prev].numpy(), Up, self.mpc.dt, np.asarray(duals.lam_dyn) if curvature else None
+            )
+        )
+        pos_diag = None
+        if curvature:
             # sign: the Lagrangian has +lam^T (x_+ - F); d(u*mask)/du scales the thrust rows
             scale = torch.cat((torch.ones_like(X[sub.prev]), self.mask_row), dim=1)
             H = -H * scale[:, :, None] * scale[:, None, :]
             pos_diag = self.obstacle_curvature(duals)
-        else:
-            F, A, B = self.mpc.vessel.step_jacobian(X[sub.prev], Up, self.mpc.dt)
         B = B * self.mask_row[:, None, :]
         h, dh = self.mpc.obstacle_h_and_grad(X[:, :2])
         Vf, dVf, d2Vf = self.mpc.theta.terminal_cost.quadratic_model(X[sub.terminal])

@@ -33,6 +33,7 @@ from __future__ import annotations
 import numbers
 from typing import Protocol, Union, runtime_checkable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -113,16 +114,27 @@ class CyberShip2:
         self.a_max = torch.tensor(p.a_max, dtype=DTYPE)
         # M^-1 T: the input matrix of the accelerations, constant for this model
         self._accel_per_thrust = self.mass_inv @ self.allocation
+        # numpy twins of the constants: the SQP's derivative passes run the same code on numpy
+        # arrays of 60 rows, where an elementwise op costs ~0.7 us against torch's ~3.5 us
+        self._np = {"mass_inv": self.mass_inv.numpy(), "accel_per_thrust": self._accel_per_thrust.numpy()}
+        self._np_allocation_T = self.allocation.numpy().T
 
     def __repr__(self) -> str:
         return f"CyberShip2({self.params!r}, abs_smoothing={self.abs_smoothing})"
 
+    def _xp(self, x):
+        """(array namespace, constants) for a torch tensor or a numpy array."""
+        if isinstance(x, np.ndarray):
+            return np, self._np
+        return torch, {"mass_inv": self.mass_inv, "accel_per_thrust": self._accel_per_thrust}
+
     def _abs(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """|z| (or its smoothing) with its first and second derivatives."""
+        """|z| (or its smoothing) with its first and second derivatives (torch or numpy)."""
+        xp = np if isinstance(z, np.ndarray) else torch
         eps = self.abs_smoothing
         if eps == 0.0:
-            return z.abs(), torch.sign(z), torch.zeros_like(z)
-        root = torch.sqrt(z * z + eps * eps)
+            return xp.abs(z), xp.sign(z), xp.zeros_like(z)
+        root = xp.sqrt(z * z + eps * eps)
         return root - eps, z / root, (eps * eps) / (root * root * root)
 
     # ------------------------------------------------------------------ allocation (eq. tau)
@@ -240,12 +252,14 @@ class CyberShip2:
         B = torch.cat((torch.zeros_like(B), B), dim=-2)
         return f, A, B
 
-    def _f_and_A(self, state: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
-        """f(s, tau) and df/ds for the no-current model, sharing every intermediate."""
+    def _f_and_A(self, state: Tensor, tau: Tensor, jac: bool = True) -> tuple[Tensor, Tensor | None]:
+        """f(s, tau) and (if ``jac``) df/ds for the no-current model, sharing every
+        intermediate; the same code runs on torch tensors and on numpy arrays."""
+        xp, const = self._xp(state)
         p = self.params
         psi = state[..., 2]
         u, v, r = state[..., 3], state[..., 4], state[..., 5]
-        c, s = torch.cos(psi), torch.sin(psi)
+        c, s = xp.cos(psi), xp.sin(psi)
         (au, su, _), (av, sv, _), (ar, sr, _) = self._abs(u), self._abs(v), self._abs(r)
         m, a = p.m, 0.5 * (p.N_vdot + p.Y_rdot)
         d11 = p.X_u + p.X_uu * au + p.X_uuu * u * u
@@ -255,14 +269,18 @@ class CyberShip2:
         d33 = p.N_r + p.N_vr * av + p.N_rr * ar
         c13 = p.Y_vdot * v + a * r
         c23 = -p.X_udot * u
-        n = torch.stack(
+        n = xp.stack(
             (
                 -m * (p.x_g * r + v) * r + c13 * r - d11 * u,
                 m * u * r + c23 * r - (d22 * v + d23 * r),
                 m * p.x_g * u * r - c13 * u - c23 * v - (d32 * v + d33 * r),
             ),
-            dim=-1,
+            axis=-1,
         )
+        nu_dot = (tau - n) @ const["mass_inv"].T
+        f = xp.concatenate((xp.stack((c * u - s * v, s * u + c * v, r), axis=-1), nu_dot), axis=-1)
+        if not jac:
+            return f, None
         mu = m - p.X_udot
         # d(d22 v + d23 r)/dv etc.: the |.| terms differentiate to A'(z) (sign(z) when exact)
         dT2v = d22 + (p.Y_vv * v + p.Y_vr * r) * sv
@@ -270,7 +288,7 @@ class CyberShip2:
         dT3v = d32 + (p.N_vv * v + p.N_vr * r) * sv
         dT3r = d33 + (p.N_rv * v + p.N_rr * r) * sr
         # dn/dnu, row by row (d/du, d/dv, d/dr)
-        dn = torch.stack(
+        dn = xp.stack(
             (
                 -(d11 + p.X_uu * u * su + 2 * p.X_uuu * u * u),
                 (p.Y_vdot - m) * r,
@@ -282,22 +300,19 @@ class CyberShip2:
                 (p.X_udot - p.Y_vdot) * u - dT3v,
                 (m * p.x_g - a) * u - dT3r,
             ),
-            dim=-1,
+            axis=-1,
         ).reshape(*u.shape, 3, 3)
-        nu_dot = (tau - n) @ self.mass_inv.T
-        f = torch.stack((c * u - s * v, s * u + c * v, r), dim=-1)
-        f = torch.cat((f, nu_dot), dim=-1)
-        zero, one = torch.zeros_like(u), torch.ones_like(u)
-        kin = torch.stack(
+        zero, one = xp.zeros_like(u), xp.ones_like(u)
+        kin = xp.stack(
             (
                 zero, zero, -s * u - c * v, c, -s, zero,
                 zero, zero, c * u - s * v, s, c, zero,
                 zero, zero, zero, zero, zero, one,
             ),
-            dim=-1,
+            axis=-1,
         ).reshape(*u.shape, 3, 6)
-        dyn = torch.cat((torch.zeros_like(dn), -self.mass_inv @ dn), dim=-1)
-        return f, torch.cat((kin, dyn), dim=-2)
+        dyn = xp.concatenate((xp.zeros_like(dn), -const["mass_inv"] @ dn), axis=-1)
+        return f, xp.concatenate((kin, dyn), axis=-2)
 
     def dynamics_hessian(self, state: Tensor, weights: Tensor, compact: bool = False) -> Tensor:
         """sum_r weights_r * d2 f_r / d(s, a)^2  [..., 9, 9] without current, analytic
@@ -307,15 +322,21 @@ class CyberShip2:
         dt times this as the curvature of the RK4 step in its Lagrangian Hessian.  Second
         derivatives of |z| at 0 (Dirac terms) are dropped.
         """
-        state = _as_tensor(state, "state", 6)
-        lam = _as_tensor(weights, "weights", 6)
+        if not isinstance(state, np.ndarray):
+            state = _as_tensor(state, "state", 6)
+            weights = _as_tensor(weights, "weights", 6)
+        return self._hessian_block(state, weights, compact)
+
+    def _hessian_block(self, state, lam, compact: bool):
+        """dynamics_hessian's body, on torch tensors or numpy arrays alike."""
+        xp, const = self._xp(state)
         p = self.params
         psi, u, v, r = state[..., 2], state[..., 3], state[..., 4], state[..., 5]
-        c, s = torch.cos(psi), torch.sin(psi)
+        c, s = xp.cos(psi), xp.sin(psi)
         l1, l2 = lam[..., 0], lam[..., 1]
         # d2/dnu2 of mu^T(tau - n), mu = M^-T lam_nu
-        mu = lam[..., 3:] @ self.mass_inv
-        m1, m2, m3 = mu.unbind(-1)
+        mu = lam[..., 3:] @ const["mass_inv"]
+        m1, m2, m3 = mu[..., 0], mu[..., 1], mu[..., 2]
         (_, su, ssu), (_, sv, ssv), (_, sr, ssr) = self._abs(u), self._abs(v), self._abs(r)
         m, a = p.m, 0.5 * (p.N_vdot + p.Y_rdot)
         # Hessians of n1, n2, n3 (entries uu, uv, ur, vv, vr, rr); T = d_22 v + d_23 r etc.
@@ -336,15 +357,15 @@ class CyberShip2:
         hpp = l1 * (-c * u + s * v) + l2 * (-s * u - c * v)
         hpu = -l1 * s + l2 * c
         hpv = -l1 * c - l2 * s
-        zero = torch.zeros_like(psi)
+        zero = xp.zeros_like(psi)
         huu, huv, hur, hvv, hvr, hrr = (t + zero for t in (huu, huv, hur, hvv, hvr, hrr))
         # the (psi, u, v, r) block, the only non-zero one; one stack keeps this to a few kernels
-        H4 = torch.stack(
-            (hpp, hpu, hpv, zero, hpu, huu, huv, hur, hpv, huv, hvv, hvr, zero, hur, hvr, hrr), dim=-1
+        H4 = xp.stack(
+            (hpp, hpu, hpv, zero, hpu, huu, huv, hur, hpv, huv, hvv, hvr, zero, hur, hvr, hrr), axis=-1
         ).reshape(*psi.shape, 4, 4)
         if compact:
             return H4
-        H = torch.zeros(*psi.shape, 9, 9, dtype=DTYPE)
+        H = np.zeros((*psi.shape, 9, 9)) if xp is np else torch.zeros(*psi.shape, 9, 9, dtype=DTYPE)
         H[..., 2:6, 2:6] = H4
         return H
 
@@ -412,6 +433,25 @@ class CyberShip2:
         nxt, T, H = self._rk4_derivatives(state, tau, torch.ones(3, dtype=DTYPE), dt, None, w)
         return nxt, T[..., :6], T[..., 6:], H
 
+    def step_derivatives_np(
+        self, state: np.ndarray, thrust: np.ndarray, dt: float, weights: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`step_derivatives` (and :meth:`step_jacobian` when ``weights`` is None) on
+        numpy float64 arrays [n, 6], [n, 3]: no validation, no autograd -- the SQP's inner
+        loop, where torch's per-operation overhead on 60-row tensors dominated (measured)."""
+        tau = thrust @ self._np_allocation_T
+        nxt, T, H = self._rk4_derivatives(state, tau, np.ones(3), dt, None, weights)
+        return nxt, T[..., :6], T[..., 6:], H
+
+    def step_np(self, state: np.ndarray, thrust: np.ndarray, dt: float) -> np.ndarray:
+        """One RK4 step of the no-current, no-wind model on numpy arrays (unvalidated)."""
+        tau = thrust @ self._np_allocation_T
+        k1, _ = self._f_and_A(state, tau, jac=False)
+        k2, _ = self._f_and_A(state + 0.5 * dt * k1, tau, jac=False)
+        k3, _ = self._f_and_A(state + 0.5 * dt * k2, tau, jac=False)
+        k4, _ = self._f_and_A(state + dt * k3, tau, jac=False)
+        return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
     def _rk4_derivatives(
         self, state: Tensor, tau: Tensor, mask: Tensor, h: float, T: Tensor | None, weights: Tensor | None = None
     ) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -422,12 +462,14 @@ class CyberShip2:
         Hessian: RK4's only nonlinear nodes are the k_j, so d2(w^T step) =
         sum_j (ds_j/dz)^T (sum_r kbar_{j,r} d2f_r) (ds_j/dz) with the adjoints kbar_j.
         """
+        xp, const = self._xp(state)
         batch = state.shape[:-1]
-        B = torch.zeros(*batch, 6, 3, dtype=DTYPE)
-        B[..., 3:, :] = self._accel_per_thrust * mask
+        zeros = (lambda *shape: np.zeros(shape)) if xp is np else (lambda *shape: torch.zeros(*shape, dtype=DTYPE))
+        B = zeros(*batch, 6, 3)
+        B[..., 3:, :] = const["accel_per_thrust"] * mask
         if T is None:
-            T = torch.zeros(*batch, 6, 9, dtype=DTYPE)
-            T[..., :, :6] = torch.eye(6, dtype=DTYPE)
+            T = zeros(*batch, 6, 9)
+            T[..., :, :6] = xp.eye(6)
         coef = (0.0, 0.5 * h, 0.5 * h, h)
         b = (h / 6.0, h / 3.0, h / 3.0, h / 6.0)
         stages, tangents, jacs = [], [], []
@@ -448,12 +490,12 @@ class CyberShip2:
             return nxt, Tn, None
         kbar = [b[3] * weights]
         for j in (2, 1, 0):
-            xbar = (jacs[j + 1].transpose(-1, -2) @ kbar[0].unsqueeze(-1)).squeeze(-1)
+            xbar = (jacs[j + 1].swapaxes(-1, -2) @ kbar[0][..., None])[..., 0]
             kbar.insert(0, b[j] * weights + coef[j + 1] * xbar)
         # f is linear in thrust and in (x, y): only rows psi..r of the tangents meet d2f
-        St = torch.stack([t[..., 2:6, :] for t in tangents])  # [4, ..., 4, 9]
-        Hf = self.dynamics_hessian(torch.stack(stages), torch.stack(kbar), compact=True)  # [4, ..., 4, 4]
-        H = (St.transpose(-1, -2) @ Hf @ St).sum(0)
+        St = xp.stack([t[..., 2:6, :] for t in tangents])  # [4, ..., 4, 9]
+        Hf = self._hessian_block(xp.stack(stages), xp.stack(kbar), compact=True)  # [4, ..., 4, 4]
+        H = (St.swapaxes(-1, -2) @ Hf @ St).sum(0)
         return nxt, Tn, H
 
     def step_hessian(
