@@ -779,3 +779,19 @@ def test_float32_input_is_computed_in_float64(ship, fn):
     got, ref = call(s32, a32), call(s32.double(), a32.double())
     assert got.dtype == DT
     assert torch.allclose(got, ref, rtol=0, atol=1e-14)
+
+
+# =========================================================================== numpy hot path
+@pytest.mark.parametrize("eps", [0.0, 0.01])
+def test_numpy_path_equals_torch_path(eps):
+    """The SQP's numpy derivative pass and rollout run the same code as the torch API."""
+    ship = CyberShip2(abs_smoothing=eps)
+    s, a = random_states(40, seed=31), random_thrust(40, seed=32)
+    w = torch.randn(40, 6, dtype=DT, generator=torch.Generator().manual_seed(33))
+    nxt, A, B, H = ship.step_derivatives(s, a, 0.5, w)
+    nxt2, A2, B2, H2 = ship.step_derivatives_np(s.numpy(), a.numpy(), 0.5, w.numpy())
+    for t, t2 in ((nxt, nxt2), (A, A2), (B, B2), (H, H2)):
+        assert np.abs(t.numpy() - t2).max() <= 1e-13 * max(1.0, float(t.abs().max()))
+    _, A3, B3, H3 = ship.step_derivatives_np(s.numpy(), a.numpy(), 0.5)
+    assert H3 is None and np.abs(A3 - A.numpy()).max() < 1e-13
+    assert np.abs(ship.step_np(s.numpy(), a.numpy(), 0.5) - ship.step(s, a, 0.5).numpy()).max() < 1e-13
