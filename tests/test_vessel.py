@@ -795,3 +795,17 @@ def test_numpy_path_equals_torch_path(eps):
     _, A3, B3, H3 = ship.step_derivatives_np(s.numpy(), a.numpy(), 0.5)
     assert H3 is None and np.abs(A3 - A.numpy()).max() < 1e-13
     assert np.abs(ship.step_np(s.numpy(), a.numpy(), 0.5) - ship.step(s, a, 0.5).numpy()).max() < 1e-13
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.01])
+def test_step_hessian_equals_torch_func(eps):
+    """The analytic second-order RK4 pass (the SQP's curvature) equals vmap(hessian(w^T step))."""
+    ship = CyberShip2(abs_smoothing=eps)
+    s, a = random_states(12, seed=41), random_thrust(12, seed=42)
+    w = torch.randn(12, 6, dtype=DT, generator=torch.Generator().manual_seed(43))
+
+    def weighted(z, wk):
+        return (wk * ship.step(z[:6], z[6:], 0.5)).sum()
+
+    ref = torch.func.vmap(torch.func.hessian(weighted))(torch.cat((s, a), dim=1), w)
+    assert (ship.step_hessian(s, a, 0.5, w) - ref).abs().max() < 1e-12 * max(1.0, float(ref.abs().max()))
