@@ -100,6 +100,15 @@ def _converged_value(solve, of=lambda sol: sol.value):
     return f
 
 
+def test_warm_start_from_a_solution_carries_the_multipliers(mpc):
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    again = mpc.value(NEAR_OBSTACLE, warm_start=sol)  # a converged primal-dual pair: no QP needed
+    assert again.status == "converged" and again.iterations == 0
+    assert torch.equal(again.states, sol.states)
+    with pytest.raises(ValueError, match="warm_start"):
+        mpc.value(NEAR_OBSTACLE, warm_start="sometimes")
+
+
 def _flat_params(mpc):
     return [p for p in mpc.parameters() if p.requires_grad]
 

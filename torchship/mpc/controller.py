@@ -289,8 +289,7 @@ class ScenarioTreeMPC(nn.Module):
         sub = problem.sub
         last = None
         if isinstance(warm_start, Solution):
-            last = {"state": warm_start.states[0, 0].detach(), "U": _nodes_from_inputs(self.tree, warm_start.inputs.detach()),
-                    "X": warm_start.states.detach().reshape(-1, 6), "duals": None}
+            last = self._from_solution(warm_start)
         elif warm_start == "auto":
             last = self._last
         elif warm_start is not None:
@@ -319,6 +318,25 @@ class ScenarioTreeMPC(nn.Module):
         X_last = self.vessel.step(Xs[:, -1], U_sc[:, -1] * self.health[torch.as_tensor(self.tree.branch_index[:, -1])], self.dt)
         X_new = torch.cat((Xs[:, 1:], X_last[:, None]), dim=1)
         return X_new.reshape(-1, 6), _nodes_from_inputs(self.tree, U_new)
+
+    def _from_solution(self, sol: Solution) -> dict[str, Any]:
+        """A warm start (primal and multipliers) from a single, unbatched Solution."""
+        if sol.states.ndim != 3:
+            raise ValueError("warm_start must be a single Solution, not a batch")
+        d = sol.duals
+        M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
+        X = sol.states.detach().reshape(-1, 6)
+        U = _nodes_from_inputs(self.tree, sol.inputs.detach())
+        duals = QPResult(
+            X=X.numpy(), U=U.numpy(), S=sol.slacks.detach().reshape(M * (N + 1), No).numpy(),
+            lam_dyn=d["dynamics"].reshape(M * N, 6).numpy(), lam_x0=d["initial_state"].numpy(),
+            lam_a=d["action"].numpy() if "action" in d else None,
+            mu_obs=d["obstacles"].reshape(M * (N + 1), No).numpy(),
+            zeta=d["slack_bounds"].reshape(M * (N + 1), No).numpy(),
+            z_lo=d["input_lower"].numpy(), z_hi=d["input_upper"].numpy(),
+            status="warm start", iterations=0, solve_time=0.0,
+        )
+        return {"state": sol.states[0, 0].detach(), "X": X, "U": U, "duals": duals}
 
     def _shift_duals(self, d: QPResult) -> QPResult:
         """Shift multipliers one stage like the primal guess: the first SQP iteration then
