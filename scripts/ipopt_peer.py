@@ -32,6 +32,7 @@ import scipy.linalg
 import torch
 
 from torchship.mpc.parameters import QuadraticTerminalCost
+from torchship.vessel.model import hydrodynamic_forces
 
 __all__ = [
     "IpoptPeer", "IpoptSolution", "casadi_dynamics", "verify_model", "theta_vector", "torch_grad_vector", "THETA_PARTS",
@@ -53,18 +54,8 @@ def casadi_dynamics(vessel) -> ca.Function:
     def sabs(z):
         return ca.fabs(z) if eps == 0.0 else ca.sqrt(z * z + eps * eps) - eps
 
-    m = p.m
-    c13 = p.Y_vdot * v + 0.5 * (p.N_vdot + p.Y_rdot) * r
-    c23 = -p.X_udot * u
     au, av, ar = sabs(u), sabs(v), sabs(r)
-    d11 = p.X_u + p.X_uu * au + p.X_uuu * u * u
-    d22 = p.Y_v + p.Y_vv * av + p.Y_rv * ar
-    d23 = p.Y_r + p.Y_vr * av + p.Y_rr * ar
-    d32 = p.N_v + p.N_vv * av + p.N_rv * ar
-    d33 = p.N_r + p.N_vr * av + p.N_rr * ar
-    n1 = -m * (p.x_g * r + v) * r + c13 * r - d11 * u
-    n2 = m * u * r + c23 * r - (d22 * v + d23 * r)
-    n3 = m * (p.x_g * r + v) * u - m * u * v - c13 * u - c23 * v - (d32 * v + d33 * r)
+    (n1, n2, n3), _ = hydrodynamic_forces(p, u, v, r, u, v, au, av, ar)  # the model's own lines, in SX
     minv = ca.DM(vessel.mass_inv.numpy())
     nu_dot = minv @ (tau - ca.vertcat(n1, n2, n3))
     xdot = ca.vertcat(c * u - s * v, s * u + c * v, r, nu_dot)

@@ -149,6 +149,7 @@ class ScenarioTreeMPC(nn.Module):
         self.settings = scp if scp is not None else SCPSettings()
         self.raise_on_failure = raise_on_failure
         self.health = torch.stack([vessel.health(b.failed) for b in tree.branches])  # [m_d, 3]
+        self._node_index = torch.as_tensor(tree.node_index)  # [M, N] input node of (k, i)
         self._subproblems: dict[bool, ConvexSubproblem] = {}
         self._last: dict[str, Any] | None = None
 
@@ -311,7 +312,7 @@ class ScenarioTreeMPC(nn.Module):
     def _shift(self, problem: SCPProblem, X: Tensor, U: Tensor) -> tuple[Tensor, Tensor]:
         """Shift a solution one stage ahead; the last stage is extrapolated with the model."""
         M, N = self.tree.num_scenarios, self.tree.horizon
-        node = torch.as_tensor(self.tree.node_index)
+        node = self._node_index
         Xs = X.reshape(M, N + 1, 6)
         U_sc = U[node]  # [M, N, 3]
         U_new = torch.cat((U_sc[:, 1:], U_sc[:, -1:]), dim=1)
@@ -348,7 +349,7 @@ class ScenarioTreeMPC(nn.Module):
             return np.concatenate((a[:, 1:], a[:, -1:]), axis=1).reshape(M * length, *a.shape[2:])
 
         def shift_nodes(z: np.ndarray) -> np.ndarray:
-            per = torch.as_tensor(z)[torch.as_tensor(self.tree.node_index)]
+            per = torch.as_tensor(z)[self._node_index]
             return _nodes_from_inputs(self.tree, torch.cat((per[:, 1:], per[:, -1:]), dim=1)).numpy()
 
         return dataclasses.replace(
@@ -407,7 +408,7 @@ class ScenarioTreeMPC(nn.Module):
         if converged and any(p.requires_grad for p in self.theta.parameters()):
             X, U = attach_sensitivity(self, problem, res, a is not None)
         states = X.reshape(M, N + 1, 6)
-        inputs = U[torch.as_tensor(self.tree.node_index)]
+        inputs = U[self._node_index]
         return Solution(
             value=value,
             action=inputs[0, 0],
@@ -429,7 +430,7 @@ class ScenarioTreeMPC(nn.Module):
         disc = th.gamma ** torch.arange(N + 1, dtype=DTYPE)
         Xs = X.reshape(M, N + 1, 6)
         e = Xs[:, :N] - self.x_ref
-        Us = U[torch.as_tensor(self.tree.node_index)]
+        Us = U[self._node_index]
         stage = (disc[:N, None] * (th.state_weights[:, None, :] * e * e)).sum() + (
             disc[:N, None] * (th.input_weights[:, None, :] * Us * Us)
         ).sum()

@@ -178,19 +178,17 @@ class SCPProblem:
         Vf, dVf, d2Vf = self.mpc.theta.terminal_cost.quadratic_model(X[sub.terminal])
         return _Linearisation(F, A, B, h, dh, Vf, dVf, d2Vf, H, pos_diag)
 
-    def stage_cost(self, X: Tensor, U: Tensor) -> Tensor:
-        """sum_k sum_{i<N} gamma^i l_k (stage 0 included), without terminal and slacks."""
-        e = X - self.x_ref
-        Up = U[self.node_of_row]
-        return (self.Wx * e * e).sum() + (self.Wu_row * Up * Up).sum()
-
     def model_cost(self, X: Tensor, U: Tensor, S: Tensor, Xbar: Tensor, lin: _Linearisation) -> Tensor:
-        """Cost of the convex model at a QP point (terminal cost by its quadratic model)."""
-        dx = X[self.sub.terminal] - Xbar[self.sub.terminal]
+        """Cost of the convex model at a QP point: Phi with the terminal cost replaced by its
+        quadratic model around Xbar (quadratic terminal costs: the two are equal)."""
+        XN = X[self.sub.terminal]
+        dx = XN - Xbar[self.sub.terminal]
         evals, evecs = torch.linalg.eigh(0.5 * (lin.d2Vf + lin.d2Vf.transpose(-1, -2)))
         Hpsd = (evecs * evals.clamp(min=0.0)[..., None, :]) @ evecs.transpose(-1, -2)
         Vm = lin.Vf + (lin.dVf * dx).sum(-1) + 0.5 * (dx * (Hpsd @ dx.unsqueeze(-1)).squeeze(-1)).sum(-1)
-        return self.stage_cost(X, U) + self.gamma_N * Vm.sum() + (self.omega_row * S).sum()
+        with torch.no_grad():
+            Vf = self.mpc.theta.terminal_cost(XN)
+            return self.mpc.cost(X, U, S) + self.gamma_N * (Vm - Vf).sum()
 
     def merit(self, X: Tensor, U: Tensor, lam: Tensor, penalty: float, F: Tensor | None = None) -> float:
         """Augmented-Lagrangian merit Phi + lam^T c + penalty/2 |c|^2 of the dynamics defects c.
@@ -201,11 +199,8 @@ class SCPProblem:
         """
         F = self.rollout_rows(X, U) if F is None else F
         defect = X[self.sub.next] - F
-        h, _ = self.mpc.obstacle_h_and_grad(X[:, :2])
-        slack = torch.clamp(h + self.theta_h_row, min=0.0)
         with torch.no_grad():
-            Vf = self.mpc.theta.terminal_cost(X[self.sub.terminal])
-        phi = self.stage_cost(X, U) + self.gamma_N * Vf.sum() + (self.omega_row * slack).sum()
+            phi = self.mpc.cost(X, U, _exact_slack(self, X))
         return float(phi + (lam * defect).sum() + 0.5 * penalty * (defect * defect).sum())
 
     # ---------------------------------------------------------------- QP data

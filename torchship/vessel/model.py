@@ -56,6 +56,28 @@ class CurrentField(Protocol):
 Current = Union[None, Tensor, CurrentField]
 
 
+def hydrodynamic_forces(p: CyberShip2Params, u, v, r, ur, vr, aur, avr, ar):
+    """C_RB(nu) nu + C_A(nu_r) nu_r + D(nu_r) nu_r componentwise (eq. con-dyn), with the damping
+    coefficients; aur, avr, ar are |u_r|, |v_r|, |r| (or their smoothing).
+
+    Plain arithmetic only, so torch tensors, numpy arrays and CasADi symbols all go through
+    the same lines (the IPOPT peer in scripts/ uses it too).
+    Returns ((n1, n2, n3), (d11, d22, d23, d32, d33)).
+    """
+    m = p.m
+    c13 = p.Y_vdot * vr + 0.5 * (p.N_vdot + p.Y_rdot) * r
+    c23 = -p.X_udot * ur
+    d11 = p.X_u + p.X_uu * aur + p.X_uuu * ur * ur
+    d22 = p.Y_v + p.Y_vv * avr + p.Y_rv * ar
+    d23 = p.Y_r + p.Y_vr * avr + p.Y_rr * ar
+    d32 = p.N_v + p.N_vv * avr + p.N_rv * ar
+    d33 = p.N_r + p.N_vr * avr + p.N_rr * ar
+    n1 = -m * (p.x_g * r + v) * r + c13 * r - d11 * ur
+    n2 = m * u * r + c23 * r - (d22 * vr + d23 * r)
+    n3 = m * (p.x_g * r + v) * u - m * u * v - c13 * ur - c23 * vr - (d32 * vr + d33 * r)
+    return (n1, n2, n3), (d11, d22, d23, d32, d33)
+
+
 def _is_transformed(t: Tensor) -> bool:
     # Under vmap/grad (torch.func) a data-dependent check like isnan(t).any() cannot run;
     # the checks are for user input, which arrives as plain tensors.
@@ -221,21 +243,10 @@ class CyberShip2:
 
     def _coriolis_damping(self, nu: Tensor, nu_r: Tensor) -> Tensor:
         """C_RB(nu) nu + C_A(nu_r) nu_r + D(nu_r) nu_r  [..., 3]."""
-        p = self.params
         u, v, r = nu.unbind(-1)
         ur, vr = nu_r[..., 0], nu_r[..., 1]
-        m = p.m
-        c13 = p.Y_vdot * vr + 0.5 * (p.N_vdot + p.Y_rdot) * r
-        c23 = -p.X_udot * ur
         aur, avr, ar = self._abs(ur)[0], self._abs(vr)[0], self._abs(r)[0]
-        d11 = p.X_u + p.X_uu * aur + p.X_uuu * ur * ur
-        d22 = p.Y_v + p.Y_vv * avr + p.Y_rv * ar
-        d23 = p.Y_r + p.Y_vr * avr + p.Y_rr * ar
-        d32 = p.N_v + p.N_vv * avr + p.N_rv * ar
-        d33 = p.N_r + p.N_vr * avr + p.N_rr * ar
-        n1 = -m * (p.x_g * r + v) * r + c13 * r - d11 * ur
-        n2 = m * u * r + c23 * r - (d22 * vr + d23 * r)
-        n3 = m * (p.x_g * r + v) * u - m * u * v - c13 * ur - c23 * vr - (d32 * vr + d33 * r)
+        (n1, n2, n3), _ = hydrodynamic_forces(self.params, u, v, r, ur, vr, aur, avr, ar)
         return torch.stack((n1, n2, n3), dim=-1)
 
     def dynamics_jacobian(
@@ -262,21 +273,8 @@ class CyberShip2:
         c, s = xp.cos(psi), xp.sin(psi)
         (au, su, _), (av, sv, _), (ar, sr, _) = self._abs(u), self._abs(v), self._abs(r)
         m, a = p.m, 0.5 * (p.N_vdot + p.Y_rdot)
-        d11 = p.X_u + p.X_uu * au + p.X_uuu * u * u
-        d22 = p.Y_v + p.Y_vv * av + p.Y_rv * ar
-        d23 = p.Y_r + p.Y_vr * av + p.Y_rr * ar
-        d32 = p.N_v + p.N_vv * av + p.N_rv * ar
-        d33 = p.N_r + p.N_vr * av + p.N_rr * ar
-        c13 = p.Y_vdot * v + a * r
-        c23 = -p.X_udot * u
-        n = xp.stack(
-            (
-                -m * (p.x_g * r + v) * r + c13 * r - d11 * u,
-                m * u * r + c23 * r - (d22 * v + d23 * r),
-                m * p.x_g * u * r - c13 * u - c23 * v - (d32 * v + d33 * r),
-            ),
-            axis=-1,
-        )
+        ns, (d11, d22, d23, d32, d33) = hydrodynamic_forces(p, u, v, r, u, v, au, av, ar)  # nu_r = nu
+        n = xp.stack(ns, axis=-1)
         nu_dot = (tau - n) @ const["mass_inv"].T
         f = xp.concatenate((xp.stack((c * u - s * v, s * u + c * v, r), axis=-1), nu_dot), axis=-1)
         if not jac:
