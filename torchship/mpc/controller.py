@@ -103,10 +103,10 @@ class ScenarioTreeMPC(nn.Module):
         qp_tol: QP solver tolerance.
         scp: SCP options (:class:`~torchship.mpc.scp.SCPSettings`).
         raise_on_failure: raise :class:`MPCSolveError` instead of warning.
-        num_threads: torch intra-op threads during a solve (restored after).  The SQP works
-            on many tiny tensors, for which a second thread only adds synchronisation: on this
-            2-core machine, under load, one RK4 derivative pass took 2.4 ms with 1 thread and
-            56 ms with 2 (measured).  ``None`` leaves torch's setting alone.
+        num_threads: torch intra-op threads during a solve (restored after); ``None`` leaves
+            torch's setting alone.  The SQP works on tiny tensors (its hot loop on numpy), so
+            one thread costs little, and it keeps a solve from oversubscribing a loaded
+            2-core machine (see the README's design notes for what was measured).
     """
 
     def __init__(
