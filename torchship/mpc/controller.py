@@ -263,11 +263,12 @@ class ScenarioTreeMPC(nn.Module):
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
         problem = SCPProblem(self, sub, theta)
-        init = self._initial_guess(problem, s, a, warm_start)
-        res = run_scp(problem, init, s, a, self.settings)
+        s_np, a_np = s.numpy(), None if a is None else a.numpy()
+        init = self._initial_guess(problem, s_np, a_np, warm_start)
+        res = run_scp(problem, init, s_np, a_np, self.settings)
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
-        self._last = {"state": s, "X": res.X, "U": res.U, "duals": res.duals} if ok else None
+        self._last = {"state": s_np.copy(), "X": res.X, "U": res.U, "duals": res.duals} if ok else None
         timings = dict(res.timings, total=time.perf_counter() - t_start)
         sol = self._make_solution(problem, s, a, res, timings)
         if res.status != "converged":
@@ -286,7 +287,7 @@ class ScenarioTreeMPC(nn.Module):
                 dead[self.tree.node_index[k, i]] &= ~health[self.tree.branch_index[k, i]]
         return dead
 
-    def _initial_guess(self, problem: SCPProblem, s: Tensor, a: Tensor | None, warm_start: WarmStart) -> Iterate:
+    def _initial_guess(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None, warm_start: WarmStart) -> Iterate:
         sub = problem.sub
         last = None
         if isinstance(warm_start, Solution):
@@ -297,8 +298,8 @@ class ScenarioTreeMPC(nn.Module):
             raise ValueError(f"warm_start must be 'auto', None or a Solution, got {warm_start!r}")
         if last is None:
             return self._cold_start(problem, s, a)
-        same = torch.equal(last["state"], s)
-        X, U, duals = last["X"].clone(), last["U"].clone(), last["duals"]
+        same = np.array_equal(last["state"], s)
+        X, U, duals = last["X"].copy(), last["U"].copy(), last["duals"]
         if not same:
             X, U = self._shift(problem, X, U)
             duals = None if duals is None else self._shift_duals(duals)
@@ -309,35 +310,35 @@ class ScenarioTreeMPC(nn.Module):
             U[0] = a
         return Iterate(X, U, duals)
 
-    def _shift(self, problem: SCPProblem, X: Tensor, U: Tensor) -> tuple[Tensor, Tensor]:
+    def _shift(self, problem: SCPProblem, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shift a solution one stage ahead; the last stage is extrapolated with the model."""
         M, N = self.tree.num_scenarios, self.tree.horizon
-        node = self._node_index
         Xs = X.reshape(M, N + 1, 6)
-        U_sc = U[node]  # [M, N, 3]
-        U_new = torch.cat((U_sc[:, 1:], U_sc[:, -1:]), dim=1)
-        X_last = self.vessel.step(Xs[:, -1], U_sc[:, -1] * self.health[torch.as_tensor(self.tree.branch_index[:, -1])], self.dt)
-        X_new = torch.cat((Xs[:, 1:], X_last[:, None]), dim=1)
+        U_sc = U[self.tree.node_index]  # [M, N, 3]
+        U_new = np.concatenate((U_sc[:, 1:], U_sc[:, -1:]), axis=1)
+        health = self.health.numpy()[self.tree.branch_index[:, -1]]
+        X_last = self.vessel.step_np(Xs[:, -1], U_sc[:, -1] * health, self.dt)
+        X_new = np.concatenate((Xs[:, 1:], X_last[:, None]), axis=1)
         return X_new.reshape(-1, 6), _nodes_from_inputs(self.tree, U_new)
 
     def _from_solution(self, sol: Solution) -> dict[str, Any]:
         """A warm start (primal and multipliers) from a single, unbatched Solution."""
         if sol.states.ndim != 3:
             raise ValueError("warm_start must be a single Solution, not a batch")
-        d = sol.duals
+        d = {k: v.detach().numpy() for k, v in sol.duals.items()}
         M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
-        X = sol.states.detach().reshape(-1, 6)
-        U = _nodes_from_inputs(self.tree, sol.inputs.detach())
+        X = sol.states.detach().numpy().reshape(-1, 6)
+        U = _nodes_from_inputs(self.tree, sol.inputs.detach().numpy())
         duals = QPResult(
-            X=X.numpy(), U=U.numpy(), S=sol.slacks.detach().reshape(M * (N + 1), No).numpy(),
-            lam_dyn=d["dynamics"].reshape(M * N, 6).numpy(), lam_x0=d["initial_state"].numpy(),
-            lam_a=d["action"].numpy() if "action" in d else None,
-            mu_obs=d["obstacles"].reshape(M * (N + 1), No).numpy(),
-            zeta=d["slack_bounds"].reshape(M * (N + 1), No).numpy(),
-            z_lo=d["input_lower"].numpy(), z_hi=d["input_upper"].numpy(),
+            X=X, U=U, S=sol.slacks.detach().numpy().reshape(M * (N + 1), No),
+            lam_dyn=d["dynamics"].reshape(M * N, 6), lam_x0=d["initial_state"],
+            lam_a=d.get("action"),
+            mu_obs=d["obstacles"].reshape(M * (N + 1), No),
+            zeta=d["slack_bounds"].reshape(M * (N + 1), No),
+            z_lo=d["input_lower"], z_hi=d["input_upper"],
             status="warm start", iterations=0, solve_time=0.0,
         )
-        return {"state": sol.states[0, 0].detach(), "X": X, "U": U, "duals": duals}
+        return {"state": X[0].copy(), "X": X, "U": U, "duals": duals}
 
     def _shift_duals(self, d: QPResult) -> QPResult:
         """Shift multipliers one stage like the primal guess: the first SQP iteration then
@@ -349,8 +350,8 @@ class ScenarioTreeMPC(nn.Module):
             return np.concatenate((a[:, 1:], a[:, -1:]), axis=1).reshape(M * length, *a.shape[2:])
 
         def shift_nodes(z: np.ndarray) -> np.ndarray:
-            per = torch.as_tensor(z)[self._node_index]
-            return _nodes_from_inputs(self.tree, torch.cat((per[:, 1:], per[:, -1:]), dim=1)).numpy()
+            per = z[self.tree.node_index]
+            return _nodes_from_inputs(self.tree, np.concatenate((per[:, 1:], per[:, -1:]), axis=1))
 
         return dataclasses.replace(
             d,
@@ -361,30 +362,30 @@ class ScenarioTreeMPC(nn.Module):
             z_hi=shift_nodes(d.z_hi),
         )
 
-    def _cold_start(self, problem: SCPProblem, s: Tensor, a: Tensor | None) -> Iterate:
+    def _cold_start(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None) -> Iterate:
         """Roll out a heading controller towards X_ref on every scenario's model."""
         M, N = self.tree.num_scenarios, self.tree.horizon
-        lo, hi = self.vessel.a_min, self.vessel.a_max
+        lo, hi = problem.a_min, problem.a_max
         mean = 0.5 * (lo + hi)
-        x = s.expand(M, 6).clone()
+        x = np.repeat(s[None, :], M, axis=0)
         X = [x]
-        U_sc = torch.empty(M, N, 3, dtype=DTYPE)
-        branch = torch.as_tensor(self.tree.branch_index)
+        U_sc = np.empty((M, N, 3))
+        health = self.health.numpy()[self.tree.branch_index]  # [M, N, 3]
         for i in range(N):
-            d = self.x_ref[:2] - x[0, :2]
-            err = torch.atan2(d[1], d[0]) - x[0, 2]
-            err = torch.atan2(torch.sin(err), torch.cos(err))
-            u = mean.clone()
+            d = problem.x_ref[:2] - x[0, :2]
+            err = np.arctan2(d[1], d[0]) - x[0, 2]
+            err = np.arctan2(np.sin(err), np.cos(err))
+            u = mean.copy()
             # + 1e-3 N: exact-Hessian SQP keeps a mirror-symmetric guess symmetric, and on a
             # symmetric course that point is a saddle between two mirror minima (found by the
             # IPOPT cross-check); a tiny bias breaks the tie
-            u[0] = torch.clamp(2.0 * err - 1.0 * x[0, 5] + 1e-3, lo[0], hi[0])
+            u[0] = np.clip(2.0 * err - 1.0 * x[0, 5] + 1e-3, lo[0], hi[0])
             if i == 0 and a is not None:
                 u = a
             U_sc[:, i] = u
-            x = self.vessel.step(x, u * self.health[branch[:, i]], self.dt)
+            x = self.vessel.step_np(x, u * health[:, i], self.dt)
             X.append(x)
-        Xs = torch.stack(X, dim=1)
+        Xs = np.stack(X, axis=1)
         return Iterate(Xs.reshape(-1, 6), _nodes_from_inputs(self.tree, U_sc), None)
 
     def _make_solution(self, problem: SCPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:
@@ -400,7 +401,7 @@ class ScenarioTreeMPC(nn.Module):
         }
         if d.lam_a is not None:
             duals["action"] = torch.as_tensor(d.lam_a)
-        X, U, S = res.X.detach(), res.U.detach(), res.S.detach()
+        X, U, S = (torch.from_numpy(t) for t in (res.X, res.U, res.S))
         converged = res.status == "converged"
         value = self._lagrangian(problem, X, U, S, duals["obstacles"].reshape(M * (N + 1), No))
         if not converged:
@@ -456,13 +457,13 @@ class ScenarioTreeMPC(nn.Module):
         return lagr
 
 
-def _nodes_from_inputs(tree: ScenarioTree, inputs: Tensor) -> Tensor:
+def _nodes_from_inputs(tree: ScenarioTree, inputs: np.ndarray) -> np.ndarray:
     """Input nodes [num_nodes, 3] from per-scenario inputs [M, N, 3]; shared nodes take the
     lowest scenario index (the nominal one at stage 0)."""
-    U = torch.empty(tree.num_nodes, 3, dtype=DTYPE)
+    U = np.empty((tree.num_nodes, 3))
     node = tree.node_index
     for k in reversed(range(tree.num_scenarios)):
-        U[torch.as_tensor(node[k])] = inputs[k]
+        U[node[k]] = inputs[k]
     return U
 
 

@@ -16,7 +16,14 @@ Each iteration, at the guess z̄ = (x̄, ū) of every scenario's trajectory:
 4. globalise by a proximal trust region on the augmented-Lagrangian merit function
    :math:`\phi = \Phi + \lambda^\top c + \tfrac{\mu}{2}\|c\|^2`, :math:`c = x_{+} - f(x, u)`
    (slacks eliminated at their optimal value): a step that increases it is rejected and rho
-   grows (see :func:`run_scp`).
+   grows (see :func:`run_scp`).  The trial point's linearisation (with the QP's multipliers)
+   gives the merit's f(x, u) and, once accepted, is the next iteration's model: one RK4
+   derivative pass per iteration.
+
+Everything here is numpy float64 on the SCP's row layout: the iteration works on ~60-row
+arrays, where torch's per-operation overhead was most of an iteration's glue (measured:
+2.9 -> ~1 ms per iteration).  Torch and autograd enter only after convergence
+(:mod:`torchship.mpc.controller`, :mod:`torchship.mpc.sensitivity`).
 
 A fixed point of the iteration with converged QP is a KKT point of the NLP, with the QP's
 multipliers as the NLP's: the MPC returns those, and the gradients of
@@ -30,13 +37,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from torchship.mpc.subproblem import ConvexSubproblem, QPResult
 
 __all__ = ["SCPResult", "SCPSettings", "Iterate", "run_scp"]
 
 DTYPE = torch.float64
+Array = np.ndarray
 
 
 @dataclass(frozen=True)
@@ -79,18 +86,18 @@ class SCPSettings:
 
 @dataclass
 class Iterate:
-    """Primal-dual SCP iterate, in the subproblem's row layout (torch, float64)."""
+    """Primal-dual SCP iterate, in the subproblem's row layout (numpy float64)."""
 
-    X: Tensor  # [M*(N+1), 6]
-    U: Tensor  # [num_nodes, 3]
+    X: Array  # [M*(N+1), 6]
+    U: Array  # [num_nodes, 3]
     duals: QPResult | None = None
 
 
 @dataclass
 class SCPResult:
-    X: Tensor
-    U: Tensor
-    S: Tensor
+    X: Array
+    U: Array
+    S: Array
     duals: QPResult
     status: str
     iterations: int
@@ -100,111 +107,156 @@ class SCPResult:
 
 @dataclass
 class _Linearisation:
-    F: Tensor  # f(x̄, ū) [nd, 6]
-    A: Tensor  # [nd, 6, 6]
-    B: Tensor  # [nd, 6, 3]
-    h: Tensor  # [nx, No]
-    dh: Tensor  # [nx, No, 2]
-    Vf: Tensor  # [M]
-    dVf: Tensor  # [M, 6]
-    d2Vf: Tensor  # [M, 6, 6]
-    H: Tensor | None = None  # dynamics curvature [nd, 9, 9] (exact Hessian mode with duals)
-    pos_diag: Tensor | None = None  # obstacles' curvature on (x, y) [nx, 2]
+    F: Array  # f(x̄, ū) [nd, 6]
+    A: Array  # [nd, 6, 6]
+    B: Array  # [nd, 6, 3]
+    h: Array  # [nx, No]
+    dh: Array  # [nx, No, 2]
+    Vf: Array  # [M]
+    dVf: Array  # [M, 6]
+    d2Vf: Array  # [M, 6, 6]
+    Hpsd: Array  # d2Vf clipped to PSD [M, 6, 6]
+    Lt: Array  # sqrt(gamma^N / 2 * Hpsd) factor [M, 6, 6]: |Lt dx|^2 = gamma^N/2 dx^T Hpsd dx
+    H: Array | None = None  # dynamics curvature [nd, 9, 9] (exact Hessian mode with duals)
+    pos_diag: Array | None = None  # obstacles' curvature on (x, y) [nx, 2]
+
+
+def _rowwise(Mat: Array, v: Array) -> Array:
+    """[n, a, b] @ [n, b] -> [n, a]."""
+    return np.einsum("nij,nj->ni", Mat, v)
 
 
 class SCPProblem:
-    """The NLP data the SCP needs: model, costs, obstacles, tree layout (no torch autograd).
+    """The NLP data the SCP needs, as numpy arrays: model, costs, obstacles, tree layout.
 
     Built by :class:`~torchship.mpc.controller.ScenarioTreeMPC` from theta (detached).
     """
 
-    def __init__(self, mpc, sub: ConvexSubproblem, theta: dict[str, Tensor]) -> None:
-        self.mpc, self.sub, self.theta = mpc, sub, theta
+    def __init__(self, mpc, sub: ConvexSubproblem, theta: dict[str, torch.Tensor]) -> None:
+        self.mpc, self.sub = mpc, sub
+        th = {k: v.detach().numpy() for k, v in theta.items()}
         tree = mpc.tree
         M, N = tree.num_scenarios, tree.horizon
         self.M, self.N = M, N
-        gamma = float(theta["gamma"])
-        disc = gamma ** torch.arange(N + 1, dtype=DTYPE)  # gamma^i
-        self.scen_of_row = torch.arange(M).repeat_interleave(N + 1)  # X rows
-        self.stage_of_row = torch.arange(N + 1).repeat(M)
-        self.disc_row = disc[self.stage_of_row]
+        disc = float(th["gamma"]) ** np.arange(N + 1)  # gamma^i
+        self.scen_of_row = np.repeat(np.arange(M), N + 1)  # X rows
+        self.stage_of_row = np.tile(np.arange(N + 1), M)
         self.gamma_N = float(disc[N])
         # stage weights on the X rows (stage 0 constant, terminal by V^f)
-        Wx = theta["state_weights"][self.scen_of_row] * self.disc_row[:, None]
+        Wx = th["state_weights"][self.scen_of_row] * disc[self.stage_of_row][:, None]
         Wx[self.stage_of_row == N] = 0.0
         self.Wx = Wx
         # input weights per dynamics row, then summed onto the nodes that share them
-        rows_k = torch.arange(M).repeat_interleave(N)
-        rows_i = torch.arange(N).repeat(M)
-        self.Wu_row = theta["input_weights"][rows_k] * disc[rows_i][:, None]
-        self.node_of_row = torch.as_tensor(sub.node_of_row)
-        self.Wu_node = torch.zeros(tree.num_nodes, 3, dtype=DTYPE).index_add_(0, self.node_of_row, self.Wu_row)
-        self.mask_row = mpc.health[torch.as_tensor(tree.branch_index.reshape(-1))]  # [nd, 3]
+        self.node_of_row = np.asarray(sub.node_of_row)
+        self.Wu_row = th["input_weights"][np.repeat(np.arange(M), N)] * np.tile(disc[:N], M)[:, None]
+        self.node_sum = _summation(self.node_of_row, tree.num_nodes)  # [nn, nd] sparse
+        self.Wu_node = self.node_sum @ self.Wu_row
+        self.mask_row = mpc.health.numpy()[tree.branch_index.reshape(-1)]  # [nd, 3]
         No = sub.No
-        self.omega_row = torch.where(
-            (self.stage_of_row == N)[:, None], theta["omega_f"][None, :], theta["omega"][None, :]
-        ).expand(M * (N + 1), No)
-        self.theta_h_row = theta["theta_h"][self.scen_of_row]  # [nx, No]
-        self.x_ref = mpc.x_ref
+        self.omega_row = np.where(
+            (self.stage_of_row == N)[:, None], th["omega_f"][None, :], th["omega"][None, :]
+        ) * np.ones((1, No))
+        self.theta_h_row = th["theta_h"][self.scen_of_row]  # [nx, No]
+        self.x_ref = mpc.x_ref.numpy()
+        self.a_min, self.a_max = mpc.vessel.a_min.numpy(), mpc.vessel.a_max.numpy()
+        if No:
+            self.centres = np.stack([ob.center.numpy() for ob in mpc.obstacles])  # [No, 2]
+            radii = np.stack([ob.inflated_radii.numpy() for ob in mpc.obstacles])
+            self.inv_a2 = 1.0 / (radii * radii)
+        terminal = mpc.theta.terminal_cost
+        # the paper's quadratic V^f has a closed form; any other module goes through torch
+        self._vf_weights = terminal.weights.detach().numpy() if type(terminal).__name__ == "QuadraticTerminalCost" else None
+        self.ones_prev = np.ones((len(sub.prev), 6))
 
     # ---------------------------------------------------------------- model pieces
-    def rollout_rows(self, X: Tensor, U: Tensor) -> Tensor:
+    def rollout_rows(self, X: Array, U: Array) -> Array:
         """f(x_{k,i}, u_{k,i}) for every dynamics row."""
-        sub = self.sub
-        Up = U[self.node_of_row] * self.mask_row
-        return torch.from_numpy(self.mpc.vessel.step_np(X[sub.prev].numpy(), Up.numpy(), self.mpc.dt))
+        return self.mpc.vessel.step_np(X[self.sub.prev], U[self.node_of_row] * self.mask_row, self.mpc.dt)
 
-    def linearise(self, X: Tensor, U: Tensor, duals: QPResult | None = None, exact: bool = False) -> _Linearisation:
+    def obstacles(self, P: Array) -> tuple[Array, Array]:
+        """h_j(p) [n, No] and dh_j/dp [n, No, 2] (eq. obs) for positions P [n, 2]."""
+        if not self.sub.No:
+            return np.zeros((P.shape[0], 0)), np.zeros((P.shape[0], 0, 2))
+        d = P[:, None, :] - self.centres
+        return 1.0 - (d * d * self.inv_a2).sum(-1), -2.0 * d * self.inv_a2
+
+    def slack(self, X: Array) -> Array:
+        """The slacks' optimum for the states X: max(0, h + theta^h)."""
+        return np.maximum(self.obstacles(X[:, :2])[0] + self.theta_h_row, 0.0)
+
+    def terminal(self, XN: Array) -> tuple[Array, Array, Array]:
+        """(V^f [M], dV^f/dx [M, 6], d2V^f/dx2 [M, 6, 6]) at the terminal states XN [M, 6]."""
+        if self._vf_weights is not None:
+            w, e = self._vf_weights, XN - self.x_ref
+            return (w * e * e).sum(-1), 2.0 * w * e, np.einsum("ki,ij->kij", 2.0 * w, np.eye(6))
+        V, g, H = self.mpc.theta.terminal_cost.quadratic_model(torch.from_numpy(XN))
+        return V.numpy(), g.numpy(), H.numpy()
+
+    def terminal_value(self, XN: Array) -> Array:
+        if self._vf_weights is not None:
+            e = XN - self.x_ref
+            return (self._vf_weights * e * e).sum(-1)
+        with torch.no_grad():
+            return self.mpc.theta.terminal_cost(torch.from_numpy(XN)).numpy()
+
+    def cost(self, X: Array, U: Array, S: Array) -> float:
+        """Phi of eq. MPC (the same sum as :meth:`ScenarioTreeMPC.cost`, in numpy)."""
+        e = X - self.x_ref
+        phi = (self.Wx * e * e).sum() + (self.Wu_node * U * U).sum()
+        phi += self.gamma_N * self.terminal_value(X[self.sub.terminal]).sum()
+        return float(phi + (self.omega_row * S).sum())
+
+    def linearise(self, X: Array, U: Array, duals: QPResult | None = None, exact: bool = False) -> _Linearisation:
         """Dynamics, obstacles and terminal cost to first order at (X, U) -- and, in exact
         mode with multipliers, the Lagrangian's curvature from the same RK4 pass."""
         sub = self.sub
-        Up = (U[self.node_of_row] * self.mask_row).numpy()
+        Xp, Up = X[sub.prev], U[self.node_of_row] * self.mask_row
         curvature = exact and duals is not None
-        # numpy on the hot path: the same vessel code, ~3x cheaper than torch on 60 rows
-        F, A, B, H = (
-            torch.from_numpy(t) if t is not None else None
-            for t in self.mpc.vessel.step_derivatives_np(
-                X[sub.prev].numpy(), Up, self.mpc.dt, np.asarray(duals.lam_dyn) if curvature else None
-            )
-        )
+        F, A, B, H = self.mpc.vessel.step_derivatives_np(Xp, Up, self.mpc.dt, duals.lam_dyn if curvature else None)
         pos_diag = None
         if curvature:
             # sign: the Lagrangian has +lam^T (x_+ - F); d(u*mask)/du scales the thrust rows
-            scale = torch.cat((torch.ones_like(X[sub.prev]), self.mask_row), dim=1)
+            scale = np.concatenate((self.ones_prev, self.mask_row), axis=1)
             H = -H * scale[:, :, None] * scale[:, None, :]
             pos_diag = self.obstacle_curvature(duals)
         B = B * self.mask_row[:, None, :]
-        h, dh = self.mpc.obstacle_h_and_grad(X[:, :2])
-        Vf, dVf, d2Vf = self.mpc.theta.terminal_cost.quadratic_model(X[sub.terminal])
-        return _Linearisation(F, A, B, h, dh, Vf, dVf, d2Vf, H, pos_diag)
+        h, dh = self.obstacles(X[:, :2])
+        Vf, dVf, d2Vf = self.terminal(X[sub.terminal])
+        if self._vf_weights is not None:  # diagonal and PSD by the weights' sign
+            Hpsd = d2Vf
+            Lt = np.einsum("ki,ij->kij", np.sqrt(self.gamma_N * self._vf_weights), np.eye(6))
+        else:
+            evals, evecs = np.linalg.eigh(0.5 * (d2Vf + d2Vf.transpose(0, 2, 1)))
+            evals = np.maximum(evals, 0.0)
+            Hpsd = (evecs * evals[:, None, :]) @ evecs.transpose(0, 2, 1)
+            Lt = np.sqrt(0.5 * self.gamma_N * evals)[:, :, None] * evecs.transpose(0, 2, 1)
+        return _Linearisation(F, A, B, h, dh, Vf, dVf, d2Vf, Hpsd, Lt, H, pos_diag)
 
-    def model_cost(self, X: Tensor, U: Tensor, S: Tensor, Xbar: Tensor, lin: _Linearisation) -> Tensor:
+    def model_cost(self, X: Array, U: Array, S: Array, Xbar: Array, lin: _Linearisation) -> float:
         """Cost of the convex model at a QP point: Phi with the terminal cost replaced by its
         quadratic model around Xbar (quadratic terminal costs: the two are equal)."""
+        phi = self.cost(X, U, S)
+        if self._vf_weights is not None:
+            return phi
         XN = X[self.sub.terminal]
         dx = XN - Xbar[self.sub.terminal]
-        evals, evecs = torch.linalg.eigh(0.5 * (lin.d2Vf + lin.d2Vf.transpose(-1, -2)))
-        Hpsd = (evecs * evals.clamp(min=0.0)[..., None, :]) @ evecs.transpose(-1, -2)
-        Vm = lin.Vf + (lin.dVf * dx).sum(-1) + 0.5 * (dx * (Hpsd @ dx.unsqueeze(-1)).squeeze(-1)).sum(-1)
-        with torch.no_grad():
-            Vf = self.mpc.theta.terminal_cost(XN)
-            return self.mpc.cost(X, U, S) + self.gamma_N * (Vm - Vf).sum()
+        Vm = lin.Vf + (lin.dVf * dx).sum(-1) + 0.5 * (dx * _rowwise(lin.Hpsd, dx)).sum(-1)
+        return phi + self.gamma_N * float((Vm - self.terminal_value(XN)).sum())
 
-    def merit(self, X: Tensor, U: Tensor, lam: Tensor, penalty: float, F: Tensor | None = None) -> float:
-        """Augmented-Lagrangian merit Phi + lam^T c + penalty/2 |c|^2 of the dynamics defects c.
+    def merit(self, X: Array, U: Array, lam: Array, penalty: float, F: Array) -> float:
+        """Augmented-Lagrangian merit Phi + lam^T c + penalty/2 |c|^2 of the dynamics defects
+        c = x_+ - F, F = f(x, u).
 
         The exact L1 penalty rejected full SQP steps near the solution here (the Maratos
         effect: defects grow as O(step^2) on the curved kinematics); the smooth augmented
         Lagrangian with the QP's multipliers accepts them.  Slacks enter at their optimum.
         """
-        F = self.rollout_rows(X, U) if F is None else F
         defect = X[self.sub.next] - F
-        with torch.no_grad():
-            phi = self.mpc.cost(X, U, _exact_slack(self, X))
+        phi = self.cost(X, U, self.slack(X))
         return float(phi + (lam * defect).sum() + 0.5 * penalty * (defect * defect).sum())
 
     # ---------------------------------------------------------------- QP data
-    def obstacle_curvature(self, duals: QPResult) -> Tensor | None:
+    def obstacle_curvature(self, duals: QPResult) -> Array | None:
         """sum_j mu_j d2h_j/dp2 on every state row [nx, 2] (h_j is a quadratic: a diagonal).
 
         Like the dynamics' curvature it is not convexified (h is concave, so this is
@@ -213,64 +265,49 @@ class SCPProblem:
         """
         if not self.sub.No:
             return None
-        a = torch.stack([ob.inflated_radii for ob in self.mpc.obstacles])  # [No, 2]
-        return (torch.as_tensor(duals.mu_obs)[..., None] * (-2.0 / (a * a))).sum(1)
+        return duals.mu_obs @ (-2.0 * self.inv_a2)
 
     def qp_values(
-        self, X: Tensor, U: Tensor, lin: _Linearisation, x0: Tensor, a: Tensor | None, prox: float,
-        hess: Tensor | None = None, pos_diag: Tensor | None = None,
-    ):
-        sub, M = self.sub, self.M
-        Xp = X[sub.prev]
-        Up = U[self.node_of_row]
-        c = lin.F - (lin.A @ Xp.unsqueeze(-1)).squeeze(-1) - (lin.B @ Up.unsqueeze(-1)).squeeze(-1)
-        rho_x = torch.full_like(X, prox)
+        self, X: Array, U: Array, lin: _Linearisation, x0: Array, a: Array | None, prox: float,
+        hess: Array | None = None, pos_diag: Array | None = None,
+    ) -> dict[str, Array]:
+        sub = self.sub
+        Xp, Up = X[sub.prev], U[self.node_of_row]
+        c = lin.F - _rowwise(lin.A, Xp) - _rowwise(lin.B, Up)
+        rho_x = np.full_like(X, prox)
         rho_x[sub.first] = 0.0
         W = self.Wx + rho_x
         qx = -2.0 * self.Wx * self.x_ref - 2.0 * rho_x * X
         # terminal model gamma^N [V + g^T dx + 0.5 dx^T H dx], H clipped to PSD
-        evals, evecs = torch.linalg.eigh(0.5 * (lin.d2Vf + lin.d2Vf.transpose(-1, -2)))
-        evals = evals.clamp(min=0.0)
-        Lt = torch.sqrt(0.5 * self.gamma_N * evals)[..., :, None] * evecs.transpose(-1, -2)
-        Hpsd = (evecs * evals[..., None, :]) @ evecs.transpose(-1, -2)
-        XN = X[sub.terminal]
-        qx[sub.terminal] += self.gamma_N * (lin.dVf - (Hpsd @ XN.unsqueeze(-1)).squeeze(-1))
+        qx[sub.terminal] += self.gamma_N * (lin.dVf - _rowwise(lin.Hpsd, X[sub.terminal]))
         Wu = self.Wu_node + prox
         qu = -2.0 * prox * U
         if pos_diag is not None:
             qx[:, :2] -= pos_diag * X[:, :2]
         if hess is not None:  # centre 0.5 (z - z̄)^T H (z - z̄) at the guess
-            Hz = (hess @ torch.cat((Xp, Up), dim=1).unsqueeze(-1)).squeeze(-1)
-            qx.index_add_(0, torch.as_tensor(sub.prev), -Hz[:, :6])
-            qu = qu.index_add(0, self.node_of_row, -Hz[:, 6:])
+            Hz = _rowwise(hess, np.concatenate((Xp, Up), axis=1))
+            qx[sub.prev] -= Hz[:, :6]  # each state row is the "prev" of one dynamics row
+            qu = qu - self.node_sum @ Hz[:, 6:]
         values = {
-            "A": lin.A.reshape(-1, 36),
-            "B": lin.B.reshape(-1, 18),
-            "c": c,
-            "W": W,
-            "qx": qx,
-            "Wu": Wu,
-            "qu": qu,
-            "Lt": Lt.reshape(M * 6, 6),
-            "x0": x0,
+            "A": lin.A.reshape(-1, 36), "B": lin.B.reshape(-1, 18), "c": c, "W": W, "qx": qx,
+            "Wu": Wu, "qu": qu, "Lt": lin.Lt.reshape(-1, 6), "x0": x0,
         }
         if sub.No:
-            P = X[:, :2]
-            g = lin.h - (lin.dh * P[:, None, :]).sum(-1) + self.theta_h_row
-            values["G"] = lin.dh.permute(1, 0, 2).reshape(-1, 2)
+            g = lin.h - (lin.dh * X[:, None, :2]).sum(-1) + self.theta_h_row
+            values["G"] = lin.dh.transpose(1, 0, 2).reshape(-1, 2)
             values["g"] = g
             values["omega"] = self.omega_row
         if a is not None:
             values["a"] = a
-        return {k: v.detach().numpy() for k, v in values.items()}
+        return values
 
     # ---------------------------------------------------------------- KKT of the NLP
-    def kkt_residual(self, X: Tensor, U: Tensor, S: Tensor, d: QPResult, lin: _Linearisation) -> float:
+    def kkt_residual(self, X: Array, U: Array, S: Array, d: QPResult, lin: _Linearisation) -> float:
         """Scaled max-norm of the NLP's KKT residual at (X, U, S) with multipliers d."""
         parts = self.kkt_components(X, U, S, d, lin)
         return max(parts["stationarity"] / parts["scale"], parts["primal"], parts["complementarity"] / parts["scale"])
 
-    def kkt_components(self, X: Tensor, U: Tensor, S: Tensor, d: QPResult, lin: _Linearisation) -> dict[str, float]:
+    def kkt_components(self, X: Array, U: Array, S: Array, d: QPResult, lin: _Linearisation) -> dict[str, float]:
         """Max-norms of the NLP's KKT conditions (eq. MPC) and the dual scale.
 
         Stationarity of the Lagrangian in x, u and sigma; primal feasibility (dynamics
@@ -278,45 +315,52 @@ class SCPProblem:
         obstacle, slack and input-bound multipliers, which must be >= 0.
         """
         sub = self.sub
-        lam = torch.as_tensor(d.lam_dyn)
-        mu = torch.as_tensor(d.mu_obs)
-        zeta = torch.as_tensor(d.zeta)
-        z_lo, z_hi = torch.as_tensor(d.z_lo), torch.as_tensor(d.z_hi)
+        lam, mu, zeta = d.lam_dyn, d.mu_obs, d.zeta
         gX = 2.0 * self.Wx * (X - self.x_ref)
         gX[sub.terminal] += self.gamma_N * lin.dVf
-        gX.index_add_(0, torch.as_tensor(sub.next), lam)
-        gX.index_add_(0, torch.as_tensor(sub.prev), -(lin.A.transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1))
+        gX[sub.next] += lam
+        gX[sub.prev] -= _rowwise(lin.A.transpose(0, 2, 1), lam)
         gX[:, :2] += (mu[..., None] * lin.dh).sum(1)
         gX[sub.first] = 0.0  # x_0 = s: its multiplier absorbs these rows
-        Up = U[self.node_of_row]
-        gU = torch.zeros_like(U).index_add_(0, self.node_of_row, 2.0 * self.Wu_row * Up)
-        gU.index_add_(0, self.node_of_row, -(lin.B.transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1))
-        gU += z_hi - z_lo
+        gU = 2.0 * self.Wu_node * U - self.node_sum @ _rowwise(lin.B.transpose(0, 2, 1), lam)
+        gU += d.z_hi - d.z_lo
         if d.lam_a is not None:
-            gU[0] += torch.as_tensor(d.lam_a)
-        lo, hi = self.mpc.vessel.a_min, self.mpc.vessel.a_max
+            gU[0] += d.lam_a
+        lo, hi = self.a_min, self.a_max
         viol = lin.h + self.theta_h_row - S
         free = slice(1, None) if d.lam_a is not None else slice(None)  # u_0 = a makes its bounds redundant
-        stat = [gX, gU, self.omega_row - mu - zeta, (-mu).clamp(min=0), (-zeta).clamp(min=0)]
-        prim = [X[sub.next] - lin.F, viol.clamp(min=0), (-S).clamp(min=0), (lo - U).clamp(min=0), (U - hi).clamp(min=0)]
+        stat = [gX, gU, self.omega_row - mu - zeta, -mu, -zeta]
+        prim = [X[sub.next] - lin.F, viol, -S, lo - U, U - hi]
         # mu + zeta = omega: the obstacle and slack multipliers are measured as fractions of
         # omega, so a 1e-12 rounding of an active slack is not inflated by omega = 1e3
-        w = self.omega_row.clamp(min=1e-12)
-        comp = [mu / w * viol, zeta / w * S, (z_lo * (U - lo))[free], (z_hi * (hi - U))[free]]
+        w = np.maximum(self.omega_row, 1e-12)
+        comp = [mu / w * viol, zeta / w * S, (d.z_lo * (U - lo))[free], (d.z_hi * (hi - U))[free]]
         # IPOPT's scaling of dual infeasibility and complementarity by the multipliers' mean
         # size: with u_0 = a the multiplier of a reaches 1e4, and rounding alone is 1e-12 of it
         duals = [d.lam_dyn, d.mu_obs, d.zeta, d.z_lo, d.z_hi] + ([d.lam_a] if d.lam_a is not None else [])
         mean = sum(float(np.abs(v).sum()) for v in duals) / max(1, sum(v.size for v in duals))
-        amax = lambda ts: max((float(t.abs().max()) for t in ts if t.numel()), default=0.0)  # noqa: E731
-        return {"stationarity": amax(stat), "primal": amax(prim), "complementarity": amax(comp),
-                "scale": max(100.0, mean) / 100.0}
+        signed = {3, 4}  # mu >= 0, zeta >= 0: only a violation counts
+        stat_max = max(float(np.abs(t).max()) if i not in signed else float(t.max(initial=0.0)) for i, t in enumerate(stat) if t.size)
+        return {
+            "stationarity": max(stat_max, 0.0),
+            "primal": max(float(np.abs(prim[0]).max(initial=0.0)), *(float(t.max(initial=0.0)) for t in prim[1:])),
+            "complementarity": max((float(np.abs(t).max()) for t in comp if t.size), default=0.0),
+            "scale": max(100.0, mean) / 100.0,
+        }
+
+
+def _summation(index: Array, n: int):
+    """Sparse [n, len(index)] matrix that sums rows onto ``index`` (np.add.at, as a product)."""
+    import scipy.sparse as sp
+
+    return sp.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))), shape=(n, len(index)))
 
 
 def run_scp(
     problem: SCPProblem,
     init: Iterate,
-    x0: Tensor,
-    a: Tensor | None,
+    x0: Array,
+    a: Array | None,
     settings: SCPSettings,
 ) -> SCPResult:
     """Run SCP from ``init`` until the NLP's KKT residual is below ``settings.kkt_tol``.
@@ -328,15 +372,16 @@ def run_scp(
     the iteration is plain SCP.
     """
     sub = problem.sub
-    X, U, duals = init.X.clone(), init.U.clone(), init.duals
-    S = _exact_slack(problem, X)
+    exact = settings.hessian == "exact"
+    X, U, duals = init.X.copy(), init.U.copy(), init.duals
+    S = problem.slack(X)
     timings = {"linearise": 0.0, "qp": 0.0, "globalise": 0.0}
     status, residual, it, qp_solves = "max_iter", float("inf"), 0, 0
     rho = settings.prox
+    t0 = time.perf_counter()
+    lin = problem.linearise(X, U, duals, exact=exact)
+    timings["linearise"] += time.perf_counter() - t0
     for it in range(settings.max_iter + 1):
-        t0 = time.perf_counter()
-        lin = problem.linearise(X, U, duals, exact=settings.hessian == "exact")
-        timings["linearise"] += time.perf_counter() - t0
         if duals is not None:
             residual = problem.kkt_residual(X, U, S, duals, lin)
             if residual <= settings.kkt_tol and it >= settings.min_iter:
@@ -344,19 +389,16 @@ def run_scp(
                 break
         if it == settings.max_iter:
             break
-        hess, pos_diag = lin.H, lin.pos_diag
-        hess_np = None if hess is None else hess.numpy()
-        diag_np = None if pos_diag is None else pos_diag.numpy()
         for _ in range(settings.ls_max):
             t0 = time.perf_counter()
             # inexact SQP: the QP tolerance follows the NLP's residual down to qp_tol
             qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
-            qp = sub.solve(problem.qp_values(X, U, lin, x0, a, rho, hess, pos_diag), hess_np, diag_np, qp_tol)
+            qp = sub.solve(problem.qp_values(X, U, lin, x0, a, rho, lin.H, lin.pos_diag), lin.H, lin.pos_diag, qp_tol)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
             if qp.status == "solved":
                 t0 = time.perf_counter()
-                ratio, Xq, Uq = _step_quality(problem, X, U, S, lin, qp, hess, pos_diag)
+                ratio, trial = _step_quality(problem, X, U, S, lin, qp, x0, a, exact)
                 timings["globalise"] += time.perf_counter() - t0
                 if ratio >= 1e-4:
                     rho = max(rho / 3.0, settings.prox) if ratio > 0.75 else rho
@@ -366,54 +408,57 @@ def run_scp(
         else:
             status = "no_progress" if qp.status == "solved" else f"qp_failed:{qp.status}"
             break
-        # Hold what is exactly known exactly, not to the interior-point solver's tolerance
-        # (a slack of 1e-11 against its multiplier omega = 1e3 alone is a 1e-8 residual):
-        # x_{k,0} = s, u_0 = a, the bounds, and the slacks at their optimum max(0, h + theta).
-        Xq[sub.first] = x0
-        Uq = torch.minimum(torch.maximum(Uq, problem.mpc.vessel.a_min), problem.mpc.vessel.a_max)
-        if a is not None:
-            Uq[0] = a
-        X, U, S, duals = Xq, Uq, _exact_slack(problem, Xq), qp
+        X, U, lin = trial
+        S, duals = problem.slack(X), qp
     if duals is None:  # the QP failed on the first iteration: no multipliers at all
         duals = qp
     timings["qp_solves"] = qp_solves
     return SCPResult(X, U, S, duals, status, it, residual, timings)
 
 
-def _exact_slack(problem: SCPProblem, X: Tensor) -> Tensor:
-    h, _ = problem.mpc.obstacle_h_and_grad(X[:, :2])
-    return torch.clamp(h + problem.theta_h_row, min=0.0)
+def _clean(problem: SCPProblem, qp: QPResult, x0: Array, a: Array | None) -> tuple[Array, Array]:
+    """The QP's primal point with what is exactly known held exactly, not to the interior-point
+    solver's tolerance (a slack of 1e-11 against its multiplier omega = 1e3 alone is a 1e-8
+    residual): x_{k,0} = s, u_0 = a, the bounds (the slacks follow from X at their optimum)."""
+    Xq = qp.X.copy()
+    Xq[problem.sub.first] = x0
+    Uq = np.clip(qp.U, problem.a_min, problem.a_max)
+    if a is not None:
+        Uq[0] = a
+    return Xq, Uq
 
 
 def _step_quality(
-    problem: SCPProblem, X, U, S, lin, qp: QPResult, hess: Tensor | None, pos_diag: Tensor | None = None
-) -> tuple[float, Tensor, Tensor]:
-    """Ratio of the actual to the predicted decrease of the merit function for a QP step."""
-    Xq, Uq, Sq = torch.as_tensor(qp.X), torch.as_tensor(qp.U), torch.as_tensor(qp.S)
-    if not (torch.isfinite(Xq).all() and torch.isfinite(Uq).all()):
-        return -1.0, Xq, Uq
-    lam = torch.as_tensor(qp.lam_dyn)
-    penalty = 10.0 + float(lam.abs().max())
+    problem: SCPProblem, X, U, S, lin: _Linearisation, qp: QPResult, x0: Array, a: Array | None, exact: bool
+) -> tuple[float, tuple[Array, Array, _Linearisation] | None]:
+    """Ratio of the actual to the predicted decrease of the merit function for a QP step, and
+    the trial point (X, U, its linearisation with the QP's multipliers)."""
+    Xq, Uq = _clean(problem, qp, x0, a)
+    if not (np.isfinite(Xq).all() and np.isfinite(Uq).all()):
+        return -1.0, None
+    lin_q = problem.linearise(Xq, Uq, qp, exact=exact)
+    trial = (Xq, Uq, lin_q)
+    lam = qp.lam_dyn
+    penalty = 10.0 + float(np.abs(lam).max(initial=0.0))
     phi0 = problem.merit(X, U, lam, penalty, lin.F)
-    phi1 = problem.merit(Xq, Uq, lam, penalty)
-    model1 = float(problem.model_cost(Xq, Uq, Sq, X, lin))
-    if hess is not None:
-        dz = torch.cat((Xq[problem.sub.prev] - X[problem.sub.prev], (Uq - U)[problem.node_of_row]), dim=1)
-        model1 += 0.5 * float((dz * (hess @ dz.unsqueeze(-1)).squeeze(-1)).sum())
-    if pos_diag is not None:
+    phi1 = problem.merit(Xq, Uq, lam, penalty, lin_q.F)
+    model1 = problem.model_cost(Xq, Uq, qp.S, X, lin)
+    if lin.H is not None:
+        dz = np.concatenate((Xq[problem.sub.prev] - X[problem.sub.prev], (Uq - U)[problem.node_of_row]), axis=1)
+        model1 += 0.5 * float((dz * _rowwise(lin.H, dz)).sum())
+    if lin.pos_diag is not None:
         dp = Xq[:, :2] - X[:, :2]
-        model1 += 0.5 * float((pos_diag * dp * dp).sum())
+        model1 += 0.5 * float((lin.pos_diag * dp * dp).sum())
     predicted = phi0 - model1
     noise = 1e-9 * max(1.0, abs(phi0))
-    tiny = float((Xq - X).abs().max()) <= 1e-9 and float((Uq - U).abs().max()) <= 1e-9
-    if tiny or (abs(predicted) <= noise and abs(phi0 - phi1) <= noise):
+    step = max(float(np.abs(Xq - X).max()), float(np.abs(Uq - U).max()))
+    if step <= 1e-9 or (abs(predicted) <= noise and abs(phi0 - phi1) <= noise):
         # A (near) fixed point of the primal: the step only moves the multipliers, and merit
         # changes are rounding.  Accept; the KKT check decides.
-        return 1.0, Xq, Uq
+        return 1.0, trial
     if predicted <= noise:
         # The model sees nothing to gain: a step driven by the multipliers (a changed theta
         # at the old optimum).  Small ones are accepted for the KKT check to judge; large
         # ones mean the nonconvex QP found a saddle: reject and enlarge rho.
-        small = float((Xq - X).abs().max()) <= 1e-2 and float((Uq - U).abs().max()) <= 1e-2
-        return (1.0 if small else -1.0), Xq, Uq
-    return (phi0 - phi1) / predicted, Xq, Uq
+        return (1.0 if step <= 1e-2 else -1.0), trial
+    return (phi0 - phi1) / predicted, trial

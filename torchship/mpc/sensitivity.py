@@ -47,14 +47,14 @@ class _KKTSystem:
 
     def __init__(self, mpc: Any, problem: SCPProblem, res: SCPResult, fixed_action: bool) -> None:
         self.mpc, self.problem = mpc, problem
-        self.X, self.U, self.S = res.X.detach(), res.U.detach(), res.S.detach()
+        self.X, self.U, self.S = res.X, res.U, res.S  # numpy, the converged point
         self.duals, self.fixed = res.duals, fixed_action
         self._lu = None
 
     # ------------------------------------------------------------------ layout
     def _layout(self) -> tuple[int, int, int]:
         nx, nn = self.X.shape[0], self.U.shape[0]
-        return nx * 6, nn * 3, self.S.numel()
+        return nx * 6, nn * 3, self.S.size
 
     def _assemble(self) -> sp.csc_matrix:
         pb, sub, d = self.problem, self.problem.sub, self.duals
@@ -73,15 +73,15 @@ class _KKTSystem:
             vals.append(np.asarray(v, dtype=float).ravel())
 
         # Hessian of the Lagrangian: stage weights, terminal cost, input weights, curvature
-        add(xi, xi, 2.0 * pb.Wx.numpy())
+        add(xi, xi, 2.0 * pb.Wx)
         gN = pb.gamma_N
         term = xi[sub.terminal]  # [M, 6]
-        add(np.repeat(term[:, :, None], 6, 2), np.repeat(term[:, None, :], 6, 1), gN * lin.d2Vf.numpy())
-        add(ui, ui, 2.0 * pb.Wu_node.numpy())
+        add(np.repeat(term[:, :, None], 6, 2), np.repeat(term[:, None, :], 6, 1), gN * lin.d2Vf)
+        add(ui, ui, 2.0 * pb.Wu_node)
         cols9 = np.concatenate((xi[sub.prev], ui[sub.node_of_row]), axis=1)  # [nd, 9]
-        add(np.repeat(cols9[:, :, None], 9, 2), np.repeat(cols9[:, None, :], 9, 1), lin.H.numpy())
+        add(np.repeat(cols9[:, :, None], 9, 2), np.repeat(cols9[:, None, :], 9, 1), lin.H)
         if lin.pos_diag is not None:
-            add(xi[:, :2], xi[:, :2], lin.pos_diag.numpy())
+            add(xi[:, :2], xi[:, :2], lin.pos_diag)
         H = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
         # Jacobian of the active constraints, one block of rows at a time
         jr, jc, jv = [], [], []
@@ -96,39 +96,39 @@ class _KKTSystem:
 
         nd = len(sub.prev)
         eye6 = np.arange(nd * 6).reshape(nd, 6)
-        A, B = lin.A.numpy(), lin.B.numpy()
+        A, B = lin.A, lin.B
         con(eye6, xi[sub.next], np.ones((nd, 6)), 0)
         con(np.repeat(eye6[:, :, None], 6, 2), np.repeat(xi[sub.prev][:, None, :], 6, 1), -A, 0)
         con(np.repeat(eye6[:, :, None], 3, 2), np.repeat(ui[sub.node_of_row][:, None, :], 6, 1), -B, nd * 6)
         first = xi[sub.first].ravel()
         con(np.arange(first.size), first, np.ones(first.size), first.size)
-        fixed = np.zeros_like(self.U.numpy(), dtype=bool)
+        fixed = np.zeros_like(self.U, dtype=bool)
         fixed[self.mpc._dead_inputs()] = True
         if self.fixed:
             fixed[0] = True
         f_idx = ui[fixed]
         con(np.arange(f_idx.size), f_idx, np.ones(f_idx.size), f_idx.size)
         # strongly active inequalities become equalities
-        lo, hi = self.mpc.vessel.a_min.numpy(), self.mpc.vessel.a_max.numpy()
-        Un = self.U.numpy()
+        lo, hi = pb.a_min, pb.a_max
+        Un = self.U
         z_act = (
             ((d.z_lo > ACTIVE_MULTIPLIER) & (np.abs(Un - lo) < ACTIVE_RESIDUAL))
             | ((d.z_hi > ACTIVE_MULTIPLIER) & (np.abs(hi - Un) < ACTIVE_RESIDUAL))
         ) & ~fixed
         b_idx = ui[z_act]
         con(np.arange(b_idx.size), b_idx, np.ones(b_idx.size), b_idx.size)
-        omega = pb.omega_row.numpy()
-        viol = (lin.h + pb.theta_h_row - self.S).numpy()
+        omega = pb.omega_row
+        viol = lin.h + pb.theta_h_row - self.S
         self.obs_active = np.argwhere(
             (d.mu_obs > ACTIVE_MULTIPLIER * omega) & (np.abs(viol) < ACTIVE_RESIDUAL)
         )  # [n_a, 2]: (row, obstacle)
         r_, j_ = self.obs_active[:, 0], self.obs_active[:, 1]
         na = len(r_)
-        dh = lin.dh.numpy()
+        dh = lin.dh
         loc = np.arange(na)
         con(np.repeat(loc[:, None], 2, 1), xi[r_, :2], dh[r_, j_], 0)
         con(loc, si[r_, j_], -np.ones(na), na)
-        s_idx = si[(d.zeta > ACTIVE_MULTIPLIER * omega) & (self.S.numpy() < ACTIVE_RESIDUAL)]
+        s_idx = si[(d.zeta > ACTIVE_MULTIPLIER * omega) & (self.S < ACTIVE_RESIDUAL)]
         con(np.arange(s_idx.size), s_idx, np.ones(s_idx.size), s_idx.size)
         J = sp.csc_matrix((np.concatenate(jv), (np.concatenate(jr), np.concatenate(jc))), shape=(m, n))
         self.n, self.m = n, m
@@ -154,9 +154,9 @@ class _KKTSystem:
         nX, nU, nS = self._layout()
         wz = torch.as_tensor(w[: nX + nU + nS])
         with torch.enable_grad():
-            X = self.X.clone().requires_grad_(True)
-            U = self.U.clone().requires_grad_(True)
-            S = self.S.clone().requires_grad_(True)
+            X = torch.tensor(self.X, requires_grad=True)
+            U = torch.tensor(self.U, requires_grad=True)
+            S = torch.tensor(self.S, requires_grad=True)
             phi = self.mpc.cost(X, U, S)
             gX, gU, gS = torch.autograd.grad(phi, (X, U, S), create_graph=True, allow_unused=True)
             parts = [gX.reshape(-1), gU.reshape(-1)] + ([gS.reshape(-1)] if gS is not None and nS else [])
@@ -166,7 +166,7 @@ class _KKTSystem:
         theta_h = self.mpc.theta.theta_h
         for i, p in enumerate(params):
             if p is theta_h and len(self.obs_active):
-                k = self.problem.scen_of_row.numpy()[self.obs_active[:, 0]]
+                k = self.problem.scen_of_row[self.obs_active[:, 0]]
                 wn = torch.as_tensor(w[self.n + self.obs_row0 : self.n + self.obs_row0 + len(k)])
                 extra = torch.zeros_like(theta_h).index_put_(
                     (torch.as_tensor(k), torch.as_tensor(self.obs_active[:, 1])), wn, accumulate=True
@@ -183,14 +183,14 @@ class _Sensitivity(torch.autograd.Function):
         ctx.system = system
         ctx.n_params = len(params)
         ctx.save_for_backward(*params)
-        return system.X.clone(), system.U.clone()
+        return torch.tensor(system.X), torch.tensor(system.U)
 
     @staticmethod
     def backward(ctx, gX: Tensor, gU: Tensor):  # type: ignore[override]
         params = list(ctx.saved_tensors)
         system: _KKTSystem = ctx.system
-        gX = torch.zeros_like(system.X) if gX is None else gX
-        gU = torch.zeros_like(system.U) if gU is None else gU
+        gX = torch.zeros(system.X.shape, dtype=torch.float64) if gX is None else gX
+        gU = torch.zeros(system.U.shape, dtype=torch.float64) if gU is None else gU
         w = system.adjoint(gX, gU)
         grads = system.theta_vjp(w, [p for p in system.params])
         return (None, *grads)
