@@ -377,7 +377,7 @@ def run_scp(
     S = problem.slack(X)
     timings = {"linearise": 0.0, "qp": 0.0, "globalise": 0.0}
     status, residual, it, qp_solves = "max_iter", float("inf"), 0, 0
-    rho = settings.prox
+    rho, grow = settings.prox, 10.0
     t0 = time.perf_counter()
     lin = problem.linearise(X, U, duals, exact=exact)
     timings["linearise"] += time.perf_counter() - t0
@@ -401,10 +401,15 @@ def run_scp(
                 ratio, trial = _step_quality(problem, X, U, S, lin, qp, x0, a, exact)
                 timings["globalise"] += time.perf_counter() - t0
                 if ratio >= 1e-4:
-                    rho = max(rho / 3.0, settings.prox) if ratio > 0.75 else rho
+                    # Nielsen's update: after a good step the region grows gently, so rho
+                    # does not fall back below a value that just failed (which made it
+                    # cycle between a rejected long step and a short one on saddles)
+                    rho = max(rho * max(1.0 / 3.0, 1.0 - (2.0 * min(ratio, 1.0) - 1.0) ** 3), settings.prox)
+                    grow = 2.0
                     break
             # a rejected step, or a QP the indefinite curvature made too hard: shrink the region
-            rho = max(10.0 * rho, 1e-2)
+            rho = max(grow * rho, 1e-2)
+            grow *= 2.0
         else:
             status = "no_progress" if qp.status == "solved" else f"qp_failed:{qp.status}"
             break
