@@ -257,3 +257,49 @@ def test_solution_sensitivities_match_finite_differences(mpc, state):
             checked += 1
     mpc.settings = SCPSettings(kkt_tol=1e-10, max_iter=200)
     assert checked >= 12
+
+
+def test_disturbance_enters_every_branch_model_additively(mpc):
+    d = torch.tensor([0.03, -0.02, 0.001, 0.01, -0.02, 0.003], dtype=DT)
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=None, disturbance=d)
+    assert sol.status == "converged"
+    for k, branch in enumerate(mpc.tree.branches):
+        nxt = mpc.vessel.step(sol.states[k, :-1], sol.inputs[k], mpc.dt, failed=branch.failed) + d
+        assert (nxt - sol.states[k, 1:]).abs().max() < 1e-8
+    # a different model, so a different plan; d = 0 is the paper's problem exactly
+    plain = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    zero = mpc.value(NEAR_OBSTACLE, warm_start=None, disturbance=torch.zeros(6, dtype=DT))
+    assert (sol.states - plain.states).abs().max() > 1e-3
+    assert torch.allclose(zero.states, plain.states, rtol=0, atol=1e-8)  # (PIQP update history: last bits)
+    # the value gradient is the envelope one at the disturbed model's solution (d carries no theta)
+    sol.value.backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in mpc.parameters())
+    mpc.zero_grad()
+
+
+def test_disturbance_bad_input(mpc):
+    with pytest.raises(ValueError, match="disturbance must have shape"):
+        mpc.value(START, disturbance=torch.zeros(5, dtype=DT))
+    with pytest.raises(ValueError, match="disturbance contains NaN"):
+        mpc.value(START, disturbance=torch.full((6,), float("nan"), dtype=DT))
+
+
+def test_observer_converges_geometrically_to_a_constant_model_error():
+    vessel = ts.CyberShip2()
+    d = torch.tensor([0.02, -0.05, 0.004, 0.01, 0.03, -0.002], dtype=DT)
+    obs = ts.mpc.PredictionErrorObserver(vessel, 0.5, gain=0.4)
+    s = START.clone()
+    a = torch.tensor([0.5, 3.0, 2.0], dtype=DT)
+    for n in range(1, 16):
+        s1 = vessel.step(s, a, 0.5) + d  # a plant whose one-step map is the model's plus d
+        est = obs.update(s, a, s1)
+        # d_hat_n = (1 - (1 - beta)^n) d exactly (up to rounding), whatever the states
+        assert torch.allclose(est, (1 - 0.6**n) * d, rtol=0, atol=1e-12)
+        s = s1
+    state = obs.state_dict()
+    obs.reset()
+    assert torch.equal(obs.estimate, torch.zeros(6, dtype=DT))
+    obs.load_state_dict(state)
+    assert torch.allclose(obs.estimate, (1 - 0.6**15) * d, atol=1e-12)
+    with pytest.raises(ValueError, match="gain must be in"):
+        ts.mpc.PredictionErrorObserver(vessel, 0.5, gain=0.0)

@@ -91,6 +91,18 @@ def test_update_projects_and_clips():
     assert torch.equal(theta.detach(), torch.zeros(2, dtype=DT))
 
 
+def test_clipping_is_per_parameter_group():
+    a = torch.nn.Parameter(torch.tensor([1.0], dtype=DT))
+    b = torch.nn.Parameter(torch.tensor([1.0, 1.0], dtype=DT))
+    opt = torch.optim.SGD([{"params": [a], "lr": 0.1}, {"params": [b], "lr": 0.01}])
+    upd = QLearningUpdate(opt, max_grad_norm=1.0)
+    q = 0.5 * a.sum() + 300.0 * b[0] + 400.0 * b[1]  # grad Q: a 0.5, b [300, 400] (norm 500)
+    res = upd(q.detach() + 1.0, q, 0.0)  # delta = 1: a's gradient is kept, b's scaled to norm 1
+    assert res.applied and res.clipped
+    torch.testing.assert_close(a.detach(), torch.tensor([1.0 + 0.1 * 0.5], dtype=DT))
+    torch.testing.assert_close(b.detach(), torch.tensor([1.0 + 0.01 * 0.6, 1.0 + 0.01 * 0.8], dtype=DT))
+
+
 @pytest.mark.parametrize("case", ["failed", "nan_delta", "inf_grad", "no_grad", "nan_theta"])
 def test_unsafe_updates_are_skipped_counted_and_leave_theta_alone(case):
     theta, opt = _toy()

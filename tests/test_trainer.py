@@ -15,9 +15,12 @@ import torchship as ts
 from torchship.mpc import SCPSettings
 from torchship.rl import GaussianExploration
 from trainers import cli
-from trainers.config import ConfigError, build_missions, load_config, mission_seeds, validate_config
-from trainers.run import RunFolder, run_experiment
-from trainers.trainer import QLearningTrainer
+from trainers.config import (
+    ConfigError, build_missions, build_mpc, build_optimizer, build_trainer, load_config, mission_seeds,
+    validate_config,
+)
+from trainers.run import RunFolder, evaluate, run_experiment
+from trainers.trainer import QLearningTrainer, _sync_terminal, clone_mpc
 
 DT = torch.float64
 # 6 m south-west of obstacle 1, heading north-east at 0.8 m/s: the tightened constraints are
@@ -129,7 +132,7 @@ SMALL = {
     "mission": {"time_limit": 2.5},
     "mpc": {"horizon": HORIZON, "kkt_tol": 1e-6},
     "optimizer": {"lr": 3e-3},
-    "evaluation": {"missions": 1},
+    "evaluation": {"missions": 1, "workers": 1},
 }
 
 
@@ -272,6 +275,12 @@ def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypa
     ({"mission": {"time_limit": float("nan")}}, "mission.time_limit", "number >= 0.5"),
     ({"optimizer": {"learning_rate": 0.1}}, "optimizer.learning_rate", "optimizer.lr"),
     ({"mpc": 3}, "mpc", "mapping"),
+    ({"optimizer": {"lr": {"theta_h": 0.0}}}, "optimizer.lr.theta_h", "> 0"),
+    ({"optimizer": {"lr": {"speed": 1e-3}}}, "optimizer.lr", "unknown part"),
+    ({"theta": {"learn": ["theta_h", "state_weights"]}, "optimizer": {"lr": {"theta_h": 1e-3}}},
+     "optimizer.lr", "state_weights"),
+    ({"trainer": {"observer_gain": 1.5}}, "trainer.observer_gain", "(0, 1]"),
+    ({"trainer": {"terminal_position_scale": 0.5}}, "trainer.terminal_position_scale", ">= 1"),
 ])
 def test_bad_config_values_name_the_field(raw, field, allowed):
     with pytest.raises(ConfigError) as err:
@@ -310,3 +319,41 @@ def test_mission_seeds_follow_the_seed_and_the_paper_setup():
         assert torch.equal(m.start, p.start) and torch.equal(m.target, p.target)
         assert list(m.obstacles) == list(p.obstacles)
     assert len({json.dumps(m.current.to_dict()) for m in missions}) == 7
+
+
+def test_per_part_learning_rates_give_one_group_per_part():
+    cfg = validate_config({"theta": {"learn": ["theta_h", "state_weights", "terminal"]},
+                           "optimizer": {"lr": {"theta_h": 1e-3, "state_weights": 2e-6, "terminal": 3e-5}}})
+    mpc = build_mpc(cfg, ts.Mission.paper(0))
+    opt = build_optimizer(cfg, mpc)
+    groups = {g["part"]: g for g in opt.param_groups}
+    assert {k: g["lr"] for k, g in groups.items()} == {"theta_h": 1e-3, "state_weights": 2e-6, "terminal": 3e-5}
+    assert groups["terminal"]["params"] == [mpc.theta.terminal_cost.weights]
+    # one number is every learned part's rate
+    cfg = validate_config({"theta": {"learn": ["theta_h", "omega"]}, "optimizer": {"lr": 0.01}})
+    opt = build_optimizer(cfg, build_mpc(cfg, ts.Mission.paper(0)))
+    assert [(g["part"], g["lr"]) for g in opt.param_groups] == [("theta_h", 0.01), ("omega", 0.01)]
+
+
+def test_terminal_controller_scales_terminal_and_position_weights():
+    mpc = build_mpc(validate_config(), ts.Mission.paper(0))
+    term = clone_mpc(mpc)
+    _sync_terminal(term, mpc, 10.0, 4.0)
+    torch.testing.assert_close(term.theta.terminal_cost.weights, 10 * mpc.theta.terminal_cost.weights)
+    torch.testing.assert_close(term.theta.state_weights[:, :2], 4 * mpc.theta.state_weights[:, :2])
+    torch.testing.assert_close(term.theta.state_weights[:, 2:], mpc.theta.state_weights[:, 2:])
+    torch.testing.assert_close(term.theta.theta_h, mpc.theta.theta_h)
+
+
+def test_parallel_evaluation_gives_the_same_records(tmp_path):
+    cfg = small_config(missions=1, evaluation={"missions": 2, "workers": 1})
+    trainer, evals = build_trainer(cfg)
+    trainer.train()
+    theta0 = {k: v.detach().clone() for k, v in build_trainer(cfg)[0].mpc.theta.state_dict().items()}
+    thetas = {"initial": theta0, "final": trainer.mpc.theta.state_dict()}
+    serial = evaluate(cfg, trainer, evals, thetas, workers=1, progress=False)
+    parallel = evaluate(cfg, trainer, evals, thetas, workers=2, progress=False)
+    for a_list, b_list in zip(serial, parallel):
+        for a, b in zip(a_list, b_list):
+            assert a.index == b.index and a.cost == b.cost  # bit-identical
+            assert [s.action for s in a.steps] == [s.action for s in b.steps]

@@ -27,6 +27,10 @@ Choices the paper leaves open, and why (measured on ``Mission.paper(0)``, N = 20
   per step (its cost is quadratic, in its own units); kappa ~ V_theta0(s_0) / J_theta0 = 476 /
   3866 on Mission.paper(0), so that delta is not dominated by the unit mismatch (with kappa = 1 every
   delta is ~ +20, and theta^h can only grow).  kappa = 1 is the paper's literal rule.
+- ``trainer.observer_gain = 0.3``: the terminal controller predicts with x+ = f(x, u) + d_hat,
+  d_hat the filtered one-step prediction error (offset-free MPC).  Without it the current held
+  the ship 1-3 m off the target in some missions until the time limit (mission 5 of seed 0:
+  480 steps, J = 10410 against ~3000-5000 for the others).
 - ``optimizer.max_grad_norm = 50``: when a slack is active its multiplier is omega = 1000 and
   grad Q w.r.t. theta^h reaches ~1e4; clipping bounds one step to lr * 50 = 0.015.
 - ``mpc.kkt_tol = 1e-5``, ``mpc.max_iter = 50``: most failed solves stalled with a KKT
@@ -86,9 +90,11 @@ def default_config() -> dict[str, Any]:
         "optimizer": {"name": "sgd", "lr": 3e-4, "momentum": 0.0, "max_grad_norm": 50.0},
         "exploration": {"kind": "gaussian", "sigma": [0.1, 0.3, 0.3], "decay": 0.9995, "sigma_min": 0.0,
                         "time_constant": 2.0},
-        "trainer": {"gamma": 1.0, "cost_scale": 0.15, "terminal_weight_scale": 10.0, "reuse_value_solve": True,
+        "trainer": {"gamma": 1.0, "cost_scale": 0.15, "terminal_weight_scale": 10.0,
+                    "terminal_position_scale": 10.0, "observer_gain": 0.3,
+                    "observe_in_learning": False, "reuse_value_solve": True,
                     "record_predictions": True},
-        "evaluation": {"missions": 3},
+        "evaluation": {"missions": 4, "workers": 2},
     }
 
 
@@ -182,6 +188,22 @@ def _weights(n: int, low: float, strict: bool = False, per_scenario: bool = True
     return check
 
 
+def _learning_rate(path: str, v: Any) -> float | dict[str, float]:
+    """A number > 0 for every learned part, or a mapping part -> number > 0."""
+    from torchship.mpc import MPCParameters
+
+    positive = _real(0.0, strict=True)
+    if not isinstance(v, Mapping):
+        try:
+            return positive(path, v)
+        except ConfigError:
+            raise _fail(path, v, f"a number > 0 or a mapping from parts of {list(MPCParameters.PARTS)} to numbers > 0") from None
+    unknown = sorted(set(v) - set(MPCParameters.PARTS))
+    if unknown:
+        raise ConfigError(f"{path}: unknown part(s) {unknown}; choose from {list(MPCParameters.PARTS)}")
+    return {k: positive(f"{path}.{k}", x) for k, x in v.items()}
+
+
 def _learn(path: str, v: Any) -> list[str]:
     from torchship.mpc import MPCParameters
 
@@ -219,7 +241,7 @@ _SCHEMA: dict[str, Any] = {
     },
     "optimizer": {
         "name": _choice("sgd", "adam", "rmsprop"),
-        "lr": _real(0.0, strict=True),
+        "lr": _learning_rate,
         "momentum": _real(0.0, 1.0),
         "max_grad_norm": _optional(_real(0.0, strict=True), "a number > 0"),
     },
@@ -234,10 +256,13 @@ _SCHEMA: dict[str, Any] = {
         "gamma": _real(0.0, 1.0, strict=True),
         "cost_scale": _real(0.0, strict=True),
         "terminal_weight_scale": _real(1.0),
+        "terminal_position_scale": _real(1.0),
+        "observer_gain": _optional(_real(0.0, 1.0, strict=True), "a number in (0, 1]"),
+        "observe_in_learning": _boolean,
         "reuse_value_solve": _boolean,
         "record_predictions": _boolean,
     },
-    "evaluation": {"missions": _integer(0)},
+    "evaluation": {"missions": _integer(0), "workers": _integer(1)},
 }
 
 
@@ -262,6 +287,10 @@ def _validate(schema: Mapping[str, Any], raw: Mapping[str, Any], defaults: Mappi
 def validate_config(raw: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """``raw`` merged over the defaults and checked; raises :class:`ConfigError` naming the field."""
     cfg = _validate(_SCHEMA, raw or {}, default_config(), "")
+    lr, learn = cfg["optimizer"]["lr"], cfg["theta"]["learn"]
+    if isinstance(lr, Mapping) and set(learn) - set(lr):
+        raise ConfigError(f"optimizer.lr has no learning rate for the learned part(s) {sorted(set(learn) - set(lr))} "
+                          f"(theta.learn = {learn})")
     ex = cfg["exploration"]
     if np.any(np.asarray(ex["sigma_min"]) > np.max(np.asarray(ex["sigma"]))):
         raise ConfigError(f"exploration.sigma_min = {ex['sigma_min']!r}: must be <= exploration.sigma")
@@ -336,15 +365,24 @@ def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
 
 
 def build_optimizer(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC) -> torch.optim.Optimizer:
+    """The optimiser over the learnable parts of theta, one parameter group per part (named
+    ``group["part"]``), each with its own learning rate when ``optimizer.lr`` is a mapping."""
     o = cfg["optimizer"]
-    params = [p for p in mpc.theta.parameters() if p.requires_grad]
-    if not params:
+    th = mpc.theta
+    groups = []
+    for part in th.PARTS:
+        params = list(th.terminal_cost.parameters()) if part == "terminal" else [getattr(th, part)]
+        params = [p for p in params if p.requires_grad]
+        if params:
+            lr = o["lr"][part] if isinstance(o["lr"], Mapping) else o["lr"]
+            groups.append({"params": params, "lr": lr, "part": part})
+    if not groups:
         raise ConfigError("theta.learn = []: nothing to learn (name at least one part)")
     if o["name"] == "sgd":
-        return torch.optim.SGD(params, lr=o["lr"], momentum=o["momentum"])
+        return torch.optim.SGD(groups, lr=groups[0]["lr"], momentum=o["momentum"])
     if o["name"] == "rmsprop":
-        return torch.optim.RMSprop(params, lr=o["lr"], momentum=o["momentum"])
-    return torch.optim.Adam(params, lr=o["lr"])
+        return torch.optim.RMSprop(groups, lr=groups[0]["lr"], momentum=o["momentum"])
+    return torch.optim.Adam(groups, lr=groups[0]["lr"])
 
 
 def build_exploration(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC, dt: float):
@@ -366,7 +404,9 @@ def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tupl
     trainer = QLearningTrainer(
         mpc, train, build_optimizer(cfg, mpc), build_exploration(cfg, mpc, train[0].dt),
         gamma=t["gamma"], cost_scale=t["cost_scale"], max_grad_norm=cfg["optimizer"]["max_grad_norm"],
-        terminal_weight_scale=t["terminal_weight_scale"], reuse_value_solve=t["reuse_value_solve"],
+        terminal_weight_scale=t["terminal_weight_scale"], terminal_position_scale=t["terminal_position_scale"],
+        observer_gain=t["observer_gain"],
+        observe_in_learning=t["observe_in_learning"], reuse_value_solve=t["reuse_value_solve"],
         record_predictions=t["record_predictions"], callbacks=callbacks,
     )
     return trainer, evals

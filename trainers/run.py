@@ -410,10 +410,9 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     folder.write_metrics(trainer.records)  # also when resuming a finished run
 
     t_eval = time.perf_counter()
-    k = len(eval_missions)
-    ev_initial = trainer.evaluate(eval_missions, theta_initial,
-                                  callbacks=[ProgressBar(k, progress, "evaluation, initial theta")])
-    ev_final = trainer.evaluate(eval_missions, callbacks=[ProgressBar(k, progress, "evaluation, learned theta")])
+    theta_final = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
+    ev_initial, ev_final = evaluate(cfg, trainer, eval_missions, {"initial": theta_initial, "final": theta_final},
+                                    workers=cfg["evaluation"]["workers"], progress=progress)
     eval_time = time.perf_counter() - t_eval
     for name, recs in (("initial", ev_initial), ("final", ev_final)):
         for r in recs:
@@ -432,6 +431,50 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     if figures:
         plot_run(folder.root)
     return summary
+
+
+def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequence[Mission],
+             thetas: Mapping[str, Mapping[str, torch.Tensor]], *, workers: int = 1,
+             progress: bool = True) -> list[list[MissionRecord]]:
+    """Each theta of ``thetas`` on every mission, learning off; returns one list per theta.
+
+    Every evaluation mission is a function of (theta, mission) alone (fresh MPC copies, solver
+    state reset at its start), so ``workers`` > 1 runs them in that many processes (spawned:
+    no forked torch/OpenMP state) with the same bits as one after the other (tested).
+    """
+    jobs = [(name, i) for name in thetas for i in range(len(missions))]
+    if workers <= 1 or len(jobs) <= 1:
+        return [trainer.evaluate(missions, theta, callbacks=[ProgressBar(len(missions), progress, f"evaluation, {name} theta")])
+                for name, theta in thetas.items()]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    plain = {name: {k: v.numpy() for k, v in theta.items()} for name, theta in thetas.items()}
+    out: dict[tuple[str, int], MissionRecord] = {}
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(_evaluate_one, dict(cfg), plain[name], missions[i].to_dict()): (name, i)
+                   for name, i in jobs}
+        bar = tqdm(total=len(jobs), desc=f"evaluation ({workers} processes)", unit="mission", disable=not progress)
+        from concurrent.futures import as_completed
+
+        for fut in as_completed(futures):
+            name, i = futures[fut]
+            rec = MissionRecord.from_dict(fut.result())
+            rec.index = i
+            out[name, i] = rec
+            bar.update(1)
+        bar.close()
+    return [[out[name, i] for i in range(len(missions))] for name in thetas]
+
+
+def _evaluate_one(cfg: dict[str, Any], theta: dict[str, np.ndarray], mission: dict[str, Any]) -> dict[str, Any]:
+    """Worker: one evaluation mission with theta (a process of its own)."""
+    torch.set_num_threads(1)
+    trainer, _ = build_trainer(cfg)
+    state = {k: torch.from_numpy(v) for k, v in theta.items()}
+    return trainer.evaluate([Mission.from_dict(mission)], state)[0].to_dict()
 
 
 def resume_config(out: str | Path) -> dict[str, Any]:

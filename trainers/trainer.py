@@ -21,7 +21,14 @@ re-solves V after the update (three solves per step) for the exact on-policy act
 Learning on a mission stops the first time the RMPC predicts the target as its terminal state
 (the nominal scenario's :math:`x_{1,N}` within the target radius, as in the paper); from then on
 a *terminal controller* -- the same MPC without updates, with its terminal weights raised by
-``terminal_weight_scale`` -- brings the ship in, one solve per step and no exploration.
+``terminal_weight_scale``, its stage position weights by ``terminal_position_scale`` (a
+decisive approach: 14 instead of 21 steps median from 35 states 3-8 m off the target, measured)
+and, by default, an offset-free prediction model
+x+ = f(x, u) + d_hat (:class:`torchship.mpc.PredictionErrorObserver`, running all mission) --
+brings the ship in, one solve per step and no exploration.  (Without d_hat the unknown
+current holds the ship 1-3 m off the target, outside its radius, in some missions until the
+time limit: measured.)  ``observe_in_learning`` gives the learning MPC d_hat as well; off by
+default, so that the learning phase is the paper's RMPC, which meets the current by tightening.
 
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser state,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a
@@ -43,7 +50,7 @@ import torch
 from torch import Tensor
 
 from torchship.environment import Mission, ShipEnv
-from torchship.mpc import MPCSolveWarning, QuadraticTerminalCost, ScenarioTreeMPC, Solution
+from torchship.mpc import MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution
 from torchship.rl import Exploration, NoExploration, QLearningUpdate
 
 __all__ = [
@@ -208,10 +215,13 @@ def reset_solver_state(mpc: ScenarioTreeMPC) -> None:
 
 
 @torch.no_grad()
-def _sync_terminal(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale: float) -> None:
+def _sync_terminal(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale: float, stage_scale: float = 1.0) -> None:
+    """The terminal controller: the learned theta, terminal weights times ``scale`` and the
+    stage position weights (x, y) times ``stage_scale``."""
     term.theta.load_state_dict(mpc.theta.state_dict())
     if scale != 1.0 and isinstance(term.theta.terminal_cost, QuadraticTerminalCost):
         term.theta.terminal_cost.weights.mul_(scale)
+    term.theta.state_weights[:, :2].mul_(stage_scale)
 
 
 def theta_snapshot(theta: torch.nn.Module) -> dict[str, Any]:
@@ -247,6 +257,10 @@ class QLearningTrainer:
         max_grad_norm: gradient-norm clipping (> 0), or None.
         terminal_weight_scale: factor (>= 1) on the terminal controller's quadratic terminal
             weights; 1 gives the plain learned MPC.
+        terminal_position_scale: factor (>= 1) on its stage weights of the position (x, y).
+        observer_gain: beta in (0, 1] of the disturbance observer whose d_hat the terminal
+            controller predicts with; None for none (the plain MPC model).
+        observe_in_learning: the learning MPC (and its V, Q in the TD error) uses d_hat too.
         reuse_value_solve: V(s+) of the TD error is also the next step's acting solve (two solves
             per step); False re-solves V after each update (three).
         record_predictions: keep each step's predicted scenario positions (for the figures).
@@ -268,6 +282,9 @@ class QLearningTrainer:
         cost_scale: float = 1.0,
         max_grad_norm: float | None = None,
         terminal_weight_scale: float = 10.0,
+        terminal_position_scale: float = 10.0,
+        observer_gain: float | None = 0.3,
+        observe_in_learning: bool = False,
         reuse_value_solve: bool = True,
         record_predictions: bool = True,
         callbacks: Sequence[Any] = (),
@@ -283,6 +300,9 @@ class QLearningTrainer:
             raise ValueError(f"cost_scale must be > 0, got {cost_scale}")
         if not (math.isfinite(terminal_weight_scale) and terminal_weight_scale >= 1.0):
             raise ValueError(f"terminal_weight_scale must be >= 1, got {terminal_weight_scale}")
+        if not (math.isfinite(terminal_position_scale) and terminal_position_scale >= 1.0):
+            raise ValueError(f"terminal_position_scale must be >= 1, got {terminal_position_scale}")
+        self.terminal_position_scale = float(terminal_position_scale)
         self.mpc, self.missions = mpc, missions
         self.optimizer = optimizer
         lo, hi = mpc.vessel.a_min, mpc.vessel.a_max
@@ -294,6 +314,10 @@ class QLearningTrainer:
         self.record_predictions = bool(record_predictions)
         self.callbacks = list(callbacks)
         self.terminal = clone_mpc(mpc)  # its theta is synchronised at each hand-over
+        self.observer_gain = observer_gain
+        if observer_gain is not None:
+            PredictionErrorObserver(mpc.vessel, mpc.dt, observer_gain)  # validates the gain
+        self.observe_in_learning = bool(observe_in_learning)
         self.env_state: dict[str, Any] | None = None
         self.records: list[MissionRecord] = []
         self._solves: dict[str, int] = {}
@@ -383,14 +407,15 @@ class QLearningTrainer:
                 fn(self, *args)
 
     def _solve(self, mpc: ScenarioTreeMPC, state: Tensor, action: Tensor | None = None,
-               warm_start: Any = "auto", kind: str = "value") -> Solution:
+               warm_start: Any = "auto", kind: str = "value", disturbance: Tensor | None = None) -> Solution:
         """One solve, counted under ``kind`` (failures too).  ``"auto"`` is the MPC's own warm
         start: the previous converged solve of this MPC, shifted; cold after a failed one.
         (Passing the last converged Solution instead was measured worse: without multipliers
         the first SQP steps overshoot and failures cascade.)"""
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", MPCSolveWarning)
-            sol = mpc.value(state, warm_start) if action is None else mpc.q_value(state, action, warm_start)
+            sol = (mpc.value(state, warm_start, disturbance) if action is None
+                   else mpc.q_value(state, action, warm_start, disturbance))
         self._solves[kind] += 1
         self._failures += not sol.ok
         return sol
@@ -425,7 +450,14 @@ class QLearningTrainer:
         nan = math.nan
         terminated = truncated = False
         s = env.state
-        v = self._solve(mpc, s, warm_start=None)  # cold: nothing carries over from another mission
+        observer = None if self.observer_gain is None else PredictionErrorObserver(mpc.vessel, mpc.dt, self.observer_gain)
+
+        def d_hat(for_phase: str) -> Tensor | None:
+            if observer is None or (for_phase != "terminal" and not self.observe_in_learning):
+                return None
+            return observer.estimate
+
+        v = self._solve(mpc, s, warm_start=None, disturbance=d_hat(phase))  # cold: nothing carries over
         fallback = 0.5 * (mpc.vessel.a_min + mpc.vessel.a_max)
         k = 0
         while not (terminated or truncated):
@@ -434,14 +466,17 @@ class QLearningTrainer:
             if phase != "terminal" and v.ok and self._predicts_target(v, mission):
                 stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
                 phase = "terminal"
-                _sync_terminal(term, mpc, self.terminal_weight_scale)
-                v = self._solve(term, s, warm_start=v, kind="terminal")
+                _sync_terminal(term, mpc, self.terminal_weight_scale, self.terminal_position_scale)
+                v = self._solve(term, s, warm_start=v, kind="terminal", disturbance=d_hat(phase))
             ctrl = term if phase == "terminal" else mpc
             solve_kind = "terminal" if phase == "terminal" else "value"
             pi = self._act(v, fallback)
             a = exploration(pi) if (phase == "learn" and exploration is not None) else pi
+            d_learn = d_hat(phase)  # the model V(s) was solved with: Q(s, a) must share it
             _, _, terminated, truncated, info = env.step(a)
             s_next = env.state
+            if observer is not None:
+                observer.update(s, a, s_next)
             cost = info["cost"]
             delta, applied, skipped, gnorm = nan, False, "", nan
             q_status, q_iters, q_time = "", 0, 0.0
@@ -450,19 +485,19 @@ class QLearningTrainer:
             next_plan = v.inputs[0, 1].detach() if v.inputs.shape[1] > 1 else pi
             v_next = None
             if phase == "learn":
-                q = self._solve(mpc, s, a, kind="q")
+                q = self._solve(mpc, s, a, kind="q", disturbance=d_learn)
                 q_status, q_iters, q_time = q.status, q.iterations, q.timings.get("total", nan)
                 ok = q.ok
                 if not terminated:  # on the target set V(s+) = 0: no solve needed
-                    v_next = self._solve(mpc, s_next)
+                    v_next = self._solve(mpc, s_next, disturbance=d_hat(phase))
                     ok = ok and v_next.ok
                 res = self.update(self.cost_scale * cost["total"], q.value, 0.0 if v_next is None else v_next.value,
                                   ok=ok, terminal=terminated)
                 delta, applied, skipped, gnorm = res.delta, res.applied, res.skipped or "", res.grad_norm
                 if v_next is not None and not self.reuse_value_solve and not truncated:
-                    v_next = self._solve(mpc, s_next)  # the updated theta's own policy
+                    v_next = self._solve(mpc, s_next, disturbance=d_hat(phase))  # the updated theta's own policy
             elif not (terminated or truncated):
-                v_next = self._solve(ctrl, s_next, kind=solve_kind)
+                v_next = self._solve(ctrl, s_next, kind=solve_kind, disturbance=d_hat(phase))
             J += cost["total"]
             collisions += int(info["collision"])
             min_clear = min(min_clear, float(info["clearance"]))

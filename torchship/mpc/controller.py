@@ -8,7 +8,9 @@ r"""ScenarioTreeMPC: V_theta(s), Q_theta(s, a) and pi_theta(s) with autograd to 
 
 subject to eq. con-e (branch models), con-si1i/con-si2i (h + theta^h <= sigma), con-ii (input
 bounds), non-ant, state-cons (x_{k,0} = s) and action-cons (u_{k,0} = a); V_theta(s) drops
-action-cons and pi_theta(s) = u*_{k,0}.
+action-cons and pi_theta(s) = u*_{k,0}.  Optionally the branch models carry an additive
+disturbance estimate, f_k(x, u) + d (offset-free MPC, :mod:`torchship.mpc.observer`); d = 0 is
+the paper's problem.
 
 Gradients:
 
@@ -169,17 +171,24 @@ class ScenarioTreeMPC(nn.Module):
         return cls(vessel, tree, mission.obstacles, x_ref, dt=kwargs.pop("dt", mission.dt), theta=theta, **kwargs)
 
     # ------------------------------------------------------------------ public API
-    def value(self, state: Tensor, warm_start: WarmStart = "auto") -> Solution:
-        """V_theta(s): the MPC without eq. action-cons; ``state`` [6] or [B, 6]."""
-        return self._batched(state, None, warm_start)
+    def value(self, state: Tensor, warm_start: WarmStart = "auto", disturbance: Tensor | None = None) -> Solution:
+        """V_theta(s): the MPC without eq. action-cons; ``state`` [6] or [B, 6].
 
-    def q_value(self, state: Tensor, action: Tensor, warm_start: WarmStart = "auto") -> Solution:
+        ``disturbance`` d [6] (or [B, 6]): an additive term of the prediction model,
+        x_{k,i+1} = f_k(x_{k,i}, u_{k,i}) + d, e.g. an observer's estimate of the plant's
+        one-step prediction error (offset-free MPC); None is the paper's model (d = 0).
+        """
+        return self._batched(state, None, warm_start, disturbance)
+
+    def q_value(
+        self, state: Tensor, action: Tensor, warm_start: WarmStart = "auto", disturbance: Tensor | None = None
+    ) -> Solution:
         """Q_theta(s, a): the MPC with u_{k,0} = a for all k (eq. action-cons)."""
-        return self._batched(state, action, warm_start)
+        return self._batched(state, action, warm_start, disturbance)
 
-    def policy(self, state: Tensor) -> Tensor:
+    def policy(self, state: Tensor, disturbance: Tensor | None = None) -> Tensor:
         """pi_theta(s) = u*_{k,0} (detached; use ``value(s).action`` for its gradient)."""
-        return self.value(state).action.detach()
+        return self.value(state, disturbance=disturbance).action.detach()
 
     def reset(self) -> None:
         """Forget every earlier solve: no warm start, fresh QP solver objects.
@@ -214,6 +223,17 @@ class ScenarioTreeMPC(nn.Module):
             raise ValueError("state contains NaN or inf")
         return s.detach()
 
+    @staticmethod
+    def _check_disturbance(disturbance: Tensor | None, batch: tuple[int, ...]) -> np.ndarray | None:
+        if disturbance is None:
+            return None
+        d = torch.as_tensor(disturbance, dtype=DTYPE).detach()
+        if d.shape not in ((6,), (*batch, 6)):
+            raise ValueError(f"disturbance must have shape [6] or {[*batch, 6]}, got {list(d.shape)}")
+        if not bool(torch.isfinite(d).all()):
+            raise ValueError("disturbance contains NaN or inf")
+        return d.expand(*batch, 6).numpy().copy()
+
     def _check_action(self, action: Tensor, batch: tuple[int, ...]) -> Tensor:
         a = torch.as_tensor(action, dtype=DTYPE).detach()
         if a.shape != (*batch, 3):
@@ -233,36 +253,40 @@ class ScenarioTreeMPC(nn.Module):
             )
         return self._subproblems[fix]
 
-    def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStart) -> Solution:
+    def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStart, disturbance: Tensor | None) -> Solution:
         s = self._check_state(state)
+        d = self._check_disturbance(disturbance, s.shape[:-1])
         self.theta.check()
         if s.ndim == 1:
             a = None if action is None else self._check_action(action, ())
-            return self._solve(s, a, warm_start)
+            return self._solve(s, a, warm_start, d)
         acts = None if action is None else self._check_action(action, (s.shape[0],))
         # The states of a batch are not a closed loop: "auto" must not chain them (nor leave
         # the last one as this instance's warm start), so each starts cold unless told otherwise.
         last = self._last
         per = None if warm_start == "auto" else warm_start
-        sols = [self._solve(s[b], None if acts is None else acts[b], per) for b in range(s.shape[0])]
+        sols = [
+            self._solve(s[b], None if acts is None else acts[b], per, None if d is None else d[b])
+            for b in range(s.shape[0])
+        ]
         self._last = last
         return _stack(sols)
 
-    def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStart) -> Solution:
+    def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStart, d: np.ndarray | None = None) -> Solution:
         if self.num_threads is None or self.num_threads == torch.get_num_threads():
-            return self._solve_unthreaded(s, a, warm_start)
+            return self._solve_unthreaded(s, a, warm_start, d)
         previous = torch.get_num_threads()
         torch.set_num_threads(self.num_threads)
         try:
-            return self._solve_unthreaded(s, a, warm_start)
+            return self._solve_unthreaded(s, a, warm_start, d)
         finally:
             torch.set_num_threads(previous)
 
-    def _solve_unthreaded(self, s: Tensor, a: Tensor | None, warm_start: WarmStart) -> Solution:
+    def _solve_unthreaded(self, s: Tensor, a: Tensor | None, warm_start: WarmStart, d: np.ndarray | None) -> Solution:
         t_start = time.perf_counter()
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
-        problem = SCPProblem(self, sub, theta)
+        problem = SCPProblem(self, sub, theta, d)
         s_np, a_np = s.numpy(), None if a is None else a.numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
         res = run_scp(problem, init, s_np, a_np, self.settings)
@@ -317,7 +341,7 @@ class ScenarioTreeMPC(nn.Module):
         U_sc = U[self.tree.node_index]  # [M, N, 3]
         U_new = np.concatenate((U_sc[:, 1:], U_sc[:, -1:]), axis=1)
         health = self.health.numpy()[self.tree.branch_index[:, -1]]
-        X_last = self.vessel.step_np(Xs[:, -1], U_sc[:, -1] * health, self.dt)
+        X_last = problem.step(Xs[:, -1], U_sc[:, -1] * health)
         X_new = np.concatenate((Xs[:, 1:], X_last[:, None]), axis=1)
         return X_new.reshape(-1, 6), _nodes_from_inputs(self.tree, U_new)
 
@@ -383,7 +407,7 @@ class ScenarioTreeMPC(nn.Module):
             if i == 0 and a is not None:
                 u = a
             U_sc[:, i] = u
-            x = self.vessel.step_np(x, u * health[:, i], self.dt)
+            x = problem.step(x, u * health[:, i])
             X.append(x)
         Xs = np.stack(X, axis=1)
         return Iterate(Xs.reshape(-1, 6), _nodes_from_inputs(self.tree, U_sc), None)

@@ -132,8 +132,12 @@ class SCPProblem:
     Built by :class:`~torchship.mpc.controller.ScenarioTreeMPC` from theta (detached).
     """
 
-    def __init__(self, mpc, sub: ConvexSubproblem, theta: dict[str, torch.Tensor]) -> None:
+    def __init__(
+        self, mpc, sub: ConvexSubproblem, theta: dict[str, torch.Tensor], disturbance: Array | None = None
+    ) -> None:
         self.mpc, self.sub = mpc, sub
+        #: additive one-step disturbance d of the prediction model x+ = f(x, u) + d (0: none)
+        self.disturbance = np.zeros(6) if disturbance is None else np.asarray(disturbance, dtype=float)
         th = {k: v.detach().numpy() for k, v in theta.items()}
         tree = mpc.tree
         M, N = tree.num_scenarios, tree.horizon
@@ -169,9 +173,9 @@ class SCPProblem:
         self.ones_prev = np.ones((len(sub.prev), 6))
 
     # ---------------------------------------------------------------- model pieces
-    def rollout_rows(self, X: Array, U: Array) -> Array:
-        """f(x_{k,i}, u_{k,i}) for every dynamics row."""
-        return self.mpc.vessel.step_np(X[self.sub.prev], U[self.node_of_row] * self.mask_row, self.mpc.dt)
+    def step(self, x: Array, thrust: Array) -> Array:
+        """The prediction model f(x, a) + d on rows x [n, 6] with effective thrusts [n, 3]."""
+        return self.mpc.vessel.step_np(x, thrust, self.mpc.dt) + self.disturbance
 
     def obstacles(self, P: Array) -> tuple[Array, Array]:
         """h_j(p) [n, No] and dh_j/dp [n, No, 2] (eq. obs) for positions P [n, 2]."""
@@ -220,6 +224,7 @@ class SCPProblem:
             H = -H * scale[:, :, None] * scale[:, None, :]
             pos_diag = self.obstacle_curvature(duals)
         B = B * self.mask_row[:, None, :]
+        F = F + self.disturbance
         h, dh = self.obstacles(X[:, :2])
         Vf, dVf, d2Vf = self.terminal(X[sub.terminal])
         if self._vf_weights is not None:  # diagonal and PSD by the weights' sign
@@ -441,7 +446,13 @@ def _step_quality(
     Xq, Uq = _clean(problem, qp, x0, a)
     if not (np.isfinite(Xq).all() and np.isfinite(Uq).all()):
         return -1.0, None
-    lin_q = problem.linearise(Xq, Uq, qp, exact=exact)
+    # a wild trial step of the unstable model can overflow: its merit is then inf, a rejection
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _ratio(problem, X, U, lin, qp, Xq, Uq, problem.linearise(Xq, Uq, qp, exact=exact))
+
+
+def _ratio(problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq, lin_q: _Linearisation):
+    """Actual over predicted merit decrease of the trial point (Xq, Uq) (see _step_quality)."""
     trial = (Xq, Uq, lin_q)
     lam = qp.lam_dyn
     penalty = 10.0 + float(np.abs(lam).max(initial=0.0))
@@ -466,4 +477,5 @@ def _step_quality(
         # at the old optimum).  Small ones are accepted for the KKT check to judge; large
         # ones mean the nonconvex QP found a saddle: reject and enlarge rho.
         return (1.0 if step <= 1e-2 else -1.0), trial
-    return (phi0 - phi1) / predicted, trial
+    ratio = (phi0 - phi1) / predicted
+    return (ratio if np.isfinite(ratio) else -1.0), trial

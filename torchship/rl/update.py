@@ -21,7 +21,11 @@ are untouched) and is counted by reason:
 - ``nonfinite_theta``: the step itself produced NaN/inf (e.g. a diverging learning rate);
   theta and the optimiser state are rolled back.
 
-Optional gradient-norm clipping (``max_grad_norm``) rescales the whole gradient to that norm.
+Optional gradient-norm clipping (``max_grad_norm``) rescales the gradient of each of the
+optimiser's parameter groups to at most that norm: with one group, the whole gradient; with
+one group per part of theta (their own learning rates), each part separately -- the parts
+have different units (theta^h in h's units, weights in cost per m^2 ...), and one joint norm
+would let the largest decide every other part's step.
 """
 
 from __future__ import annotations
@@ -61,7 +65,7 @@ class QLearningUpdate:
         optimizer: any ``torch.optim.Optimizer`` over (a part of) theta.
         project: called after each applied step (e.g. ``mpc.theta.project_``), or None.
         gamma: the MDP discount in (0, 1].
-        max_grad_norm: clip the gradient's 2-norm to this (> 0), or None for no clipping.
+        max_grad_norm: clip each parameter group's gradient 2-norm to this (> 0), or None.
     """
 
     def __init__(
@@ -118,10 +122,9 @@ class QLearningUpdate:
         norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
         if not math.isfinite(norm):
             return self._skip("nonfinite_grad", delta_value, norm)
-        clipped = self.max_grad_norm is not None and norm > self.max_grad_norm
-        if clipped:
-            scale = self.max_grad_norm / norm
-            grads = [g * scale for g in grads]
+        clipped = False
+        if self.max_grad_norm is not None:
+            grads, clipped = self._clip(params, grads)
 
         # a step that yields NaN/inf is rolled back: theta and the optimiser state as they were
         saved_params = [p.detach().clone() for p in params]
@@ -141,6 +144,15 @@ class QLearningUpdate:
             return self._skip("nonfinite_theta", delta_value, norm)
         self.counts["applied"] += 1
         return UpdateResult(delta_value, True, None, norm, clipped)
+
+    def _clip(self, params: list[Tensor], grads: list[Tensor]) -> tuple[list[Tensor], bool]:
+        """Each parameter group's gradient scaled to a 2-norm of at most max_grad_norm."""
+        group_of = {id(p): i for i, g in enumerate(self.optimizer.param_groups) for p in g["params"]}
+        sq: dict[int, float] = {}
+        for p, g in zip(params, grads):
+            sq[group_of[id(p)]] = sq.get(group_of[id(p)], 0.0) + float((g * g).sum())
+        scale = {i: min(1.0, self.max_grad_norm / math.sqrt(v)) if v > 0 else 1.0 for i, v in sq.items()}
+        return [g * scale[group_of[id(p)]] for p, g in zip(params, grads)], any(c < 1.0 for c in scale.values())
 
     def _skip(self, reason: str, delta: float, norm: float = math.nan) -> UpdateResult:
         self.counts[reason] += 1
