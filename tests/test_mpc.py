@@ -303,3 +303,17 @@ def test_observer_converges_geometrically_to_a_constant_model_error():
     assert torch.allclose(obs.estimate, (1 - 0.6**15) * d, atol=1e-12)
     with pytest.raises(ValueError, match="gain must be in"):
         ts.mpc.PredictionErrorObserver(vessel, 0.5, gain=0.0)
+
+
+def test_sqp_recovers_where_the_trust_region_alone_stalled():
+    """A closed-loop state of a training run (the trainer's MPC, cold start) where, after one
+    accepted step, every QP step was ~75 m long whatever rho: with x_0 fixed the linearised
+    dynamics of the unstable ship admit no short step that closes the defects.  Retries that
+    close only part of the defects converge; before, the solve ended 'no_progress'."""
+    from trainers.config import build_mpc, default_config
+
+    mpc = build_mpc(default_config(), ts.Mission.paper(0))
+    s = torch.tensor([4.183624652703051, 0.9108537051197677, 0.4090187061574341,
+                      1.0529320280841676, -0.18513963134377914, 0.23221856123115425], dtype=DT)
+    sol = mpc.value(s, warm_start=None)
+    assert sol.status == "converged", (sol.status, sol.kkt_residual)

@@ -274,11 +274,16 @@ class SCPProblem:
 
     def qp_values(
         self, X: Array, U: Array, lin: _Linearisation, x0: Array, a: Array | None, prox: float,
-        hess: Array | None = None, pos_diag: Array | None = None,
+        hess: Array | None = None, pos_diag: Array | None = None, relax: float = 0.0,
     ) -> dict[str, Array]:
+        """The QP's parameter values at the guess (X, U); ``relax`` = tau in [0, 1) keeps the
+        fraction tau of the guess's dynamics defects d = x_+ - f(x, u) in the linearised
+        constraint, x_+ = f + A dx + B du + tau d (tau = 0: Newton's full defect closing)."""
         sub = self.sub
         Xp, Up = X[sub.prev], U[self.node_of_row]
         c = lin.F - _rowwise(lin.A, Xp) - _rowwise(lin.B, Up)
+        if relax:
+            c = c + relax * (X[sub.next] - lin.F)
         rho_x = np.full_like(X, prox)
         rho_x[sub.first] = 0.0
         W = self.Wx + rho_x
@@ -394,22 +399,32 @@ def run_scp(
                 break
         if it == settings.max_iter:
             break
-        for _ in range(settings.ls_max):
+        relax = 0.0
+        for attempt in range(settings.ls_max):
+            if attempt:
+                # A rejected step.  With x_0 fixed, the linearised dynamics of this unstable
+                # ship leave no short step that closes large defects: a growing rho alone
+                # did not shorten it (measured: 73 m state steps at rho = 1e5, then
+                # 'no_progress').  Retries close only part of the defects (tau -> 1 lets the
+                # step shrink to 0); accepted steps near a solution have tau = 0 (Newton).
+                relax = 1.0 - 0.5**attempt
             t0 = time.perf_counter()
             # inexact SQP: the QP tolerance follows the NLP's residual down to qp_tol
             qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
-            qp = sub.solve(problem.qp_values(X, U, lin, x0, a, rho, lin.H, lin.pos_diag), lin.H, lin.pos_diag, qp_tol)
+            values = problem.qp_values(X, U, lin, x0, a, rho, lin.H, lin.pos_diag, relax)
+            qp = sub.solve(values, lin.H, lin.pos_diag, qp_tol)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
             if qp.status == "solved":
                 t0 = time.perf_counter()
-                ratio, trial = _step_quality(problem, X, U, S, lin, qp, x0, a, exact)
+                ratio, trial = _step_quality(problem, X, U, S, lin, qp, x0, a, exact, relax)
                 timings["globalise"] += time.perf_counter() - t0
                 if ratio >= 1e-4:
                     # Nielsen's update: after a good step the region grows gently, so rho
                     # does not fall back below a value that just failed (which made it
                     # cycle between a rejected long step and a short one on saddles)
-                    rho = max(rho * max(1.0 / 3.0, 1.0 - (2.0 * min(ratio, 1.0) - 1.0) ** 3), settings.prox)
+                    shrink = 0.1 if ratio > 0.75 else max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+                    rho = max(rho * shrink, settings.prox)
                     grow = 2.0
                     break
             # a rejected step, or a QP the indefinite curvature made too hard: shrink the region
@@ -439,7 +454,8 @@ def _clean(problem: SCPProblem, qp: QPResult, x0: Array, a: Array | None) -> tup
 
 
 def _step_quality(
-    problem: SCPProblem, X, U, S, lin: _Linearisation, qp: QPResult, x0: Array, a: Array | None, exact: bool
+    problem: SCPProblem, X, U, S, lin: _Linearisation, qp: QPResult, x0: Array, a: Array | None, exact: bool,
+    relax: float = 0.0,
 ) -> tuple[float, tuple[Array, Array, _Linearisation] | None]:
     """Ratio of the actual to the predicted decrease of the merit function for a QP step, and
     the trial point (X, U, its linearisation with the QP's multipliers)."""
@@ -448,11 +464,13 @@ def _step_quality(
         return -1.0, None
     # a wild trial step of the unstable model can overflow: its merit is then inf, a rejection
     with np.errstate(over="ignore", invalid="ignore"):
-        return _ratio(problem, X, U, lin, qp, Xq, Uq, problem.linearise(Xq, Uq, qp, exact=exact))
+        return _ratio(problem, X, U, lin, qp, Xq, Uq, problem.linearise(Xq, Uq, qp, exact=exact), relax)
 
 
-def _ratio(problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq, lin_q: _Linearisation):
-    """Actual over predicted merit decrease of the trial point (Xq, Uq) (see _step_quality)."""
+def _ratio(problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq, lin_q: _Linearisation,
+           relax: float):
+    """Actual over predicted merit decrease of the trial point (Xq, Uq), see _step_quality.
+    The model's merit counts the defects the QP leaves (tau d, linearly)."""
     trial = (Xq, Uq, lin_q)
     lam = qp.lam_dyn
     penalty = 10.0 + float(np.abs(lam).max(initial=0.0))
@@ -465,6 +483,9 @@ def _ratio(problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq,
     if lin.pos_diag is not None:
         dp = Xq[:, :2] - X[:, :2]
         model1 += 0.5 * float((lin.pos_diag * dp * dp).sum())
+    if relax:
+        kept = relax * (X[problem.sub.next] - lin.F)
+        model1 += float((lam * kept).sum() + 0.5 * penalty * (kept * kept).sum())
     predicted = phi0 - model1
     noise = 1e-9 * max(1.0, abs(phi0))
     step = max(float(np.abs(Xq - X).max()), float(np.abs(Uq - U).max()))
