@@ -141,7 +141,7 @@ def small_config(**changes) -> dict:
 
 
 def _no_wall_time(summary: dict) -> dict:
-    return {k: v for k, v in summary.items() if k != "wall_time"}
+    return {k: v for k, v in summary.items() if k not in ("wall_time", "resources")}  # machine measurements
 
 
 TIMING_COLUMNS = {"v_time", "q_time"}
@@ -177,6 +177,8 @@ def test_run_folder_has_everything(reference_run):
     assert summary["improvement_eval"] == pytest.approx(
         1 - np.mean(summary["eval_cost_final"]) / np.mean(summary["eval_cost_initial"]))
     assert 2.0 <= summary["solves_per_step"] <= 2.5
+    rss = summary["resources"]["rss_mb_after_mission"]
+    assert sorted(rss) == ["1", "2"] and all(50 < v < 4000 for v in rss.values())
     assert validate_config(yaml.safe_load(f.config.read_text())) == small_config()
     assert sorted(p.name for p in f.checkpoints.glob("*.pt")) == ["mission_001.pt", "mission_002.pt"]
     assert not list(f.root.rglob("*.tmp*"))  # atomic writes leave no temporaries

@@ -245,6 +245,33 @@ class Checkpointer:
         self.folder.write_metrics(trainer.records)
 
 
+class MemoryMonitor:
+    """The process's resident memory after each training mission (MB), to show it does not grow."""
+
+    def __init__(self) -> None:
+        self.after_mission: dict[int, float] = {}
+
+    def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
+        self.after_mission[rec.index + 1] = current_rss_mb()
+
+
+def current_rss_mb() -> float | None:
+    """Resident set size now (Linux /proc), else None."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def peak_rss_mb() -> float | None:
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+
+
 # ---------------------------------------------------------------------- summary
 def make_summary(
     config: Mapping[str, Any],
@@ -396,7 +423,8 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     bar = ProgressBar(cfg["missions"], enabled=progress)
     tb = TensorBoardLogger(folder.tb, done_steps)
     ckpt_cb = Checkpointer(folder, cfg, elapsed)
-    trainer, eval_missions = build_trainer(cfg, callbacks=[bar, tb, ckpt_cb])
+    memory = MemoryMonitor()
+    trainer, eval_missions = build_trainer(cfg, callbacks=[bar, tb, ckpt_cb, memory])
     theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
     if state is not None:
         trainer.load_state_dict(state)
@@ -427,6 +455,9 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
             "this_invocation_s": time.perf_counter() - t_start,
             "train_per_mission_s": [r.wall_time for r in trainer.records]}
     summary = make_summary(cfg, trainer.records, ev_initial, ev_final, trainer.update.counts, wall)
+    # machine measurements, like wall_time (not part of the reproducible results)
+    summary["resources"] = {"rss_mb_after_mission": memory.after_mission, "peak_rss_mb_main_process": peak_rss_mb(),
+                            "evaluation_workers": cfg["evaluation"]["workers"]}
     atomic_write_text(folder.summary, _json(summary))
     if figures:
         plot_run(folder.root)
