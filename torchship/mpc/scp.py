@@ -377,9 +377,10 @@ def run_scp(
 
     Globalisation is a proximal trust region (Levenberg-Marquardt): a QP step is accepted when
     the augmented-Lagrangian merit falls by at least 1e-4 of the model's predicted decrease;
-    otherwise (or when the QP solver fails) rho grows tenfold and the QP is solved
-    again.  Good steps shrink rho, so near the solution
-    the iteration is plain SCP.
+    otherwise (or when the QP solver fails) rho grows (Nielsen: by a factor doubling with each
+    rejection)
+    and the QP is solved again, after three rejections with partly relaxed defects.  Good steps
+    shrink rho, so near the solution the iteration is plain SQP.
     """
     sub = problem.sub
     exact = settings.hessian == "exact"
@@ -401,13 +402,15 @@ def run_scp(
             break
         relax = 0.0
         for attempt in range(settings.ls_max):
-            if attempt:
-                # A rejected step.  With x_0 fixed, the linearised dynamics of this unstable
-                # ship leave no short step that closes large defects: a growing rho alone
-                # did not shorten it (measured: 73 m state steps at rho = 1e5, then
-                # 'no_progress').  Retries close only part of the defects (tau -> 1 lets the
-                # step shrink to 0); accepted steps near a solution have tau = 0 (Newton).
-                relax = 1.0 - 0.5**attempt
+            if attempt >= 3:
+                # Three rejected steps.  With x_0 fixed, the linearised dynamics of this
+                # unstable ship can leave no short step that closes large defects: a growing
+                # rho alone did not shorten it (measured: 73 m state steps at rho = 1e5, then
+                # 'no_progress').  Later retries close only part of the defects (tau -> 1 lets
+                # the step shrink to 0).  Relaxing from the first rejection on was measured
+                # worse in closed loop (40 instead of 12 failed solves on a training mission):
+                # most rejections are cured by rho, and full defect closing converges faster.
+                relax = 1.0 - 0.5 ** (attempt - 2)
             t0 = time.perf_counter()
             # inexact SQP: the QP tolerance follows the NLP's residual down to qp_tol
             qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
@@ -423,7 +426,7 @@ def run_scp(
                     # Nielsen's update: after a good step the region grows gently, so rho
                     # does not fall back below a value that just failed (which made it
                     # cycle between a rejected long step and a short one on saddles)
-                    shrink = 0.1 if ratio > 0.75 else max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+                    shrink = max(1.0 / 3.0, 1.0 - (2.0 * min(ratio, 1.0) - 1.0) ** 3)
                     rho = max(rho * shrink, settings.prox)
                     grow = 2.0
                     break
