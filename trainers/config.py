@@ -9,7 +9,17 @@ A configuration is a plain nested dict (sections of scalars and lists), read fro
 The default is the paper's experiment (Section "Simulation"): 7 missions of
 ``Mission.paper(seed_i)`` (same start, target and obstacles; a new random current map and wind
 per mission, the seeds drawn from ``seed``), the scenario-tree RMPC with N = 20, M = 3, and
-Q-learning of the tightening theta^h only (the paper's Fig. "result4.5"), starting conservative.
+Q-learning of the paper's theta = {theta^h, Theta^l, Theta^V}: the tightening (starting
+conservative, the paper's Fig. "result4.5") and the stage and terminal state weights.
+
+- ``optimizer.lr`` per part (one parameter group each, clipped separately): theta^h 1e-4, the
+  stage state weights 1e-5, the terminal weights 1e-4.  Their gradients differ by orders of
+  magnitude (grad Q w.r.t. a position weight is a sum of squared distances, ~1e4 m^2 at the
+  start); with the gradient clipped at 50 a step moves a weight by <= 5e-4 (5 % of a
+  position weight).  Measured on seed 0 (4 evaluation missions): learning theta^h alone
+  (lr 3e-4) gave improvement_eval = -15 %, theta^h with weights at lr 3e-4 for theta^h -1 %
+  with 13 evaluation collisions (theta^h fell to 0), this default +25 %, no collision.
+  Single runs scatter widely (see the README's per-seed table).
 
 Choices the paper leaves open, and why (measured on ``Mission.paper(0)``, N = 20):
 
@@ -85,9 +95,10 @@ def default_config() -> dict[str, Any]:
             "terminal_weights": _per_scenario([1e-1, 1e-1, 0.0, 1e-2, 1e-2, 1e-2]),
             "omega": 1000.0,
             "omega_f": 1000.0,
-            "learn": ["theta_h"],
+            "learn": ["theta_h", "state_weights", "terminal"],
         },
-        "optimizer": {"name": "sgd", "lr": 3e-4, "momentum": 0.0, "max_grad_norm": 50.0},
+        "optimizer": {"name": "sgd", "lr": {"theta_h": 1e-4, "state_weights": 1e-5, "terminal": 1e-4},
+                      "momentum": 0.0, "max_grad_norm": 50.0},
         "exploration": {"kind": "gaussian", "sigma": [0.1, 0.3, 0.3], "decay": 0.9995, "sigma_min": 0.0,
                         "time_constant": 2.0},
         "trainer": {"gamma": 1.0, "cost_scale": 0.15, "terminal_weight_scale": 10.0,

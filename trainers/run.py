@@ -236,10 +236,9 @@ class Checkpointer:
 
     def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
         self.folder.write_mission_arrays(rec)
+        for step in rec.steps:  # the predictions live in the .npz file now (and ~1.5 MB per mission in lists)
+            step.prediction = None
         state = trainer.state_dict()
-        for r in state["records"]:  # the predictions live in the .npz files
-            for s in r["steps"]:
-                s["prediction"] = None
         state.update(format=CHECKPOINT_FORMAT, config=dict(self.config), train_wall_time=self.elapsed())
         self.folder.save_checkpoint(state, trainer.next_mission)
         self.folder.write_metrics(trainer.records)

@@ -378,9 +378,8 @@ def run_scp(
     Globalisation is a proximal trust region (Levenberg-Marquardt): a QP step is accepted when
     the augmented-Lagrangian merit falls by at least 1e-4 of the model's predicted decrease;
     otherwise (or when the QP solver fails) rho grows (Nielsen: by a factor doubling with each
-    rejection)
-    and the QP is solved again, after three rejections with partly relaxed defects.  Good steps
-    shrink rho, so near the solution the iteration is plain SQP.
+    rejection) and the QP is solved again, after three rejections with partly relaxed defects.
+    Good steps shrink rho, so near the solution the iteration is plain SQP.
     """
     sub = problem.sub
     exact = settings.hessian == "exact"
@@ -420,7 +419,7 @@ def run_scp(
             qp_solves += 1
             if qp.status == "solved":
                 t0 = time.perf_counter()
-                ratio, trial = _step_quality(problem, X, U, S, lin, qp, x0, a, exact, relax)
+                ratio, trial = _step_quality(problem, X, U, lin, qp, x0, a, exact, relax)
                 timings["globalise"] += time.perf_counter() - t0
                 if ratio >= 1e-4:
                     # Nielsen's update: after a good step the region grows gently, so rho
@@ -457,7 +456,7 @@ def _clean(problem: SCPProblem, qp: QPResult, x0: Array, a: Array | None) -> tup
 
 
 def _step_quality(
-    problem: SCPProblem, X, U, S, lin: _Linearisation, qp: QPResult, x0: Array, a: Array | None, exact: bool,
+    problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, x0: Array, a: Array | None, exact: bool,
     relax: float = 0.0,
 ) -> tuple[float, tuple[Array, Array, _Linearisation] | None]:
     """Ratio of the actual to the predicted decrease of the merit function for a QP step, and
