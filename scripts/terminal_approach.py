@@ -1,0 +1,84 @@
+"""The terminal controller's approach: steps to the target radius from states near the target.
+
+From 5 start states 3-8 m off the target, on the paper missions of the default run's training
+seeds, the default MPC with its terminal weights raised (``terminal_weight_scale``) is run in
+``ShipEnv`` until it reaches the target radius (or 120 s), for variants of the terminal
+controller: the stage position weights scaled (``--position-scale``) and the disturbance
+observer on or off.  Prints one JSON object per variant: arrivals, median steps, mean J, failed
+solves.
+
+    python scripts/terminal_approach.py [--missions 7] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import warnings
+
+import numpy as np
+import torch
+
+import torchship as ts
+from torchship.mpc import MPCSolveWarning, PredictionErrorObserver
+from trainers.config import build_mpc, default_config, mission_seeds
+
+STARTS = [  # x, y, psi, u, v, r: ahead of, beside and past the target (40, 10)
+    [34.0, 7.0, 0.4, 0.7, 0.0, 0.0],
+    [36.0, 14.0, -0.6, 0.5, 0.1, 0.0],
+    [42.0, 15.0, -2.0, 0.4, 0.0, 0.0],
+    [43.6, 13.7, -2.6, 0.43, 0.33, 0.0],
+    [42.1, 15.6, -0.78, 0.47, 0.34, 0.0],
+]
+
+
+def approach(mission: ts.Mission, start: list[float], position_scale: float, observer: bool) -> dict:
+    cfg = default_config()
+    mpc = build_mpc(cfg, mission)
+    with torch.no_grad():
+        mpc.theta.terminal_cost.weights.mul_(cfg["trainer"]["terminal_weight_scale"])
+        mpc.theta.state_weights[:, :2].mul_(position_scale)
+    obs = PredictionErrorObserver(mpc.vessel, mpc.dt, cfg["trainer"]["observer_gain"]) if observer else None
+    env = ts.ShipEnv(mission)
+    env.reset(options={"start": start})
+    s, J, steps, fails, done = env.state, 0.0, 0, 0, False
+    truncated = False
+    while not (done or truncated):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", MPCSolveWarning)
+            sol = mpc.value(s, disturbance=None if obs is None else obs.estimate)
+        fails += not sol.ok
+        a = torch.minimum(torch.maximum(sol.action.detach(), mpc.vessel.a_min), mpc.vessel.a_max)
+        _, _, done, truncated, info = env.step(a)
+        if obs is not None:
+            obs.update(s, a, env.state)
+        s, J, steps = env.state, J + info["cost"]["total"], steps + 1
+    return {"steps": steps, "arrived": bool(done), "J": J, "failed_solves": fails}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--missions", type=int, default=7, help="training missions of seed 0 to use")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    seeds, _ = mission_seeds(0, args.missions, 0)
+    missions = [ts.Mission.paper(int(sd), time_limit=120.0) for sd in seeds]
+    out = {}
+    for name, scale, observer in [("plain", 1.0, False), ("observer", 1.0, True), ("observer, position x10", 10.0, True)]:
+        runs = [approach(m, st, scale, observer) for m in missions for st in STARTS]
+        out[name] = {
+            "arrived": sum(r["arrived"] for r in runs), "runs": len(runs),
+            "steps_median": float(np.median([r["steps"] for r in runs])),
+            "J_mean": float(np.mean([r["J"] for r in runs])),
+            "failed_solves": sum(r["failed_solves"] for r in runs),
+            "steps": [r["steps"] for r in runs],
+        }
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
