@@ -317,3 +317,26 @@ def test_sqp_recovers_where_the_trust_region_alone_stalled():
                       1.0529320280841676, -0.18513963134377914, 0.23221856123115425], dtype=DT)
     sol = mpc.value(s, warm_start=None)
     assert sol.status == "converged", (sol.status, sol.kkt_residual)
+
+
+def test_numpy_sqp_pieces_equal_the_torch_definitions(mpc):
+    """The SQP's numpy cost, obstacles and terminal model are near-copies of the torch ones
+    (for speed): they must agree to rounding at an arbitrary point."""
+    from torchship.mpc.scp import SCPProblem
+
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    theta = {k: v.detach() for k, v in mpc.theta.named_parameters() if "." not in k}
+    pb = SCPProblem(mpc, mpc._subproblem(False), theta)
+    g = torch.Generator().manual_seed(0)
+    X = sol.states.detach().reshape(-1, 6) + 0.3 * torch.randn(sol.states.numel() // 6, 6, generator=g, dtype=DT)
+    U = torch.rand(mpc.tree.num_nodes, 3, generator=g, dtype=DT) * 3.0
+    S = torch.rand(X.shape[0], len(mpc.obstacles), generator=g, dtype=DT)
+    with torch.no_grad():
+        ref = float(mpc.cost(X, U, S))
+    assert pb.cost(X.numpy(), U.numpy(), S.numpy()) == pytest.approx(ref, rel=1e-13)
+    h, dh = pb.obstacles(X[:, :2].numpy())
+    h_ref, dh_ref = mpc.obstacle_h_and_grad(X[:, :2])
+    assert abs(h - h_ref.numpy()).max() < 1e-13 and abs(dh - dh_ref.numpy()).max() < 1e-13
+    XN = X[pb.sub.terminal]
+    for mine, theirs in zip(pb.terminal(XN.numpy()), mpc.theta.terminal_cost.quadratic_model(XN)):
+        assert abs(mine - theirs.numpy()).max() < 1e-13

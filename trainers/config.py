@@ -16,9 +16,10 @@ conservative, the paper's Fig. "result4.5") and the stage and terminal state wei
   stage state weights 1e-5, the terminal weights 1e-4.  Their gradients differ by orders of
   magnitude (grad Q w.r.t. a position weight is a sum of squared distances, ~1e4 m^2 at the
   start); with the gradient clipped at 50 a step moves a weight by <= 5e-4 (5 % of a
-  position weight).  Measured on seed 0 (4 evaluation missions): learning theta^h alone
-  (lr 3e-4) gave improvement_eval = -15 %, theta^h with weights at lr 3e-4 for theta^h -1 %
-  with 13 evaluation collisions (theta^h fell to 0), this default +25 %, no collision.
+  position weight).  ``torchship-train --config`` runs on seed 0 (4 evaluation missions):
+  learning theta^h alone (lr 3e-4) gave improvement_eval = -15 % and theta^h with the weights
+  at lr 3e-4 for theta^h -1 % with 13 evaluation collisions (theta^h fell to 0), both at
+  commit 91c8548; this default +25 %, no collision (commit 9a62c47).
   Single runs scatter widely (see the README's per-seed table).
 
 Choices the paper leaves open, and why (measured on ``Mission.paper(0)``, N = 20):

@@ -477,7 +477,7 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
         return [trainer.evaluate(missions, theta, callbacks=[ProgressBar(len(missions), progress, f"evaluation, {name} theta")])
                 for name, theta in thetas.items()]
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm import tqdm
 
@@ -487,8 +487,6 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
         futures = {pool.submit(_evaluate_one, dict(cfg), plain[name], missions[i].to_dict()): (name, i)
                    for name, i in jobs}
         bar = tqdm(total=len(jobs), desc=f"evaluation ({workers} processes)", unit="mission", disable=not progress)
-        from concurrent.futures import as_completed
-
         for fut in as_completed(futures):
             name, i = futures[fut]
             rec = MissionRecord.from_dict(fut.result())

@@ -22,7 +22,8 @@ Learning on a mission stops the first time the RMPC predicts the target as its t
 (the nominal scenario's :math:`x_{1,N}` within the target radius, as in the paper); from then on
 a *terminal controller* -- the same MPC without updates, with its terminal weights raised by
 ``terminal_weight_scale``, its stage position weights by ``terminal_position_scale`` (a
-decisive approach: 14 instead of 21 steps median from 35 states 3-8 m off the target, measured)
+decisive approach: 14 instead of 21 steps median from 35 states 3-8 m off the target,
+``scripts/terminal_approach.py``)
 and, by default, an offset-free prediction model
 x+ = f(x, u) + d_hat (:class:`torchship.mpc.PredictionErrorObserver`, running all mission) --
 brings the ship in, one solve per step and no exploration.  (Without d_hat the unknown

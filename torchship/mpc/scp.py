@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from torchship.mpc.parameters import QuadraticTerminalCost
 from torchship.mpc.subproblem import ConvexSubproblem, QPResult
 
 __all__ = ["SCPResult", "SCPSettings", "Iterate", "run_scp"]
@@ -153,7 +154,7 @@ class SCPProblem:
         # input weights per dynamics row, then summed onto the nodes that share them
         self.node_of_row = np.asarray(sub.node_of_row)
         self.Wu_row = th["input_weights"][np.repeat(np.arange(M), N)] * np.tile(disc[:N], M)[:, None]
-        self.node_sum = _summation(self.node_of_row, tree.num_nodes)  # [nn, nd] sparse
+        self.node_sum = sub.node_sum  # [nn, nd] sparse: sums dynamics rows onto their input nodes
         self.Wu_node = self.node_sum @ self.Wu_row
         self.mask_row = mpc.health.numpy()[tree.branch_index.reshape(-1)]  # [nd, 3]
         No = sub.No
@@ -168,8 +169,9 @@ class SCPProblem:
             radii = np.stack([ob.inflated_radii.numpy() for ob in mpc.obstacles])
             self.inv_a2 = 1.0 / (radii * radii)
         terminal = mpc.theta.terminal_cost
-        # the paper's quadratic V^f has a closed form; any other module goes through torch
-        self._vf_weights = terminal.weights.detach().numpy() if type(terminal).__name__ == "QuadraticTerminalCost" else None
+        # the paper's quadratic V^f has a closed form; any other module (a subclass too: it may
+        # override forward) goes through torch
+        self._vf_weights = terminal.weights.detach().numpy() if type(terminal) is QuadraticTerminalCost else None
         self.ones_prev = np.ones((len(sub.prev), 6))
 
     # ---------------------------------------------------------------- model pieces
@@ -184,9 +186,9 @@ class SCPProblem:
         d = P[:, None, :] - self.centres
         return 1.0 - (d * d * self.inv_a2).sum(-1), -2.0 * d * self.inv_a2
 
-    def slack(self, X: Array) -> Array:
-        """The slacks' optimum for the states X: max(0, h + theta^h)."""
-        return np.maximum(self.obstacles(X[:, :2])[0] + self.theta_h_row, 0.0)
+    def slack(self, h: Array) -> Array:
+        """The slacks' optimum max(0, h + theta^h) for obstacle values h [nx, No]."""
+        return np.maximum(h + self.theta_h_row, 0.0)
 
     def terminal(self, XN: Array) -> tuple[Array, Array, Array]:
         """(V^f [M], dV^f/dx [M, 6], d2V^f/dx2 [M, 6, 6]) at the terminal states XN [M, 6]."""
@@ -248,16 +250,16 @@ class SCPProblem:
         Vm = lin.Vf + (lin.dVf * dx).sum(-1) + 0.5 * (dx * _rowwise(lin.Hpsd, dx)).sum(-1)
         return phi + self.gamma_N * float((Vm - self.terminal_value(XN)).sum())
 
-    def merit(self, X: Array, U: Array, lam: Array, penalty: float, F: Array) -> float:
+    def merit(self, X: Array, U: Array, lam: Array, penalty: float, lin: _Linearisation) -> float:
         """Augmented-Lagrangian merit Phi + lam^T c + penalty/2 |c|^2 of the dynamics defects
-        c = x_+ - F, F = f(x, u).
+        c = x_+ - f(x, u), with f and h from the point's linearisation ``lin``.
 
         The exact L1 penalty rejected full SQP steps near the solution here (the Maratos
         effect: defects grow as O(step^2) on the curved kinematics); the smooth augmented
         Lagrangian with the QP's multipliers accepts them.  Slacks enter at their optimum.
         """
-        defect = X[self.sub.next] - F
-        phi = self.cost(X, U, self.slack(X))
+        defect = X[self.sub.next] - lin.F
+        phi = self.cost(X, U, self.slack(lin.h))
         return float(phi + (lam * defect).sum() + 0.5 * penalty * (defect * defect).sum())
 
     # ---------------------------------------------------------------- QP data
@@ -339,8 +341,9 @@ class SCPProblem:
         lo, hi = self.a_min, self.a_max
         viol = lin.h + self.theta_h_row - S
         free = slice(1, None) if d.lam_a is not None else slice(None)  # u_0 = a makes its bounds redundant
-        stat = [gX, gU, self.omega_row - mu - zeta, -mu, -zeta]
-        prim = [X[sub.next] - lin.F, viol, -S, lo - U, U - hi]
+        # equalities count in absolute value, inequalities (mu, zeta >= 0, ...) only when violated
+        stat, stat_signed = [gX, gU, self.omega_row - mu - zeta], [-mu, -zeta]
+        prim, prim_signed = [X[sub.next] - lin.F], [viol, -S, lo - U, U - hi]
         # mu + zeta = omega: the obstacle and slack multipliers are measured as fractions of
         # omega, so a 1e-12 rounding of an active slack is not inflated by omega = 1e3
         w = np.maximum(self.omega_row, 1e-12)
@@ -349,21 +352,17 @@ class SCPProblem:
         # size: with u_0 = a the multiplier of a reaches 1e4, and rounding alone is 1e-12 of it
         duals = [d.lam_dyn, d.mu_obs, d.zeta, d.z_lo, d.z_hi] + ([d.lam_a] if d.lam_a is not None else [])
         mean = sum(float(np.abs(v).sum()) for v in duals) / max(1, sum(v.size for v in duals))
-        signed = {3, 4}  # mu >= 0, zeta >= 0: only a violation counts
-        stat_max = max(float(np.abs(t).max()) if i not in signed else float(t.max(initial=0.0)) for i, t in enumerate(stat) if t.size)
         return {
-            "stationarity": max(stat_max, 0.0),
-            "primal": max(float(np.abs(prim[0]).max(initial=0.0)), *(float(t.max(initial=0.0)) for t in prim[1:])),
-            "complementarity": max((float(np.abs(t).max()) for t in comp if t.size), default=0.0),
+            "stationarity": _max_norm(stat, stat_signed),
+            "primal": _max_norm(prim, prim_signed),
+            "complementarity": _max_norm(comp, []),
             "scale": max(100.0, mean) / 100.0,
         }
 
 
-def _summation(index: Array, n: int):
-    """Sparse [n, len(index)] matrix that sums rows onto ``index`` (np.add.at, as a product)."""
-    import scipy.sparse as sp
-
-    return sp.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))), shape=(n, len(index)))
+def _max_norm(equal: list[Array], at_most_zero: list[Array]) -> float:
+    """max(|e|) over ``equal`` and max(0, g) over ``at_most_zero`` (0 for empty arrays)."""
+    return max([float(np.abs(t).max(initial=0.0)) for t in equal] + [float(t.max(initial=0.0)) for t in at_most_zero])
 
 
 def run_scp(
@@ -384,13 +383,13 @@ def run_scp(
     sub = problem.sub
     exact = settings.hessian == "exact"
     X, U, duals = init.X.copy(), init.U.copy(), init.duals
-    S = problem.slack(X)
     timings = {"linearise": 0.0, "qp": 0.0, "globalise": 0.0}
     status, residual, it, qp_solves = "max_iter", float("inf"), 0, 0
     rho, grow = settings.prox, 10.0
     t0 = time.perf_counter()
     lin = problem.linearise(X, U, duals, exact=exact)
     timings["linearise"] += time.perf_counter() - t0
+    S = problem.slack(lin.h)
     for it in range(settings.max_iter + 1):
         if duals is not None:
             residual = problem.kkt_residual(X, U, S, duals, lin)
@@ -436,7 +435,7 @@ def run_scp(
             status = "no_progress" if qp.status == "solved" else f"qp_failed:{qp.status}"
             break
         X, U, lin = trial
-        S, duals = problem.slack(X), qp
+        S, duals = problem.slack(lin.h), qp
     if duals is None:  # the QP failed on the first iteration: no multipliers at all
         duals = qp
     timings["qp_solves"] = qp_solves
@@ -476,8 +475,8 @@ def _ratio(problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq,
     trial = (Xq, Uq, lin_q)
     lam = qp.lam_dyn
     penalty = 10.0 + float(np.abs(lam).max(initial=0.0))
-    phi0 = problem.merit(X, U, lam, penalty, lin.F)
-    phi1 = problem.merit(Xq, Uq, lam, penalty, lin_q.F)
+    phi0 = problem.merit(X, U, lam, penalty, lin)
+    phi1 = problem.merit(Xq, Uq, lam, penalty, lin_q)
     model1 = problem.model_cost(Xq, Uq, qp.S, X, lin)
     if lin.H is not None:
         dz = np.concatenate((Xq[problem.sub.prev] - X[problem.sub.prev], (Uq - U)[problem.node_of_row]), axis=1)

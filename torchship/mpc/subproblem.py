@@ -109,6 +109,10 @@ class ConvexSubproblem:
         self.terminal = self.first + N
         #: input node of each dynamics row (k, i)
         self.node_of_row = tree.node_index.reshape(-1)
+        #: [num_nodes, M*N] sparse: sums per-row quantities onto the input nodes that share them
+        self.node_sum = sp.csr_matrix(
+            (np.ones(nd), (self.node_of_row, np.arange(nd))), shape=(tree.num_nodes, nd)
+        )
 
         dead = np.zeros((nn, 3), dtype=bool) if dead_inputs is None else np.asarray(dead_inputs, dtype=bool)
         if dead.shape != (nn, 3):
