@@ -340,3 +340,34 @@ def test_numpy_sqp_pieces_equal_the_torch_definitions(mpc):
     XN = X[pb.sub.terminal]
     for mine, theirs in zip(pb.terminal(XN.numpy()), mpc.theta.terminal_cost.quadratic_model(XN)):
         assert abs(mine - theirs.numpy()).max() < 1e-13
+
+
+def test_heading_cost_is_periodic_in_psi():
+    """With a heading weight, V and Q at psi and psi + 2 pi k agree (the ship's psi counts
+    turns; the problem is 2 pi-periodic) and the predictions keep the caller's psi; a warm
+    start across a 2 pi jump of the frame still starts from the previous solution."""
+    mpc = make_mpc(horizon=6)
+    with torch.no_grad():
+        mpc.theta.state_weights[:, 2] = 0.05
+    turn = torch.tensor([0.0, 0.0, 2 * torch.pi, 0.0, 0.0, 0.0], dtype=DT)
+    base = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    a = base.action.detach() * 0.9
+    q_base = mpc.q_value(NEAR_OBSTACLE, a, warm_start=None)
+    for k in (1, -2):
+        sol = mpc.value(NEAR_OBSTACLE + k * turn, warm_start=None)
+        assert sol.status == "converged"
+        assert abs(float(sol.value.detach() - base.value.detach())) <= 1e-9 * abs(float(base.value.detach()))
+        assert torch.allclose(sol.states - k * turn, base.states, atol=1e-8, rtol=0)
+        assert torch.equal(sol.states[:, 0], (NEAR_OBSTACLE + k * turn).expand(3, 6))
+        q = mpc.q_value(NEAR_OBSTACLE + k * turn, a, warm_start=None)
+        assert abs(float(q.value.detach() - q_base.value.detach())) <= 1e-9 * abs(float(q_base.value.detach()))
+    # the frame jumps by 2 pi between two solves: the shifted warm start is turned with it, so
+    # the next step's solve is the same with and without the jump
+    nxt = base.states[0, 1].detach()
+    mpc.value(NEAR_OBSTACLE, warm_start=None)
+    plain = mpc.value(nxt)
+    mpc.value(NEAR_OBSTACLE, warm_start=None)
+    jumped = mpc.value(nxt + turn)
+    assert plain.status == jumped.status == "converged"
+    assert jumped.iterations == plain.iterations
+    assert abs(float(jumped.value.detach() - plain.value.detach())) <= 1e-9 * abs(float(plain.value.detach()))

@@ -12,6 +12,13 @@ action-cons and pi_theta(s) = u*_{k,0}.  Optionally the branch models carry an a
 disturbance estimate, f_k(x, u) + d (offset-free MPC, :mod:`torchship.mpc.observer`); d = 0 is
 the paper's problem.
 
+The heading psi is an angle: the plant's psi accumulates whole turns, while a heading weight in
+l_k or V^f_k penalises psi - psi_ref.  Each solve therefore works on the state with psi taken
+to the 2 pi-equivalent nearest psi_ref (the dynamics and obstacles are 2 pi-periodic in psi, so
+this is the same problem with a periodic heading cost) and returns its predictions turned back
+to the caller's psi.  Without it a learned heading weight made the ship unwind its turns
+(measured: loops after psi had grown to 12 rad in a training mission).
+
 Gradients:
 
 * ``Solution.value`` is the Lagrangian of eq. MPC evaluated in torch at the SCP's converged
@@ -287,6 +294,10 @@ class ScenarioTreeMPC(nn.Module):
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
         problem = SCPProblem(self, sub, theta, d)
+        turns = 2.0 * np.pi * round((float(s[2]) - float(self.x_ref[2])) / (2.0 * np.pi))
+        if turns:  # solve in the frame where psi is nearest psi_ref (module docstring)
+            s = s.clone()
+            s[2] -= turns
         s_np, a_np = s.numpy(), None if a is None else a.numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
         res = run_scp(problem, init, s_np, a_np, self.settings)
@@ -295,6 +306,8 @@ class ScenarioTreeMPC(nn.Module):
         self._last = {"state": s_np.copy(), "X": res.X, "U": res.U, "duals": res.duals} if ok else None
         timings = dict(res.timings, total=time.perf_counter() - t_start)
         sol = self._make_solution(problem, s, a, res, timings)
+        if turns:
+            sol.states = sol.states + torch.tensor([0.0, 0.0, turns, 0.0, 0.0, 0.0], dtype=DTYPE)
         if res.status != "converged":
             msg = f"MPC did not converge: status {res.status}, KKT residual {res.kkt_residual:.3g} after {res.iterations} SCP iterations"
             if self.raise_on_failure:
@@ -322,8 +335,11 @@ class ScenarioTreeMPC(nn.Module):
             raise ValueError(f"warm_start must be 'auto', None or a Solution, got {warm_start!r}")
         if last is None:
             return self._cold_start(problem, s, a)
-        same = np.array_equal(last["state"], s)
         X, U, duals = last["X"].copy(), last["U"].copy(), last["duals"]
+        # the guess in this solve's heading frame (its psi nearest s's, see _solve_unthreaded)
+        turns = 2.0 * np.pi * round((s[2] - last["state"][2]) / (2.0 * np.pi))
+        X[:, 2] += turns
+        same = turns == 0.0 and np.array_equal(last["state"], s)
         if not same:
             X, U = self._shift(problem, X, U)
             duals = None if duals is None else self._shift_duals(duals)
