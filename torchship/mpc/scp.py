@@ -429,7 +429,11 @@ def run_scp(
                     grow = 2.0
                     break
             # a rejected step, or a QP the indefinite curvature made too hard: shrink the region
-            rho = max(grow * rho, 1e-2)
+            # (Nielsen: rho times a factor doubling with each rejection; from a negligible rho
+            # straight to 1e-3.  A floor of 1e-2 made the iteration cycle between a rejected
+            # step at ~4e-3 and a short accepted one at 1e-2 near flat optima: 7 % more failed
+            # solves on 4 replayed training segments, 1188 solves)
+            rho = max(grow * rho, 1e-3)
             grow *= 2.0
         else:
             status = "no_progress" if qp.status == "solved" else f"qp_failed:{qp.status}"
