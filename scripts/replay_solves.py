@@ -1,0 +1,90 @@
+"""Solver robustness on recorded closed loops: the training missions' states and actions of a
+run, replayed through the MPC's V and Q solves in the trainer's order, at the run's *initial*
+theta.
+
+A closed-loop comparison of two solver settings is a comparison of two different trajectories
+(one failed solve changes every later state).  Replaying the same recorded states and actions
+through both settings compares them on the same solves: V(s_0) cold, then Q(s_k, a_k) and
+V(s_{k+1}) warm-started exactly as the trainer does.  Run it at two commits (or with two
+configs) and compare.  Prints one JSON object: per mission segment the solves, failures by
+status, SQP iterations and wall time, and the totals.
+
+    python scripts/replay_solves.py RUN_DIR [--missions 0 3] [--steps 150] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+import time
+import warnings
+from collections import Counter
+from pathlib import Path
+
+import torch
+
+from torchship.mpc import MPCSolveWarning
+from trainers.config import build_missions, build_mpc, load_config
+
+
+def recorded(run: Path, mission: int, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """States s_k and applied actions a_k of the learning phase of one training mission."""
+    with open(run / "metrics" / "steps.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["mission"]) == mission and r["phase"] == "learn"][:steps]
+    if not rows:
+        raise SystemExit(f"{run}: no learning steps recorded for mission {mission}")
+    S = torch.tensor([[float(r[f"s_{n}"]) for n in ("x", "y", "psi", "u", "v", "r")] for r in rows], dtype=torch.float64)
+    A = torch.tensor([[float(r[f"action_f{i}"]) for i in (1, 2, 3)] for r in rows], dtype=torch.float64)
+    return S, A
+
+
+def replay(cfg: dict, mission: int, S: torch.Tensor, A: torch.Tensor) -> dict:
+    train, _ = build_missions(cfg)
+    mpc = build_mpc(cfg, train[mission])
+    statuses, iterations = Counter(), []
+
+    def count(sol) -> None:
+        statuses[sol.status] += 1
+        iterations.append(sol.iterations)
+
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MPCSolveWarning)
+        count(mpc.value(S[0], warm_start=None))
+        for k in range(len(S)):
+            count(mpc.q_value(S[k], A[k]))
+            if k + 1 < len(S):
+                count(mpc.value(S[k + 1]))
+    solves = sum(statuses.values())
+    return {
+        "mission": mission, "solves": solves, "failed": solves - statuses["converged"],
+        "statuses": dict(statuses), "iterations_total": sum(iterations),
+        "iterations_median": statistics.median(iterations), "wall_time_s": time.perf_counter() - t0,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path, help="a torchship-train run folder (config.yaml, metrics/steps.csv)")
+    ap.add_argument("--missions", type=int, nargs="+", default=[0], help="0-based training missions")
+    ap.add_argument("--steps", type=int, default=150, help="learning steps replayed per mission")
+    ap.add_argument("--json", type=Path, help="also write the result here")
+    args = ap.parse_args()
+    cfg = load_config(args.run / "config.yaml")
+    segments = [replay(cfg, m, *recorded(args.run, m, args.steps)) for m in args.missions]
+    out = {
+        "run": str(args.run), "steps": args.steps, "segments": segments,
+        "solves": sum(s["solves"] for s in segments), "failed": sum(s["failed"] for s in segments),
+        "iterations_total": sum(s["iterations_total"] for s in segments),
+        "wall_time_s": sum(s["wall_time_s"] for s in segments),
+    }
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.json:
+        args.json.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
