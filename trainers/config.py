@@ -28,11 +28,19 @@ Choices the paper leaves open, and why (measured on ``Mission.paper(0)``, N = 20
   sqrt(2), i.e. 1.1-1.7 m of extra clearance on the ellipses' axes (see
   :func:`tightening_clearance`; the danger zone of L, h + d > 0 with d = 0.3, is 0.4-0.6 m).
   RL is left to reduce it.
-- Cost weights: the failure scenarios (k = 2, 3) weigh 0.1 of the nominal one.  With equal
-  weights the shared first input hedges against a thruster dying *in this step* so much that
-  the closed loop crawled at ~0.4 m/s and drifted off with the current (no arrival in 240 s);
-  with 0.1 it arrives in 55-95 s.  Positions weigh 1e-2 m^-2 per stage and 1e-1 m^-2 at the end
+- Cost weights: the failure scenarios' (k = 2, 3) state and terminal weights are 0.1 of the
+  nominal ones.  With equal weights the shared first input hedges against a thruster dying
+  *in this step* so much that the closed loop crawled at ~0.4 m/s and drifted off with the
+  current (no arrival in 240 s); with 0.1 it arrives in 55-95 s.  Their thrust weighs as much
+  as the nominal scenario's: at 0.1 of it (1e-3 N^-2) their late bow-thruster inputs were
+  nearly free, the Lagrangian's negative curvature made the QP steps jump them from bound to
+  bound, and a third of the solves failed; ``scripts/replay_solves.py`` on four recorded
+  training segments (1188 solves): 221 -> 146 failed solves, 24 % fewer SQP iterations.  Positions weigh 1e-2 m^-2 per stage and 1e-1 m^-2 at the end
   of the horizon (the default 1e-3 / 1e-2 pulled too weakly to arrive).
+- ``evaluation.missions = 8``: single evaluation missions change by +-50 % between two
+  thetas a few percent apart (a stall behind an obstacle, a spin near the target), so with 4
+  missions a run's ``improvement_eval`` moved from -0.2 % to +53 % (seed 1) and from +25 % to
+  -5 % (seed 0) between two commits whose solver changes were small.
 - ``mission.time_limit = 240`` s: the robust closed loop needs 80-100 s for the 41 m.
 - ``trainer.cost_scale = 0.15``: L is ~20-30 W per step while the MPC's value drops by ~1-12
   per step (its cost is quadratic, in its own units); kappa ~ V_theta0(s_0) / J_theta0 = 476 /
@@ -92,7 +100,7 @@ def default_config() -> dict[str, Any]:
         "theta": {
             "theta_h": 1.0,
             "state_weights": _per_scenario([1e-2, 1e-2, 0.0, 1e-4, 1e-4, 1e-4]),
-            "input_weights": _per_scenario([1e-2, 1e-2, 1e-2]),
+            "input_weights": [[1e-2, 1e-2, 1e-2] for _ in range(NUM_SCENARIOS)],  # not / 10: see above
             "terminal_weights": _per_scenario([1e-1, 1e-1, 0.0, 1e-2, 1e-2, 1e-2]),
             "omega": 1000.0,
             "omega_f": 1000.0,
@@ -106,7 +114,7 @@ def default_config() -> dict[str, Any]:
                     "terminal_position_scale": 10.0, "observer_gain": 0.3,
                     "observe_in_learning": False, "reuse_value_solve": True,
                     "record_predictions": True},
-        "evaluation": {"missions": 4, "workers": 2},
+        "evaluation": {"missions": 8, "workers": 2},
     }
 
 
