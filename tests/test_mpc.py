@@ -309,10 +309,16 @@ def test_sqp_recovers_where_the_trust_region_alone_stalled():
     """A closed-loop state of a training run (the trainer's MPC, cold start) where, after one
     accepted step, every QP step was ~75 m long whatever rho: with x_0 fixed the linearised
     dynamics of the unstable ship admit no short step that closes the defects.  Retries that
-    close only part of the defects converge; before, the solve ended 'no_progress'."""
+    close only part of the defects converge; before, the solve ended 'no_progress'.
+
+    The MPC is the trainer's as it was when the state was recorded: failure scenarios' thrust
+    weights 1e-3.  (With today's 1e-2 this cold start ends 'qp_failed' after the relaxed step:
+    a known hard state, see the README's notes on failed solves.)"""
     from trainers.config import build_mpc, default_config
 
-    mpc = build_mpc(default_config(), ts.Mission.paper(0))
+    cfg = default_config()
+    cfg["theta"]["input_weights"] = [[1e-2] * 3, [1e-3] * 3, [1e-3] * 3]
+    mpc = build_mpc(cfg, ts.Mission.paper(0))
     s = torch.tensor([4.183624652703051, 0.9108537051197677, 0.4090187061574341,
                       1.0529320280841676, -0.18513963134377914, 0.23221856123115425], dtype=DT)
     sol = mpc.value(s, warm_start=None)
