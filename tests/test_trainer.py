@@ -359,3 +359,33 @@ def test_parallel_evaluation_gives_the_same_records(tmp_path):
         for a, b in zip(a_list, b_list):
             assert a.index == b.index and a.cost == b.cost  # bit-identical
             assert [s.action for s in a.steps] == [s.action for s in b.steps]
+
+
+def test_a_failed_solve_falls_back_on_the_last_converged_plan():
+    """pi after a failed solve: the last converged plan's next input while it lasts (shifted by
+    the steps since), then the failed iterate's first input, mid-range thrust if that is not
+    finite; a converged solve is the new plan."""
+    import dataclasses
+
+    trainer = make_trainer([mission()])
+    mpc = trainer.mpc
+    good = mpc.value(torch.tensor(NEAR_OBSTACLE, dtype=DT), warm_start=None)
+    assert good.ok
+    a, source, plan, age = trainer._act(good, None, 0)
+    assert source == "solve" and age == 0 and torch.equal(a, good.action.detach())
+    assert torch.equal(plan, good.inputs[0].detach())
+    failed = dataclasses.replace(good, status="max_iter", action=good.action.detach() * 0.5)
+    for k in range(1, HORIZON):
+        a, source, plan, age = trainer._act(failed, plan, age)
+        assert (source, age) == ("plan", k) and torch.equal(a, good.inputs[0, k].detach())
+    a, source, plan, age = trainer._act(failed, plan, age)  # the plan is used up
+    assert source == "iterate" and torch.equal(a, failed.action)
+    nan = dataclasses.replace(failed, action=torch.full((3,), float("nan"), dtype=DT))
+    a, source, _, _ = trainer._act(nan, None, 0)
+    lo, hi = mpc.vessel.a_min, mpc.vessel.a_max
+    assert source == "iterate" and torch.equal(a, 0.5 * (lo + hi))
+    # the mission records where each applied policy came from
+    (rec,) = trainer.train()
+    assert all(s.policy_source == ("solve" if s.v_status == "converged" else s.policy_source) for s in rec.steps)
+    assert {s.policy_source for s in rec.steps} <= {"solve", "plan", "iterate"}
+    assert "policy_source" in rec.steps[0].scalars()

@@ -95,6 +95,7 @@ class StepRecord:
     q_iterations: int
     q_time: float
     solves: int
+    policy_source: str  # "solve" | "plan" | "iterate": see QLearningTrainer._act
     clearance: float
     collision: bool
     prediction: list | None = None
@@ -421,14 +422,28 @@ class QLearningTrainer:
         self._failures += not sol.ok
         return sol
 
-    def _act(self, sol: Solution, fallback: Tensor) -> Tensor:
-        """pi(s) from a solve; a failed solve's last iterate is used if it is finite (the env
-        needs an action every step), else the fallback (the previous plan's next input)."""
-        a = sol.action.detach()
-        if not bool(torch.isfinite(a).all()):
-            a = fallback
+    def _act(self, sol: Solution, plan: Tensor | None, age: int) -> tuple[Tensor, str, Tensor | None, int]:
+        """pi(s) and where it came from, and the plan to fall back on.
+
+        A converged solve gives its first input and becomes the plan (its nominal scenario's
+        inputs [N, 3]).  After a failed solve the plan's next input is applied (the plan
+        shifted by the steps since it was made, the usual MPC fallback) while it lasts, else
+        the failed iterate's first input if finite, else mid-range thrust.  (A failed SQP
+        iterate is no plan: measured in an evaluation mission, nine failed solves in front of
+        obstacle 1, KKT residuals 1e-2..1, coasted the ship with zero main thrust into it.)
+        """
         lo, hi = self.mpc.vessel.a_min, self.mpc.vessel.a_max
-        return torch.minimum(torch.maximum(a, lo), hi)
+        if sol.ok:
+            a, source, plan, age = sol.action.detach(), "solve", sol.inputs[0].detach(), 0
+        else:
+            age += 1
+            if plan is not None and age < plan.shape[0]:
+                a, source = plan[age], "plan"
+            elif bool(torch.isfinite(sol.action).all()):
+                a, source = sol.action.detach(), "iterate"
+            else:
+                a, source = 0.5 * (lo + hi), "iterate"
+        return torch.minimum(torch.maximum(a, lo), hi), source, plan, age
 
     def _rollout(self, mpc: ScenarioTreeMPC, term: ScenarioTreeMPC, mission: Mission, index: int, kind: str,
                  *, learn: bool, exploration: Exploration | None, record_predictions: bool,
@@ -459,7 +474,7 @@ class QLearningTrainer:
             return observer.estimate
 
         v = self._solve(mpc, s, warm_start=None, disturbance=d_hat(phase))  # cold: nothing carries over
-        fallback = 0.5 * (mpc.vessel.a_min + mpc.vessel.a_max)
+        plan, plan_age = None, 0
         k = 0
         while not (terminated or truncated):
             solves_before = sum(self._solves.values()) if k else 0
@@ -471,7 +486,7 @@ class QLearningTrainer:
                 v = self._solve(term, s, warm_start=v, kind="terminal", disturbance=d_hat(phase))
             ctrl = term if phase == "terminal" else mpc
             solve_kind = "terminal" if phase == "terminal" else "value"
-            pi = self._act(v, fallback)
+            pi, source, plan, plan_age = self._act(v, plan, plan_age)
             a = exploration(pi) if (phase == "learn" and exploration is not None) else pi
             d_learn = d_hat(phase)  # the model V(s) was solved with: Q(s, a) must share it
             _, _, terminated, truncated, info = env.step(a)
@@ -483,7 +498,6 @@ class QLearningTrainer:
             q_status, q_iters, q_time = "", 0, 0.0
             v_status, v_iters, v_time = v.status, v.iterations, v.timings.get("total", nan)
             prediction = v.states[..., :2].detach().tolist() if record_predictions else None
-            next_plan = v.inputs[0, 1].detach() if v.inputs.shape[1] > 1 else pi
             v_next = None
             if phase == "learn":
                 q = self._solve(mpc, s, a, kind="q", disturbance=d_learn)
@@ -509,14 +523,14 @@ class QLearningTrainer:
                 update_skipped=skipped, grad_norm=gnorm, theta_h=mpc.theta.theta_h.detach().tolist(),
                 v_status=v_status, v_iterations=int(v_iters), v_time=float(v_time), q_status=q_status,
                 q_iterations=int(q_iters), q_time=float(q_time),
-                solves=sum(self._solves.values()) - solves_before,
+                solves=sum(self._solves.values()) - solves_before, policy_source=source,
                 clearance=float(info["clearance"]), collision=bool(info["collision"]), prediction=prediction,
             )
             steps.append(rec)
             self._emit("on_step", rec, callbacks=callbacks)
             s = s_next
             if v_next is not None:
-                v, fallback = v_next, next_plan
+                v = v_next
             k += 1
         counts = {key: self.update.counts[key] - counts_before[key] for key in self.update.counts}
         if kind == "train":
