@@ -19,8 +19,9 @@ conservative, the paper's Fig. "result4.5") and the stage and terminal state wei
   position weight).  ``torchship-train --config`` runs on seed 0 (4 evaluation missions):
   learning theta^h alone (lr 3e-4) gave improvement_eval = -15 % and theta^h with the weights
   at lr 3e-4 for theta^h -1 % with 13 evaluation collisions (theta^h fell to 0), both at
-  commit 91c8548; this default +25 %, no collision (commit 9a62c47).
-  Single runs scatter widely (see the README's per-seed table).
+  commit 91c8548; this default +25 %, no collision (commit 9a62c47) -- but with far more
+  failed solves than now: at commit 1c72265 the same default loses in all five seeds (mean
+  -32.5 %, the learned theta collides; see the README's per-seed table).
 
 Choices the paper leaves open, and why (measured on ``Mission.paper(0)``, N = 20):
 
