@@ -36,8 +36,9 @@ Choices the paper leaves open, and why (measured on ``Mission.paper(0)``, N = 20
   as the nominal scenario's: at 0.1 of it (1e-3 N^-2) their late bow-thruster inputs were
   nearly free, the Lagrangian's negative curvature made the QP steps jump them from bound to
   bound, and a third of the solves failed; ``scripts/replay_solves.py`` on four recorded
-  training segments (1188 solves): 221 -> 146 failed solves, 24 % fewer SQP iterations.  Positions weigh 1e-2 m^-2 per stage and 1e-1 m^-2 at the end
-  of the horizon (the default 1e-3 / 1e-2 pulled too weakly to arrive).
+  training segments (1188 solves): 221 -> 146 failed solves, 24 % fewer SQP iterations.
+  Positions weigh 1e-2 m^-2 per stage and 1e-1 m^-2 at the end of the horizon (the default
+  1e-3 / 1e-2 pulled too weakly to arrive).
 - ``evaluation.missions = 8``: single evaluation missions change by +-50 % between two
   thetas a few percent apart (a stall behind an obstacle, a spin near the target), so with 4
   missions a run's ``improvement_eval`` moved from -0.2 % to +53 % (seed 1) and from +25 % to

@@ -294,7 +294,7 @@ class ScenarioTreeMPC(nn.Module):
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
         problem = SCPProblem(self, sub, theta, d)
-        turns = 2.0 * np.pi * round((float(s[2]) - float(self.x_ref[2])) / (2.0 * np.pi))
+        turns = _whole_turns(float(s[2]) - float(self.x_ref[2]))
         if turns:  # solve in the frame where psi is nearest psi_ref (module docstring)
             s = s.clone()
             s[2] -= turns
@@ -337,7 +337,7 @@ class ScenarioTreeMPC(nn.Module):
             return self._cold_start(problem, s, a)
         X, U, duals = last["X"].copy(), last["U"].copy(), last["duals"]
         # the guess in this solve's heading frame (its psi nearest s's, see _solve_unthreaded)
-        turns = 2.0 * np.pi * round((s[2] - last["state"][2]) / (2.0 * np.pi))
+        turns = _whole_turns(s[2] - last["state"][2])
         X[:, 2] += turns
         same = turns == 0.0 and np.array_equal(last["state"], s)
         if not same:
@@ -495,6 +495,11 @@ class ScenarioTreeMPC(nn.Module):
             tight = (mu.reshape(M, N + 1, -1) * (h + self.theta.theta_h[:, None, :] - S.reshape(M, N + 1, -1))).sum()
             lagr = lagr + tight
         return lagr
+
+
+def _whole_turns(angle: float) -> float:
+    """The multiple of 2 pi nearest ``angle`` (rad)."""
+    return 2.0 * np.pi * round(float(angle) / (2.0 * np.pi))
 
 
 def _nodes_from_inputs(tree: ScenarioTree, inputs: np.ndarray) -> np.ndarray:
