@@ -5,11 +5,12 @@ theta.
 A closed-loop comparison of two solver settings is a comparison of two different trajectories
 (one failed solve changes every later state).  Replaying the same recorded states and actions
 through both settings compares them on the same solves: V(s_0) cold, then Q(s_k, a_k) and
-V(s_{k+1}) warm-started exactly as the trainer does.  Run it at two commits (or with two
-configs) and compare.  Prints one JSON object: per mission segment the solves, failures by
+V(s_{k+1}) warm-started exactly as the trainer does.  Run it at two commits, or with
+``--config FILE``, whose entries override the run's configuration (e.g. other MPC weights or
+solver settings), and compare.  Prints one JSON object: per mission segment the solves, failures by
 status, SQP iterations and wall time, and the totals.
 
-    python scripts/replay_solves.py RUN_DIR [--missions 0 3] [--steps 150] [--json FILE]
+    python scripts/replay_solves.py RUN_DIR [--missions 0 3] [--steps 150] [--config FILE] [--json FILE]
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from pathlib import Path
 import torch
 
 from torchship.mpc import MPCSolveWarning
-from trainers.config import build_missions, build_mpc, load_config
+from trainers.config import build_missions, build_mpc, deep_merge, read_config_file, validate_config
 
 
 def recorded(run: Path, mission: int, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -70,12 +71,17 @@ def main() -> None:
     ap.add_argument("run", type=Path, help="a torchship-train run folder (config.yaml, metrics/steps.csv)")
     ap.add_argument("--missions", type=int, nargs="+", default=[0], help="0-based training missions")
     ap.add_argument("--steps", type=int, default=150, help="learning steps replayed per mission")
+    ap.add_argument("--config", type=Path, help="YAML/TOML entries overriding the run's configuration")
     ap.add_argument("--json", type=Path, help="also write the result here")
     args = ap.parse_args()
-    cfg = load_config(args.run / "config.yaml")
+    raw = read_config_file(args.run / "config.yaml")
+    if args.config:
+        raw = deep_merge(raw, read_config_file(args.config))
+    cfg = validate_config(raw)
     segments = [replay(cfg, m, *recorded(args.run, m, args.steps)) for m in args.missions]
     out = {
-        "run": str(args.run), "steps": args.steps, "segments": segments,
+        "run": str(args.run), "config_override": None if args.config is None else str(args.config),
+        "steps": args.steps, "segments": segments,
         "solves": sum(s["solves"] for s in segments), "failed": sum(s["failed"] for s in segments),
         "iterations_total": sum(s["iterations_total"] for s in segments),
         "wall_time_s": sum(s["wall_time_s"] for s in segments),

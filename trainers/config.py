@@ -80,6 +80,7 @@ from trainers.trainer import QLearningTrainer
 __all__ = [
     "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
     "build_missions", "build_mpc", "build_optimizer", "build_exploration", "build_trainer", "tightening_clearance",
+    "read_config_file", "deep_merge",
 ]
 
 NUM_SCENARIOS = 3  # the paper's tree: nominal, f2 dead, f3 dead
@@ -321,6 +322,11 @@ def validate_config(raw: Mapping[str, Any] | None = None) -> dict[str, Any]:
 
 def load_config(path: str | Path) -> dict[str, Any]:
     """Read a TOML (.toml) or YAML (.yaml/.yml) file and validate it."""
+    return validate_config(read_config_file(path))
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The raw (unvalidated, not merged over the defaults) table of a TOML or YAML file."""
     path = Path(path)
     text = path.read_text()
     suffix = path.suffix.lower()
@@ -340,7 +346,7 @@ def load_config(path: str | Path) -> dict[str, Any]:
             raise ConfigError(f"{path}: invalid YAML: {err}") from None
     else:
         raise ConfigError(f"{path}: config files must end in .toml, .yaml or .yml")
-    return validate_config(raw)
+    return raw
 
 
 def dump_config(cfg: Mapping[str, Any]) -> str:
