@@ -16,7 +16,6 @@ status, SQP iterations and wall time, and the totals.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import statistics
 import time
@@ -24,21 +23,22 @@ import warnings
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from torchship.mpc import MPCSolveWarning
 from trainers.config import build_missions, build_mpc, deep_merge, read_config_file, validate_config
+from trainers.run import RunFolder
 
 
-def recorded(run: Path, mission: int, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """States s_k and applied actions a_k of the learning phase of one training mission."""
-    with open(run / "metrics" / "steps.csv", newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["mission"]) == mission and r["phase"] == "learn"][:steps]
-    if not rows:
-        raise SystemExit(f"{run}: no learning steps recorded for mission {mission}")
-    S = torch.tensor([[float(r[f"s_{n}"]) for n in ("x", "y", "psi", "u", "v", "r")] for r in rows], dtype=torch.float64)
-    A = torch.tensor([[float(r[f"action_f{i}"]) for i in (1, 2, 3)] for r in rows], dtype=torch.float64)
-    return S, A
+def recorded(run: RunFolder, mission: int, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """States s_k and applied actions a_k of the learning phase of one training mission
+    (0-based), from its records file."""
+    arr = run.read_mission_arrays(mission + 1)
+    learn = np.flatnonzero(arr["phase"] == "learn")[:steps]
+    if not learn.size:
+        raise SystemExit(f"{run.root}: no learning steps recorded for mission {mission}")
+    return torch.from_numpy(arr["states"][learn]), torch.from_numpy(arr["actions"][learn])
 
 
 def replay(cfg: dict, mission: int, S: torch.Tensor, A: torch.Tensor) -> dict:
@@ -68,17 +68,18 @@ def replay(cfg: dict, mission: int, S: torch.Tensor, A: torch.Tensor) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run", type=Path, help="a torchship-train run folder (config.yaml, metrics/steps.csv)")
+    ap.add_argument("run", type=Path, help="a torchship-train run folder (config.yaml, records/)")
     ap.add_argument("--missions", type=int, nargs="+", default=[0], help="0-based training missions")
     ap.add_argument("--steps", type=int, default=150, help="learning steps replayed per mission")
     ap.add_argument("--config", type=Path, help="YAML/TOML entries overriding the run's configuration")
     ap.add_argument("--json", type=Path, help="also write the result here")
     args = ap.parse_args()
-    raw = read_config_file(args.run / "config.yaml")
+    run = RunFolder(args.run)
+    raw = read_config_file(run.config)
     if args.config:
         raw = deep_merge(raw, read_config_file(args.config))
     cfg = validate_config(raw)
-    segments = [replay(cfg, m, *recorded(args.run, m, args.steps)) for m in args.missions]
+    segments = [replay(cfg, m, *recorded(run, m, args.steps)) for m in args.missions]
     out = {
         "run": str(args.run), "config_override": None if args.config is None else str(args.config),
         "steps": args.steps, "segments": segments,

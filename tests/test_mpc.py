@@ -362,11 +362,11 @@ def test_heading_cost_is_periodic_in_psi():
     for k in (1, -2):
         sol = mpc.value(NEAR_OBSTACLE + k * turn, warm_start=None)
         assert sol.status == "converged"
-        assert abs(float(sol.value.detach() - base.value.detach())) <= 1e-9 * abs(float(base.value.detach()))
+        assert sol.value.item() == pytest.approx(base.value.item(), rel=1e-9)
         assert torch.allclose(sol.states - k * turn, base.states, atol=1e-8, rtol=0)
         assert torch.equal(sol.states[:, 0], (NEAR_OBSTACLE + k * turn).expand(3, 6))
         q = mpc.q_value(NEAR_OBSTACLE + k * turn, a, warm_start=None)
-        assert abs(float(q.value.detach() - q_base.value.detach())) <= 1e-9 * abs(float(q_base.value.detach()))
+        assert q.value.item() == pytest.approx(q_base.value.item(), rel=1e-9)
     # the frame jumps by 2 pi between two solves: the shifted warm start is turned with it, so
     # the next step's solve is the same with and without the jump
     nxt = base.states[0, 1].detach()
@@ -376,4 +376,4 @@ def test_heading_cost_is_periodic_in_psi():
     jumped = mpc.value(nxt + turn)
     assert plain.status == jumped.status == "converged"
     assert jumped.iterations == plain.iterations
-    assert abs(float(jumped.value.detach() - plain.value.detach())) <= 1e-9 * abs(float(plain.value.detach()))
+    assert jumped.value.item() == pytest.approx(plain.value.item(), rel=1e-9)

@@ -35,8 +35,9 @@ Choices the paper leaves open, and why (measured on ``Mission.paper(0)``, N = 20
   current (no arrival in 240 s); with 0.1 it arrives in 55-95 s.  Their thrust weighs as much
   as the nominal scenario's: at 0.1 of it (1e-3 N^-2) their late bow-thruster inputs were
   nearly free, the Lagrangian's negative curvature made the QP steps jump them from bound to
-  bound, and a third of the solves failed; ``scripts/replay_solves.py`` on four recorded
-  training segments (1188 solves): 221 -> 146 failed solves, 24 % fewer SQP iterations.
+  bound (traced with ad hoc instrumentation of the SQP); ``scripts/replay_solves.py`` on four
+  recorded training segments (1188 solves): 221 -> 146 failed solves, 24 % fewer SQP
+  iterations.
   Positions weigh 1e-2 m^-2 per stage and 1e-1 m^-2 at the end of the horizon (the default
   1e-3 / 1e-2 pulled too weakly to arrive).
 - ``evaluation.missions = 8``: single evaluation missions change by +-50 % between two
