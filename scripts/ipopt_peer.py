@@ -39,7 +39,8 @@ __all__ = [
 ]
 
 # order of theta in the NLP parameter vector (after the state s); names as MPCParameters'
-THETA_PARTS = ("theta_h", "state_weights", "input_weights", "terminal_cost.weights", "omega", "omega_f", "gamma")
+THETA_PARTS = ("theta_h", "state_weights", "input_weights", "terminal_cost.weights", "omega", "omega_f", "gamma",
+               "terminal_cost.distance_weights")
 
 
 # ---------------------------------------------------------------------------- model
@@ -164,7 +165,8 @@ class IpoptPeer:
         self.gE = np.arange(nE).reshape(M, N + 1, 6)
         self.gO = nE + np.arange(M * (N + 1) * No).reshape(M, N + 1, No)
         self.n_w, self.n_g = nX + nU + nS, nE + M * (N + 1) * No
-        self.n_theta = M * No + M * 6 + M * 3 + M * 6 + No + No + 1
+        self.n_theta = M * No + M * 6 + M * 3 + M * 6 + No + No + 1 + M
+        self.smoothing = mpc.theta.terminal_cost.smoothing
         self._build(mpc.theta.terminal_cost.x_ref.numpy())
         base = {"ipopt.tol": tol, "ipopt.max_iter": max_iter, "ipopt.linear_solver": "mumps",
                 "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
@@ -191,7 +193,7 @@ class IpoptPeer:
         o = 0
         parts = {}
         for name, size in (("theta_h", M * No), ("W", M * 6), ("R", M * 3), ("P", M * 6),
-                           ("omega", No), ("omega_f", No), ("gamma", 1)):
+                           ("omega", No), ("omega_f", No), ("gamma", 1), ("C", M)):
             parts[name] = th[o:o + size]
             o += size
         theta_h = ca.reshape(parts["theta_h"], No, M).T if No else None  # row-major [M, No]
@@ -213,7 +215,9 @@ class IpoptPeer:
                 mask = ca.DM(self.health[self.branch_index[k, i]])
                 geq.append(X(k, i + 1) - self.F(x, u, mask))
             eN = X(k, N) - xrT
-            f += gamma ** N * ca.dot(P[k, :].T * eN, eN)
+            eps = self.smoothing
+            dist = ca.sqrt(eN[0] * eN[0] + eN[1] * eN[1] + eps * eps) - eps
+            f += gamma ** N * (ca.dot(P[k, :].T * eN, eN) + parts["C"][k] * dist)
         for k in range(M):
             for i in range(N + 1):
                 x = X(k, i)

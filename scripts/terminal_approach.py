@@ -3,8 +3,8 @@
 From 5 start states 3-8 m off the target, on the paper missions of the default run's training
 seeds, the default MPC with its terminal weights raised (``terminal_weight_scale``) is run in
 ``ShipEnv`` until it reaches the target radius (or 120 s), for variants of the terminal
-controller: the stage position weights scaled (``--position-scale``) and the disturbance
-observer on or off.  Prints one JSON object per variant: arrivals, median steps, mean J, failed
+controller: the stage position weights (the learning MPC's, or the terminal controller's
+``trainer.terminal_position_weights``) and the disturbance observer on or off.  Prints one JSON object per variant: arrivals, median steps, mean J, failed
 solves.
 
     python scripts/terminal_approach.py [--missions 7] [--json FILE]
@@ -32,12 +32,14 @@ STARTS = [  # x, y, psi, u, v, r: ahead of, beside and past the target (40, 10)
 ]
 
 
-def approach(mission: ts.Mission, start: list[float], position_scale: float, observer: bool) -> dict:
+def approach(mission: ts.Mission, start: list[float], terminal_positions: bool, observer: bool) -> dict:
     cfg = default_config()
     mpc = build_mpc(cfg, mission)
     with torch.no_grad():
         mpc.theta.terminal_cost.weights.mul_(cfg["trainer"]["terminal_weight_scale"])
-        mpc.theta.state_weights[:, :2].mul_(position_scale)
+        if terminal_positions:
+            w = torch.tensor(cfg["trainer"]["terminal_position_weights"], dtype=torch.float64)
+            mpc.theta.state_weights[:, :2] = w.expand(mpc.tree.num_scenarios)[:, None]
     obs = PredictionErrorObserver(mpc.vessel, mpc.dt, cfg["trainer"]["observer_gain"]) if observer else None
     env = ts.ShipEnv(mission)
     env.reset(options={"start": start})
@@ -64,8 +66,9 @@ def main() -> None:
     seeds, _ = mission_seeds(0, args.missions, 0)
     missions = [ts.Mission.paper(int(sd), time_limit=120.0) for sd in seeds]
     out = {}
-    for name, scale, observer in [("plain", 1.0, False), ("observer", 1.0, True), ("observer, position x10", 10.0, True)]:
-        runs = [approach(m, st, scale, observer) for m in missions for st in STARTS]
+    for name, positions, observer in [("plain", False, False), ("observer", False, True),
+                                      ("observer, terminal_position_weights", True, True)]:
+        runs = [approach(m, st, positions, observer) for m in missions for st in STARTS]
         out[name] = {
             "arrived": sum(r["arrived"] for r in runs), "runs": len(runs),
             "steps_median": float(np.median([r["steps"] for r in runs])),

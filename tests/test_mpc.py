@@ -12,11 +12,15 @@ DT = torch.float64
 
 
 def make_mpc(horizon: int = 8, learn=("theta_h", "state_weights", "input_weights", "terminal", "omega", "omega_f"),
-             **kwargs) -> ts.ScenarioTreeMPC:
+             theta_kwargs=None, **kwargs) -> ts.ScenarioTreeMPC:
     mission = ts.Mission.paper(0)
     scp = SCPSettings(kkt_tol=1e-10, max_iter=200)
     return ts.ScenarioTreeMPC.paper(mission, horizon=horizon, scp=scp, qp_tol=1e-12,
-                                    theta_kwargs={"learn": learn, "theta_h": 0.3}, **kwargs)
+                                    theta_kwargs={"learn": learn, "theta_h": 0.3, **(theta_kwargs or {})}, **kwargs)
+
+
+# the terminal cost with its distance term (the experiment's), next to the pure quadratic
+DISTANCE = {"terminal_distance_weights": (2.0, 0.2, 0.3), "terminal_smoothing": 1.5}
 
 
 # 3 m south-west of obstacle 1, heading at it: the tightened constraint is strictly active
@@ -30,6 +34,11 @@ FAST = torch.tensor([6.5, 3.0, 0.1, 1.3, 0.0, 0.0], dtype=DT)
 @pytest.fixture(scope="module")
 def mpc():
     return make_mpc()
+
+
+@pytest.fixture(scope="module", params=["quadratic V^f", "distance V^f"])
+def any_mpc(request, mpc):
+    return mpc if request.param == "quadratic V^f" else make_mpc(theta_kwargs=DISTANCE)
 
 
 def test_solution_satisfies_the_nlp(mpc):
@@ -118,8 +127,9 @@ def _flat_params(mpc):
     [(START, None), (NEAR_OBSTACLE, None), (FAST, None), (NEAR_OBSTACLE, (0.3, 0.2, 1.2))],
     ids=["V start", "V obstacle active", "V obstacle and input bounds active", "Q obstacle active"],
 )
-def test_value_gradient_matches_finite_differences(mpc, state, action):
+def test_value_gradient_matches_finite_differences(any_mpc, state, action):
     """Envelope theorem: d value / d theta == central finite differences of the optimal value."""
+    mpc = any_mpc
     def solve(warm="auto" if action is None else None):
         # V: perturbed problems start from the nominal optimum (same state, no shift); Q starts
         # cold (u_0 = a gives multipliers ~1e2 for which a warm start can stall at ~1e-9)
@@ -226,8 +236,9 @@ def test_bad_input(mpc):
 
 
 @pytest.mark.parametrize("state", [START, NEAR_OBSTACLE, FAST], ids=["start", "obstacle active", "obstacle and bounds"])
-def test_solution_sensitivities_match_finite_differences(mpc, state):
+def test_solution_sensitivities_match_finite_differences(any_mpc, state):
     """d pi/d theta and d x*/d theta by implicit differentiation of the KKT conditions."""
+    mpc = any_mpc
     probe = torch.tensor([1.0, -2.0, 3.0], dtype=DT)
 
     def loss(sol):  # the first input (the policy) and a predicted failure-scenario state
@@ -325,11 +336,12 @@ def test_sqp_recovers_where_the_trust_region_alone_stalled():
     assert sol.status == "converged", (sol.status, sol.kkt_residual)
 
 
-def test_numpy_sqp_pieces_equal_the_torch_definitions(mpc):
+def test_numpy_sqp_pieces_equal_the_torch_definitions(any_mpc):
     """The SQP's numpy cost, obstacles and terminal model are near-copies of the torch ones
     (for speed): they must agree to rounding at an arbitrary point."""
     from torchship.mpc.scp import SCPProblem
 
+    mpc = any_mpc
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
     theta = {k: v.detach() for k, v in mpc.theta.named_parameters() if "." not in k}
     pb = SCPProblem(mpc, mpc._subproblem(False), theta)
@@ -344,8 +356,22 @@ def test_numpy_sqp_pieces_equal_the_torch_definitions(mpc):
     h_ref, dh_ref = mpc.obstacle_h_and_grad(X[:, :2])
     assert abs(h - h_ref.numpy()).max() < 1e-13 and abs(dh - dh_ref.numpy()).max() < 1e-13
     XN = X[pb.sub.terminal]
-    for mine, theirs in zip(pb.terminal(XN.numpy()), mpc.theta.terminal_cost.quadratic_model(XN)):
-        assert abs(mine - theirs.numpy()).max() < 1e-13
+    # against autograd's gradient and Hessian of the module's forward (rows are separable:
+    # the Hessian of the sum is block diagonal, one 6x6 block per scenario)
+    vf = mpc.theta.terminal_cost
+    with torch.no_grad():
+        value = vf(XN)
+    total = lambda x: vf(x).sum()  # noqa: E731
+    grad = torch.func.grad(total)(XN)
+    hess = torch.autograd.functional.hessian(total, XN)
+    blocks = torch.stack([hess[k, :, k, :] for k in range(XN.shape[0])])
+    generic = ts.TerminalCost.quadratic_model(vf, XN)  # the path a neural V^f takes
+    for mine, theirs, other in zip(pb.terminal(XN.numpy()), (value, grad, blocks), generic):
+        assert abs(mine - theirs.detach().numpy()).max() < 1e-13
+        assert abs(mine - other.numpy()).max() < 1e-13
+    if pb._vf_weights is None:  # the distance term: a full (x, y) Hessian block, still PSD
+        H = pb.terminal(XN.numpy())[2]
+        assert abs(H[:, 0, 1]).max() > 1e-6 and torch.linalg.eigvalsh(torch.from_numpy(H)).min() > -1e-12
 
 
 def test_heading_cost_is_periodic_in_psi():

@@ -282,7 +282,7 @@ def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypa
     ({"theta": {"learn": ["theta_h", "state_weights"]}, "optimizer": {"lr": {"theta_h": 1e-3}}},
      "optimizer.lr", "state_weights"),
     ({"trainer": {"observer_gain": 1.5}}, "trainer.observer_gain", "(0, 1]"),
-    ({"trainer": {"terminal_position_scale": 0.5}}, "trainer.terminal_position_scale", ">= 1"),
+    ({"trainer": {"terminal_position_weights": [1.0, -1.0, 0.0]}}, "trainer.terminal_position_weights", ">= 0"),
 ])
 def test_bad_config_values_name_the_field(raw, field, allowed):
     with pytest.raises(ConfigError) as err:
@@ -330,19 +330,20 @@ def test_per_part_learning_rates_give_one_group_per_part():
     opt = build_optimizer(cfg, mpc)
     groups = {g["part"]: g for g in opt.param_groups}
     assert {k: g["lr"] for k, g in groups.items()} == {"theta_h": 1e-3, "state_weights": 2e-6, "terminal": 3e-5}
-    assert groups["terminal"]["params"] == [mpc.theta.terminal_cost.weights]
+    assert groups["terminal"]["params"] == [mpc.theta.terminal_cost.weights, mpc.theta.terminal_cost.distance_weights]
     # one number is every learned part's rate
     cfg = validate_config({"theta": {"learn": ["theta_h", "omega"]}, "optimizer": {"lr": 0.01}})
     opt = build_optimizer(cfg, build_mpc(cfg, ts.Mission.paper(0)))
     assert [(g["part"], g["lr"]) for g in opt.param_groups] == [("theta_h", 0.01), ("omega", 0.01)]
 
 
-def test_terminal_controller_scales_terminal_and_position_weights():
+def test_terminal_controller_scales_terminal_and_sets_position_weights():
     mpc = build_mpc(validate_config(), ts.Mission.paper(0))
     term = clone_mpc(mpc)
-    _sync_terminal(term, mpc, 10.0, 4.0)
+    _sync_terminal(term, mpc, 10.0, torch.tensor([4.0, 0.5, 0.25], dtype=DT))
     torch.testing.assert_close(term.theta.terminal_cost.weights, 10 * mpc.theta.terminal_cost.weights)
-    torch.testing.assert_close(term.theta.state_weights[:, :2], 4 * mpc.theta.state_weights[:, :2])
+    torch.testing.assert_close(term.theta.terminal_cost.distance_weights, mpc.theta.terminal_cost.distance_weights)
+    torch.testing.assert_close(term.theta.state_weights[:, :2], torch.tensor([[4.0] * 2, [0.5] * 2, [0.25] * 2], dtype=DT))
     torch.testing.assert_close(term.theta.state_weights[:, 2:], mpc.theta.state_weights[:, 2:])
     torch.testing.assert_close(term.theta.theta_h, mpc.theta.theta_h)
 
@@ -383,9 +384,9 @@ def test_a_failed_solve_falls_back_on_the_last_converged_plan():
     nan = dataclasses.replace(failed, action=torch.full((3,), float("nan"), dtype=DT))
     a, source, _, _ = trainer._act(nan, None, 0)
     lo, hi = mpc.vessel.a_min, mpc.vessel.a_max
-    assert source == "iterate" and torch.equal(a, 0.5 * (lo + hi))
+    assert source == "mid-range" and torch.equal(a, 0.5 * (lo + hi))
     # the mission records where each applied policy came from
     (rec,) = trainer.train()
     assert all(s.policy_source == ("solve" if s.v_status == "converged" else s.policy_source) for s in rec.steps)
-    assert {s.policy_source for s in rec.steps} <= {"solve", "plan", "iterate"}
+    assert {s.policy_source for s in rec.steps} <= {"solve", "plan", "iterate", "mid-range"}
     assert "policy_source" in rec.steps[0].scalars()

@@ -103,9 +103,11 @@ def default_config() -> dict[str, Any]:
         "mpc": {"horizon": 20, "solver": "piqp", "qp_tol": 1e-9, "kkt_tol": 1e-5, "max_iter": 50},
         "theta": {
             "theta_h": 1.0,
-            "state_weights": _per_scenario([1e-2, 1e-2, 0.0, 1e-4, 1e-4, 1e-4]),
+            "state_weights": _per_scenario([1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4]),
             "input_weights": [[1e-2, 1e-2, 1e-2] for _ in range(NUM_SCENARIOS)],  # not / 10: see above
-            "terminal_weights": _per_scenario([1e-1, 1e-1, 0.0, 1e-2, 1e-2, 1e-2]),
+            "terminal_weights": _per_scenario([1e-2, 1e-2, 0.0, 1e-2, 1e-2, 1e-2]),
+            "terminal_distance_weights": [10.0, 1.0, 1.0],
+            "terminal_smoothing": 1.0,
             "omega": 1000.0,
             "omega_f": 1000.0,
             "learn": ["theta_h", "state_weights", "terminal"],
@@ -115,7 +117,7 @@ def default_config() -> dict[str, Any]:
         "exploration": {"kind": "gaussian", "sigma": [0.1, 0.3, 0.3], "decay": 0.9995, "sigma_min": 0.0,
                         "time_constant": 2.0},
         "trainer": {"gamma": 1.0, "cost_scale": 0.15, "terminal_weight_scale": 10.0,
-                    "terminal_position_scale": 10.0, "observer_gain": 0.3,
+                    "terminal_position_weights": [3.0, 0.3, 0.3], "observer_gain": 0.3,
                     "observe_in_learning": False, "reuse_value_solve": True,
                     "record_predictions": True},
         "evaluation": {"missions": 8, "workers": 2},
@@ -259,6 +261,8 @@ _SCHEMA: dict[str, Any] = {
         "state_weights": _weights(6, 0.0),
         "input_weights": _weights(3, 0.0, strict=True),
         "terminal_weights": _weights(6, 0.0),
+        "terminal_distance_weights": _weights(NUM_SCENARIOS, 0.0, per_scenario=False),
+        "terminal_smoothing": _real(0.0, strict=True),
         "omega": _weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False),
         "omega_f": _weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False),
         "learn": _learn,
@@ -280,7 +284,7 @@ _SCHEMA: dict[str, Any] = {
         "gamma": _real(0.0, 1.0, strict=True),
         "cost_scale": _real(0.0, strict=True),
         "terminal_weight_scale": _real(1.0),
-        "terminal_position_scale": _real(1.0),
+        "terminal_position_weights": _weights(NUM_SCENARIOS, 0.0, per_scenario=False),
         "observer_gain": _optional(_real(0.0, 1.0, strict=True), "a number in (0, 1]"),
         "observe_in_learning": _boolean,
         "reuse_value_solve": _boolean,
@@ -386,7 +390,8 @@ def build_missions(cfg: Mapping[str, Any]) -> tuple[list[Mission], list[Mission]
 
 def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
     m, th = cfg["mpc"], cfg["theta"]
-    theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th.items() if k != "learn"}
+    theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th.items() if k not in ("learn", "terminal_smoothing")}
+    theta_kwargs["terminal_smoothing"] = th["terminal_smoothing"]
     theta_kwargs["learn"] = tuple(th["learn"])
     scp = SCPSettings(kkt_tol=m["kkt_tol"], max_iter=m["max_iter"])
     return ScenarioTreeMPC.paper(mission, horizon=m["horizon"], solver=m["solver"], qp_tol=m["qp_tol"], scp=scp,
@@ -433,7 +438,7 @@ def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tupl
     trainer = QLearningTrainer(
         mpc, train, build_optimizer(cfg, mpc), build_exploration(cfg, mpc, train[0].dt),
         gamma=t["gamma"], cost_scale=t["cost_scale"], max_grad_norm=cfg["optimizer"]["max_grad_norm"],
-        terminal_weight_scale=t["terminal_weight_scale"], terminal_position_scale=t["terminal_position_scale"],
+        terminal_weight_scale=t["terminal_weight_scale"], terminal_position_weights=np.broadcast_to(t["terminal_position_weights"], (NUM_SCENARIOS,)).tolist(),
         observer_gain=t["observer_gain"],
         observe_in_learning=t["observe_in_learning"], reuse_value_solve=t["reuse_value_solve"],
         record_predictions=t["record_predictions"], callbacks=callbacks,

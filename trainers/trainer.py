@@ -21,8 +21,9 @@ re-solves V after the update (three solves per step) for the exact on-policy act
 Learning on a mission stops the first time the RMPC predicts the target as its terminal state
 (the nominal scenario's :math:`x_{1,N}` within the target radius, as in the paper); from then on
 a *terminal controller* -- the same MPC without updates, with its terminal weights raised by
-``terminal_weight_scale``, its stage position weights by ``terminal_position_scale`` (a
-decisive approach: 14 instead of 21 steps median from 35 states 3-8 m off the target,
+``terminal_weight_scale``, its stage weights on the position (x, y) set to
+``terminal_position_weights`` (a decisive approach; the learning MPC's own position pull is
+weak by design, its time-to-go is in the terminal cost's distance term; see
 ``scripts/terminal_approach.py``)
 and, by default, an offset-free prediction model
 x+ = f(x, u) + d_hat (:class:`torchship.mpc.PredictionErrorObserver`, running all mission) --
@@ -95,7 +96,7 @@ class StepRecord:
     q_iterations: int
     q_time: float
     solves: int
-    policy_source: str  # "solve" | "plan" | "iterate": see QLearningTrainer._act
+    policy_source: str  # "solve" | "plan" | "iterate" | "mid-range": see QLearningTrainer._act
     clearance: float
     collision: bool
     prediction: list | None = None
@@ -217,13 +218,15 @@ def reset_solver_state(mpc: ScenarioTreeMPC) -> None:
 
 
 @torch.no_grad()
-def _sync_terminal(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale: float, stage_scale: float = 1.0) -> None:
-    """The terminal controller: the learned theta, terminal weights times ``scale`` and the
-    stage position weights (x, y) times ``stage_scale``."""
+def _sync_terminal(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale: float,
+                   position_weights: Tensor | None = None) -> None:
+    """The terminal controller: the learned theta, quadratic terminal weights times ``scale``
+    and, if given, the stage position weights (x, y) of scenario k set to ``position_weights[k]``."""
     term.theta.load_state_dict(mpc.theta.state_dict())
     if scale != 1.0 and isinstance(term.theta.terminal_cost, QuadraticTerminalCost):
         term.theta.terminal_cost.weights.mul_(scale)
-    term.theta.state_weights[:, :2].mul_(stage_scale)
+    if position_weights is not None:
+        term.theta.state_weights[:, :2] = position_weights[:, None]
 
 
 def theta_snapshot(theta: torch.nn.Module) -> dict[str, Any]:
@@ -259,7 +262,8 @@ class QLearningTrainer:
         max_grad_norm: gradient-norm clipping (> 0), or None.
         terminal_weight_scale: factor (>= 1) on the terminal controller's quadratic terminal
             weights; 1 gives the plain learned MPC.
-        terminal_position_scale: factor (>= 1) on its stage weights of the position (x, y).
+        terminal_position_weights: its stage weights on the position (x, y), one per
+            scenario [M] (>= 0); None keeps the learned theta's.
         observer_gain: beta in (0, 1] of the disturbance observer whose d_hat the terminal
             controller predicts with; None for none (the plain MPC model).
         observe_in_learning: the learning MPC (and its V, Q in the TD error) uses d_hat too.
@@ -284,7 +288,7 @@ class QLearningTrainer:
         cost_scale: float = 1.0,
         max_grad_norm: float | None = None,
         terminal_weight_scale: float = 10.0,
-        terminal_position_scale: float = 10.0,
+        terminal_position_weights: Sequence[float] | Tensor | None = None,
         observer_gain: float | None = 0.3,
         observe_in_learning: bool = False,
         reuse_value_solve: bool = True,
@@ -302,9 +306,14 @@ class QLearningTrainer:
             raise ValueError(f"cost_scale must be > 0, got {cost_scale}")
         if not (math.isfinite(terminal_weight_scale) and terminal_weight_scale >= 1.0):
             raise ValueError(f"terminal_weight_scale must be >= 1, got {terminal_weight_scale}")
-        if not (math.isfinite(terminal_position_scale) and terminal_position_scale >= 1.0):
-            raise ValueError(f"terminal_position_scale must be >= 1, got {terminal_position_scale}")
-        self.terminal_position_scale = float(terminal_position_scale)
+        self.terminal_position_weights = None
+        if terminal_position_weights is not None:
+            w = torch.as_tensor(terminal_position_weights, dtype=torch.float64)
+            M = mpc.tree.num_scenarios
+            if w.shape != (M,) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+                raise ValueError(f"terminal_position_weights must be {M} finite numbers >= 0 (one per scenario), "
+                                 f"got {w.tolist()}")
+            self.terminal_position_weights = w
         self.mpc, self.missions = mpc, missions
         self.optimizer = optimizer
         lo, hi = mpc.vessel.a_min, mpc.vessel.a_max
@@ -428,7 +437,8 @@ class QLearningTrainer:
         A converged solve gives its first input and becomes the plan (its nominal scenario's
         inputs [N, 3]).  After a failed solve the plan's next input is applied (the plan
         shifted by the steps since it was made, the usual MPC fallback) while it lasts, else
-        the failed iterate's first input if finite, else mid-range thrust.  (A failed SQP
+        the failed iterate's first input if finite, else mid-range thrust (sources "solve",
+        "plan", "iterate", "mid-range").  (A failed SQP
         iterate is no plan: measured in an evaluation mission, nine failed solves in front of
         obstacle 1, KKT residuals 1e-2..1, coasted the ship with zero main thrust into it.)
         """
@@ -442,7 +452,7 @@ class QLearningTrainer:
             elif bool(torch.isfinite(sol.action).all()):
                 a, source = sol.action.detach(), "iterate"
             else:
-                a, source = 0.5 * (lo + hi), "iterate"
+                a, source = 0.5 * (lo + hi), "mid-range"
         return torch.minimum(torch.maximum(a, lo), hi), source, plan, age
 
     def _rollout(self, mpc: ScenarioTreeMPC, term: ScenarioTreeMPC, mission: Mission, index: int, kind: str,
@@ -482,7 +492,7 @@ class QLearningTrainer:
             if phase != "terminal" and v.ok and self._predicts_target(v, mission):
                 stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
                 phase = "terminal"
-                _sync_terminal(term, mpc, self.terminal_weight_scale, self.terminal_position_scale)
+                _sync_terminal(term, mpc, self.terminal_weight_scale, self.terminal_position_weights)
                 v = self._solve(term, s, warm_start=v, kind="terminal", disturbance=d_hat(phase))
             ctrl = term if phase == "terminal" else mpc
             solve_kind = "terminal" if phase == "terminal" else "value"

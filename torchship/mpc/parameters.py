@@ -7,10 +7,14 @@ r"""The learnable parameters theta of the scenario-tree MPC (paper eq. MPC and S
 
     l_k(x, u) = (x - X_{ref})^\top \mathrm{diag}(\Theta^{l,x}_k) (x - X_{ref})
                + u^\top \mathrm{diag}(\Theta^{l,u}_k) u,\qquad
-    V^f_k(x) = (x - X_{ref})^\top \mathrm{diag}(\Theta^V_k) (x - X_{ref}).
+    V^f_k(x) = (x - X_{ref})^\top \mathrm{diag}(\Theta^V_k) (x - X_{ref})
+               + c_k \left(\sqrt{\|p - p_{ref}\|^2 + \epsilon^2} - \epsilon\right).
 
 The paper writes the costs as "weighted vector norms"; we take the squared weighted norm, which
-keeps every SCP subproblem a QP.  Positivity is kept by a *projection* (:meth:`project_`) that
+keeps every SCP subproblem a QP; the terminal cost may add the norm itself on the position
+error (smoothed; ``terminal_distance_weights`` c_k, default 0), the shape of a time-to-go
+(see :class:`QuadraticTerminalCost`).  The SQP models it by its gradient and Hessian, which
+is PSD: each subproblem stays a convex QP.  Positivity is kept by a *projection* (:meth:`project_`) that
 the trainer calls after each optimiser step, not by a reparametrisation, so that a plain SGD
 step is exactly the paper's update theta <- theta + alpha delta grad_theta Q (eq. Qlearning).
 
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 from typing import Iterable, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -39,38 +44,86 @@ class TerminalCost(nn.Module):
     """
 
     def quadratic_model(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) at x [M, 6], detached."""
+        """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) at x [M, 6], detached.
+
+        Derivatives of the *sum* over the rows, evaluated on the whole batch: each row's cost
+        depends on its own state only, so the Hessian is block diagonal and its blocks are the
+        rows' Hessians -- also for a module with per-scenario parameters (row k uses
+        scenario k's), which a row-at-a-time evaluation would get wrong.
+        """
         params = {k: v.detach() for k, v in self.named_parameters()}
         buffers = dict(self.named_buffers())
 
-        def scalar(xk: Tensor) -> Tensor:
-            out = torch.func.functional_call(self, (params, buffers), (xk.unsqueeze(0),))
-            return out.reshape(-1)[0]
+        def total(xs: Tensor) -> Tensor:
+            return torch.func.functional_call(self, (params, buffers), (xs,)).reshape(-1).sum()
 
         x = x.detach()
         with torch.no_grad():
             value = self.forward(x)
-        grad = torch.func.vmap(torch.func.grad(scalar))(x)
-        hess = torch.func.vmap(torch.func.hessian(scalar))(x)
-        return value, grad, hess
+        grad = torch.func.grad(total)(x)
+        hess = torch.func.hessian(total)(x)  # [M, 6, M, 6]
+        return value, grad, hess.diagonal(dim1=0, dim2=2).permute(2, 0, 1)
 
 
 class QuadraticTerminalCost(TerminalCost):
-    """The paper's V^f_k(x) = (x - X_ref)^T diag(Theta^V_k) (x - X_ref)."""
+    r"""The paper's terminal cost, V^f_k(x) = e^T diag(Theta^V_k) e + c_k (sqrt(|e_p|^2 + eps^2) - eps),
+    e = x - X_ref, e_p its position part.
 
-    def __init__(self, weights: Tensor, x_ref: Tensor) -> None:
+    The paper writes a "weighted vector norm"; the first term is its squared form on every
+    state, the second (``distance_weights`` c_k >= 0, default 0: the pure quadratic) the norm
+    itself on the position, smoothed within ``smoothing`` eps (m) of the target.  A norm of
+    the distance is the shape of a time-to-go (cost per metre), a square is not: with the
+    economic stage cost L (time + energy) only the norm lets V_theta(s) - V_theta(s+) be
+    about constant along a mission, which is what a TD error compares it with.
+    """
+
+    def __init__(
+        self,
+        weights: Tensor,
+        x_ref: Tensor,
+        distance_weights: Tensor | Sequence[float] | None = None,
+        smoothing: float = 1.0,
+    ) -> None:
         super().__init__()
         self.weights = nn.Parameter(torch.as_tensor(weights, dtype=DTYPE).clone())
+        M = self.weights.shape[0]
+        c = torch.zeros(M, dtype=DTYPE) if distance_weights is None else distance_weights
+        self.distance_weights = nn.Parameter(_nonneg(c, (M,), "distance_weights"))
+        if not (isinstance(smoothing, (int, float)) and smoothing > 0):
+            raise ValueError(f"smoothing must be > 0 (m), got {smoothing!r}")
+        self.smoothing = float(smoothing)
         self.register_buffer("x_ref", torch.as_tensor(x_ref, dtype=DTYPE).clone())
 
     def forward(self, x: Tensor) -> Tensor:
         e = x - self.x_ref
-        return (self.weights * e * e).sum(-1)
+        eps = self.smoothing
+        dist = torch.sqrt((e[..., :2] * e[..., :2]).sum(-1) + eps * eps) - eps
+        return (self.weights * e * e).sum(-1) + self.distance_weights * dist
 
     def quadratic_model(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        w = self.weights.detach()
-        e = x.detach() - self.x_ref
-        return (w * e * e).sum(-1), 2 * w * e, torch.diag_embed(2 * w)
+        V, g, H = self.model_np(x.detach().numpy())
+        return torch.from_numpy(V), torch.from_numpy(g), torch.from_numpy(H)
+
+    def model_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) in closed form (numpy): the SQP's model."""
+        w = self.weights.detach().numpy()
+        c = self.distance_weights.detach().numpy()
+        e = x - self.x_ref.numpy()
+        eps = self.smoothing
+        ep = e[:, :2]
+        rho = np.sqrt((ep * ep).sum(-1) + eps * eps)
+        V = (w * e * e).sum(-1) + c * (rho - eps)
+        g = 2.0 * w * e
+        g[:, :2] += (c / rho)[:, None] * ep
+        H = np.einsum("ki,ij->kij", 2.0 * w, np.eye(6))
+        # the smoothed norm's Hessian c/rho (I - e e^T / rho^2): PSD, rank 2
+        H[:, :2, :2] += (c / rho)[:, None, None] * (np.eye(2) - ep[:, :, None] * ep[:, None, :] / (rho * rho)[:, None, None])
+        return V, g, H
+
+    @property
+    def is_quadratic(self) -> bool:
+        """No distance term: V^f is exactly its quadratic model (a diagonal Hessian)."""
+        return not bool((self.distance_weights.detach() != 0).any())
 
 
 class NeuralTerminalCost(TerminalCost):
@@ -105,7 +158,9 @@ class MPCParameters(nn.Module):
         x_ref: reference state X_ref [6] (the target).
         theta_h: tightening [M, N_o] (or broadcastable), >= 0.
         state_weights: Theta^{l,x} [M, 6], >= 0.  input_weights: Theta^{l,u} [M, 3], > 0.
-        terminal_cost: a :class:`TerminalCost`; default quadratic with ``terminal_weights``.
+        terminal_cost: a :class:`TerminalCost`; default :class:`QuadraticTerminalCost` with
+            ``terminal_weights`` [M, 6], ``terminal_distance_weights`` [M] (>= 0, default 0)
+            and ``terminal_smoothing`` (m, > 0).
         omega, omega_f: slack weights [N_o] for stages < N and the terminal stage, > 0.
         gamma: discount in (0, 1].
         learn: names of the learnable parts among ``theta_h``, ``state_weights``,
@@ -128,6 +183,8 @@ class MPCParameters(nn.Module):
         state_weights: Sequence[float] | Tensor = (1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4),
         input_weights: Sequence[float] | Tensor = (1e-2, 1e-2, 1e-2),
         terminal_weights: Sequence[float] | Tensor = (1e-2, 1e-2, 0.0, 1e-3, 1e-3, 1e-3),
+        terminal_distance_weights: Sequence[float] | Tensor | float = 0.0,
+        terminal_smoothing: float = 1.0,
         terminal_cost: TerminalCost | None = None,
         omega: Sequence[float] | Tensor | float = 1000.0,
         omega_f: Sequence[float] | Tensor | float = 1000.0,
@@ -155,7 +212,10 @@ class MPCParameters(nn.Module):
         self.omega_f = nn.Parameter(_nonneg(omega_f, (No,), "omega_f"))
         self.gamma = nn.Parameter(torch.tensor(float(gamma), dtype=DTYPE))
         if terminal_cost is None:
-            terminal_cost = QuadraticTerminalCost(_nonneg(terminal_weights, (M, 6), "terminal_weights"), x_ref_t)
+            terminal_cost = QuadraticTerminalCost(
+                _nonneg(terminal_weights, (M, 6), "terminal_weights"), x_ref_t,
+                _nonneg(terminal_distance_weights, (M,), "terminal_distance_weights"), terminal_smoothing,
+            )
         if not isinstance(terminal_cost, TerminalCost):
             raise TypeError("terminal_cost must be a TerminalCost (wrap a plain module in NeuralTerminalCost)")
         self.terminal_cost = terminal_cost
@@ -187,6 +247,7 @@ class MPCParameters(nn.Module):
         self.gamma.clamp_(min=self.min_weight, max=1.0)
         if isinstance(self.terminal_cost, QuadraticTerminalCost):
             self.terminal_cost.weights.clamp_(min=0.0)
+            self.terminal_cost.distance_weights.clamp_(min=0.0)
 
     def check(self) -> None:
         """Raise a ValueError naming the field if theta is not finite or out of range."""
@@ -210,5 +271,8 @@ class MPCParameters(nn.Module):
         for name, p in self.terminal_cost.named_parameters():
             if not bool(torch.isfinite(p).all()):
                 raise ValueError(f"terminal_cost.{name} contains NaN or inf")
-        if isinstance(self.terminal_cost, QuadraticTerminalCost) and bool((self.terminal_cost.weights < 0).any()):
-            raise ValueError(f"terminal_cost.weights must be >= 0, got {self.terminal_cost.weights.tolist()}")
+        if isinstance(self.terminal_cost, QuadraticTerminalCost):
+            for name in ("weights", "distance_weights"):
+                t = getattr(self.terminal_cost, name)
+                if bool((t < 0).any()):
+                    raise ValueError(f"terminal_cost.{name} must be >= 0, got {t.tolist()}")

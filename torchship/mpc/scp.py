@@ -169,9 +169,11 @@ class SCPProblem:
             radii = np.stack([ob.inflated_radii.numpy() for ob in mpc.obstacles])
             self.inv_a2 = 1.0 / (radii * radii)
         terminal = mpc.theta.terminal_cost
-        # the paper's quadratic V^f has a closed form; any other module (a subclass too: it may
-        # override forward) goes through torch
-        self._vf_weights = terminal.weights.detach().numpy() if type(terminal) is QuadraticTerminalCost else None
+        # the paper's V^f has a closed form; any other module (a subclass too: it may override
+        # forward) goes through torch.  _vf_weights: the pure quadratic (diagonal, exact model)
+        self._vf_closed = terminal if type(terminal) is QuadraticTerminalCost else None
+        quadratic = self._vf_closed is not None and terminal.is_quadratic
+        self._vf_weights = terminal.weights.detach().numpy() if quadratic else None
         self.ones_prev = np.ones((len(sub.prev), 6))
 
     # ---------------------------------------------------------------- model pieces
@@ -195,6 +197,8 @@ class SCPProblem:
         if self._vf_weights is not None:
             w, e = self._vf_weights, XN - self.x_ref
             return (w * e * e).sum(-1), 2.0 * w * e, np.einsum("ki,ij->kij", 2.0 * w, np.eye(6))
+        if self._vf_closed is not None:
+            return self._vf_closed.model_np(XN)
         V, g, H = self.mpc.theta.terminal_cost.quadratic_model(torch.from_numpy(XN))
         return V.numpy(), g.numpy(), H.numpy()
 
@@ -202,6 +206,8 @@ class SCPProblem:
         if self._vf_weights is not None:
             e = XN - self.x_ref
             return (self._vf_weights * e * e).sum(-1)
+        if self._vf_closed is not None:
+            return self._vf_closed.model_np(XN)[0]
         with torch.no_grad():
             return self.mpc.theta.terminal_cost(torch.from_numpy(XN)).numpy()
 
