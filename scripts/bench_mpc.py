@@ -31,6 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import torchship as ts  # noqa: E402
 from ipopt_peer import IpoptPeer, theta_vector, torch_grad_vector, verify_model  # noqa: E402
+from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
 
 SAME_OPTIMUM = 1e-6  # |V - V_ipopt| / |V| above this: a different local optimum (or a failure)
 
@@ -521,11 +522,7 @@ def main(argv=None) -> dict:
     out = summarise(records, model_check, batch, profile, args)
     out["machine"]["load_average_at_start"] = load_start
     out["code"] = code
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.json:
-        with open(args.json, "w") as fh:
-            fh.write(text + "\n")
+    emit_json(out, args.json)
     if args.records:
         with open(args.records, "w") as fh:
             json.dump(records, fh, indent=1)

@@ -11,7 +11,6 @@ against ``vmap(jacrev)``.  Prints one JSON object (ms: median, p10, p90).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -21,6 +20,7 @@ import numpy as np
 import torch
 
 from torchship.vessel import CyberShip2
+from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
 
 DT = 0.5  # the paper's sampling time
 BATCHES = {"batch_1": 1, "batch_60": 60}  # 60 = 3 scenarios x 20 stages
@@ -102,11 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
         "repeats": args.repeats,
         **{name: bench(ship, n, args.repeats) for name, n in BATCHES.items()},
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        with open(args.json, "w") as fh:
-            fh.write(text + "\n")
+    emit_json(result, args.json)
     return result
 
 

@@ -16,7 +16,6 @@ status, SQP iterations and wall time, and the totals.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 import warnings
@@ -29,6 +28,7 @@ import torch
 from torchship.mpc import MPCSolveWarning
 from trainers.config import build_missions, build_mpc, deep_merge, read_config_file, validate_config
 from trainers.run import RunFolder
+from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
 
 
 def recorded(run: RunFolder, mission: int, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -87,10 +87,7 @@ def main() -> None:
         "iterations_total": sum(s["iterations_total"] for s in segments),
         "wall_time_s": sum(s["wall_time_s"] for s in segments),
     }
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.json:
-        args.json.write_text(text + "\n")
+    emit_json(out, args.json)
 
 
 if __name__ == "__main__":

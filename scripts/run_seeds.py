@@ -3,7 +3,7 @@
 Each seed is a full run (7 training missions, then the initial and the learned theta on the
 same evaluation missions, their own seeds drawn from the run's seed) into ``OUT/seed_S``.
 Runs that already hold a ``summary.json`` are read, not re-run.  Prints one JSON object: per
-seed ``improvement_eval``, the evaluation costs, collisions, minimum clearance, failed solves
+seed ``improvement_eval`` (and its paired median), the evaluation costs, collisions, minimum clearance, failed solves
 and wall time, and the mean improvement over the seeds.
 
     python scripts/run_seeds.py --out runs/seeds [--seeds 0 1 2 3 4] [--jobs 2] [--config FILE]
@@ -19,6 +19,7 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
 
 
 def run_one(seed: int, out: Path, config: str | None) -> dict:
@@ -36,6 +37,7 @@ def run_one(seed: int, out: Path, config: str | None) -> dict:
     return {
         "seed": seed,
         "improvement_eval": s["improvement_eval"],
+        "improvement_eval_median": s.get("improvement_eval_median"),
         "improvement_paper": s["improvement_paper"],
         "eval_cost_initial_mean": s["eval_cost_initial_mean"],
         "eval_cost_final_mean": s["eval_cost_final_mean"],
@@ -67,14 +69,13 @@ def main() -> None:
         "improvement_eval_mean": statistics.fmean(imps),
         "improvement_eval_min": min(imps),
         "improvement_eval_max": max(imps),
+        "improvement_eval_median_mean": statistics.fmean(r["improvement_eval_median"] for r in rows
+                                                         if r["improvement_eval_median"] is not None),
         "collisions": sum(r["collisions"] for r in rows),
         "min_clearance": min(r["min_clearance"] for r in rows),
         "config": args.config,
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
+    emit_json(result, args.json)
 
 
 if __name__ == "__main__":

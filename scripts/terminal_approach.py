@@ -13,7 +13,6 @@ solves.
 from __future__ import annotations
 
 import argparse
-import json
 import warnings
 
 import numpy as np
@@ -22,6 +21,7 @@ import torch
 import torchship as ts
 from torchship.mpc import MPCSolveWarning, PredictionErrorObserver
 from trainers.config import build_mpc, default_config, mission_seeds
+from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
 
 STARTS = [  # x, y, psi, u, v, r: ahead of, beside and past the target (40, 10)
     [34.0, 7.0, 0.4, 0.7, 0.0, 0.0],
@@ -76,11 +76,7 @@ def main() -> None:
             "failed_solves": sum(r["failed_solves"] for r in runs),
             "steps": [r["steps"] for r in runs],
         }
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.json:
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
+    emit_json(out, args.json)
 
 
 if __name__ == "__main__":

@@ -176,6 +176,8 @@ def test_run_folder_has_everything(reference_run):
     assert summary["improvement_paper"] == pytest.approx(1 - summary["mission_costs"][1] / summary["mission_costs"][0])
     assert summary["improvement_eval"] == pytest.approx(
         1 - np.mean(summary["eval_cost_final"]) / np.mean(summary["eval_cost_initial"]))
+    assert summary["improvement_eval_median"] == pytest.approx(
+        np.median(1 - np.asarray(summary["eval_cost_final"]) / np.asarray(summary["eval_cost_initial"])))
     assert 2.0 <= summary["solves_per_step"] <= 2.5
     rss = summary["resources"]["rss_mb_after_mission"]
     assert sorted(rss) == ["1", "2"] and all(50 < v < 4000 for v in rss.values())

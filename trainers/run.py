@@ -285,7 +285,10 @@ def make_summary(
     ``improvement_paper`` = 1 - J_last / J_first over the training missions (each mission has
     its own current and wind, so it mixes learning with the missions' difficulty);
     ``improvement_eval`` = 1 - mean J(learned theta) / mean J(initial theta) on the same K
-    evaluation missions (own seeds) with learning and exploration off.
+    evaluation missions (own seeds) with learning and exploration off;
+    ``improvement_eval_median`` = the median over those missions of 1 - J_learned / J_initial,
+    mission by mission: one mission that stalls or loops (2-5x the others' J) moves the mean
+    ratio by tens of percent, the paired median by little.
     """
     costs = [r.cost for r in records]
     steps = sum(r.num_steps for r in records)
@@ -316,6 +319,8 @@ def make_summary(
         "eval_cost_initial_mean": mean(ev_i),
         "eval_cost_final_mean": mean(ev_f),
         "improvement_eval": (1.0 - float(np.mean(ev_f)) / float(np.mean(ev_i))) if ev_i and ev_f else None,
+        "improvement_eval_median": (float(np.median(1.0 - np.asarray(ev_f) / np.asarray(ev_i)))
+                                    if ev_i and len(ev_f) == len(ev_i) else None),
         "eval_arrived_initial": [r.terminated for r in eval_initial],
         "eval_arrived_final": [r.terminated for r in eval_final],
         "solves": solves,

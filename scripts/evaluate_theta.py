@@ -1,0 +1,67 @@
+"""A configuration's initial theta on the evaluation missions of seeds, learning off.
+
+The controller alone, without training: for each seed, ``torchship-train``'s evaluation
+missions (same seeds, same terminal controller and observer, ``evaluation.workers``
+processes) with the configuration's initial theta.  For A/B comparisons of MPC or cost
+settings on the same missions (e.g. ``--config`` with other ``theta`` weights) before any
+learning is run.  Prints one JSON object: per seed the missions' J, steps, failed solves,
+collision steps and minimum clearance, and the means.
+
+    python scripts/evaluate_theta.py [--config FILE] [--seeds 0 1] [--missions 8] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+from trainers.config import build_trainer, deep_merge, read_config_file, validate_config
+from trainers.run import evaluate
+from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
+
+
+def evaluate_seed(overrides: dict, seed: int, missions: int) -> dict:
+    cfg = validate_config(deep_merge(overrides, {"seed": seed, "evaluation": {"missions": missions}}))
+    trainer, evals = build_trainer(cfg)
+    theta = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
+    t0 = time.perf_counter()
+    (records,) = evaluate(cfg, trainer, evals, {"initial": theta}, workers=cfg["evaluation"]["workers"],
+                          progress=False)
+    rows = [r.summary() for r in records]
+    return {
+        "seed": seed,
+        "J": [r["cost"] for r in rows],
+        "steps": [r["steps"] for r in rows],
+        "arrived": sum(bool(r["terminated"]) for r in rows),
+        "failed_solves": [r["solve_failures"] for r in rows],
+        "collisions": [r["collisions"] for r in rows],
+        "min_clearance": min(r["min_clearance"] for r in rows),
+        "J_mean": statistics.fmean(r["cost"] for r in rows),
+        "J_median": statistics.median(r["cost"] for r in rows),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", type=Path, help="YAML/TOML entries overriding the default configuration")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--missions", type=int, default=8, help="evaluation missions per seed")
+    ap.add_argument("--json", type=Path, help="also write the result here")
+    args = ap.parse_args()
+    overrides = read_config_file(args.config) if args.config else {}
+    per_seed = [evaluate_seed(overrides, s, args.missions) for s in args.seeds]
+    out = {
+        "config": str(args.config) if args.config else None,
+        "seeds": per_seed,
+        "J_mean": statistics.fmean(j for s in per_seed for j in s["J"]),
+        "failed_solves": sum(sum(s["failed_solves"]) for s in per_seed),
+        "collision_missions": sum(c > 0 for s in per_seed for c in s["collisions"]),
+    }
+    emit_json(out, args.json)
+
+
+if __name__ == "__main__":
+    main()
