@@ -9,52 +9,64 @@ A configuration is a plain nested dict (sections of scalars and lists), read fro
 The default is the paper's experiment (Section "Simulation"): 7 missions of
 ``Mission.paper(seed_i)`` (same start, target and obstacles; a new random current map and wind
 per mission, the seeds drawn from ``seed``), the scenario-tree RMPC with N = 20, M = 3, and
-Q-learning of the paper's theta = {theta^h, Theta^l, Theta^V}: the tightening (starting
-conservative, the paper's Fig. "result4.5") and the stage and terminal state weights.
+Q-learning of theta^h (the tightening, starting conservative, the paper's Fig. "result4.5")
+and Theta^V (the terminal cost's weights); the stage weights Theta^l stay fixed (see below).
 
-- ``optimizer.lr`` per part (one parameter group each, clipped separately): theta^h 1e-4, the
-  stage state weights 1e-5, the terminal weights 1e-4.  Their gradients differ by orders of
-  magnitude (grad Q w.r.t. a position weight is a sum of squared distances, ~1e4 m^2 at the
-  start); with the gradient clipped at 50 a step moves a weight by <= 5e-4 (5 % of a
-  position weight).  ``torchship-train --config`` runs on seed 0 (4 evaluation missions):
-  learning theta^h alone (lr 3e-4) gave improvement_eval = -15 % and theta^h with the weights
-  at lr 3e-4 for theta^h -1 % with 13 evaluation collisions (theta^h fell to 0), both at
-  commit 91c8548; this default +25 %, no collision (commit 9a62c47) -- but with far more
-  failed solves than now: at commit 1c72265 the same default loses in all five seeds (mean
-  -32.5 %, the learned theta collides; see the README's per-seed table).
-
-Choices the paper leaves open, and why (measured on ``Mission.paper(0)``, N = 20):
+Choices the paper leaves open, and why (measured on the paper's missions, N = 20):
 
 - ``theta.theta_h = 1.0``: every tightened obstacle is the inflated ellipse scaled by
   sqrt(2), i.e. 1.1-1.7 m of extra clearance on the ellipses' axes (see
   :func:`tightening_clearance`; the danger zone of L, h + d > 0 with d = 0.3, is 0.4-0.6 m).
   RL is left to reduce it.
-- Cost weights: the failure scenarios' (k = 2, 3) state and terminal weights are 0.1 of the
-  nominal ones.  With equal weights the shared first input hedges against a thruster dying
-  *in this step* so much that the closed loop crawled at ~0.4 m/s and drifted off with the
-  current (no arrival in 240 s); with 0.1 it arrives in 55-95 s.  Their thrust weighs as much
-  as the nominal scenario's: at 0.1 of it (1e-3 N^-2) their late bow-thruster inputs were
-  nearly free, the Lagrangian's negative curvature made the QP steps jump them from bound to
+- Costs: the time-to-go is in the terminal cost.  L prices time (20 per step) and energy, so
+  its cost-to-go is about proportional to the distance left; the MPC's value is compared with
+  it step by step in the TD error.  With quadratic position costs (1e-2 per stage, 1e-1
+  terminal: the defaults until commit 53299bb, ``configs/quadratic_costs.yaml``) V dropped by
+  ~w d per step, far more far from the target than near it: the TD error was -9..-40 at every
+  mission's start, and 80 % of theta^h's decrease over a run happened more than 2.5 m from any
+  obstacle (seed 0 at 1c72265, from its ``metrics/steps.csv``).  Now V^f has the norm term
+  c (sqrt(|p - p_ref|^2 + 1) - 1), c = 10 per metre (the paper's "weighted vector norm" on the
+  position), the quadratic position weights are 1e-3 per stage and 1e-2 terminal: V drops by
+  ~c times the progress of x_N, about constant: on seed 0's training steps (kappa = 0.15,
+  all three parts learned) the median TD error was -0.4, -1.1, -1.4 and -0.6 at 35-50,
+  25-35, 15-25 and 5-15 m from the target.  The initial theta's closed loop got
+  better too (``scripts/evaluate_theta.py``, see the README).
+- The failure scenarios' (k = 2, 3) state and terminal weights are 0.1 of the nominal ones.
+  With equal weights the shared first input hedges against a thruster dying *in this step* so
+  much that the closed loop crawled at ~0.4 m/s (no arrival in 240 s).  Their thrust weighs as
+  much as the nominal scenario's: at 0.1 of it their late bow-thruster inputs were nearly
+  free, and the Lagrangian's negative curvature made the QP steps jump them from bound to
   bound (traced with ad hoc instrumentation of the SQP); ``scripts/replay_solves.py`` on four
-  recorded training segments (1188 solves): 221 -> 146 failed solves, 24 % fewer SQP
-  iterations.
-  Positions weigh 1e-2 m^-2 per stage and 1e-1 m^-2 at the end of the horizon (the default
-  1e-3 / 1e-2 pulled too weakly to arrive).
+  recorded training segments (1188 solves): 221 -> 146 failed solves.
+- ``theta.learn = [theta_h, terminal]``, ``optimizer.lr`` theta^h 1e-4, terminal 1e-4 (one
+  parameter group per part, clipped separately at ``max_grad_norm = 50``: a step moves a part
+  by <= 5e-3).  The stage weights are not learned: the gradient of Q w.r.t. a stage position
+  weight is a sum of squared distances (~1e4 m^2), and learning them (seed 0, all three parts)
+  took the north weight 0.001 -> 0.006 and the east one to 0 in 7 missions, a quadratic shape
+  back in V.  Learning them is one ``theta.learn`` entry away.
+- ``trainer.cost_scale = 0.2``: kappa converts L (W per step) into the MPC's cost units.  At
+  kappa = 0.15 the median TD error over seed 0's training steps was -0.4..-1.4 (in every band
+  of distance to the target), i.e. kappa L fell short of V's drop by about 1 in 25; 0.2 closes
+  that gap (kappa = 1 is the paper's literal rule).  A one-sided TD error walks theta^h
+  down wherever a tightened constraint is active, whatever the obstacle clearance.
+- ``trainer.terminal_position_weights = [3, 0.3, 0.3]``: the terminal controller's stage pull
+  on the position (the learning MPC's 1e-3 is deliberately weak).  With 0.1 the current held
+  the ship 1.5-3 m off the target, circling, until the time limit in one evaluation mission of
+  seed 1 (ad hoc runs of that mission's terminal phase from four states of its trajectory,
+  not a committed script: 1/4 arrivals in 60 s with 0.1, 3/4 with 1.0; of the two hardest
+  states 1 with 1.0, both with 3.0); ``scripts/terminal_approach.py`` measures the approach
+  from 35 near-target states.
 - ``evaluation.missions = 8``: single evaluation missions change by +-50 % between two
   thetas a few percent apart (a stall behind an obstacle, a spin near the target), so with 4
   missions a run's ``improvement_eval`` moved from -0.2 % to +53 % (seed 1) and from +25 % to
   -5 % (seed 0) between two commits whose solver changes were small.
 - ``mission.time_limit = 240`` s: the robust closed loop needs 80-100 s for the 41 m.
-- ``trainer.cost_scale = 0.15``: L is ~20-30 W per step while the MPC's value drops by ~1-12
-  per step (its cost is quadratic, in its own units); kappa ~ V_theta0(s_0) / J_theta0 = 476 /
-  3866 on Mission.paper(0), so that delta is not dominated by the unit mismatch (with kappa = 1 every
-  delta is ~ +20, and theta^h can only grow).  kappa = 1 is the paper's literal rule.
 - ``trainer.observer_gain = 0.3``: the terminal controller predicts with x+ = f(x, u) + d_hat,
   d_hat the filtered one-step prediction error (offset-free MPC).  Without it the current held
   the ship 1-3 m off the target in some missions until the time limit (mission 5 of seed 0:
   480 steps, J = 10410 against ~3000-5000 for the others).
 - ``optimizer.max_grad_norm = 50``: when a slack is active its multiplier is omega = 1000 and
-  grad Q w.r.t. theta^h reaches ~1e4; clipping bounds one step to lr * 50 = 0.015.
+  grad Q w.r.t. theta^h reaches ~1e4; clipping bounds one step to lr * 50 = 0.005.
 - ``mpc.kkt_tol = 1e-5``, ``mpc.max_iter = 50``: most failed solves stalled with a KKT
   residual of 1e-6..1e-5; converged solves take a median 7 SQP iterations (99 % < 65).
 """

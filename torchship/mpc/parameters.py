@@ -117,7 +117,8 @@ class QuadraticTerminalCost(TerminalCost):
         g[:, :2] += (c / rho)[:, None] * ep
         H = np.einsum("ki,ij->kij", 2.0 * w, np.eye(6))
         # the smoothed norm's Hessian c/rho (I - e e^T / rho^2): PSD, rank 2
-        H[:, :2, :2] += (c / rho)[:, None, None] * (np.eye(2) - ep[:, :, None] * ep[:, None, :] / (rho * rho)[:, None, None])
+        outer = ep[:, :, None] * ep[:, None, :] / (rho * rho)[:, None, None]
+        H[:, :2, :2] += (c / rho)[:, None, None] * (np.eye(2) - outer)
         return V, g, H
 
     @property
