@@ -22,9 +22,9 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
   its cost-to-go is about proportional to the distance left; the MPC's value is compared with
   it step by step in the TD error.  With quadratic position costs (1e-2 per stage, 1e-1
   terminal: the defaults until commit 53299bb, ``configs/quadratic_costs.yaml``) V dropped by
-  ~w d per step, far more far from the target than near it: the TD error was -9..-40 at every
-  mission's start, and 80 % of theta^h's decrease over a run happened more than 2.5 m from any
-  obstacle (seed 0 at 1c72265, from its ``metrics/steps.csv``).  Now V^f has the norm term
+  ~w d per step, far more far from the target than near it: the TD error was -9..-40 at the
+  missions' starts, and 0.29 of theta^h's net decrease of 0.30 over a run came from steps more
+  than 2.5 m from any obstacle (seed 0 at 1c72265, from its ``metrics/steps.csv``).  Now V^f has the norm term
   c (sqrt(|p - p_ref|^2 + 1) - 1), c = 10 per metre (the paper's "weighted vector norm" on the
   position), the quadratic position weights are 1e-3 per stage and 1e-2 terminal: V drops by
   ~c times the progress of x_N, about constant: on seed 0's training steps (kappa = 0.15,
@@ -47,7 +47,8 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
 - ``trainer.cost_scale = 0.2``: kappa converts L (W per step) into the MPC's cost units.  At
   kappa = 0.15 the median TD error over seed 0's training steps was -0.4..-1.4 (in every band
   of distance to the target), i.e. kappa L fell short of V's drop by about 1 in 25; 0.2 closes
-  that gap (kappa = 1 is the paper's literal rule).  A one-sided TD error walks theta^h
+  that gap: over the five seeds' training steps at 0.2 the median is -0.19..+0.04 per run
+  (kappa = 1 is the paper's literal rule).  A one-sided TD error walks theta^h
   down wherever a tightened constraint is active, whatever the obstacle clearance.
 - ``trainer.terminal_position_weights = [3, 0.3, 0.3]``: the terminal controller's stage pull
   on the position (the learning MPC's 1e-3 is deliberately weak).  With 0.1 the current held
