@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from torchship.vessel import CyberShip2
-from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
+from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 DT = 0.5  # the paper's sampling time
 BATCHES = {"batch_1": 1, "batch_60": 60}  # 60 = 3 scenarios x 20 stages

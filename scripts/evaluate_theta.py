@@ -19,7 +19,7 @@ from pathlib import Path
 
 from trainers.config import build_trainer, deep_merge, read_config_file, validate_config
 from trainers.run import evaluate
-from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
+from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 
 def evaluate_seed(overrides: dict, seed: int, missions: int) -> dict:

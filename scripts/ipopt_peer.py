@@ -5,7 +5,7 @@ The same NLP as the MPC (controller._lagrangian / scp.SCPProblem), written indep
 .. math::
 
     \min \sum_k \Big[\sum_{i<N} \gamma^i \big(\|x_{k,i} - x_{ref}\|^2_{W_k} + \|u_{k,i}\|^2_{R_k}\big)
-        + \gamma^N \|x_{k,N} - x_{ref}\|^2_{P_k}\Big]
+        + \gamma^N \big(\|x_{k,N} - x_{ref}\|^2_{P_k} + c_k (\sqrt{\|p_{k,N} - p_{ref}\|^2 + \epsilon^2} - \epsilon)\big)\Big]
         + \sum_{k, i<N, j} \omega_j \sigma_{k,i,j} + \sum_{k,j} \omega_{f,j} \sigma_{k,N,j}
 
 s.t. :math:`x_{k,0} = s`, :math:`x_{k,i+1} = \mathrm{RK4}(x_{k,i}, u_{n(k,i)} \odot m_{k,i})` (the
@@ -103,7 +103,7 @@ def verify_model(vessel, dt: float, n: int = 500, tol: float = 1e-12, seed: int 
 def theta_vector(theta) -> np.ndarray:
     """theta flattened in THETA_PARTS order (row-major), float64."""
     if not isinstance(theta.terminal_cost, QuadraticTerminalCost):
-        raise TypeError("the IPOPT peer models the quadratic terminal cost only")
+        raise TypeError("the IPOPT peer models QuadraticTerminalCost only (quadratic + distance term)")
     named = dict(theta.named_parameters())
     return np.concatenate([named[k].detach().numpy().ravel() for k in THETA_PARTS])
 
@@ -166,6 +166,8 @@ class IpoptPeer:
         self.gO = nE + np.arange(M * (N + 1) * No).reshape(M, N + 1, No)
         self.n_w, self.n_g = nX + nU + nS, nE + M * (N + 1) * No
         self.n_theta = M * No + M * 6 + M * 3 + M * 6 + No + No + 1 + M
+        if not isinstance(mpc.theta.terminal_cost, QuadraticTerminalCost):
+            raise TypeError("the IPOPT peer models QuadraticTerminalCost only (quadratic + distance term)")
         self.smoothing = mpc.theta.terminal_cost.smoothing
         self._build(mpc.theta.terminal_cost.x_ref.numpy())
         base = {"ipopt.tol": tol, "ipopt.max_iter": max_iter, "ipopt.linear_solver": "mumps",

@@ -28,7 +28,7 @@ import torch
 from torchship.mpc import MPCSolveWarning
 from trainers.config import build_missions, build_mpc, deep_merge, read_config_file, validate_config
 from trainers.run import RunFolder
-from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
+from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 
 def recorded(run: RunFolder, mission: int, steps: int) -> tuple[torch.Tensor, torch.Tensor]:

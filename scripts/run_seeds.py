@@ -19,7 +19,8 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
+
+from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 
 def run_one(seed: int, out: Path, config: str | None) -> dict:
@@ -69,8 +70,9 @@ def main() -> None:
         "improvement_eval_mean": statistics.fmean(imps),
         "improvement_eval_min": min(imps),
         "improvement_eval_max": max(imps),
-        "improvement_eval_median_mean": statistics.fmean(r["improvement_eval_median"] for r in rows
-                                                         if r["improvement_eval_median"] is not None),
+        # runs made before summary.json had the paired median have None there
+        "improvement_eval_median_mean": (statistics.fmean(meds) if (meds := [
+            r["improvement_eval_median"] for r in rows if r["improvement_eval_median"] is not None]) else None),
         "collisions": sum(r["collisions"] for r in rows),
         "min_clearance": min(r["min_clearance"] for r in rows),
         "config": args.config,

@@ -4,8 +4,8 @@ From 5 start states 3-8 m off the target, on the paper missions of the default r
 seeds, the default MPC with its terminal weights raised (``terminal_weight_scale``) is run in
 ``ShipEnv`` until it reaches the target radius (or 120 s), for variants of the terminal
 controller: the stage position weights (the learning MPC's, or the terminal controller's
-``trainer.terminal_position_weights``) and the disturbance observer on or off.  Prints one JSON object per variant: arrivals, median steps, mean J, failed
-solves.
+``trainer.terminal_position_weights``) and the disturbance observer on or off.  Prints one
+JSON object per variant: arrivals, median steps, mean J, failed solves.
 
     python scripts/terminal_approach.py [--missions 7] [--json FILE]
 """
@@ -21,7 +21,7 @@ import torch
 import torchship as ts
 from torchship.mpc import MPCSolveWarning, PredictionErrorObserver
 from trainers.config import build_mpc, default_config, mission_seeds
-from _report import emit_json  # noqa: E402  (scripts/ is on sys.path when run as a script)
+from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 STARTS = [  # x, y, psi, u, v, r: ahead of, beside and past the target (40, 10)
     [34.0, 7.0, 0.4, 0.7, 0.0, 0.0],

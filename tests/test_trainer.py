@@ -285,6 +285,10 @@ def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypa
      "optimizer.lr", "state_weights"),
     ({"trainer": {"observer_gain": 1.5}}, "trainer.observer_gain", "(0, 1]"),
     ({"trainer": {"terminal_position_weights": [1.0, -1.0, 0.0]}}, "trainer.terminal_position_weights", ">= 0"),
+    ({"theta": {"terminal_distance_weights": [1.0, 2.0]}}, "theta.terminal_distance_weights", "3 numbers"),
+    ({"theta": {"terminal_smoothing": 0.0}}, "theta.terminal_smoothing", "> 0"),
+    # an older run folder's field: the error says what replaced it
+    ({"trainer": {"terminal_position_scale": 10.0}}, "trainer.terminal_position_scale", "terminal_position_weights"),
 ])
 def test_bad_config_values_name_the_field(raw, field, allowed):
     with pytest.raises(ConfigError) as err:

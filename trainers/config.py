@@ -121,8 +121,8 @@ def default_config() -> dict[str, Any]:
             "terminal_weights": _per_scenario([1e-2, 1e-2, 0.0, 1e-2, 1e-2, 1e-2]),
             "terminal_distance_weights": [10.0, 1.0, 1.0],
             "terminal_smoothing": 1.0,
-            "omega": 1000.0,
-            "omega_f": 1000.0,
+            "omega": 100.0,
+            "omega_f": 100.0,
             "learn": ["theta_h", "terminal"],
         },
         "optimizer": {"name": "sgd", "lr": {"theta_h": 1e-4, "state_weights": 1e-5, "terminal": 1e-4},
@@ -307,13 +307,21 @@ _SCHEMA: dict[str, Any] = {
 }
 
 
+# fields of older configurations (run folders) and what took their place
+_REPLACED = {
+    "trainer.terminal_position_scale": "by trainer.terminal_position_weights (absolute weights) in commit f849492, "
+    "together with new cost defaults; configs/quadratic_costs.yaml has the earlier costs",
+}
+
+
 def _validate(schema: Mapping[str, Any], raw: Mapping[str, Any], defaults: Mapping[str, Any], prefix: str) -> dict:
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{prefix.rstrip('.') or 'config'} must be a table/mapping, got {type(raw).__name__}")
     unknown = sorted(set(raw) - set(schema))
     if unknown:
+        hints = "".join(f"; {prefix + k} was replaced: {_REPLACED[prefix + k]}" for k in unknown if prefix + k in _REPLACED)
         raise ConfigError(f"unknown config field(s) {[prefix + k for k in unknown]}; allowed: "
-                          f"{[prefix + k for k in schema]}")
+                          f"{[prefix + k for k in schema]}{hints}")
     out = {}
     for key, check in schema.items():
         path = prefix + key
@@ -403,7 +411,8 @@ def build_missions(cfg: Mapping[str, Any]) -> tuple[list[Mission], list[Mission]
 
 def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
     m, th = cfg["mpc"], cfg["theta"]
-    theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th.items() if k not in ("learn", "terminal_smoothing")}
+    plain = ("learn", "terminal_smoothing")  # not tensors
+    theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th.items() if k not in plain}
     theta_kwargs["terminal_smoothing"] = th["terminal_smoothing"]
     theta_kwargs["learn"] = tuple(th["learn"])
     scp = SCPSettings(kkt_tol=m["kkt_tol"], max_iter=m["max_iter"])
@@ -451,7 +460,8 @@ def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tupl
     trainer = QLearningTrainer(
         mpc, train, build_optimizer(cfg, mpc), build_exploration(cfg, mpc, train[0].dt),
         gamma=t["gamma"], cost_scale=t["cost_scale"], max_grad_norm=cfg["optimizer"]["max_grad_norm"],
-        terminal_weight_scale=t["terminal_weight_scale"], terminal_position_weights=np.broadcast_to(t["terminal_position_weights"], (NUM_SCENARIOS,)).tolist(),
+        terminal_weight_scale=t["terminal_weight_scale"],
+        terminal_position_weights=np.broadcast_to(t["terminal_position_weights"], (NUM_SCENARIOS,)).tolist(),
         observer_gain=t["observer_gain"],
         observe_in_learning=t["observe_in_learning"], reuse_value_solve=t["reuse_value_solve"],
         record_predictions=t["record_predictions"], callbacks=callbacks,

@@ -2,7 +2,7 @@ r"""The learnable parameters theta of the scenario-tree MPC (paper eq. MPC and S
 
 .. math::
 
-    \theta = \{\theta^h, \Theta^l_1..\Theta^l_M, \Theta^V_1..\Theta^V_M, \omega, \omega_f, \gamma\},
+    \theta = \{\theta^h, \Theta^l_1..\Theta^l_M, \Theta^V_1..\Theta^V_M, c_1..c_M, \omega, \omega_f, \gamma\},
     \qquad B_{k,i}(\theta) = B^f_{k,N}(\theta) = \theta^h_k,
 
     l_k(x, u) = (x - X_{ref})^\top \mathrm{diag}(\Theta^{l,x}_k) (x - X_{ref})
@@ -161,7 +161,8 @@ class MPCParameters(nn.Module):
         state_weights: Theta^{l,x} [M, 6], >= 0.  input_weights: Theta^{l,u} [M, 3], > 0.
         terminal_cost: a :class:`TerminalCost`; default :class:`QuadraticTerminalCost` with
             ``terminal_weights`` [M, 6], ``terminal_distance_weights`` [M] (>= 0, default 0)
-            and ``terminal_smoothing`` (m, > 0).
+            and ``terminal_smoothing`` (m, > 0); these three are ignored when ``terminal_cost``
+            is given.
         omega, omega_f: slack weights [N_o] for stages < N and the terminal stage, > 0.
         gamma: discount in (0, 1].
         learn: names of the learnable parts among ``theta_h``, ``state_weights``,
