@@ -66,8 +66,19 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
   d_hat the filtered one-step prediction error (offset-free MPC).  Without it the current held
   the ship 1-3 m off the target in some missions until the time limit (mission 5 of seed 0:
   480 steps, J = 10410 against ~3000-5000 for the others).
-- ``optimizer.max_grad_norm = 50``: when a slack is active its multiplier is omega = 1000 and
-  grad Q w.r.t. theta^h reaches ~1e4; clipping bounds one step to lr * 50 = 0.005.
+- ``theta.omega = theta.omega_f = 100`` (the slacks' weight per unit of h and stage; the
+  library default is 1000).  Where a tightened constraint cannot be met (the ship already
+  inside the tightened ellipse, a failure scenario that cannot turn away) the slacks are active
+  and their multipliers equal omega; at 1000 the SQP failed in clusters there (e.g. 21 of 23
+  consecutive V solves near obstacle 2 in one training mission, KKT residuals 1e-2..7).
+  ``scripts/replay_solves.py`` on three recorded training segments (seed 2 missions 1 and 6,
+  seed 4 mission 1 of the 0dd0fb5 campaign, 150 steps each, 728 V and Q solves at the
+  initial theta; ``--config`` with omega 100): 153 -> 97 failed solves (79 -> 51, 64 -> 45,
+  10 -> 1) and 15-26 % fewer SQP iterations.  100 per unit of h is still far above the
+  obstacle term of kappa L (kappa c = 0.2 * 200 = 40 per unit of h + d).
+- ``optimizer.max_grad_norm = 50``: when a slack is active its multiplier is omega and
+  grad Q w.r.t. theta^h is omega times the active stages (~1e3..1e4); clipping bounds one step
+  to lr * 50 = 0.005.
 - ``mpc.kkt_tol = 1e-5``, ``mpc.max_iter = 50``: most failed solves stalled with a KKT
   residual of 1e-6..1e-5; converged solves take a median 7 SQP iterations (99 % < 65).
 """

@@ -104,15 +104,22 @@ class QuadraticTerminalCost(TerminalCost):
         V, g, H = self.model_np(x.detach().numpy())
         return torch.from_numpy(V), torch.from_numpy(g), torch.from_numpy(H)
 
-    def model_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) in closed form (numpy): the SQP's model."""
+    def _np_terms(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         w = self.weights.detach().numpy()
         c = self.distance_weights.detach().numpy()
         e = x - self.x_ref.numpy()
-        eps = self.smoothing
+        rho = np.sqrt((e[:, :2] * e[:, :2]).sum(-1) + self.smoothing**2)
+        V = (w * e * e).sum(-1) + c * (rho - self.smoothing)
+        return V, w, c, e, rho
+
+    def value_np(self, x: np.ndarray) -> np.ndarray:
+        """V [M] at x [M, 6] (numpy; the SQP's merit function needs only this)."""
+        return self._np_terms(x)[0]
+
+    def model_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) in closed form (numpy): the SQP's model."""
+        V, w, c, e, rho = self._np_terms(x)
         ep = e[:, :2]
-        rho = np.sqrt((ep * ep).sum(-1) + eps * eps)
-        V = (w * e * e).sum(-1) + c * (rho - eps)
         g = 2.0 * w * e
         g[:, :2] += (c / rho)[:, None] * ep
         H = np.einsum("ki,ij->kij", 2.0 * w, np.eye(6))

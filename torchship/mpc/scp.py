@@ -207,7 +207,7 @@ class SCPProblem:
             e = XN - self.x_ref
             return (self._vf_weights * e * e).sum(-1)
         if self._vf_closed is not None:
-            return self._vf_closed.model_np(XN)[0]
+            return self._vf_closed.value_np(XN)
         with torch.no_grad():
             return self.mpc.theta.terminal_cost(torch.from_numpy(XN)).numpy()
 
