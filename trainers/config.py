@@ -22,14 +22,14 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
   its cost-to-go is about proportional to the distance left; the MPC's value is compared with
   it step by step in the TD error.  With quadratic position costs (1e-2 per stage, 1e-1
   terminal: the defaults until commit 53299bb, ``configs/quadratic_costs.yaml``) V dropped by
-  ~w d per step, far more far from the target than near it: the TD error was -9..-40 at the
-  missions' starts, and 0.29 of theta^h's net decrease of 0.30 over a run came from steps more
-  than 2.5 m from any obstacle (seed 0 at 1c72265, from its ``metrics/steps.csv``).  Now V^f has the norm term
-  c (sqrt(|p - p_ref|^2 + 1) - 1), c = 10 per metre (the paper's "weighted vector norm" on the
-  position), the quadratic position weights are 1e-3 per stage and 1e-2 terminal: V drops by
-  ~c times the progress of x_N, about constant: on seed 0's training steps (kappa = 0.15,
-  all three parts learned) the median TD error was -0.4, -1.1, -1.4 and -0.6 at 35-50,
-  25-35, 15-25 and 5-15 m from the target.  The initial theta's closed loop got
+  ~w d per step, far more far from the target than near it: the median TD error was -11.9 at
+  35-50 m from the target and +1.1 at 5-15 m, and 0.29 of theta^h's net decrease of 0.30 over
+  a run came from steps more than 2.5 m from any obstacle (seed 0 at 1c72265;
+  ``scripts/run_stats.py``).  Now V^f has the norm term c (sqrt(|p - p_ref|^2 + 1) - 1),
+  c = 10 per metre (the paper's "weighted vector norm" on the position), the quadratic
+  position weights are 1e-3 per stage and 1e-2 terminal: V drops by ~c times the progress of
+  x_N, about constant (median TD error -1.2..+1.0 in every distance band of the README's five
+  runs).  The initial theta's closed loop got
   better too (``scripts/evaluate_theta.py``, see the README).
 - The failure scenarios' (k = 2, 3) state and terminal weights are 0.1 of the nominal ones.
   With equal weights the shared first input hedges against a thruster dying *in this step* so
@@ -45,10 +45,11 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
   took the north weight 0.001 -> 0.006 and the east one to 0 in 7 missions, a quadratic shape
   back in V.  Learning them is one ``theta.learn`` entry away.
 - ``trainer.cost_scale = 0.2``: kappa converts L (W per step) into the MPC's cost units.  At
-  kappa = 0.15 the median TD error over seed 0's training steps was -0.4..-1.4 (in every band
-  of distance to the target), i.e. kappa L fell short of V's drop by about 1 in 25; 0.2 closes
-  that gap: over the five seeds' training steps at 0.2 the median is -0.19..+0.04 per run
-  (kappa = 1 is the paper's literal rule).  A one-sided TD error walks theta^h
+  kappa = 0.15 (a seed-0 run learning all three parts, no evaluation; ``scripts/run_stats.py``
+  on it) the median TD error of the applied updates was -1.0, and -0.4..-1.4 in every band
+  of distance to the target, i.e. kappa L fell short of V's drop by about 1 in 25; 0.2 closes
+  that gap: in the README's five runs the median is -0.34..-0.01 per run (kappa = 1 is the
+  paper's literal rule).  A one-sided TD error walks theta^h
   down wherever a tightened constraint is active, whatever the obstacle clearance.
 - ``trainer.terminal_position_weights = [3, 0.3, 0.3]``: the terminal controller's stage pull
   on the position (the learning MPC's 1e-3 is deliberately weak).  With 0.1 the current held
