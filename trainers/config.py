@@ -70,8 +70,8 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
 - ``theta.omega = theta.omega_f = 100`` (the slacks' weight per unit of h and stage; the
   library default is 1000).  Where a tightened constraint cannot be met (the ship already
   inside the tightened ellipse, a failure scenario that cannot turn away) the slacks are active
-  and their multipliers equal omega; at 1000 the SQP failed in clusters there (e.g. 21 of 23
-  consecutive V solves near obstacle 2 in one training mission, KKT residuals 1e-2..7).
+  and their multipliers equal omega; at 1000 the SQP failed in clusters there (e.g. 20 of the
+  21 V solves of steps 82-102 of seed 2's first training mission, near obstacle 2).
   ``scripts/replay_solves.py`` on three recorded training segments (seed 2 missions 1 and 6,
   seed 4 mission 1 of the 0dd0fb5 campaign, 150 steps each, 728 V and Q solves at the
   initial theta; ``--config`` with omega 100): 153 -> 97 failed solves (79 -> 51, 64 -> 45,
