@@ -29,7 +29,8 @@ def _column(rows: list[dict], name: str) -> np.ndarray:
 
 
 def run_stats(folder: Path, target: tuple[float, float]) -> dict:
-    rows = list(csv.DictReader(open(folder / "metrics" / "steps.csv")))
+    with open(folder / "metrics" / "steps.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
     learn = np.array([r["phase"] == "learn" for r in rows])
     applied = np.array([r["update_applied"] in ("1", "True", "true") for r in rows])
     delta = _column(rows, "delta")

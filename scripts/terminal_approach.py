@@ -21,6 +21,7 @@ import torch
 import torchship as ts
 from torchship.mpc import MPCSolveWarning, PredictionErrorObserver
 from trainers.config import build_mpc, default_config, mission_seeds
+from trainers.trainer import clone_mpc, sync_terminal_controller
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 STARTS = [  # x, y, psi, u, v, r: ahead of, beside and past the target (40, 10)
@@ -34,12 +35,11 @@ STARTS = [  # x, y, psi, u, v, r: ahead of, beside and past the target (40, 10)
 
 def approach(mission: ts.Mission, start: list[float], terminal_positions: bool, observer: bool) -> dict:
     cfg = default_config()
-    mpc = build_mpc(cfg, mission)
-    with torch.no_grad():
-        mpc.theta.terminal_cost.weights.mul_(cfg["trainer"]["terminal_weight_scale"])
-        if terminal_positions:
-            w = torch.tensor(cfg["trainer"]["terminal_position_weights"], dtype=torch.float64)
-            mpc.theta.state_weights[:, :2] = w.expand(mpc.tree.num_scenarios)[:, None]
+    learning = build_mpc(cfg, mission)
+    mpc = clone_mpc(learning)  # the trainer's terminal controller, made the trainer's way
+    positions = torch.tensor(cfg["trainer"]["terminal_position_weights"], dtype=torch.float64)
+    sync_terminal_controller(mpc, learning, cfg["trainer"]["terminal_weight_scale"],
+                             positions.expand(learning.tree.num_scenarios) if terminal_positions else None)
     obs = PredictionErrorObserver(mpc.vessel, mpc.dt, cfg["trainer"]["observer_gain"]) if observer else None
     env = ts.ShipEnv(mission)
     env.reset(options={"start": start})

@@ -20,7 +20,7 @@ from trainers.config import (
     validate_config,
 )
 from trainers.run import RunFolder, evaluate, run_experiment
-from trainers.trainer import QLearningTrainer, _sync_terminal, clone_mpc
+from trainers.trainer import QLearningTrainer, clone_mpc, sync_terminal_controller
 
 DT = torch.float64
 # 6 m south-west of obstacle 1, heading north-east at 0.8 m/s: the tightened constraints are
@@ -346,7 +346,7 @@ def test_per_part_learning_rates_give_one_group_per_part():
 def test_terminal_controller_scales_terminal_and_sets_position_weights():
     mpc = build_mpc(validate_config(), ts.Mission.paper(0))
     term = clone_mpc(mpc)
-    _sync_terminal(term, mpc, 10.0, torch.tensor([4.0, 0.5, 0.25], dtype=DT))
+    sync_terminal_controller(term, mpc, 10.0, torch.tensor([4.0, 0.5, 0.25], dtype=DT))
     torch.testing.assert_close(term.theta.terminal_cost.weights, 10 * mpc.theta.terminal_cost.weights)
     torch.testing.assert_close(term.theta.terminal_cost.distance_weights, mpc.theta.terminal_cost.distance_weights)
     torch.testing.assert_close(term.theta.state_weights[:, :2], torch.tensor([[4.0] * 2, [0.5] * 2, [0.25] * 2], dtype=DT))

@@ -56,7 +56,8 @@ from torchship.mpc import MPCSolveWarning, PredictionErrorObserver, QuadraticTer
 from torchship.rl import Exploration, NoExploration, QLearningUpdate
 
 __all__ = [
-    "QLearningTrainer", "StepRecord", "MissionRecord", "Callback", "clone_mpc", "reset_solver_state",
+    "QLearningTrainer", "StepRecord", "MissionRecord", "Callback", "clone_mpc", "sync_terminal_controller",
+    "reset_solver_state",
     "theta_snapshot",
 ]
 
@@ -218,8 +219,8 @@ def reset_solver_state(mpc: ScenarioTreeMPC) -> None:
 
 
 @torch.no_grad()
-def _sync_terminal(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale: float,
-                   position_weights: Tensor | None = None) -> None:
+def sync_terminal_controller(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale: float,
+                             position_weights: Tensor | None = None) -> None:
     """The terminal controller: the learned theta, quadratic terminal weights times ``scale``
     and, if given, the stage position weights (x, y) of scenario k set to ``position_weights[k]``."""
     term.theta.load_state_dict(mpc.theta.state_dict())
@@ -438,9 +439,9 @@ class QLearningTrainer:
         inputs [N, 3]).  After a failed solve the plan's next input is applied (the plan
         shifted by the steps since it was made, the usual MPC fallback) while it lasts, else
         the failed iterate's first input if finite, else mid-range thrust (sources "solve",
-        "plan", "iterate", "mid-range").  (A failed SQP
-        iterate is no plan: measured in an evaluation mission, nine failed solves in front of
-        obstacle 1, KKT residuals 1e-2..1, coasted the ship with zero main thrust into it.)
+        "plan", "iterate", "mid-range").  (A failed SQP iterate is no plan: measured in an
+        evaluation mission, nine failed solves in front of obstacle 1, KKT residuals 1e-2..1,
+        coasted the ship with zero main thrust into it.)
         """
         lo, hi = self.mpc.vessel.a_min, self.mpc.vessel.a_max
         if sol.ok:
@@ -492,7 +493,7 @@ class QLearningTrainer:
             if phase != "terminal" and v.ok and self._predicts_target(v, mission):
                 stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
                 phase = "terminal"
-                _sync_terminal(term, mpc, self.terminal_weight_scale, self.terminal_position_weights)
+                sync_terminal_controller(term, mpc, self.terminal_weight_scale, self.terminal_position_weights)
                 v = self._solve(term, s, warm_start=v, kind="terminal", disturbance=d_hat(phase))
             ctrl = term if phase == "terminal" else mpc
             solve_kind = "terminal" if phase == "terminal" else "value"

@@ -169,8 +169,9 @@ class SCPProblem:
             radii = np.stack([ob.inflated_radii.numpy() for ob in mpc.obstacles])
             self.inv_a2 = 1.0 / (radii * radii)
         terminal = mpc.theta.terminal_cost
-        # the paper's V^f has a closed form; any other module (a subclass too: it may override
-        # forward) goes through torch.  _vf_weights: the pure quadratic (diagonal, exact model)
+        # the paper's V^f has a closed form (QuadraticTerminalCost.model_np); any other module
+        # (a subclass too: it may override forward) goes through torch.  _vf_weights: the pure
+        # quadratic, whose model is exact and whose Hessian is diagonal (a diagonal factor Lt)
         self._vf_closed = terminal if type(terminal) is QuadraticTerminalCost else None
         quadratic = self._vf_closed is not None and terminal.is_quadratic
         self._vf_weights = terminal.weights.detach().numpy() if quadratic else None
@@ -194,18 +195,12 @@ class SCPProblem:
 
     def terminal(self, XN: Array) -> tuple[Array, Array, Array]:
         """(V^f [M], dV^f/dx [M, 6], d2V^f/dx2 [M, 6, 6]) at the terminal states XN [M, 6]."""
-        if self._vf_weights is not None:
-            w, e = self._vf_weights, XN - self.x_ref
-            return (w * e * e).sum(-1), 2.0 * w * e, np.einsum("ki,ij->kij", 2.0 * w, np.eye(6))
         if self._vf_closed is not None:
             return self._vf_closed.model_np(XN)
         V, g, H = self.mpc.theta.terminal_cost.quadratic_model(torch.from_numpy(XN))
         return V.numpy(), g.numpy(), H.numpy()
 
     def terminal_value(self, XN: Array) -> Array:
-        if self._vf_weights is not None:
-            e = XN - self.x_ref
-            return (self._vf_weights * e * e).sum(-1)
         if self._vf_closed is not None:
             return self._vf_closed.value_np(XN)
         with torch.no_grad():
