@@ -1,7 +1,9 @@
 """ScenarioTreeMPC: the converged SCP against the NLP (eq. MPC), value gradients by finite differences."""
 
+import math
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -314,6 +316,52 @@ def test_observer_converges_geometrically_to_a_constant_model_error():
     assert torch.allclose(obs.estimate, (1 - 0.6**15) * d, atol=1e-12)
     with pytest.raises(ValueError, match="gain must be in"):
         ts.mpc.PredictionErrorObserver(vessel, 0.5, gain=0.0)
+
+
+def test_current_observer_recovers_a_uniform_current_and_predicts_through_turns():
+    """In a uniform current the plant in T_c coordinates is the model plus the drift v_c dt
+    (Galilean invariance): the estimate converges to the current (what remains is RK4's
+    coordinate dependence at dt = 0.5 s against the plant's 10 substeps), and through a turn
+    its one-step predictions beat the additive d_hat's, which holds a body-frame velocity
+    error that the turn rotates away."""
+    vessel = ts.CyberShip2()
+    current = torch.tensor([-0.25, 0.1], dtype=DT)
+    obs = ts.mpc.CurrentObserver(vessel, 0.5, gain=0.3)
+    add = ts.mpc.PredictionErrorObserver(vessel, 0.5, gain=0.3)
+    s = START.clone()
+    errors = {"current": [], "additive": []}
+    for k in range(60):
+        a = torch.tensor([2.0 if (k // 15) % 2 else -2.0, 6.0, 4.0], dtype=DT)  # alternating bow thrust
+        s1 = vessel.step(s, a, 0.5, current=current, substeps=10)
+        # one-step prediction of the next position by each observer's model, before updating
+        pred_c = vessel.step(obs.model_state(s), a, 0.5) + obs.disturbance
+        pred_a = vessel.step(add.model_state(s), a, 0.5) + add.disturbance
+        if k >= 30:
+            errors["current"].append(float((pred_c[:2] - s1[:2]).norm()))
+            errors["additive"].append(float((pred_a[:2] - s1[:2]).norm()))
+        obs.update(s, a, s1)
+        add.update(s, a, s1)
+        s = s1
+    assert float((obs.estimate - current).norm()) < 1e-3  # measured 3e-6
+    assert float(abs(s[2] - START[2])) > 2 * math.pi  # the ship really turned (the unstable yaw)
+    # measured: median position errors 2.6e-5 m against 1.1e-2 m
+    assert np.median(errors["current"]) < 0.01 * np.median(errors["additive"])
+    # T_c subtracts J(psi)^T v_c from the body velocities only
+    shifted = obs.model_state(s)
+    c, sn = torch.cos(s[2]), torch.sin(s[2])
+    v_c = obs.estimate
+    assert torch.equal(shifted[:3], s[:3]) and torch.equal(shifted[5], s[5])
+    assert torch.allclose(shifted[3:5], s[3:5] - torch.stack((c * v_c[0] + sn * v_c[1], -sn * v_c[0] + c * v_c[1])),
+                          atol=1e-15)
+    state = obs.state_dict()
+    obs.reset()
+    assert torch.equal(obs.estimate, torch.zeros(2, dtype=DT))
+    obs.load_state_dict(state)
+    assert torch.equal(obs.estimate, torch.tensor(state["estimate"], dtype=DT))
+    with pytest.raises(ValueError, match="gain must be in"):
+        ts.mpc.CurrentObserver(vessel, 0.5, gain=1.5)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        obs.update(s, torch.full((3,), float("nan"), dtype=DT), s)
 
 
 def test_sqp_recovers_where_the_trust_region_alone_stalled():

@@ -10,6 +10,8 @@ Everything is float64.  The physics tests use hand-derived facts, not the implem
   energy can rise with zero thrust; monotone decay is only asserted where nu^T D nu > 0 is
   checked along the path, and the indefinite case has its own test;
 * steady surge at f2 = f3 = 8 N solves 16 = -(X_u + X_|u|u |u| + X_uuu u^2) u;
+* the straight line is stable at rest and unstable above a critical surge speed (the sway-yaw
+  linearisation with the Munk moment, written out by hand);
 * mirror symmetry (y, psi, v, r, f1 -> -, f2 <-> f3, v_c,y -> -v_c,y);
 * Galilean invariance in a uniform current: nu_r obeys the no-current dynamics;
 * RK4 has global order 4.
@@ -362,6 +364,48 @@ def test_steady_surge_with_both_mains_at_full_thrust(ship, u0):
     assert abs(float(traj[-1, 3]) - u_star) < 1e-10
     assert bool((traj[:, [1, 2, 4, 5]] == 0).all())  # y, psi, v, r exactly 0
     assert float(traj[-1, 0]) > 25.0
+
+
+def _sway_yaw_linearisation(P: CyberShip2Params, u0: float) -> np.ndarray:
+    """d(v_dot, r_dot)/d(v, r) at (u0, v = 0, r = 0) with no current, written out by hand.
+
+    At v = r = 0 every |v|, |r| damping term and its derivative vanish, so
+    M22 [v_dot, r_dot] = K(u0) [v, r] with the Munk moment (Y_vdot - X_udot) u0 v in yaw:
+    """
+    M22 = np.array([[P.m - P.Y_vdot, P.m * P.x_g - P.Y_rdot], [P.m * P.x_g - P.N_vdot, P.I_z - P.N_rdot]])
+    K = np.array([
+        [P.Y_v, (P.X_udot - P.m) * u0 + P.Y_r],
+        [P.N_v + (P.Y_vdot - P.X_udot) * u0, P.N_r + (0.5 * (P.N_vdot + P.Y_rdot) - P.m * P.x_g) * u0],
+    ])
+    return np.linalg.solve(M22, K)
+
+
+def test_straight_line_is_stable_at_rest_and_unstable_at_speed(ship):
+    """Cybership II with Skjetne et al.'s coefficients is directionally unstable: the sway-yaw
+    block's determinant changes sign at a surge speed u_c (root of det K(u) = 0, a quadratic),
+    and at 1 m/s one eigenvalue is ~ +1.2 /s (a 0.8 s time constant, faster than the MPC's
+    dt = 0.5 s).  This is why the MPC must steer all the time and why its SQP sees strongly
+    nonconvex plans; the test pins it so that a changed coefficient cannot hide."""
+    P = CyberShip2Params()
+    for u0 in (0.0, 0.3, 1.0, 1.3):
+        _, jac, _ = ship.dynamics_jacobian(t64(0.0, 0.0, 0.0, u0, 0.0, 0.0), t64(0.0, 0.0, 0.0))
+        np.testing.assert_allclose(jac[4:, 4:].numpy(), _sway_yaw_linearisation(P, u0), rtol=1e-12, atol=1e-12)
+    # det K(u) = a u^2 + b u + c: the critical surge speed from the hand-written coefficients
+    k12 = (P.X_udot - P.m, P.Y_r)
+    k21 = (P.Y_vdot - P.X_udot, P.N_v)
+    k22 = (0.5 * (P.N_vdot + P.Y_rdot) - P.m * P.x_g, P.N_r)
+    a, b = -k12[0] * k21[0], P.Y_v * k22[0] - k12[0] * k21[1] - k12[1] * k21[0]
+    c = P.Y_v * k22[1] - k12[1] * k21[1]
+    u_c = max(np.roots([a, b, c]).real)
+    assert 0.0 < u_c < 0.3
+    eig = lambda u: np.linalg.eigvals(_sway_yaw_linearisation(P, u)).real.max()  # noqa: E731
+    assert eig(0.0) < 0 and eig(0.9 * u_c) < 0 < eig(1.1 * u_c)
+    assert 1.0 < eig(1.0) < 1.4
+    # the nonlinear consequence: at full ahead a 0.01 rad/s yaw-rate disturbance grows into a
+    # turn (the |v|v and |r|r damping bound it), with no rudder action at all
+    u_star = _steady_surge_speed()
+    traj = rollout(ship, t64(0.0, 0.0, 0.0, u_star, 0.0, 0.01), t64(0.0, 8.0, 8.0), 0.1, 200)
+    assert float(traj[-1, 5]) > 30 * 0.01 and float(traj[-1, 3]) < 0.7 * u_star
 
 
 MIRROR = t64(1.0, -1.0, -1.0, 1.0, -1.0, -1.0)

@@ -25,12 +25,14 @@ a *terminal controller* -- the same MPC without updates, with its terminal weigh
 ``terminal_position_weights`` (a decisive approach; the learning MPC's own position pull is
 weak by design, its time-to-go is in the terminal cost's distance term; see
 ``scripts/terminal_approach.py``)
-and, by default, an offset-free prediction model
-x+ = f(x, u) + d_hat (:class:`torchship.mpc.PredictionErrorObserver`, running all mission) --
-brings the ship in, one solve per step and no exploration.  (Without d_hat the unknown
-current holds the ship 1-3 m off the target, outside its radius, in some missions until the
-time limit: measured.)  ``observe_in_learning`` gives the learning MPC d_hat as well; off by
-default, so that the learning phase is the paper's RMPC, which meets the current by tightening.
+and, by default, a prediction model with the estimated current (``observer = "current"``:
+:class:`torchship.mpc.CurrentObserver`, running all mission; ``"additive"`` is the offset-free
+x+ = f(x, u) + d_hat of :class:`torchship.mpc.PredictionErrorObserver`) -- brings the ship in,
+one solve per step and no exploration.  (Without a model of the current it holds the ship 1-4 m
+off the target, outside its radius, in some missions until the time limit; with d_hat as well
+in a 0.25-0.3 m/s current: measured, see :mod:`torchship.mpc.observer`.)
+``observe_in_learning`` gives the learning MPC the observer's model as well; off by default,
+so that the learning phase is the paper's RMPC, which meets the current by tightening.
 
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser state,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a
@@ -52,7 +54,9 @@ import torch
 from torch import Tensor
 
 from torchship.environment import Mission, ShipEnv
-from torchship.mpc import MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution
+from torchship.mpc import (
+    CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
+)
 from torchship.rl import Exploration, NoExploration, QLearningUpdate
 
 __all__ = [
@@ -62,6 +66,9 @@ __all__ = [
 ]
 
 DTYPE = torch.float64
+
+#: the terminal controller's models of the current (``QLearningTrainer(observer=...)``)
+OBSERVERS = {"current": CurrentObserver, "additive": PredictionErrorObserver}
 
 
 # ---------------------------------------------------------------------- records
@@ -265,9 +272,11 @@ class QLearningTrainer:
             weights; 1 gives the plain learned MPC.
         terminal_position_weights: its stage weights on the position (x, y), one per
             scenario [M] (>= 0); None keeps the learned theta's.
-        observer_gain: beta in (0, 1] of the disturbance observer whose d_hat the terminal
-            controller predicts with; None for none (the plain MPC model).
-        observe_in_learning: the learning MPC (and its V, Q in the TD error) uses d_hat too.
+        observer: ``"current"`` (:class:`~torchship.mpc.CurrentObserver`), ``"additive"``
+            (:class:`~torchship.mpc.PredictionErrorObserver`) or None (the plain MPC model):
+            the model the terminal controller predicts with.
+        observer_gain: beta in (0, 1] of the observer's filter.
+        observe_in_learning: the learning MPC (and its V, Q in the TD error) uses it too.
         reuse_value_solve: V(s+) of the TD error is also the next step's acting solve (two solves
             per step); False re-solves V after each update (three).
         record_predictions: keep each step's predicted scenario positions (for the figures).
@@ -290,7 +299,8 @@ class QLearningTrainer:
         max_grad_norm: float | None = None,
         terminal_weight_scale: float = 10.0,
         terminal_position_weights: Sequence[float] | Tensor | None = None,
-        observer_gain: float | None = 0.3,
+        observer: str | None = "current",
+        observer_gain: float = 0.3,
         observe_in_learning: bool = False,
         reuse_value_solve: bool = True,
         record_predictions: bool = True,
@@ -326,9 +336,10 @@ class QLearningTrainer:
         self.record_predictions = bool(record_predictions)
         self.callbacks = list(callbacks)
         self.terminal = clone_mpc(mpc)  # its theta is synchronised at each hand-over
-        self.observer_gain = observer_gain
-        if observer_gain is not None:
-            PredictionErrorObserver(mpc.vessel, mpc.dt, observer_gain)  # validates the gain
+        if observer is not None and observer not in OBSERVERS:
+            raise ValueError(f"observer must be one of {sorted(OBSERVERS)} or None, got {observer!r}")
+        self.observer, self.observer_gain = observer, observer_gain
+        PredictionErrorObserver(mpc.vessel, mpc.dt, observer_gain)  # validates the gain
         self.observe_in_learning = bool(observe_in_learning)
         self.env_state: dict[str, Any] | None = None
         self.records: list[MissionRecord] = []
@@ -477,14 +488,16 @@ class QLearningTrainer:
         nan = math.nan
         terminated = truncated = False
         s = env.state
-        observer = None if self.observer_gain is None else PredictionErrorObserver(mpc.vessel, mpc.dt, self.observer_gain)
+        observer = None if self.observer is None else OBSERVERS[self.observer](mpc.vessel, mpc.dt, self.observer_gain)
 
-        def d_hat(for_phase: str) -> Tensor | None:
+        def model(for_phase: str, state: Tensor) -> tuple[Tensor, Tensor | None]:
+            """The state the MPC solves from and its model's disturbance, in ``for_phase``."""
             if observer is None or (for_phase != "terminal" and not self.observe_in_learning):
-                return None
-            return observer.estimate
+                return state, None
+            return observer.model_state(state), observer.disturbance
 
-        v = self._solve(mpc, s, warm_start=None, disturbance=d_hat(phase))  # cold: nothing carries over
+        ms, md = model(phase, s)
+        v = self._solve(mpc, ms, warm_start=None, disturbance=md)  # cold: nothing carries over
         plan, plan_age = None, 0
         k = 0
         while not (terminated or truncated):
@@ -494,12 +507,13 @@ class QLearningTrainer:
                 stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
                 phase = "terminal"
                 sync_terminal_controller(term, mpc, self.terminal_weight_scale, self.terminal_position_weights)
-                v = self._solve(term, s, warm_start=v, kind="terminal", disturbance=d_hat(phase))
+                ms, md = model(phase, s)
+                v = self._solve(term, ms, warm_start=v, kind="terminal", disturbance=md)
             ctrl = term if phase == "terminal" else mpc
             solve_kind = "terminal" if phase == "terminal" else "value"
             pi, source, plan, plan_age = self._act(v, plan, plan_age)
             a = exploration(pi) if (phase == "learn" and exploration is not None) else pi
-            d_learn = d_hat(phase)  # the model V(s) was solved with: Q(s, a) must share it
+            s_learn, d_learn = model(phase, s)  # the model V(s) was solved with: Q(s, a) must share it
             _, _, terminated, truncated, info = env.step(a)
             s_next = env.state
             if observer is not None:
@@ -511,19 +525,20 @@ class QLearningTrainer:
             prediction = v.states[..., :2].detach().tolist() if record_predictions else None
             v_next = None
             if phase == "learn":
-                q = self._solve(mpc, s, a, kind="q", disturbance=d_learn)
+                q = self._solve(mpc, s_learn, a, kind="q", disturbance=d_learn)
                 q_status, q_iters, q_time = q.status, q.iterations, q.timings.get("total", nan)
                 ok = q.ok
                 if not terminated:  # on the target set V(s+) = 0: no solve needed
-                    v_next = self._solve(mpc, s_next, disturbance=d_hat(phase))
+                    v_next = self._solve(mpc, *model(phase, s_next))
                     ok = ok and v_next.ok
                 res = self.update(self.cost_scale * cost["total"], q.value, 0.0 if v_next is None else v_next.value,
                                   ok=ok, terminal=terminated)
                 delta, applied, skipped, gnorm = res.delta, res.applied, res.skipped or "", res.grad_norm
                 if v_next is not None and not self.reuse_value_solve and not truncated:
-                    v_next = self._solve(mpc, s_next, disturbance=d_hat(phase))  # the updated theta's own policy
+                    v_next = self._solve(mpc, *model(phase, s_next))  # the updated theta's own policy
             elif not (terminated or truncated):
-                v_next = self._solve(ctrl, s_next, kind=solve_kind, disturbance=d_hat(phase))
+                ms, md = model(phase, s_next)
+                v_next = self._solve(ctrl, ms, kind=solve_kind, disturbance=md)
             J += cost["total"]
             collisions += int(info["collision"])
             min_clear = min(min_clear, float(info["clearance"]))

@@ -1,12 +1,12 @@
 """Differentiable scenario-tree robust MPC (paper eq. MPC): tree, theta, SCP over cvxpy."""
 
 from torchship.mpc.controller import MPCSolveError, MPCSolveWarning, ScenarioTreeMPC, Solution
-from torchship.mpc.observer import PredictionErrorObserver
+from torchship.mpc.observer import CurrentObserver, PredictionErrorObserver
 from torchship.mpc.parameters import MPCParameters, NeuralTerminalCost, QuadraticTerminalCost, TerminalCost
 from torchship.mpc.scp import SCPSettings
 from torchship.mpc.tree import Branch, ScenarioTree
 
 __all__ = [
     "Branch", "MPCParameters", "MPCSolveError", "MPCSolveWarning", "NeuralTerminalCost",
-    "PredictionErrorObserver", "QuadraticTerminalCost", "SCPSettings", "ScenarioTree", "ScenarioTreeMPC", "Solution", "TerminalCost",
+    "CurrentObserver", "PredictionErrorObserver", "QuadraticTerminalCost", "SCPSettings", "ScenarioTree", "ScenarioTreeMPC", "Solution", "TerminalCost",
 ]

@@ -15,6 +15,30 @@ of the nominal model f (all thrusters healthy, no current, no wind).  For a dist
 is constant over the samples the estimate converges to it geometrically (rate 1 - beta) and
 the closed loop has no steady-state offset.  ``ScenarioTreeMPC.value(s, disturbance=d_hat)``
 uses it; d = 0 is the paper's model.
+
+That additive d is a poor model of an ocean current on this ship, which is directionally
+unstable (the sway-yaw linearisation has an eigenvalue of ~ +1.4 /s at 1 m/s, a hand-derived
+fact pinned in the vessel tests) and turns all the time: a current enters the dynamics through
+the relative velocity nu_r = nu - J(psi)^T v_c, whose body-frame components rotate with psi.
+Measured on three evaluation missions whose target lies in a 0.25-0.3 m/s current: the terminal
+controller with d_hat circled 2-4 m off the target for 180-360 steps (the time limit), and
+arrived in 20 steps once the current was removed from the plant.
+
+:class:`CurrentObserver` models the current itself.  For a *uniform* current the relative
+velocity obeys the no-current dynamics exactly (Galilean invariance, a vessel test) and
+:math:`\dot p = J(\psi)\nu_r + v_c`, so in the coordinates
+:math:`T_c(s) = (p, \psi, \nu - J(\psi)^\top v_c)` the plant is the MPC's model plus the
+constant drift
+
+.. math::
+
+    T_c(s_{t+1}) = f(T_c(s_t), a_t) + d(v_c), \qquad d(v_c) = (v_c\,dt, 0, 0, 0, 0),
+
+i.e. the additive-disturbance form the MPC already has, with the state mapped by T_c.  Each
+transition gives the least-squares current :math:`\tilde v_c = \arg\min_c
+|T_c(s_{t+1}) - f(T_c(s_t), a_t) - d(c)|^2` (four Gauss-Newton steps from the estimate: from rest a fit needs ~4, measured), and
+:math:`\hat v_c \leftarrow (1 - \beta)\hat v_c + \beta \tilde v_c`.  The wind and the
+current's variation in space are what remains of the one-step error.
 """
 
 from __future__ import annotations
@@ -27,11 +51,28 @@ from torch import Tensor
 
 from torchship.vessel import CyberShip2
 
-__all__ = ["PredictionErrorObserver"]
+__all__ = ["CurrentObserver", "PredictionErrorObserver"]
+
+
+def _check(dt: float, gain: float) -> None:
+    if not (isinstance(gain, (int, float)) and 0.0 < gain <= 1.0):
+        raise ValueError(f"gain must be in (0, 1], got {gain!r}")
+    if not (isinstance(dt, (int, float)) and dt > 0):
+        raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
+
+
+def _transition(state: Tensor, action: Tensor, next_state: Tensor) -> tuple[np.ndarray, ...]:
+    s, a, s1 = (np.asarray(torch.as_tensor(t, dtype=torch.float64), dtype=float) for t in (state, action, next_state))
+    if not (np.isfinite(s).all() and np.isfinite(a).all() and np.isfinite(s1).all()):
+        raise ValueError("the transition contains NaN or inf")
+    return s, a, s1
 
 
 class PredictionErrorObserver:
     """Filtered one-step prediction error d_hat [6] of ``vessel``'s nominal model.
+
+    The MPC solves from :meth:`model_state` (the state itself) with ``disturbance``
+    (= ``estimate``), the interface :class:`CurrentObserver` shares.
 
     Args:
         vessel: the prediction model (the MPC's).
@@ -40,12 +81,18 @@ class PredictionErrorObserver:
     """
 
     def __init__(self, vessel: CyberShip2, dt: float, gain: float = 0.3) -> None:
-        if not (isinstance(gain, (int, float)) and 0.0 < gain <= 1.0):
-            raise ValueError(f"gain must be in (0, 1], got {gain!r}")
-        if not (isinstance(dt, (int, float)) and dt > 0):
-            raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
+        _check(dt, gain)
         self.vessel, self.dt, self.gain = vessel, float(dt), float(gain)
         self._d = np.zeros(6)
+
+    @property
+    def disturbance(self) -> Tensor:
+        """The model's additive disturbance d [6]."""
+        return self.estimate
+
+    def model_state(self, state: Tensor) -> Tensor:
+        """The state the MPC solves from: ``state`` itself."""
+        return state
 
     @property
     def estimate(self) -> Tensor:
@@ -57,10 +104,8 @@ class PredictionErrorObserver:
 
     def update(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
         """Take one transition (s_t, a_t, s_{t+1}) of the plant; returns the new estimate."""
-        s, a, s1 = (np.asarray(torch.as_tensor(t, dtype=torch.float64), dtype=float) for t in (state, action, next_state))
+        s, a, s1 = _transition(state, action, next_state)
         error = s1 - self.vessel.step_np(s[None], a[None], self.dt)[0]
-        if not np.isfinite(error).all():
-            raise ValueError("the transition contains NaN or inf")
         self._d = (1.0 - self.gain) * self._d + self.gain * error
         return self.estimate
 
@@ -69,3 +114,81 @@ class PredictionErrorObserver:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self._d = np.asarray(state["estimate"], dtype=float).reshape(6)
+
+
+def relative_state(state: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """T_c(s): the body-frame velocities relative to the earth-frame current [2] (rows [n, 6])."""
+    out = np.array(state, dtype=float)
+    c, s = np.cos(out[..., 2]), np.sin(out[..., 2])
+    out[..., 3] -= c * current[..., 0] + s * current[..., 1]
+    out[..., 4] -= -s * current[..., 0] + c * current[..., 1]
+    return out
+
+
+class CurrentObserver:
+    """Filtered estimate v_c_hat [2] (earth frame, m/s) of a locally uniform current.
+
+    The MPC solves from :meth:`model_state` = T_c(s) with the drift ``disturbance`` = d(v_c_hat)
+    (module docstring); its first input is the plant's.
+
+    Args:
+        vessel: the prediction model (the MPC's).
+        dt: sampling time (s).
+        gain: beta in (0, 1]: the weight of the newest transition's least-squares current.
+    """
+
+    _FD = 1e-6  # step of the Gauss-Newton Jacobian's differences (the map is smooth in c)
+
+    def __init__(self, vessel: CyberShip2, dt: float, gain: float = 0.3) -> None:
+        _check(dt, gain)
+        self.vessel, self.dt, self.gain = vessel, float(dt), float(gain)
+        self._c = np.zeros(2)
+
+    @property
+    def estimate(self) -> Tensor:
+        """The current estimate v_c_hat [2] (a copy)."""
+        return torch.tensor(self._c)
+
+    @property
+    def disturbance(self) -> Tensor:
+        """d(v_c_hat) = (v_c_hat dt, 0, 0, 0, 0) [6]: the drift of the model in T_c coordinates."""
+        return torch.tensor(np.concatenate((self._c * self.dt, np.zeros(4))))
+
+    def model_state(self, state: Tensor) -> Tensor:
+        """T_c(state) with the estimate: the velocities relative to the current."""
+        return torch.from_numpy(relative_state(np.asarray(state, dtype=float), self._c))
+
+    def reset(self) -> None:
+        self._c = np.zeros(2)
+
+    def residual(self, s: np.ndarray, a: np.ndarray, s1: np.ndarray, currents: np.ndarray) -> np.ndarray:
+        """T_c(s1) - f(T_c(s), a) - d(c) for each row of ``currents`` [n, 2] -> [n, 6]."""
+        n = currents.shape[0]
+        pred = self.vessel.step_np(relative_state(np.broadcast_to(s, (n, 6)), currents), np.broadcast_to(a, (n, 3)),
+                                   self.dt)
+        pred[:, :2] += currents * self.dt
+        return relative_state(np.broadcast_to(s1, (n, 6)), currents) - pred
+
+    def fit(self, s: np.ndarray, a: np.ndarray, s1: np.ndarray, iterations: int = 4) -> np.ndarray:
+        """The least-squares current of one transition (Gauss-Newton from the estimate)."""
+        c = self._c.copy()
+        h = self._FD
+        for _ in range(iterations):
+            r = self.residual(s, a, s1, np.stack((c, c + (h, 0.0), c + (0.0, h))))
+            jac = (r[1:] - r[0]).T / h  # [6, 2]
+            c = c - np.linalg.lstsq(jac, r[0], rcond=None)[0]
+        return c
+
+    def update(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
+        """Take one transition (s_t, a_t, s_{t+1}) of the plant; returns the new estimate."""
+        c = self.fit(*_transition(state, action, next_state))
+        if not np.isfinite(c).all():  # a singular fit (cannot happen with a finite transition)
+            raise ValueError(f"the current fit is not finite: {c.tolist()}")
+        self._c = (1.0 - self.gain) * self._c + self.gain * c
+        return self.estimate
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"estimate": self._c.tolist(), "gain": self.gain}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._c = np.asarray(state["estimate"], dtype=float).reshape(2)
