@@ -20,7 +20,7 @@ from trainers.config import (
     validate_config,
 )
 from trainers.run import RunFolder, evaluate, run_experiment
-from trainers.trainer import QLearningTrainer, clone_mpc, sync_terminal_controller
+from trainers.trainer import OBSERVERS, QLearningTrainer, clone_mpc, sync_terminal_controller
 
 DT = torch.float64
 # 6 m south-west of obstacle 1, heading north-east at 0.8 m/s: the tightened constraints are
@@ -124,6 +124,72 @@ def test_evaluation_learns_nothing_and_checks_missions():
         trainer.evaluate([other])
     with pytest.raises(ValueError, match="target"):
         make_trainer([mission(), other])
+
+
+@pytest.mark.parametrize("observer", ["current", "additive", None])
+def test_terminal_controller_solves_with_the_observers_model(observer):
+    """The terminal phase's solves get the observer's model state and disturbance, the observer
+    having seen every transition of the mission, the learning phase's too (checked against an
+    observer fed the same transitions)."""
+    trainer = make_trainer([mission(start=NEAR_TARGET, time_limit=20.0)], observer=observer)
+    calls = []
+    solve = trainer.terminal.value
+
+    def spy(state, warm_start="auto", disturbance=None):
+        calls.append((state.clone(), None if disturbance is None else disturbance.clone()))
+        return solve(state, warm_start, disturbance)
+
+    trainer.terminal.value = spy
+    (rec,) = trainer.train()
+    k = rec.learning_stop_step
+    assert k is not None and len(calls) >= 3
+    states = [torch.tensor(r.state, dtype=DT) for r in rec.steps]
+    actions = [torch.tensor(r.action, dtype=DT) for r in rec.steps]
+    ref = None if observer is None else OBSERVERS[observer](trainer.mpc.vessel, trainer.mpc.dt, trainer.observer_gain)
+    seen = 0
+    for j, (st, d) in enumerate(calls):  # the hand-over solve at step k, then one per terminal step
+        i = k + j
+        if ref is None:
+            assert d is None and torch.equal(st, states[i])
+            continue
+        for t in range(seen, i):
+            ref.update(states[t], actions[t], states[t + 1])
+        seen = i
+        assert torch.equal(d, ref.disturbance) and torch.equal(st, ref.model_state(states[i]))
+    if observer is not None:
+        with pytest.raises(ValueError, match="observer must be one of"):
+            make_trainer([mission()], observer="kalman")
+
+
+def test_observe_in_learning_gives_v_and_q_the_same_model():
+    """With ``observe_in_learning`` the learning MPC's V(s_t) and Q(s_t, a_t) both solve from the
+    model state of s_t with the estimate of the transitions before t (Q must share V's model)."""
+    trainer = make_trainer([mission(time_limit=2.0)], observer="current", observe_in_learning=True)
+    calls = {"value": [], "q": []}
+    value, q_value = trainer.mpc.value, trainer.mpc.q_value
+
+    def spy_v(state, warm_start="auto", disturbance=None):
+        calls["value"].append((state.clone(), disturbance.clone()))
+        return value(state, warm_start, disturbance)
+
+    def spy_q(state, action, warm_start="auto", disturbance=None):
+        calls["q"].append((state.clone(), action.clone(), disturbance.clone()))
+        return q_value(state, action, warm_start, disturbance)
+
+    trainer.mpc.value, trainer.mpc.q_value = spy_v, spy_q
+    (rec,) = trainer.train()
+    states = [torch.tensor(r.state, dtype=DT) for r in rec.steps]
+    actions = [torch.tensor(r.action, dtype=DT) for r in rec.steps]
+    assert len(calls["q"]) == rec.num_steps and len(calls["value"]) >= rec.num_steps
+    ref = OBSERVERS["current"](trainer.mpc.vessel, trainer.mpc.dt, trainer.observer_gain)
+    for t in range(rec.num_steps):
+        if t:
+            ref.update(states[t - 1], actions[t - 1], states[t])
+        sv, dv = calls["value"][t]
+        sq, aq, dq = calls["q"][t]
+        assert torch.equal(sv, ref.model_state(states[t])) and torch.equal(dv, ref.disturbance)
+        assert torch.equal(sq, sv) and torch.equal(dq, dv) and torch.equal(aq, actions[t])
+    assert float(ref.estimate.norm()) > 0  # the mission's current was seen
 
 
 # ---------------------------------------------------------------------- run folders

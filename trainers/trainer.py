@@ -529,13 +529,15 @@ class QLearningTrainer:
                 q_status, q_iters, q_time = q.status, q.iterations, q.timings.get("total", nan)
                 ok = q.ok
                 if not terminated:  # on the target set V(s+) = 0: no solve needed
-                    v_next = self._solve(mpc, *model(phase, s_next))
+                    ms, md = model(phase, s_next)
+                    v_next = self._solve(mpc, ms, disturbance=md)
                     ok = ok and v_next.ok
                 res = self.update(self.cost_scale * cost["total"], q.value, 0.0 if v_next is None else v_next.value,
                                   ok=ok, terminal=terminated)
                 delta, applied, skipped, gnorm = res.delta, res.applied, res.skipped or "", res.grad_norm
                 if v_next is not None and not self.reuse_value_solve and not truncated:
-                    v_next = self._solve(mpc, *model(phase, s_next))  # the updated theta's own policy
+                    ms, md = model(phase, s_next)
+                    v_next = self._solve(mpc, ms, disturbance=md)  # the updated theta's own policy
             elif not (terminated or truncated):
                 ms, md = model(phase, s_next)
                 v_next = self._solve(ctrl, ms, kind=solve_kind, disturbance=md)
