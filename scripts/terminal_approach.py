@@ -1,27 +1,35 @@
 """The terminal controller's approach: steps to the target radius from states near the target.
 
-From 5 start states 3-8 m off the target, on the paper missions of the default run's training
-seeds, the default MPC with its terminal weights raised (``terminal_weight_scale``) is run in
-``ShipEnv`` until it reaches the target radius (or 120 s), for variants of the terminal
-controller: the stage position weights (the learning MPC's, or the terminal controller's
-``trainer.terminal_position_weights``) and the disturbance observer on or off.  Prints one
-JSON object per variant: arrivals, median steps, mean J, failed solves.
+The default MPC with its terminal weights raised (``terminal_weight_scale``) is run in
+``ShipEnv`` from each start state until it reaches the target radius (or 120 s), for variants
+of the terminal controller: the stage position weights (the learning MPC's, or the terminal
+controller's ``trainer.terminal_position_weights``) and the model of the current
+(``trainer.observer``: none, the additive d_hat, the estimated uniform current).  Start states:
 
-    python scripts/terminal_approach.py [--missions 7] [--json FILE]
+- by default 5 states 3-8 m off the target on the paper missions of the default run's
+  training seeds;
+- with ``--run DIR``, the hand-over states of that run's evaluation missions (where the trainer
+  switched to the terminal controller), each with its mission and its theta (initial, or the
+  last checkpoint's for the learned theta): the terminal phases the run really had.
+
+Prints one JSON object per variant: arrivals, median steps, mean J, failed solves.
+
+    python scripts/terminal_approach.py [--missions 7] [--run DIR] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
 
 import torchship as ts
-from torchship.mpc import MPCSolveWarning, PredictionErrorObserver
-from trainers.config import build_mpc, default_config, mission_seeds
-from trainers.trainer import clone_mpc, sync_terminal_controller
+from torchship.mpc import MPCSolveWarning
+from trainers.config import build_mpc, default_config, load_config, mission_seeds
+from trainers.trainer import OBSERVERS, clone_mpc, sync_terminal_controller
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 STARTS = [  # x, y, psi, u, v, r: ahead of, beside and past the target (40, 10)
@@ -31,16 +39,23 @@ STARTS = [  # x, y, psi, u, v, r: ahead of, beside and past the target (40, 10)
     [43.6, 13.7, -2.6, 0.43, 0.33, 0.0],
     [42.1, 15.6, -0.78, 0.47, 0.34, 0.0],
 ]
+VARIANTS = [  # name, terminal position weights, observer
+    ("plain", False, None),
+    ("additive, terminal_position_weights", True, "additive"),
+    ("current, terminal_position_weights", True, "current"),  # the default
+]
 
 
-def approach(mission: ts.Mission, start: list[float], terminal_positions: bool, observer: bool) -> dict:
-    cfg = default_config()
+def approach(cfg: dict, mission: ts.Mission, start: list[float], terminal_positions: bool, observer: str | None,
+             theta: dict | None = None) -> dict:
     learning = build_mpc(cfg, mission)
+    if theta is not None:
+        learning.theta.load_state_dict(theta)
     mpc = clone_mpc(learning)  # the trainer's terminal controller, made the trainer's way
     positions = torch.tensor(cfg["trainer"]["terminal_position_weights"], dtype=torch.float64)
     sync_terminal_controller(mpc, learning, cfg["trainer"]["terminal_weight_scale"],
                              positions.expand(learning.tree.num_scenarios) if terminal_positions else None)
-    obs = PredictionErrorObserver(mpc.vessel, mpc.dt, cfg["trainer"]["observer_gain"]) if observer else None
+    obs = None if observer is None else OBSERVERS[observer](mpc.vessel, mpc.dt, cfg["trainer"]["observer_gain"])
     env = ts.ShipEnv(mission)
     env.reset(options={"start": start})
     s, J, steps, fails, done = env.state, 0.0, 0, 0, False
@@ -48,7 +63,7 @@ def approach(mission: ts.Mission, start: list[float], terminal_positions: bool, 
     while not (done or truncated):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", MPCSolveWarning)
-            sol = mpc.value(s, disturbance=None if obs is None else obs.estimate)
+            sol = mpc.value(s) if obs is None else mpc.value(obs.model_state(s), disturbance=obs.disturbance)
         fails += not sol.ok
         a = torch.minimum(torch.maximum(sol.action.detach(), mpc.vessel.a_min), mpc.vessel.a_max)
         _, _, done, truncated, info = env.step(a)
@@ -58,17 +73,39 @@ def approach(mission: ts.Mission, start: list[float], terminal_positions: bool, 
     return {"steps": steps, "arrived": bool(done), "J": J, "failed_solves": fails}
 
 
+def default_cases(n_missions: int) -> tuple[dict, list[tuple]]:
+    cfg = default_config()
+    seeds, _ = mission_seeds(0, n_missions, 0)
+    return cfg, [(ts.Mission.paper(int(sd), time_limit=120.0), st, None) for sd in seeds for st in STARTS]
+
+
+def run_cases(run: Path) -> tuple[dict, list[tuple]]:
+    """(config, [(mission, hand-over state, theta)]) of a run folder's evaluation missions."""
+    cfg = load_config(run / "config.yaml")
+    _, seeds = mission_seeds(cfg["seed"], cfg["missions"], cfg["evaluation"]["missions"])
+    last = sorted((run / "checkpoints").glob("mission_*.pt"))[-1]
+    learned = torch.load(last, weights_only=False)["theta"]
+    cases = []
+    for kind, theta in (("initial", None), ("final", learned)):
+        for i, sd in enumerate(seeds):
+            with np.load(run / "records" / f"eval_{kind}_{i + 1:03d}.npz") as rec:
+                handed = np.flatnonzero(rec["phase"] == "terminal")
+                if handed.size:
+                    start = rec["states"][handed[0]].tolist()
+                    cases.append((ts.Mission.paper(int(sd), **{**cfg["mission"], "time_limit": 120.0}), start, theta))
+    return cfg, cases
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--missions", type=int, default=7, help="training missions of seed 0 to use")
+    ap.add_argument("--run", type=Path, default=None, help="a torchship-train run folder: its hand-over states")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    seeds, _ = mission_seeds(0, args.missions, 0)
-    missions = [ts.Mission.paper(int(sd), time_limit=120.0) for sd in seeds]
+    cfg, cases = run_cases(args.run) if args.run is not None else default_cases(args.missions)
     out = {}
-    for name, positions, observer in [("plain", False, False), ("observer", False, True),
-                                      ("observer, terminal_position_weights", True, True)]:
-        runs = [approach(m, st, positions, observer) for m in missions for st in STARTS]
+    for name, positions, observer in VARIANTS:
+        runs = [approach(cfg, m, st, positions, observer, theta) for m, st, theta in cases]
         out[name] = {
             "arrived": sum(r["arrived"] for r in runs), "runs": len(runs),
             "steps_median": float(np.median([r["steps"] for r in runs])),

@@ -318,6 +318,40 @@ def test_observer_converges_geometrically_to_a_constant_model_error():
         ts.mpc.PredictionErrorObserver(vessel, 0.5, gain=0.0)
 
 
+def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept():
+    """``restart_progress``: a converged warm V solve whose plan gets less than that much closer
+    to the target is solved cold too, and the solution with the lower cost is returned -- the
+    same bits as the two solves made separately."""
+    s = NEAR_OBSTACLE
+    plain = make_mpc()
+    first = plain.value(START, warm_start=None)
+    d0 = float((s[:2] - plain.x_ref[:2]).norm())
+    warm = plain.value(s, warm_start=first)
+    cold = plain.value(s, warm_start=None)
+    assert warm.status == cold.status == "converged"
+    progress = d0 - float((warm.states[0, -1, :2] - plain.x_ref[:2]).detach().norm())
+    # a threshold above the warm plan's progress (and below d0 / 2): the restart must run
+    rp = min(progress + 1.0, 0.49 * d0)
+    assert progress < rp
+    restarting = make_mpc(restart_progress=rp)
+    sol = restarting.value(s, warm_start=first)
+    assert sol.timings["restart"] == 1.0
+    best = min((warm, cold), key=lambda x: float(x.value.detach()))
+    # the same solves, up to the QP solver objects' history (reused ones differ in the last bits)
+    assert torch.allclose(sol.value, best.value, rtol=0, atol=1e-8)
+    assert torch.allclose(sol.states, best.states, rtol=0, atol=1e-6)
+    if abs(float(warm.value.detach()) - float(cold.value.detach())) > 1e-6:
+        assert ("restart_taken" in sol.timings) == (best is cold)
+    # a Q solve (first input fixed) and a cold V solve are never restarted
+    assert "restart" not in restarting.q_value(s, sol.action.detach(), warm_start=sol).timings
+    assert "restart" not in restarting.value(s, warm_start=None).timings
+    # a plan that gets closer by more than the threshold is kept as it is
+    assert progress > 0.01 and "restart" not in make_mpc(restart_progress=0.01).value(s, warm_start=first).timings
+    for bad in (0.0, -1.0, float("nan"), "1"):
+        with pytest.raises(ValueError, match="restart_progress"):
+            make_mpc(restart_progress=bad)
+
+
 def test_current_observer_recovers_a_uniform_current_and_predicts_through_turns():
     """In a uniform current the plant in T_c coordinates is the model plus the drift v_c dt
     (Galilean invariance): the estimate converges to the current (what remains is RK4's

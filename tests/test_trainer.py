@@ -352,6 +352,7 @@ def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypa
     ({"trainer": {"observer_gain": 1.5}}, "trainer.observer_gain", "<= 1"),
     ({"trainer": {"observer_gain": None}}, "trainer.observer_gain", "a number"),
     ({"trainer": {"observer": "kalman"}}, "trainer.observer", "'current', 'additive', 'none'"),
+    ({"mpc": {"restart_progress": 0.0}}, "mpc.restart_progress", "> 0 (metres)"),
     ({"trainer": {"terminal_position_weights": [1.0, -1.0, 0.0]}}, "trainer.terminal_position_weights", ">= 0"),
     ({"theta": {"terminal_distance_weights": [1.0, 2.0]}}, "theta.terminal_distance_weights", "3 numbers"),
     ({"theta": {"terminal_smoothing": 0.0}}, "theta.terminal_smoothing", "> 0"),

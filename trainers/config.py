@@ -63,10 +63,15 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
   missions a run's ``improvement_eval`` moved from -0.2 % to +53 % (seed 1) and from +25 % to
   -5 % (seed 0) between two commits whose solver changes were small.
 - ``mission.time_limit = 240`` s: the robust closed loop needs 80-100 s for the 41 m.
-- ``trainer.observer_gain = 0.3``: the terminal controller predicts with x+ = f(x, u) + d_hat,
-  d_hat the filtered one-step prediction error (offset-free MPC).  Without it the current held
-  the ship 1-3 m off the target in some missions until the time limit (mission 5 of seed 0:
-  480 steps, J = 10410 against ~3000-5000 for the others).
+- ``trainer.observer = "current"``, ``trainer.observer_gain = 0.3``: the terminal controller
+  predicts with the estimated current (:class:`torchship.mpc.CurrentObserver`: the velocities
+  relative to v_c_hat plus the drift v_c_hat dt, exact for a uniform current).  Without a model
+  of the current it held the ship 1-3 m off the target in some missions until the time limit
+  (mission 5 of seed 0: 480 steps, J = 10410 against ~3000-5000 for the others); with the
+  additive d_hat (``"additive"``, the previous default) three evaluation missions of the
+  8bc708e campaign whose target lies in a 0.25-0.3 m/s current still circled 2-4 m off it for
+  175-362 steps; from the same hand-over states the current model arrives in 19-37 steps
+  (ad hoc replay of those states; ``scripts/terminal_approach.py`` compares the three).
 - ``theta.omega = theta.omega_f = 100`` (the slacks' weight per unit of h and stage; the
   library default is 1000).  Where a tightened constraint cannot be met (the ship already
   inside the tightened ellipse, a failure scenario that cannot turn away) the slacks are active
@@ -82,6 +87,13 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
   to lr * 50 = 0.005.
 - ``mpc.kkt_tol = 1e-5``, ``mpc.max_iter = 50``: most failed solves stalled with a KKT
   residual of 1e-6..1e-5; converged solves take a median 7 SQP iterations (99 % < 65).
+- ``mpc.restart_progress = 1.0`` (m; null: off): a warm-started V solve whose plan gets less
+  than 1 m closer to the target in the 10 s horizon is also solved cold, the lower optimum
+  kept (``ScenarioTreeMPC(restart_progress=...)``).  Found in seed 2's evaluation mission 8
+  (8bc708e/0eb09d7): the ship, turned away from the target west of obstacle 1, sat with its
+  mains off for 174 steps drifting with the current while each warm start returned the same
+  stalled plan; replayed from step 25, 60 steps took it from 31.9 to 29.2 m off the target,
+  with the restart (taken once) to 17.7 m.
 """
 
 from __future__ import annotations
@@ -125,7 +137,8 @@ def default_config() -> dict[str, Any]:
         "missions": 7,
         "mission": {"time_limit": 240.0, "substeps": 10, "target_radius": 1.0, "time_penalty": 20.0,
                     "danger_distance": 0.3},
-        "mpc": {"horizon": 20, "solver": "piqp", "qp_tol": 1e-9, "kkt_tol": 1e-5, "max_iter": 50},
+        "mpc": {"horizon": 20, "solver": "piqp", "qp_tol": 1e-9, "kkt_tol": 1e-5, "max_iter": 50,
+                "restart_progress": 1.0},
         "theta": {
             "theta_h": 1.0,
             "state_weights": _per_scenario([1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4]),
@@ -280,6 +293,7 @@ _SCHEMA: dict[str, Any] = {
         "qp_tol": _real(0.0, 1e-3, strict=True),
         "kkt_tol": _real(0.0, 0.1, strict=True),
         "max_iter": _integer(1),
+        "restart_progress": _optional(_real(0.0, strict=True), "a number > 0 (metres)"),
     },
     "theta": {
         "theta_h": _weights(NUM_OBSTACLES, 0.0),
@@ -430,7 +444,7 @@ def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
     theta_kwargs["learn"] = tuple(th["learn"])
     scp = SCPSettings(kkt_tol=m["kkt_tol"], max_iter=m["max_iter"])
     return ScenarioTreeMPC.paper(mission, horizon=m["horizon"], solver=m["solver"], qp_tol=m["qp_tol"], scp=scp,
-                                 theta_kwargs=theta_kwargs)
+                                 restart_progress=m["restart_progress"], theta_kwargs=theta_kwargs)
 
 
 def build_optimizer(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC) -> torch.optim.Optimizer:

@@ -34,6 +34,7 @@ Gradients:
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -116,6 +117,14 @@ class ScenarioTreeMPC(nn.Module):
             torch's setting alone.  The SQP works on tiny tensors (its hot loop on numpy), so
             one thread costs little, and it keeps a solve from oversubscribing a loaded
             2-core machine (see the README's design notes for what was measured).
+        restart_progress: metres (> 0), or None (the default: off).  When a warm-started V
+            solve converges to a plan whose nominal scenario gets less than this much closer
+            to X_ref's position over the horizon (while farther than twice this from it), the
+            NLP is also solved from the cold start and the lower optimum is kept: a stalled
+            plan of this unstable ship (stopped, pointing away, the current unknown) is a local
+            minimum the warm start cannot leave, while the cold start's heading controller
+            turns to the target.  Both are KKT points, so V's gradients hold either way; the
+            lower value is the better approximation of V's global minimum.
     """
 
     def __init__(
@@ -131,8 +140,13 @@ class ScenarioTreeMPC(nn.Module):
         scp: SCPSettings | None = None,
         raise_on_failure: bool = False,
         num_threads: int | None = 1,
+        restart_progress: float | None = None,
     ) -> None:
         super().__init__()
+        if restart_progress is not None and not (isinstance(restart_progress, (int, float))
+                                                 and math.isfinite(restart_progress) and restart_progress > 0):
+            raise ValueError(f"restart_progress must be None or a number > 0 (metres), got {restart_progress!r}")
+        self.restart_progress = None if restart_progress is None else float(restart_progress)
         if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1):
             raise ValueError(f"num_threads must be None or an integer >= 1, got {num_threads!r}")
         self.num_threads = num_threads
@@ -301,6 +315,13 @@ class ScenarioTreeMPC(nn.Module):
         s_np, a_np = s.numpy(), None if a is None else a.numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
         res = run_scp(problem, init, s_np, a_np, self.settings)
+        restarted = a is None and init.duals is not None and self._stalled(problem, s_np, res)
+        if restarted:
+            cold = run_scp(problem, self._cold_start(problem, s_np, None), s_np, None, self.settings)
+            if cold.status == "converged" and problem.cost(cold.X, cold.U, cold.S) < problem.cost(res.X, res.U, res.S):
+                res = cold
+                res.timings["restart_taken"] = 1.0
+            res.timings["restart"] = 1.0
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
         self._last = {"state": s_np.copy(), "X": res.X, "U": res.U, "duals": res.duals} if ok else None
@@ -314,6 +335,16 @@ class ScenarioTreeMPC(nn.Module):
                 raise MPCSolveError(msg)
             warnings.warn(msg, MPCSolveWarning, stacklevel=3)
         return sol
+
+    def _stalled(self, problem: SCPProblem, s: np.ndarray, res) -> bool:
+        """A converged plan that leaves the nominal scenario about as far from X_ref as it is
+        (see ``restart_progress``)."""
+        if self.restart_progress is None or res.status != "converged":
+            return False
+        ref = problem.x_ref[:2]
+        d0 = float(np.linalg.norm(s[:2] - ref))
+        dN = float(np.linalg.norm(res.X[problem.sub.terminal[0], :2] - ref))
+        return d0 > 2.0 * self.restart_progress and d0 - dN < self.restart_progress
 
     def _dead_inputs(self) -> np.ndarray:
         """[num_nodes, 3]: True where every scenario through the node has that thruster dead."""
