@@ -72,6 +72,13 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
   8bc708e campaign whose target lies in a 0.25-0.3 m/s current still circled 2-4 m off it for
   175-362 steps; from the same hand-over states the current model arrives in 19-37 steps
   (ad hoc replay of those states; ``scripts/terminal_approach.py`` compares the three).
+- ``trainer.observe_in_learning = true``: the learning MPC predicts with the estimated current
+  too (in the learning phase and the evaluation).  The paper's RMPC meets the unknown current
+  by tightening alone; here that left the ship drifting into obstacles while the SQP failed in
+  clusters, and stalled in front of obstacle 1: collisions in 4 of the 5 seeds of the 0eb09d7
+  campaign (min clearance -2.4 m, 5 of 80 evaluation missions with stalls of 30+ slow steps),
+  none with the current model (e483434; min clearance 1.1 m, mean evaluation J of the initial
+  theta 3349 -> 2719).
 - ``theta.omega = theta.omega_f = 100`` (the slacks' weight per unit of h and stage; the
   library default is 1000).  Where a tightened constraint cannot be met (the ship already
   inside the tightened ellipse, a failure scenario that cannot turn away) the slacks are active
@@ -156,7 +163,7 @@ def default_config() -> dict[str, Any]:
                         "time_constant": 2.0},
         "trainer": {"gamma": 1.0, "cost_scale": 0.2, "terminal_weight_scale": 10.0,
                     "terminal_position_weights": [3.0, 0.3, 0.3], "observer": "current", "observer_gain": 0.3,
-                    "observe_in_learning": False, "reuse_value_solve": True,
+                    "observe_in_learning": True, "reuse_value_solve": True,
                     "record_predictions": True},
         "evaluation": {"missions": 8, "workers": 2},
     }

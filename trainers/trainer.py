@@ -31,8 +31,12 @@ x+ = f(x, u) + d_hat of :class:`torchship.mpc.PredictionErrorObserver`) -- bring
 one solve per step and no exploration.  (Without a model of the current it holds the ship 1-4 m
 off the target, outside its radius, in some missions until the time limit; with d_hat as well
 in a 0.25-0.3 m/s current: measured, see :mod:`torchship.mpc.observer`.)
-``observe_in_learning`` gives the learning MPC the observer's model as well; off by default,
-so that the learning phase is the paper's RMPC, which meets the current by tightening.
+``observe_in_learning`` (default on) gives the learning MPC -- its acting V, the V and Q of
+the TD error, and the evaluation -- the observer's model as well; off, the learning phase is
+the paper's RMPC, which meets the unknown current by tightening alone.  On is what works here:
+the 5-seed campaign of the README (e483434 against 0eb09d7) went from collisions in 4 of 5
+seeds, min clearance -2.4 m, and stalls of up to 317 steps to none at all, min clearance
+1.1 m, no mission over 156 steps, and mean evaluation J 3349 -> 2719 (initial theta).
 
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser state,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a
@@ -302,7 +306,7 @@ class QLearningTrainer:
         terminal_position_weights: Sequence[float] | Tensor | None = None,
         observer: str | None = "current",
         observer_gain: float = 0.3,
-        observe_in_learning: bool = False,
+        observe_in_learning: bool = True,
         reuse_value_solve: bool = True,
         record_predictions: bool = True,
         callbacks: Sequence[Any] = (),
