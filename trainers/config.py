@@ -75,10 +75,10 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
 - ``trainer.observe_in_learning = true``: the learning MPC predicts with the estimated current
   too (in the learning phase and the evaluation).  The paper's RMPC meets the unknown current
   by tightening alone; here that left the ship drifting into obstacles while the SQP failed in
-  clusters, and stalled in front of obstacle 1: collisions in 4 of the 5 seeds of the 0eb09d7
+  clusters, and stalled near obstacle 1: collisions in 4 of the 5 seeds of the 0eb09d7
   campaign (min clearance -2.4 m, 5 of 80 evaluation missions with stalls of 30+ slow steps),
-  none with the current model (e483434; min clearance 1.1 m, mean evaluation J of the initial
-  theta 3349 -> 2719).
+  none with the current model (e483434; min clearance 0.86 m, mean evaluation J of the initial
+  theta 3349 -> 2703).
 - ``theta.omega = theta.omega_f = 100`` (the slacks' weight per unit of h and stage; the
   library default is 1000).  Where a tightened constraint cannot be met (the ship already
   inside the tightened ellipse, a failure scenario that cannot turn away) the slacks are active

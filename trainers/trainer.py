@@ -36,7 +36,7 @@ the TD error, and the evaluation -- the observer's model as well; off, the learn
 the paper's RMPC, which meets the unknown current by tightening alone.  On is what works here:
 the 5-seed campaign of the README (e483434 against 0eb09d7) went from collisions in 4 of 5
 seeds, min clearance -2.4 m, and stalls of up to 317 steps to none at all, min clearance
-1.1 m, no mission over 156 steps, and mean evaluation J 3349 -> 2719 (initial theta).
+0.86 m, no mission over 134 steps, and mean evaluation J 3349 -> 2703 (initial theta).
 
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser state,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a
