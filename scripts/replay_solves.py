@@ -5,7 +5,9 @@ theta.
 A closed-loop comparison of two solver settings is a comparison of two different trajectories
 (one failed solve changes every later state).  Replaying the same recorded states and actions
 through both settings compares them on the same solves: V(s_0) cold, then Q(s_k, a_k) and
-V(s_{k+1}) warm-started exactly as the trainer does.  Run it at two commits, or with
+V(s_{k+1}) warm-started exactly as the trainer does, with the trainer's model of the current
+(``trainer.observer`` fed the recorded transitions, when ``observe_in_learning``).  Run it at
+two commits, or with
 ``--config FILE``, whose entries override the run's configuration (e.g. other MPC weights or
 solver settings), and compare.  Prints one JSON object: per mission segment the solves, failures by
 status, SQP iterations and wall time, and the totals.
@@ -28,6 +30,7 @@ import torch
 from torchship.mpc import MPCSolveWarning
 from trainers.config import build_missions, build_mpc, deep_merge, read_config_file, validate_config
 from trainers.run import RunFolder
+from trainers.trainer import OBSERVERS
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 
@@ -45,6 +48,12 @@ def replay(cfg: dict, mission: int, S: torch.Tensor, A: torch.Tensor) -> dict:
     train, _ = build_missions(cfg)
     mpc = build_mpc(cfg, train[mission])
     statuses, iterations = Counter(), []
+    t = cfg["trainer"]
+    obs = (OBSERVERS[t["observer"]](mpc.vessel, mpc.dt, t["observer_gain"])
+           if t["observer"] != "none" and t["observe_in_learning"] else None)
+
+    def model(s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        return (s, None) if obs is None else (obs.model_state(s), obs.disturbance)
 
     def count(sol) -> None:
         statuses[sol.status] += 1
@@ -53,11 +62,16 @@ def replay(cfg: dict, mission: int, S: torch.Tensor, A: torch.Tensor) -> dict:
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MPCSolveWarning)
-        count(mpc.value(S[0], warm_start=None))
+        s0, d0 = model(S[0])
+        count(mpc.value(s0, warm_start=None, disturbance=d0))
         for k in range(len(S)):
-            count(mpc.q_value(S[k], A[k]))
+            sk, dk = model(S[k])
+            count(mpc.q_value(sk, A[k], disturbance=dk))
             if k + 1 < len(S):
-                count(mpc.value(S[k + 1]))
+                if obs is not None:
+                    obs.update(S[k], A[k], S[k + 1])
+                s1, d1 = model(S[k + 1])
+                count(mpc.value(s1, disturbance=d1))
     solves = sum(statuses.values())
     return {
         "mission": mission, "solves": solves, "failed": solves - statuses["converged"],

@@ -62,7 +62,8 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
   thetas a few percent apart (a stall behind an obstacle, a spin near the target), so with 4
   missions a run's ``improvement_eval`` moved from -0.2 % to +53 % (seed 1) and from +25 % to
   -5 % (seed 0) between two commits whose solver changes were small.
-- ``mission.time_limit = 240`` s: the robust closed loop needs 80-100 s for the 41 m.
+- ``mission.time_limit = 240`` s: the robust closed loop needs 44-67 s for the 41 m (the e483434
+  campaign's 115 missions; 80-100 s before the MPC modelled the current), the rest is room.
 - ``trainer.observer = "current"``, ``trainer.observer_gain = 0.3``: the terminal controller
   predicts with the estimated current (:class:`torchship.mpc.CurrentObserver`: the velocities
   relative to v_c_hat plus the drift v_c_hat dt, exact for a uniform current).  Without a model
@@ -70,8 +71,9 @@ Choices the paper leaves open, and why (measured on the paper's missions, N = 20
   (mission 5 of seed 0: 480 steps, J = 10410 against ~3000-5000 for the others); with the
   additive d_hat (``"additive"``, the previous default) three evaluation missions of the
   8bc708e campaign whose target lies in a 0.25-0.3 m/s current still circled 2-4 m off it for
-  175-362 steps; from the same hand-over states the current model arrives in 19-37 steps
-  (ad hoc replay of those states; ``scripts/terminal_approach.py`` compares the three).
+  175-362 steps; from the 16 hand-over states of that campaign's seed 3
+  (``scripts/terminal_approach.py --run RUN``) the current model arrives 16/16 times in a
+  median 21 steps, d_hat 14/16 (two circled until the time limit).
 - ``trainer.observe_in_learning = true``: the learning MPC predicts with the estimated current
   too (in the learning phase and the evaluation).  The paper's RMPC meets the unknown current
   by tightening alone; here that left the ship drifting into obstacles while the SQP failed in
