@@ -9,7 +9,12 @@ the TD step's Q, V and Lagrangian-jacobian gradients.  Then a batch of states th
 ``mpc.value`` and optionally a pyinstrument profile of the next warm solves.  Prints one JSON object
 (times in ms: median, p10, p90).
 
-    python scripts/bench_mpc.py --json FILE [--steps 40] [--batch 64] [--profile FILE]
+    python scripts/bench_mpc.py --json FILE [--steps 40] [--batch 64] [--profile FILE] [--experiment]
+
+``--experiment`` uses the experiment's MPC (``torchship-train``'s default configuration: its
+theta with the distance-weighted terminal cost, omega = 100, its SCP tolerances) instead of the
+library's ``ScenarioTreeMPC.paper`` defaults; the closed-loop logic of the trainer (the model of
+the current, the cold restart of stalled solves) stays out: the benchmark times the NLP.
 
 The MPC instances (policy, cold, TD, batch) share one theta, so each keeps its own warm start.
 """
@@ -91,13 +96,20 @@ def ipopt_record(sol) -> dict:
 # ---------------------------------------------------------------------------- set-up
 def build(args):
     mission = ts.Mission.paper(args.seed)
-    policy = ts.ScenarioTreeMPC.paper(mission)
+    if args.experiment:
+        from trainers.config import build_mpc, default_config  # the experiment's MPC
+
+        policy = build_mpc(default_config(), mission)
+        policy.restart_progress = None
+    else:
+        policy = ts.ScenarioTreeMPC.paper(mission)
     theta = policy.theta
     theta.set_learnable(ts.MPCParameters.PARTS)  # all, for the gradient check against IPOPT
     learn = [p for n, p in theta.named_parameters() if _part(n) in args.learn]
     if not learn:
         raise SystemExit(f"--learn {args.learn}: no parameters")
-    others = {name: ts.ScenarioTreeMPC.paper(mission, theta=theta) for name in ("cold", "td", "batch")}
+    others = {name: ts.ScenarioTreeMPC.paper(mission, theta=theta, solver=policy.solver, qp_tol=policy.qp_tol,
+                                             scp=policy.settings) for name in ("cold", "td", "batch")}
     peer = IpoptPeer(policy, tol=args.ipopt_tol, max_iter=args.ipopt_max_iter, warm_mu=args.ipopt_warm_mu)
     return mission, policy, others, peer, learn
 
@@ -387,7 +399,7 @@ def summarise(records, model_check, batch, profile, args) -> dict:
     out["batched"] = batch
     out["profile"] = profile
     out["model_check"] = model_check
-    out["settings"] = {"steps": args.steps, "seed": args.seed, "lr": args.lr, "learn": args.learn,
+    out["settings"] = {"steps": args.steps, "seed": args.seed, "lr": args.lr, "learn": args.learn, "experiment": args.experiment,
                        "ipopt_tol": args.ipopt_tol, "ipopt_warm_mu_init": args.ipopt_warm_mu}
     out["machine"] = machine()
     return out
@@ -503,6 +515,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--sens-every", type=int, default=3,
                     help="check d action/d theta_h against IPOPT finite differences every n steps (0: off)")
     ap.add_argument("--records", metavar="FILE", default=None, help="write the per-step records here")
+    ap.add_argument("--experiment", action="store_true", help="the experiment's MPC (torchship-train's defaults)")
     args = ap.parse_args(argv)
 
     warnings.simplefilter("ignore", ts.MPCSolveWarning)  # failures are counted in "statuses"
