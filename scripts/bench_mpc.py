@@ -399,8 +399,9 @@ def summarise(records, model_check, batch, profile, args) -> dict:
     out["batched"] = batch
     out["profile"] = profile
     out["model_check"] = model_check
-    out["settings"] = {"steps": args.steps, "seed": args.seed, "lr": args.lr, "learn": args.learn, "experiment": args.experiment,
-                       "ipopt_tol": args.ipopt_tol, "ipopt_warm_mu_init": args.ipopt_warm_mu}
+    out["settings"] = {"steps": args.steps, "seed": args.seed, "lr": args.lr, "learn": args.learn,
+                       "experiment": args.experiment, "ipopt_tol": args.ipopt_tol,
+                       "ipopt_warm_mu_init": args.ipopt_warm_mu}
     out["machine"] = machine()
     return out
 

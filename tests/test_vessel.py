@@ -383,7 +383,7 @@ def _sway_yaw_linearisation(P: CyberShip2Params, u0: float) -> np.ndarray:
 def test_straight_line_is_stable_at_rest_and_unstable_at_speed(ship):
     """Cybership II with Skjetne et al.'s coefficients is directionally unstable: the sway-yaw
     block's determinant changes sign at a surge speed u_c (root of det K(u) = 0, a quadratic),
-    and at 1 m/s one eigenvalue is ~ +1.2 /s (a 0.8 s time constant, faster than the MPC's
+    and at 1 m/s one eigenvalue is ~ +1.4 /s (a 0.7 s time constant, close to the MPC's
     dt = 0.5 s).  This is why the MPC must steer all the time and why its SQP sees strongly
     nonconvex plans; the test pins it so that a changed coefficient cannot hide."""
     P = CyberShip2Params()
@@ -400,12 +400,12 @@ def test_straight_line_is_stable_at_rest_and_unstable_at_speed(ship):
     assert 0.0 < u_c < 0.3
     eig = lambda u: np.linalg.eigvals(_sway_yaw_linearisation(P, u)).real.max()  # noqa: E731
     assert eig(0.0) < 0 and eig(0.9 * u_c) < 0 < eig(1.1 * u_c)
-    assert 1.0 < eig(1.0) < 1.4
+    assert 1.35 < eig(1.0) < 1.45  # 1.393
     # the nonlinear consequence: at full ahead a 0.01 rad/s yaw-rate disturbance grows into a
     # turn (the |v|v and |r|r damping bound it), with no rudder action at all
     u_star = _steady_surge_speed()
     traj = rollout(ship, t64(0.0, 0.0, 0.0, u_star, 0.0, 0.01), t64(0.0, 8.0, 8.0), 0.1, 200)
-    assert float(traj[-1, 5]) > 30 * 0.01 and float(traj[-1, 3]) < 0.7 * u_star
+    assert float(traj[-1, 5]) > 30 * 0.01 and float(traj[-1, 3]) < 0.7 * u_star  # measured: 0.60 rad/s, 0.69 m/s
 
 
 MIRROR = t64(1.0, -1.0, -1.0, 1.0, -1.0, -1.0)

@@ -8,5 +8,6 @@ from torchship.mpc.tree import Branch, ScenarioTree
 
 __all__ = [
     "Branch", "MPCParameters", "MPCSolveError", "MPCSolveWarning", "NeuralTerminalCost",
-    "CurrentObserver", "PredictionErrorObserver", "QuadraticTerminalCost", "SCPSettings", "ScenarioTree", "ScenarioTreeMPC", "Solution", "TerminalCost",
+    "CurrentObserver", "PredictionErrorObserver", "QuadraticTerminalCost", "SCPSettings", "ScenarioTree",
+    "ScenarioTreeMPC", "Solution", "TerminalCost",
 ]

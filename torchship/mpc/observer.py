@@ -21,8 +21,8 @@ unstable (the sway-yaw linearisation has an eigenvalue of ~ +1.4 /s at 1 m/s, a 
 fact pinned in the vessel tests) and turns all the time: a current enters the dynamics through
 the relative velocity nu_r = nu - J(psi)^T v_c, whose body-frame components rotate with psi.
 Measured on three evaluation missions whose target lies in a 0.25-0.3 m/s current: the terminal
-controller with d_hat circled 2-4 m off the target for 180-360 steps (the time limit), and
-arrived in 20 steps once the current was removed from the plant.
+controller with d_hat circled 2-4 m off the target for 175-362 steps (one until the time
+limit), and arrived in 20 steps once the current was removed from the plant (ad hoc replay).
 
 :class:`CurrentObserver` models the current itself.  For a *uniform* current the relative
 velocity obeys the no-current dynamics exactly (Galilean invariance, a vessel test) and
@@ -36,7 +36,8 @@ constant drift
 
 i.e. the additive-disturbance form the MPC already has, with the state mapped by T_c.  Each
 transition gives the least-squares current :math:`\tilde v_c = \arg\min_c
-|T_c(s_{t+1}) - f(T_c(s_t), a_t) - d(c)|^2` (four Gauss-Newton steps from the estimate: from rest a fit needs ~4, measured), and
+|T_c(s_{t+1}) - f(T_c(s_t), a_t) - d(c)|^2` (four Gauss-Newton steps from the estimate: from
+rest a fit needs ~4, measured), and
 :math:`\hat v_c \leftarrow (1 - \beta)\hat v_c + \beta \tilde v_c`.  The wind and the
 current's variation in space are what remains of the one-step error.
 """
