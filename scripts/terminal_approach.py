@@ -9,8 +9,10 @@ controller's ``trainer.terminal_position_weights``) and the model of the current
 - by default 5 states 3-8 m off the target on the paper missions of the default run's
   training seeds;
 - with ``--run DIR``, the hand-over states of that run's evaluation missions (where the trainer
-  switched to the terminal controller), each with its mission and its theta (initial, or the
-  last checkpoint's for the learned theta): the terminal phases the run really had.
+  switched to the terminal controller), each with its mission, its theta (initial, or the
+  last checkpoint's for the learned theta) and the observer fed the mission's recorded
+  transitions up to there, as the trainer's had been: the run's terminal phases, but for the
+  wind, whose process restarts at the hand-over.
 
 Prints one JSON object per variant: arrivals, median steps, mean J, failed solves.
 
@@ -47,7 +49,9 @@ VARIANTS = [  # name, terminal position weights, observer
 
 
 def approach(cfg: dict, mission: ts.Mission, start: list[float], terminal_positions: bool, observer: str | None,
-             theta: dict | None = None) -> dict:
+             theta: dict | None = None, history: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """One approach from ``start``; ``history`` (states [k+1, 6], actions [k, 3]) is fed to the
+    observer first."""
     learning = build_mpc(cfg, mission)
     if theta is not None:
         learning.theta.load_state_dict(theta)
@@ -56,6 +60,10 @@ def approach(cfg: dict, mission: ts.Mission, start: list[float], terminal_positi
     sync_terminal_controller(mpc, learning, cfg["trainer"]["terminal_weight_scale"],
                              positions.expand(learning.tree.num_scenarios) if terminal_positions else None)
     obs = None if observer is None else OBSERVERS[observer](mpc.vessel, mpc.dt, cfg["trainer"]["observer_gain"])
+    if obs is not None and history is not None:
+        states, actions = (torch.from_numpy(np.asarray(x, dtype=float)) for x in history)
+        for k in range(len(actions)):
+            obs.update(states[k], actions[k], states[k + 1])
     env = ts.ShipEnv(mission)
     env.reset(options={"start": start})
     s, J, steps, fails, done = env.state, 0.0, 0, 0, False
@@ -76,11 +84,12 @@ def approach(cfg: dict, mission: ts.Mission, start: list[float], terminal_positi
 def default_cases(n_missions: int) -> tuple[dict, list[tuple]]:
     cfg = default_config()
     seeds, _ = mission_seeds(0, n_missions, 0)
-    return cfg, [(ts.Mission.paper(int(sd), time_limit=120.0), st, None) for sd in seeds for st in STARTS]
+    return cfg, [(ts.Mission.paper(int(sd), time_limit=120.0), st, None, None) for sd in seeds for st in STARTS]
 
 
 def run_cases(run: Path) -> tuple[dict, list[tuple]]:
-    """(config, [(mission, hand-over state, theta)]) of a run folder's evaluation missions."""
+    """(config, [(mission, hand-over state, theta, (states, actions) before it)]) of a run
+    folder's evaluation missions."""
     cfg = load_config(run / "config.yaml")
     _, seeds = mission_seeds(cfg["seed"], cfg["missions"], cfg["evaluation"]["missions"])
     last = sorted((run / "checkpoints").glob("mission_*.pt"))[-1]
@@ -91,8 +100,11 @@ def run_cases(run: Path) -> tuple[dict, list[tuple]]:
             with np.load(run / "records" / f"eval_{kind}_{i + 1:03d}.npz") as rec:
                 handed = np.flatnonzero(rec["phase"] == "terminal")
                 if handed.size:
-                    start = rec["states"][handed[0]].tolist()
-                    cases.append((ts.Mission.paper(int(sd), **{**cfg["mission"], "time_limit": 120.0}), start, theta))
+                    k = int(handed[0])
+                    start = rec["states"][k].tolist()
+                    history = (rec["states"][: k + 1], rec["actions"][:k])
+                    mission = ts.Mission.paper(int(sd), **{**cfg["mission"], "time_limit": 120.0})
+                    cases.append((mission, start, theta, history))
     return cfg, cases
 
 
@@ -105,7 +117,7 @@ def main() -> None:
     cfg, cases = run_cases(args.run) if args.run is not None else default_cases(args.missions)
     out = {}
     for name, positions, observer in VARIANTS:
-        runs = [approach(cfg, m, st, positions, observer, theta) for m, st, theta in cases]
+        runs = [approach(cfg, m, st, positions, observer, theta, history) for m, st, theta, history in cases]
         out[name] = {
             "arrived": sum(r["arrived"] for r in runs), "runs": len(runs),
             "steps_median": float(np.median([r["steps"] for r in runs])),

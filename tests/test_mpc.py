@@ -321,7 +321,8 @@ def test_observer_converges_geometrically_to_a_constant_model_error():
 def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept():
     """``restart_progress``: a converged warm V solve whose plan gets less than that much closer
     to the target is solved cold too, and the solution with the lower cost is returned -- the
-    same bits as the two solves made separately."""
+    two solves made separately, up to the QP solvers' history.  (Here warm and cold may reach the
+    same optimum; the closed-loop stall it was made for is in the README's design notes.)"""
     s = NEAR_OBSTACLE
     plain = make_mpc()
     first = plain.value(START, warm_start=None)
@@ -335,19 +336,21 @@ def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept():
     assert progress < rp
     restarting = make_mpc(restart_progress=rp)
     sol = restarting.value(s, warm_start=first)
-    assert sol.timings["restart"] == 1.0
+    assert sol.timings["restart"] == 1.0 and sol.timings["restart_iterations"] >= 1
+    # the warm start of the next solve is the solution returned
+    assert np.array_equal(restarting._last["X"], sol.states.detach().numpy().reshape(-1, 6))
     best = min((warm, cold), key=lambda x: float(x.value.detach()))
     # the same solves, up to the QP solver objects' history (reused ones differ in the last bits)
     assert torch.allclose(sol.value, best.value, rtol=0, atol=1e-8)
     assert torch.allclose(sol.states, best.states, rtol=0, atol=1e-6)
     if abs(float(warm.value.detach()) - float(cold.value.detach())) > 1e-6:
-        assert ("restart_taken" in sol.timings) == (best is cold)
+        assert sol.timings["restart_taken"] == float(best is cold)
     # a Q solve (first input fixed) and a cold V solve are never restarted
     assert "restart" not in restarting.q_value(s, sol.action.detach(), warm_start=sol).timings
     assert "restart" not in restarting.value(s, warm_start=None).timings
     # a plan that gets closer by more than the threshold is kept as it is
     assert progress > 0.01 and "restart" not in make_mpc(restart_progress=0.01).value(s, warm_start=first).timings
-    for bad in (0.0, -1.0, float("nan"), "1"):
+    for bad in (0.0, -1.0, float("nan"), "1", True):
         with pytest.raises(ValueError, match="restart_progress"):
             make_mpc(restart_progress=bad)
 

@@ -156,7 +156,7 @@ def test_terminal_controller_solves_with_the_observers_model(observer):
             ref.update(states[t], actions[t], states[t + 1])
         seen = i
         assert torch.equal(d, ref.disturbance) and torch.equal(st, ref.model_state(states[i]))
-    if observer is not None:
+    if observer == "current":
         with pytest.raises(ValueError, match="observer must be one of"):
             make_trainer([mission()], observer="kalman")
 
@@ -350,7 +350,7 @@ def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypa
     ({"theta": {"learn": ["theta_h", "state_weights"]}, "optimizer": {"lr": {"theta_h": 1e-3}}},
      "optimizer.lr", "state_weights"),
     ({"trainer": {"observer_gain": 1.5}}, "trainer.observer_gain", "<= 1"),
-    ({"trainer": {"observer_gain": None}}, "trainer.observer_gain", "a number"),
+    ({"trainer": {"observer_gain": None}}, "trainer.observer_gain", "trainer.observer: none"),
     ({"trainer": {"observer": "kalman"}}, "trainer.observer", "'current', 'additive', 'none'"),
     ({"mpc": {"restart_progress": 0.0}}, "mpc.restart_progress", "> 0 (metres)"),
     ({"trainer": {"terminal_position_weights": [1.0, -1.0, 0.0]}}, "trainer.terminal_position_weights", ">= 0"),

@@ -382,7 +382,8 @@ def _sway_yaw_linearisation(P: CyberShip2Params, u0: float) -> np.ndarray:
 
 def test_straight_line_is_stable_at_rest_and_unstable_at_speed(ship):
     """Cybership II with Skjetne et al.'s coefficients is directionally unstable: the sway-yaw
-    block's determinant changes sign at a surge speed u_c (root of det K(u) = 0, a quadratic),
+    block's determinant changes sign at a surge speed u_c ~ 0.031 m/s (root of det K(u) = 0, a
+    quadratic),
     and at 1 m/s one eigenvalue is ~ +1.4 /s (a 0.7 s time constant, close to the MPC's
     dt = 0.5 s).  This is why the MPC must steer all the time and why its SQP sees strongly
     nonconvex plans; the test pins it so that a changed coefficient cannot hide."""
@@ -397,7 +398,7 @@ def test_straight_line_is_stable_at_rest_and_unstable_at_speed(ship):
     a, b = -k12[0] * k21[0], P.Y_v * k22[0] - k12[0] * k21[1] - k12[1] * k21[0]
     c = P.Y_v * k22[1] - k12[1] * k21[1]
     u_c = max(np.roots([a, b, c]).real)
-    assert 0.0 < u_c < 0.3
+    assert 0.025 < u_c < 0.035  # 0.031 m/s
     eig = lambda u: np.linalg.eigvals(_sway_yaw_linearisation(P, u)).real.max()  # noqa: E731
     assert eig(0.0) < 0 and eig(0.9 * u_c) < 0 < eig(1.1 * u_c)
     assert 1.35 < eig(1.0) < 1.45  # 1.393

@@ -225,6 +225,17 @@ def _optional(inner: Checker, want: str) -> Checker:
     return check
 
 
+def _hint(inner: Checker, hint: str) -> Checker:
+    """``inner`` with ``hint`` added to its error (e.g. where an older meaning of a value went)."""
+    def check(path: str, v: Any) -> Any:
+        try:
+            return inner(path, v)
+        except ConfigError as err:
+            raise ConfigError(f"{err} ({hint})") from None
+
+    return check
+
+
 def _boolean(path: str, v: Any) -> bool:
     if not isinstance(v, bool):
         raise _fail(path, v, "true or false")
@@ -334,7 +345,8 @@ _SCHEMA: dict[str, Any] = {
         "terminal_weight_scale": _real(1.0),
         "terminal_position_weights": _weights(NUM_SCENARIOS, 0.0, per_scenario=False),
         "observer": _choice("current", "additive", "none"),
-        "observer_gain": _real(0.0, 1.0, strict=True),
+        "observer_gain": _hint(_real(0.0, 1.0, strict=True),
+                               "null no longer turns the observer off: trainer.observer: none does"),
         "observe_in_learning": _boolean,
         "reuse_value_solve": _boolean,
         "record_predictions": _boolean,

@@ -28,8 +28,8 @@ weak by design, its time-to-go is in the terminal cost's distance term; see
 and, by default, a prediction model with the estimated current (``observer = "current"``:
 :class:`torchship.mpc.CurrentObserver`, running all mission; ``"additive"`` is the offset-free
 x+ = f(x, u) + d_hat of :class:`torchship.mpc.PredictionErrorObserver`) -- brings the ship in,
-one solve per step and no exploration.  (Without a model of the current it holds the ship 1-4 m
-off the target, outside its radius, in some missions until the time limit; with d_hat as well
+one solve per step and no exploration.  (Without a model of the current it holds the ship 1-3 m
+off the target, outside its radius, in some missions until the time limit; 2-4 m with d_hat
 in a 0.25-0.3 m/s current: measured, see :mod:`torchship.mpc.observer`.)
 ``observe_in_learning`` (default on) gives the learning MPC -- its acting V, the V and Q of
 the TD error, and the evaluation -- the observer's model as well; off, the learning phase is
@@ -112,6 +112,7 @@ class StepRecord:
     clearance: float
     collision: bool
     prediction: list | None = None
+    v_restart: str = ""  # "" | "tried" | "taken": the V solve's cold restart (``restart_progress``)
 
     def scalars(self) -> dict[str, Any]:
         """Flat scalar columns (for CSV / TensorBoard)."""
@@ -240,6 +241,12 @@ def sync_terminal_controller(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale:
         term.theta.terminal_cost.weights.mul_(scale)
     if position_weights is not None:
         term.theta.state_weights[:, :2] = position_weights[:, None]
+
+
+def _restart_label(sol: Solution) -> str:
+    if not sol.timings.get("restart"):
+        return ""
+    return "taken" if sol.timings.get("restart_taken") else "tried"
 
 
 def theta_snapshot(theta: torch.nn.Module) -> dict[str, Any]:
@@ -558,6 +565,7 @@ class QLearningTrainer:
                 q_iterations=int(q_iters), q_time=float(q_time),
                 solves=sum(self._solves.values()) - solves_before, policy_source=source,
                 clearance=float(info["clearance"]), collision=bool(info["collision"]), prediction=prediction,
+                v_restart=_restart_label(v),
             )
             steps.append(rec)
             self._emit("on_step", rec, callbacks=callbacks)

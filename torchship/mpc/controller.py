@@ -45,7 +45,7 @@ import torch
 from torch import Tensor, nn
 
 from torchship.mpc.parameters import MPCParameters
-from torchship.mpc.scp import Iterate, SCPProblem, SCPSettings, run_scp
+from torchship.mpc.scp import Iterate, SCPProblem, SCPResult, SCPSettings, run_scp
 from torchship.mpc.sensitivity import attach_sensitivity
 from torchship.mpc.subproblem import SOLVERS, ConvexSubproblem, QPResult
 from torchship.mpc.tree import Branch, ScenarioTree
@@ -143,8 +143,8 @@ class ScenarioTreeMPC(nn.Module):
         restart_progress: float | None = None,
     ) -> None:
         super().__init__()
-        if restart_progress is not None and not (isinstance(restart_progress, (int, float))
-                                                 and math.isfinite(restart_progress) and restart_progress > 0):
+        number = isinstance(restart_progress, (int, float)) and not isinstance(restart_progress, bool)
+        if restart_progress is not None and not (number and math.isfinite(restart_progress) and restart_progress > 0):
             raise ValueError(f"restart_progress must be None or a number > 0 (metres), got {restart_progress!r}")
         self.restart_progress = None if restart_progress is None else float(restart_progress)
         if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1):
@@ -315,13 +315,8 @@ class ScenarioTreeMPC(nn.Module):
         s_np, a_np = s.numpy(), None if a is None else a.numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
         res = run_scp(problem, init, s_np, a_np, self.settings)
-        restarted = a is None and init.duals is not None and self._stalled(problem, s_np, res)
-        if restarted:
-            cold = run_scp(problem, self._cold_start(problem, s_np, None), s_np, None, self.settings)
-            if cold.status == "converged" and problem.cost(cold.X, cold.U, cold.S) < problem.cost(res.X, res.U, res.S):
-                res = cold
-                res.timings["restart_taken"] = 1.0
-            res.timings["restart"] = 1.0
+        if a is None and init.duals is not None and self._stalled(problem, s_np, res):
+            res = self._restart(problem, s_np, res)
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
         self._last = {"state": s_np.copy(), "X": res.X, "U": res.U, "duals": res.duals} if ok else None
@@ -335,6 +330,17 @@ class ScenarioTreeMPC(nn.Module):
                 raise MPCSolveError(msg)
             warnings.warn(msg, MPCSolveWarning, stacklevel=3)
         return sol
+
+    def _restart(self, problem: SCPProblem, s: np.ndarray, warm: SCPResult) -> SCPResult:
+        """The cold solve if it converges lower than the stalled warm one, else the warm one;
+        the timings count both (``restart_iterations``: the SQP iterations of the other)."""
+        cold = run_scp(problem, self._cold_start(problem, s, None), s, None, self.settings)
+        cost = lambda r: problem.cost(r.X, r.U, r.S)  # noqa: E731
+        better = cold.status == "converged" and cost(cold) < cost(warm)
+        kept, other = (cold, warm) if better else (warm, cold)
+        kept.timings = {k: kept.timings.get(k, 0.0) + other.timings.get(k, 0.0) for k in kept.timings}
+        kept.timings.update(restart=1.0, restart_taken=float(better), restart_iterations=float(other.iterations))
+        return kept
 
     def _stalled(self, problem: SCPProblem, s: np.ndarray, res) -> bool:
         """A converged plan that leaves the nominal scenario about as far from X_ref as it is
