@@ -55,13 +55,6 @@ from torchship.vessel import CyberShip2
 __all__ = ["CurrentObserver", "PredictionErrorObserver"]
 
 
-def _check(dt: float, gain: float) -> None:
-    if not (isinstance(gain, (int, float)) and 0.0 < gain <= 1.0):
-        raise ValueError(f"gain must be in (0, 1], got {gain!r}")
-    if not (isinstance(dt, (int, float)) and dt > 0):
-        raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
-
-
 def _transition(state: Tensor, action: Tensor, next_state: Tensor) -> tuple[np.ndarray, ...]:
     s, a, s1 = (np.asarray(torch.as_tensor(t, dtype=torch.float64), dtype=float) for t in (state, action, next_state))
     if not (np.isfinite(s).all() and np.isfinite(a).all() and np.isfinite(s1).all()):
@@ -69,7 +62,48 @@ def _transition(state: Tensor, action: Tensor, next_state: Tensor) -> tuple[np.n
     return s, a, s1
 
 
-class PredictionErrorObserver:
+class _FilteredObserver:
+    """An estimate x_hat <- (1 - beta) x_hat + beta m(s_t, a_t, s_{t+1}) of one measurement per
+    transition; subclasses give ``size``, ``_measure`` and how the MPC uses the estimate
+    (``model_state``, ``disturbance``)."""
+
+    size: int
+
+    def __init__(self, vessel: CyberShip2, dt: float, gain: float = 0.3) -> None:
+        if not (isinstance(gain, (int, float)) and not isinstance(gain, bool) and 0.0 < gain <= 1.0):
+            raise ValueError(f"gain must be in (0, 1], got {gain!r}")
+        if not (isinstance(dt, (int, float)) and dt > 0):
+            raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
+        self.vessel, self.dt, self.gain = vessel, float(dt), float(gain)
+        self._x = np.zeros(self.size)
+
+    @property
+    def estimate(self) -> Tensor:
+        """The current estimate (a copy)."""
+        return torch.tensor(self._x)
+
+    def reset(self) -> None:
+        self._x = np.zeros(self.size)
+
+    def _measure(self, s: np.ndarray, a: np.ndarray, s1: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def update(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
+        """Take one transition (s_t, a_t, s_{t+1}) of the plant; returns the new estimate."""
+        m = self._measure(*_transition(state, action, next_state))
+        if not np.isfinite(m).all():  # a singular fit (cannot happen with a finite transition)
+            raise ValueError(f"the measurement is not finite: {m.tolist()}")
+        self._x = (1.0 - self.gain) * self._x + self.gain * m
+        return self.estimate
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"estimate": self._x.tolist(), "gain": self.gain}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._x = np.asarray(state["estimate"], dtype=float).reshape(self.size)
+
+
+class PredictionErrorObserver(_FilteredObserver):
     """Filtered one-step prediction error d_hat [6] of ``vessel``'s nominal model.
 
     The MPC solves from :meth:`model_state` (the state itself) with ``disturbance``
@@ -81,10 +115,7 @@ class PredictionErrorObserver:
         gain: beta in (0, 1]: the weight of the newest error.
     """
 
-    def __init__(self, vessel: CyberShip2, dt: float, gain: float = 0.3) -> None:
-        _check(dt, gain)
-        self.vessel, self.dt, self.gain = vessel, float(dt), float(gain)
-        self._d = np.zeros(6)
+    size = 6
 
     @property
     def disturbance(self) -> Tensor:
@@ -95,26 +126,8 @@ class PredictionErrorObserver:
         """The state the MPC solves from: ``state`` itself."""
         return state
 
-    @property
-    def estimate(self) -> Tensor:
-        """The current estimate d_hat [6] (a copy)."""
-        return torch.tensor(self._d)
-
-    def reset(self) -> None:
-        self._d = np.zeros(6)
-
-    def update(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
-        """Take one transition (s_t, a_t, s_{t+1}) of the plant; returns the new estimate."""
-        s, a, s1 = _transition(state, action, next_state)
-        error = s1 - self.vessel.step_np(s[None], a[None], self.dt)[0]
-        self._d = (1.0 - self.gain) * self._d + self.gain * error
-        return self.estimate
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"estimate": self._d.tolist(), "gain": self.gain}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self._d = np.asarray(state["estimate"], dtype=float).reshape(6)
+    def _measure(self, s: np.ndarray, a: np.ndarray, s1: np.ndarray) -> np.ndarray:
+        return s1 - self.vessel.step_np(s[None], a[None], self.dt)[0]
 
 
 def relative_state(state: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -126,7 +139,7 @@ def relative_state(state: np.ndarray, current: np.ndarray) -> np.ndarray:
     return out
 
 
-class CurrentObserver:
+class CurrentObserver(_FilteredObserver):
     """Filtered estimate v_c_hat [2] (earth frame, m/s) of a locally uniform current.
 
     The MPC solves from :meth:`model_state` = T_c(s) with the drift ``disturbance`` = d(v_c_hat)
@@ -138,29 +151,17 @@ class CurrentObserver:
         gain: beta in (0, 1]: the weight of the newest transition's least-squares current.
     """
 
+    size = 2
     _FD = 1e-6  # step of the Gauss-Newton Jacobian's differences (the map is smooth in c)
-
-    def __init__(self, vessel: CyberShip2, dt: float, gain: float = 0.3) -> None:
-        _check(dt, gain)
-        self.vessel, self.dt, self.gain = vessel, float(dt), float(gain)
-        self._c = np.zeros(2)
-
-    @property
-    def estimate(self) -> Tensor:
-        """The current estimate v_c_hat [2] (a copy)."""
-        return torch.tensor(self._c)
 
     @property
     def disturbance(self) -> Tensor:
         """d(v_c_hat) = (v_c_hat dt, 0, 0, 0, 0) [6]: the drift of the model in T_c coordinates."""
-        return torch.tensor(np.concatenate((self._c * self.dt, np.zeros(4))))
+        return torch.tensor(np.concatenate((self._x * self.dt, np.zeros(4))))
 
     def model_state(self, state: Tensor) -> Tensor:
         """T_c(state) with the estimate: the velocities relative to the current."""
-        return torch.from_numpy(relative_state(np.asarray(state, dtype=float), self._c))
-
-    def reset(self) -> None:
-        self._c = np.zeros(2)
+        return torch.from_numpy(relative_state(np.asarray(state, dtype=float), self._x))
 
     def residual(self, s: np.ndarray, a: np.ndarray, s1: np.ndarray, currents: np.ndarray) -> np.ndarray:
         """T_c(s1) - f(T_c(s), a) - d(c) for each row of ``currents`` [n, 2] -> [n, 6]."""
@@ -172,7 +173,7 @@ class CurrentObserver:
 
     def fit(self, s: np.ndarray, a: np.ndarray, s1: np.ndarray, iterations: int = 4) -> np.ndarray:
         """The least-squares current of one transition (Gauss-Newton from the estimate)."""
-        c = self._c.copy()
+        c = self._x.copy()
         h = self._FD
         for _ in range(iterations):
             r = self.residual(s, a, s1, np.stack((c, c + (h, 0.0), c + (0.0, h))))
@@ -180,16 +181,4 @@ class CurrentObserver:
             c = c - np.linalg.lstsq(jac, r[0], rcond=None)[0]
         return c
 
-    def update(self, state: Tensor, action: Tensor, next_state: Tensor) -> Tensor:
-        """Take one transition (s_t, a_t, s_{t+1}) of the plant; returns the new estimate."""
-        c = self.fit(*_transition(state, action, next_state))
-        if not np.isfinite(c).all():  # a singular fit (cannot happen with a finite transition)
-            raise ValueError(f"the current fit is not finite: {c.tolist()}")
-        self._c = (1.0 - self.gain) * self._c + self.gain * c
-        return self.estimate
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"estimate": self._c.tolist(), "gain": self.gain}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self._c = np.asarray(state["estimate"], dtype=float).reshape(2)
+    _measure = fit
