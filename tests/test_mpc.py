@@ -318,18 +318,27 @@ def test_observer_converges_geometrically_to_a_constant_model_error():
         ts.mpc.PredictionErrorObserver(vessel, 0.5, gain=0.0)
 
 
-def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept():
+# 1.5 m west of obstacle 1's centre line, heading north at it, warm-started from a plan made
+# 3 m further west: the warm and the cold solve converge to different local optima (the cold
+# one lower), so the restart must take the cold one
+HEAD_ON = torch.tensor([8.0, 4.5, 0.0, 0.8, 0.0, 0.0], dtype=DT)
+HEAD_ON_FROM = torch.tensor([8.0, 1.5, 0.0, 0.8, 0.0, 0.0], dtype=DT)
+
+
+@pytest.mark.parametrize("s, source, differ", [(NEAR_OBSTACLE, START, False), (HEAD_ON, HEAD_ON_FROM, True)],
+                         ids=["same optimum", "two optima"])
+def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept(s, source, differ):
     """``restart_progress``: a converged warm V solve whose plan gets less than that much closer
     to the target is solved cold too, and the solution with the lower cost is returned -- the
-    two solves made separately, up to the QP solvers' history.  (Here warm and cold may reach the
-    same optimum; the closed-loop stall it was made for is in the README's design notes.)"""
-    s = NEAR_OBSTACLE
+    two solves made separately, up to the QP solvers' history."""
     plain = make_mpc()
-    first = plain.value(START, warm_start=None)
+    first = plain.value(source, warm_start=None)
     d0 = float((s[:2] - plain.x_ref[:2]).norm())
     warm = plain.value(s, warm_start=first)
     cold = plain.value(s, warm_start=None)
     assert warm.status == cold.status == "converged"
+    gap = float(warm.value.detach()) - float(cold.value.detach())
+    assert (abs(gap) > 1e-6) == differ  # measured: 0 and 0.11
     progress = d0 - float((warm.states[0, -1, :2] - plain.x_ref[:2]).detach().norm())
     # a threshold above the warm plan's progress (and below d0 / 2): the restart must run
     rp = min(progress + 1.0, 0.49 * d0)
@@ -339,12 +348,13 @@ def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept():
     assert sol.timings["restart"] == 1.0 and sol.timings["restart_iterations"] >= 1
     # the warm start of the next solve is the solution returned
     assert np.array_equal(restarting._last["X"], sol.states.detach().numpy().reshape(-1, 6))
-    best = min((warm, cold), key=lambda x: float(x.value.detach()))
+    best = cold if gap > 0 else warm
     # the same solves, up to the QP solver objects' history (reused ones differ in the last bits)
-    assert torch.allclose(sol.value, best.value, rtol=0, atol=1e-8)
+    assert torch.allclose(sol.value, best.value, rtol=1e-11, atol=1e-8)
     assert torch.allclose(sol.states, best.states, rtol=0, atol=1e-6)
-    if abs(float(warm.value.detach()) - float(cold.value.detach())) > 1e-6:
-        assert sol.timings["restart_taken"] == float(best is cold)
+    if differ:
+        assert sol.timings["restart_taken"] == 1.0
+        return
     # a Q solve (first input fixed) and a cold V solve are never restarted
     assert "restart" not in restarting.q_value(s, sol.action.detach(), warm_start=sol).timings
     assert "restart" not in restarting.value(s, warm_start=None).timings

@@ -71,7 +71,7 @@ __all__ = [
 
 DTYPE = torch.float64
 
-#: the terminal controller's models of the current (``QLearningTrainer(observer=...)``)
+#: the models of the current the MPCs can predict with (``QLearningTrainer(observer=...)``)
 OBSERVERS = {"current": CurrentObserver, "additive": PredictionErrorObserver}
 
 
@@ -286,7 +286,8 @@ class QLearningTrainer:
             scenario [M] (>= 0); None keeps the learned theta's.
         observer: ``"current"`` (:class:`~torchship.mpc.CurrentObserver`), ``"additive"``
             (:class:`~torchship.mpc.PredictionErrorObserver`) or None (the plain MPC model):
-            the model the terminal controller predicts with.
+            the model the terminal controller (and, with ``observe_in_learning``, the learning
+            MPC) predicts with.
         observer_gain: beta in (0, 1] of the observer's filter.
         observe_in_learning: the learning MPC (and its V, Q in the TD error) uses it too.
         reuse_value_solve: V(s+) of the TD error is also the next step's acting solve (two solves
@@ -508,8 +509,12 @@ class QLearningTrainer:
                 return state, None
             return observer.model_state(state), observer.disturbance
 
-        ms, md = model(phase, s)
-        v = self._solve(mpc, ms, warm_start=None, disturbance=md)  # cold: nothing carries over
+        def solve(ctrl: ScenarioTreeMPC, state: Tensor, **kwargs: Any) -> Solution:
+            """A V solve from ``state`` with the model of the phase at the time of the call."""
+            ms, md = model(phase, state)
+            return self._solve(ctrl, ms, disturbance=md, **kwargs)
+
+        v = solve(mpc, s, warm_start=None)  # cold: nothing carries over
         plan, plan_age = None, 0
         k = 0
         while not (terminated or truncated):
@@ -519,8 +524,7 @@ class QLearningTrainer:
                 stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
                 phase = "terminal"
                 sync_terminal_controller(term, mpc, self.terminal_weight_scale, self.terminal_position_weights)
-                ms, md = model(phase, s)
-                v = self._solve(term, ms, warm_start=v, kind="terminal", disturbance=md)
+                v = solve(term, s, warm_start=v, kind="terminal")
             ctrl = term if phase == "terminal" else mpc
             solve_kind = "terminal" if phase == "terminal" else "value"
             pi, source, plan, plan_age = self._act(v, plan, plan_age)
@@ -541,18 +545,15 @@ class QLearningTrainer:
                 q_status, q_iters, q_time = q.status, q.iterations, q.timings.get("total", nan)
                 ok = q.ok
                 if not terminated:  # on the target set V(s+) = 0: no solve needed
-                    ms, md = model(phase, s_next)
-                    v_next = self._solve(mpc, ms, disturbance=md)
+                    v_next = solve(mpc, s_next)
                     ok = ok and v_next.ok
                 res = self.update(self.cost_scale * cost["total"], q.value, 0.0 if v_next is None else v_next.value,
                                   ok=ok, terminal=terminated)
                 delta, applied, skipped, gnorm = res.delta, res.applied, res.skipped or "", res.grad_norm
                 if v_next is not None and not self.reuse_value_solve and not truncated:
-                    ms, md = model(phase, s_next)
-                    v_next = self._solve(mpc, ms, disturbance=md)  # the updated theta's own policy
+                    v_next = solve(mpc, s_next)  # the updated theta's own policy
             elif not (terminated or truncated):
-                ms, md = model(phase, s_next)
-                v_next = self._solve(ctrl, ms, kind=solve_kind, disturbance=md)
+                v_next = solve(ctrl, s_next, kind=solve_kind)
             J += cost["total"]
             collisions += int(info["collision"])
             min_clear = min(min_clear, float(info["clearance"]))
