@@ -4,7 +4,7 @@ K closed-loop steps of ``Mission.paper(seed)`` in ``ShipEnv`` with ``ScenarioTre
 (the policy: V(s_t) warm-started from the previous step), and at every step, at the same state
 and theta: a cold solve, the gradient of V, one Q-learning TD step (Q(s_t, a_t), V(s_{t+1}),
 loss 0.5 (L + V(s+).detach() - Q)^2, backward, SGD on the learnable theta, projection), and the
-same NLP in CasADi + IPOPT (scripts/ipopt_peer.py): warm (shifted primal-dual guess), cold, and
+same NLP in CasADi + IPOPT (torchship.mpc.ipopt): warm (shifted primal-dual guess), cold, and
 the TD step's Q, V and Lagrangian-jacobian gradients.  Then a batch of states through
 ``mpc.value`` and optionally a pyinstrument profile of the next warm solves.  Prints one JSON object
 (times in ms: median, p10, p90).
@@ -35,7 +35,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import torchship as ts  # noqa: E402
-from ipopt_peer import IpoptPeer, theta_vector, torch_grad_vector, verify_model  # noqa: E402
+from torchship.mpc.ipopt import IpoptNLP, theta_vector, torch_grad_vector, verify_model  # noqa: E402
 from _report import emit_json  # noqa: E402
 
 SAME_OPTIMUM = 1e-6  # |V - V_ipopt| / |V| above this: a different local optimum (or a failure)
@@ -110,7 +110,7 @@ def build(args):
         raise SystemExit(f"--learn {args.learn}: no parameters")
     others = {name: ts.ScenarioTreeMPC.paper(mission, theta=theta, solver=policy.solver, qp_tol=policy.qp_tol,
                                              scp=policy.settings) for name in ("cold", "td", "batch")}
-    peer = IpoptPeer(policy, tol=args.ipopt_tol, max_iter=args.ipopt_max_iter, warm_mu=args.ipopt_warm_mu)
+    peer = IpoptNLP(policy, tol=args.ipopt_tol, max_iter=args.ipopt_max_iter, warm_mu=args.ipopt_warm_mu)
     return mission, policy, others, peer, learn
 
 

@@ -203,7 +203,7 @@ def test_batched_states(mpc):
 
 
 def test_failure_is_a_status_and_a_warning_never_a_gradient():
-    mpc = make_mpc(horizon=8)
+    mpc = make_mpc(horizon=8, fallback=None)
     mpc.settings = SCPSettings(max_iter=1, kkt_tol=1e-12)
     with pytest.warns(MPCSolveWarning, match="status"):
         sol = mpc.value(START, warm_start=None)

@@ -54,6 +54,7 @@ from torchship.vessel import CyberShip2
 __all__ = ["ScenarioTreeMPC", "Solution", "MPCSolveError", "MPCSolveWarning"]
 
 DTYPE = torch.float64
+FALLBACKS = ("ipopt", None)
 
 
 class MPCSolveError(RuntimeError):
@@ -88,6 +89,9 @@ class Solution:
     iterations: Union[int, list[int]]
     kkt_residual: Union[float, list[float]]
     timings: dict[str, float] = field(default_factory=dict)
+    #: who found the returned point: ``"sqp"``, or ``"ipopt"`` (the fallback, its point
+    #: polished by the SQP's KKT check); a batch gives one entry per state
+    solver: Union[str, list[str]] = "sqp"
 
     @property
     def ok(self) -> bool:
@@ -125,6 +129,14 @@ class ScenarioTreeMPC(nn.Module):
             minimum the warm start cannot leave, while the cold start's heading controller
             turns to the target.  Both are KKT points, so V's gradients hold either way; the
             lower value is the better approximation of V's global minimum.
+        fallback: ``"ipopt"`` (default) or None.  When the SQP does not converge, the same NLP
+            is solved by IPOPT through CasADi (:mod:`torchship.mpc.ipopt`), warm-started from
+            the SQP's last iterate and, if that fails, cold; its primal-dual point is then
+            checked (and polished) by the SQP's own KKT test, so the value gradient and the
+            sensitivities are those of a verified KKT point.  ``Solution.solver`` says which
+            solver found it.  Needs the paper's terminal cost
+            (:class:`~torchship.mpc.parameters.QuadraticTerminalCost`); with another one the
+            fallback is skipped.
     """
 
     def __init__(
@@ -141,8 +153,13 @@ class ScenarioTreeMPC(nn.Module):
         raise_on_failure: bool = False,
         num_threads: int | None = 1,
         restart_progress: float | None = None,
+        fallback: str | None = "ipopt",
     ) -> None:
         super().__init__()
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+        self.fallback = fallback
+        self._ipopt: Any = None  # the fallback's NLP, built on its first use
         number = isinstance(restart_progress, (int, float)) and not isinstance(restart_progress, bool)
         if restart_progress is not None and not (number and math.isfinite(restart_progress) and restart_progress > 0):
             raise ValueError(f"restart_progress must be None or a number > 0 (metres), got {restart_progress!r}")
@@ -317,6 +334,8 @@ class ScenarioTreeMPC(nn.Module):
         res = run_scp(problem, init, s_np, a_np, self.settings)
         if a is None and init.duals is not None and self._stalled(problem, s_np, res):
             res = self._restart(problem, s_np, res)
+        if res.status != "converged" and self.fallback == "ipopt":
+            res = self._ipopt_fallback(problem, s_np, a_np, res)
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
         self._last = {"state": s_np.copy(), "X": res.X, "U": res.U, "duals": res.duals} if ok else None
@@ -341,6 +360,48 @@ class ScenarioTreeMPC(nn.Module):
         kept.timings = {k: kept.timings.get(k, 0.0) + other.timings.get(k, 0.0) for k in kept.timings}
         kept.timings.update(restart=1.0, restart_taken=float(better), restart_iterations=float(other.iterations))
         return kept
+
+    def _ipopt_fallback(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None, failed: SCPResult) -> SCPResult:
+        """The NLP solved by IPOPT from the SQP's last iterate (then cold), its point verified
+        by the SQP; ``failed`` (with the attempt's timings) when neither converges."""
+        from torchship.mpc.ipopt import IpoptNLP, theta_vector
+        from torchship.mpc.parameters import QuadraticTerminalCost
+
+        if not isinstance(self.theta.terminal_cost, QuadraticTerminalCost):
+            return failed
+        t0 = time.perf_counter()
+        if self._ipopt is None:
+            self._ipopt = IpoptNLP(self, max_iter=500)
+        nlp, theta = self._ipopt, theta_vector(self.theta)
+        guesses = []
+        if np.isfinite(failed.X).all() and np.isfinite(failed.U).all():
+            S = problem.slack(problem.obstacles(failed.X[:, :2])[0])
+            usable = failed.duals is not None and all(
+                np.isfinite(v).all() for v in (failed.duals.lam_dyn, failed.duals.mu_obs, failed.duals.z_lo))
+            guesses.append(nlp.guess_from(failed.X, failed.U, S, failed.duals if usable else None, a))
+        guesses.append(None)  # cold: the rollout guess
+        result, iterations = failed, 0
+        for guess in guesses:
+            sol = nlp.solve(s, theta, a, disturbance=problem.disturbance, guess=guess)
+            iterations += sol.iterations
+            if not sol.success:
+                continue
+            parts = nlp.to_result(sol, problem.sub.dead)
+            duals = QPResult(**parts, status=sol.status, iterations=sol.iterations, solve_time=sol.seconds)
+            # the SQP's KKT test at IPOPT's point (a few Newton steps if it is short of it)
+            polished = run_scp(problem, Iterate(parts["X"], parts["U"], duals), s, a,
+                               dataclasses.replace(self.settings, max_iter=min(self.settings.max_iter, 10)))
+            if polished.status == "converged":
+                result = dataclasses.replace(polished, solver="ipopt", iterations=failed.iterations + polished.iterations)
+                break
+        timings = dict(failed.timings)
+        for k, v in result.timings.items():
+            if result is not failed:
+                timings[k] = timings.get(k, 0.0) + v
+        timings.update(fallback=time.perf_counter() - t0, fallback_iterations=float(iterations),
+                       sqp_iterations=float(failed.iterations))
+        result.timings = timings
+        return result
 
     def _stalled(self, problem: SCPProblem, s: np.ndarray, res) -> bool:
         """A converged plan that leaves the nominal scenario about as far from X_ref as it is
@@ -498,6 +559,7 @@ class ScenarioTreeMPC(nn.Module):
             iterations=res.iterations,
             kkt_residual=res.kkt_residual,
             timings=timings,
+            solver=res.solver,
         )
 
     def cost(self, X: Tensor, U: Tensor, S: Tensor) -> Tensor:
@@ -560,5 +622,6 @@ def _stack(sols: list[Solution]) -> Solution:
         status=[s.status for s in sols],
         iterations=[s.iterations for s in sols],
         kkt_residual=[s.kkt_residual for s in sols],
-        timings={k: float(sum(s.timings.get(k, 0.0) for s in sols)) for k in sols[0].timings},
+        solver=[s.solver for s in sols],
+        timings={k: float(sum(s.timings.get(k, 0.0) for s in sols)) for k in dict.fromkeys(k for s in sols for k in s.timings)},
     )

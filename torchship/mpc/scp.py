@@ -61,6 +61,10 @@ class SCPSettings:
             only; linear convergence at a rate ~0.5 on the paper problem).
         min_iter: SQP iterations to take before the convergence check may stop (polishing a
             warm start, e.g. for finite differences of a slightly perturbed theta).
+        stall_iter: stop with status ``"stalled"`` when the KKT residual is not below a tenth
+            of its value ``stall_iter`` iterations earlier (None: never).  Near obstacles with
+            active slacks the trust region can crawl for a hundred iterations; the MPC's
+            fallback solver then takes over at a fraction of that time.
         inexact_qp: solve each QP to min(1e-6, 1e-2 residual^2) (the merit decrease a step
             can show is of order residual^2; a looser QP drowns it), never
             tighter than the MPC's ``qp_tol``: early iterates need no 1e-9 QP.
@@ -73,8 +77,11 @@ class SCPSettings:
     hessian: str = "exact"
     inexact_qp: bool = True
     min_iter: int = 0
+    stall_iter: int | None = 15
 
     def __post_init__(self) -> None:
+        if self.stall_iter is not None and (isinstance(self.stall_iter, bool) or self.stall_iter < 1):
+            raise ValueError(f"stall_iter must be None or an integer >= 1, got {self.stall_iter!r}")
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
         if not 0 < self.kkt_tol < 1:
@@ -104,6 +111,7 @@ class SCPResult:
     iterations: int
     kkt_residual: float
     timings: dict[str, float] = field(default_factory=dict)
+    solver: str = "sqp"  # who found the point: "sqp", or "ipopt" (the MPC's fallback)
 
 
 @dataclass
@@ -120,6 +128,7 @@ class _Linearisation:
     Lt: Array  # sqrt(gamma^N / 2 * Hpsd) factor [M, 6, 6]: |Lt dx|^2 = gamma^N/2 dx^T Hpsd dx
     H: Array | None = None  # dynamics curvature [nd, 9, 9] (exact Hessian mode with duals)
     pos_diag: Array | None = None  # obstacles' curvature on (x, y) [nx, 2]
+    H_convex: Array | None = None  # H projected onto the PSD cone, on demand (_convexified)
 
 
 def _rowwise(Mat: Array, v: Array) -> Array:
@@ -391,15 +400,21 @@ def run_scp(
     lin = problem.linearise(X, U, duals, exact=exact)
     timings["linearise"] += time.perf_counter() - t0
     S = problem.slack(lin.h)
+    history: list[float] = []  # the KKT residual of every iteration, for the stall test
     for it in range(settings.max_iter + 1):
         if duals is not None:
             residual = problem.kkt_residual(X, U, S, duals, lin)
             if residual <= settings.kkt_tol and it >= settings.min_iter:
                 status = "converged"
                 break
+            history.append(residual)
+            window = settings.stall_iter
+            if window is not None and len(history) > window and residual > 0.1 * history[-1 - window]:
+                status = "stalled"
+                break
         if it == settings.max_iter:
             break
-        relax = 0.0
+        relax, convex = 0.0, False
         for attempt in range(settings.ls_max):
             if attempt >= 3:
                 # Three rejected steps.  With x_0 fixed, the linearised dynamics of this
@@ -413,13 +428,15 @@ def run_scp(
             t0 = time.perf_counter()
             # inexact SQP: the QP tolerance follows the NLP's residual down to qp_tol
             qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
-            values = problem.qp_values(X, U, lin, x0, a, rho, lin.H, lin.pos_diag, relax)
-            qp = sub.solve(values, lin.H, lin.pos_diag, qp_tol)
+            hess, pos_diag = _convexified(lin) if convex else (lin.H, lin.pos_diag)
+            timings["convex_qp"] = timings.get("convex_qp", 0.0) + float(convex)
+            values = problem.qp_values(X, U, lin, x0, a, rho, hess, pos_diag, relax)
+            qp = sub.solve(values, hess, pos_diag, qp_tol)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
             if qp.status == "solved":
                 t0 = time.perf_counter()
-                ratio, trial = _step_quality(problem, X, U, lin, qp, x0, a, exact, relax)
+                ratio, trial = _step_quality(problem, X, U, lin, qp, x0, a, exact, relax, hess, pos_diag)
                 timings["globalise"] += time.perf_counter() - t0
                 if ratio >= 1e-4:
                     # Nielsen's update: after a good step the region grows gently, so rho
@@ -434,6 +451,16 @@ def run_scp(
             # straight to 1e-3.  A floor of 1e-2 made the iteration cycle between a rejected
             # step at ~4e-3 and a short accepted one at 1e-2 near flat optima: 7 % more failed
             # solves on 4 replayed training segments, 1188 solves)
+            if lin.H is not None and not convex:
+                # A rejected exact-Hessian step.  Its QP is not convex, and where the
+                # multipliers are large (slacks active, omega of 1e2-1e3) it jumps to a far
+                # KKT point of the QP (an input flipping bound to bound); a larger rho only
+                # shortens every other direction too.  Retry at the same rho with each
+                # curvature block's negative part removed: a convex QP whose step the merit
+                # accepts; the next iteration tries the exact Hessian again (Newton near
+                # the solution).
+                convex = True
+                continue
             rho = max(grow * rho, 1e-3)
             grow *= 2.0
         else:
@@ -445,6 +472,17 @@ def run_scp(
         duals = qp
     timings["qp_solves"] = qp_solves
     return SCPResult(X, U, S, duals, status, it, residual, timings)
+
+
+def _convexified(lin: _Linearisation) -> tuple[Array | None, Array | None]:
+    """The Lagrangian's curvature with its negative part removed, per block: the dynamics'
+    9x9 blocks projected onto the PSD cone (eigenvalues clipped at 0) and the concave
+    obstacles' curvature dropped.  The QP is then convex (its other terms are PSD)."""
+    if lin.H_convex is None and lin.H is not None:
+        w, V = np.linalg.eigh(lin.H)
+        lin.H_convex = (V * np.maximum(w, 0.0)[:, None, :]) @ V.transpose(0, 2, 1)
+    pos = None if lin.pos_diag is None else np.maximum(lin.pos_diag, 0.0)
+    return lin.H_convex, pos
 
 
 def _clean(problem: SCPProblem, qp: QPResult, x0: Array, a: Array | None) -> tuple[Array, Array]:
@@ -461,7 +499,7 @@ def _clean(problem: SCPProblem, qp: QPResult, x0: Array, a: Array | None) -> tup
 
 def _step_quality(
     problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, x0: Array, a: Array | None, exact: bool,
-    relax: float = 0.0,
+    relax: float = 0.0, hess: Array | None = None, pos_diag: Array | None = None,
 ) -> tuple[float, tuple[Array, Array, _Linearisation] | None]:
     """Ratio of the actual to the predicted decrease of the merit function for a QP step, and
     the trial point (X, U, its linearisation with the QP's multipliers)."""
@@ -470,25 +508,27 @@ def _step_quality(
         return -1.0, None
     # a wild trial step of the unstable model can overflow: its merit is then inf, a rejection
     with np.errstate(over="ignore", invalid="ignore"):
-        return _ratio(problem, X, U, lin, qp, Xq, Uq, problem.linearise(Xq, Uq, qp, exact=exact), relax)
+        lin_q = problem.linearise(Xq, Uq, qp, exact=exact)
+        return _ratio(problem, X, U, lin, qp, Xq, Uq, lin_q, relax, hess, pos_diag)
 
 
 def _ratio(problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq, lin_q: _Linearisation,
-           relax: float):
+           relax: float, hess: Array | None = None, pos_diag: Array | None = None):
     """Actual over predicted merit decrease of the trial point (Xq, Uq), see _step_quality.
-    The model's merit counts the defects the QP leaves (tau d, linearly)."""
+    The model is the one the QP minimised (curvature ``hess``, ``pos_diag``); it counts the
+    defects the QP leaves (tau d, linearly)."""
     trial = (Xq, Uq, lin_q)
     lam = qp.lam_dyn
     penalty = 10.0 + float(np.abs(lam).max(initial=0.0))
     phi0 = problem.merit(X, U, lam, penalty, lin)
     phi1 = problem.merit(Xq, Uq, lam, penalty, lin_q)
     model1 = problem.model_cost(Xq, Uq, qp.S, X, lin)
-    if lin.H is not None:
+    if hess is not None:
         dz = np.concatenate((Xq[problem.sub.prev] - X[problem.sub.prev], (Uq - U)[problem.node_of_row]), axis=1)
-        model1 += 0.5 * float((dz * _rowwise(lin.H, dz)).sum())
-    if lin.pos_diag is not None:
+        model1 += 0.5 * float((dz * _rowwise(hess, dz)).sum())
+    if pos_diag is not None:
         dp = Xq[:, :2] - X[:, :2]
-        model1 += 0.5 * float((lin.pos_diag * dp * dp).sum())
+        model1 += 0.5 * float((pos_diag * dp * dp).sum())
     if relax:
         kept = relax * (X[problem.sub.next] - lin.F)
         model1 += float((lam * kept).sum() + 0.5 * penalty * (kept * kept).sum())

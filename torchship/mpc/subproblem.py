@@ -123,6 +123,7 @@ class ConvexSubproblem:
         if fix_first_input:
             free_bounds[0] = True
         lb[free_bounds], ub[free_bounds] = -np.inf, np.inf
+        self.dead = dead  #: [num_nodes, 3] inputs held at 0 (no scenario of the node uses them)
         X = cp.Variable((nx, 6), name="X")
         U = cp.Variable((nn, 3), name="U", bounds=[lb, ub])
         S = cp.Variable((nx, No), name="S", nonneg=True) if No else None

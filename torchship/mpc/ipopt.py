@@ -1,6 +1,5 @@
-r"""CasADi + IPOPT peer of :class:`torchship.ScenarioTreeMPC` (benchmark-only code).
-
-The same NLP as the MPC (controller._lagrangian / scp.SCPProblem), written independently:
+r"""The scenario-tree NLP (paper eq. MPC) in CasADi, solved by IPOPT: the MPC's fallback solver
+and the benchmarks' peer.
 
 .. math::
 
@@ -8,23 +7,26 @@ The same NLP as the MPC (controller._lagrangian / scp.SCPProblem), written indep
         + \gamma^N \big(\|x_{k,N} - x_{ref}\|^2_{P_k} + c_k (\sqrt{\|p_{k,N} - p_{ref}\|^2 + \epsilon^2} - \epsilon)\big)\Big]
         + \sum_{k, i<N, j} \omega_j \sigma_{k,i,j} + \sum_{k,j} \omega_{f,j} \sigma_{k,N,j}
 
-s.t. :math:`x_{k,0} = s`, :math:`x_{k,i+1} = \mathrm{RK4}(x_{k,i}, u_{n(k,i)} \odot m_{k,i})` (the
-smoothed-|z| model, multiple shooting), :math:`h_j(p_{k,i}) + \theta^h_{k,j} \le \sigma_{k,i,j}`,
-:math:`\sigma \ge 0`, :math:`a_{min} \le u \le a_{max}` and, for Q(s, a), :math:`u_0 = a` (fixed
-variable bounds).  Non-anticipativity by shared input nodes, as the MPC.  SX-expanded, exact
-Hessian, IPOPT with MUMPS.  theta is an NLP parameter; the gradient of the optimal value w.r.t.
-theta is :math:`\partial_\theta (f + \lambda_g^\top g)` at the solution (envelope theorem; the
-bounds do not depend on theta).
+s.t. :math:`x_{k,0} = s`, :math:`x_{k,i+1} = \mathrm{RK4}(x_{k,i}, u_{n(k,i)} \odot m_{k,i}) + d` (the
+smoothed-|z| model, multiple shooting, d the optional additive disturbance),
+:math:`h_j(p_{k,i}) + \theta^h_{k,j} \le \sigma_{k,i,j}`, :math:`\sigma \ge 0`,
+:math:`a_{min} \le u \le a_{max}` and, for Q(s, a), :math:`u_0 = a` (fixed variable bounds).
+Non-anticipativity by shared input nodes, as the MPC.  SX-expanded, exact Hessian, IPOPT with
+MUMPS.  (s, theta, d) are NLP parameters; the gradient of the optimal value w.r.t. theta is
+:math:`\partial_\theta (f + \lambda_g^\top g)` at the solution (envelope theorem; the bounds do
+not depend on theta).
 
-The continuous dynamics are re-written in CasADi from the same :class:`CyberShip2Params` and
-checked against ``CyberShip2.dynamics`` / ``CyberShip2.step`` by :func:`verify_model`
-(raises if they differ by more than 1e-12).
+The vessel's forces come from the model's own code (``hydrodynamic_forces``, generic over
+torch and SX); :func:`verify_model` checks the CasADi RK4 step against ``CyberShip2.step``.
+:meth:`IpoptNLP.to_result` turns IPOPT's primal-dual point into the SQP's layout and sign
+convention, so the MPC's envelope gradient and KKT sensitivities work on it unchanged.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -35,7 +37,7 @@ from torchship.mpc.parameters import QuadraticTerminalCost
 from torchship.vessel.model import hydrodynamic_forces
 
 __all__ = [
-    "IpoptPeer", "IpoptSolution", "casadi_dynamics", "verify_model", "theta_vector", "torch_grad_vector", "THETA_PARTS",
+    "IpoptNLP", "IpoptSolution", "casadi_dynamics", "verify_model", "theta_vector", "torch_grad_vector", "THETA_PARTS",
 ]
 
 # order of theta in the NLP parameter vector (after the state s); names as MPCParameters'
@@ -130,10 +132,10 @@ class IpoptSolution:
     cpu_seconds: float
     state: np.ndarray
     action: np.ndarray | None  # the fixed u_0 (Q) or None (V)
-    p: np.ndarray  # the NLP parameter [s, theta]
+    p: np.ndarray  # the NLP parameter [s, theta, d]
 
 
-class IpoptPeer:
+class IpoptNLP:
     """The MPC's NLP in CasADi, solved by IPOPT; see the module docstring.
 
     Args:
@@ -192,6 +194,7 @@ class IpoptPeer:
         w = ca.SX.sym("w", self.n_w)
         s = ca.SX.sym("s", 6)
         th = ca.SX.sym("theta", self.n_theta)
+        d_sym = ca.SX.sym("d", 6)
         o = 0
         parts = {}
         for name, size in (("theta_h", M * No), ("W", M * 6), ("R", M * 3), ("P", M * 6),
@@ -215,7 +218,7 @@ class IpoptPeer:
                 e = x - xr
                 f += gamma ** i * (ca.dot(W[k, :].T * e, e) + ca.dot(R[k, :].T * u, u))
                 mask = ca.DM(self.health[self.branch_index[k, i]])
-                geq.append(X(k, i + 1) - self.F(x, u, mask))
+                geq.append(X(k, i + 1) - self.F(x, u, mask) - d_sym)
             eN = X(k, N) - xrT
             eps = self.smoothing
             dist = ca.sqrt(eN[0] * eN[0] + eN[1] * eN[1] + eps * eps) - eps
@@ -230,7 +233,7 @@ class IpoptPeer:
                     gobs.append(1 - z0 * z0 - z1 * z1 + theta_h[k, j] - sig)
                     f += (parts["omega_f"][j] if i == N else parts["omega"][j]) * sig
         g = ca.vertcat(*geq, *gobs)
-        p = ca.vertcat(s, th)
+        p = ca.vertcat(s, th, d_sym)
         self._nlp = {"x": w, "p": p, "f": f, "g": g}
         lam_g = ca.SX.sym("lam_g", self.n_g)
         lagr = f + ca.dot(lam_g, g)
@@ -245,8 +248,9 @@ class IpoptPeer:
             lbx[self.iU[0]] = ubx[self.iU[0]] = a
         return lbx, ubx
 
-    def _step(self, x: np.ndarray, u: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        return np.asarray(self.F(x, u, mask)).ravel()
+    def _step(self, x: np.ndarray, u: np.ndarray, mask: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        nxt = np.asarray(self.F(x, u, mask)).ravel()
+        return nxt if d is None else nxt + d
 
     def _slacks(self, X: np.ndarray, theta_h: np.ndarray) -> np.ndarray:
         """max(0, h + theta_h) for X [M, N+1, 6] -> [M, N+1, No]."""
@@ -319,28 +323,87 @@ class IpoptPeer:
         return w, lam_g, lam_x
 
     # ------------------------------------------------------------------ solve
-    def solve(self, s, theta: np.ndarray, a=None, warm: IpoptSolution | None = None) -> IpoptSolution:
-        """V(s) (a None) or Q(s, a); cold from the rollout guess, or warm from ``warm``."""
+    def solve(
+        self, s, theta: np.ndarray, a=None, warm: IpoptSolution | None = None, disturbance=None,
+        guess: tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None = None,
+    ) -> IpoptSolution:
+        """V(s) (a None) or Q(s, a) with the additive disturbance d (None: 0).
+
+        The start: ``guess`` = (w, lam_g, lam_x) in this NLP's layout (warm when it has
+        multipliers), else ``warm`` (a previous solution, shifted one stage), else the cold
+        rollout guess.
+        """
         s = np.asarray(s, dtype=float)
         a = None if a is None else np.asarray(a, dtype=float)
-        p = np.concatenate((s, theta))
+        d = np.zeros(6) if disturbance is None else np.asarray(disturbance, dtype=float)
+        p = np.concatenate((s, theta, d))
         lbx, ubx = self.bounds(a)
         t0, c0 = time.perf_counter(), time.process_time()  # the guess (rollout or shift) included, as in the MPC
-        if warm is None:
-            x0 = self.cold_guess(s, a, theta)
-            out = self.solver_cold(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
-            stats = self.solver_cold.stats()
+        common = dict(p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+        if guess is not None and guess[1] is not None:
+            solver = self.solver_warm
+            out = solver(x0=guess[0], lam_g0=guess[1], lam_x0=guess[2], **common)
+        elif guess is not None:
+            solver = self.solver_cold
+            out = solver(x0=guess[0], **common)
+        elif warm is None:
+            solver = self.solver_cold
+            out = solver(x0=self.cold_guess(s, a, theta), **common)
         else:
+            solver = self.solver_warm
             x0, lam_g0, lam_x0 = self.shifted(warm, s, a, theta)
-            out = self.solver_warm(x0=x0, lam_g0=lam_g0, lam_x0=lam_x0, p=p, lbx=lbx, ubx=ubx,
-                                   lbg=self.lbg, ubg=self.ubg)
-            stats = self.solver_warm.stats()
+            out = solver(x0=x0, lam_g0=lam_g0, lam_x0=lam_x0, **common)
+        stats = solver.stats()
         seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         return IpoptSolution(
             value=float(out["f"]), w=np.asarray(out["x"]).ravel(), lam_g=np.asarray(out["lam_g"]).ravel(),
             lam_x=np.asarray(out["lam_x"]).ravel(), status=stats["return_status"], success=bool(stats["success"]),
             iterations=int(stats["iter_count"]), seconds=seconds, cpu_seconds=cpu, state=s, action=a, p=p,
         )
+
+    # ------------------------------------------------------------------ the SQP's layout
+    def guess_from(self, X: np.ndarray, U: np.ndarray, S: np.ndarray, duals: Any | None, a=None):
+        """(w, lam_g, lam_x) from an SQP iterate (X [M*(N+1), 6], nodes U, slacks S and the
+        QP multipliers, or None): the inverse of :meth:`to_result`."""
+        M, N, No = self.M, self.N, self.No
+        w = self._pack(X.reshape(M, N + 1, 6), U, S.reshape(M, N + 1, No))
+        if duals is None:
+            return w, None, None
+        lam_g = np.zeros(self.n_g)
+        lam_g[self.gE[:, 0]] = duals.lam_x0
+        lam_g[self.gE[:, 1:]] = duals.lam_dyn.reshape(M, N, 6)
+        lam_g[self.gO] = duals.mu_obs.reshape(M, N + 1, No)
+        lam_x = np.zeros(self.n_w)
+        lam_x[self.iU] = duals.z_hi - duals.z_lo
+        if a is not None and duals.lam_a is not None:
+            lam_x[self.iU[0]] = duals.lam_a
+        lam_x[self.iS] = -duals.zeta.reshape(M, N + 1, No)
+        return w, lam_g, lam_x
+
+    def to_result(self, sol: IpoptSolution, dead_inputs: np.ndarray) -> dict[str, np.ndarray]:
+        """IPOPT's primal-dual point in the SQP's layout and sign convention (see
+        :mod:`torchship.mpc.subproblem`): X, U, S and the QPResult multipliers.
+
+        IPOPT's bound multiplier is lam_x = z_hi - z_lo (and -zeta on the slacks, a fixed u_0's
+        the action's multiplier).  Inputs of a dead thruster (``dead_inputs`` [nn, 3]) do not
+        enter the model; the SQP holds them at 0 by an equality, so they are set to 0 here.
+        """
+        M, N, No = self.M, self.N, self.No
+        w, lam_g, lam_x = sol.w, sol.lam_g, sol.lam_x
+        U = w[self.iU].copy()
+        lx = lam_x[self.iU].copy()
+        lam_a = None
+        if sol.action is not None:
+            lam_a = lx[0].copy()
+            lx[0] = 0.0
+        U[dead_inputs], lx[dead_inputs] = 0.0, 0.0
+        return {
+            "X": w[self.iX].reshape(M * (N + 1), 6), "U": U, "S": w[self.iS].reshape(M * (N + 1), No),
+            "lam_dyn": lam_g[self.gE[:, 1:]].reshape(M * N, 6), "lam_x0": lam_g[self.gE[:, 0]],
+            "lam_a": lam_a, "mu_obs": lam_g[self.gO].reshape(M * (N + 1), No),
+            "zeta": np.maximum(-lam_x[self.iS], 0.0).reshape(M * (N + 1), No),
+            "z_lo": np.maximum(-lx, 0.0), "z_hi": np.maximum(lx, 0.0),
+        }
 
     def gradient(self, sol: IpoptSolution) -> np.ndarray:
         """d/dtheta [f + lam_g^T g] at the solution, in THETA_PARTS order."""
@@ -351,12 +414,13 @@ class IpoptPeer:
 
     def action_jacobian_fd(self, sol: IpoptSolution, index, h: float = 1e-5) -> np.ndarray:
         """d u_0 / d theta[index] [3, len(index)] by central differences of warm re-solves."""
-        theta = sol.p[6:]
+        theta = sol.p[6 : 6 + self.n_theta]
         cols = []
         for j in index:
             d = np.zeros_like(theta)
             d[j] = h
-            up, dn = (self.solve(sol.state, theta + sg * d, sol.action, warm=sol) for sg in (1.0, -1.0))
+            up, dn = (self.solve(sol.state, theta + sg * d, sol.action, warm=sol, disturbance=sol.p[6 + self.n_theta:])
+                      for sg in (1.0, -1.0))
             cols.append((self.first_input(up) - self.first_input(dn)) / (2 * h))
         return np.stack(cols, axis=1)
 

@@ -1,0 +1,138 @@
+"""The MPC's fallback chain: the NLP solved by IPOPT (torchship.mpc.ipopt) where the SQP stops,
+its point verified by the SQP's KKT test and differentiated like the SQP's own."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+import torchship as ts
+from torchship.mpc import MPCSolveWarning, SCPSettings
+from torchship.mpc.ipopt import IpoptNLP, theta_vector
+
+from test_mpc import NEAR_OBSTACLE, START, _converged_value, _flat_params, central_difference, make_mpc
+
+DT = torch.float64
+
+
+def forced_fallback(**kwargs) -> ts.ScenarioTreeMPC:
+    """An MPC whose SQP stops after two iterations: every cold solve needs the fallback."""
+    mpc = make_mpc(horizon=8, **kwargs)
+    mpc.settings = SCPSettings(kkt_tol=1e-10, max_iter=2)
+    return mpc
+
+
+def test_fallback_converges_where_the_sqp_stops_and_says_so():
+    ref = make_mpc(horizon=8).value(NEAR_OBSTACLE, warm_start=None)
+    assert ref.status == "converged" and ref.solver == "sqp"
+    mpc = forced_fallback()
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    assert sol.status == "converged" and sol.solver == "ipopt" and sol.kkt_residual <= 1e-10
+    assert sol.timings["fallback"] > 0 and sol.timings["fallback_iterations"] >= 1
+    # the same local optimum as the SQP's own, to the tolerance
+    v, v_ref = float(sol.value.detach()), float(ref.value.detach())
+    assert abs(v - v_ref) <= 1e-9 * abs(v_ref)
+    assert torch.allclose(sol.states, ref.states, atol=1e-6)
+    # a converged fallback is a warm start like any other: the next solve needs no fallback
+    again = mpc.value(NEAR_OBSTACLE)
+    assert again.status == "converged" and again.solver == "sqp" and again.iterations == 0
+
+
+def test_fallback_with_fixed_action_and_disturbance():
+    """Q(s, a) and the additive model disturbance go through the fallback too."""
+    a = torch.tensor([0.3, 0.2, 1.2], dtype=DT)
+    d = torch.tensor([0.01, -0.02, 0.0, 0.0, 0.0, 0.0], dtype=DT)
+    ref = make_mpc(horizon=8).q_value(NEAR_OBSTACLE, a, warm_start=None, disturbance=d)
+    sol = forced_fallback().q_value(NEAR_OBSTACLE, a, warm_start=None, disturbance=d)
+    assert ref.solver == "sqp" and sol.solver == "ipopt" and sol.status == "converged"
+    assert torch.equal(sol.action, a)
+    assert abs(float(sol.value.detach()) - float(ref.value.detach())) <= 1e-9 * abs(float(ref.value.detach()))
+
+
+def test_value_gradient_at_a_fallback_solution_matches_finite_differences():
+    mpc = forced_fallback()
+    solve = lambda: mpc.value(NEAR_OBSTACLE, warm_start=None)  # noqa: E731
+    sol = solve()
+    assert sol.solver == "ipopt"
+    params = _flat_params(mpc)
+    grads = torch.autograd.grad(sol.value, params, allow_unused=True)
+    checked = 0
+    for p, g in zip(params, grads):
+        g = torch.zeros_like(p) if g is None else g
+        for idx in range(0, p.numel(), 1 if p.numel() <= 6 else 6):
+            base = p.detach().reshape(-1)[idx].item()
+            h = 1e-3 * max(abs(base), 1e-2)
+            if base - 2 * h < 0:
+                continue
+            fd = central_difference(_converged_value(solve), p, idx, h)
+            an = float(g.reshape(-1)[idx])
+            assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
+            checked += 1
+    assert checked >= 10
+
+
+def test_policy_sensitivity_at_a_fallback_solution_matches_finite_differences():
+    mpc = forced_fallback()
+    probe = torch.tensor([1.0, -2.0, 3.0], dtype=DT)
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    assert sol.solver == "ipopt" and sol.action.requires_grad
+    p = mpc.theta.theta_h
+    (g,) = torch.autograd.grad((sol.action * probe).sum(), [p])
+    for idx in range(p.numel()):
+        base = p.detach().reshape(-1)[idx].item()
+        fd = central_difference(_converged_value(lambda: mpc.value(NEAR_OBSTACLE, warm_start=None),
+                                                 of=lambda s: (s.action * probe).sum()), p, idx, 1e-4)
+        assert abs(float(g.reshape(-1)[idx]) - fd) <= 1e-6 * max(abs(fd), 1.0), (idx, float(g.reshape(-1)[idx]), fd)
+
+
+def test_when_the_fallback_fails_too_the_sqp_status_stands_and_no_gradient_flows():
+    mpc = forced_fallback()
+    mpc._ipopt = IpoptNLP(mpc, max_iter=1)  # an IPOPT that cannot converge either
+    with pytest.warns(MPCSolveWarning, match="max_iter"):
+        sol = mpc.value(START, warm_start=None)
+    assert sol.status == "max_iter" and sol.solver == "sqp" and not sol.value.requires_grad
+    assert sol.timings["fallback_iterations"] >= 1
+
+
+def test_fallback_bad_input_and_unsupported_terminal_cost():
+    with pytest.raises(ValueError, match="fallback"):
+        make_mpc(horizon=4, fallback="snopt")
+    net = torch.nn.Sequential(torch.nn.Linear(6, 4, dtype=DT), torch.nn.Tanh(), torch.nn.Linear(4, 1, dtype=DT))
+    mpc = make_mpc(horizon=4, theta_kwargs={"terminal_cost": ts.NeuralTerminalCost(net)})
+    mpc.settings = SCPSettings(kkt_tol=1e-10, max_iter=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MPCSolveWarning)
+        sol = mpc.value(START, warm_start=None)
+    assert sol.status == "max_iter" and sol.solver == "sqp" and "fallback" not in sol.timings
+
+
+def _approach(mission, offset: float, speed: float) -> torch.Tensor:
+    """``offset`` m outside obstacle 1's largest semi-axis, on the line from the start to its
+    centre, heading at it."""
+    ob = mission.obstacles[0]
+    c, R = ob.center.numpy(), float(ob.inflated_radii.max())
+    d = (c - mission.start.numpy()[:2]) / np.linalg.norm(c - mission.start.numpy()[:2])
+    p = c - d * (R + offset)
+    return torch.tensor([p[0], p[1], math.atan2(d[1], d[0]), speed, 0.0, 0.0], dtype=DT)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("offset", [1.0, 1.5, 2.0])
+def test_hard_cold_states_converge_and_satisfy_the_nlp(offset):
+    """The paper's MPC, cold, 1-2 m outside obstacle 1 heading in at 0.8 m/s (where the SQP
+    alone once ran into its iteration limit): a KKT point of the nonlinear problem, whichever
+    solver found it, no worse than IPOPT's from its own cold start by more than a
+    different local optimum's margin."""
+    mission = ts.Mission.paper(0)
+    mpc = ts.ScenarioTreeMPC.paper(mission)
+    s = _approach(mission, offset, 0.8)
+    sol = mpc.value(s, warm_start=None)
+    assert sol.status == "converged" and sol.kkt_residual <= mpc.settings.kkt_tol
+    for k, branch in enumerate(mpc.tree.branches):
+        nxt = mpc.vessel.step(sol.states[k, :-1], sol.inputs[k], mpc.dt, failed=branch.failed)
+        assert (nxt - sol.states[k, 1:]).abs().max() < 1e-6
+    ip = IpoptNLP(mpc).solve(s.numpy(), theta_vector(mpc.theta))
+    assert ip.success
+    assert float(sol.value.detach()) <= 1.01 * ip.value
