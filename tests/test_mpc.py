@@ -318,10 +318,10 @@ def test_observer_converges_geometrically_to_a_constant_model_error():
         ts.mpc.PredictionErrorObserver(vessel, 0.5, gain=0.0)
 
 
-# 1.5 m west of obstacle 1's centre line, heading north at it, warm-started from a plan made
-# 3 m further west: the warm and the cold solve converge to different local optima (the cold
-# one lower), so the restart must take the cold one
-HEAD_ON = torch.tensor([8.0, 4.5, 0.0, 0.8, 0.0, 0.0], dtype=DT)
+# 0.5 m east of obstacle 1's centre line, heading north at it, warm-started from a plan made
+# 3.5 m further west: the warm and the cold solve converge to different local optima (the cold
+# one lower: 3980.07 against 4132.37), so the restart must take the cold one
+HEAD_ON = torch.tensor([8.0, 5.0, 0.0, 0.8, 0.0, 0.0], dtype=DT)
 HEAD_ON_FROM = torch.tensor([8.0, 1.5, 0.0, 0.8, 0.0, 0.0], dtype=DT)
 
 
@@ -338,7 +338,7 @@ def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept(s, so
     cold = plain.value(s, warm_start=None)
     assert warm.status == cold.status == "converged"
     gap = float(warm.value.detach()) - float(cold.value.detach())
-    assert (abs(gap) > 1e-6) == differ  # measured: 0 and 0.11
+    assert (abs(gap) > 1e-6) == differ  # measured: 0 and 152
     progress = d0 - float((warm.states[0, -1, :2] - plain.x_ref[:2]).detach().norm())
     # a threshold above the warm plan's progress (and below d0 / 2): the restart must run
     rp = min(progress + 1.0, 0.49 * d0)

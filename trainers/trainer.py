@@ -220,7 +220,7 @@ def clone_mpc(mpc: ScenarioTreeMPC, theta_state: Mapping[str, Tensor] | None = N
         theta.load_state_dict(theta_state)
     return ScenarioTreeMPC(mpc.vessel, mpc.tree, mpc.obstacles, mpc.x_ref, dt=mpc.dt, theta=theta,
                            solver=mpc.solver, qp_tol=mpc.qp_tol, scp=mpc.settings, raise_on_failure=mpc.raise_on_failure,
-                           num_threads=mpc.num_threads, restart_progress=mpc.restart_progress)
+                           num_threads=mpc.num_threads, restart_progress=mpc.restart_progress, fallback=mpc.fallback)
 
 
 def reset_solver_state(mpc: ScenarioTreeMPC) -> None:

@@ -331,11 +331,9 @@ class ScenarioTreeMPC(nn.Module):
             s[2] -= turns
         s_np, a_np = s.numpy(), None if a is None else a.numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
-        res = run_scp(problem, init, s_np, a_np, self.settings)
+        res = self._solve_nlp(problem, init, s_np, a_np)
         if a is None and init.duals is not None and self._stalled(problem, s_np, res):
             res = self._restart(problem, s_np, res)
-        if res.status != "converged" and self.fallback == "ipopt":
-            res = self._ipopt_fallback(problem, s_np, a_np, res)
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
         self._last = {"state": s_np.copy(), "X": res.X, "U": res.U, "duals": res.duals} if ok else None
@@ -353,13 +351,20 @@ class ScenarioTreeMPC(nn.Module):
     def _restart(self, problem: SCPProblem, s: np.ndarray, warm: SCPResult) -> SCPResult:
         """The cold solve if it converges lower than the stalled warm one, else the warm one;
         the timings count both (``restart_iterations``: the SQP iterations of the other)."""
-        cold = run_scp(problem, self._cold_start(problem, s, None), s, None, self.settings)
+        cold = self._solve_nlp(problem, self._cold_start(problem, s, None), s, None)
         cost = lambda r: problem.cost(r.X, r.U, r.S)  # noqa: E731
         better = cold.status == "converged" and cost(cold) < cost(warm)
         kept, other = (cold, warm) if better else (warm, cold)
         kept.timings = {k: kept.timings.get(k, 0.0) + other.timings.get(k, 0.0) for k in kept.timings}
         kept.timings.update(restart=1.0, restart_taken=float(better), restart_iterations=float(other.iterations))
         return kept
+
+    def _solve_nlp(self, problem: SCPProblem, init: Iterate, s: np.ndarray, a: np.ndarray | None) -> SCPResult:
+        """The SQP from ``init``, and the fallback solver where it does not converge."""
+        res = run_scp(problem, init, s, a, self.settings)
+        if res.status != "converged" and self.fallback == "ipopt":
+            res = self._ipopt_fallback(problem, s, a, res)
+        return res
 
     def _ipopt_fallback(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None, failed: SCPResult) -> SCPResult:
         """The NLP solved by IPOPT from the SQP's last iterate (then cold), its point verified
