@@ -200,6 +200,16 @@ def test_batched_states(mpc):
     assert sol.value.shape == (2,) and sol.action.shape == (2, 3) and sol.states.shape[0] == 2
     single = mpc.value(NEAR_OBSTACLE, warm_start=None)
     assert abs(float(sol.value[1].detach()) - float(single.value.detach())) <= 1e-8 * abs(float(single.value.detach()))
+    assert sol.solver == ["sqp", "sqp"] and len(sol) == 2
+    # each element warm-starts from its own entry of a batched solution: at the same states a
+    # converged primal-dual point needs no QP, and element 1 is element 1
+    again = mpc.value(states, warm_start=sol)
+    assert again.iterations == [0, 0] and torch.equal(again.states, sol.states)
+    assert torch.equal(sol[1].states, sol.states[1]) and sol[1].status == sol.status[1]
+    with pytest.raises(ValueError, match="batch of 2"):
+        mpc.value(states[:1], warm_start=sol)
+    with pytest.raises(IndexError):
+        sol[2]
 
 
 def test_failure_is_a_status_and_a_warning_never_a_gradient():

@@ -93,6 +93,24 @@ class Solution:
     #: polished by the SQP's KKT check); a batch gives one entry per state
     solver: Union[str, list[str]] = "sqp"
 
+    def __len__(self) -> int:
+        if self.states.ndim != 4:
+            raise TypeError("a single Solution has no length; batched ones (from [B, 6] states) do")
+        return self.states.shape[0]
+
+    def __getitem__(self, b: int) -> Solution:
+        """Element ``b`` of a batched Solution (autograd kept), e.g. a per-element warm start."""
+        n = len(self)
+        if not -n <= b < n:
+            raise IndexError(f"batch index {b} out of range for a batch of {n}")
+        pick = lambda v: v[b] if isinstance(v, list) else v  # noqa: E731
+        return Solution(
+            value=self.value[b], action=self.action[b], states=self.states[b], inputs=self.inputs[b],
+            slacks=self.slacks[b], duals={k: v[b] for k, v in self.duals.items()}, status=pick(self.status),
+            iterations=pick(self.iterations), kkt_residual=pick(self.kkt_residual), timings=dict(self.timings),
+            solver=pick(self.solver),
+        )
+
     @property
     def ok(self) -> bool:
         """True when every solve converged."""
@@ -300,11 +318,17 @@ class ScenarioTreeMPC(nn.Module):
             return self._solve(s, a, warm_start, d)
         acts = None if action is None else self._check_action(action, (s.shape[0],))
         # The states of a batch are not a closed loop: "auto" must not chain them (nor leave
-        # the last one as this instance's warm start), so each starts cold unless told otherwise.
+        # the last one as this instance's warm start), so each starts cold unless told otherwise;
+        # a batched Solution warm-starts each element from its own entry.
         last = self._last
-        per = None if warm_start == "auto" else warm_start
+        if isinstance(warm_start, Solution) and warm_start.states.ndim == 4:
+            if len(warm_start) != s.shape[0]:
+                raise ValueError(f"warm_start has a batch of {len(warm_start)}, the states {s.shape[0]}")
+            per = [warm_start[b] for b in range(s.shape[0])]
+        else:
+            per = [None if warm_start == "auto" else warm_start] * s.shape[0]
         sols = [
-            self._solve(s[b], None if acts is None else acts[b], per, None if d is None else d[b])
+            self._solve(s[b], None if acts is None else acts[b], per[b], None if d is None else d[b])
             for b in range(s.shape[0])
         ]
         self._last = last
