@@ -12,8 +12,9 @@ these kinds (:func:`suite_states`):
   scenarios are at their limit;
 * ``far``: 60-70 m from the target; ``random``: uniform in the mission's box.
 
-At every state: a cold V solve of ``ScenarioTreeMPC.paper`` (the SQP alone, then with its IPOPT
-fallback) and of CasADi + IPOPT on the same NLP; then one prediction step ahead (the cold
+At every state: a cold V solve of ``ScenarioTreeMPC.paper`` (the SQP alone -- no fallback, no
+stall test, up to its 100 iterations -- and the MPC as shipped, SQP then IPOPT fallback) and of
+CasADi + IPOPT on the same NLP; then one prediction step ahead (the cold
 solution's action, plus a small position/heading offset standing in for the current), a warm V
 solve of each, warm-started from the cold one.  Prints one JSON object: per kind and in total,
 how often each converged, the median times, and how close the values are where both converged.
@@ -24,6 +25,7 @@ how often each converged, the median times, and how close the values are where b
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import sys
@@ -189,7 +191,9 @@ def main(argv=None) -> int:
     for k in range(args.missions):
         mission = ts.Mission.paper(0) if k == 0 else ts.Mission.random(k)
         mpc = ts.ScenarioTreeMPC.paper(mission)
-        mpc_sqp = ts.ScenarioTreeMPC.paper(mission, theta=mpc.theta, fallback=None)
+        # the SQP on its own: no fallback and no stall test, up to its iteration limit
+        alone = dataclasses.replace(mpc.settings, stall_iter=None)
+        mpc_sqp = ts.ScenarioTreeMPC.paper(mission, theta=mpc.theta, fallback=None, scp=alone)
         peer = IpoptNLP(mpc)
         for kind, s in suite_states(mission, mpc, rng, args.quick):
             rows += [dict(r, mission=k) for r in run_state(mpc_sqp, mpc, peer, kind, s, rng)]

@@ -30,7 +30,7 @@ DISTANCE = {"terminal_distance_weights": (2.0, 0.2, 0.3), "terminal_smoothing": 
 NEAR_OBSTACLE = torch.tensor([7.0, 3.0, 0.1, 0.8, 0.0, 0.0], dtype=DT)
 START = torch.tensor([0.0, 0.0, 0.245, 0.3, 0.0, 0.0], dtype=DT)
 # faster and closer: obstacle constraints strictly active and input bounds active (both sides)
-FAST = torch.tensor([6.5, 3.0, 0.1, 1.3, 0.0, 0.0], dtype=DT)
+FAST = torch.tensor([6.5, 3.5, 0.1, 1.3, 0.0, 0.0], dtype=DT)
 
 
 @pytest.fixture(scope="module")

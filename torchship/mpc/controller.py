@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from torchship.mpc.guess import heading_rollout
 from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.scp import Iterate, SCPProblem, SCPResult, SCPSettings, run_scp
 from torchship.mpc.sensitivity import attach_sensitivity
@@ -530,29 +531,12 @@ class ScenarioTreeMPC(nn.Module):
         )
 
     def _cold_start(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None) -> Iterate:
-        """Roll out a heading controller towards X_ref on every scenario's model."""
-        M, N = self.tree.num_scenarios, self.tree.horizon
-        lo, hi = problem.a_min, problem.a_max
-        mean = 0.5 * (lo + hi)
-        x = np.repeat(s[None, :], M, axis=0)
-        X = [x]
-        U_sc = np.empty((M, N, 3))
+        """The heading controller's rollout on every scenario's model (:mod:`torchship.mpc.guess`)."""
         health = self.health.numpy()[self.tree.branch_index]  # [M, N, 3]
-        for i in range(N):
-            d = problem.x_ref[:2] - x[0, :2]
-            err = np.arctan2(d[1], d[0]) - x[0, 2]
-            err = np.arctan2(np.sin(err), np.cos(err))
-            u = mean.copy()
-            # + 1e-3 N: exact-Hessian SQP keeps a mirror-symmetric guess symmetric, and on a
-            # symmetric course that point is a saddle between two mirror minima (found by the
-            # IPOPT cross-check); a tiny bias breaks the tie
-            u[0] = np.clip(2.0 * err - 1.0 * x[0, 5] + 1e-3, lo[0], hi[0])
-            if i == 0 and a is not None:
-                u = a
-            U_sc[:, i] = u
-            x = problem.step(x, u * health[:, i])
-            X.append(x)
-        Xs = np.stack(X, axis=1)
+        radii = 1.0 / np.sqrt(problem.inv_a2) if problem.sub.No else np.zeros((0, 2))
+        centres = problem.centres if problem.sub.No else np.zeros((0, 2))
+        Xs, U_sc = heading_rollout(problem.step, s, self.tree.horizon, health, problem.a_min, problem.a_max,
+                                   problem.x_ref[:2], centres, radii, problem.theta_h_row[0], a)
         return Iterate(Xs.reshape(-1, 6), _nodes_from_inputs(self.tree, U_sc), None)
 
     def _make_solution(self, problem: SCPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:

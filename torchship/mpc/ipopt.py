@@ -33,6 +33,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
+from torchship.mpc.guess import heading_rollout
 from torchship.mpc.parameters import QuadraticTerminalCost
 from torchship.vessel.model import hydrodynamic_forces
 
@@ -260,24 +261,15 @@ class IpoptNLP:
     def _theta_h(self, theta: np.ndarray) -> np.ndarray:
         return theta[: self.M * self.No].reshape(self.M, self.No)
 
-    def cold_guess(self, s: np.ndarray, a: np.ndarray | None, theta: np.ndarray) -> np.ndarray:
-        """Heading-controller rollout on every scenario's model (as the MPC's cold start)."""
-        M, N = self.M, self.N
-        mean = 0.5 * (self.a_min + self.a_max)
-        X = np.empty((M, N + 1, 6))
-        X[:, 0] = s
-        Usc = np.empty((M, N, 3))
-        for i in range(N):
-            d = self.x_ref[:2] - X[0, i, :2]
-            err = np.arctan2(d[1], d[0]) - X[0, i, 2]
-            err = np.arctan2(np.sin(err), np.cos(err))
-            u = mean.copy()
-            u[0] = np.clip(2.0 * err - 1.0 * X[0, i, 5], self.a_min[0], self.a_max[0])
-            if i == 0 and a is not None:
-                u = np.asarray(a, dtype=float)
-            Usc[:, i] = u
-            for k in range(M):
-                X[k, i + 1] = self._step(X[k, i], u, self.health[self.branch_index[k, i]])
+    def cold_guess(self, s: np.ndarray, a: np.ndarray | None, theta: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """The MPC's cold start (:func:`torchship.mpc.guess.heading_rollout`) on this NLP's model."""
+        ones = np.ones(3)
+
+        def step(x: np.ndarray, thrust: np.ndarray) -> np.ndarray:
+            return np.stack([self._step(x[k], thrust[k], ones, d) for k in range(self.M)])
+
+        X, Usc = heading_rollout(step, s, self.N, self.health[self.branch_index], self.a_min, self.a_max,
+                                 self.x_ref[:2], self.centers, self.radii, self._theta_h(theta)[0], a)
         return self._pack(X, self._nodes(Usc), self._slacks(X, self._theta_h(theta)))
 
     def _nodes(self, per_scenario: np.ndarray) -> np.ndarray:
@@ -348,7 +340,7 @@ class IpoptNLP:
             out = solver(x0=guess[0], **common)
         elif warm is None:
             solver = self.solver_cold
-            out = solver(x0=self.cold_guess(s, a, theta), **common)
+            out = solver(x0=self.cold_guess(s, a, theta, d), **common)
         else:
             solver = self.solver_warm
             x0, lam_g0, lam_x0 = self.shifted(warm, s, a, theta)

@@ -16,9 +16,12 @@ Each iteration, at the guess z̄ = (x̄, ū) of every scenario's trajectory:
 4. globalise by a proximal trust region on the augmented-Lagrangian merit function
    :math:`\phi = \Phi + \lambda^\top c + \tfrac{\mu}{2}\|c\|^2`, :math:`c = x_{+} - f(x, u)`
    (slacks eliminated at their optimal value): a step that increases it is rejected and rho
-   grows (see :func:`run_scp`).  The trial point's linearisation (with the QP's multipliers)
+   grows, and the iteration retries with the curvature's negative part removed (a convex QP;
+   see :func:`run_scp`).  The trial point's linearisation (with the QP's multipliers)
    gives the merit's f(x, u) and, once accepted, is the next iteration's model: one RK4
-   derivative pass per iteration.
+   derivative pass per iteration;
+5. stop as ``"stalled"`` when the residual has not fallen tenfold in ``stall_iter``
+   iterations (the MPC's fallback solver takes over, :mod:`torchship.mpc.ipopt`).
 
 Everything here is numpy float64 on the SCP's row layout: the iteration works on ~60-row
 arrays, where torch's per-operation overhead was most of an iteration's glue (measured:
@@ -385,10 +388,18 @@ def run_scp(
     """Run SCP from ``init`` until the NLP's KKT residual is below ``settings.kkt_tol``.
 
     Globalisation is a proximal trust region (Levenberg-Marquardt): a QP step is accepted when
-    the augmented-Lagrangian merit falls by at least 1e-4 of the model's predicted decrease;
-    otherwise (or when the QP solver fails) rho grows (Nielsen: by a factor doubling with each
-    rejection) and the QP is solved again, after three rejections with partly relaxed defects.
-    Good steps shrink rho, so near the solution the iteration is plain SQP.
+    the augmented-Lagrangian merit falls by at least 1e-4 of the model's predicted decrease
+    (the model the QP minimised); otherwise (or when the QP solver fails) rho grows (Nielsen:
+    by a factor doubling with each rejection) and the QP is solved again -- after a rejected
+    exact-Hessian step with each 9x9 curvature block projected onto the PSD cone, first at
+    the rho that failed, and after three rejections with partly relaxed defects.  Good exact
+    steps shrink rho, so near the solution the iteration is plain SQP.
+
+    Measured on 30 warm closed-loop solves of ``ScenarioTreeMPC.paper(Mission.paper(0))``:
+    median 4 SQP iterations and 5 QPs (5 and 6 with rho growth alone); from cold states 1-2 m
+    outside obstacle 1 heading in at 0.8 m/s, where rho growth alone crawled to the iteration
+    limit, the iteration gets close enough for the fallback to finish in ~15 IPOPT
+    iterations (``scripts/hard_states.py``).
     """
     sub = problem.sub
     exact = settings.hessian == "exact"
@@ -414,7 +425,7 @@ def run_scp(
                 break
         if it == settings.max_iter:
             break
-        relax, convex = 0.0, False
+        relax, convex, rho_c = 0.0, False, rho
         for attempt in range(settings.ls_max):
             if attempt >= 3:
                 # Three rejected steps.  With x_0 fixed, the linearised dynamics of this
@@ -430,7 +441,7 @@ def run_scp(
             qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
             hess, pos_diag = _convexified(lin) if convex else (lin.H, lin.pos_diag)
             timings["convex_qp"] = timings.get("convex_qp", 0.0) + float(convex)
-            values = problem.qp_values(X, U, lin, x0, a, rho, hess, pos_diag, relax)
+            values = problem.qp_values(X, U, lin, x0, a, rho_c if convex else rho, hess, pos_diag, relax)
             qp = sub.solve(values, hess, pos_diag, qp_tol)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
@@ -443,26 +454,28 @@ def run_scp(
                     # does not fall back below a value that just failed (which made it
                     # cycle between a rejected long step and a short one on saddles)
                     shrink = max(1.0 / 3.0, 1.0 - (2.0 * min(ratio, 1.0) - 1.0) ** 3)
-                    rho = max(rho * shrink, settings.prox)
-                    grow = 2.0
+                    if not convex:  # a convexified step leaves the exact steps' region as it is
+                        rho, grow = max(rho * shrink, settings.prox), 2.0
                     break
             # a rejected step, or a QP the indefinite curvature made too hard: shrink the region
             # (Nielsen: rho times a factor doubling with each rejection; from a negligible rho
             # straight to 1e-3.  A floor of 1e-2 made the iteration cycle between a rejected
             # step at ~4e-3 and a short accepted one at 1e-2 near flat optima: 7 % more failed
             # solves on 4 replayed training segments, 1188 solves)
-            if lin.H is not None and not convex:
-                # A rejected exact-Hessian step.  Its QP is not convex, and where the
-                # multipliers are large (slacks active, omega of 1e2-1e3) it jumps to a far
-                # KKT point of the QP (an input flipping bound to bound); a larger rho only
-                # shortens every other direction too.  Retry at the same rho with each
-                # curvature block's negative part removed: a convex QP whose step the merit
-                # accepts; the next iteration tries the exact Hessian again (Newton near
-                # the solution).
-                convex = True
+            if convex:
+                rho_c = rho = max(grow * rho, 1e-3)
+                grow *= 2.0
                 continue
-            rho = max(grow * rho, 1e-3)
-            grow *= 2.0
+            rho_c = rho  # the convexified retry at the rho of the rejected exact step
+            rho, grow = max(grow * rho, 1e-3), 2.0 * grow
+            # A rejected exact-Hessian step.  Its QP is not convex, and where the multipliers
+            # are large (slacks active, omega of 1e2-1e3) it jumps to a far KKT point of the
+            # QP (an input flipping bound to bound); a larger rho alone shortens every other
+            # direction too and the iteration crawls.  The rest of this iteration retries
+            # with each curvature block's negative part removed (a convex QP, in its own
+            # trust region); the next iteration tries the exact Hessian again at the grown
+            # rho (Newton near the solution).
+            convex = lin.H is not None
         else:
             status = "no_progress" if qp.status == "solved" else f"qp_failed:{qp.status}"
             break
