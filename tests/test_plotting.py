@@ -171,6 +171,13 @@ def test_paths_are_in_sequential_colours_with_their_tightened_obstacles(mission)
     last = tight[-NO:]
     r = plotting.tightened_radii(mission, theta["mission 3"])
     assert np.array([(p.width, p.height) for p in last]) == pytest.approx(2 * r[:, ::-1])
+    # the zoom panel shows the obstacle whose theta^h moved most, on the side the paths pass
+    zoom = fig.axes[1]
+    spread = [np.ptp([m["theta_end"]["theta_h"][0][j] for m in missions]) for j in range(NO)]
+    j = int(np.argmax(spread))
+    assert zoom.get_title() == f"obstacle {j + 1}, zoomed"
+    cy = mission.obstacles[j].center[1].item()
+    assert zoom.get_xlim()[1] < cy  # the synthetic paths pass west of it
 
 
 def test_theta_h_runs_over_all_missions_on_one_scale(mission):

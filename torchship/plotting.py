@@ -46,7 +46,7 @@ from matplotlib.colors import LinearSegmentedColormap
 from matplotlib.figure import Figure
 from matplotlib.legend_handler import HandlerTuple
 from matplotlib.lines import Line2D
-from matplotlib.patches import Circle, Ellipse as EllipsePatch, Patch
+from matplotlib.patches import Circle, Ellipse as EllipsePatch, Patch, Rectangle
 from torch import Tensor
 
 from torchship.environment import CurrentField, Mission
@@ -449,36 +449,75 @@ def plot_learning_mission(
     return _finish(fig, path)
 
 
+def _zoom_window(mission: Mission, named: Mapping[str, np.ndarray], theta_h: Mapping[str, ArrayLike]
+                 ) -> tuple[int, tuple[float, float, float, float]]:
+    """The obstacle whose nominal theta^h differs most between the missions, and a window
+    (east_min, east_max, north_min, north_max) on its side the paths pass, from its danger zone
+    (inflated boundary) out past its tightened boundaries."""
+    th = np.array([_np(theta_h[k])[0] if _np(theta_h[k]).ndim == 2 else np.broadcast_to(_np(theta_h[k]), (len(mission.obstacles),))
+                   for k in named if k in theta_h])
+    j = int(np.argmax(th.max(0) - th.min(0)))
+    obs = mission.obstacles[j]
+    (cx, cy), (_, iy) = obs.center.tolist(), obs.inflated_radii.tolist()
+    east_at = [np.interp(cx, *(lambda e, n: (n[np.argsort(n)], e[np.argsort(n)]))(*to_plot_coords(st)))
+               for st in named.values()]
+    side = -1.0 if float(np.mean(east_at)) < cy else 1.0
+    outer = iy * math.sqrt(1.0 + float(th[:, j].max()))
+    e_lo, e_hi = sorted((cy + side * (iy - 0.3), cy + side * (outer + 1.5)))
+    half = 1.4 * (e_hi - e_lo)
+    return j, (e_lo, e_hi, cx - half, cx + half)
+
+
 def plot_paths(mission: Mission, paths: Mapping[str, ArrayLike], path: str | Path | None = None,
                title: str = "ship paths over the missions", theta_h: Mapping[str, ArrayLike] | None = None,
                colors: Sequence[Any] | None = None) -> Figure:
     """(b), Fig. result2: the closed-loop paths of several missions ({label: states [T+1, >=2]})
     with the obstacles, start and target, coloured early (light) to late (dark) by
-    :func:`mission_colors` (or ``colors``); with ``theta_h`` ({label: theta^h [M, N_o]}, e.g. at
-    each mission's end) each mission's tightened obstacles in its colour.  The current differs
-    per mission and is not drawn."""
-    fig, ax = new_figure(5.6, 8.0)
+    :func:`mission_colors` (or ``colors``).  With ``theta_h`` ({label: theta^h [M, N_o]}, e.g. at
+    each mission's end) each mission's tightened obstacles in its colour, and a second panel
+    zooms onto the flank of the obstacle whose theta^h changed most, where the paths pass.
+    The current differs per mission and is not drawn."""
     named = {k: _np(v) for k, v in paths.items()}
+    zoom = theta_h is not None and len(named) > 0 and any(k in theta_h for k in named)
+    if zoom:
+        fig, (ax, axz) = new_figure(7.6, 8.0, ncols=2, width_ratios=(1.0, 0.55))
+    else:
+        fig, ax = new_figure(5.6, 8.0)
     colors = list(colors) if colors is not None else mission_colors(len(named))
     extent = _extent(mission, named)
-    draw_obstacles(ax, mission)
-    draw_start_target(ax, mission)
     tight = "tightened obstacles: nominal $\\theta^h$ (obstacle 1 / 2)\nat each mission's end, in its colour"
-    for (label, states), color in zip(named.items(), colors):
-        text = label
-        if theta_h is not None and label in theta_h:
-            draw_tightened(ax, mission, theta_h[label], tight, color=color, linewidth=1.0, legend=False)
-            text = f"{label}: $\\theta^h$ = {_theta_text(theta_h[label])}"
-        east, north = to_plot_coords(states)
-        (line,) = ax.plot(east, north, color=color, linewidth=1.6, zorder=5, label=text)
-        (end,) = ax.plot(east[-1:], north[-1:], marker="s", markersize=4, color=color, zorder=5)
-        _tag([line, end], text)
+    texts = {}
+    for target in ([ax, axz] if zoom else [ax]):
+        draw_obstacles(target, mission)
+        draw_start_target(target, mission)
+        for (label, states), color in zip(named.items(), colors):
+            text = label
+            if theta_h is not None and label in theta_h:
+                draw_tightened(target, mission, theta_h[label], tight, color=color, linewidth=1.0, legend=False)
+                text = f"{label}: $\\theta^h$ = {_theta_text(theta_h[label])}"
+            texts[label] = text
+            east, north = to_plot_coords(states)
+            (line,) = target.plot(east, north, color=color, linewidth=1.6, zorder=5, label=text)
+            (end,) = target.plot(east[-1:], north[-1:], marker="s", markersize=4, color=color, zorder=5)
+            _tag([line, end], text)
     _map_axes(ax, extent, title)
     handles, labels = ax.get_legend_handles_labels()
     if theta_h is not None:
         handles.append(Patch(fill=False, edgecolor="0.3", linewidth=1.0))
         labels.append(tight)
-    ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=1, fontsize=8, frameon=False)
+    if zoom:
+        j, window = _zoom_window(mission, named, theta_h)
+        name = f"zoomed: obstacle {j + 1}'s flank (right)"
+        e0, e1, n0, n1 = window
+        rect = Rectangle((e0, n0), e1 - e0, n1 - n0, fill=False, edgecolor="black", linewidth=0.8, zorder=6, gid=name)
+        ax.add_patch(rect)
+        handles.append(Patch(fill=False, edgecolor="black", linewidth=0.8))
+        labels.append(name)
+        _map_axes(axz, window, f"obstacle {j + 1}, zoomed")
+        for t in list(axz.texts):  # obstacle numbers off-window
+            t.remove()
+    ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5 if not zoom else 0.95, -0.08), ncol=1,
+              fontsize=8, frameon=False)
     return _finish(fig, path)
 
 
