@@ -1,20 +1,38 @@
-"""The README's API example runs as written, and its quick start matches .ci/run."""
+"""The README's examples run as written, its quick start matches .ci/run, and the user-facing
+documents link only to files that exist and carry no work history (commit hashes, issue numbers)."""
 
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
 
 
 def test_api_example_runs():
-    text = (ROOT / "README.md").read_text()
-    block = re.search(r"```python\n(.*?)```", text, re.S)
-    assert block, "README has no python example"
+    blocks = _python_blocks()
+    assert blocks, "README has no python example"
     namespace: dict = {}
-    exec(compile(block.group(1), "README.md", "exec"), namespace)  # noqa: S102 - our own README
+    exec(compile(blocks[0], "README.md", "exec"), namespace)  # noqa: S102 - our own README
     assert namespace["v"].status == "converged" and namespace["q"].ok
     grad = namespace["mpc"].theta.theta_h.grad
     assert grad is not None and bool(grad.isfinite().all())
+
+
+def test_config_example_builds_the_experiments_mpc():
+    from trainers.config import validate_config
+
+    block = next(b for b in _python_blocks() if "build_mpc" in b)
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - our own README
+    cfg, mpc = validate_config(), namespace["mpc"]
+    assert mpc.theta.theta_h.detach().numpy().tolist() == [[cfg["theta"]["theta_h"]] * 2] * 3
+    assert len(namespace["missions"]) == cfg["missions"] and namespace["v"].ok
 
 
 def test_ci_runs_the_readme_test_command():
@@ -25,3 +43,24 @@ def test_ci_runs_the_readme_test_command():
     assert command == "python -m pytest -q"
     assert command in ci
     assert "pip install -q torch==2.13.0" in ci and 'pip install -q -e ".[test]"' in ci
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
+def test_links_resolve(doc):
+    text = doc.read_text()
+    for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", text):
+        if "://" not in target:
+            assert (doc.parent / target).exists(), f"{doc.name} links to missing {target}"
+    for anchor_doc, anchor in re.findall(r"\]\(([^)#]*\.md)#([^)]+)\)", text):
+        headings = (doc.parent / anchor_doc).read_text().splitlines()
+        slugs = {re.sub(r"[^a-z0-9 -]", "", h.lstrip("#").strip().lower()).replace(" ", "-")
+                 for h in headings if h.startswith("#")}
+        assert anchor in slugs, f"{doc.name}: no heading #{anchor} in {anchor_doc}"
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
+def test_no_work_history_in_user_facing_text(doc):
+    text = doc.read_text()
+    hashes = [w for w in re.findall(r"\b[0-9a-f]{7,40}\b", text) if re.search(r"\d", w) and re.search(r"[a-f]", w)]
+    assert not hashes, f"{doc.name}: commit-like hashes {hashes}"
+    assert not re.search(r"\bissue \d|this session|#\d+\b", text, re.I), doc.name
