@@ -733,7 +733,7 @@ def plot_performance(costs: Sequence[float], path: str | Path | None = None,
         better, worse = "learned theta cheaper", "learned theta dearer"
         for xi, di in zip(xs, d):
             _tag(list(ax2.bar([xi], [di], color="tab:green" if di > 0 else "tab:red", alpha=0.8)), better if di > 0 else worse)
-            ax2.annotate(f"{di:+.1f}", (xi, di), ha="center", va="bottom" if di >= 0 else "top", fontsize=7,
+            ax2.annotate(f"{di:+.1f}" if abs(di) >= 0.05 else "0.0", (xi, di), ha="center", va="bottom" if di >= 0 else "top", fontsize=7,
                          xytext=(0, 2 if di >= 0 else -2), textcoords="offset points")
         lo, hi = (100 * c for c in res["ci"])
         med = 100 * res["median"]
