@@ -222,3 +222,15 @@ def test_plot_experiment_writes_the_six_figures(mission, tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 20_000
     with pytest.raises(ValueError, match="one arrays entry per mission"):
         plotting.plot_experiment(missions, arrays[:1], tmp_path / "x")
+
+
+def test_theta_h_with_missions_that_never_learned():
+    """A mission that hands over at once (learning_stop_step 0) adds no learning step."""
+    series = {"mission 1": np.ones((10, M, NO)), "mission 2": 0.9 * np.ones((5, M, NO))}
+    fig = plotting.plot_theta_h(series, initial=1.0, stop_steps={"mission 1": 0, "mission 2": None})
+    lines = [l for l in fig.axes[0].get_lines() if str(l.get_gid()).startswith("mission")]
+    assert [len(l.get_xdata()) for l in lines] == [0, 5]
+    lo, hi = fig.axes[0].get_ylim()
+    assert lo < 0.9 and hi > 1.0
+    fig = plotting.plot_theta_h({"mission 1": np.ones((10, M, NO))}, initial=1.0, stop_steps={"mission 1": 0})
+    assert fig.axes[0].get_ylim()[0] < 1.0 < fig.axes[0].get_ylim()[1]

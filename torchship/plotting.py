@@ -645,7 +645,7 @@ def plot_theta_h(series: Mapping[str, ArrayLike], dt: float | None = None, path:
             th = th[:stop]
         n_steps = len(th)
         x = start + np.arange(n_steps)
-        values.append(th.reshape(n_steps, -1))
+        values.append(th.reshape(n_steps, M * No))
         if c > 0 and len(prev):  # join the previous mission's last value: one curve over the run
             x, th = np.concatenate(([start - 1], x)), np.concatenate((prev[-1:], th))
         prev = th
@@ -658,7 +658,9 @@ def plot_theta_h(series: Mapping[str, ArrayLike], dt: float | None = None, path:
                 if c > 0:
                     ax.axvline(start - 0.5, color="0.75", linewidth=0.6, zorder=0).set_gid(boundary)
         start += n_steps
-    all_values = np.concatenate(values) if values else np.zeros((1, 1))
+    all_values = np.concatenate(values) if values else np.zeros((0, 1))
+    if all_values.size == 0:  # no learning step at all: centre on the start
+        all_values = np.broadcast_to(_np(initial if initial is not None else 0.0), (1, M * No))
     lo, hi = float(np.nanmin(all_values)), float(np.nanmax(all_values))
     if initial is not None:
         init = np.broadcast_to(_np(initial), (M, No))
