@@ -474,11 +474,12 @@ def plot_paths(mission: Mission, paths: Mapping[str, ArrayLike], path: str | Pat
     """(b), Fig. result2: the closed-loop paths of several missions ({label: states [T+1, >=2]})
     with the obstacles, start and target, coloured early (light) to late (dark) by
     :func:`mission_colors` (or ``colors``).  With ``theta_h`` ({label: theta^h [M, N_o]}, e.g. at
-    each mission's end) each mission's tightened obstacles in its colour, and a second panel
-    zooms onto the flank of the obstacle whose theta^h changed most, where the paths pass.
+    each mission's end) each mission's tightened obstacles in its colour, and (with two missions
+    or more) a second panel zooms onto the flank of the obstacle whose theta^h differs most
+    between them, on the side the paths pass.
     The current differs per mission and is not drawn."""
     named = {k: _np(v) for k, v in paths.items()}
-    zoom = theta_h is not None and len(named) > 0 and any(k in theta_h for k in named)
+    zoom = theta_h is not None and sum(k in theta_h for k in named) >= 2  # a zoom compares missions
     if zoom:
         fig, (ax, axz) = new_figure(7.6, 8.0, ncols=2, width_ratios=(1.0, 0.55))
     else:
