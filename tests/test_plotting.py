@@ -234,3 +234,10 @@ def test_theta_h_with_missions_that_never_learned():
     assert lo < 0.9 and hi > 1.0
     fig = plotting.plot_theta_h({"mission 1": np.ones((10, M, NO))}, initial=1.0, stop_steps={"mission 1": 0})
     assert fig.axes[0].get_ylim()[0] < 1.0 < fig.axes[0].get_ylim()[1]
+
+
+def test_performance_gives_no_interval_for_one_mission():
+    fig = plotting.plot_performance([900.0, 1000.0], evaluation={"initial": [954.0], "learned": [1039.0]})
+    text = " ".join(t.get_text() for ax in fig.axes for t in ax.texts)
+    assert "no interval" in text and "bootstrap" not in text
+    assert fig.axes[1].get_title().endswith("1 mission")

@@ -740,13 +740,17 @@ def plot_performance(costs: Sequence[float], path: str | Path | None = None,
                          xytext=(0, 2 if di >= 0 else -2), textcoords="offset points")
         lo, hi = (100 * c for c in res["ci"])
         med = 100 * res["median"]
-        band = f"paired median {med:+.1f} %, bootstrap {100 * res['level']:.0f} % interval [{lo:+.1f}, {hi:+.1f}] %"
+        if res["n"] >= 3:
+            band = f"paired median {med:+.1f} %, bootstrap {100 * res['level']:.0f} % interval [{lo:+.1f}, {hi:+.1f}] %"
+        else:  # resampling one or two missions says nothing
+            band = f"paired median {med:+.1f} % ({res['n']} mission{'s' if res['n'] > 1 else ''}: no interval)"
         ax2.axhspan(lo, hi, color="0.5", alpha=0.2, zorder=0).set_gid(band)
         ax2.axhline(med, color="0.2", linewidth=1.2).set_gid(band)
         ax2.set_xticks(xs)
         ax2.set_xlabel("evaluation mission (learning and exploration off)")
         ax2.set_ylabel("1 - J_learned / J_initial  [%]   (> 0: learned cheaper)")
-        ax2.set_title(f"learned vs initial theta on the same {res['n']} missions", fontsize=10)
+        ax2.set_title(f"learned vs initial theta on the same {res['n']} mission{'s' if res['n'] > 1 else ''}",
+                      fontsize=10)
         text = (f"mean J: {res['mean_initial']:.0f} (initial) -> {res['mean_final']:.0f} (learned), "
                 f"{100 * res['improvement_mean']:+.1f} %\n{band}")
         ax2.text(0.02, 0.98, text, transform=ax2.transAxes, va="top", fontsize=7.5,
