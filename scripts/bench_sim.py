@@ -3,7 +3,10 @@
 For batch 1 and batch 60 (3 scenarios x 20 stages) it measures ``dynamics``, ``step`` (RK4,
 dt = 0.5 s), the analytic ``step_jacobian`` and its torch.func peers ``vmap(jacrev(step))`` and
 ``vmap(jacfwd(step))`` in the same process, and the max abs difference of the analytic Jacobian
-against ``vmap(jacrev)``.  Prints one JSON object (ms: median, p10, p90).
+against ``vmap(jacrev)``.  Then the SQP's numpy path: ``step_np`` and ``step_derivatives_np``
+(Jacobian only, and with the multiplier-weighted Hessian), compiled row kernels, against the
+vectorised numpy code they replaced (``_step_np_reference``, ``_step_derivatives_np_reference``),
+with their max abs differences.  Prints one JSON object (ms: median, p10, p90).
 
     python scripts/bench_sim.py [--repeats 200] [--threads N] [--json FILE]
 """
@@ -69,6 +72,29 @@ def bench(ship: CyberShip2, n: int, repeats: int) -> dict:
         "max_abs_diff_analytic_vs_jacrev": {
             "dstate": float((A - A_ref).abs().max()),
             "dthrust": float((B - B_ref).abs().max()),
+        },
+        "numpy_path": bench_numpy(ship, s.numpy(), a.numpy(), repeats),
+    }
+
+
+def bench_numpy(ship: CyberShip2, s: np.ndarray, a: np.ndarray, repeats: int) -> dict:
+    """The SQP's numpy calls: compiled kernels against the vectorised reference."""
+    w = np.random.default_rng(1).standard_normal(s.shape)
+    got, ref = ship.step_derivatives_np(s, a, DT, w), ship._step_derivatives_np_reference(s, a, DT, w)
+    return {
+        "ms": {
+            "step_np": time_ms(lambda: ship.step_np(s, a, DT), repeats),
+            "step_np_reference": time_ms(lambda: ship._step_np_reference(s, a, DT), repeats),
+            "step_derivatives_np_jacobian": time_ms(lambda: ship.step_derivatives_np(s, a, DT), repeats),
+            "step_derivatives_np_jacobian_reference": time_ms(
+                lambda: ship._step_derivatives_np_reference(s, a, DT), repeats),
+            "step_derivatives_np_hessian": time_ms(lambda: ship.step_derivatives_np(s, a, DT, w), repeats),
+            "step_derivatives_np_hessian_reference": time_ms(
+                lambda: ship._step_derivatives_np_reference(s, a, DT, w), repeats),
+        },
+        "max_abs_diff_kernel_vs_reference": {
+            "step": float(np.abs(ship.step_np(s, a, DT) - ship._step_np_reference(s, a, DT)).max()),
+            **{name: float(np.abs(g - r).max()) for name, g, r in zip(("next", "A", "B", "H"), got, ref)},
         },
     }
 

@@ -843,6 +843,35 @@ def test_numpy_path_equals_torch_path(eps):
 
 
 @pytest.mark.parametrize("eps", [0.0, 0.01])
+def test_compiled_kernels_equal_vectorised_reference(eps):
+    """The compiled row kernels of step_np / step_derivatives_np equal the vectorised numpy
+    code they replace, to rounding -- also at rest (u = v = r = 0: the |.| kinks), at large
+    multipliers, and for non-contiguous and broadcast inputs."""
+    ship = CyberShip2(abs_smoothing=eps)
+    s, a = random_states(60, seed=51).numpy(), random_thrust(60, seed=52).numpy()
+    s[:6, 3:] = 0.0
+    s[6:9, 5] = 0.0
+    w = 1e3 * np.random.default_rng(53).standard_normal((60, 6))
+    got = ship.step_derivatives_np(s, a, 0.5, w)
+    ref = ship._step_derivatives_np_reference(s, a, 0.5, w)
+    for g, r in zip(got, ref):
+        assert g.shape == r.shape
+        assert np.abs(g - r).max() <= 1e-12 * max(1.0, float(np.abs(r).max()))
+    got0 = ship.step_derivatives_np(s, a, 0.5)
+    assert got0[3] is None
+    for g, r in zip(got0[:3], ref[:3]):
+        assert np.abs(g - r).max() <= 1e-12 * max(1.0, float(np.abs(r).max()))
+    assert np.abs(ship.step_np(s, a, 0.5) - ship._step_np_reference(s, a, 0.5)).max() <= 1e-12
+    # a strided view, a broadcast thrust, a single row, a 3-d batch
+    sv, a1 = s[::2], a[0]
+    assert np.abs(ship.step_np(sv, a1, 0.5) - ship._step_np_reference(sv, a1, 0.5)).max() <= 1e-12
+    g3 = ship.step_derivatives_np(s.reshape(3, 20, 6), a.reshape(3, 20, 3), 0.5, w.reshape(3, 20, 6))
+    assert g3[1].shape == (3, 20, 6, 6) and g3[3].shape == (3, 20, 9, 9)
+    assert np.abs(g3[3].reshape(60, 9, 9) - ref[3]).max() <= 1e-12 * float(np.abs(ref[3]).max())
+    assert ship.step_np(s[0], a[0], 0.5).shape == (6,)
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.01])
 def test_step_hessian_equals_torch_func(eps):
     """The analytic second-order RK4 pass (the SQP's curvature) equals vmap(hessian(w^T step))."""
     ship = CyberShip2(abs_smoothing=eps)

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchship.vessel import _kernels
 from torchship.vessel.parameters import CyberShip2Params
 
 __all__ = ["CyberShip2", "CurrentField", "Current"]
@@ -140,6 +141,10 @@ class CyberShip2:
         # arrays of 60 rows, where an elementwise op costs ~0.7 us against torch's ~3.5 us
         self._np = {"mass_inv": self.mass_inv.numpy(), "accel_per_thrust": self._accel_per_thrust.numpy()}
         self._np_allocation_T = self.allocation.numpy().T
+        # the same constants for the compiled row kernels of step_np / step_derivatives_np
+        self._kernel_constants = _kernels.pack_constants(
+            p, self.abs_smoothing, self._np["mass_inv"], self._np["accel_per_thrust"]
+        )
 
     def __repr__(self) -> str:
         return f"CyberShip2({self.params!r}, abs_smoothing={self.abs_smoothing})"
@@ -435,20 +440,51 @@ class CyberShip2:
         self, state: np.ndarray, thrust: np.ndarray, dt: float, weights: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         """:meth:`step_derivatives` (and :meth:`step_jacobian` when ``weights`` is None) on
-        numpy float64 arrays [n, 6], [n, 3]: no validation, no autograd -- the SQP's inner
-        loop, where torch's per-operation overhead on 60-row tensors dominated (measured)."""
-        tau = thrust @ self._np_allocation_T
-        nxt, T, H = self._rk4_derivatives(state, tau, np.ones(3), dt, None, weights)
-        return nxt, T[..., :6], T[..., 6:], H
+        numpy float64 arrays [n, 6], [n, 3] (and weights [n, 6]): no validation, no autograd --
+        the SQP's inner loop.  A compiled kernel over the rows
+        (:mod:`torchship.vessel._kernels`) runs the formulas of :meth:`_rk4_derivatives`,
+        which stays the reference; A [n, 6, 6] and B [n, 6, 3] are contiguous arrays."""
+        batch = np.broadcast_shapes(np.shape(state)[:-1], np.shape(thrust)[:-1])
+        s2, tau2 = self._rows(state, thrust)
+        want = weights is not None
+        w2 = _NO_WEIGHTS
+        if want:
+            w2 = np.ascontiguousarray(np.broadcast_to(np.asarray(weights, dtype=float), (*batch, 6)).reshape(-1, 6))
+        nxt, A, B, H = _kernels.rk4_derivative_rows(s2, tau2, float(dt), self._kernel_constants, w2, want)
+        return (nxt.reshape(*batch, 6), A.reshape(*batch, 6, 6), B.reshape(*batch, 6, 3),
+                H.reshape(*batch, 9, 9) if want else None)
 
     def step_np(self, state: np.ndarray, thrust: np.ndarray, dt: float) -> np.ndarray:
-        """One RK4 step of the no-current, no-wind model on numpy arrays (unvalidated)."""
+        """One RK4 step of the no-current, no-wind model on numpy arrays [..., 6], [..., 3]
+        (unvalidated; a compiled kernel over the rows, equal to :meth:`_step_np_reference`)."""
+        s2, tau2 = self._rows(state, thrust)
+        batch = np.broadcast_shapes(np.shape(state)[:-1], np.shape(thrust)[:-1])
+        return _kernels.rk4_step_rows(s2, tau2, float(dt), self._kernel_constants).reshape(*batch, 6)
+
+    def _rows(self, state: np.ndarray, thrust: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Broadcast (state, thrust) to C-contiguous float64 rows [n, 6] and tau = T a [n, 3]."""
+        state, thrust = np.asarray(state, dtype=float), np.asarray(thrust, dtype=float)
+        batch = np.broadcast_shapes(state.shape[:-1], thrust.shape[:-1])
+        s2 = np.ascontiguousarray(np.broadcast_to(state, (*batch, 6)).reshape(-1, 6))
+        tau2 = np.ascontiguousarray(np.broadcast_to(thrust, (*batch, 3)).reshape(-1, 3) @ self._np_allocation_T)
+        return s2, tau2
+
+    def _step_np_reference(self, state: np.ndarray, thrust: np.ndarray, dt: float) -> np.ndarray:
+        """:meth:`step_np` in vectorised numpy (the reference of the compiled kernel)."""
         tau = thrust @ self._np_allocation_T
         k1, _ = self._f_and_A(state, tau, jac=False)
         k2, _ = self._f_and_A(state + 0.5 * dt * k1, tau, jac=False)
         k3, _ = self._f_and_A(state + 0.5 * dt * k2, tau, jac=False)
         k4, _ = self._f_and_A(state + dt * k3, tau, jac=False)
         return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def _step_derivatives_np_reference(
+        self, state: np.ndarray, thrust: np.ndarray, dt: float, weights: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`step_derivatives_np` in vectorised numpy (the reference of the compiled kernel)."""
+        tau = thrust @ self._np_allocation_T
+        nxt, T, H = self._rk4_derivatives(state, tau, np.ones(3), dt, None, weights)
+        return nxt, T[..., :6], T[..., 6:], H
 
     def _rk4_derivatives(
         self, state: Tensor, tau: Tensor, mask: Tensor, h: float, T: Tensor | None, weights: Tensor | None = None
@@ -530,6 +566,9 @@ class CyberShip2:
         """0.5 nu^T (M_RB + M_A) nu  [...]: with no current, d/dt = nu^T (tau - D(nu) nu)."""
         nu = _as_tensor(state, "state", 6)[..., 3:]
         return 0.5 * ((nu @ self.mass_matrix) * nu).sum(-1)
+
+
+_NO_WEIGHTS = np.zeros((1, 6))  # the kernel's weights argument when no Hessian is wanted (one type)
 
 
 def _broadcast(state: Tensor, thrust: Tensor) -> tuple[Tensor, Tensor]:
