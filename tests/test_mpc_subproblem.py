@@ -3,6 +3,7 @@
 import cvxpy as cp
 import numpy as np
 import pytest
+import scipy.sparse as sp
 import torch
 
 from torchship.mpc.subproblem import ConvexSubproblem
@@ -102,3 +103,123 @@ def test_bad_options():
         ConvexSubproblem(tree, 0, A_MIN, A_MAX, solver="gurobi")
     with pytest.raises(ValueError, match="tol"):
         ConvexSubproblem(tree, 0, A_MIN, A_MAX, tol=1.0)
+
+
+# =========================================================================== direct data map
+def _random_call(sub: ConvexSubproblem, seed: int):
+    """Random values of every parameter (right signs), random curvature blocks and diagonal."""
+    rng = np.random.default_rng(seed)
+    vals = {}
+    for name, p in sub.params.items():
+        v = rng.standard_normal(p.shape)
+        vals[name] = np.abs(v) if name in ("W", "Wu", "omega") else v
+    H = rng.standard_normal((sub.nd, 9, 9))
+    return vals, H + H.transpose(0, 2, 1), rng.standard_normal((sub.nx, 2))
+
+
+def _cvxpy_canonical(sub: ConvexSubproblem, vals):
+    """cvxpy's own canonical data through apply_parameters: (P full, q, A_eq, b, G, h) with
+    A x + b in K split into A_eq x = b and G x <= h."""
+    prog = sub._prog
+    P, q, _, A, b = prog.apply_parameters({sub.params[k].id: v for k, v in vals.items()}, quad_obj=True)
+    A = sp.csr_matrix(A)
+    return sp.csr_matrix(P), q, A[: sub.n_eq], -b[: sub.n_eq], -A[sub.n_eq :], b[sub.n_eq :]
+
+
+def _scatter_blocks(sub: ConvexSubproblem, H, D) -> np.ndarray:
+    """0.5 z^T K z of the curvature blocks and the position diagonal as a dense symmetric K."""
+    K = np.zeros((sub.n_var, sub.n_var))
+    cols9 = np.concatenate((sub._xcol[sub.prev], sub._ucol[sub.node_of_row]), axis=1)
+    for row in range(sub.nd):
+        K[np.ix_(cols9[row], cols9[row])] += H[row]
+    for i in range(2):
+        K[sub._xcol[:, i], sub._xcol[:, i]] += D[:, i]
+    return K
+
+
+@pytest.mark.parametrize("fix", [False, True])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_direct_data_equals_cvxpy_canonical_data(fix, seed):
+    """The direct map (one compiled product from the structured values) writes exactly cvxpy's
+    canonical data (apply_parameters) plus the curvature blocks, and the reference path's."""
+    tree = ScenarioTree(3, 1, 6)
+    dead = np.zeros((tree.num_nodes, 3), dtype=bool)
+    dead[-1, 1] = True
+    sub = ConvexSubproblem(tree, 2, A_MIN, A_MAX, fix_first_input=fix, dead_inputs=dead)
+    vals, H, D = _random_call(sub, seed)
+    d = sub.canonical
+    d.fill(vals, H, D)
+    n = sub.n_var
+    P = sp.csc_matrix((d.P_data, d.P_indices, d.P_indptr), shape=(n, n)).toarray()
+    A = sp.csc_matrix((d.A_data, d.A_indices, d.A_indptr), shape=d.A_shape).toarray()
+    G = sp.csc_matrix((d.G_data, d.G_indices, d.G_indptr), shape=d.G_shape).toarray()
+    Pc, qc, Ac, bc, Gc, hc = _cvxpy_canonical(sub, vals)
+    Pfull = Pc.toarray() + _scatter_blocks(sub, H, D)
+    tol = 1e-14 * max(1.0, np.abs(Pfull).max())
+    assert np.abs(P - np.triu(Pfull)).max() <= tol
+    assert np.abs(np.tril(P, -1)).max() == 0.0  # upper triangle only
+    for got, ref in ((d.q, qc), (A, Ac.toarray()), (d.b, bc), (G, Gc.toarray()), (d.h, hc)):
+        assert got.shape == ref.shape
+        assert np.abs(got - ref).max() <= 1e-14 * max(1.0, np.abs(ref).max())
+    # and the reference path (cvxpy's product, same patterns) entry by entry
+    Pr, qr, Ar, br, Gr, hr = sub.reference_data(vals, H, D)
+    assert np.array_equal(Pr.indices, d.P_indices) and np.array_equal(Ar.indices, d.A_indices)
+    assert np.array_equal(Gr.indptr, d.G_indptr)
+    for got, ref in ((d.P_data, Pr.data), (d.q, qr), (d.A_data, Ar.data), (d.b, br), (d.G_data, Gr.data), (d.h, hr)):
+        assert np.abs(got - ref).max() <= 1e-14 * max(1.0, np.abs(ref).max())
+    # no curvature: the blocks' entries are zeros of the pattern
+    d.fill(vals, None, None)
+    assert np.abs(sp.csc_matrix((d.P_data, d.P_indices, d.P_indptr), shape=(n, n)).toarray()
+                  - np.triu(Pc.toarray())).max() <= 1e-14 * max(1.0, np.abs(Pc).max())
+
+
+def test_direct_data_feeds_the_backends_matrices(sub):
+    """The backends' matrices are views of the map's buffer: a fill is all an update needs."""
+    P, A, G = sub.canonical.matrices()
+    vals, H, D = _random_call(sub, 3)
+    sub.canonical.fill(vals, H, D)
+    Pr, _, Ar, _, Gr, _ = sub.reference_data(vals, H, D)
+    assert np.abs(P.data - Pr.data).max() <= 1e-13 * np.abs(Pr.data).max()
+    assert np.abs(A.toarray() - Ar.toarray()).max() <= 1e-14 * np.abs(Ar.data).max()
+    assert np.abs(G.toarray() - Gr.toarray()).max() <= 1e-14 * max(1.0, np.abs(Gr.data).max())
+
+
+def test_direct_data_rejects_wrong_values(sub):
+    vals, H, D = _random_call(sub, 4)
+    with pytest.raises(ValueError, match="exactly the parameters"):
+        sub.canonical.fill({k: v for k, v in vals.items() if k != "qx"}, H, D)
+    with pytest.raises(ValueError, match="exactly the parameters"):
+        sub.canonical.fill({**vals, "a": np.zeros(3)}, H, D)
+    with pytest.raises(ValueError, match="values\\['c'\\] must have shape"):
+        sub.canonical.fill({**vals, "c": np.zeros((3, 6))}, H, D)
+    with pytest.raises(ValueError, match="hessian"):
+        sub.canonical.fill(vals, H[:-1], D)
+
+
+@pytest.mark.parametrize("solver", ["piqp", "clarabel"])
+def test_backends_solve_the_reference_data(sub, solver):
+    """Each backend's solution equals a fresh solve of the reference path's data with the
+    solver called directly (PIQP: bit for bit; the same data and set-up)."""
+    vals = _values(sub, seed=5)
+    H = np.zeros((sub.nd, 9, 9))
+    H[:, 6:, 6:] = 0.1 * np.eye(3)
+    mine = ConvexSubproblem(sub.tree, 2, A_MIN, A_MAX, solver=solver)
+    got = mine.solve(vals, H)
+    assert got.status == "solved"
+    P, q, A, b, G, h = mine.reference_data(vals, H)
+    if solver == "piqp":
+        import piqp
+
+        ref = piqp.SparseSolver()
+        ref.settings.check_duality_gap, ref.settings.verbose, ref.settings.max_iter = True, False, mine.max_iter
+        ref.setup(P=P, c=q, A=A, b=b, G=G, h_u=h, x_l=mine._lb, x_u=mine._ub)
+        s = ref.settings
+        s.eps_abs = s.eps_rel = s.eps_duality_gap_abs = s.eps_duality_gap_rel = mine.tol
+        ref.solve()
+        x = np.asarray(ref.result.x)
+        assert np.array_equal(got.X, x[mine._xcol]) and np.array_equal(got.U, x[mine._ucol])
+        assert np.array_equal(got.lam_dyn, np.asarray(ref.result.y)[mine._dyn_rows])
+    else:
+        # against PIQP's solution of the same QP
+        other = ConvexSubproblem(sub.tree, 2, A_MIN, A_MAX, solver="piqp").solve(vals, H)
+        assert np.abs(got.X - other.X).max() < 1e-6 and np.abs(got.lam_dyn - other.lam_dyn).max() < 1e-5

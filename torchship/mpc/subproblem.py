@@ -12,11 +12,22 @@ con-si2i by the linearisation of the concave h (an inner approximation), giving 
     a_{min} \le U \le a_{max}\ [,\ u_0 = a]
 
 over the input *nodes* U of the tree (non-anticipativity by construction).  Every number is a
-cvxpy Parameter and the problem is DPP (``is_dcp(dpp=True)``): it is canonicalised once; each
-solve maps the stacked parameter vector to solver data with cvxpy's one sparse product
-(``ParamConeProg.apply_parameters``, as cvxpylayers does) and calls the solver directly,
-re-using its symbolic factorisation (fixed sparsity, ``keep_zeros``).  cvxpy's ``solve()`` is
-never called on the hot path.
+cvxpy Parameter and the problem is DPP (``is_dcp(dpp=True)``): it is canonicalised once, and the
+cvxpy problem is the one definition of the QP.  Its canonical data are affine in the parameters,
+
+.. math::
+
+    \mathrm{vec}(P, q, A, b, G, h) = T\, [\,v;\ \mathrm{vec}\,H;\ \mathrm{vec}\,D;\ 1\,],
+
+with v the parameter values, H the curvature blocks and D the position diagonal (which cvxpy
+cannot express in DPP form, see :meth:`ConvexSubproblem._build_hessian_pattern`).  At
+construction :class:`CanonicalData` reads T off cvxpy's own maps (``reduced_mat`` of A and P,
+``q``, the slicing of ``apply_parameters``), composed once with the permutation from the
+parameters' C-order values to cvxpy's Fortran-order parameter vector and the scatter of H and D
+into P's fixed upper-triangular pattern.  A solve copies the values into one vector and runs
+one compiled sparse product into the solver's fixed data arrays: no cvxpy call, no parameter
+vector, no scipy matrix is built.  The solver (:mod:`torchship.mpc.backends`) re-uses its
+symbolic factorisation (fixed sparsity).  cvxpy's ``solve()`` is never called on the hot path.
 
 Weights of the quadratic terms are written as ``multiply(W, square(X))`` rather than
 ``multiply(W, square(X - X_ref))``: the latter multiplies two parameter-dependent terms and is
@@ -35,10 +46,11 @@ from dataclasses import dataclass, field
 import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 
 from torchship.mpc.tree import ScenarioTree
 
-__all__ = ["ConvexSubproblem", "QPResult", "SOLVERS"]
+__all__ = ["CanonicalData", "ConvexSubproblem", "QPResult", "SOLVERS"]
 
 SOLVERS = ("piqp", "clarabel")
 
@@ -193,7 +205,10 @@ class ConvexSubproblem:
         self._fix_rows = rows[fix.id] if fix is not None else None
         self._build_data_maps()
         self._build_hessian_pattern()
-        self._solver_obj = None
+        self.canonical = CanonicalData(self)
+        from torchship.mpc.backends import make_backend  # the backends import this module
+
+        self.backend = make_backend(solver, self, self.max_iter)
 
     def _build_data_maps(self) -> None:
         """Positions of every solver-data entry in cvxpy's flat problem-data vector.
@@ -222,6 +237,8 @@ class ConvexSubproblem:
         self._lb = prog.lower_bounds if prog.lower_bounds is not None else np.full(self.n_var, -np.inf)
         self._ub = prog.upper_bounds if prog.upper_bounds is not None else np.full(self.n_var, np.inf)
 
+    # The reference path: cvxpy's own product per solve (what CanonicalData replaces; the tests
+    # hold the two equal).
     def _param_vector(self, values: dict[str, np.ndarray]) -> np.ndarray:
         prog = self._prog
         vec = np.zeros(prog.total_param_size + 1)
@@ -288,9 +305,17 @@ class ConvexSubproblem:
             data += np.bincount(self._P_posb[self._P_keepb], weights=extra[self._P_keepb], minlength=self._P_size)
         return sp.csc_matrix((data, self._P_indices, self._P_indptr), shape=(self.n_var, self.n_var))
 
+    def reference_data(
+        self, values: dict[str, np.ndarray], hessian: np.ndarray | None = None, pos_diag: np.ndarray | None = None
+    ) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray]:
+        """(P upper, q, A, b, G, h) through cvxpy's parameter vector and sparse product: the
+        reference of :class:`CanonicalData` (same patterns), not used on the hot path."""
+        P_data, q, A, b, F, g = self._problem_data(values)
+        return self._assemble_P(P_data, hessian, pos_diag), q, A, b, F, g
+
     def reset(self) -> None:
-        """Drop the solver object: the next solve sets it up afresh."""
-        self._solver_obj = None
+        """Drop the solver's state: the next solve sets it up afresh."""
+        self.backend.reset()
 
     def _fill_defaults(self) -> None:
         # get_problem_data needs values; any with the right signs will do.
@@ -330,18 +355,15 @@ class ConvexSubproblem:
         [M*(N+1), 2]: a diagonal on every state row's (x, y), both added to the cost as
         0.5 z^T H z (the linear terms that centre them are the caller's, in ``qx``/``qu``).
         """
-        P_data, q, A, b, F, g = self._problem_data(values)
-        Pm = self._assemble_P(P_data, hessian, pos_diag)
-        lb, ub = self._lb, self._ub
         tol = self.tol if tol is None else max(float(tol), self.tol)
-        t0 = time.perf_counter()
-        if self.solver == "piqp":
-            x, y, zu, zb_lo, zb_hi, status, iters = self._solve_piqp(Pm, q, A, b, F, g, lb, ub, tol)
-        else:
-            x, y, zu, zb_lo, zb_hi, status, iters = self._solve_clarabel(Pm, q, A, b, F, g, lb, ub, tol)
-        elapsed = time.perf_counter() - t0
-        zb_lo = np.nan_to_num(zb_lo, nan=0.0, posinf=0.0, neginf=0.0)
-        zb_hi = np.nan_to_num(zb_hi, nan=0.0, posinf=0.0, neginf=0.0)
+        return self.backend.solve(values, hessian, pos_diag, tol)
+
+    def result(self, sol, solve_time: float) -> QPResult:
+        """The :class:`QPResult` of a canonical solution (a ``backends.CanonicalSolution``)."""
+        x, y, zu = sol.x, sol.y, sol.z
+        # an infinite bound's multiplier may come back inf or nan: it is 0
+        zb_lo = np.nan_to_num(sol.z_lo, nan=0.0, posinf=0.0, neginf=0.0)
+        zb_hi = np.nan_to_num(sol.z_hi, nan=0.0, posinf=0.0, neginf=0.0)
         return QPResult(
             X=x[self._xcol],
             U=x[self._ucol],
@@ -353,56 +375,130 @@ class ConvexSubproblem:
             zeta=zb_lo[self._scol],
             z_lo=zb_lo[self._ucol],
             z_hi=zb_hi[self._ucol],
-            status=status,
-            iterations=iters,
-            solve_time=elapsed,
+            status=sol.status,
+            iterations=sol.iterations,
+            solve_time=solve_time,
         )
 
-    def _solve_piqp(self, Pm, q, A, b, F, g, lb, ub, tol):
-        import piqp
 
-        solver = self._solver_obj
-        if solver is None:
-            solver = piqp.SparseSolver()
-            s = solver.settings
-            # the duality gap too: an interior input 1e-2 from its bound kept a 1e-5 multiplier
-            s.check_duality_gap = True
-            s.max_iter = self.max_iter
-            s.verbose = False
-            solver.setup(P=Pm, c=q, A=A, b=b, G=F, h_u=g, x_l=lb, x_u=ub)
-            self._solver_obj = solver
-        else:
-            solver.update(P=Pm, c=q, A=A, b=b, G=F, h_u=g, x_l=lb, x_u=ub)
-        s = solver.settings
-        s.eps_abs = s.eps_rel = s.eps_duality_gap_abs = s.eps_duality_gap_rel = tol
-        status = solver.solve()
-        r = solver.result
-        name = getattr(status, "name", str(status))
-        ok = "solved" if name == "PIQP_SOLVED" else name
-        zu = np.asarray(r.z_u) if hasattr(r, "z_u") else np.asarray(r.z)
-        return (np.asarray(r.x), np.asarray(r.y), zu, np.asarray(r.z_bl), np.asarray(r.z_bu), ok, int(r.info.iter))
+@njit(cache=True)
+def _csr_matvec(indptr, indices, coef, x, out):
+    """out = T x for T in CSR (indptr, indices, coef)."""
+    for i in range(out.shape[0]):
+        acc = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            acc += coef[k] * x[indices[k]]
+        out[i] = acc
 
-    def _solve_clarabel(self, Pm, q, A, b, F, g, lb, ub, tol):
-        import clarabel
 
+class CanonicalData:
+    r"""The direct map from a subproblem's structured arguments to its canonical QP data.
+
+    ``fill(values, hessian, pos_diag)`` writes, in cvxpy's variable and constraint order,
+
+    - ``P_data``: the upper-triangular P in the fixed CSC pattern (``P_indices``,
+      ``P_indptr``): cvxpy's P plus the curvature blocks and the position diagonal;
+    - ``q`` [n]; ``A_data`` (pattern ``A_indices``, ``A_indptr``), ``b`` [n_eq] of A x = b;
+    - ``G_data`` (pattern ``G_indices``, ``G_indptr``), ``h`` [n_ineq] of G x <= h;
+
+    all views of one buffer, overwritten by each fill.  ``x_lb``, ``x_ub`` (constant) are the
+    variable bounds.  The map is the fixed sparse matrix T of the module docstring, derived
+    once from cvxpy's canonicalisation; a fill is one copy of the values into the source
+    vector [v; vec H; vec D; 1] (C order) and one compiled product T @ source.
+    """
+
+    def __init__(self, sub: ConvexSubproblem) -> None:
+        prog = sub._prog
+        self.n_var, self.n_eq, self.n_ineq = sub.n_var, sub.n_eq, sub.n_ineq
+        self.x_lb, self.x_ub = np.asarray(sub._lb, dtype=float), np.asarray(sub._ub, dtype=float)
+        # ---- the source vector: each parameter's value in C order, H, D, the constant 1
+        slots, off = [], 0
+        vec_to_src = np.empty(prog.total_param_size + 1, dtype=np.int64)  # cvxpy column -> source
+        for name, p in sub.params.items():
+            size = int(p.size)
+            c_index = off + np.arange(size).reshape(p.shape)  # element -> its C-order slot
+            col = prog.param_id_to_col[p.id]
+            vec_to_src[col : col + size] = c_index.ravel(order="F")  # cvxpy stacks Fortran order
+            slots.append((name, slice(off, off + size), size, tuple(p.shape)))
+            off += size
+        self._slots = tuple(slots)
+        self._names = frozenset(sub.params)
+        self._hess = slice(off, off + sub._n_block)
+        off += sub._n_block
+        self._pos = slice(off, off + 2 * sub.nx)
+        off += 2 * sub.nx
+        vec_to_src[-1] = off  # the constant column
+        n_src = off + 1
+        self._src = np.zeros(n_src)
+        self._src[-1] = 1.0
+
+        def to_src(R) -> sp.csr_matrix:
+            R = sp.coo_matrix(R)
+            return sp.csr_matrix((R.data, (R.row, vec_to_src[R.col])), shape=(R.shape[0], n_src))
+
+        RA = to_src(prog.reduced_A.reduced_mat)  # rows: cvxpy's flat A-and-offset data
+        RP = to_src(prog.reduced_P.reduced_mat)  # rows: cvxpy's (full, symmetric) P data
+        Rq = to_src(prog.q)[: self.n_var]  # the last row is the objective's constant
+        # P: cvxpy's upper-triangle entries and H, D scattered into the union pattern
+        size = sub._P_size
+        k0 = np.flatnonzero(sub._P_keep0)
+        Q0 = sp.csr_matrix((np.ones(len(k0)), (sub._P_pos0[k0], k0)), shape=(size, RP.shape[0]))
+        kb = np.flatnonzero(sub._P_keepb)
+        TP = Q0 @ RP + sp.csr_matrix(
+            (np.ones(len(kb)), (sub._P_posb[kb], self._hess.start + kb)), shape=(size, n_src)
+        )  # kb < n_block: H; beyond: D (the slots follow each other)
+        # b = -offset of the equality rows, h = offset of the inequality rows (cvxpy: A x + b in K)
+        bg = sub._bg_src
+        has = bg >= 0
+        Tbg = sp.csr_matrix(
+            (np.ones(int(has.sum())), (np.flatnonzero(has), bg[has])), shape=(len(bg), RA.shape[0])
+        ) @ RA
+        T = sp.vstack([TP, Rq, RA[sub._A_src], -Tbg[: self.n_eq], -RA[sub._F_src], Tbg[self.n_eq :]], format="csr")
+        T.sum_duplicates()
+        T.eliminate_zeros()
+        T.sort_indices()
+        self._T = (T.indptr.astype(np.int64), T.indices.astype(np.int64), T.data.astype(float))
+        self._out = np.zeros(T.shape[0])
+        # ---- views of the output buffer
+        cuts = np.cumsum([0, size, self.n_var, len(sub._A_src), self.n_eq, len(sub._F_src), self.n_ineq])
+        self.P_data, self.q, self.A_data, self.b, self.G_data, self.h = (
+            self._out[a:b] for a, b in zip(cuts[:-1], cuts[1:])
+        )
+        self.P_indices, self.P_indptr = sub._P_indices, sub._P_indptr
+        self.A_indices, self.A_indptr, self.A_shape = sub._A_pat
+        self.G_indices, self.G_indptr, self.G_shape = sub._F_pat
+
+    def fill(self, values: dict[str, np.ndarray], hessian: np.ndarray | None, pos_diag: np.ndarray | None) -> None:
+        """Write the canonical data at ``values`` (every parameter of the subproblem, by name,
+        in its shape), ``hessian`` [M*N, 9, 9] and ``pos_diag`` [M*(N+1), 2] (None: zeros)."""
+        src = self._src
+        if len(values) != len(self._slots) or not self._names.issuperset(values):
+            raise ValueError(f"values must give exactly the parameters {sorted(self._names)}, got {sorted(values)}")
+        for name, sl, size, shape in self._slots:
+            v = np.asarray(values[name], dtype=float)
+            if v.size != size:
+                raise ValueError(f"values[{name!r}] must have shape {shape}, got {v.shape}")
+            src[sl] = v.reshape(-1)
+        for sl, extra in ((self._hess, hessian), (self._pos, pos_diag)):
+            if extra is None:
+                src[sl] = 0.0
+            elif extra.size != sl.stop - sl.start:
+                raise ValueError(f"hessian / pos_diag of {extra.size} entries where {sl.stop - sl.start} are needed")
+            else:
+                src[sl] = extra.reshape(-1)
+        _csr_matvec(*self._T, src, self._out)
+
+    def matrices(self) -> tuple[sp.csc_matrix, sp.csc_matrix, sp.csc_matrix]:
+        """(P upper, A, G) as scipy CSC matrices whose data *are* this map's buffer views: built
+        once by a backend, they hold the data of the latest fill."""
         n = self.n_var
-        eye = sp.identity(n, format="csc")
-        lo_idx = np.flatnonzero(np.isfinite(lb)) if lb is not None else np.zeros(0, int)
-        hi_idx = np.flatnonzero(np.isfinite(ub)) if ub is not None else np.zeros(0, int)
-        Acl = sp.vstack([A, F, -eye[lo_idx], eye[hi_idx]], format="csc")
-        bcl = np.concatenate([b, g, -lb[lo_idx] if lb is not None else [], ub[hi_idx] if ub is not None else []])
-        cones = [clarabel.ZeroConeT(A.shape[0]), clarabel.NonnegativeConeT(F.shape[0] + len(lo_idx) + len(hi_idx))]
-        s = clarabel.DefaultSettings()
-        s.verbose = False
-        s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = s.tol_ktratio = tol
-        s.max_iter = self.max_iter
-        solver = clarabel.DefaultSolver(Pm, q, Acl, bcl, cones, s)
-        sol = solver.solve()
-        z = np.asarray(sol.z)
-        m0, m1 = A.shape[0], A.shape[0] + F.shape[0]
-        zb_lo, zb_hi = np.zeros(n), np.zeros(n)
-        zb_lo[lo_idx] = z[m1 : m1 + len(lo_idx)]
-        zb_hi[hi_idx] = z[m1 + len(lo_idx) :]
-        status = str(sol.status)
-        ok = "solved" if status == "Solved" else status
-        return np.asarray(sol.x), z[:m0], z[m0:m1], zb_lo, zb_hi, ok, int(sol.iterations)
+        mats = (
+            sp.csc_matrix((self.P_data, self.P_indices, self.P_indptr), shape=(n, n)),
+            sp.csc_matrix((self.A_data, self.A_indices, self.A_indptr), shape=self.A_shape),
+            sp.csc_matrix((self.G_data, self.G_indices, self.G_indptr), shape=self.G_shape),
+        )
+        for m, view in zip(mats, (self.P_data, self.A_data, self.G_data)):
+            m.data = view  # scipy's constructor copies a view; the attribute keeps it
+            if not np.shares_memory(m.data, view):  # pragma: no cover - a scipy that copies on assignment
+                raise RuntimeError("scipy copied the data of a canonical matrix; the backend would not see updates")
+        return mats
