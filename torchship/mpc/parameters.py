@@ -104,34 +104,54 @@ class QuadraticTerminalCost(TerminalCost):
         V, g, H = self.model_np(x.detach().numpy())
         return torch.from_numpy(V), torch.from_numpy(g), torch.from_numpy(H)
 
-    def _np_terms(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        w = self.weights.detach().numpy()
-        c = self.distance_weights.detach().numpy()
-        e = x - self.x_ref.numpy()
-        rho = np.sqrt((e[:, :2] * e[:, :2]).sum(-1) + self.smoothing**2)
-        V = (w * e * e).sum(-1) + c * (rho - self.smoothing)
-        return V, w, c, e, rho
+    def numpy_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(weights [M, 6], distance_weights [M], x_ref [6], smoothing) as numpy, detached:
+        the arguments of :func:`quadratic_terminal_np` / :func:`quadratic_terminal_model_np`
+        (a solver takes them once per solve; theta is fixed within one)."""
+        return (self.weights.detach().numpy(), self.distance_weights.detach().numpy(), self.x_ref.numpy(),
+                self.smoothing)
 
     def value_np(self, x: np.ndarray) -> np.ndarray:
         """V [M] at x [M, 6] (numpy; the SQP's merit function needs only this)."""
-        return self._np_terms(x)[0]
+        return quadratic_terminal_np(x, *self.numpy_arrays())
 
     def model_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) in closed form (numpy): the SQP's model."""
-        V, w, c, e, rho = self._np_terms(x)
-        ep = e[:, :2]
-        g = 2.0 * w * e
-        g[:, :2] += (c / rho)[:, None] * ep
-        H = np.einsum("ki,ij->kij", 2.0 * w, np.eye(6))
-        # the smoothed norm's Hessian c/rho (I - e e^T / rho^2): PSD, rank 2
-        outer = ep[:, :, None] * ep[:, None, :] / (rho * rho)[:, None, None]
-        H[:, :2, :2] += (c / rho)[:, None, None] * (np.eye(2) - outer)
-        return V, g, H
+        return quadratic_terminal_model_np(x, *self.numpy_arrays())
 
     @property
     def is_quadratic(self) -> bool:
         """No distance term: V^f is exactly its quadratic model (a diagonal Hessian)."""
         return not bool((self.distance_weights.detach() != 0).any())
+
+
+def quadratic_terminal_np(x: np.ndarray, w: np.ndarray, c: np.ndarray, x_ref: np.ndarray, eps: float) -> np.ndarray:
+    """:class:`QuadraticTerminalCost` V [M] at x [M, 6] from its :meth:`~QuadraticTerminalCost.numpy_arrays`."""
+    e = x - x_ref
+    rho = np.sqrt((e[:, :2] * e[:, :2]).sum(-1) + eps**2)
+    return (w * e * e).sum(-1) + c * (rho - eps)
+
+
+def quadratic_terminal_model_np(
+    x: np.ndarray, w: np.ndarray, c: np.ndarray, x_ref: np.ndarray, eps: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) of :class:`QuadraticTerminalCost` in closed form."""
+    e = x - x_ref
+    rho = np.sqrt((e[:, :2] * e[:, :2]).sum(-1) + eps**2)
+    V = (w * e * e).sum(-1) + c * (rho - eps)
+    ep = e[:, :2]
+    g = 2.0 * w * e
+    g[:, :2] += (c / rho)[:, None] * ep
+    H = np.zeros((x.shape[0], 6, 6))
+    H[:, _DIAG6, _DIAG6] = 2.0 * w
+    # the smoothed norm's Hessian c/rho (I - e e^T / rho^2): PSD, rank 2
+    outer = ep[:, :, None] * ep[:, None, :] / (rho * rho)[:, None, None]
+    H[:, :2, :2] += (c / rho)[:, None, None] * (_EYE2 - outer)
+    return V, g, H
+
+
+_DIAG6 = np.arange(6)
+_EYE2 = np.eye(2)
 
 
 class NeuralTerminalCost(TerminalCost):

@@ -37,8 +37,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from numba import njit
 
-from torchship.mpc.parameters import QuadraticTerminalCost
+from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal_model_np, quadratic_terminal_np
 from torchship.mpc.subproblem import ConvexSubproblem, QPResult
 
 __all__ = ["SCPResult", "SCPSettings", "Iterate", "run_scp"]
@@ -127,6 +128,51 @@ def _rowwise(Mat: Array, v: Array) -> Array:
     return np.einsum("nij,nj->ni", Mat, v)
 
 
+# Compiled helpers of the ~60-row arrays: a numpy call on them costs a few microseconds of
+# dispatch each, which summed to most of an iteration's non-QP time (measured).
+@njit(cache=True)
+def _rowwise_t(Mat: Array, v: Array) -> Array:
+    """[n, a, b]^T @ [n, a] -> [n, b] (each row's transposed matrix times its vector)."""
+    n, a, b = Mat.shape
+    out = np.zeros((n, b))
+    for r in range(n):
+        for i in range(a):
+            vi = v[r, i]
+            for j in range(b):
+                out[r, j] += Mat[r, i, j] * vi
+    return out
+
+
+@njit(cache=True)
+def _sum_to_nodes(node_of_row: Array, v: Array, num_nodes: int) -> Array:
+    """sum of the rows v [nd, k] sharing an input node -> [num_nodes, k], in row order (as the
+    sparse node-sum product adds them)."""
+    out = np.zeros((num_nodes, v.shape[1]))
+    for r in range(v.shape[0]):
+        for j in range(v.shape[1]):
+            out[node_of_row[r], j] += v[r, j]
+    return out
+
+
+@njit(cache=True)
+def _abs_max(v: Array) -> float:
+    m = 0.0
+    for x in v:
+        a = abs(x)
+        if a > m or a != a:  # nan propagates, as numpy's max does
+            m = a
+    return m
+
+
+@njit(cache=True)
+def _pos_max(v: Array) -> float:
+    m = 0.0
+    for x in v:
+        if x > m or x != x:
+            m = x
+    return m
+
+
 class SCPProblem:
     """The NLP data the SCP needs, as numpy arrays: model, costs, obstacles, tree layout.
 
@@ -175,7 +221,12 @@ class SCPProblem:
         self._vf_closed = terminal if type(terminal) is QuadraticTerminalCost else None
         quadratic = self._vf_closed is not None and terminal.is_quadratic
         self._vf_weights = terminal.weights.detach().numpy() if quadratic else None
+        #: the closed form's arrays, taken once: theta is fixed within a solve
+        self._vf_arrays = self._vf_closed.numpy_arrays() if self._vf_closed is not None else None
+        if quadratic:  # the pure quadratic's factor |Lt dx|^2 = gamma^N/2 dx^T H dx is constant
+            self._Lt_quadratic = np.einsum("ki,ij->kij", np.sqrt(self.gamma_N * self._vf_weights), np.eye(6))
         self.ones_prev = np.ones((len(sub.prev), 6))
+        self._num_nodes = int(sub.nn)
 
     # ---------------------------------------------------------------- model pieces
     def step(self, x: Array, thrust: Array) -> Array:
@@ -195,14 +246,14 @@ class SCPProblem:
 
     def terminal(self, XN: Array) -> tuple[Array, Array, Array]:
         """(V^f [M], dV^f/dx [M, 6], d2V^f/dx2 [M, 6, 6]) at the terminal states XN [M, 6]."""
-        if self._vf_closed is not None:
-            return self._vf_closed.model_np(XN)
+        if self._vf_arrays is not None:
+            return quadratic_terminal_model_np(XN, *self._vf_arrays)
         V, g, H = self.mpc.theta.terminal_cost.quadratic_model(torch.from_numpy(XN))
         return V.numpy(), g.numpy(), H.numpy()
 
     def terminal_value(self, XN: Array) -> Array:
-        if self._vf_closed is not None:
-            return self._vf_closed.value_np(XN)
+        if self._vf_arrays is not None:
+            return quadratic_terminal_np(XN, *self._vf_arrays)
         with torch.no_grad():
             return self.mpc.theta.terminal_cost(torch.from_numpy(XN)).numpy()
 
@@ -224,15 +275,16 @@ class SCPProblem:
         if curvature:
             # sign: the Lagrangian has +lam^T (x_+ - F); d(u*mask)/du scales the thrust rows
             scale = np.concatenate((self.ones_prev, self.mask_row), axis=1)
-            H = -H * scale[:, :, None] * scale[:, None, :]
+            H *= scale[:, :, None]  # in place: the kernel's array is this call's own
+            H *= scale[:, None, :]
+            np.negative(H, out=H)
             pos_diag = self.obstacle_curvature(duals)
         B = B * self.mask_row[:, None, :]
         F = F + self.disturbance
         h, dh = self.obstacles(X[:, :2])
         Vf, dVf, d2Vf = self.terminal(X[sub.terminal])
         if self._vf_weights is not None:  # diagonal and PSD by the weights' sign
-            Hpsd = d2Vf
-            Lt = np.einsum("ki,ij->kij", np.sqrt(self.gamma_N * self._vf_weights), np.eye(6))
+            Hpsd, Lt = d2Vf, self._Lt_quadratic
         else:
             evals, evecs = np.linalg.eigh(0.5 * (d2Vf + d2Vf.transpose(0, 2, 1)))
             evals = np.maximum(evals, 0.0)
@@ -300,7 +352,7 @@ class SCPProblem:
         if hess is not None:  # centre 0.5 (z - z̄)^T H (z - z̄) at the guess
             Hz = _rowwise(hess, np.concatenate((Xp, Up), axis=1))
             qx[sub.prev] -= Hz[:, :6]  # each state row is the "prev" of one dynamics row
-            qu = qu - self.node_sum @ Hz[:, 6:]
+            qu = qu - _sum_to_nodes(self.node_of_row, Hz[:, 6:], self._num_nodes)
         values = {
             "A": lin.A.reshape(-1, 36), "B": lin.B.reshape(-1, 18), "c": c, "W": W, "qx": qx,
             "Wu": Wu, "qu": qu, "Lt": lin.Lt.reshape(-1, 6), "x0": x0,
@@ -332,10 +384,10 @@ class SCPProblem:
         gX = 2.0 * self.Wx * (X - self.x_ref)
         gX[sub.terminal] += self.gamma_N * lin.dVf
         gX[sub.next] += lam
-        gX[sub.prev] -= _rowwise(lin.A.transpose(0, 2, 1), lam)
+        gX[sub.prev] -= _rowwise_t(lin.A, lam)
         gX[:, :2] += (mu[..., None] * lin.dh).sum(1)
         gX[sub.first] = 0.0  # x_0 = s: its multiplier absorbs these rows
-        gU = 2.0 * self.Wu_node * U - self.node_sum @ _rowwise(lin.B.transpose(0, 2, 1), lam)
+        gU = 2.0 * self.Wu_node * U - _sum_to_nodes(self.node_of_row, _rowwise_t(lin.B, lam), self._num_nodes)
         gU += d.z_hi - d.z_lo
         if d.lam_a is not None:
             gU[0] += d.lam_a
@@ -363,7 +415,7 @@ class SCPProblem:
 
 def _max_norm(equal: list[Array], at_most_zero: list[Array]) -> float:
     """max(|e|) over ``equal`` and max(0, g) over ``at_most_zero`` (0 for empty arrays)."""
-    return max([float(np.abs(t).max(initial=0.0)) for t in equal] + [float(t.max(initial=0.0)) for t in at_most_zero])
+    return max([_abs_max(np.ravel(t)) for t in equal] + [_pos_max(np.ravel(t)) for t in at_most_zero])
 
 
 def run_scp(
