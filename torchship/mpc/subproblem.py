@@ -361,9 +361,10 @@ class ConvexSubproblem:
     def result(self, sol, solve_time: float) -> QPResult:
         """The :class:`QPResult` of a canonical solution (a ``backends.CanonicalSolution``)."""
         x, y, zu = sol.x, sol.y, sol.z
-        # an infinite bound's multiplier may come back inf or nan: it is 0
-        zb_lo = np.nan_to_num(sol.z_lo, nan=0.0, posinf=0.0, neginf=0.0)
-        zb_hi = np.nan_to_num(sol.z_hi, nan=0.0, posinf=0.0, neginf=0.0)
+        # an infinite bound's multiplier may come back inf or nan: it is 0 (np.where, not
+        # nan_to_num: the latter's three passes cost ~30 us here)
+        zb_lo = np.where(np.isfinite(sol.z_lo), sol.z_lo, 0.0)
+        zb_hi = np.where(np.isfinite(sol.z_hi), sol.z_hi, 0.0)
         return QPResult(
             X=x[self._xcol],
             U=x[self._ucol],

@@ -246,13 +246,17 @@ def rk4_derivative_rows(state, tau, h, c, weights, want_hessian):
                     t0 = 1.0 if q == i else 0.0
                     Ts[j, i, q] = t0 + coef[j] * K[i, q] if j else t0
             _f_and_A(xs[j], tau[row], c, k, As[j], True)
-            # K = A T_j + [0, B]
-            for i in range(6):
-                for q in range(9):
-                    acc = 0.0
-                    for l in range(6):
-                        acc += As[j, i, l] * Ts[j, l, q]
-                    K[i, q] = acc
+            # K = A T_j + [0, B], with A's structure: f does not depend on (x, y) (columns 0, 1
+            # are zero), the kinematic rows 0, 1 use (psi, u, v), row 2 is r, the dynamics rows
+            # 3..5 use (u, v, r) only -- skipped terms are exact zeros, the rest keeps its order
+            Aj, Tj = As[j], Ts[j]
+            for q in range(9):
+                t2, t3, t4, t5 = Tj[2, q], Tj[3, q], Tj[4, q], Tj[5, q]
+                K[0, q] = Aj[0, 2] * t2 + Aj[0, 3] * t3 + Aj[0, 4] * t4
+                K[1, q] = Aj[1, 2] * t2 + Aj[1, 3] * t3 + Aj[1, 4] * t4
+                K[2, q] = t5
+                for i in range(3, 6):
+                    K[i, q] = Aj[i, 3] * t3 + Aj[i, 4] * t4 + Aj[i, 5] * t5
             for i in range(3):
                 for q in range(3):
                     K[3 + i, 6 + q] += c[_BMAT + 3 * i + q]
@@ -281,7 +285,7 @@ def rk4_derivative_rows(state, tau, h, c, weights, want_hessian):
                 for i in range(6):
                     kbar[i] = b[j] * w[i] + coef[j + 1] * xbar[i]
             _hessian4(xs[j], kbar, c, H4)
-            # H += St^T H4 St with St = T_j[2:6, :]
+            # H += St^T H4 St with St = T_j[2:6, :] (upper triangle; mirrored below)
             for i in range(4):
                 for q in range(9):
                     acc = 0.0
@@ -289,9 +293,12 @@ def rk4_derivative_rows(state, tau, h, c, weights, want_hessian):
                         acc += H4[i, l] * Ts[j, 2 + l, q]
                     Y[i, q] = acc
             for p in range(9):
-                for q in range(9):
+                for q in range(p, 9):
                     acc = 0.0
                     for l in range(4):
                         acc += Ts[j, 2 + l, p] * Y[l, q]
                     H[row, p, q] += acc
+        for p in range(9):
+            for q in range(p):
+                H[row, p, q] = H[row, q, p]
     return nxt, Aout, Bout, H
