@@ -155,6 +155,51 @@ def _sum_to_nodes(node_of_row: Array, v: Array, num_nodes: int) -> Array:
 
 
 @njit(cache=True)
+def _quadratic_cost(X: Array, x_ref: Array, Wx: Array, U: Array, Wu: Array, S: Array, omega: Array) -> float:
+    """sum Wx (X - x_ref)^2 + sum Wu U^2 + sum omega S: Phi without the terminal cost."""
+    a = 0.0
+    for r in range(X.shape[0]):
+        for j in range(X.shape[1]):
+            e = X[r, j] - x_ref[j]
+            a += Wx[r, j] * e * e
+    b = 0.0
+    for r in range(U.shape[0]):
+        for j in range(U.shape[1]):
+            b += Wu[r, j] * U[r, j] * U[r, j]
+    c = 0.0
+    for r in range(S.shape[0]):
+        for j in range(S.shape[1]):
+            c += omega[r, j] * S[r, j]
+    return a + b + c
+
+
+@njit(cache=True)
+def _defect_terms(X: Array, nxt: Array, F: Array, lam: Array) -> tuple[float, float]:
+    """(lam^T c, |c|^2) of the dynamics defects c = X[nxt] - F."""
+    lin = 0.0
+    sq = 0.0
+    for r in range(F.shape[0]):
+        for j in range(F.shape[1]):
+            c = X[nxt[r], j] - F[r, j]
+            lin += lam[r, j] * c
+            sq += c * c
+    return lin, sq
+
+
+@njit(cache=True)
+def _scale_curvature(H: Array, mask: Array) -> None:
+    """H <- -diag(s) H diag(s) in place, s = [1] * 6 + mask per row: the Lagrangian's sign and
+    d(u * mask)/du on the thrust rows and columns."""
+    n = H.shape[0]
+    for r in range(n):
+        for i in range(9):
+            si = 1.0 if i < 6 else mask[r, i - 6]
+            for j in range(9):
+                sj = 1.0 if j < 6 else mask[r, j - 6]
+                H[r, i, j] = -(H[r, i, j] * si * sj)
+
+
+@njit(cache=True)
 def _abs_max(v: Array) -> float:
     m = 0.0
     for x in v:
@@ -225,7 +270,6 @@ class SCPProblem:
         self._vf_arrays = self._vf_closed.numpy_arrays() if self._vf_closed is not None else None
         if quadratic:  # the pure quadratic's factor |Lt dx|^2 = gamma^N/2 dx^T H dx is constant
             self._Lt_quadratic = np.einsum("ki,ij->kij", np.sqrt(self.gamma_N * self._vf_weights), np.eye(6))
-        self.ones_prev = np.ones((len(sub.prev), 6))
         self._num_nodes = int(sub.nn)
 
     # ---------------------------------------------------------------- model pieces
@@ -259,10 +303,8 @@ class SCPProblem:
 
     def cost(self, X: Array, U: Array, S: Array) -> float:
         """Phi of eq. MPC (the same sum as :meth:`ScenarioTreeMPC.cost`, in numpy)."""
-        e = X - self.x_ref
-        phi = (self.Wx * e * e).sum() + (self.Wu_node * U * U).sum()
-        phi += self.gamma_N * self.terminal_value(X[self.sub.terminal]).sum()
-        return float(phi + (self.omega_row * S).sum())
+        phi = _quadratic_cost(X, self.x_ref, self.Wx, U, self.Wu_node, S, self.omega_row)
+        return float(phi + self.gamma_N * self.terminal_value(X[self.sub.terminal]).sum())
 
     def linearise(self, X: Array, U: Array, duals: QPResult | None = None, exact: bool = False) -> _Linearisation:
         """Dynamics, obstacles and terminal cost to first order at (X, U) -- and, in exact
@@ -274,10 +316,7 @@ class SCPProblem:
         pos_diag = None
         if curvature:
             # sign: the Lagrangian has +lam^T (x_+ - F); d(u*mask)/du scales the thrust rows
-            scale = np.concatenate((self.ones_prev, self.mask_row), axis=1)
-            H *= scale[:, :, None]  # in place: the kernel's array is this call's own
-            H *= scale[:, None, :]
-            np.negative(H, out=H)
+            _scale_curvature(H, self.mask_row)  # in place: the kernel's array is this call's own
             pos_diag = self.obstacle_curvature(duals)
         B = B * self.mask_row[:, None, :]
         F = F + self.disturbance
@@ -311,9 +350,8 @@ class SCPProblem:
         effect: defects grow as O(step^2) on the curved kinematics); the smooth augmented
         Lagrangian with the QP's multipliers accepts them.  Slacks enter at their optimum.
         """
-        defect = X[self.sub.next] - lin.F
-        phi = self.cost(X, U, self.slack(lin.h))
-        return float(phi + (lam * defect).sum() + 0.5 * penalty * (defect * defect).sum())
+        lam_c, c2 = _defect_terms(X, self.sub.next, lin.F, lam)
+        return float(self.cost(X, U, self.slack(lin.h)) + lam_c + 0.5 * penalty * c2)
 
     # ---------------------------------------------------------------- QP data
     def obstacle_curvature(self, duals: QPResult) -> Array | None:
