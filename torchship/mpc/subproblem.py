@@ -48,11 +48,12 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 
+from torchship.mpc.backends import BACKENDS, make_backend
 from torchship.mpc.tree import ScenarioTree
 
 __all__ = ["CanonicalData", "ConvexSubproblem", "QPResult", "SOLVERS"]
 
-SOLVERS = ("piqp", "clarabel")
+SOLVERS = tuple(BACKENDS)  # ("piqp", "clarabel")
 
 
 @dataclass
@@ -205,9 +206,8 @@ class ConvexSubproblem:
         self._fix_rows = rows[fix.id] if fix is not None else None
         self._build_data_maps()
         self._build_hessian_pattern()
+        #: the direct map to the canonical QP data, which the generic backends read
         self.canonical = CanonicalData(self)
-        from torchship.mpc.backends import make_backend  # the backends import this module
-
         self.backend = make_backend(solver, self, self.max_iter)
 
     def _build_data_maps(self) -> None:
@@ -216,8 +216,10 @@ class ConvexSubproblem:
         cvxpy maps the stacked parameter vector to all problem data with one sparse product
         (``reduced_mat @ param_vec``); ``apply_parameters`` then builds and slices scipy
         matrices on every call (~2.5 ms here).  Running that slicing once on a probe vector
-        (entry ids as values) tells where each entry lands, so a solve is one product and a
-        few gathers into fixed CSC patterns -- cvxpylayers' idea, taken to the solver's layout.
+        (entry ids as values) tells where each entry lands in fixed CSC patterns --
+        cvxpylayers' idea, taken to the solver's layout.  These positions define the reference
+        path (:meth:`reference_data`) and, composed with cvxpy's products, the direct map of
+        :class:`CanonicalData`.
         """
         prog = self._prog
         prog.reduced_A.cache(keep_zeros=True)
