@@ -110,7 +110,7 @@ def build(args):
         raise SystemExit(f"--learn {args.learn}: no parameters")
     others = {name: ts.ScenarioTreeMPC.paper(mission, theta=theta, solver=policy.solver, qp_tol=policy.qp_tol,
                                              scp=policy.settings) for name in ("cold", "td", "batch")}
-    peer = IpoptNLP(policy, tol=args.ipopt_tol, max_iter=args.ipopt_max_iter, warm_mu=args.ipopt_warm_mu)
+    peer = IpoptNLP(policy.nlp, policy.theta.terminal_cost, tol=args.ipopt_tol, max_iter=args.ipopt_max_iter, warm_mu=args.ipopt_warm_mu)
     return mission, policy, others, peer, learn
 
 

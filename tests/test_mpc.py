@@ -449,7 +449,7 @@ def test_numpy_sqp_pieces_equal_the_torch_definitions(any_mpc):
     mpc = any_mpc
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
     theta = {k: v.detach() for k, v in mpc.theta.named_parameters() if "." not in k}
-    pb = SCPProblem(mpc, mpc._subproblem(False), theta)
+    pb = SCPProblem(mpc.nlp, mpc._subproblem(False), theta, mpc.theta.terminal_cost)
     g = torch.Generator().manual_seed(0)
     X = sol.states.detach().reshape(-1, 6) + 0.3 * torch.randn(sol.states.numel() // 6, 6, generator=g, dtype=DT)
     U = torch.rand(mpc.tree.num_nodes, 3, generator=g, dtype=DT) * 3.0

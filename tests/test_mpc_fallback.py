@@ -89,7 +89,8 @@ def test_policy_sensitivity_at_a_fallback_solution_matches_finite_differences():
 
 def test_when_the_fallback_fails_too_the_sqp_status_stands_and_no_gradient_flows():
     mpc = forced_fallback()
-    mpc._ipopt = IpoptNLP(mpc, max_iter=1)  # an IPOPT that cannot converge either
+    # an IPOPT that cannot converge either
+    mpc._ipopt = (mpc.theta.terminal_cost, IpoptNLP(mpc.nlp, mpc.theta.terminal_cost, max_iter=1))
     with pytest.warns(MPCSolveWarning, match="max_iter"):
         sol = mpc.value(START, warm_start=None)
     assert sol.status == "max_iter" and sol.solver == "sqp" and not sol.value.requires_grad
@@ -133,6 +134,6 @@ def test_hard_cold_states_converge_and_satisfy_the_nlp(offset):
     for k, branch in enumerate(mpc.tree.branches):
         nxt = mpc.vessel.step(sol.states[k, :-1], sol.inputs[k], mpc.dt, failed=branch.failed)
         assert (nxt - sol.states[k, 1:]).abs().max() < 1e-6
-    ip = IpoptNLP(mpc).solve(s.numpy(), theta_vector(mpc.theta))
+    ip = IpoptNLP(mpc.nlp, mpc.theta.terminal_cost).solve(s.numpy(), theta_vector(mpc.theta))
     assert ip.success
     assert float(sol.value.detach()) <= 1.01 * ip.value

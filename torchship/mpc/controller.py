@@ -45,6 +45,7 @@ import torch
 from torch import Tensor, nn
 
 from torchship.mpc.guess import heading_rollout
+from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.scp import Iterate, SCPProblem, SCPResult, SCPSettings, run_scp
 from torchship.mpc.sensitivity import attach_sensitivity
@@ -178,7 +179,7 @@ class ScenarioTreeMPC(nn.Module):
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
         self.fallback = fallback
-        self._ipopt: Any = None  # the fallback's NLP, built on its first use
+        self._ipopt: Any = None  # (terminal cost, the fallback's IpoptNLP), built on first use
         number = isinstance(restart_progress, (int, float)) and not isinstance(restart_progress, bool)
         if restart_progress is not None and not (number and math.isfinite(restart_progress) and restart_progress > 0):
             raise ValueError(f"restart_progress must be None or a number > 0 (metres), got {restart_progress!r}")
@@ -207,7 +208,8 @@ class ScenarioTreeMPC(nn.Module):
         self.solver, self.qp_tol = solver, float(qp_tol)
         self.settings = scp if scp is not None else SCPSettings()
         self.raise_on_failure = raise_on_failure
-        self.health = torch.stack([vessel.health(b.failed) for b in tree.branches])  # [m_d, 3]
+        #: the NLP's model and data, the one definition every solver of it is built from
+        self.nlp = ScenarioTreeNLP.build(vessel, self.dt, tree, x_ref_t.numpy(), self.obstacles)
         self._node_index = torch.as_tensor(tree.node_index)  # [M, N] input node of (k, i)
         self._subproblems: dict[bool, ConvexSubproblem] = {}
         self._last: dict[str, Any] | None = None
@@ -306,7 +308,7 @@ class ScenarioTreeMPC(nn.Module):
         if fix not in self._subproblems:
             self._subproblems[fix] = ConvexSubproblem(
                 self.tree, len(self.obstacles), self.vessel.a_min.numpy(), self.vessel.a_max.numpy(),
-                fix_first_input=fix, dead_inputs=self._dead_inputs(), solver=self.solver, tol=self.qp_tol,
+                fix_first_input=fix, dead_inputs=self.nlp.dead_inputs(), solver=self.solver, tol=self.qp_tol,
             )
         return self._subproblems[fix]
 
@@ -349,7 +351,7 @@ class ScenarioTreeMPC(nn.Module):
         t_start = time.perf_counter()
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
-        problem = SCPProblem(self, sub, theta, d)
+        problem = SCPProblem(self.nlp, sub, theta, self.theta.terminal_cost, d)
         turns = _whole_turns(float(s[2]) - float(self.x_ref[2]))
         if turns:  # solve in the frame where psi is nearest psi_ref (module docstring)
             s = s.clone()
@@ -400,9 +402,10 @@ class ScenarioTreeMPC(nn.Module):
         if not isinstance(self.theta.terminal_cost, QuadraticTerminalCost):
             return failed
         t0 = time.perf_counter()
-        if self._ipopt is None:
-            self._ipopt = IpoptNLP(self, max_iter=500)
-        nlp, theta = self._ipopt, theta_vector(self.theta)
+        if self._ipopt is None or self._ipopt[0] is not self.theta.terminal_cost:
+            # built once per terminal cost (its reference and smoothing are baked in)
+            self._ipopt = (self.theta.terminal_cost, IpoptNLP(self.nlp, self.theta.terminal_cost, max_iter=500))
+        nlp, theta = self._ipopt[1], theta_vector(self.theta)
         guesses = []
         if np.isfinite(failed.X).all() and np.isfinite(failed.U).all():
             S = problem.slack(problem.obstacles(failed.X[:, :2])[0])
@@ -443,15 +446,6 @@ class ScenarioTreeMPC(nn.Module):
         dN = float(np.linalg.norm(res.X[problem.sub.terminal[0], :2] - ref))
         return d0 > 2.0 * self.restart_progress and d0 - dN < self.restart_progress
 
-    def _dead_inputs(self) -> np.ndarray:
-        """[num_nodes, 3]: True where every scenario through the node has that thruster dead."""
-        dead = np.ones((self.tree.num_nodes, 3), dtype=bool)
-        health = self.health.numpy() > 0  # [m_d, 3]
-        for k in range(self.tree.num_scenarios):
-            for i in range(self.tree.horizon):
-                dead[self.tree.node_index[k, i]] &= ~health[self.tree.branch_index[k, i]]
-        return dead
-
     def _initial_guess(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None, warm_start: WarmStart) -> Iterate:
         sub = problem.sub
         last = None
@@ -484,7 +478,7 @@ class ScenarioTreeMPC(nn.Module):
         Xs = X.reshape(M, N + 1, 6)
         U_sc = U[self.tree.node_index]  # [M, N, 3]
         U_new = np.concatenate((U_sc[:, 1:], U_sc[:, -1:]), axis=1)
-        health = self.health.numpy()[self.tree.branch_index[:, -1]]
+        health = self.nlp.masks[:, -1]
         X_last = problem.step(Xs[:, -1], U_sc[:, -1] * health)
         X_new = np.concatenate((Xs[:, 1:], X_last[:, None]), axis=1)
         return X_new.reshape(-1, 6), _nodes_from_inputs(self.tree, U_new)
@@ -532,11 +526,9 @@ class ScenarioTreeMPC(nn.Module):
 
     def _cold_start(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None) -> Iterate:
         """The heading controller's rollout on every scenario's model (:mod:`torchship.mpc.guess`)."""
-        health = self.health.numpy()[self.tree.branch_index]  # [M, N, 3]
-        radii = 1.0 / np.sqrt(problem.inv_a2) if problem.sub.No else np.zeros((0, 2))
-        centres = problem.centres if problem.sub.No else np.zeros((0, 2))
-        Xs, U_sc = heading_rollout(problem.step, s, self.tree.horizon, health, problem.a_min, problem.a_max,
-                                   problem.x_ref[:2], centres, radii, problem.theta_h_row[0], a)
+        nlp = self.nlp
+        Xs, U_sc = heading_rollout(problem.step, s, self.tree.horizon, nlp.masks, nlp.a_min, nlp.a_max,
+                                   nlp.x_ref[:2], nlp.centres, nlp.radii, problem.theta_h_row[0], a)
         return Iterate(Xs.reshape(-1, 6), _nodes_from_inputs(self.tree, U_sc), None)
 
     def _make_solution(self, problem: SCPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:

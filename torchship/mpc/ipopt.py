@@ -34,6 +34,7 @@ import scipy.linalg
 import torch
 
 from torchship.mpc.guess import heading_rollout
+from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import QuadraticTerminalCost
 from torchship.vessel.model import hydrodynamic_forces
 
@@ -140,24 +141,30 @@ class IpoptNLP:
     """The MPC's NLP in CasADi, solved by IPOPT; see the module docstring.
 
     Args:
-        mpc: the ScenarioTreeMPC whose tree, obstacles, vessel, dt and x_ref are used (theta is
-            passed per solve, so the peer follows a theta that training changes).
+        nlp: the NLP's model and data (:class:`~torchship.mpc.nlp.ScenarioTreeNLP`: tree,
+            obstacles, vessel, dt, x_ref); theta is passed per solve, so the solver follows a
+            theta that training changes.
+        terminal_cost: the MPC's :class:`~torchship.mpc.parameters.QuadraticTerminalCost`
+            (its reference and smoothing are fixed; its weights are part of theta).
         tol: IPOPT tol.  max_iter: IPOPT iteration limit.
         warm_mu: mu_init of the warm-started solver (primal-dual warm start).
     """
 
-    def __init__(self, mpc, tol: float = 1e-10, max_iter: int = 1000, warm_mu: float = 1e-6) -> None:
-        tree = mpc.tree
-        self.M, self.N, self.No = M, N, No = tree.num_scenarios, tree.horizon, len(mpc.obstacles)
+    def __init__(self, nlp: ScenarioTreeNLP, terminal_cost: Any, tol: float = 1e-10, max_iter: int = 1000,
+                 warm_mu: float = 1e-6) -> None:
+        if not isinstance(terminal_cost, QuadraticTerminalCost):
+            raise TypeError("the IPOPT NLP models QuadraticTerminalCost only (quadratic + distance term), "
+                            f"got {type(terminal_cost).__name__}")
+        tree = nlp.tree
+        self.M, self.N, self.No = M, N, No = tree.num_scenarios, tree.horizon, nlp.num_obstacles
         self.nn = nn = tree.num_nodes
         self.node_index, self.branch_index = tree.node_index, tree.branch_index
-        self.health = mpc.health.numpy()
-        self.a_min, self.a_max = mpc.vessel.a_min.numpy(), mpc.vessel.a_max.numpy()
-        self.x_ref = mpc.x_ref.numpy()
-        self.dt = mpc.dt
-        self.F = casadi_step(mpc.vessel, mpc.dt)
-        self.centers = np.stack([ob.center.numpy() for ob in mpc.obstacles]) if No else np.zeros((0, 2))
-        self.radii = np.stack([ob.inflated_radii.numpy() for ob in mpc.obstacles]) if No else np.zeros((0, 2))
+        self.health = nlp.health
+        self.a_min, self.a_max = nlp.a_min, nlp.a_max
+        self.x_ref = nlp.x_ref
+        self.dt = nlp.dt
+        self.F = casadi_step(nlp.vessel, nlp.dt)
+        self.centers, self.radii = nlp.centres, nlp.radii
         # variable layout: X [M, N+1, 6], U [nn, 3], S [M, N+1, No] (row-major)
         nX, nU, nS = M * (N + 1) * 6, nn * 3, M * (N + 1) * No
         self.iX = np.arange(nX).reshape(M, N + 1, 6)
@@ -169,10 +176,8 @@ class IpoptNLP:
         self.gO = nE + np.arange(M * (N + 1) * No).reshape(M, N + 1, No)
         self.n_w, self.n_g = nX + nU + nS, nE + M * (N + 1) * No
         self.n_theta = M * No + M * 6 + M * 3 + M * 6 + No + No + 1 + M
-        if not isinstance(mpc.theta.terminal_cost, QuadraticTerminalCost):
-            raise TypeError("the IPOPT peer models QuadraticTerminalCost only (quadratic + distance term)")
-        self.smoothing = mpc.theta.terminal_cost.smoothing
-        self._build(mpc.theta.terminal_cost.x_ref.numpy())
+        self.smoothing = terminal_cost.smoothing
+        self._build(terminal_cost.x_ref.numpy())
         base = {"ipopt.tol": tol, "ipopt.max_iter": max_iter, "ipopt.linear_solver": "mumps",
                 "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 # IPOPT relaxes bounds by 1e-8 by default: 126 slacks at -1e-8 times omega = 1e3

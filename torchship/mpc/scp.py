@@ -43,6 +43,7 @@ import torch
 from numba import njit
 
 from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal_model_np, quadratic_terminal_np
+from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.subproblem import ConvexSubproblem, QPResult
 
 __all__ = ["SCPResult", "SCPSettings", "Iterate", "run_scp"]
@@ -231,19 +232,27 @@ def _pos_max(v: Array) -> float:
 
 
 class SCPProblem:
-    """The NLP data the SCP needs, as numpy arrays: model, costs, obstacles, tree layout.
+    """One solve's NLP as the SQP needs it, numpy arrays in the QP's row layout: the model,
+    obstacles and bounds of ``nlp``, the costs of ``theta`` and ``terminal_cost``, the
+    disturbance d.
 
-    Built by :class:`~torchship.mpc.controller.ScenarioTreeMPC` from theta (detached).
+    Args:
+        nlp: the NLP's model and data (:class:`~torchship.mpc.nlp.ScenarioTreeNLP`).
+        sub: the compiled QP (its row layout).
+        theta: theta's tensors by name (detached here).
+        terminal_cost: the terminal cost V^f (a closed form for the paper's, torch otherwise).
+        disturbance: the additive d [6] of the prediction model (None: 0).
     """
 
     def __init__(
-        self, mpc, sub: ConvexSubproblem, theta: dict[str, torch.Tensor], disturbance: Array | None = None
+        self, nlp: ScenarioTreeNLP, sub: ConvexSubproblem, theta: dict[str, torch.Tensor],
+        terminal_cost: torch.nn.Module, disturbance: Array | None = None,
     ) -> None:
-        self.mpc, self.sub = mpc, sub
+        self.nlp, self.sub, self.terminal_cost = nlp, sub, terminal_cost
         #: additive one-step disturbance d of the prediction model x+ = f(x, u) + d (0: none)
         self.disturbance = np.zeros(6) if disturbance is None else np.asarray(disturbance, dtype=float)
         th = {k: v.detach().numpy() for k, v in theta.items()}
-        tree = mpc.tree
+        tree = nlp.tree
         M, N = tree.num_scenarios, tree.horizon
         self.M, self.N = M, N
         disc = float(th["gamma"]) ** np.arange(N + 1)  # gamma^i
@@ -259,19 +268,16 @@ class SCPProblem:
         self.Wu_row = th["input_weights"][np.repeat(np.arange(M), N)] * np.tile(disc[:N], M)[:, None]
         self.node_sum = sub.node_sum  # [nn, nd] sparse: sums dynamics rows onto their input nodes
         self.Wu_node = self.node_sum @ self.Wu_row
-        self.mask_row = mpc.health.numpy()[tree.branch_index.reshape(-1)]  # [nd, 3]
+        self.mask_row = nlp.health[tree.branch_index.reshape(-1)]  # [nd, 3]
         No = sub.No
         self.omega_row = np.where(
             (self.stage_of_row == N)[:, None], th["omega_f"][None, :], th["omega"][None, :]
         ) * np.ones((1, No))
         self.theta_h_row = th["theta_h"][self.scen_of_row]  # [nx, No]
-        self.x_ref = mpc.x_ref.numpy()
-        self.a_min, self.a_max = mpc.vessel.a_min.numpy(), mpc.vessel.a_max.numpy()
-        if No:
-            self.centres = np.stack([ob.center.numpy() for ob in mpc.obstacles])  # [No, 2]
-            radii = np.stack([ob.inflated_radii.numpy() for ob in mpc.obstacles])
-            self.inv_a2 = 1.0 / (radii * radii)
-        terminal = mpc.theta.terminal_cost
+        self.x_ref = nlp.x_ref
+        self.a_min, self.a_max = nlp.a_min, nlp.a_max
+        self.centres, self.inv_a2 = nlp.centres, nlp.inv_a2  # [No, 2]
+        terminal = terminal_cost
         # the paper's V^f has a closed form (QuadraticTerminalCost.model_np); any other module
         # (a subclass too: it may override forward) goes through torch.  _vf_weights: the pure
         # quadratic, whose model is exact and whose Hessian is diagonal (a diagonal factor Lt)
@@ -287,14 +293,11 @@ class SCPProblem:
     # ---------------------------------------------------------------- model pieces
     def step(self, x: Array, thrust: Array) -> Array:
         """The prediction model f(x, a) + d on rows x [n, 6] with effective thrusts [n, 3]."""
-        return self.mpc.vessel.step_np(x, thrust, self.mpc.dt) + self.disturbance
+        return self.nlp.step(x, thrust) + self.disturbance
 
     def obstacles(self, P: Array) -> tuple[Array, Array]:
         """h_j(p) [n, No] and dh_j/dp [n, No, 2] (eq. obs) for positions P [n, 2]."""
-        if not self.sub.No:
-            return np.zeros((P.shape[0], 0)), np.zeros((P.shape[0], 0, 2))
-        d = P[:, None, :] - self.centres
-        return 1.0 - (d * d * self.inv_a2).sum(-1), -2.0 * d * self.inv_a2
+        return self.nlp.obstacles(P)
 
     def slack(self, h: Array) -> Array:
         """The slacks' optimum max(0, h + theta^h) for obstacle values h [nx, No]."""
@@ -304,14 +307,14 @@ class SCPProblem:
         """(V^f [M], dV^f/dx [M, 6], d2V^f/dx2 [M, 6, 6]) at the terminal states XN [M, 6]."""
         if self._vf_arrays is not None:
             return quadratic_terminal_model_np(XN, *self._vf_arrays)
-        V, g, H = self.mpc.theta.terminal_cost.quadratic_model(torch.from_numpy(XN))
+        V, g, H = self.terminal_cost.quadratic_model(torch.from_numpy(XN))
         return V.numpy(), g.numpy(), H.numpy()
 
     def terminal_value(self, XN: Array) -> Array:
         if self._vf_arrays is not None:
             return quadratic_terminal_np(XN, *self._vf_arrays)
         with torch.no_grad():
-            return self.mpc.theta.terminal_cost(torch.from_numpy(XN)).numpy()
+            return self.terminal_cost(torch.from_numpy(XN)).numpy()
 
     def cost(self, X: Array, U: Array, S: Array) -> float:
         """Phi of eq. MPC (the same sum as :meth:`ScenarioTreeMPC.cost`, in numpy)."""
@@ -324,7 +327,7 @@ class SCPProblem:
         sub = self.sub
         Xp, Up = X[sub.prev], U[self.node_of_row] * self.mask_row
         curvature = exact and duals is not None
-        F, A, B, H = self.mpc.vessel.step_derivatives_np(Xp, Up, self.mpc.dt, duals.lam_dyn if curvature else None)
+        F, A, B, H = self.nlp.step_derivatives(Xp, Up, duals.lam_dyn if curvature else None)
         pos_diag = None
         if curvature:
             # sign: the Lagrangian has +lam^T (x_+ - F); d(u*mask)/du scales the thrust rows

@@ -103,7 +103,7 @@ class _KKTSystem:
         first = xi[sub.first].ravel()
         con(np.arange(first.size), first, np.ones(first.size), first.size)
         fixed = np.zeros_like(self.U, dtype=bool)
-        fixed[self.mpc._dead_inputs()] = True
+        fixed[self.problem.nlp.dead_inputs()] = True
         if self.fixed:
             fixed[0] = True
         f_idx = ui[fixed]
