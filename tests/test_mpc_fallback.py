@@ -137,3 +137,15 @@ def test_hard_cold_states_converge_and_satisfy_the_nlp(offset):
     ip = IpoptNLP(mpc.nlp, mpc.theta.terminal_cost).solve(s.numpy(), theta_vector(mpc.theta))
     assert ip.success
     assert float(sol.value.detach()) <= 1.01 * ip.value
+
+
+def test_mpcs_of_one_nlp_share_one_ipopt_solver():
+    """An IPOPT solver's derivative functions take ~60 MB: MPCs of the same structure (a
+    clone, the terminal controller) share one, another structure gets its own."""
+    a = ts.ScenarioTreeMPC.paper(ts.Mission.paper(0), horizon=4)
+    b = ts.ScenarioTreeMPC.paper(ts.Mission.paper(3), horizon=4)  # same geometry, other current
+    c = ts.ScenarioTreeMPC.paper(ts.Mission.random(1), horizon=4)
+    first = IpoptNLP.shared(a.nlp, a.theta.terminal_cost, max_iter=500)
+    assert IpoptNLP.shared(b.nlp, b.theta.terminal_cost, max_iter=500) is first
+    assert IpoptNLP.shared(c.nlp, c.theta.terminal_cost, max_iter=500) is not first
+    assert IpoptNLP.shared(a.nlp, a.theta.terminal_cost, max_iter=50) is not first

@@ -403,8 +403,8 @@ class ScenarioTreeMPC(nn.Module):
             return failed
         t0 = time.perf_counter()
         if self._ipopt is None or self._ipopt[0] is not self.theta.terminal_cost:
-            # built once per terminal cost (its reference and smoothing are baked in)
-            self._ipopt = (self.theta.terminal_cost, IpoptNLP(self.nlp, self.theta.terminal_cost, max_iter=500))
+            # one per terminal cost (its reference and smoothing are baked in), shared in the process
+            self._ipopt = (self.theta.terminal_cost, IpoptNLP.shared(self.nlp, self.theta.terminal_cost, max_iter=500))
         nlp, theta = self._ipopt[1], theta_vector(self.theta)
         guesses = []
         if np.isfinite(failed.X).all() and np.isfinite(failed.U).all():

@@ -121,6 +121,8 @@ def torch_grad_vector(theta, grads: dict[str, torch.Tensor]) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- NLP
+_SHARED: dict[tuple, "IpoptNLP"] = {}  # IpoptNLP.shared's instances, by structure
+
 @dataclass
 class IpoptSolution:
     value: float
@@ -189,8 +191,9 @@ class IpoptNLP:
             "ipopt.warm_start_slack_bound_push": 1e-9, "ipopt.warm_start_slack_bound_frac": 1e-9,
             "ipopt.warm_start_mult_bound_push": 1e-9,
         })
-        self.solver_cold = ca.nlpsol("mpc_cold", "ipopt", self._nlp, base)
-        self.solver_warm = ca.nlpsol("mpc_warm", "ipopt", self._nlp, warm)
+        # each nlpsol generates its own derivative functions (~40 MB here): built on first use
+        self._options = {"mpc_cold": base, "mpc_warm": warm}
+        self._solvers: dict[str, Any] = {}
         self.lbg = np.concatenate((np.zeros(self.gE.size), np.full(self.gO.size, -np.inf)))
         self.ubg = np.zeros(self.n_g)
 
@@ -241,9 +244,7 @@ class IpoptNLP:
         g = ca.vertcat(*geq, *gobs)
         p = ca.vertcat(s, th, d_sym)
         self._nlp = {"x": w, "p": p, "f": f, "g": g}
-        lam_g = ca.SX.sym("lam_g", self.n_g)
-        lagr = f + ca.dot(lam_g, g)
-        self._grad = ca.Function("dL_dtheta", [w, p, lam_g], [ca.jacobian(lagr, th)])
+        self._theta_sym = th
 
     # ------------------------------------------------------------------ guesses
     def bounds(self, a: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -402,8 +403,43 @@ class IpoptNLP:
             "z_lo": np.maximum(-lx, 0.0), "z_hi": np.maximum(lx, 0.0),
         }
 
+    @classmethod
+    def shared(cls, nlp: ScenarioTreeNLP, terminal_cost: Any, **options: Any) -> IpoptNLP:
+        """One instance per process for every NLP of the same structure (model, tree,
+        obstacles, references, options): an IPOPT solver's derivative functions take ~60 MB,
+        and a training run has several MPCs of one NLP (learning, terminal, clones)."""
+        key = (
+            nlp.dt, nlp.tree.num_scenarios, nlp.tree.robust_horizon, nlp.tree.horizon,
+            nlp.health.tobytes(), nlp.x_ref.tobytes(), nlp.centres.tobytes(), nlp.radii.tobytes(),
+            repr(nlp.vessel.params), nlp.vessel.abs_smoothing,
+            terminal_cost.x_ref.detach().numpy().tobytes(), float(terminal_cost.smoothing),
+            tuple(sorted(options.items())),
+        )
+        if key not in _SHARED:
+            if len(_SHARED) >= 4:  # a handful of structures per process at most
+                _SHARED.pop(next(iter(_SHARED)))
+            _SHARED[key] = cls(nlp, terminal_cost, **options)
+        return _SHARED[key]
+
+    @property
+    def solver_cold(self) -> Any:
+        return self._solver("mpc_cold")
+
+    @property
+    def solver_warm(self) -> Any:
+        return self._solver("mpc_warm")
+
+    def _solver(self, name: str) -> Any:
+        if name not in self._solvers:
+            self._solvers[name] = ca.nlpsol(name, "ipopt", self._nlp, self._options[name])
+        return self._solvers[name]
+
     def gradient(self, sol: IpoptSolution) -> np.ndarray:
         """d/dtheta [f + lam_g^T g] at the solution, in THETA_PARTS order."""
+        if not hasattr(self, "_grad"):
+            nlp, lam_g = self._nlp, ca.SX.sym("lam_g", self.n_g)
+            lagr = nlp["f"] + ca.dot(lam_g, nlp["g"])
+            self._grad = ca.Function("dL_dtheta", [nlp["x"], nlp["p"], lam_g], [ca.jacobian(lagr, self._theta_sym)])
         return np.asarray(self._grad(sol.w, sol.p, sol.lam_g)).ravel()
 
     def first_input(self, sol: IpoptSolution) -> np.ndarray:
