@@ -48,6 +48,8 @@ from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.scp import Iterate, SCPProblem, SCPResult, SCPSettings, run_scp
 from torchship.mpc.sensitivity import attach_sensitivity
 from torchship.mpc.subproblem import SOLVERS, ConvexSubproblem, QPResult
+
+QP_SOLVERS = SOLVERS + ("riccati",)
 from torchship.mpc.tree import Branch, ScenarioTree
 from torchship.vessel import CyberShip2
 
@@ -109,7 +111,8 @@ class ScenarioTreeMPC(nn.Module):
         x_ref: reference state X_ref [6].
         dt: sampling time of the prediction model (s).
         theta: the parameters; defaults to :class:`~torchship.mpc.parameters.MPCParameters`.
-        solver: QP solver, ``"piqp"`` or ``"clarabel"``.
+        solver: QP solver, ``"piqp"``, ``"clarabel"`` or ``"riccati"`` (the structured interior
+            point of :mod:`torchship.mpc.backends.riccati`; robust horizons N_r <= 1).
         qp_tol: QP solver tolerance.
         scp: SCP options (:class:`~torchship.mpc.scp.SCPSettings`).
         raise_on_failure: raise :class:`MPCSolveError` instead of warning.
@@ -150,8 +153,8 @@ class ScenarioTreeMPC(nn.Module):
         if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1):
             raise ValueError(f"num_threads must be None or an integer >= 1, got {num_threads!r}")
         self.num_threads = num_threads
-        if solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if solver not in QP_SOLVERS:
+            raise ValueError(f"solver must be one of {QP_SOLVERS}, got {solver!r}")
         if not (isinstance(dt, (int, float)) and dt > 0):
             raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
         self.vessel, self.tree, self.dt = vessel, tree, float(dt)
@@ -267,6 +270,13 @@ class ScenarioTreeMPC(nn.Module):
         return torch.minimum(torch.maximum(a, lo), hi)
 
     def _subproblem(self, fix: bool) -> ConvexSubproblem:
+        if fix not in self._subproblems and self.solver == "riccati":
+            from torchship.mpc.backends.riccati import RiccatiSubproblem  # numba: imported on use
+
+            self._subproblems[fix] = RiccatiSubproblem(
+                self.tree, len(self.obstacles), self.vessel.a_min.numpy(), self.vessel.a_max.numpy(),
+                fix_first_input=fix, dead_inputs=self._dead_inputs(), tol=self.qp_tol,
+            )
         if fix not in self._subproblems:
             self._subproblems[fix] = ConvexSubproblem(
                 self.tree, len(self.obstacles), self.vessel.a_min.numpy(), self.vessel.a_max.numpy(),

@@ -414,7 +414,9 @@ def run_scp(
             # inexact SQP: the QP tolerance follows the NLP's residual down to qp_tol
             qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
             values = problem.qp_values(X, U, lin, x0, a, rho, lin.H, lin.pos_diag, relax)
-            qp = sub.solve(values, lin.H, lin.pos_diag, qp_tol)
+            # a backend that can start from the linearisation point and its multipliers gets them
+            guess = {"guess": (X, U, duals)} if getattr(sub, "accepts_guess", False) else {}
+            qp = sub.solve(values, lin.H, lin.pos_diag, qp_tol, **guess)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
             if qp.status == "solved":
