@@ -58,7 +58,9 @@ x100 / x8 until the factorisation succeeds).  The step is then that of a proxima
 (delta/2 |dz|^2); residuals stay those of the original QP, so a converged point is a KKT point
 of the QP itself.  At a converged point the factorisation is repeated with delta = 0: a point
 whose reduced Hessian is not positive definite there (a saddle of the barrier problem) is
-reported ``"saddle"``, not ``"solved"``: the SQP then rejects the step.
+reported ``"saddle"`` (in the ``convexify`` mode), not ``"solved"``: the SQP then rejects the
+step.  (At the converged point itself the barrier weights y/t reach 1/mu and the blocks are
+too ill-conditioned for an inertia test; the last iteration's matrix is used.)
 
 Termination (absolute plus relative, as PIQP): stationarity, primal feasibility and
 complementarity y |c| of the returned point in the max-norm, each <= tol (1 + its scale).
@@ -79,7 +81,7 @@ __all__ = ["RiccatiSubproblem", "STATUS"]
 #: kernel status codes
 STATUS = ("solved", "max_iter", "saddle", "inertia_failure", "numerical_error")
 _TAU = 0.995  # fraction to the boundary
-_PIVOT = 1e-12  # relative Cholesky pivot threshold: below it the block counts as indefinite
+_PIVOT = 1e-15  # relative LDL^T pivot threshold: below it a block counts as singular
 _DELTA_FIRST, _DELTA_MIN, _DELTA_MAX = 1e-4, 1e-20, 1e20
 INIT_SIGMA = 0.0
 
@@ -781,6 +783,7 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
         neg = _factor(A, B, W, Wu, LtL, G, Hs, pd, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask, delta,
                       Q, R, Ssx, P, Luu, Duu, Puu, Kmat, Hux)
         nfact += 1
+        final_neg = neg  # the inertia of the unregularised (delta = prox) matrix
         if neg > 0:
             neg_iters += 1
         if neg < 0 or (convexify and neg > 0):
@@ -952,22 +955,10 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
         for d in range(nd):
             for a in range(6):
                 lam[d, a] += alpha * (lamn[d, a] - lam[d, a])
-    if status == 0:
-        # second-order check at the solution: the Newton matrix without regularisation
-        for r in range(nx):
-            for j in range(No):
-                wa[r, j] = ya[r, j] / ta[r, j]
-                wb[r, j] = yb[r, j] / tb[r, j]
-        for n in range(nn):
-            for a in range(3):
-                wh[n, a] = yh[n, a] / th[n, a] if hmask[n, a] else 0.0
-                wl[n, a] = yl[n, a] / tl[n, a] if lmask[n, a] else 0.0
-        neg = _factor(A, B, W, Wu, LtL, G, Hs, pd, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask, 0.0,
-                      Q, R, Ssx, P, Luu, Duu, Puu, Kmat, Hux)
-        nfact += 1
-        final_neg = neg
-        if neg != 0 and convexify:
-            status = 2
+    if status == 0 and convexify and final_neg > 0:
+        # the last Newton matrix (at the point the iteration converged from) had negative
+        # curvature that the barrier terms did not cover: a saddle, not a local minimiser
+        status = 2
     return status, it, delta_max, nfact, neg_iters, final_neg, stat, prim, comp
 
 

@@ -1,0 +1,254 @@
+"""The Riccati interior-point backend against PIQP/Clarabel and the QP's KKT conditions.
+
+The KKT conditions are checked in cvxpy's canonical data of the same subproblem (the matrices
+PIQP receives), not with the backend's own residuals.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+import torchship as ts
+from torchship.mpc.backends.riccati import RiccatiSubproblem
+from torchship.mpc.subproblem import ConvexSubproblem, QPResult
+from torchship.mpc.tree import ScenarioTree
+
+A_MIN, A_MAX = np.array([-2.0, 0.0, 0.0]), np.array([2.0, 8.0, 8.0])
+
+
+def canonical_kkt(sub: ConvexSubproblem, values, hessian, pos_diag, res: QPResult) -> dict[str, float]:
+    """Max-norm KKT residuals of ``res`` in the canonical data of ``sub``'s cvxpy problem.
+
+    cvxpy's auxiliary variables (the terminal sum of squares) follow from their equalities and
+    the multipliers the result does not carry (those rows and the dead-input rows) are the
+    least-squares fit of stationarity: the residual is then the smallest one over them.
+    """
+    P_data, q, A, b, F, g = sub._problem_data(values)
+    Pu = sub._assemble_P(P_data, hessian, pos_diag)
+    P = (Pu + Pu.T - sp.diags(Pu.diagonal())).tocsr()
+    n = sub.n_var
+    x, known_col = np.zeros(n), np.zeros(n, bool)
+    for cols, v in ((sub._xcol, res.X), (sub._ucol, res.U), (sub._scol, res.S)):
+        x[cols] = v
+        known_col[cols.ravel()] = True
+    y, known_row = np.zeros(A.shape[0]), np.zeros(A.shape[0], bool)
+    pairs = [(sub._dyn_rows, res.lam_dyn), (sub._x0_rows, res.lam_x0)]
+    if sub._fix_rows is not None:
+        pairs.append((sub._fix_rows, res.lam_a))
+    for rows, v in pairs:
+        y[rows] = v
+        known_row[rows.ravel()] = True
+    Ad = A.toarray()
+    aux, other = ~known_col, ~known_row
+    if aux.any():
+        rhs = b[other] - Ad[other][:, known_col] @ x[known_col]
+        x[aux] = np.linalg.lstsq(Ad[other][:, aux], rhs, rcond=None)[0]
+    zu = np.zeros(F.shape[0])
+    zu[sub._obs_rows] = res.mu_obs
+    zl, zh = np.zeros(n), np.zeros(n)
+    zl[sub._scol], zl[sub._ucol], zh[sub._ucol] = res.zeta, res.z_lo, res.z_hi
+    grad = P @ x + q + F.T @ zu - zl + zh + Ad.T @ y
+    fit = np.linalg.lstsq(Ad[other].T, -grad, rcond=None)[0]
+    lbf, ubf = np.isfinite(sub._lb), np.isfinite(sub._ub)
+    Fx = F @ x - g
+    return {
+        "stationarity": float(np.abs(grad + Ad[other].T @ fit).max()),
+        "primal": float(max(np.abs(A @ x - b).max(), Fx.max(initial=0.0),
+                            (sub._lb - x)[lbf].max(initial=0.0), (x - sub._ub)[ubf].max(initial=0.0))),
+        "complementarity": float(max(np.abs(zu * Fx).max(initial=0.0), np.abs(zl[lbf] * (x - sub._lb)[lbf]).max(initial=0.0),
+                                     np.abs(zh[ubf] * (sub._ub - x)[ubf]).max(initial=0.0))),
+        "dual_sign": float(min(zu.min(initial=0.0), zl.min(initial=0.0), zh.min(initial=0.0))),
+    }
+
+
+def objective(sub: ConvexSubproblem, values, hessian, pos_diag, res: QPResult) -> float:
+    X, U = res.X, res.U
+    f = (values["W"] * X**2).sum() + (values["qx"] * X).sum() + (values["Wu"] * U**2).sum() + (values["qu"] * U).sum()
+    Lt = values["Lt"].reshape(-1, 6, 6)
+    f += sum(float(((Lt[k] @ X[sub.terminal[k]]) ** 2).sum()) for k in range(sub.M))
+    f += (values["omega"] * res.S).sum() if sub.No else 0.0
+    if hessian is not None:
+        z = np.concatenate((X[sub.prev], U[sub.node_of_row]), axis=1)
+        f += 0.5 * np.einsum("na,nab,nb->", z, hessian, z)
+    if pos_diag is not None:
+        f += 0.5 * (pos_diag * X[:, :2] ** 2).sum()
+    return float(f)
+
+
+def random_qp(tree: ScenarioTree, No: int, seed: int, fix: bool) -> dict[str, np.ndarray]:
+    """A convex QP of the subproblem's form with random, well-scaled data."""
+    rng = np.random.default_rng(seed)
+    M, N, nn = tree.num_scenarios, tree.horizon, tree.num_nodes
+    nx, nd = M * (N + 1), M * N
+    A = np.eye(6)[None] + 0.1 * rng.standard_normal((nd, 6, 6))
+    B = 0.3 * rng.standard_normal((nd, 6, 3))
+    values = {
+        "A": A.reshape(nd, 36), "B": B.reshape(nd, 18), "c": 0.1 * rng.standard_normal((nd, 6)),
+        "W": rng.uniform(0.1, 1.0, (nx, 6)), "qx": rng.standard_normal((nx, 6)),
+        "Wu": rng.uniform(0.05, 0.5, (nn, 3)), "qu": rng.standard_normal((nn, 3)),
+        "Lt": 0.5 * rng.standard_normal((M * 6, 6)), "x0": rng.standard_normal(6),
+    }
+    if No:
+        G = rng.standard_normal((No, nx, 2))
+        values["G"] = G.reshape(No * nx, 2)
+        values["g"] = rng.uniform(-1.0, 0.5, (nx, No))  # some rows violated at p = 0
+        values["omega"] = np.full((nx, No), 50.0)
+    if fix:
+        values["a"] = np.array([0.5, 1.0, 0.0])  # u_0 = a, one component on a bound value
+    return values
+
+
+def pair(tree, No, fix, dead=None, tol=1e-10, **kw):
+    args = (tree, No, A_MIN, A_MAX)
+    ref = ConvexSubproblem(*args, fix_first_input=fix, dead_inputs=dead, tol=tol)
+    ric = RiccatiSubproblem(*args, fix_first_input=fix, dead_inputs=dead, tol=tol, fallback=False, **kw)
+    return ref, ric
+
+
+def assert_kkt(sub, values, H, pd, res, tol=1e-7):
+    k = canonical_kkt(sub, values, H, pd, res)
+    assert k["stationarity"] <= tol and k["primal"] <= tol and k["complementarity"] <= tol, k
+    assert k["dual_sign"] >= -1e-12, k
+
+
+# ---------------------------------------------------------------------------- convex QPs
+@pytest.mark.parametrize("fix", [False, True])
+def test_random_convex_qp_matches_piqp_and_clarabel(fix):
+    tree = ScenarioTree(3, robust_horizon=1, horizon=3)
+    dead = np.zeros((tree.num_nodes, 3), bool)
+    dead[tree.node_index[1, 1:], 1] = True  # scenario 1's u_2 dead after the branching
+    ref, ric = pair(tree, 2, fix, dead)
+    cla = ConvexSubproblem(tree, 2, A_MIN, A_MAX, fix_first_input=fix, dead_inputs=dead, solver="clarabel", tol=1e-10)
+    for seed in range(3):
+        values = random_qp(tree, 2, seed, fix)
+        a = ref.solve(values)
+        c = cla.solve(values)
+        r = ric.solve(values)
+        assert a.status == c.status == r.status == "solved"
+        # convex: the Newton matrices never needed a shift, and had the right inertia
+        assert r.info["delta"] == 0.0 and r.info["negative_curvature_iterations"] == 0
+        for other in (a, c):
+            for name in ("X", "U", "S", "lam_dyn", "lam_x0", "mu_obs", "zeta", "z_lo", "z_hi"):
+                np.testing.assert_allclose(getattr(r, name), getattr(other, name), atol=2e-6, rtol=1e-6, err_msg=name)
+            if fix:
+                np.testing.assert_allclose(r.lam_a, other.lam_a, atol=2e-6, rtol=1e-6)
+        np.testing.assert_array_equal(r.U[dead], 0.0)
+        if fix:
+            np.testing.assert_array_equal(r.U[0], values["a"])
+        assert_kkt(ref, values, None, None, r)
+        assert abs(objective(ref, values, None, None, r) - objective(ref, values, None, None, a)) <= 1e-7
+
+
+def test_no_obstacles_and_single_scenario():
+    tree = ScenarioTree(1, robust_horizon=0, horizon=4)  # one chain, u_0 not shared
+    ref, ric = pair(tree, 0, False)
+    values = random_qp(tree, 0, 7, False)
+    a, r = ref.solve(values), ric.solve(values)
+    assert r.status == "solved"
+    np.testing.assert_allclose(r.U, a.U, atol=1e-6)
+    assert_kkt(ref, values, None, None, r)
+
+
+def test_unsupported_tree_is_a_clear_error():
+    tree = ScenarioTree(3, robust_horizon=2, horizon=4)
+    with pytest.raises(ValueError, match="robust_horizon=2"):
+        RiccatiSubproblem(tree, 1, A_MIN, A_MAX)
+
+
+# ---------------------------------------------------------------------------- the SQP's own QPs
+@pytest.fixture(scope="module")
+def sqp_qps():
+    """The QPs (values, hessian, pos_diag, fix, guess) of short-horizon SQP solves with this
+    backend at a state heading at the first obstacle, exact Hessian (nonconvex blocks)."""
+    mission = ts.Mission.paper(0)
+    mpc = ts.ScenarioTreeMPC.paper(mission, horizon=5, solver="riccati", scp=ts.SCPSettings(max_iter=6))
+    recorded = []
+    original = RiccatiSubproblem.solve
+
+    def record(self, values, hessian=None, pos_diag=None, tol=None, guess=None):
+        recorded.append((dict(values), hessian, pos_diag, self._fix_rows is not None, guess))
+        return original(self, values, hessian, pos_diag, tol, guess)
+
+    ob = mission.obstacles[0]
+    c, r = ob.center.numpy(), float(ob.radii.max())
+    d = c / np.linalg.norm(c)
+    p = c - d * (r + 1.5)
+    s = torch.tensor([p[0], p[1], float(np.arctan2(d[1], d[0])), 0.8, 0.0, 0.0], dtype=torch.float64)
+    RiccatiSubproblem.solve = record
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            v = mpc.value(s, warm_start=None)
+            mpc.q_value(s, v.action.detach())
+            mpc.value(mission.start, warm_start=None)
+    finally:
+        RiccatiSubproblem.solve = original
+    return mpc, recorded
+
+
+def _distance(res: QPResult, guess) -> float:
+    return max(float(np.abs(res.X - guess[0]).max()), float(np.abs(res.U - guess[1]).max()))
+
+
+def test_sqp_qps_kkt_and_piqp(sqp_qps):
+    """On the SQP's own QPs, started from the SQP's guess: a KKT point, and PIQP's unless that
+    one is farther from the linearisation point (PIQP also lands at far KKT points of these
+    nonconvex QPs; the SQP wants the local one)."""
+    mpc, recorded = sqp_qps
+    subs = {fix: pair(mpc.tree, len(mpc.obstacles), fix, mpc._dead_inputs()) for fix in (False, True)}
+    solved = 0
+    for values, H, pd, fix, guess in recorded:
+        ref, ric = subs[fix]
+        a, r = ref.solve(values, H, pd), ric.solve(values, H, pd, guess=guess)
+        if r.status != "solved":
+            continue
+        solved += 1
+        assert_kkt(ref, values, H, pd, r, tol=1e-6)
+        fa, fr = objective(ref, values, H, pd, a), objective(ref, values, H, pd, r)
+        if a.status == "solved" and abs(fr - fa) > 1e-6 * max(1.0, abs(fa)):
+            assert _distance(r, guess) < _distance(a, guess), (fr, fa, _distance(r, guess), _distance(a, guess))
+    assert solved >= 0.8 * len(recorded), (solved, len(recorded))
+
+
+@pytest.mark.parametrize("convexify", [False, True])
+def test_nonconvex_qp_finds_piqps_point_or_fails(sqp_qps, convexify):
+    """Curvature blocks scaled up until the QP has negative curvature on the dynamics' null
+    space: the backend must return PIQP's KKT point or a failure status, never another point
+    called solved."""
+    mpc, recorded = sqp_qps
+    values, H, pd, fix, _ = next(q for q in recorded if q[1] is not None and not q[3])
+    ref, ric = pair(mpc.tree, len(mpc.obstacles), fix, mpc._dead_inputs(), convexify=convexify)
+    outcomes = []
+    for scale in (1.0, 30.0, 300.0):
+        Hs = H * scale
+        a, r = ref.solve(values, Hs, pd), ric.solve(values, Hs, pd)
+        outcomes.append((r.status, r.info["negative_curvature_iterations"]))
+        if r.status == "solved":
+            assert_kkt(ref, values, Hs, pd, r, tol=1e-6)
+            assert a.status == "solved"
+            assert max(np.abs(r.X - a.X).max(), np.abs(r.U - a.U).max()) <= 1e-3, (scale, r.info)
+            if convexify:  # a solved point is a local minimiser: no negative pivot left
+                assert r.info["final_negative_pivots"] == 0
+    # the scaled problems do have negative curvature: the inertia test sees it
+    assert any(neg > 0 for _, neg in outcomes), outcomes
+
+
+def test_sqp_with_riccati_matches_piqp():
+    mission = ts.Mission.paper(0)
+    kw = dict(horizon=8)
+    piqp = ts.ScenarioTreeMPC.paper(mission, **kw)
+    ric = ts.ScenarioTreeMPC.paper(mission, solver="riccati", **kw)
+    s = mission.start.clone()
+    for _ in range(2):  # cold, then warm from the shifted solution
+        a, b = piqp.value(s), ric.value(s)
+        assert a.status == b.status == "converged"
+        va, vb = float(a.value.detach()), float(b.value.detach())
+        assert abs(va - vb) <= 1e-8 * max(1.0, abs(va))
+        np.testing.assert_allclose(b.action.detach().numpy(), a.action.detach().numpy(), atol=1e-6)
+        s = s + 0.1
+    assert all(isinstance(sub, RiccatiSubproblem) for sub in ric._subproblems.values())
