@@ -88,8 +88,12 @@ INIT_SIGMA = 0.0
 
 
 
+# reassociation and contraction (FMA) for the small dense products; no finite-math
+# assumptions: NaN and inf must survive to the checks that turn them into a status
+_FAST = {"reassoc", "contract", "nsz", "arcp"}
+
 # ---------------------------------------------------------------------------- dense kernels
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def _ldl(Amat, L, dv, perm, n, W, diag):
     """Symmetric LDL^T with diagonal pivoting: Amat[perm][:, perm] = L diag(dv) L^T.
 
@@ -146,10 +150,9 @@ def _ldl(Amat, L, dv, perm, n, W, diag):
     return nneg
 
 
-@njit(cache=True)
-def _ldl_solve(L, dv, perm, b, out, n):
-    """out = Amat^{-1} b from _ldl's factors."""
-    w = np.empty(n)
+@njit(cache=True, fastmath=_FAST)
+def _ldl_solve(L, dv, perm, b, out, n, w):
+    """out = Amat^{-1} b from _ldl's factors (w [n] scratch: no allocation in the hot loop)."""
     for i in range(n):
         v = b[perm[i]]
         for k in range(i):
@@ -252,29 +255,60 @@ def _ineq(X, U, S, G, g, lb, ub, ca, cb, ch, cl):
 
 # ---------------------------------------------------------------------------- factorisation
 @njit(cache=True)
-def _factor(A, B, W, Wu, LtL, G, Hs, pd, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask, delta,
-            Q, R, Ssx, P, Luu, Duu, Puu, Kmat, Hux):
+def _fixed_blocks(W, Wu, LtL, Hs, pd, node, M, N, Q0, R0, Ssx):
+    """The stage blocks of the objective's Hessian (once per solve): Q0 [M, N+1, 6, 6],
+    R0 [nn, 3, 3] (a node's own input curvature plus that of every dynamics row using it),
+    Ssx [M, N, 3, 6] (input-state cross terms)."""
+    Q0[:] = 0.0
+    R0[:] = 0.0
+    for k in range(M):
+        for i in range(N + 1):
+            r = k * (N + 1) + i
+            for a in range(6):
+                Q0[k, i, a, a] = 2.0 * W[r, a]
+            Q0[k, i, 0, 0] += pd[r, 0]
+            Q0[k, i, 1, 1] += pd[r, 1]
+        for a in range(6):
+            for b in range(6):
+                Q0[k, N, a, b] += LtL[k, a, b]
+    for n in range(R0.shape[0]):
+        for a in range(3):
+            R0[n, a, a] = 2.0 * Wu[n, a]
+    for k in range(M):
+        for i in range(N):
+            d = k * N + i
+            n = node[k, i]
+            for a in range(6):
+                for b in range(6):
+                    Q0[k, i, a, b] += Hs[d, a, b]
+            for a in range(3):
+                for b in range(6):
+                    Ssx[k, i, a, b] = Hs[d, 6 + a, b]
+                for b in range(3):
+                    R0[n, a, b] += Hs[d, 6 + a, 6 + b]
+
+
+@njit(cache=True, fastmath=_FAST)
+def _factor(A, B, G, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask, delta,
+            Q0, R0, Ssx, Q, R, P, Luu, Duu, Puu, Kmat, Hux):
     """Riccati factorisation of the condensed Newton matrix.
 
-    Q [M, N+1, 6, 6], R [nn, 3, 3], Ssx [M, N, 3, 6]: condensed stage blocks (S eliminated);
-    P [M, N+1, 6, 6] cost-to-go; Luu/Duu/Puu [M, N, ...] the LDL^T factors of H_uu (the root's
-    in slot [0, 0], which the chains do not use: their stage 0 has no own input); Kmat
-    [M, N, 3, 6] feedback; Hux [M, N, 3, 6].  Returns the number of negative pivots of all
-    H_uu (0: the reduced Hessian is positive definite) or -1 on a singular block.
+    Q0/R0/Ssx: the objective's blocks (:func:`_fixed_blocks`); Q [M, N+1, 6, 6], R [nn, 3, 3]:
+    the condensed blocks (barrier terms added, S eliminated, + delta I); P [M, N+1, 6, 6]
+    cost-to-go; Luu/Duu/Puu [M, N, ...] the LDL^T factors of H_uu (the root's in slot [0, 0],
+    which the chains do not use: their stage 0 has no own input); Kmat [M, N, 3, 6] feedback;
+    Hux [M, N, 3, 6].  Returns the number of negative pivots of all H_uu (0: the reduced
+    Hessian is positive definite) or -1 on a singular block.
     """
-    nx = W.shape[0]
     No = wa.shape[1]
     nn = R.shape[0]
-    # state blocks
     for k in range(M):
         for i in range(N + 1):
             r = k * (N + 1) + i
             for a in range(6):
                 for b in range(6):
-                    Q[k, i, a, b] = 0.0
-                Q[k, i, a, a] = 2.0 * W[r, a] + delta
-            Q[k, i, 0, 0] += pd[r, 0]
-            Q[k, i, 1, 1] += pd[r, 1]
+                    Q[k, i, a, b] = Q0[k, i, a, b]
+                Q[k, i, a, a] += delta
             for j in range(No):
                 kss = wa[r, j] + wb[r, j] + delta
                 w = wa[r, j] - wa[r, j] * wa[r, j] / kss  # = wa (wb + delta) / kss
@@ -284,30 +318,15 @@ def _factor(A, B, W, Wu, LtL, G, Hs, pd, node, fixed, M, N, wa, wb, wh, wl, hmas
                 Q[k, i, 0, 1] += w * g0 * g1
                 Q[k, i, 1, 0] += w * g0 * g1
                 Q[k, i, 1, 1] += w * g1 * g1
-        for a in range(6):
-            for b in range(6):
-                Q[k, N, a, b] += LtL[k, a, b]
     for n in range(nn):
         for a in range(3):
             for b in range(3):
-                R[n, a, b] = 0.0
-            R[n, a, a] = 2.0 * Wu[n, a] + delta
+                R[n, a, b] = R0[n, a, b]
+            R[n, a, a] += delta
             if hmask[n, a]:
                 R[n, a, a] += wh[n, a]
             if lmask[n, a]:
                 R[n, a, a] += wl[n, a]
-    for k in range(M):
-        for i in range(N):
-            d = k * N + i
-            n = node[k, i]
-            for a in range(6):
-                for b in range(6):
-                    Q[k, i, a, b] += Hs[d, a, b]
-            for a in range(3):
-                for b in range(6):
-                    Ssx[k, i, a, b] = Hs[d, 6 + a, b]
-                for b in range(3):
-                    R[n, a, b] += Hs[d, 6 + a, 6 + b]
     # backward recursion per scenario chain
     PA = np.empty((6, 6))
     PB = np.empty((6, 3))
@@ -377,7 +396,7 @@ def _factor(A, B, W, Wu, LtL, G, Hs, pd, node, fixed, M, N, wa, wb, wh, wl, hmas
             for b in range(6):
                 for a in range(3):
                     col[a] = Hux[k, i, a, b]
-                _ldl_solve(Luu[k, i], Duu[k, i], Puu[k, i], col, sol, 3)
+                _ldl_solve(Luu[k, i], Duu[k, i], Puu[k, i], col, sol, 3, dk)
                 for a in range(3):
                     Kmat[k, i, a, b] = -sol[a]
             # P = Q + A^T P A + Hux^T K, symmetrised
@@ -400,7 +419,7 @@ def _factor(A, B, W, Wu, LtL, G, Hs, pd, node, fixed, M, N, wa, wb, wh, wl, hmas
     return -1 if neg < 0 else nneg + neg
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def _solve(A, B, G, node, fixed, M, N, wa, wb, delta, e, gx, gu, gs,
            P, Luu, Duu, Puu, Kmat, Hux, dX, dU, dS, lam):
     """Backward vector pass and forward pass of the factored system.
@@ -428,6 +447,7 @@ def _solve(A, B, G, node, fixed, M, N, wa, wb, delta, e, gx, gu, gs,
     v6 = np.empty(6)
     hu = np.empty(3)
     sol = np.empty(3)
+    w3 = np.empty(3)
     for k in range(M):
         rt = k * (N + 1) + N
         for a in range(6):
@@ -455,7 +475,7 @@ def _solve(A, B, G, node, fixed, M, N, wa, wb, delta, e, gx, gu, gs,
                 hu[a] += gu[n, a]
                 if fixed[n, a]:
                     hu[a] = 0.0
-            _ldl_solve(Luu[k, i], Duu[k, i], Puu[k, i], hu, sol, 3)
+            _ldl_solve(Luu[k, i], Duu[k, i], Puu[k, i], hu, sol, 3, w3)
             for a in range(3):
                 kv[k, i, a] = -sol[a]
             r = k * (N + 1) + i
@@ -469,7 +489,7 @@ def _solve(A, B, G, node, fixed, M, N, wa, wb, delta, e, gx, gu, gs,
     for a in range(3):
         if fixed[0, a]:
             h0[a] = 0.0
-    _ldl_solve(Luu[0, 0], Duu[0, 0], Puu[0, 0], h0, sol, 3)
+    _ldl_solve(Luu[0, 0], Duu[0, 0], Puu[0, 0], h0, sol, 3, w3)
     for a in range(3):
         dU[0, a] = -sol[a]
     # forward pass
@@ -656,8 +676,11 @@ def _step_to_boundary(v, dv, mask, alpha):
 
 @njit(cache=True)
 def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed, ufix, tol, max_iter,
-         X, U, S, lam, ya, yb, yh, yl, ta, tb, th, tl, warm, push, convexify, prox, trace):
+         X, U, S, lam, ya, yb, yh, yl, ta, tb, th, tl, warm, push, convexify, prox, trace, nu, eta):
     """Mehrotra predictor-corrector; X..tl are in/out (the start when ``warm``).
+
+    nu [M, 6], eta [3] (out): the multipliers of x_{k,0} = s and of the root's fixed inputs,
+    from stationarity at the returned point (the Lagrangian's gradient in those rows).
 
     Returns (status code, iterations, largest delta, factorisations, stationarity, primal,
     complementarity).
@@ -678,6 +701,8 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
     ca = np.empty((nx, No)); cb = np.empty((nx, No)); ch = np.empty((nn, 3)); cl = np.empty((nn, 3))
     wa = np.empty((nx, No)); wb = np.empty((nx, No)); wh = np.zeros((nn, 3)); wl = np.zeros((nn, 3))
     Q = np.empty((M, N + 1, 6, 6)); R = np.empty((nn, 3, 3)); Ssx = np.empty((M, N, 3, 6))
+    Q0 = np.empty((M, N + 1, 6, 6)); R0 = np.empty((nn, 3, 3))
+    _fixed_blocks(W, Wu, LtL, Hs, pd, node, M, N, Q0, R0, Ssx)
     P = np.empty((M, N + 1, 6, 6)); Luu = np.zeros((M, N, 3, 3)); Kmat = np.empty((M, N, 3, 6))
     Hux = np.empty((M, N, 3, 6)); Duu = np.ones((M, N, 3)); Puu = np.zeros((M, N, 3), dtype=np.int64)
     dX = np.empty((nx, 6)); dU = np.empty((nn, 3)); dS = np.empty((nx, No)); lamn = np.empty((nd, 6))
@@ -780,8 +805,8 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
         # inertia correction (IPOPT's rule): a singular block always, wrong inertia (negative
         # curvature on the dynamics' null space) only when convexifying
         delta = prox
-        neg = _factor(A, B, W, Wu, LtL, G, Hs, pd, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask, delta,
-                      Q, R, Ssx, P, Luu, Duu, Puu, Kmat, Hux)
+        neg = _factor(A, B, G, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask, delta,
+                      Q0, R0, Ssx, Q, R, P, Luu, Duu, Puu, Kmat, Hux)
         nfact += 1
         final_neg = neg  # the inertia of the unregularised (delta = prox) matrix
         if neg > 0:
@@ -789,8 +814,8 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
         if neg < 0 or (convexify and neg > 0):
             delta = max(prox, _DELTA_FIRST if delta_last == 0.0 else max(_DELTA_MIN, delta_last / 3.0))
             while True:
-                neg = _factor(A, B, W, Wu, LtL, G, Hs, pd, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask,
-                              delta, Q, R, Ssx, P, Luu, Duu, Puu, Kmat, Hux)
+                neg = _factor(A, B, G, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask,
+                              delta, Q0, R0, Ssx, Q, R, P, Luu, Duu, Puu, Kmat, Hux)
                 nfact += 1
                 if neg == 0 or (neg > 0 and not convexify):
                     break
@@ -959,6 +984,12 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
         # the last Newton matrix (at the point the iteration converged from) had negative
         # curvature that the barrier terms did not cover: a saddle, not a local minimiser
         status = 2
+    # rX, rU hold the gradient of the Lagrangian without these multipliers at the final point
+    for k in range(M):
+        for a in range(6):
+            nu[k, a] = -rX[k * (N + 1), a]
+    for a in range(3):
+        eta[a] = -rU[0, a]
     return status, it, delta_max, nfact, neg_iters, final_neg, stat, prim, comp
 
 
@@ -1126,19 +1157,17 @@ class RiccatiSubproblem(ConvexSubproblem):
         X[:, :] = np.where(np.isfinite(X), X, 0.0)
         ta, tb, th, tl = np.empty((nx, No)), np.empty((nx, No)), np.empty((nn, 3)), np.empty((nn, 3))
         trace = np.zeros((self.riccati_max_iter + 1, 6))
+        lam_x0, eta = np.empty((M, 6)), np.empty(3)
         t0 = time.perf_counter()
         code, iters, delta, nfact, neg_iters, final_neg, stat, prim, comp = _ipm(
             A, B, f64(values["c"], (nd, 6)), f64(values["W"], (nx, 6)), f64(values["qx"], (nx, 6)),
             f64(values["Wu"], (nn, 3)), f64(values["qu"], (nn, 3)), LtL, f64(values["x0"], (6,)),
             G, g, om, Hs, pd, self._node, self._lb_u, self._ub_u, self._fixed, ufix, tol, self.riccati_max_iter,
-            X, U, S, lam, ya, yb, yh, yl, ta, tb, th, tl, warm, push, self.convexify, self.prox, trace,
+            X, U, S, lam, ya, yb, yh, yl, ta, tb, th, tl, warm, push, self.convexify, self.prox, trace, lam_x0, eta,
         )
         elapsed = time.perf_counter() - t0
         status = STATUS[code]
-        # multipliers of the equalities that fix variables, from stationarity of those rows
-        gX, gU = self._lagrangian_gradient(X, U, lam, ya, yh, yl, A, B, LtL, G, Hs, pd, values)
-        lam_x0 = -gX[self.first]
-        lam_a = -gU[0] if self._fix_first else None
+        lam_a = eta if self._fix_first else None
         return QPResult(
             X=X, U=U, S=S, lam_dyn=lam, lam_x0=lam_x0, lam_a=lam_a, mu_obs=ya, zeta=yb,
             z_lo=np.where(np.isfinite(self._lb_u), yl, 0.0), z_hi=np.where(np.isfinite(self._ub_u), yh, 0.0),
@@ -1147,20 +1176,3 @@ class RiccatiSubproblem(ConvexSubproblem):
                   "final_negative_pivots": int(final_neg), "stationarity": float(stat),
                   "primal": float(prim), "complementarity": float(comp), "trace": trace[: iters + 1]},
         )
-
-    def _lagrangian_gradient(self, X, U, lam, ya, yh, yl, A, B, LtL, G, Hs, pd, values):
-        """Gradient of the Lagrangian in X and U without the x0 / fixed-input multipliers."""
-        W, qx = np.asarray(values["W"]), np.asarray(values["qx"])
-        Wu, qu = np.asarray(values["Wu"]), np.asarray(values["qu"])
-        gX = 2.0 * W * X + qx
-        gX[:, :2] += pd * X[:, :2]
-        gX[self.terminal] += np.einsum("kab,kb->ka", LtL, X[self.terminal])
-        z = np.concatenate((X[self.prev], U[self.node_of_row]), axis=1)
-        Hz = np.einsum("nab,nb->na", Hs, z)
-        gX[self.prev] += Hz[:, :6] - np.einsum("nab,na->nb", A, lam)
-        gX[self.next] += lam
-        if self.No:
-            gX[:, :2] += np.einsum("jrc,rj->rc", G, ya)
-        gU = 2.0 * Wu * U + qu + self.node_sum @ (Hz[:, 6:] - np.einsum("nab,na->nb", B, lam))
-        gU += np.where(np.isfinite(self._ub_u), yh, 0.0) - np.where(np.isfinite(self._lb_u), yl, 0.0)
-        return gX, gU
