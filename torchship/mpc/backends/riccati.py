@@ -1,5 +1,5 @@
 r"""A structure-exploiting primal-dual interior point for the SQP's QP: a Riccati recursion over
-the scenario tree's stages, compiled with numba, with inertia correction.
+the scenario tree's stages, compiled with numba, with an inertia test and regularisation.
 
 The QP is the one :class:`~torchship.mpc.subproblem.ConvexSubproblem` defines (same parameter
 values, same layouts, same sign convention of the multipliers):
@@ -49,21 +49,40 @@ dx_{+} = A dx + B du + e and the dynamics' multipliers lambda_{k,i} = -(P_{k,i+1
 p_{k,i+1}).  Fixed input components are eliminated (their rows of H_uu replaced by the
 identity, du = 0); their multipliers, and nu of x_{k,0} = s, come from stationarity.
 
-**Inertia correction.**  With x_0 fixed, the reduced Hessian of the Newton QP on the dynamics'
-null space is positive definite iff every H_uu of the recursion is (a nested Schur
-complement).  A failed Cholesky factorisation (a pivot <= 1e-12 of the largest diagonal) means
-negative curvature; the factorisation is then repeated with delta*I added to the Hessian of
-all primal variables, delta grown as in IPOPT (first 1e-4, else a third of the last one, then
-x100 / x8 until the factorisation succeeds).  The step is then that of a proximal point
-(delta/2 |dz|^2); residuals stay those of the original QP, so a converged point is a KKT point
-of the QP itself.  At a converged point the factorisation is repeated with delta = 0: a point
-whose reduced Hessian is not positive definite there (a saddle of the barrier problem) is
-reported ``"saddle"`` (in the ``convexify`` mode), not ``"solved"``: the SQP then rejects the
-step.  (At the converged point itself the barrier weights y/t reach 1/mu and the blocks are
-too ill-conditioned for an inertia test; the last iteration's matrix is used.)
+**Inertia and regularisation.**  With x_0 fixed, the reduced Hessian of the Newton QP on the
+dynamics' null space is positive definite iff every H_uu of the recursion is (a nested Schur
+complement), and by Sylvester's law the number of negative pivots of the H_uu's LDL^T
+factors (diagonal pivoting) counts its negative curvature directions.  Two modes:
+
+* default (``convexify=False``): negative pivots are kept and the step is the exact Newton
+  step on the KKT conditions, as PIQP takes it (its LDL^T is not inertia-controlled either).
+  The SQP's nonconvex QPs have local KKT points that are saddles of the QP (negative
+  curvature the active constraints do not remove), and those are the steps the SQP has been
+  taking with PIQP; a convexified step walks away from them.  Only a singular block
+  (a pivot <= 1e-15 of its row's diagonal, or not finite) is regularised: the factorisation
+  is repeated with delta*I added to the Hessian of all primal variables, delta grown as in
+  IPOPT (first 1e-4, else a third of the last one, then x100 / x8; beyond 1e20:
+  ``"inertia_failure"``).
+* ``convexify=True``: wrong inertia is corrected the same way (delta until no pivot is
+  negative), and a point whose last unregularised Newton matrix still had a negative pivot is
+  reported ``"saddle"``, not ``"solved"``.
+
+With delta > 0 the step is a proximal-point step (delta/2 |dz|^2 added); the residuals stay
+those of the original QP, so a converged point is a KKT point of the QP itself.  ``info``
+reports the largest delta, the iterations with negative curvature and the last matrix's
+negative pivots.
+
+**Start.**  From a guess (the SQP's linearisation point and multipliers, ``guess``), slacks
+and multipliers pushed ``push`` inside their bounds: the interior point then stays at the KKT
+point near the linearisation point (on these nonconvex QPs PIQP, started from its own default
+point, lands more than 100 m away in 12 of 216 closed-loop QPs, measured).  Without a
+guess, Mehrotra's start: a full affine step from a crude point (t = 1, y = omega / 2 or 1),
+shifted into the interior.  A QP this backend does not solve is handed to PIQP
+(``fallback``) unless that is switched off.
 
 Termination (absolute plus relative, as PIQP): stationarity, primal feasibility and
-complementarity y |c| of the returned point in the max-norm, each <= tol (1 + its scale).
+complementarity y |c| of the returned point in the max-norm, each <= tol (1 + its scale), and
+the interior point's mean complementarity <= tol.
 """
 
 from __future__ import annotations
@@ -83,7 +102,6 @@ STATUS = ("solved", "max_iter", "saddle", "inertia_failure", "numerical_error")
 _TAU = 0.995  # fraction to the boundary
 _PIVOT = 1e-15  # relative LDL^T pivot threshold: below it a block counts as singular
 _DELTA_FIRST, _DELTA_MIN, _DELTA_MAX = 1e-4, 1e-20, 1e20
-INIT_SIGMA = 0.0
 
 
 
@@ -834,16 +852,15 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
         # predictor (sigma = 0) then corrector
         for phase in range(2):
             if phase == 0:
-                # predictor (affine, sigma = 0); the cold start's first step is a centring one
-                sm0 = INIT_SIGMA * mu if init_phase else 0.0
+                # predictor (affine, sigma = 0)
                 for r in range(nx):
                     for j in range(No):
-                        rca[r, j] = ta[r, j] * ya[r, j] - sm0
-                        rcb[r, j] = tb[r, j] * yb[r, j] - sm0
+                        rca[r, j] = ta[r, j] * ya[r, j]
+                        rcb[r, j] = tb[r, j] * yb[r, j]
                 for n in range(nn):
                     for a in range(3):
-                        rch[n, a] = th[n, a] * yh[n, a] - sm0 if hmask[n, a] else 0.0
-                        rcl[n, a] = tl[n, a] * yl[n, a] - sm0 if lmask[n, a] else 0.0
+                        rch[n, a] = th[n, a] * yh[n, a] if hmask[n, a] else 0.0
+                        rcl[n, a] = tl[n, a] * yl[n, a] if lmask[n, a] else 0.0
             else:
                 alpha = 1.0
                 alpha = _step_to_boundary(ta, dta, ones, alpha)
@@ -998,8 +1015,9 @@ class RiccatiSubproblem(ConvexSubproblem):
     """:class:`ConvexSubproblem`'s QP solved by the Riccati interior point of this module.
 
     Same constructor arguments (without ``solver``), layouts, ``solve``/``reset`` and result
-    convention; the cvxpy structure is still built (it defines the layout and keeps the
-    canonical data available for checks) but never used on the solve path.
+    convention.  The base class's cvxpy structure is still built: it defines the layout, serves
+    the PIQP fallback and keeps the canonical data for checks; a solve that succeeds here
+    never touches it.
 
     Args (beyond :class:`ConvexSubproblem`'s):
         convexify: correct wrong inertia too (IPOPT's rule, delta I until every H_uu is
@@ -1155,6 +1173,9 @@ class RiccatiSubproblem(ConvexSubproblem):
             lam, ya, yb = np.zeros((nd, 6)), np.zeros((nx, No)), np.zeros((nx, No))
             yh, yl = np.zeros((nn, 3)), np.zeros((nn, 3))
         X[:, :] = np.where(np.isfinite(X), X, 0.0)
+        # C order for every array the kernel writes: numba compiles one specialisation per
+        # layout (a Fortran-ordered warm start from the SQP's shifted duals cost a 17 s compile)
+        X, U, S, lam, ya, yb, yh, yl = (np.ascontiguousarray(v, dtype=float) for v in (X, U, S, lam, ya, yb, yh, yl))
         ta, tb, th, tl = np.empty((nx, No)), np.empty((nx, No)), np.empty((nn, 3)), np.empty((nn, 3))
         trace = np.zeros((self.riccati_max_iter + 1, 6))
         lam_x0, eta = np.empty((M, 6)), np.empty(3)
