@@ -227,21 +227,6 @@ def _grad_f(X, U, S, W, qx, Wu, qu, LtL, G, om, Hs, pd, node, M, N, gX, gU, gS):
 
 
 @njit(cache=True)
-def _objective(X, U, S, gX, gU, qx, qu, om):
-    """f = 0.5 z^T (grad f + q) for a quadratic with gradient H z + q."""
-    f = 0.0
-    for r in range(X.shape[0]):
-        for j in range(6):
-            f += 0.5 * (gX[r, j] + qx[r, j]) * X[r, j]
-        for j in range(S.shape[1]):
-            f += om[r, j] * S[r, j]
-    for n in range(U.shape[0]):
-        for j in range(3):
-            f += 0.5 * (gU[n, j] + qu[n, j]) * U[n, j]
-    return f
-
-
-@njit(cache=True)
 def _dyn_residual(X, U, A, B, c, node, M, N, out):
     """out = x_{k,i+1} - A x_{k,i} - B u - c per dynamics row."""
     for k in range(M):
@@ -1127,7 +1112,7 @@ class RiccatiSubproblem(ConvexSubproblem):
         return ref
 
     def _solve_riccati(self, values, hessian, pos_diag, tol, guess) -> QPResult:
-        M, N, No, nx, nd, nn = self.M, self.N, self.No, self.nx, self.nd, self.nn
+        M, No, nx, nd, nn = self.M, self.No, self.nx, self.nd, self.nn
         f64 = lambda a, shape: np.ascontiguousarray(np.asarray(a, dtype=float).reshape(shape))  # noqa: E731
         A = f64(values["A"], (nd, 6, 6))
         B = f64(values["B"], (nd, 6, 3))
