@@ -239,13 +239,24 @@ def test_nonconvex_qp_finds_piqps_point_or_fails(sqp_qps, convexify):
 
 
 def test_sqp_with_riccati_matches_piqp():
+    """Values, actions and the envelope gradient dV/dtheta (from the QP's multipliers) as
+    with PIQP, cold and warm."""
     mission = ts.Mission.paper(0)
     kw = dict(horizon=8)
     piqp = ts.ScenarioTreeMPC.paper(mission, **kw)
     ric = ts.ScenarioTreeMPC.paper(mission, solver="riccati", **kw)
+    for m in (piqp, ric):
+        m.theta.set_learnable(ts.MPCParameters.PARTS)
     s = mission.start.clone()
-    for _ in range(2):  # cold, then warm from the shifted solution
+    for step in range(2):  # cold, then warm from the shifted solution
         a, b = piqp.value(s), ric.value(s)
+        if step == 0:
+            grads = []
+            for m, sol in ((piqp, a), (ric, b)):
+                params = [p for _, p in m.theta.named_parameters()]
+                g = torch.autograd.grad(sol.value, params, allow_unused=True, retain_graph=True)
+                grads.append(torch.cat([x.reshape(-1) for x in g if x is not None]))
+            assert float((grads[0] - grads[1]).norm()) <= 1e-8 * float(grads[0].norm())
         assert a.status == b.status == "converged"
         va, vb = float(a.value.detach()), float(b.value.detach())
         assert abs(va - vb) <= 1e-8 * max(1.0, abs(va))
