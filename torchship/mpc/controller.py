@@ -48,10 +48,11 @@ from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.scp import Iterate, SCPProblem, SCPResult, SCPSettings, run_scp
 from torchship.mpc.sensitivity import attach_sensitivity
 from torchship.mpc.subproblem import SOLVERS, ConvexSubproblem, QPResult
-
-QP_SOLVERS = SOLVERS + ("riccati",)
 from torchship.mpc.tree import Branch, ScenarioTree
 from torchship.vessel import CyberShip2
+
+#: the QP backends ScenarioTreeMPC accepts: the cvxpy-compiled ones and the Riccati interior point
+QP_SOLVERS = SOLVERS + ("riccati",)
 
 __all__ = ["ScenarioTreeMPC", "Solution", "MPCSolveError", "MPCSolveWarning"]
 
