@@ -535,7 +535,9 @@ def run_scp(
             hess, pos_diag = _convexified(lin) if convex else (lin.H, lin.pos_diag)
             timings["convex_qp"] = timings.get("convex_qp", 0.0) + float(convex)
             values = problem.qp_values(X, U, lin, x0, a, rho_c if convex else rho, hess, pos_diag, relax)
-            qp = sub.solve(values, hess, pos_diag, qp_tol)
+            # a backend that can start from the linearisation point and its multipliers gets them
+            guess = {"guess": (X, U, duals)} if getattr(sub, "accepts_guess", False) else {}
+            qp = sub.solve(values, hess, pos_diag, qp_tol, **guess)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
             if qp.status == "solved":

@@ -21,8 +21,9 @@ The generic sparse solvers are :class:`CanonicalBackend`\ s: they read the QP
 
 in cvxpy's variable and constraint order from the subproblem's direct data map
 (:class:`~torchship.mpc.subproblem.CanonicalData`), which writes it into fixed arrays (P upper
-triangular CSC with the union pattern of cvxpy's P and the curvature blocks).  A structure-
-exploiting backend can instead take ``values``/``hessian``/``pos_diag`` as they come.
+triangular CSC with the union pattern of cvxpy's P and the curvature blocks).  The structure-
+exploiting interior point (:mod:`torchship.mpc.backends.riccati`) takes ``values``/``hessian``/
+``pos_diag`` as they come, as a :class:`ConvexSubproblem` of its own (``solver="riccati"``).
 """
 
 from __future__ import annotations
