@@ -90,8 +90,8 @@ def record(steps: int) -> list[dict]:
 def compare_qps(recorded: list[dict], tol: float, repeats: int) -> dict:
     mpc = ts.ScenarioTreeMPC.paper(ts.Mission.paper(0))
     args = (mpc.tree, len(mpc.obstacles), mpc.vessel.a_min.numpy(), mpc.vessel.a_max.numpy())
-    subs = {fix: (ConvexSubproblem(*args, fix_first_input=fix, dead_inputs=mpc._dead_inputs(), tol=tol),
-                  RiccatiSubproblem(*args, fix_first_input=fix, dead_inputs=mpc._dead_inputs(), tol=tol, fallback=False,
+    subs = {fix: (ConvexSubproblem(*args, fix_first_input=fix, dead_inputs=mpc.nlp.dead_inputs(), tol=tol),
+                  RiccatiSubproblem(*args, fix_first_input=fix, dead_inputs=mpc.nlp.dead_inputs(), tol=tol, fallback=False,
                                     riccati_max_iter=200)) for fix in (False, True)}
     r0 = recorded[0]
     subs[False][1].solve(r0["values"], r0["hessian"], r0["pos_diag"])  # numba: load or compile

@@ -200,7 +200,7 @@ def test_sqp_qps_kkt_and_piqp(sqp_qps):
     one is farther from the linearisation point (PIQP also lands at far KKT points of these
     nonconvex QPs; the SQP wants the local one)."""
     mpc, recorded = sqp_qps
-    subs = {fix: pair(mpc.tree, len(mpc.obstacles), fix, mpc._dead_inputs()) for fix in (False, True)}
+    subs = {fix: pair(mpc.tree, len(mpc.obstacles), fix, mpc.nlp.dead_inputs()) for fix in (False, True)}
     solved = 0
     for values, H, pd, fix, guess in recorded:
         ref, ric = subs[fix]
@@ -218,11 +218,11 @@ def test_sqp_qps_kkt_and_piqp(sqp_qps):
 @pytest.mark.parametrize("convexify", [False, True])
 def test_nonconvex_qp_finds_piqps_point_or_fails(sqp_qps, convexify):
     """Curvature blocks scaled up until the QP has negative curvature on the dynamics' null
-    space: the backend must return PIQP's KKT point or a failure status, never another point
-    called solved."""
+    space: the backend returns a KKT point of the QP -- PIQP's, or one no farther from the
+    SQP's linearisation point (the local one the SQP wants) -- or a failure status."""
     mpc, recorded = sqp_qps
-    values, H, pd, fix, _ = next(q for q in recorded if q[1] is not None and not q[3])
-    ref, ric = pair(mpc.tree, len(mpc.obstacles), fix, mpc._dead_inputs(), convexify=convexify)
+    values, H, pd, fix, guess = next(q for q in recorded if q[1] is not None and not q[3] and q[4] is not None)
+    ref, ric = pair(mpc.tree, len(mpc.obstacles), fix, mpc.nlp.dead_inputs(), convexify=convexify)
     outcomes = []
     for scale in (1.0, 30.0, 300.0):
         Hs = H * scale
@@ -231,7 +231,8 @@ def test_nonconvex_qp_finds_piqps_point_or_fails(sqp_qps, convexify):
         if r.status == "solved":
             assert_kkt(ref, values, Hs, pd, r, tol=1e-6)
             assert a.status == "solved"
-            assert max(np.abs(r.X - a.X).max(), np.abs(r.U - a.U).max()) <= 1e-3, (scale, r.info)
+            same = max(np.abs(r.X - a.X).max(), np.abs(r.U - a.U).max()) <= 1e-3
+            assert same or _distance(r, guess) <= _distance(a, guess) + 1e-6, (scale, r.info)
             if convexify:  # a solved point is a local minimiser: no negative pivot left
                 assert r.info["final_negative_pivots"] == 0
     # the scaled problems do have negative curvature: the inertia test sees it

@@ -503,6 +503,7 @@ class CanonicalData:
         )
         for m, view in zip(mats, (self.P_data, self.A_data, self.G_data)):
             m.data = view  # scipy's constructor copies a view; the attribute keeps it
-            if not np.shares_memory(m.data, view):  # pragma: no cover - a scipy that copies on assignment
+            # (an empty view -- no obstacles, no G rows -- shares no memory with anything)
+            if view.size and not np.shares_memory(m.data, view):  # pragma: no cover - a scipy that copies
                 raise RuntimeError("scipy copied the data of a canonical matrix; the backend would not see updates")
         return mats
