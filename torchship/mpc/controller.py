@@ -136,8 +136,12 @@ class ScenarioTreeMPC(nn.Module):
         x_ref: reference state X_ref [6].
         dt: sampling time of the prediction model (s).
         theta: the parameters; defaults to :class:`~torchship.mpc.parameters.MPCParameters`.
-        solver: QP solver, ``"piqp"``, ``"clarabel"`` or ``"riccati"`` (the structured interior
-            point of :mod:`torchship.mpc.backends.riccati`; robust horizons N_r <= 1).
+        solver: QP solver: ``"riccati"`` (the structured interior point of
+            :mod:`torchship.mpc.backends.riccati`, robust horizons N_r <= 1), ``"piqp"`` or
+            ``"clarabel"`` (sparse, through the cvxpy-compiled data); None (default) takes
+            ``"riccati"`` where the tree allows it, else ``"piqp"``.  On the hard-state suite
+            the SQP converges at 28 of 28 cold states with ``"riccati"`` against 13 with
+            ``"piqp"`` (``scripts/hard_states.py``), and its QPs take a third of the time.
         qp_tol: QP solver tolerance.
         scp: SCP options (:class:`~torchship.mpc.scp.SCPSettings`).
         raise_on_failure: raise :class:`MPCSolveError` instead of warning.
@@ -171,7 +175,7 @@ class ScenarioTreeMPC(nn.Module):
         x_ref: Sequence[float] | Tensor,
         dt: float = 0.5,
         theta: MPCParameters | None = None,
-        solver: str = "piqp",
+        solver: str | None = None,
         qp_tol: float = 1e-9,
         scp: SCPSettings | None = None,
         raise_on_failure: bool = False,
@@ -191,8 +195,10 @@ class ScenarioTreeMPC(nn.Module):
         if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1):
             raise ValueError(f"num_threads must be None or an integer >= 1, got {num_threads!r}")
         self.num_threads = num_threads
+        if solver is None:  # the structured interior point where it applies (robust horizon <= 1)
+            solver = "riccati" if tree.robust_horizon <= 1 else "piqp"
         if solver not in QP_SOLVERS:
-            raise ValueError(f"solver must be one of {QP_SOLVERS}, got {solver!r}")
+            raise ValueError(f"solver must be None or one of {QP_SOLVERS}, got {solver!r}")
         if not (isinstance(dt, (int, float)) and dt > 0):
             raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
         self.vessel, self.tree, self.dt = vessel, tree, float(dt)
