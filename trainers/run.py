@@ -44,7 +44,8 @@ from trainers.config import (
     tightening_clearance,
     validate_config,
 )
-from trainers.trainer import MissionRecord, QLearningTrainer, StepRecord
+from trainers.records import MissionRecord, StepRecord
+from trainers.trainer import QLearningTrainer
 
 __all__ = ["RunFolder", "run_experiment", "make_summary", "plot_run", "PAPER_MISSIONS"]
 

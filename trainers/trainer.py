@@ -1,19 +1,22 @@
 r"""Q-learning over missions with the scenario-tree RMPC as function approximator (paper
 Sections "Reinforcement Learning" and "Simulation", eq. Qlearning).
 
-One learning step at state :math:`s_k` (MPC solves in brackets):
+One learning step at state :math:`s_k` (MPC solves in brackets; :meth:`QLearningTrainer._rollout`
+is this loop, :meth:`QLearningTrainer._learning_step` steps 4-5):
 
 1. [V] :math:`V_\theta(s_k)` gives :math:`\pi_\theta(s_k)`; the applied action is
    :math:`a_k = \mathrm{clip}(\pi_\theta(s_k) + \text{noise})`;
-2. the plant steps to :math:`s_{k+1}` and returns :math:`L(s_k, a_k)`;
-3. [Q] :math:`Q_\theta(s_k, a_k)` (warm-started from the V solve at the same state) and
-   [V] :math:`V_\theta(s_{k+1})` (warm-started from the Q solve, shifted one stage);
-4. :math:`\delta_k = \kappa L + \gamma V_\theta(s_{k+1}) - Q_\theta(s_k, a_k)` and one guarded
+2. [Q] :math:`Q_\theta(s_k, a_k)`, warm-started from the V solve at the same state and with its
+   model of the current;
+3. the plant steps to :math:`s_{k+1}` and returns :math:`L(s_k, a_k)`; the observer sees the
+   transition (:class:`ObservedModel`);
+4. [V] :math:`V_\theta(s_{k+1})` (warm-started from the Q solve, shifted one stage);
+5. :math:`\delta_k = \kappa L + \gamma V_\theta(s_{k+1}) - Q_\theta(s_k, a_k)` and one guarded
    optimiser step (:class:`torchship.rl.QLearningUpdate`: semi-gradient, projection, skip on
    failed solves).  :math:`\kappa` (``cost_scale``, default 1 = the paper's rule) converts L's
    unit (W per step) into the MPC's cost unit, see the constructor.
 
-The V solve of step 3 is step k+1's V solve of step 1, so a step costs **two** solves
+The V solve of step 4 is step k+1's V solve of step 1, so a step costs **two** solves
 (``reuse_value_solve=True``, the default).  The price: the action at :math:`s_{k+1}` is the
 policy of the parameters *before* update k (one update behind); ``reuse_value_solve=False``
 re-solves V after the update (three solves per step) for the exact on-policy action.
@@ -50,10 +53,8 @@ import math
 import time
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -61,146 +62,18 @@ from torchship.environment import Mission, ShipEnv
 from torchship.mpc import (
     CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
 )
-from torchship.rl import Exploration, NoExploration, QLearningUpdate
+from torchship.rl import Exploration, NoExploration, QLearningUpdate, UpdateResult
+from trainers.records import MissionRecord, StepRecord
 
 __all__ = [
-    "QLearningTrainer", "StepRecord", "MissionRecord", "Callback", "clone_mpc", "sync_terminal_controller",
-    "reset_solver_state",
-    "theta_snapshot",
+    "QLearningTrainer", "ObservedModel", "StepRecord", "MissionRecord", "Callback", "clone_mpc",
+    "sync_terminal_controller", "reset_solver_state", "theta_snapshot",
 ]
 
 DTYPE = torch.float64
 
 #: the models of the current the MPCs can predict with (``QLearningTrainer(observer=...)``)
 OBSERVERS = {"current": CurrentObserver, "additive": PredictionErrorObserver}
-
-
-# ---------------------------------------------------------------------- records
-@dataclass
-class StepRecord:
-    """One control step. ``state`` is s_k (where a_k is applied); costs are L(s_k, a_k)'s parts.
-
-    ``delta`` is NaN where no TD error was formed (terminal phase, evaluation); ``theta_h`` is
-    after this step's update.  ``prediction`` is the acting solve's scenario positions
-    [M, N+1, 2] (None when predictions are not recorded).
-    """
-
-    mission: int
-    step: int
-    time: float
-    phase: str  # "learn" | "eval" | "terminal"
-    state: list[float]
-    policy_action: list[float]
-    action: list[float]
-    cost: float
-    cost_power: float
-    cost_time: float
-    cost_obstacle: float
-    delta: float
-    update_applied: bool
-    update_skipped: str
-    grad_norm: float
-    theta_h: list[list[float]]
-    v_status: str
-    v_iterations: int
-    v_time: float
-    q_status: str
-    q_iterations: int
-    q_time: float
-    solves: int
-    policy_source: str  # "solve" | "plan" | "iterate" | "mid-range": see QLearningTrainer._act
-    clearance: float
-    collision: bool
-    prediction: list | None = None
-    v_restart: str = ""  # "" | "tried" | "taken": the V solve's cold restart (``restart_progress``)
-
-    def scalars(self) -> dict[str, Any]:
-        """Flat scalar columns (for CSV / TensorBoard)."""
-        out: dict[str, Any] = {}
-        for k, v in asdict(self).items():
-            if k == "prediction":
-                continue
-            if k == "state":
-                out.update({f"s_{n}": x for n, x in zip(("x", "y", "psi", "u", "v", "r"), v)})
-            elif k in ("action", "policy_action"):
-                out.update({f"{k}_f{i + 1}": x for i, x in enumerate(v)})
-            elif k == "theta_h":
-                out.update({f"theta_h_{i + 1}_{j + 1}": x for i, row in enumerate(v) for j, x in enumerate(row)})
-            else:
-                out[k] = v
-        return out
-
-
-@dataclass
-class MissionRecord:
-    """One mission's closed loop: summary numbers and its steps.
-
-    ``cost`` is the closed-loop performance J = sum_k L(s_k, a_k) over the whole mission
-    (learning and terminal phases).  ``final_state`` is the last state reached.
-    """
-
-    index: int
-    kind: str  # "train" | "eval"
-    mission: dict[str, Any]
-    steps: list[StepRecord]
-    final_state: list[float]
-    cost: float
-    terminated: bool
-    truncated: bool
-    collisions: int
-    min_clearance: float
-    learning_stop_step: int | None
-    stop_prediction: list | None
-    theta_end: dict[str, Any]
-    solves: dict[str, int]
-    solve_failures: int
-    updates: dict[str, int]
-    wall_time: float
-
-    @property
-    def num_steps(self) -> int:
-        return len(self.steps)
-
-    def summary(self) -> dict[str, Any]:
-        """JSON-ready numbers (no per-step data)."""
-        n = max(self.num_steps, 1)
-        return {
-            "index": self.index, "kind": self.kind, "seed": self.mission["seed"], "cost": self.cost,
-            "steps": self.num_steps, "terminated": self.terminated, "truncated": self.truncated,
-            "collisions": self.collisions, "min_clearance": self.min_clearance,
-            "learning_stop_step": self.learning_stop_step, "solves": dict(self.solves),
-            "solves_per_step": sum(self.solves.values()) / n, "solve_failures": self.solve_failures,
-            "updates": dict(self.updates), "theta_end": self.theta_end, "final_state": self.final_state,
-            "wall_time": self.wall_time,
-        }
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Stacked per-step arrays (states include the final one: [T+1, 6])."""
-        st = self.steps
-        out = {
-            "states": np.array([s.state for s in st] + [self.final_state], dtype=float).reshape(-1, 6),
-            "actions": np.array([s.action for s in st], dtype=float).reshape(-1, 3),
-            "policy_actions": np.array([s.policy_action for s in st], dtype=float).reshape(-1, 3),
-            "time": np.array([s.time for s in st], dtype=float),
-            "cost": np.array([s.cost for s in st], dtype=float),
-            "delta": np.array([s.delta for s in st], dtype=float),
-            "theta_h": np.array([s.theta_h for s in st], dtype=float),
-            "phase": np.array([s.phase for s in st]),
-        }
-        if st and st[0].prediction is not None:
-            out["predictions"] = np.array([s.prediction for s in st], dtype=float)
-        if self.stop_prediction is not None:
-            out["stop_prediction"] = np.array(self.stop_prediction, dtype=float)
-        return out
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> MissionRecord:
-        d = dict(d)
-        d["steps"] = [StepRecord(**s) for s in d["steps"]]
-        return cls(**d)
 
 
 class Callback(Protocol):
@@ -263,6 +136,90 @@ def _check_compatible(mpc: ScenarioTreeMPC, mission: Mission, index: int) -> Non
         raise ValueError(f"missions[{index}] has other obstacles than the MPC")
     if abs(mpc.dt - mission.dt) > 1e-12:
         raise ValueError(f"missions[{index}].dt = {mission.dt} differs from the MPC's dt = {mpc.dt}")
+
+
+# ---------------------------------------------------------------------- the observed model
+class ObservedModel:
+    """The prediction model the MPCs solve with, behind one call: ``value(mpc, s, phase)``.
+
+    With an observer (:class:`~torchship.mpc.CurrentObserver` or
+    :class:`~torchship.mpc.PredictionErrorObserver`) a solve from the plant state s is made
+    from the observer's model state of s with its disturbance estimate; without one, or in the
+    learning phase and the evaluation when ``observe_in_learning`` is off, from s with the
+    plain model.  :meth:`observe` feeds the observer every transition of the mission, whichever
+    controller acted.  The object also counts the mission's solves by kind (``"value"``,
+    ``"q"``, ``"terminal"``) and the failed ones.
+    """
+
+    def __init__(self, observer: CurrentObserver | PredictionErrorObserver | None, observe_in_learning: bool) -> None:
+        self.observer = observer
+        self.observe_in_learning = bool(observe_in_learning)
+        self.solves = {"value": 0, "q": 0, "terminal": 0}
+        self.failures = 0
+
+    @property
+    def num_solves(self) -> int:
+        return sum(self.solves.values())
+
+    def model(self, state: Tensor, phase: str) -> tuple[Tensor, Tensor | None]:
+        """The state a solve in ``phase`` starts from and the disturbance its model adds."""
+        if self.observer is None or (phase != "terminal" and not self.observe_in_learning):
+            return state, None
+        return self.observer.model_state(state), self.observer.disturbance
+
+    def value(self, mpc: ScenarioTreeMPC, state: Tensor, phase: str, warm_start: Any = "auto") -> Solution:
+        """V(s) of ``mpc`` with the model of ``phase`` (counted as a terminal solve in the
+        terminal phase).  ``"auto"`` is the MPC's own warm start: its previous converged
+        solve, shifted; cold after a failed one.  (Passing the last converged Solution instead
+        was measured worse: without multipliers the first SQP steps overshoot and failures
+        cascade.)"""
+        ms, md = self.model(state, phase)
+        return self._counted("terminal" if phase == "terminal" else "value",
+                             lambda: mpc.value(ms, warm_start, md))
+
+    def q_value(self, mpc: ScenarioTreeMPC, state: Tensor, action: Tensor) -> Solution:
+        """Q(s, a) of the learning MPC, warm from its last solve (V(s), the same model)."""
+        ms, md = self.model(state, "learn")
+        return self._counted("q", lambda: mpc.q_value(ms, action, "auto", md))
+
+    def observe(self, state: Tensor, action: Tensor, next_state: Tensor) -> None:
+        """One plant transition s --a--> s+ (the observer's filter update)."""
+        if self.observer is not None:
+            self.observer.update(state, action, next_state)
+
+    def _counted(self, kind: str, solve: Any) -> Solution:
+        with warnings.catch_warnings():  # a failed solve is counted and handled, not a warning
+            warnings.simplefilter("ignore", MPCSolveWarning)
+            sol = solve()
+        self.solves[kind] += 1
+        self.failures += not sol.ok
+        return sol
+
+
+def _step_record(mission: int, step: int, dt: float, phase: str, state: Tensor, pi: Tensor, action: Tensor,
+                 info: Mapping[str, Any], v: Solution, q: Solution | None, update: UpdateResult | None,
+                 mpc: ScenarioTreeMPC, solves: int, source: str, record_predictions: bool) -> StepRecord:
+    """The record of step k: s_k, pi(s_k), a_k, L(s_k, a_k), the acting V solve (``v``), the
+    learning step's Q solve and update (None outside the learning phase), theta^h after it."""
+    nan = math.nan
+    cost = info["cost"]
+    return StepRecord(
+        mission=mission, step=step, time=step * dt, phase=phase, state=state.tolist(),
+        policy_action=pi.tolist(), action=action.tolist(), cost=cost["total"], cost_power=cost["power"],
+        cost_time=cost["time"], cost_obstacle=cost["obstacle"],
+        delta=nan if update is None else update.delta,
+        update_applied=False if update is None else update.applied,
+        update_skipped="" if update is None else update.skipped or "",
+        grad_norm=nan if update is None else update.grad_norm,
+        theta_h=mpc.theta.theta_h.detach().tolist(),
+        v_status=v.status, v_iterations=int(v.iterations), v_time=float(v.timings.get("total", nan)),
+        q_status="" if q is None else q.status, q_iterations=0 if q is None else int(q.iterations),
+        q_time=0.0 if q is None else float(q.timings.get("total", nan)),
+        solves=solves, policy_source=source,
+        clearance=float(info["clearance"]), collision=bool(info["collision"]),
+        prediction=v.states[..., :2].detach().tolist() if record_predictions else None,
+        v_restart=_restart_label(v),
+    )
 
 
 # ---------------------------------------------------------------------- the trainer
@@ -356,8 +313,6 @@ class QLearningTrainer:
         self.observe_in_learning = bool(observe_in_learning)
         self.env_state: dict[str, Any] | None = None
         self.records: list[MissionRecord] = []
-        self._solves: dict[str, int] = {}
-        self._failures = 0
 
     # ------------------------------------------------------------------ public API
     @property
@@ -442,19 +397,11 @@ class QLearningTrainer:
             if fn is not None:
                 fn(self, *args)
 
-    def _solve(self, mpc: ScenarioTreeMPC, state: Tensor, action: Tensor | None = None,
-               warm_start: Any = "auto", kind: str = "value", disturbance: Tensor | None = None) -> Solution:
-        """One solve, counted under ``kind`` (failures too).  ``"auto"`` is the MPC's own warm
-        start: the previous converged solve of this MPC, shifted; cold after a failed one.
-        (Passing the last converged Solution instead was measured worse: without multipliers
-        the first SQP steps overshoot and failures cascade.)"""
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", MPCSolveWarning)
-            sol = (mpc.value(state, warm_start, disturbance) if action is None
-                   else mpc.q_value(state, action, warm_start, disturbance))
-        self._solves[kind] += 1
-        self._failures += not sol.ok
-        return sol
+    def _new_model(self) -> ObservedModel:
+        """A fresh observed model for one mission (the observer starts from zero current)."""
+        observer = None if self.observer is None else OBSERVERS[self.observer](self.mpc.vessel, self.mpc.dt,
+                                                                                 self.observer_gain)
+        return ObservedModel(observer, self.observe_in_learning)
 
     def _act(self, sol: Solution, plan: Tensor | None, age: int) -> tuple[Tensor, str, Tensor | None, int]:
         """pi(s) and where it came from, and the plan to fall back on.
@@ -480,108 +427,86 @@ class QLearningTrainer:
                 a, source = 0.5 * (lo + hi), "mid-range"
         return torch.minimum(torch.maximum(a, lo), hi), source, plan, age
 
+    def _hand_over(self, term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, model: ObservedModel, state: Tensor,
+                   v: Solution) -> Solution:
+        """Learning stops: the terminal controller gets the learned theta (terminal weights
+        scaled, position weights set) and solves V(s_k) warm from the learning MPC's plan."""
+        sync_terminal_controller(term, mpc, self.terminal_weight_scale, self.terminal_position_weights)
+        return model.value(term, state, "terminal", warm_start=v)
+
+    def _learning_step(self, mpc: ScenarioTreeMPC, model: ObservedModel, q: Solution, cost: float,
+                       next_state: Tensor, terminated: bool, truncated: bool) -> tuple[Solution | None, UpdateResult]:
+        """eq. Qlearning at s_k: V(s_{k+1}), delta = kappa L + gamma V(s_{k+1}) - Q(s_k, a_k) and
+        one guarded optimiser step.  Returns the solve that acts at s_{k+1} (None at the end of
+        the mission) and what the update did."""
+        v_next = None if terminated else model.value(mpc, next_state, "learn")  # on the target set V = 0
+        ok = q.ok and (v_next is None or v_next.ok)
+        res = self.update(self.cost_scale * cost, q.value, 0.0 if v_next is None else v_next.value,
+                          ok=ok, terminal=terminated)
+        if v_next is not None and not self.reuse_value_solve and not truncated:
+            v_next = model.value(mpc, next_state, "learn")  # the updated theta's own policy
+        return v_next, res
+
     def _rollout(self, mpc: ScenarioTreeMPC, term: ScenarioTreeMPC, mission: Mission, index: int, kind: str,
                  *, learn: bool, exploration: Exploration | None, record_predictions: bool,
                  callbacks: Sequence[Any]) -> MissionRecord:
+        """One mission's closed loop: learning (or evaluating) until the hand-over, then the
+        terminal controller until the target or the time limit."""
         t_start = time.perf_counter()
         self._emit("on_mission_start", index, mission, callbacks=callbacks)
         env = ShipEnv(mission)
         env.reset()
         if exploration is not None:
             exploration.reset()
-        self._solves = {"value": 0, "q": 0, "terminal": 0}
-        self._failures = 0
         reset_solver_state(mpc)
         reset_solver_state(term)
+        model = self._new_model()
         counts_before = dict(self.update.counts)
-        steps: list[StepRecord] = []
         phase = "learn" if learn else "eval"
+        steps: list[StepRecord] = []
         stop_step, stop_prediction = None, None
-        J, collisions, min_clear = 0.0, 0, math.inf
-        nan = math.nan
+        plan, plan_age = None, 0
         terminated = truncated = False
         s = env.state
-        observer = None if self.observer is None else OBSERVERS[self.observer](mpc.vessel, mpc.dt, self.observer_gain)
-
-        def model(for_phase: str, state: Tensor) -> tuple[Tensor, Tensor | None]:
-            """The state the MPC solves from and its model's disturbance, in ``for_phase``."""
-            if observer is None or (for_phase != "terminal" and not self.observe_in_learning):
-                return state, None
-            return observer.model_state(state), observer.disturbance
-
-        def solve(ctrl: ScenarioTreeMPC, state: Tensor, **kwargs: Any) -> Solution:
-            """A V solve from ``state`` with the model of the phase at the time of the call."""
-            ms, md = model(phase, state)
-            return self._solve(ctrl, ms, disturbance=md, **kwargs)
-
-        v = solve(mpc, s, warm_start=None)  # cold: nothing carries over
-        plan, plan_age = None, 0
+        v = model.value(mpc, s, phase, warm_start=None)  # cold: nothing carries over from the last mission
         k = 0
         while not (terminated or truncated):
-            solves_before = sum(self._solves.values()) if k else 0
-            # hand-over: the RMPC predicts the target as its terminal state
+            solves_before = model.num_solves if k else 0  # step 0 counts the first solve too
             if phase != "terminal" and v.ok and self._predicts_target(v, mission):
                 stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
                 phase = "terminal"
-                sync_terminal_controller(term, mpc, self.terminal_weight_scale, self.terminal_position_weights)
-                v = solve(term, s, warm_start=v, kind="terminal")
-            ctrl = term if phase == "terminal" else mpc
-            solve_kind = "terminal" if phase == "terminal" else "value"
-            pi, source, plan, plan_age = self._act(v, plan, plan_age)
+                v = self._hand_over(term, mpc, model, s, v)
+            pi, source, plan, plan_age = self._act(v, plan, plan_age)  # pi_theta(s_k) from V(s_k)
             a = exploration(pi) if (phase == "learn" and exploration is not None) else pi
-            s_learn, d_learn = model(phase, s)  # the model V(s) was solved with: Q(s, a) must share it
+            q = model.q_value(mpc, s, a) if phase == "learn" else None  # Q(s_k, a_k), with V(s_k)'s model
             _, _, terminated, truncated, info = env.step(a)
             s_next = env.state
-            if observer is not None:
-                observer.update(s, a, s_next)
+            model.observe(s, a, s_next)
             cost = info["cost"]
-            delta, applied, skipped, gnorm = nan, False, "", nan
-            q_status, q_iters, q_time = "", 0, 0.0
-            v_status, v_iters, v_time = v.status, v.iterations, v.timings.get("total", nan)
-            prediction = v.states[..., :2].detach().tolist() if record_predictions else None
-            v_next = None
+            update = None
             if phase == "learn":
-                q = self._solve(mpc, s_learn, a, kind="q", disturbance=d_learn)
-                q_status, q_iters, q_time = q.status, q.iterations, q.timings.get("total", nan)
-                ok = q.ok
-                if not terminated:  # on the target set V(s+) = 0: no solve needed
-                    v_next = solve(mpc, s_next)
-                    ok = ok and v_next.ok
-                res = self.update(self.cost_scale * cost["total"], q.value, 0.0 if v_next is None else v_next.value,
-                                  ok=ok, terminal=terminated)
-                delta, applied, skipped, gnorm = res.delta, res.applied, res.skipped or "", res.grad_norm
-                if v_next is not None and not self.reuse_value_solve and not truncated:
-                    v_next = solve(mpc, s_next)  # the updated theta's own policy
+                v_next, update = self._learning_step(mpc, model, q, cost["total"], s_next, terminated, truncated)
             elif not (terminated or truncated):
-                v_next = solve(ctrl, s_next, kind=solve_kind)
-            J += cost["total"]
-            collisions += int(info["collision"])
-            min_clear = min(min_clear, float(info["clearance"]))
-            rec = StepRecord(
-                mission=index, step=k, time=k * mission.dt, phase=phase, state=s.tolist(),
-                policy_action=pi.tolist(), action=a.tolist(), cost=cost["total"], cost_power=cost["power"],
-                cost_time=cost["time"], cost_obstacle=cost["obstacle"], delta=delta, update_applied=applied,
-                update_skipped=skipped, grad_norm=gnorm, theta_h=mpc.theta.theta_h.detach().tolist(),
-                v_status=v_status, v_iterations=int(v_iters), v_time=float(v_time), q_status=q_status,
-                q_iterations=int(q_iters), q_time=float(q_time),
-                solves=sum(self._solves.values()) - solves_before, policy_source=source,
-                clearance=float(info["clearance"]), collision=bool(info["collision"]), prediction=prediction,
-                v_restart=_restart_label(v),
-            )
+                v_next = model.value(term if phase == "terminal" else mpc, s_next, phase)
+            else:
+                v_next = None
+            rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update, mpc,
+                               model.num_solves - solves_before, source, record_predictions)
             steps.append(rec)
             self._emit("on_step", rec, callbacks=callbacks)
             s = s_next
             if v_next is not None:
                 v = v_next
             k += 1
-        counts = {key: self.update.counts[key] - counts_before[key] for key in self.update.counts}
         if kind == "train":
             self.env_state = env.get_state()
+        counts = {key: self.update.counts[key] - counts_before[key] for key in self.update.counts}
         return MissionRecord(
-            index=index, kind=kind, mission=mission.to_dict(), steps=steps, final_state=s.tolist(), cost=J,
-            terminated=bool(terminated), truncated=bool(truncated), collisions=collisions, min_clearance=min_clear,
+            index=index, kind=kind, mission=mission.to_dict(), steps=steps, final_state=s.tolist(),
+            cost=sum(r.cost for r in steps), terminated=bool(terminated), truncated=bool(truncated),
+            collisions=sum(int(r.collision) for r in steps), min_clearance=min((r.clearance for r in steps), default=math.inf),
             learning_stop_step=stop_step, stop_prediction=stop_prediction, theta_end=theta_snapshot(mpc.theta),
-            solves=dict(self._solves), solve_failures=self._failures, updates=counts if learn else {},
+            solves=dict(model.solves), solve_failures=model.failures, updates=counts if learn else {},
             wall_time=time.perf_counter() - t_start,
         )
 

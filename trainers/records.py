@@ -1,0 +1,141 @@
+"""What a run records: one :class:`StepRecord` per control step and one :class:`MissionRecord`
+per mission (training or evaluation).  Plain dataclasses of Python numbers and lists, so a
+checkpoint stores them as dicts and a resumed run rebuilds them exactly (``from_dict``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["StepRecord", "MissionRecord"]
+
+
+@dataclass
+class StepRecord:
+    """One control step. ``state`` is s_k (where a_k is applied); costs are L(s_k, a_k)'s parts.
+
+    ``delta`` is NaN where no TD error was formed (terminal phase, evaluation); ``theta_h`` is
+    after this step's update.  ``prediction`` is the acting solve's scenario positions
+    [M, N+1, 2] (None when predictions are not recorded).
+    """
+
+    mission: int
+    step: int
+    time: float
+    phase: str  # "learn" | "eval" | "terminal"
+    state: list[float]
+    policy_action: list[float]
+    action: list[float]
+    cost: float
+    cost_power: float
+    cost_time: float
+    cost_obstacle: float
+    delta: float
+    update_applied: bool
+    update_skipped: str
+    grad_norm: float
+    theta_h: list[list[float]]
+    v_status: str
+    v_iterations: int
+    v_time: float
+    q_status: str
+    q_iterations: int
+    q_time: float
+    solves: int
+    policy_source: str  # "solve" | "plan" | "iterate" | "mid-range": see QLearningTrainer._act
+    clearance: float
+    collision: bool
+    prediction: list | None = None
+    v_restart: str = ""  # "" | "tried" | "taken": the V solve's cold restart (``restart_progress``)
+
+    def scalars(self) -> dict[str, Any]:
+        """Flat scalar columns (for CSV / TensorBoard)."""
+        out: dict[str, Any] = {}
+        for k, v in asdict(self).items():
+            if k == "prediction":
+                continue
+            if k == "state":
+                out.update({f"s_{n}": x for n, x in zip(("x", "y", "psi", "u", "v", "r"), v)})
+            elif k in ("action", "policy_action"):
+                out.update({f"{k}_f{i + 1}": x for i, x in enumerate(v)})
+            elif k == "theta_h":
+                out.update({f"theta_h_{i + 1}_{j + 1}": x for i, row in enumerate(v) for j, x in enumerate(row)})
+            else:
+                out[k] = v
+        return out
+
+
+@dataclass
+class MissionRecord:
+    """One mission's closed loop: summary numbers and its steps.
+
+    ``cost`` is the closed-loop performance J = sum_k L(s_k, a_k) over the whole mission
+    (learning and terminal phases).  ``final_state`` is the last state reached.
+    """
+
+    index: int
+    kind: str  # "train" | "eval"
+    mission: dict[str, Any]
+    steps: list[StepRecord]
+    final_state: list[float]
+    cost: float
+    terminated: bool
+    truncated: bool
+    collisions: int
+    min_clearance: float
+    learning_stop_step: int | None
+    stop_prediction: list | None
+    theta_end: dict[str, Any]
+    solves: dict[str, int]
+    solve_failures: int
+    updates: dict[str, int]
+    wall_time: float
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.steps)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready numbers (no per-step data)."""
+        n = max(self.num_steps, 1)
+        return {
+            "index": self.index, "kind": self.kind, "seed": self.mission["seed"], "cost": self.cost,
+            "steps": self.num_steps, "terminated": self.terminated, "truncated": self.truncated,
+            "collisions": self.collisions, "min_clearance": self.min_clearance,
+            "learning_stop_step": self.learning_stop_step, "solves": dict(self.solves),
+            "solves_per_step": sum(self.solves.values()) / n, "solve_failures": self.solve_failures,
+            "updates": dict(self.updates), "theta_end": self.theta_end, "final_state": self.final_state,
+            "wall_time": self.wall_time,
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Stacked per-step arrays (states include the final one: [T+1, 6])."""
+        st = self.steps
+        out = {
+            "states": np.array([s.state for s in st] + [self.final_state], dtype=float).reshape(-1, 6),
+            "actions": np.array([s.action for s in st], dtype=float).reshape(-1, 3),
+            "policy_actions": np.array([s.policy_action for s in st], dtype=float).reshape(-1, 3),
+            "time": np.array([s.time for s in st], dtype=float),
+            "cost": np.array([s.cost for s in st], dtype=float),
+            "delta": np.array([s.delta for s in st], dtype=float),
+            "theta_h": np.array([s.theta_h for s in st], dtype=float),
+            "phase": np.array([s.phase for s in st]),
+        }
+        if st and st[0].prediction is not None:
+            out["predictions"] = np.array([s.prediction for s in st], dtype=float)
+        if self.stop_prediction is not None:
+            out["stop_prediction"] = np.array(self.stop_prediction, dtype=float)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> MissionRecord:
+        d = dict(d)
+        d["steps"] = [StepRecord(**s) for s in d["steps"]]
+        return cls(**d)
