@@ -8,10 +8,24 @@
 - :mod:`trainers.cli`: ``torchship-train`` and ``torchship-plot``.
 """
 
-from trainers.config import ConfigError, default_config, load_config, validate_config
-from trainers.run import plot_run, run_experiment
-from trainers.records import MissionRecord, StepRecord
-from trainers.trainer import QLearningTrainer
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+# imported on first use: ``torchship-train --help`` and a Ctrl-C while torch loads need none of it
+_WHERE = {
+    "ConfigError": "trainers.config", "default_config": "trainers.config", "load_config": "trainers.config",
+    "validate_config": "trainers.config", "plot_run": "trainers.run", "run_experiment": "trainers.run",
+    "MissionRecord": "trainers.records", "StepRecord": "trainers.records", "QLearningTrainer": "trainers.trainer",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        return getattr(importlib.import_module(_WHERE[name]), name)
+    raise AttributeError(f"module 'trainers' has no attribute {name!r}")
+
 
 __all__ = [
     "ConfigError", "MissionRecord", "QLearningTrainer", "StepRecord", "default_config", "load_config",

@@ -1,5 +1,5 @@
 """``python -m trainers`` == ``torchship-train``."""
 
-from trainers.cli import main
+from trainers.cli import console
 
-raise SystemExit(main())
+console()

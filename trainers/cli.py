@@ -1,45 +1,103 @@
 """Command-line entry points: ``torchship-train`` (also ``python -m trainers``) and ``torchship-plot``.
 
-``torchship-train`` runs the paper's experiment from its embedded default configuration
-(``--print-config`` shows every value): Q-learning of the scenario-tree RMPC's tightening over
-7 missions of ``Mission.paper(seed_i)``, then an evaluation of the initial and the learned
-theta on separate missions, into a run folder (see :mod:`trainers.run`).
-
-Examples::
-
-    torchship-train --out runs/paper                 # the paper's experiment
-    torchship-train --print-config > my.yaml         # every default, editable
-    torchship-train --config my.yaml --seed 3 --missions 2 --out runs/try
-    torchship-train --resume runs/paper              # continue after an interruption
-    torchship-plot runs/paper                        # redraw the figures
+``torchship-train --help`` describes the experiment and every option (:data:`DESCRIPTION`,
+:data:`EPILOG`); the run folder it writes is described in :mod:`trainers.run`.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import gc
+import os
 import sys
 from pathlib import Path
 from typing import Sequence
 
-from trainers.config import ConfigError, deep_merge, dump_config, load_config, validate_config
+from trainers import interrupt
+
+
+DESCRIPTION = """\
+Q-learning of a scenario-tree robust MPC on the Cybership II model ship: the paper's
+experiment.  By default it learns theta^h (the tightening of the obstacle constraints,
+starting conservative) and the terminal cost's weights over 7 training missions (same start,
+target and obstacles; a new random current and wind each), then runs the initial and the
+learned theta on 8 further missions with learning off, and writes everything into a run
+folder (configuration, metrics, checkpoints, TensorBoard logs, figures, summary.json).
+The embedded defaults are the paper's setup: --print-config shows every value."""
+
+EPILOG = """\
+examples:
+  torchship-train --out runs/paper                 the paper's experiment (minutes on 2 cores)
+  torchship-train --config configs/quick.yaml --out runs/quick    a smoke run of about a minute
+  torchship-train --print-config > my.yaml         every default, editable, for --config
+  torchship-train --config my.yaml --seed 3 --missions 2 --out runs/try
+  torchship-train --resume runs/paper              continue after Ctrl-C (from the last mission)
+  torchship-plot runs/paper                        redraw the figures
+
+Ctrl-C stops at once; the run folder keeps every completed mission and --resume continues.
+Exit codes: 0 done, 2 bad input, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM)."""
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="torchship-train", description=__doc__,
+    p = argparse.ArgumentParser(prog="torchship-train", description=DESCRIPTION, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", type=Path, help="configuration file (.toml, .yaml or .yml) over the defaults")
-    p.add_argument("--print-config", action="store_true", help="print the full configuration (YAML) and exit")
-    p.add_argument("--seed", type=int, help="seed of the missions (current, wind) and the exploration")
-    p.add_argument("--missions", type=int, help="number of training missions")
-    p.add_argument("--out", type=Path, default=Path("runs/paper"), help="run folder (default: runs/paper)")
-    p.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its last checkpoint")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="configuration file (.yaml, .yml or .toml); its values replace the defaults, "
+                        "everything it leaves out keeps its default")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the full configuration (the defaults with --config, --seed, --missions applied) "
+                        "as YAML and exit")
+    p.add_argument("--seed", type=int, metavar="N",
+                   help="seed of the missions' currents and winds and of the exploration noise (default 0)")
+    p.add_argument("--missions", type=int, metavar="N",
+                   help="number of training missions (default 7; with --resume it may grow)")
+    p.add_argument("--out", type=Path, default=Path("runs/paper"), metavar="DIR",
+                   help="run folder to create (default: runs/paper); an existing run is never overwritten")
+    p.add_argument("--resume", type=Path, metavar="DIR",
+                   help="continue the run in DIR after its last completed mission (or evaluate only, if "
+                        "training is done); a finished run is left as it is")
+    p.add_argument("--redo-evaluation", action="store_true",
+                   help="with --resume on a finished run: evaluate again and rewrite its summary and figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
 
+def console() -> None:
+    """The ``torchship-train`` executable: :func:`main`; after an interruption the process ends
+    without the interpreter's teardown (torch's alone takes ~1 s, 2.5 s measured after a
+    training mission on a busy machine), everything having been written, flushed and closed
+    by then."""
+    code = main()
+    if code >= 128:  # 128 + the signal: interrupted
+        gc.collect()  # finalises the evaluation pool's semaphores (else the resource tracker warns)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """``torchship-train`` with ``argv``; returns the exit code (0, 2: bad input, 128 + signal:
+    interrupted)."""
     args = _parser().parse_args(argv)
+    with interrupt.handling():
+        try:
+            return _train(args)
+        except interrupt.RunInterrupted as err:
+            print(f"torchship-train: {err}", file=sys.stderr)
+            return err.exit_code
+        except KeyboardInterrupt as err:  # before the run folder was set up
+            code = err.exit_code if isinstance(err, interrupt.Interrupted) else 130
+            print("torchship-train: interrupted before the run started; nothing was written", file=sys.stderr)
+            return code
+
+
+def _train(args: argparse.Namespace) -> int:
+    if args.redo_evaluation and args.resume is None:
+        print("torchship-train: error: --redo-evaluation needs --resume DIR", file=sys.stderr)
+        return 2
+    from trainers.config import ConfigError, deep_merge, dump_config, load_config, validate_config
+
     try:
         overrides = {k: v for k, v in (("seed", args.seed), ("missions", args.missions)) if v is not None}
         if args.resume is not None:
@@ -58,14 +116,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         from trainers.run import run_experiment
 
-        summary = run_experiment(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
+        summary = run_experiment(cfg, out, resume=args.resume is not None, progress=not args.no_progress,
+                                 redo_evaluation=args.redo_evaluation, log=lambda m: print(m, file=sys.stderr))
     except ConfigError as err:
         print(f"torchship-train: error: {err}", file=sys.stderr)
         return 2
-    keys = ("mission_costs", "improvement_paper", "eval_cost_initial_mean", "eval_cost_final_mean",
-            "improvement_eval", "solves_per_step", "solve_failures", "collisions", "min_clearance", "theta_h_final")
-    print(json.dumps({k: summary[k] for k in keys}, indent=2))
-    print(f"run folder: {out}")
+    from trainers.report import result_text
+
+    print(result_text(summary, out, learned=cfg["theta"]["learn"]))
     return 0
 
 

@@ -27,8 +27,9 @@ import io
 import json
 import math
 import os
+import signal
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,7 @@ from trainers.config import (
     tightening_clearance,
     validate_config,
 )
+from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
 from trainers.trainer import QLearningTrainer
 
@@ -152,10 +154,13 @@ def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
 
 # ---------------------------------------------------------------------- callbacks
 class ProgressBar:
-    """A tqdm bar per mission: mission, step, J so far, last delta, theta^h range."""
+    """A tqdm bar per training mission whose length is the distance to the target (m): it fills
+    as the ship closes in (and empties when the current pushes it back), so its rate and ETA
+    are those of the approach.  Postfix: step, phase, J so far, last TD error, theta^h range."""
 
     def __init__(self, total: int, enabled: bool = True, label: str = "mission") -> None:
         self.total, self.enabled, self.label, self.bar, self.J = total, enabled, label, None, 0.0
+        self.target, self.start = None, 0.0
 
     def on_mission_start(self, trainer: QLearningTrainer, index: int, mission: Mission) -> None:
         if not self.enabled:
@@ -163,25 +168,72 @@ class ProgressBar:
         from tqdm import tqdm
 
         self.J = 0.0
-        self.bar = tqdm(total=mission.max_steps, desc=f"{self.label} {index + 1}/{self.total}", unit="step",
-                        dynamic_ncols=True, leave=True)
+        self.target = mission.target.numpy()
+        self.start = max(float(np.linalg.norm(mission.start[:2].numpy() - self.target)) - mission.target_radius, 0.0)
+        self.bar = tqdm(total=round(self.start, 1), desc=f"{self.label} {index + 1}/{self.total}", unit="m",
+                        dynamic_ncols=True, leave=True, bar_format=_BAR)
 
     def on_step(self, trainer: QLearningTrainer, rec: StepRecord) -> None:
         if self.bar is None:
             return
         self.J += rec.cost
         th = np.asarray(rec.theta_h)
-        delta = f" delta {rec.delta:+.3g}" if math.isfinite(rec.delta) else ""
-        self.bar.set_postfix_str(f"step {rec.step} {rec.phase} J {self.J:.0f}{delta} "
-                                 f"theta_h [{th.min():.3f}, {th.max():.3f}]", refresh=False)
-        self.bar.update(1)
+        delta = f" delta {rec.delta:+.2f}" if math.isfinite(rec.delta) else ""
+        left = float(np.linalg.norm(np.asarray(rec.state[:2]) - self.target))
+        self.bar.set_postfix_str(f"{left:.1f} m to go, step {rec.step + 1} {rec.phase} J {self.J:.0f}{delta} "
+                                 f"theta_h {th.min():.3f}-{th.max():.3f}", refresh=False)
+        self.bar.update(round(min(max(self.start - left, 0.0), self.start), 1) - self.bar.n)
 
     def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
         if self.bar is not None:
-            self.bar.set_postfix_str(f"J {rec.cost:.0f} steps {rec.num_steps} "
+            if rec.terminated:
+                self.bar.update(self.bar.total - self.bar.n)
+            self.bar.set_postfix_str(f"J {rec.cost:.0f}, {rec.num_steps} steps, "
                                      f"{'arrived' if rec.terminated else 'time limit'}")
             self.bar.close()
             self.bar = None
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+_BAR = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} {unit} [{elapsed}<{remaining}{postfix}]"
+
+
+class EvaluationProgress:
+    """One tqdm bar for the whole evaluation: control steps (with their rate) and missions done
+    (of all thetas' missions), fed by the evaluation's workers or by the serial loop."""
+
+    def __init__(self, missions: int, enabled: bool = True, label: str = "evaluation") -> None:
+        self.missions, self.done, self.bar = missions, 0, None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(desc=label, unit="step", dynamic_ncols=True, leave=True)
+            self._postfix()
+
+    def _postfix(self) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"missions {self.done}/{self.missions}", refresh=False)
+
+    def steps(self, n: int = 1) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def mission_done(self) -> None:
+        self.done += 1
+        self._postfix()
+        if self.bar is not None:
+            self.bar.refresh()
+
+    # as a trainer callback (the serial evaluation)
+    def on_step(self, trainer: QLearningTrainer, rec: StepRecord) -> None:
+        self.steps(1)
+
+    def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
+        self.mission_done()
 
     def close(self) -> None:
         if self.bar is not None:
@@ -236,6 +288,10 @@ class Checkpointer:
         return self.elapsed0 + time.perf_counter() - self.t0
 
     def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
+        with interrupt.deferred():  # a mission's arrays, checkpoint and metrics: all or none
+            self._save(trainer, rec)
+
+    def _save(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
         self.folder.write_mission_arrays(rec)
         for step in rec.steps:  # the predictions live in the .npz file now (and ~1.5 MB per mission in lists)
             step.prediction = None
@@ -398,14 +454,27 @@ def plot_run(root: str | Path) -> list[Path]:
 
 
 # ---------------------------------------------------------------------- the experiment
+def _say(log: Callable[[str], None] | None, message: str) -> None:
+    if log is not None:
+        log(message)
+
+
 def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool = False,
-                   progress: bool = True, figures: bool = True) -> dict[str, Any]:
+                   progress: bool = True, figures: bool = True, redo_evaluation: bool = False,
+                   log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Train on the configured missions, evaluate, write everything into ``out``; returns the
-    summary.  ``resume``: continue ``out``'s run from its latest checkpoint (the configuration
-    given must be the folder's, except ``missions``, which may grow)."""
+    summary.
+
+    ``resume``: continue ``out``'s run from its latest checkpoint (the configuration given must
+    be the folder's, except ``missions``, which may grow).  A finished run (all missions and
+    ``summary.json``) is left as it is and its summary returned, unless ``redo_evaluation``.
+    ``log`` receives one-line messages (what a resume continues).  Ctrl-C or SIGTERM raise
+    :class:`~trainers.interrupt.RunInterrupted` (checkpoints are only ever complete: see :mod:`trainers.interrupt`).
+    """
     t_start = time.perf_counter()
     cfg = validate_config(config)
     folder = RunFolder(out)
+    n = cfg["missions"]
     state = None
     if resume:
         ckpt = folder.latest_checkpoint()
@@ -415,57 +484,95 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
             if {**saved, "missions": 0} != {**cfg, "missions": 0}:
                 raise ConfigError(f"{out}: the configuration differs from the one the run was started with "
                                   "(only 'missions' may change on --resume)")
-            if cfg["missions"] < len(state["records"]):
-                raise ConfigError(f"missions = {cfg['missions']}: must be >= the {len(state['records'])} "
-                                  "missions already run")
+            if n < len(state["records"]):
+                raise ConfigError(f"missions = {n}: must be >= the {len(state['records'])} missions already run")
+        done = len(state["records"]) if state else 0
+        if done == n and folder.summary.exists() and not redo_evaluation:
+            _say(log, f"{out}: the run is complete ({n} of {n} training missions, evaluated); nothing to do "
+                      "(--redo-evaluation evaluates again, --missions N > {n} trains on)".replace("{n}", str(n)))
+            return json.loads(folder.summary.read_text())
+        _say(log, f"resuming {out}: " + (f"training mission {done + 1} of {n} ({done} done), then the evaluation"
+                                         if done < n else f"all {n} training missions done: the evaluation only"))
     elif folder.config.exists():
         raise ConfigError(f"{out} already holds a run (config.yaml); use --resume {out} or another --out")
     folder.root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(folder.config, dump_config(cfg))
+    if folder.summary.exists():  # a summary means "finished": not while the run is extended
+        folder.summary.unlink()
+
+    trainer: QLearningTrainer | None = None
+    phase = "starting"
+
+    def what() -> str:
+        if trainer is None:
+            return "the start of the run"
+        if not trainer.done:
+            return f"training mission {trainer.next_mission + 1} of {n}"
+        return "the evaluation" if phase == "evaluation" else "writing the results"
 
     done_steps = sum(len(r["steps"]) for r in state["records"]) if state else 0
     elapsed = float(state["train_wall_time"]) if state else 0.0
-    bar = ProgressBar(cfg["missions"], enabled=progress)
-    tb = TensorBoardLogger(folder.tb, done_steps)
-    ckpt_cb = Checkpointer(folder, cfg, elapsed)
-    memory = MemoryMonitor()
-    trainer, eval_missions = build_trainer(cfg, callbacks=[bar, tb, ckpt_cb, memory])
-    theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
-    if state is not None:
-        trainer.load_state_dict(state)
+    bar = ProgressBar(n, enabled=progress)
+    tb = None
     try:
-        trainer.train()
-    finally:
-        bar.close()
-    train_time = ckpt_cb.elapsed()
-    if not trainer.records:
-        raise RuntimeError("no training mission was run")
-    folder.write_metrics(trainer.records)  # also when resuming a finished run
+        tb = TensorBoardLogger(folder.tb, done_steps)
+        ckpt_cb = Checkpointer(folder, cfg, elapsed)
+        memory = MemoryMonitor()
+        trainer, eval_missions = build_trainer(cfg, callbacks=[bar, tb, ckpt_cb, memory])
+        theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
+        if state is not None:
+            trainer.load_state_dict(state)
+        phase = "training"
+        try:
+            trainer.train()
+        finally:
+            bar.close()
+        train_time = ckpt_cb.elapsed()
+        if not trainer.records:
+            raise RuntimeError("no training mission was run")
+        folder.write_metrics(trainer.records)  # also when resuming a finished run
 
-    t_eval = time.perf_counter()
-    theta_final = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
-    ev_initial, ev_final = evaluate(cfg, trainer, eval_missions, {"initial": theta_initial, "final": theta_final},
-                                    workers=cfg["evaluation"]["workers"], progress=progress)
-    eval_time = time.perf_counter() - t_eval
-    for name, recs in (("initial", ev_initial), ("final", ev_final)):
-        for r in recs:
-            tb.writer.add_scalar(f"eval/J_{name}", r.cost, r.index + 1)
-            folder.write_mission_arrays(r, prefix=f"eval_{name}")
-    tb.close()
-    atomic_write_text(folder.metrics / "evaluation.json", _json({
-        "initial": [{**r.summary(), "mission": r.mission} for r in ev_initial],
-        "final": [{**r.summary(), "mission": r.mission} for r in ev_final],
-    }))
-    wall = {"train_s": train_time, "eval_s": eval_time,
-            "this_invocation_s": time.perf_counter() - t_start,
-            "train_per_mission_s": [r.wall_time for r in trainer.records]}
-    summary = make_summary(cfg, trainer.records, ev_initial, ev_final, trainer.update.counts, wall)
-    # machine measurements, like wall_time (not part of the reproducible results)
-    summary["resources"] = {"rss_mb_after_mission": memory.after_mission, "peak_rss_mb_main_process": peak_rss_mb(),
-                            "evaluation_workers": cfg["evaluation"]["workers"]}
-    atomic_write_text(folder.summary, _json(summary))
+        phase = "evaluation"
+        t_eval = time.perf_counter()
+        theta_final = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
+        ev_initial, ev_final = evaluate(cfg, trainer, eval_missions, {"initial": theta_initial, "final": theta_final},
+                                        workers=cfg["evaluation"]["workers"], progress=progress)
+        eval_time = time.perf_counter() - t_eval
+        phase = "results"
+        with interrupt.deferred():  # the evaluation's files and the summary: all or none
+            for name, recs in (("initial", ev_initial), ("final", ev_final)):
+                for r in recs:
+                    tb.writer.add_scalar(f"eval/J_{name}", r.cost, r.index + 1)
+                    folder.write_mission_arrays(r, prefix=f"eval_{name}")
+            atomic_write_text(folder.metrics / "evaluation.json", _json({
+                "initial": [{**r.summary(), "mission": r.mission} for r in ev_initial],
+                "final": [{**r.summary(), "mission": r.mission} for r in ev_final],
+            }))
+            wall = {"train_s": train_time, "eval_s": eval_time,
+                    "this_invocation_s": time.perf_counter() - t_start,
+                    "train_per_mission_s": [r.wall_time for r in trainer.records]}
+            summary = make_summary(cfg, trainer.records, ev_initial, ev_final, trainer.update.counts, wall)
+            # machine measurements, like wall_time (not part of the reproducible results)
+            summary["resources"] = {"rss_mb_after_mission": memory.after_mission,
+                                    "peak_rss_mb_main_process": peak_rss_mb(),
+                                    "evaluation_workers": cfg["evaluation"]["workers"]}
+            atomic_write_text(folder.summary, _json(summary))
+    except KeyboardInterrupt as err:
+        signum = err.signum if isinstance(err, interrupt.Interrupted) else signal.SIGINT
+        interrupt.clear()
+        done = trainer.next_mission if trainer is not None else (len(state["records"]) if state else 0)
+        raise interrupt.RunInterrupted(signum, folder.root, what(), done, n) from None
+    finally:
+        if tb is not None:
+            tb.close()
     if figures:
-        plot_run(folder.root)
+        try:
+            plot_run(folder.root)
+        except KeyboardInterrupt as err:
+            signum = err.signum if isinstance(err, interrupt.Interrupted) else signal.SIGINT
+            interrupt.clear()
+            raise interrupt.RunInterrupted(signum, folder.root, "drawing the figures", n, n,
+                                           hint=f"the results are complete; torchship-plot {folder.root} draws the figures") from None
     return summary
 
 
@@ -476,31 +583,95 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
 
     Every evaluation mission is a function of (theta, mission) alone (fresh MPC copies, solver
     state reset at its start), so ``workers`` > 1 runs them in that many processes (spawned:
-    no forked torch/OpenMP state) with the same bits as one after the other (tested).
+    no forked torch/OpenMP state) with the same bits as one after the other (tested).  The
+    workers never see Ctrl-C (blocked while they start, ignored in them): the main process
+    takes it, drops the pending missions and ends the workers.
     """
     jobs = [(name, i) for name in thetas for i in range(len(missions))]
-    if workers <= 1 or len(jobs) <= 1:
-        return [trainer.evaluate(missions, theta, callbacks=[ProgressBar(len(missions), progress, f"evaluation, {name} theta")])
-                for name, theta in thetas.items()]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from tqdm import tqdm
-
-    plain = {name: {k: v.numpy() for k, v in theta.items()} for name, theta in thetas.items()}
-    out: dict[tuple[str, int], MissionRecord] = {}
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(_evaluate_one, dict(cfg), plain[name], missions[i].to_dict()): (name, i)
-                   for name, i in jobs}
-        bar = tqdm(total=len(jobs), desc=f"evaluation ({workers} processes)", unit="mission", disable=not progress)
-        for fut in as_completed(futures):
-            name, i = futures[fut]
-            rec = MissionRecord.from_dict(fut.result())
-            rec.index = i
-            out[name, i] = rec
-            bar.update(1)
+    bar = EvaluationProgress(len(jobs), progress,
+                             "evaluation" + (f" ({min(workers, len(jobs))} processes)" if workers > 1 and len(jobs) > 1 else ""))
+    try:
+        if workers <= 1 or len(jobs) <= 1:
+            return [trainer.evaluate(missions, theta, callbacks=[bar]) for theta in thetas.values()]
+        return _evaluate_parallel(cfg, missions, thetas, jobs, min(workers, len(jobs)), bar)
+    finally:
         bar.close()
+
+
+def _evaluate_parallel(cfg: Mapping[str, Any], missions: Sequence[Mission], thetas: Mapping[str, Mapping[str, torch.Tensor]],
+                       jobs: Sequence[tuple[str, int]], workers: int, bar: EvaluationProgress) -> list[list[MissionRecord]]:
+    import multiprocessing as mp
+    import queue
+
+    ctx = mp.get_context("spawn")
+    steps = ctx.Queue()  # the workers' step counts, for the progress bar
+    plain = {name: {k: v.numpy() for k, v in theta.items()} for name, theta in thetas.items()}
+    # the workers inherit the mask: no Ctrl-C while they import (SIGTERM stays deliverable: it is
+    # how they are ended, at once, even then)
+    signal.pthread_sigmask(signal.SIG_BLOCK, (signal.SIGINT,))
+    try:
+        pool = ctx.Pool(processes=workers, initializer=_worker_init, initargs=(steps,))
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))  # a Ctrl-C that came meanwhile is raised here
+    out: dict[tuple[str, int], MissionRecord] = {}
+    try:
+        pending = {(name, i): pool.apply_async(_evaluate_one, (dict(cfg), plain[name], missions[i].to_dict()))
+                   for name, i in jobs}
+        while pending:
+            try:
+                bar.steps(steps.get(timeout=0.2))
+            except queue.Empty:
+                pass
+            for key in [k for k, r in pending.items() if r.ready()]:
+                rec = MissionRecord.from_dict(pending.pop(key).get())
+                rec.index = key[1]
+                out[key] = rec
+                bar.mission_done()
+        while True:  # the last missions' step counts
+            try:
+                bar.steps(steps.get_nowait())
+            except queue.Empty:
+                break
+    finally:
+        # every result is in, or the evaluation is being abandoned (Ctrl-C, an error): end the
+        # workers now (SIGTERM) rather than wait for their interpreters' teardown, pending
+        # missions dropped
+        pool.terminate()
+        pool.join()
+        steps.cancel_join_thread()
     return [[out[name, i] for i in range(len(missions))] for name in thetas]
+
+
+_STEPS = None  # in an evaluation worker: the queue its step counts go to
+
+
+class _StepCounter:
+    """Worker callback: the number of steps since the last report, every 10 steps and at the end."""
+
+    def __init__(self, q: Any) -> None:
+        self.q, self.n = q, 0
+
+    def on_step(self, trainer: QLearningTrainer, rec: StepRecord) -> None:
+        self.n += 1
+        if self.n >= 10:
+            self.flush()
+
+    def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
+        self.flush()
+
+    def flush(self) -> None:
+        if self.n:
+            self.q.put(self.n)
+            self.n = 0
+
+
+def _worker_init(steps: Any) -> None:
+    """An evaluation worker ignores Ctrl-C (the terminal sends it to the whole process group):
+    the main process decides and ends the workers."""
+    global _STEPS
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))
+    _STEPS = steps
 
 
 def _evaluate_one(cfg: dict[str, Any], theta: dict[str, np.ndarray], mission: dict[str, Any]) -> dict[str, Any]:
@@ -508,7 +679,8 @@ def _evaluate_one(cfg: dict[str, Any], theta: dict[str, np.ndarray], mission: di
     torch.set_num_threads(1)
     trainer, _ = build_trainer(cfg)
     state = {k: torch.from_numpy(v) for k, v in theta.items()}
-    return trainer.evaluate([Mission.from_dict(mission)], state)[0].to_dict()
+    callbacks = [] if _STEPS is None else [_StepCounter(_STEPS)]
+    return trainer.evaluate([Mission.from_dict(mission)], state, callbacks=callbacks)[0].to_dict()
 
 
 def resume_config(out: str | Path) -> dict[str, Any]:

@@ -63,6 +63,7 @@ from torchship.mpc import (
     CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
 )
 from torchship.rl import Exploration, NoExploration, QLearningUpdate, UpdateResult
+from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
 
 __all__ = [
@@ -193,6 +194,7 @@ class ObservedModel:
             sol = solve()
         self.solves[kind] += 1
         self.failures += not sol.ok
+        interrupt.check()  # a Ctrl-C that was swallowed inside the solve stops the run here
         return sol
 
 

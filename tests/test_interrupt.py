@@ -1,0 +1,229 @@
+"""Ctrl-C and SIGTERM: a running ``torchship-train`` stops within 2 s in every phase with one
+line saying what was interrupted, and ``--resume`` completes the run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from trainers import interrupt
+
+EXIT_WITHIN_S = 2.0
+
+
+class Run:
+    """``python -m trainers ARGS`` in a subprocess (the installed package, or this tree through
+    the inherited PYTHONPATH), its stderr collected as it comes."""
+
+    def __init__(self, *args: str, ignore_sigint: bool = False) -> None:
+        preexec = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if ignore_sigint else None
+        self.proc = subprocess.Popen([sys.executable, "-m", "trainers", *args], env={**os.environ, "PYTHONFAULTHANDLER": "1"},
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=preexec)
+        self._err = b""
+        self.out = ""
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while chunk := os.read(self.proc.stderr.fileno(), 65536):
+            self._err += chunk
+
+    @property
+    def err(self) -> str:
+        """stderr so far, progress bars' carriage returns as line breaks."""
+        return self._err.decode(errors="replace").replace("\r", "\n")
+
+    def wait_for(self, text: str, timeout: float = 240.0) -> None:
+        t0 = time.monotonic()
+        while text not in self.err:
+            if self.proc.poll() is not None or time.monotonic() - t0 > timeout:
+                raise AssertionError(f"{text!r} not seen (exit {self.proc.poll()}):\n{self.err[-3000:]}")
+            time.sleep(0.05)
+
+    def stop(self, sig: int = signal.SIGINT) -> float:
+        """Send ``sig``; the seconds until the process ended."""
+        t0 = time.monotonic()
+        self.proc.send_signal(sig)
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # show where it hangs (faulthandler is on in the child)
+            self.proc.send_signal(signal.SIGABRT)
+            self.proc.wait(timeout=30)
+            self._finish_reading()
+            raise AssertionError(f"still running 30 s after the signal:\n{self.err[-6000:]}") from None
+        took = time.monotonic() - t0
+        self._finish_reading()
+        return took
+
+    def finish(self, timeout: float = 600.0) -> int:
+        self.proc.wait(timeout=timeout)
+        self._finish_reading()
+        return self.proc.returncode
+
+    def _finish_reading(self) -> None:
+        self._reader.join(10)
+        self.out = self.proc.stdout.read().decode()
+
+    def workers(self) -> list[int]:
+        """The evaluation's worker processes (children running multiprocessing's spawn_main)."""
+        out = []
+        for status in Path("/proc").glob("[0-9]*/status"):
+            try:
+                fields = dict(line.split(":\t", 1) for line in status.read_text().splitlines() if ":\t" in line)
+            except OSError:
+                continue
+            if fields.get("PPid", "").strip() == str(self.proc.pid):
+                cmdline = (status.parent / "cmdline").read_bytes()
+                if b"spawn_main" in cmdline:
+                    out.append(int(status.parent.name))
+        return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return "State:\tZ" not in state
+
+
+def _config(tmp_path: Path, missions: int, workers: int, time_limit: float = 20.0) -> str:
+    path = tmp_path / "tiny.yaml"
+    path.write_text(f"missions: {missions}\nmission: {{time_limit: {time_limit}}}\nmpc: {{horizon: 6}}\n"
+                    f"evaluation: {{missions: 1, workers: {workers}}}\n")
+    return str(path)
+
+
+def _last_line(text: str) -> str:
+    return text.strip().splitlines()[-1]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_ctrl_c_in_training_stops_at_once_and_resume_completes(tmp_path):
+    out = tmp_path / "run"
+    run = Run("--config", _config(tmp_path, missions=2, workers=1, time_limit=40.0), "--out", str(out))
+    run.wait_for("mission 2/2")  # mission 1 is checkpointed
+    time.sleep(0.5)
+    took = run.stop()
+    line = _last_line(run.err)
+    assert run.proc.returncode == 130, run.err[-3000:]
+    assert took < EXIT_WITHIN_S, (took, run.err[-2000:])
+    assert "Traceback" not in run.err
+    assert line.startswith("torchship-train: interrupted (Ctrl-C) during training mission 2 of 2;"), line
+    assert "holds 1 of 2 training missions" in line and f"torchship-train --resume {out}" in line
+    assert sorted(p.name for p in (out / "checkpoints").glob("*")) == ["mission_001.pt"]  # no temporaries
+    assert not (out / "summary.json").exists()
+
+    resumed = Run("--resume", str(out), "--no-progress")
+    assert resumed.finish() == 0, resumed.err[-3000:]
+    assert f"resuming {out}: training mission 2 of 2 (1 done), then the evaluation" in resumed.err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["missions"] == 2 and len(summary["eval_cost_final"]) == 1
+    assert "Result (" in resumed.out and "improvement" in resumed.out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_ctrl_c_in_the_evaluation_ends_the_workers_and_resume_evaluates(tmp_path):
+    out = tmp_path / "run"
+    run = Run("--config", _config(tmp_path, missions=1, workers=2, time_limit=10.0), "--out", str(out))
+    run.wait_for("evaluation (2 processes)")
+    t0 = time.monotonic()
+    while len(workers := run.workers()) < 2 and time.monotonic() - t0 < 60:
+        time.sleep(0.1)
+    assert len(workers) >= 2, workers
+    time.sleep(1.0)  # the workers are importing or solving
+    took = run.stop()
+    assert run.proc.returncode == 130, run.err[-3000:]
+    assert took < EXIT_WITHIN_S, (took, run.err[-2000:])
+    line = _last_line(run.err)
+    assert line.startswith("torchship-train: interrupted (Ctrl-C) during the evaluation;"), line
+    assert "holds 1 of 1 training missions" in line
+    assert "Traceback" not in run.err
+    assert not any(_alive(pid) for pid in workers)  # ended, not left computing
+    assert not (out / "summary.json").exists()
+
+    resumed = Run("--resume", str(out), "--no-progress")
+    assert resumed.finish() == 0, resumed.err[-3000:]
+    assert "all 1 training missions done: the evaluation only" in resumed.err
+    summary = (out / "summary.json").read_text()
+
+    again = Run("--resume", str(out))
+    assert again.finish() == 0
+    assert "the run is complete (1 of 1 training missions, evaluated); nothing to do" in again.err
+    assert (out / "summary.json").read_text() == summary and "Result (" in again.out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+@pytest.mark.parametrize("sig,code,name", [(signal.SIGINT, 130, "Ctrl-C"), (signal.SIGTERM, 143, "SIGTERM")])
+def test_a_run_started_with_sigint_ignored_still_stops(tmp_path, sig, code, name):
+    """A shell without job control starts ``cmd &`` with SIGINT ignored; ``kill -INT`` on such a
+    run did nothing at all before the handler was installed regardless."""
+    out = tmp_path / "run"
+    run = Run("--config", _config(tmp_path, missions=1, workers=1), "--out", str(out), ignore_sigint=True)
+    run.wait_for("mission 1/1")
+    time.sleep(0.5)
+    took = run.stop(sig)
+    assert run.proc.returncode == code and took < EXIT_WITHIN_S, (took, run.err[-3000:])
+    assert _last_line(run.err).startswith(f"torchship-train: interrupted ({name}) during training mission 1 of 1;")
+
+
+# ---------------------------------------------------------------------- in-process
+def test_a_signal_in_a_deferred_section_is_raised_when_it_ends():
+    with interrupt.handling():
+        done = []
+        with pytest.raises(interrupt.Interrupted):
+            with interrupt.deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.01)
+                done.append("written")
+        assert done == ["written"]
+
+
+def test_deferred_also_without_the_handler():
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with pytest.raises(KeyboardInterrupt):
+        with interrupt.deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_swallowed_interrupt_stops_the_trainer_after_the_solve():
+    """An interrupt caught inside a solve (as a destructor or a C callback swallows one) is
+    raised again by the trainer right after that solve."""
+    from trainers.config import build_trainer, validate_config
+
+    cfg = validate_config({"missions": 1, "mission": {"time_limit": 3.0}, "mpc": {"horizon": 6},
+                           "evaluation": {"missions": 0}})
+    trainer, _ = build_trainer(cfg)
+    value = trainer.mpc.value
+    calls = []
+
+    def swallowing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)
+            except KeyboardInterrupt:
+                pass  # swallowed
+        return value(*args, **kwargs)
+
+    trainer.mpc.value = swallowing
+    with interrupt.handling():
+        with pytest.raises(interrupt.Interrupted):
+            trainer.train()
+    assert len(calls) == 3 and not trainer.records  # stopped after the third solve, mid-mission
+    assert isinstance(trainer.mpc.theta.theta_h, torch.Tensor)
