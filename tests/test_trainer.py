@@ -465,3 +465,53 @@ def test_a_failed_solve_falls_back_on_the_last_converged_plan():
     assert all(s.policy_source == ("solve" if s.v_status == "converged" else s.policy_source) for s in rec.steps)
     assert {s.policy_source for s in rec.steps} <= {"solve", "plan", "iterate", "mid-range"}
     assert "policy_source" in rec.steps[0].scalars()
+
+
+def test_scientific_notation_reads_as_a_number_in_yaml_and_toml(tmp_path):
+    """PyYAML's YAML 1.1 resolver reads 1e-4 (no dot) as a string; the loader reads it as YAML
+    1.2 and TOML do."""
+    (tmp_path / "c.yaml").write_text("optimizer:\n  lr: {theta_h: 1e-4, terminal: 2E-5}\nmission: {time_limit: 1e2}\n")
+    (tmp_path / "c.toml").write_text("[optimizer.lr]\ntheta_h = 1e-4\nterminal = 2E-5\n[mission]\ntime_limit = 1e2\n")
+    for name in ("c.yaml", "c.toml"):
+        cfg = load_config(tmp_path / name)
+        assert cfg["optimizer"]["lr"] == {"theta_h": 1e-4, "terminal": 2e-5} and cfg["mission"]["time_limit"] == 100.0
+    (tmp_path / "s.yaml").write_text("optimizer: {name: '1e-4'}\n")  # quoted: still a string
+    with pytest.raises(ConfigError, match="optimizer.name: must be one of"):
+        load_config(tmp_path / "s.yaml")
+
+
+def test_every_invalid_field_is_reported_at_once(tmp_path, capsys):
+    (tmp_path / "bad.yaml").write_text(
+        "missions: 0\nmpc: {horizon: 1.5}\noptimizer: {lr: {theta_h: -1}, learning_rate: 3}\n"
+        "theta: {omega: [1, 2, 3]}\ntrainer: {observe_in_learning: 1}\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(tmp_path / "bad.yaml")
+    lines = str(err.value).splitlines()
+    assert lines[0] == f"{tmp_path / 'bad.yaml'}: 6 invalid configuration fields:"
+    assert [line.split(":")[0].strip() for line in lines[1:]] == [
+        "missions", "mpc.horizon", "theta.omega", "optimizer.lr.theta_h", "optimizer.learning_rate",
+        "trainer.observe_in_learning"]
+    assert "  optimizer.lr.theta_h: must be a number > 0, got -1" in lines
+    assert "  trainer.observe_in_learning: must be true or false, got 1" in lines
+    assert cli.main(["--config", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "r")]) == 2
+    assert "6 invalid configuration fields" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
+def test_a_missing_config_file_is_a_clear_error(tmp_path, capsys):
+    assert cli.main(["--config", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "r")]) == 2
+    assert capsys.readouterr().err.strip() == f"torchship-train: error: {tmp_path / 'nope.yaml'}: no such configuration file"
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="must hold a table/mapping"):
+        load_config(tmp_path / "list.yaml")
+
+
+def test_the_defaults_are_the_schema_models():
+    from trainers.config import Config
+
+    cfg = validate_config()
+    assert cfg == Config().model_dump() and cfg["optimizer"]["lr"]["theta_h"] == 1e-4
+    assert cfg["theta"]["learn"] == ["theta_h", "terminal"] and cfg["evaluation"] == {"missions": 8, "workers": 2}
+    # strict types: a quoted number, a 0/1 for a boolean are errors, an int for a real is fine
+    with pytest.raises(ConfigError, match="mission.time_limit: must be a number >= 0.5, got '100'"):
+        validate_config({"mission": {"time_limit": "100"}})
+    assert validate_config({"mission": {"time_limit": 100}})["mission"]["time_limit"] == 100.0

@@ -1,131 +1,75 @@
-r"""The experiment's configuration: defaults (the paper's experiment), validation, files, and
-the objects it builds (missions, MPC, optimiser, exploration, trainer).
+r"""The experiment's configuration: typed defaults (the paper's experiment), validation, files,
+and the objects it builds (missions, MPC, optimiser, exploration, trainer).
 
-A configuration is a plain nested dict (sections of scalars and lists), read from TOML or YAML
-(by suffix) and merged over :func:`default_config`; every value is checked and a bad one raises
-:class:`ConfigError` naming the field and its allowed range, e.g.
-``optimizer.lr = -1.0: must be a number > 0``.
+A configuration is a nested mapping read from YAML or TOML (by suffix) over the defaults;
+:class:`Config` (pydantic models, one per section) holds every field's type, range and default,
+and :func:`validate_config` returns the checked plain dict or raises :class:`ConfigError`
+listing *every* invalid field with its path, e.g. ``optimizer.lr.theta_h: must be a number >
+0, got -1``.  YAML numbers like ``1e-4`` (no dot) are numbers here, as in YAML 1.2 and TOML.
 
-The default is the paper's experiment (Section "Simulation"): 7 missions of
-``Mission.paper(seed_i)`` (same start, target and obstacles; a new random current map and wind
-per mission, the seeds drawn from ``seed``), the scenario-tree RMPC with N = 20, M = 3, and
-Q-learning of theta^h (the tightening, starting conservative, the paper's Fig. "result4.5")
-and Theta^V (the terminal cost's weights); the stage weights Theta^l stay fixed (see below).
+The default is the paper's experiment: 7 missions of ``Mission.paper(seed_i)`` (same start,
+target, obstacles; a new current and wind each), the scenario-tree RMPC with N = 20, M = 3,
+Q-learning of theta^h and the terminal cost's weights.  Why each value the paper leaves open
+is what it is (measured on the paper's missions; the scripts named reproduce it):
 
-Choices the paper leaves open, and why (measured on the paper's missions, N = 20):
-
-- ``theta.theta_h = 1.0``: every tightened obstacle is the inflated ellipse scaled by
-  sqrt(2), i.e. 1.1-1.7 m of extra clearance on the ellipses' axes (see
-  :func:`tightening_clearance`; the danger zone of L, h + d > 0 with d = 0.3, is 0.4-0.6 m).
-  RL is left to reduce it.
-- Costs: the time-to-go is in the terminal cost.  L prices time (20 per step) and energy, so
-  its cost-to-go is about proportional to the distance left; the MPC's value is compared with
-  it step by step in the TD error.  With quadratic position costs (1e-2 per stage, 1e-1
-  terminal: the defaults until commit 53299bb, ``configs/quadratic_costs.yaml``) V dropped by
-  ~w d per step, far more far from the target than near it: the median TD error was -11.9 at
-  35-50 m from the target and +1.1 at 5-15 m, and 0.29 of theta^h's net decrease of 0.30 over
-  a run came from steps more than 2.5 m from any obstacle (seed 0 at 1c72265;
-  ``scripts/run_stats.py``).  Now V^f has the norm term c (sqrt(|p - p_ref|^2 + 1) - 1),
-  c = 10 per metre (the paper's "weighted vector norm" on the position), the quadratic
-  position weights are 1e-3 per stage and 1e-2 terminal: V drops by ~c times the progress of
-  x_N, about constant (median TD error -1.2..+1.0 in every distance band of the README's five
-  runs).  The initial theta's closed loop got
-  better too (``scripts/evaluate_theta.py``, see the README).
-- The failure scenarios' (k = 2, 3) state and terminal weights are 0.1 of the nominal ones.
-  With equal weights the shared first input hedges against a thruster dying *in this step* so
-  much that the closed loop crawled at ~0.4 m/s (no arrival in 240 s).  Their thrust weighs as
-  much as the nominal scenario's: at 0.1 of it their late bow-thruster inputs were nearly
-  free, and the Lagrangian's negative curvature made the QP steps jump them from bound to
-  bound (traced with ad hoc instrumentation of the SQP); ``scripts/replay_solves.py`` on four
-  recorded training segments (1188 solves): 221 -> 146 failed solves.
-- ``theta.learn = [theta_h, terminal]``, ``optimizer.lr`` theta^h 1e-4, terminal 1e-4 (one
-  parameter group per part, clipped separately at ``max_grad_norm = 50``: a step moves a part
-  by <= 5e-3).  The stage weights are not learned: the gradient of Q w.r.t. a stage position
-  weight is a sum of squared distances (~1e4 m^2), and learning them (seed 0, all three parts)
-  took the north weight 0.001 -> 0.006 and the east one to 0 in 7 missions, a quadratic shape
-  back in V.  Learning them is one ``theta.learn`` entry away.
-- ``trainer.cost_scale = 0.2``: kappa converts L (W per step) into the MPC's cost units.  At
-  kappa = 0.15 (a seed-0 run learning all three parts, no evaluation; ``scripts/run_stats.py``
-  on it) the median TD error of the applied updates was -1.0, and -0.4..-1.4 in every band
-  of distance to the target, i.e. kappa L fell short of V's drop by about 1 in 25; 0.2 closes
-  that gap: in the README's five runs the median is -0.34..-0.01 per run (kappa = 1 is the
-  paper's literal rule).  A one-sided TD error walks theta^h
-  down wherever a tightened constraint is active, whatever the obstacle clearance.
-- ``trainer.terminal_position_weights = [3, 0.3, 0.3]``: the terminal controller's stage pull
-  on the position (the learning MPC's 1e-3 is deliberately weak).  With 0.1 the current held
-  the ship 1.5-3 m off the target, circling, until the time limit in one evaluation mission of
-  seed 1 (ad hoc runs of that mission's terminal phase from four states of its trajectory,
-  not a committed script: 1/4 arrivals in 60 s with 0.1, 3/4 with 1.0; of the two hardest
-  states 1 with 1.0, both with 3.0); ``scripts/terminal_approach.py`` measures the approach
-  from 35 near-target states.
-- ``evaluation.missions = 8``: single evaluation missions change by +-50 % between two
-  thetas a few percent apart (a stall behind an obstacle, a spin near the target), so with 4
-  missions a run's ``improvement_eval`` moved from -0.2 % to +53 % (seed 1) and from +25 % to
-  -5 % (seed 0) between two commits whose solver changes were small.
-- ``mission.time_limit = 240`` s: the robust closed loop needs 44-67 s for the 41 m (the e483434
-  campaign's 115 missions; 80-100 s before the MPC modelled the current), the rest is room.
-- ``trainer.observer = "current"``, ``trainer.observer_gain = 0.3``: the terminal controller
-  predicts with the estimated current (:class:`torchship.mpc.CurrentObserver`: the velocities
-  relative to v_c_hat plus the drift v_c_hat dt, exact for a uniform current).  Without a model
-  of the current it held the ship 1-3 m off the target in some missions until the time limit
-  (mission 5 of seed 0: 480 steps, J = 10410 against ~3000-5000 for the others); with the
-  additive d_hat (``"additive"``, the previous default) three evaluation missions of the
-  8bc708e campaign whose target lies in a 0.25-0.3 m/s current still circled 2-4 m off it for
-  175-362 steps; from the 16 hand-over states of that campaign's seed 3
-  (``scripts/terminal_approach.py --run RUN``) the current model arrives 16/16 times in a
-  median 21 steps, d_hat 14/16 (two circled until the time limit).
-- ``trainer.observe_in_learning = true``: the learning MPC predicts with the estimated current
-  too (in the learning phase and the evaluation).  The paper's RMPC meets the unknown current
-  by tightening alone; here that left the ship drifting into obstacles while the SQP failed in
-  clusters, and stalled near obstacle 1: collisions in 4 of the 5 seeds of the 0eb09d7
-  campaign (min clearance -2.4 m, 5 of 80 evaluation missions with stalls of 30+ slow steps),
-  none with the current model (e483434; min clearance 0.86 m, mean evaluation J of the initial
-  theta 3349 -> 2703).
-- ``theta.omega = theta.omega_f = 100`` (the slacks' weight per unit of h and stage; the
-  library default is 1000).  Where a tightened constraint cannot be met (the ship already
-  inside the tightened ellipse, a failure scenario that cannot turn away) the slacks are active
-  and their multipliers equal omega; at 1000 the SQP failed in clusters there (e.g. 20 of the
-  21 V solves of steps 82-102 of seed 2's first training mission, near obstacle 2).
-  ``scripts/replay_solves.py`` on three recorded training segments (seed 2 missions 1 and 6,
-  seed 4 mission 1 of the 0dd0fb5 campaign, 150 steps each, 728 V and Q solves at the
-  initial theta; ``--config`` with omega 100): 153 -> 97 failed solves (79 -> 51, 64 -> 45,
-  10 -> 1) and 15-26 % fewer SQP iterations.  100 per unit of h is still far above the
-  obstacle term of kappa L (kappa c = 0.2 * 200 = 40 per unit of h + d).
-- ``optimizer.max_grad_norm = 50``: when a slack is active its multiplier is omega and
-  grad Q w.r.t. theta^h is omega times the active stages (~1e3..1e4); clipping bounds one step
-  to lr * 50 = 0.005.
-- ``mpc.kkt_tol = 1e-5``, ``mpc.max_iter = 50``: most failed solves stalled with a KKT
-  residual of 1e-6..1e-5; converged solves take a median 7 SQP iterations (99 % < 65).
-- ``mpc.restart_progress = 1.0`` (m; null: off): a warm-started V solve whose plan gets less
-  than 1 m closer to the target in the 10 s horizon is also solved cold, the lower optimum
-  kept (``ScenarioTreeMPC(restart_progress=...)``).  Found in seed 2's evaluation mission 8
-  (8bc708e/0eb09d7): the ship, turned away from the target west of obstacle 1, sat with its
-  mains off for 174 steps drifting with the current while each warm start returned the same
-  stalled plan; replayed from step 25, 60 steps took it from 31.9 to 29.2 m off the target,
-  with the restart (taken once) to 17.7 m.
+- ``theta.theta_h = 1``: each tightened ellipse is the inflated one scaled by sqrt(2), 1.1-1.7
+  m of extra clearance on its axes (:func:`tightening_clearance`): conservative, RL reduces it.
+- Costs: L prices time (20 per step) and energy, so V^f carries the time-to-go as a norm
+  term c (sqrt(|p - p_ref|^2 + 1) - 1), c = 10 per metre, with weak quadratic position weights
+  (1e-3 stage, 1e-2 terminal): V then drops ~c per metre of progress everywhere.  Quadratic
+  costs alone (``configs/quadratic_costs.yaml``) gave TD errors of -11.9 far from the target
+  and +1.1 near it, and moved theta^h far from any obstacle (``scripts/run_stats.py``).
+- Failure scenarios' state and terminal weights are 0.1 of the nominal ones (equal weights:
+  the closed loop crawled at ~0.4 m/s); their thrust weights are not (at 0.1 the SQP jumped
+  their inputs bound to bound: 221 -> 146 failed solves, ``scripts/replay_solves.py``).
+- ``theta.learn = [theta_h, terminal]``, ``optimizer.lr = 1e-4`` each, ``max_grad_norm = 50``
+  (a step moves a part by <= 5e-3; an active slack makes grad Q ~ omega x stages, 1e3..1e4).
+  Stage weights are not learned: their gradient is a sum of squared distances (~1e4 m^2) and
+  learning them put a quadratic shape back into V in 7 missions.
+- ``trainer.cost_scale = 0.2`` (kappa: L in the MPC's cost units): at 0.15 the median TD error
+  was -1.0 in every distance band; 0.2 centres it (-0.34..-0.01 per run).
+- ``trainer.terminal_position_weights = [3, 0.3, 0.3]``: a decisive approach after the
+  hand-over; with 0.1 the current held the ship 1.5-3 m off the target
+  (``scripts/terminal_approach.py``).
+- ``trainer.observer = current``, ``observer_gain = 0.3``, ``observe_in_learning = true``:
+  the MPCs predict with the estimated uniform current; without it, or with the additive
+  d_hat, ships circled 1-4 m off the target or drifted into obstacles (collisions in 4 of 5
+  seeds, none with it).
+- ``theta.omega = omega_f = 100``: at 1000 the SQP failed in clusters where slacks are active
+  (153 -> 97 failed solves at 100, ``scripts/replay_solves.py``); still above kappa c = 40.
+- ``mpc.kkt_tol = 1e-5``, ``max_iter = 50``: failed solves stalled at 1e-6..1e-5; converged
+  ones take a median 7 SQP iterations (99 % < 65).
+- ``mpc.restart_progress = 1`` m: a warm V solve whose plan gains < 1 m in the horizon is
+  also solved cold (a ship sat 174 steps with its mains off on a stalled warm start).
+- ``evaluation.missions = 8``: single missions change by +-50 % between nearby thetas; with 4
+  a run's evaluated improvement moved by tens of percent between small solver changes.
+- ``mission.time_limit = 240`` s: the robust closed loop needs 44-67 s for the 41 m.
 """
 
-from __future__ import annotations
-
+# no ``from __future__ import annotations``: the schema's field types are built by calls
+# (``Real(ge=0.5)``), evaluated where the models are defined
 import copy
 import math
-import numbers
+import re
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
 import yaml
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import PydanticCustomError
 
 from torchship.environment import Mission
-from torchship.mpc import ScenarioTreeMPC, SCPSettings
+from torchship.mpc import MPCParameters, ScenarioTreeMPC, SCPSettings
 from torchship.rl import GaussianExploration, NoExploration, OrnsteinUhlenbeckExploration
 from trainers.trainer import QLearningTrainer
 
 __all__ = [
-    "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
+    "Config", "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
     "build_missions", "build_mpc", "build_optimizer", "build_exploration", "build_trainer", "tightening_clearance",
     "read_config_file", "deep_merge",
 ]
@@ -139,271 +83,308 @@ def _per_scenario(nominal: Sequence[float]) -> list[list[float]]:
     return [list(nominal)] + [[w / _FAILURE_DIVISOR for w in nominal] for _ in range(NUM_SCENARIOS - 1)]
 
 
-def default_config() -> dict[str, Any]:
-    """Every default (the paper's experiment; see the module docstring for the reasons)."""
-    return {
-        "seed": 0,
-        "missions": 7,
-        "mission": {"time_limit": 240.0, "substeps": 10, "target_radius": 1.0, "time_penalty": 20.0,
-                    "danger_distance": 0.3},
-        "mpc": {"horizon": 20, "solver": "piqp", "qp_tol": 1e-9, "kkt_tol": 1e-5, "max_iter": 50,
-                "restart_progress": 1.0},
-        "theta": {
-            "theta_h": 1.0,
-            "state_weights": _per_scenario([1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4]),
-            "input_weights": [[1e-2, 1e-2, 1e-2] for _ in range(NUM_SCENARIOS)],  # not / 10: see above
-            "terminal_weights": _per_scenario([1e-2, 1e-2, 0.0, 1e-2, 1e-2, 1e-2]),
-            "terminal_distance_weights": [10.0, 1.0, 1.0],
-            "terminal_smoothing": 1.0,
-            "omega": 100.0,
-            "omega_f": 100.0,
-            "learn": ["theta_h", "terminal"],
-        },
-        "optimizer": {"name": "sgd", "lr": {"theta_h": 1e-4, "state_weights": 1e-5, "terminal": 1e-4},
-                      "momentum": 0.0, "max_grad_norm": 50.0},
-        "exploration": {"kind": "gaussian", "sigma": [0.1, 0.3, 0.3], "decay": 0.9995, "sigma_min": 0.0,
-                        "time_constant": 2.0},
-        "trainer": {"gamma": 1.0, "cost_scale": 0.2, "terminal_weight_scale": 10.0,
-                    "terminal_position_weights": [3.0, 0.3, 0.3], "observer": "current", "observer_gain": 0.3,
-                    "observe_in_learning": True, "reuse_value_solve": True,
-                    "record_predictions": True},
-        "evaluation": {"missions": 8, "workers": 2},
-    }
-
-
-# ---------------------------------------------------------------------- validation
 class ConfigError(ValueError):
-    """A configuration value is missing, unknown or out of range (the message names it)."""
+    """A configuration value is missing, unknown or out of range (the message names each one)."""
 
 
-Checker = Callable[[str, Any], Any]
+# ---------------------------------------------------------------------- field types
+@dataclass(frozen=True)
+class Want:
+    """What a field must be, for its error message (``hint``: e.g. where an older meaning went)."""
+
+    text: str
+    hint: str | None = None
 
 
-def _fail(path: str, value: Any, want: str) -> ConfigError:
-    return ConfigError(f"{path} = {value!r}: must be {want}")
+def _bounds(ge: float | None = None, gt: float | None = None, le: float | None = None) -> str:
+    parts = [f">= {ge:g}"] if ge is not None else [f"> {gt:g}"] if gt is not None else []
+    return " and ".join(parts + ([f"<= {le:g}"] if le is not None else []))
 
 
-def _real(low: float | None = None, high: float | None = None, strict: bool = False) -> Checker:
-    parts = []
-    if low is not None:
-        parts.append(f"{'>' if strict else '>='} {low:g}")
-    if high is not None:
-        parts.append(f"<= {high:g}")
-    want = "a number" + (" " + " and ".join(parts) if parts else "")
-
-    def check(path: str, v: Any) -> float:
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(float(v)):
-            raise _fail(path, v, want)
-        x = float(v)
-        if low is not None and (x <= low if strict else x < low) or high is not None and x > high:
-            raise _fail(path, v, want)
-        return x
-
-    return check
+def Real(ge: float | None = None, gt: float | None = None, le: float | None = None, *,
+         unit: str = "", hint: str | None = None) -> Any:
+    """A finite number (an int is fine) in the range."""
+    want = " ".join(x for x in ("a number", _bounds(ge, gt, le), unit) if x)
+    return Annotated[float, Field(ge=ge, gt=gt, le=le, allow_inf_nan=False), Want(want, hint)]
 
 
-def _integer(low: int, high: int | None = None) -> Checker:
-    want = f"an integer >= {low}" + (f" and <= {high}" if high is not None else "")
-
-    def check(path: str, v: Any) -> int:
-        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low or (high is not None and v > high):
-            raise _fail(path, v, want)
-        return int(v)
-
-    return check
+def OptionalReal(gt: float, *, unit: str = "") -> Any:
+    want = " ".join(x for x in ("a number", _bounds(gt=gt), unit) if x) + " or null (off)"
+    return Annotated[float | None, Field(gt=gt, allow_inf_nan=False), Want(want)]
 
 
-def _optional(inner: Checker, want: str) -> Checker:
-    def check(path: str, v: Any) -> Any:
-        if v is None:
-            return None
-        try:
-            return inner(path, v)
-        except ConfigError:
-            raise _fail(path, v, f"{want} or null (off)") from None
-
-    return check
+def Integer(ge: int, le: int | None = None) -> Any:
+    want = f"an integer >= {ge}" + (f" and <= {le}" if le is not None else "")
+    return Annotated[int, Field(ge=ge, le=le), Want(want)]
 
 
-def _hint(inner: Checker, hint: str) -> Checker:
-    """``inner`` with ``hint`` added to its error (e.g. where an older meaning of a value went)."""
-    def check(path: str, v: Any) -> Any:
-        try:
-            return inner(path, v)
-        except ConfigError as err:
-            raise ConfigError(f"{err} ({hint})") from None
-
-    return check
+def Choice(*options: str) -> Any:
+    return Annotated[Literal[options], Want(f"one of {list(options)}")]  # type: ignore[valid-type]
 
 
-def _boolean(path: str, v: Any) -> bool:
-    if not isinstance(v, bool):
-        raise _fail(path, v, "true or false")
-    return v
+Boolean = Annotated[bool, Want("true or false")]
 
 
-def _choice(*options: str) -> Checker:
-    def check(path: str, v: Any) -> str:
-        if v not in options:
-            raise _fail(path, v, f"one of {list(options)}")
-        return v
-
-    return check
+def _invalid(want: str, value: Any, sub: str = "") -> PydanticCustomError:
+    """An error of a composite field; ``sub``: the path below the field (e.g. ``.theta_h``)."""
+    return PydanticCustomError("torchship", "must be {want}", {"want": want, "sub": sub, "value": _show(value)})
 
 
-def _weights(n: int, low: float, strict: bool = False, per_scenario: bool = True) -> Checker:
+def Weights(n: int, low: float, strict: bool = False, per_scenario: bool = True) -> Any:
     """A number, n numbers, or (``per_scenario``) NUM_SCENARIOS rows of n numbers, each >= low (> low)."""
     bound = f"{'>' if strict else '>='} {low:g}"
     rows = f" or {NUM_SCENARIOS} lists of {n} numbers (one per scenario)" if per_scenario else ""
     want = f"a number or a list of {n} numbers{rows}, each {bound}"
     shapes = ((), (n,), (NUM_SCENARIOS, n)) if per_scenario else ((), (n,))
 
-    def check(path: str, v: Any) -> Any:
+    def check(v: Any) -> Any:
         try:
             a = np.asarray(v, dtype=float)
         except (TypeError, ValueError):
-            raise _fail(path, v, want) from None
-        if isinstance(v, bool) or a.shape not in shapes or not np.isfinite(a).all():
-            raise _fail(path, v, want)
-        if (a <= low).any() if strict else (a < low).any():
-            raise _fail(path, v, want)
+            raise _invalid(want, v) from None
+        if (isinstance(v, bool) or a.shape not in shapes or not np.isfinite(a).all()
+                or ((a <= low).any() if strict else (a < low).any())):
+            raise _invalid(want, v)
         return a.tolist()
 
-    return check
+    return Annotated[Any, AfterValidator(check), Want(want)]
 
 
-def _learning_rate(path: str, v: Any) -> float | dict[str, float]:
+def _learning_rate(v: Any) -> float | dict[str, float]:
     """A number > 0 for every learned part, or a mapping part -> number > 0."""
-    from torchship.mpc import MPCParameters
+    parts = list(MPCParameters.PARTS)
 
-    positive = _real(0.0, strict=True)
+    def positive(x: Any, sub: str = "") -> float:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x <= 0:
+            raise _invalid("a number > 0" if sub else f"a number > 0 or a mapping from parts of {parts} to numbers > 0",
+                           x, sub)
+        return float(x)
+
     if not isinstance(v, Mapping):
-        try:
-            return positive(path, v)
-        except ConfigError:
-            raise _fail(path, v, f"a number > 0 or a mapping from parts of {list(MPCParameters.PARTS)} to numbers > 0") from None
-    unknown = sorted(set(v) - set(MPCParameters.PARTS))
+        return positive(v)
+    unknown = sorted(set(v) - set(parts))
     if unknown:
-        raise ConfigError(f"{path}: unknown part(s) {unknown}; choose from {list(MPCParameters.PARTS)}")
-    return {k: positive(f"{path}.{k}", x) for k, x in v.items()}
+        raise PydanticCustomError("torchship", "unknown part(s) {unknown}; choose from {parts}",
+                                  {"unknown": unknown, "parts": parts, "sub": "", "value": _show(v)})
+    return {k: positive(x, f".{k}") for k, x in v.items()}
 
 
-def _learn(path: str, v: Any) -> list[str]:
-    from torchship.mpc import MPCParameters
-
+def _learn(v: Any) -> list[str]:
     parts = MPCParameters.PARTS
     if isinstance(v, str) or not isinstance(v, Sequence) or any(p not in parts for p in v) or len(set(v)) != len(v):
-        raise _fail(path, v, f"a list of distinct names from {list(parts)}")
+        raise _invalid(f"a list of distinct names from {list(parts)}", v)
     return list(v)
 
 
-_SCHEMA: dict[str, Any] = {
-    "seed": _integer(0, 2**32 - 1),
-    "missions": _integer(1),
-    "mission": {
-        "time_limit": _real(0.5),
-        "substeps": _integer(1),
-        "target_radius": _real(0.0, strict=True),
-        "time_penalty": _real(0.0),
-        "danger_distance": _real(0.0),
-    },
-    "mpc": {
-        "horizon": _integer(2),
-        "solver": _choice("piqp", "clarabel"),
-        "qp_tol": _real(0.0, 1e-3, strict=True),
-        "kkt_tol": _real(0.0, 0.1, strict=True),
-        "max_iter": _integer(1),
-        "restart_progress": _optional(_real(0.0, strict=True), "a number > 0 (metres)"),
-    },
-    "theta": {
-        "theta_h": _weights(NUM_OBSTACLES, 0.0),
-        "state_weights": _weights(6, 0.0),
-        "input_weights": _weights(3, 0.0, strict=True),
-        "terminal_weights": _weights(6, 0.0),
-        "terminal_distance_weights": _weights(NUM_SCENARIOS, 0.0, per_scenario=False),
-        "terminal_smoothing": _real(0.0, strict=True),
-        "omega": _weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False),
-        "omega_f": _weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False),
-        "learn": _learn,
-    },
-    "optimizer": {
-        "name": _choice("sgd", "adam", "rmsprop"),
-        "lr": _learning_rate,
-        "momentum": _real(0.0, 1.0),
-        "max_grad_norm": _optional(_real(0.0, strict=True), "a number > 0"),
-    },
-    "exploration": {
-        "kind": _choice("gaussian", "ou", "none"),
-        "sigma": _weights(3, 0.0, per_scenario=False),
-        "decay": _real(0.0, 1.0, strict=True),
-        "sigma_min": _weights(3, 0.0, per_scenario=False),
-        "time_constant": _real(0.0, strict=True),
-    },
-    "trainer": {
-        "gamma": _real(0.0, 1.0, strict=True),
-        "cost_scale": _real(0.0, strict=True),
-        "terminal_weight_scale": _real(1.0),
-        "terminal_position_weights": _weights(NUM_SCENARIOS, 0.0, per_scenario=False),
-        "observer": _choice("current", "additive", "none"),
-        "observer_gain": _hint(_real(0.0, 1.0, strict=True),
-                               "null no longer turns the observer off: trainer.observer: none does"),
-        "observe_in_learning": _boolean,
-        "reuse_value_solve": _boolean,
-        "record_predictions": _boolean,
-    },
-    "evaluation": {"missions": _integer(0), "workers": _integer(1)},
-}
+# ---------------------------------------------------------------------- the schema
+class _Section(BaseModel):
+    # strict: no "1" -> 1, no 1 -> True; extra fields are errors; defaults pass the same checks
+    model_config = ConfigDict(extra="forbid", strict=True, validate_default=True)
+
+
+class MissionConfig(_Section):
+    """``Mission.paper(seed, **mission)``: the plant's mission."""
+
+    time_limit: Real(ge=0.5) = 240.0
+    substeps: Integer(1) = 10
+    target_radius: Real(gt=0.0) = 1.0
+    time_penalty: Real(ge=0.0) = 20.0
+    danger_distance: Real(ge=0.0) = 0.3
+
+
+class MPCConfig(_Section):
+    """The scenario-tree RMPC's horizon and solver."""
+
+    horizon: Integer(2) = 20
+    solver: Choice("piqp", "clarabel") = "piqp"
+    qp_tol: Real(gt=0.0, le=1e-3) = 1e-9
+    kkt_tol: Real(gt=0.0, le=0.1) = 1e-5
+    max_iter: Integer(1) = 50
+    restart_progress: OptionalReal(0.0, unit="(metres)") = 1.0
+
+
+class ThetaConfig(_Section):
+    """The MPC's parameters theta (initial values) and which parts are learned."""
+
+    theta_h: Weights(NUM_OBSTACLES, 0.0) = 1.0
+    state_weights: Weights(6, 0.0) = _per_scenario([1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4])
+    input_weights: Weights(3, 0.0, strict=True) = [[1e-2, 1e-2, 1e-2]] * NUM_SCENARIOS  # not / 10: see above
+    terminal_weights: Weights(6, 0.0) = _per_scenario([1e-2, 1e-2, 0.0, 1e-2, 1e-2, 1e-2])
+    terminal_distance_weights: Weights(NUM_SCENARIOS, 0.0, per_scenario=False) = [10.0, 1.0, 1.0]
+    terminal_smoothing: Real(gt=0.0) = 1.0
+    omega: Weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False) = 100.0
+    omega_f: Weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False) = 100.0
+    learn: Annotated[Any, AfterValidator(_learn)] = ["theta_h", "terminal"]
+
+
+class OptimizerConfig(_Section):
+    """The optimiser over the learned parts (one parameter group per part)."""
+
+    name: Choice("sgd", "adam", "rmsprop") = "sgd"
+    lr: Annotated[Any, AfterValidator(_learning_rate)] = {"theta_h": 1e-4, "state_weights": 1e-5, "terminal": 1e-4}
+    momentum: Real(ge=0.0, le=1.0) = 0.0
+    max_grad_norm: OptionalReal(0.0) = 50.0
+
+
+class ExplorationConfig(_Section):
+    """Noise on the policy's thrust in the learning phase."""
+
+    kind: Choice("gaussian", "ou", "none") = "gaussian"
+    sigma: Weights(3, 0.0, per_scenario=False) = [0.1, 0.3, 0.3]
+    decay: Real(gt=0.0, le=1.0) = 0.9995
+    sigma_min: Weights(3, 0.0, per_scenario=False) = 0.0
+    time_constant: Real(gt=0.0) = 2.0
+
+
+class TrainerConfig(_Section):
+    """:class:`~trainers.trainer.QLearningTrainer`'s options."""
+
+    gamma: Real(gt=0.0, le=1.0) = 1.0
+    cost_scale: Real(gt=0.0) = 0.2
+    terminal_weight_scale: Real(ge=1.0) = 10.0
+    terminal_position_weights: Weights(NUM_SCENARIOS, 0.0, per_scenario=False) = [3.0, 0.3, 0.3]
+    observer: Choice("current", "additive", "none") = "current"
+    observer_gain: Real(gt=0.0, le=1.0, hint="null no longer turns the observer off: trainer.observer: none does") = 0.3
+    observe_in_learning: Boolean = True
+    reuse_value_solve: Boolean = True
+    record_predictions: Boolean = True
+
+
+class EvaluationConfig(_Section):
+    """The evaluation of the initial and the learned theta (learning off)."""
+
+    missions: Integer(0) = 8
+    workers: Integer(1) = 2
+
+
+class Config(_Section):
+    """The whole configuration; every field has its default (the paper's experiment)."""
+
+    seed: Integer(0, 2**32 - 1) = 0
+    missions: Integer(1) = 7
+    mission: MissionConfig = MissionConfig()
+    mpc: MPCConfig = MPCConfig()
+    theta: ThetaConfig = ThetaConfig()
+    optimizer: OptimizerConfig = OptimizerConfig()
+    exploration: ExplorationConfig = ExplorationConfig()
+    trainer: TrainerConfig = TrainerConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Config":
+        lr, learn = self.optimizer.lr, self.theta.learn
+        if isinstance(lr, Mapping) and set(learn) - set(lr):
+            raise PydanticCustomError(
+                "torchship_cross", "optimizer.lr: has no learning rate for the learned part(s) {missing} "
+                "(theta.learn = {learn})", {"missing": sorted(set(learn) - set(lr)), "learn": learn})
+        ex = self.exploration
+        if np.any(np.asarray(ex.sigma_min) > np.max(np.asarray(ex.sigma))):
+            raise PydanticCustomError("torchship_cross", "exploration.sigma_min: must be <= exploration.sigma, got {v}",
+                                      {"v": ex.sigma_min})
+        return self
 
 
 # fields of older configurations (run folders) and what took their place
 _REPLACED = {
-    "trainer.terminal_position_scale": "by trainer.terminal_position_weights (absolute weights) in commit f849492, "
+    "trainer.terminal_position_scale": "by trainer.terminal_position_weights (absolute weights), "
     "together with new cost defaults; configs/quadratic_costs.yaml has the earlier costs",
 }
 
 
-def _validate(schema: Mapping[str, Any], raw: Mapping[str, Any], defaults: Mapping[str, Any], prefix: str) -> dict:
-    if not isinstance(raw, Mapping):
-        raise ConfigError(f"{prefix.rstrip('.') or 'config'} must be a table/mapping, got {type(raw).__name__}")
-    unknown = sorted(set(raw) - set(schema))
-    if unknown:
-        hints = "".join(f"; {prefix + k} was replaced: {_REPLACED[prefix + k]}" for k in unknown if prefix + k in _REPLACED)
-        raise ConfigError(f"unknown config field(s) {[prefix + k for k in unknown]}; allowed: "
-                          f"{[prefix + k for k in schema]}{hints}")
-    out = {}
-    for key, check in schema.items():
-        path = prefix + key
-        value = raw.get(key, defaults[key])
-        if isinstance(check, Mapping):
-            out[key] = _validate(check, value, defaults[key], path + ".")
-        else:
-            out[key] = check(path, value)
-    return out
+def _field(model: type[BaseModel], loc: Sequence[Any]) -> tuple[type[BaseModel] | None, Any]:
+    """(the model holding the field at ``loc``, its FieldInfo), or (model, None) past the leaves."""
+    for i, key in enumerate(loc):
+        info = model.model_fields.get(str(key))
+        if info is None:
+            return model, None
+        if i == len(loc) - 1:
+            return model, info
+        ann = info.annotation
+        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+            return model, info
+        model = ann
+    return model, None
+
+
+def _message(e: Mapping[str, Any]) -> str:
+    loc = [str(x) for x in e["loc"]]
+    path = ".".join(loc)
+    kind, value = e["type"], e.get("input")
+    if kind == "torchship_cross":
+        return e["msg"]
+    if kind == "extra_forbidden":
+        section = _field(Config, loc[:-1])[1].annotation if len(loc) > 1 else Config
+        prefix = ".".join(loc[:-1]) + "." if len(loc) > 1 else ""
+        hint = f"; {path} was replaced {_REPLACED[path]}" if path in _REPLACED else ""
+        return f"{path}: unknown field; allowed: {', '.join(prefix + k for k in section.model_fields)}{hint}"
+    if kind in ("model_type", "model_attributes_type", "dict_type"):
+        return f"{path or 'config'}: must be a table/mapping, got {type(value).__name__}"
+    if kind == "torchship":
+        ctx = e["ctx"]
+        return f"{path}{ctx['sub']}: {e['msg']}, got {ctx['value']}"
+    _, info = _field(Config, loc)
+    want = next((m for m in (info.metadata if info is not None else []) if isinstance(m, Want)), None)
+    if want is None:
+        return f"{path}: {e['msg']}, got {_show(value)}"
+    return f"{path}: must be {want.text}, got {_show(value)}" + (f" ({want.hint})" if want.hint else "")
+
+
+def _show(value: Any) -> str:
+    """A value as the file wrote it (YAML's null, true, false)."""
+    if value is None or isinstance(value, bool):
+        return {None: "null", True: "true", False: "false"}[value]
+    return repr(value)
 
 
 def validate_config(raw: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """``raw`` merged over the defaults and checked; raises :class:`ConfigError` naming the field."""
-    cfg = _validate(_SCHEMA, raw or {}, default_config(), "")
-    lr, learn = cfg["optimizer"]["lr"], cfg["theta"]["learn"]
-    if isinstance(lr, Mapping) and set(learn) - set(lr):
-        raise ConfigError(f"optimizer.lr has no learning rate for the learned part(s) {sorted(set(learn) - set(lr))} "
-                          f"(theta.learn = {learn})")
-    ex = cfg["exploration"]
-    if np.any(np.asarray(ex["sigma_min"]) > np.max(np.asarray(ex["sigma"]))):
-        raise ConfigError(f"exploration.sigma_min = {ex['sigma_min']!r}: must be <= exploration.sigma")
-    return cfg
+    """``raw`` over the defaults, checked: a plain nested dict.  Raises :class:`ConfigError`
+    naming every invalid field (one per line when there are several)."""
+    if raw is not None and not isinstance(raw, Mapping):
+        raise ConfigError(f"config: must be a table/mapping, got {type(raw).__name__}")
+    try:
+        return Config.model_validate(dict(raw or {})).model_dump()
+    except ValidationError as err:
+        lines = [_message(e) for e in err.errors()]
+    if len(lines) == 1:
+        raise ConfigError(lines[0])
+    raise ConfigError(f"{len(lines)} invalid configuration fields:\n  " + "\n  ".join(lines))
+
+
+def default_config() -> dict[str, Any]:
+    """Every default (the paper's experiment; see the module docstring for the reasons)."""
+    return validate_config()
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2's floats: ``1e-4`` (no dot) is a number, not a string."""
+
+
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float",
+                              re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+                              list("-+0123456789"))
 
 
 def load_config(path: str | Path) -> dict[str, Any]:
-    """Read a TOML (.toml) or YAML (.yaml/.yml) file and validate it."""
-    return validate_config(read_config_file(path))
+    """Read a YAML (.yaml/.yml) or TOML (.toml) file and validate it over the defaults."""
+    raw = read_config_file(path)
+    try:
+        return validate_config(raw)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
-    """The raw (unvalidated, not merged over the defaults) table of a TOML or YAML file."""
+    """The raw (unvalidated, not merged over the defaults) table of a YAML or TOML file."""
     path = Path(path)
-    text = path.read_text()
     suffix = path.suffix.lower()
+    if suffix not in (".toml", ".yaml", ".yml"):
+        raise ConfigError(f"{path}: config files must end in .toml, .yaml or .yml")
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be read ({err.strerror})") from None
     if suffix == ".toml":
         if sys.version_info >= (3, 11):
             import tomllib
@@ -413,13 +394,13 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
             raw = tomllib.loads(text)
         except tomllib.TOMLDecodeError as err:
             raise ConfigError(f"{path}: invalid TOML: {err}") from None
-    elif suffix in (".yaml", ".yml"):
+    else:
         try:
-            raw = yaml.safe_load(text) or {}
+            raw = yaml.load(text, Loader=_Loader) or {}
         except yaml.YAMLError as err:
             raise ConfigError(f"{path}: invalid YAML: {err}") from None
-    else:
-        raise ConfigError(f"{path}: config files must end in .toml, .yaml or .yml")
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{path}: must hold a table/mapping of fields, got {type(raw).__name__}")
     return raw
 
 

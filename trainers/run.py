@@ -42,6 +42,7 @@ from trainers.config import (
     ConfigError,
     build_trainer,
     dump_config,
+    read_config_file,
     tightening_clearance,
     validate_config,
 )
@@ -685,9 +686,10 @@ def _evaluate_one(cfg: dict[str, Any], theta: dict[str, np.ndarray], mission: di
 
 def resume_config(out: str | Path) -> dict[str, Any]:
     """The configuration a run folder was started with."""
-    import yaml
-
     path = RunFolder(out).config
     if not path.exists():
         raise ConfigError(f"{out}: no config.yaml; not a run folder")
-    return validate_config(yaml.safe_load(path.read_text()))
+    try:
+        return validate_config(read_config_file(path))
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
