@@ -12,7 +12,7 @@ two commits, or with
 solver settings), and compare.  Prints one JSON object: per mission segment the solves, failures by
 status, SQP iterations and wall time, and the totals.
 
-    python scripts/replay_solves.py RUN_DIR [--missions 0 3] [--steps 150] [--config FILE] [--json FILE]
+    python scripts/replay_solves.py RUN_DIR [--missions 1 4] [--steps 150] [--config FILE] [--json FILE]
 """
 
 from __future__ import annotations
@@ -36,8 +36,8 @@ from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 def recorded(run: RunFolder, mission: int, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
     """States s_k and applied actions a_k of the learning phase of one training mission
-    (0-based), from its records file."""
-    arr = run.read_mission_arrays(mission + 1)
+    (numbered from 1, as in the run folder), from its records file."""
+    arr = run.read_mission_arrays(mission)
     learn = np.flatnonzero(arr["phase"] == "learn")[:steps]
     if not learn.size:
         raise SystemExit(f"{run.root}: no learning steps recorded for mission {mission}")
@@ -46,7 +46,7 @@ def recorded(run: RunFolder, mission: int, steps: int) -> tuple[torch.Tensor, to
 
 def replay(cfg: dict, mission: int, S: torch.Tensor, A: torch.Tensor) -> dict:
     train, _ = build_missions(cfg)
-    mpc = build_mpc(cfg, train[mission])
+    mpc = build_mpc(cfg, train[mission - 1])
     statuses, iterations = Counter(), []
     t = cfg["trainer"]
     obs = (OBSERVERS[t["observer"]](mpc.vessel, mpc.dt, t["observer_gain"])
@@ -83,7 +83,8 @@ def replay(cfg: dict, mission: int, S: torch.Tensor, A: torch.Tensor) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="a torchship-train run folder (config.yaml, records/)")
-    ap.add_argument("--missions", type=int, nargs="+", default=[0], help="0-based training missions")
+    ap.add_argument("--missions", type=int, nargs="+", default=[1],
+                    help="training missions, numbered from 1 as in the run folder")
     ap.add_argument("--steps", type=int, default=150, help="learning steps replayed per mission")
     ap.add_argument("--config", type=Path, help="YAML/TOML entries overriding the run's configuration")
     ap.add_argument("--json", type=Path, help="also write the result here")

@@ -157,6 +157,8 @@ def test_ctrl_c_in_the_evaluation_ends_the_workers_and_resume_evaluates(tmp_path
     assert resumed.finish() == 0, resumed.err[-3000:]
     assert "all 1 training missions done: the evaluation only" in resumed.err
     summary = (out / "summary.json").read_text()
+    # the memory after mission 1, measured by the interrupted process, kept in the checkpoint
+    assert list(json.loads(summary)["resources"]["rss_mb_after_mission"]) == ["1"]
 
     again = Run("--resume", str(out))
     assert again.finish() == 0

@@ -259,6 +259,18 @@ def test_run_folder_has_everything(reference_run):
     assert ckpt["env"]["wind"]["generator"].dtype == torch.uint8  # the plant's wind process state
     assert (f.records / "eval_initial_001.npz").exists() and (f.records / "eval_final_001.npz").exists()
     assert ckpt["theta"]["theta_h"].tolist() == summary["theta_h_final"]
+    # theta^h before any update (the first step's record is after the first update)
+    initial = build_mpc(small_config(), ts.Mission.paper(0)).theta.theta_h.tolist()
+    after_first_update = [[float(rows[0][f"theta_h_{i}_{j}"]) for j in (1, 2)] for i in (1, 2, 3)]
+    assert summary["theta_h_initial"] == initial != after_first_update
+    # missions numbered from 1 in every file
+    assert {r["mission"] for r in rows} == {"1", "2"}
+    import csv
+
+    assert [r["number"] for r in csv.DictReader((f.metrics / "missions.csv").open())] == ["1", "2"]
+    assert [m["number"] for m in json.loads((f.metrics / "missions.json").read_text())] == [1, 2]
+    assert [r["number"] for r in json.loads((f.metrics / "evaluation.json").read_text())["initial"]] == [1]
+    assert sorted(p.name for p in f.records.glob("mission_*.npz")) == ["mission_001.npz", "mission_002.npz"]
 
 
 def test_figures_are_written_and_not_blank(reference_run, tmp_path):
@@ -320,6 +332,8 @@ def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypa
     assert _no_wall_time(a) == _no_wall_time(b)
     assert _steps_without_timing(ref) == _steps_without_timing(f)
     assert _missions_without_timing(ref) == _missions_without_timing(f)
+    # memory after each mission, mission 1's measured before the crash (kept in the checkpoint)
+    assert sorted(b["resources"]["rss_mb_after_mission"]) == ["1", "2"]
     ta = ref.load_checkpoint(ref.latest_checkpoint())["theta"]
     tb = f.load_checkpoint(f.latest_checkpoint())["theta"]
     assert all(torch.equal(ta[k], tb[k]) for k in ta)

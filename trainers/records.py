@@ -1,6 +1,11 @@
 """What a run records: one :class:`StepRecord` per control step and one :class:`MissionRecord`
 per mission (training or evaluation).  Plain dataclasses of Python numbers and lists, so a
 checkpoint stores them as dicts and a resumed run rebuilds them exactly (``from_dict``).
+
+Numbering: every file and message numbers missions from 1, as the paper and the progress
+bars do (``steps.csv``'s ``mission``, ``missions.csv``'s ``number``, ``records/mission_001.npz``
+is the first mission); in Python, ``MissionRecord.index`` and ``StepRecord.mission`` are the
+0-based positions in the list of missions, and :attr:`MissionRecord.number` is ``index + 1``.
 """
 
 from __future__ import annotations
@@ -18,8 +23,9 @@ __all__ = ["StepRecord", "MissionRecord"]
 class StepRecord:
     """One control step. ``state`` is s_k (where a_k is applied); costs are L(s_k, a_k)'s parts.
 
-    ``delta`` is NaN where no TD error was formed (terminal phase, evaluation); ``theta_h`` is
-    after this step's update.  ``prediction`` is the acting solve's scenario positions
+    ``mission`` is the mission's 0-based index (its files number it from 1); ``delta`` is NaN
+    where no TD error was formed (terminal phase, evaluation); ``theta_h`` is after this
+    step's update.  ``prediction`` is the acting solve's scenario positions
     [M, N+1, 2] (None when predictions are not recorded).
     """
 
@@ -53,11 +59,13 @@ class StepRecord:
     v_restart: str = ""  # "" | "tried" | "taken": the V solve's cold restart (``restart_progress``)
 
     def scalars(self) -> dict[str, Any]:
-        """Flat scalar columns (for CSV / TensorBoard)."""
+        """Flat scalar columns (for CSV / TensorBoard); ``mission`` numbered from 1."""
         out: dict[str, Any] = {}
         for k, v in asdict(self).items():
             if k == "prediction":
                 continue
+            if k == "mission":
+                v = v + 1
             if k == "state":
                 out.update({f"s_{n}": x for n, x in zip(("x", "y", "psi", "u", "v", "r"), v)})
             elif k in ("action", "policy_action"):
@@ -99,11 +107,16 @@ class MissionRecord:
     def num_steps(self) -> int:
         return len(self.steps)
 
+    @property
+    def number(self) -> int:
+        """The mission's number in files and messages (from 1)."""
+        return self.index + 1
+
     def summary(self) -> dict[str, Any]:
-        """JSON-ready numbers (no per-step data)."""
+        """JSON-ready numbers (no per-step data); ``number`` from 1."""
         n = max(self.num_steps, 1)
         return {
-            "index": self.index, "kind": self.kind, "seed": self.mission["seed"], "cost": self.cost,
+            "number": self.number, "kind": self.kind, "seed": self.mission["seed"], "cost": self.cost,
             "steps": self.num_steps, "terminated": self.terminated, "truncated": self.truncated,
             "collisions": self.collisions, "min_clearance": self.min_clearance,
             "learning_stop_step": self.learning_stop_step, "solves": dict(self.solves),

@@ -15,6 +15,9 @@
       tb/                      TensorBoard event files
       figures/*.png            the paper's figures (also: torchship-plot OUT)
 
+Missions are numbered from 1 in every file and message (``mission_001`` is the first mission;
+``checkpoints/mission_NNN.pt`` is the state after NNN missions).
+
 Checkpoints are taken between missions (every mission starts with a cold MPC solve), so a
 resumed run continues bit-identically; the metric files are rewritten from the records in
 the checkpoint, so they always agree with it.
@@ -122,9 +125,10 @@ class RunFolder:
     def write_mission_arrays(self, rec: MissionRecord, prefix: str = "mission") -> None:
         buf = io.BytesIO()
         np.savez_compressed(buf, **rec.arrays())
-        atomic_write_bytes(self.records / f"{prefix}_{rec.index + 1:03d}.npz", buf.getvalue())
+        atomic_write_bytes(self.records / f"{prefix}_{rec.number:03d}.npz", buf.getvalue())
 
     def read_mission_arrays(self, number: int) -> dict[str, np.ndarray]:
+        """The arrays of training mission ``number`` (from 1)."""
         with np.load(self.records / f"mission_{number:03d}.npz") as data:
             return {k: data[k] for k in data.files}
 
@@ -267,7 +271,7 @@ class TensorBoardLogger:
         self.step += 1
 
     def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
-        w, n = self.writer, rec.index + 1
+        w, n = self.writer, rec.number
         w.add_scalar("mission/J", rec.cost, n)
         w.add_scalar("mission/steps", rec.num_steps, n)
         w.add_scalar("mission/min_clearance", rec.min_clearance, n)
@@ -281,9 +285,11 @@ class TensorBoardLogger:
 class Checkpointer:
     """After each mission: its arrays, then the checkpoint, then the metric files."""
 
-    def __init__(self, folder: RunFolder, config: Mapping[str, Any], elapsed: float) -> None:
+    def __init__(self, folder: RunFolder, config: Mapping[str, Any], elapsed: float,
+                 memory: MemoryMonitor | None = None) -> None:
         self.folder, self.config = folder, config
         self.elapsed0, self.t0 = elapsed, time.perf_counter()
+        self.memory = memory if memory is not None else MemoryMonitor()
 
     def elapsed(self) -> float:
         return self.elapsed0 + time.perf_counter() - self.t0
@@ -296,20 +302,24 @@ class Checkpointer:
         self.folder.write_mission_arrays(rec)
         for step in rec.steps:  # the predictions live in the .npz file now (and ~1.5 MB per mission in lists)
             step.prediction = None
+        self.memory.record(rec)
         state = trainer.state_dict()
-        state.update(format=CHECKPOINT_FORMAT, config=dict(self.config), train_wall_time=self.elapsed())
+        state.update(format=CHECKPOINT_FORMAT, config=dict(self.config), train_wall_time=self.elapsed(),
+                     rss_mb_after_mission=dict(self.memory.after_mission))
         self.folder.save_checkpoint(state, trainer.next_mission)
         self.folder.write_metrics(trainer.records)
 
 
 class MemoryMonitor:
-    """The process's resident memory after each training mission (MB), to show it does not grow."""
+    """The process's resident memory after each training mission (MB, by mission number), to
+    show it does not grow.  Kept in the checkpoints, so a resumed run (also one that only
+    evaluates) reports every mission's, each measured in the process that ran it."""
 
-    def __init__(self) -> None:
-        self.after_mission: dict[int, float] = {}
+    def __init__(self, after_mission: Mapping[int, float | None] | None = None) -> None:
+        self.after_mission: dict[int, float | None] = {int(k): v for k, v in (after_mission or {}).items()}
 
-    def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
-        self.after_mission[rec.index + 1] = current_rss_mb()
+    def record(self, rec: MissionRecord) -> None:
+        self.after_mission[rec.number] = current_rss_mb()
 
 
 def current_rss_mb() -> float | None:
@@ -337,6 +347,7 @@ def make_summary(
     eval_final: Sequence[MissionRecord],
     counts: Mapping[str, int],
     wall_time: Mapping[str, float],
+    theta_initial: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """summary.json: the paper's numbers and a fair evaluation.
 
@@ -355,7 +366,8 @@ def make_summary(
     term_steps = steps - learn_steps
     learn_solves = sum(s.solves for r in records for s in r.steps if s.phase == "learn")
     ev_i, ev_f = [r.cost for r in eval_initial], [r.cost for r in eval_final]
-    theta0 = records[0].steps[0].theta_h if records and records[0].steps else None
+    # theta^h before any update (the first step's record is after the first update)
+    theta0 = None if theta_initial is None else torch.as_tensor(theta_initial["theta_h"]).tolist()
 
     def mean(xs: Sequence[float]) -> float | None:
         return float(np.mean(xs)) if xs else None
@@ -517,9 +529,9 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     tb = None
     try:
         tb = TensorBoardLogger(folder.tb, done_steps)
-        ckpt_cb = Checkpointer(folder, cfg, elapsed)
-        memory = MemoryMonitor()
-        trainer, eval_missions = build_trainer(cfg, callbacks=[bar, tb, ckpt_cb, memory])
+        memory = MemoryMonitor(state.get("rss_mb_after_mission") if state else None)
+        ckpt_cb = Checkpointer(folder, cfg, elapsed, memory)
+        trainer, eval_missions = build_trainer(cfg, callbacks=[bar, tb, ckpt_cb])
         theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
         if state is not None:
             trainer.load_state_dict(state)
@@ -543,7 +555,7 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
         with interrupt.deferred():  # the evaluation's files and the summary: all or none
             for name, recs in (("initial", ev_initial), ("final", ev_final)):
                 for r in recs:
-                    tb.writer.add_scalar(f"eval/J_{name}", r.cost, r.index + 1)
+                    tb.writer.add_scalar(f"eval/J_{name}", r.cost, r.number)
                     folder.write_mission_arrays(r, prefix=f"eval_{name}")
             atomic_write_text(folder.metrics / "evaluation.json", _json({
                 "initial": [{**r.summary(), "mission": r.mission} for r in ev_initial],
@@ -552,9 +564,11 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
             wall = {"train_s": train_time, "eval_s": eval_time,
                     "this_invocation_s": time.perf_counter() - t_start,
                     "train_per_mission_s": [r.wall_time for r in trainer.records]}
-            summary = make_summary(cfg, trainer.records, ev_initial, ev_final, trainer.update.counts, wall)
+            summary = make_summary(cfg, trainer.records, ev_initial, ev_final, trainer.update.counts, wall,
+                                   theta_initial)
             # machine measurements, like wall_time (not part of the reproducible results)
             summary["resources"] = {"rss_mb_after_mission": memory.after_mission,
+                                    "rss_mb_after_evaluation": current_rss_mb(),
                                     "peak_rss_mb_main_process": peak_rss_mb(),
                                     "evaluation_workers": cfg["evaluation"]["workers"]}
             atomic_write_text(folder.summary, _json(summary))
