@@ -529,3 +529,52 @@ def test_the_defaults_are_the_schema_models():
     with pytest.raises(ConfigError, match="mission.time_limit: must be a number >= 0.5, got '100'"):
         validate_config({"mission": {"time_limit": "100"}})
     assert validate_config({"mission": {"time_limit": 100}})["mission"]["time_limit"] == 100.0
+
+
+# ---------------------------------------------------------------------- the front door
+def test_help_is_plain_text_and_explains_every_option(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["--help"])
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    assert "``" not in text and ":mod:" not in text and ":class:" not in text  # no Sphinx markup
+    assert "theta^h" in text and "terminal cost's weights" in text  # what the default learns
+    for option in ("--config", "--print-config", "--seed", "--missions", "--out", "--resume", "--redo-evaluation",
+                   "--no-progress"):
+        line = next(ln for ln in text.splitlines() if ln.strip().startswith(option))
+        assert len(line.split(maxsplit=2)) >= 2, line  # each with its explanation
+    assert "torchship-train --resume" in text and "130" in text
+
+
+def test_the_result_is_a_short_human_readable_report(reference_run):
+    from trainers.report import format_duration, improvement_ci, mean_ci, result_text
+
+    summary = json.loads((reference_run / "summary.json").read_text())
+    text = result_text(summary, reference_run, learned=["theta_h", "terminal"])
+    assert text.splitlines()[0] == f"Result ({reference_run})"
+    assert "theta^h and the terminal weights over 2 training mission(s)" in text
+    assert "improvement" in text and "collisions" in text and "wall time" in text
+    assert "{" not in text and len(text.splitlines()) <= 12  # no JSON, no 16 digits
+    assert format_duration(42.4) == "42 s" and format_duration(192) == "3 min 12 s"
+    lo, hi = mean_ci([1.0, 2.0, 3.0])
+    assert lo < 2.0 < hi and mean_ci([1.0]) is None
+    lo, hi = improvement_ci([100.0, 200.0, 300.0, 400.0], [90.0, 170.0, 280.0, 330.0])
+    assert 0.0 < lo < 1 - 870 / 1000 < hi < 0.3
+
+
+def test_the_training_bar_is_the_distance_to_the_target(capsys):
+    from types import SimpleNamespace
+
+    from trainers.run import ProgressBar
+
+    m = ts.Mission.paper(0)
+    bar = ProgressBar(7)
+    bar.on_mission_start(None, 0, m)
+    d0 = float(torch.linalg.vector_norm(m.start[:2] - m.target)) - m.target_radius
+    assert bar.bar.total == pytest.approx(d0, abs=0.05)
+    closer = (m.start[:2] + 0.25 * (m.target - m.start[:2])).tolist()
+    bar.on_step(None, SimpleNamespace(cost=10.0, theta_h=[[1.0, 1.0]], delta=0.1, step=0, phase="learn",
+                                      state=closer + [0.0] * 4))
+    assert bar.bar.n == pytest.approx(0.25 * (d0 + m.target_radius), abs=0.05)
+    bar.close()
+    assert "mission 1/7" in capsys.readouterr().err

@@ -174,8 +174,9 @@ class ProgressBar:
 
         self.J = 0.0
         self.target = mission.target.numpy()
-        self.start = max(float(np.linalg.norm(mission.start[:2].numpy() - self.target)) - mission.target_radius, 0.0)
-        self.bar = tqdm(total=round(self.start, 1), desc=f"{self.label} {index + 1}/{self.total}", unit="m",
+        self.start = float(np.linalg.norm(mission.start[:2].numpy() - self.target))
+        # full at arrival, i.e. within the target radius
+        self.bar = tqdm(total=round(max(self.start - mission.target_radius, 0.0), 1), desc=f"{self.label} {index + 1}/{self.total}", unit="m",
                         dynamic_ncols=True, leave=True, bar_format=_BAR)
 
     def on_step(self, trainer: QLearningTrainer, rec: StepRecord) -> None:
@@ -187,7 +188,7 @@ class ProgressBar:
         left = float(np.linalg.norm(np.asarray(rec.state[:2]) - self.target))
         self.bar.set_postfix_str(f"{left:.1f} m to go, step {rec.step + 1} {rec.phase} J {self.J:.0f}{delta} "
                                  f"theta_h {th.min():.3f}-{th.max():.3f}", refresh=False)
-        self.bar.update(round(min(max(self.start - left, 0.0), self.start), 1) - self.bar.n)
+        self.bar.update(round(min(max(self.start - left, 0.0), self.bar.total), 1) - self.bar.n)
 
     def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
         if self.bar is not None:
