@@ -474,24 +474,27 @@ class QLearningTrainer:
         k = 0
         while not (terminated or truncated):
             solves_before = model.num_solves if k else 0  # step 0 counts the first solve too
-            if phase != "terminal" and v.ok and self._predicts_target(v, mission):
+            if phase != "terminal" and v.ok and self._predicts_target(v, mission):  # learning stops
                 stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
                 phase = "terminal"
                 v = self._hand_over(term, mpc, model, s, v)
-            pi, source, plan, plan_age = self._act(v, plan, plan_age)  # pi_theta(s_k) from V(s_k)
+            ctrl = term if phase == "terminal" else mpc
+            # 1. pi_theta(s_k) from V(s_k); a_k with exploration noise when learning
+            pi, source, plan, plan_age = self._act(v, plan, plan_age)
             a = exploration(pi) if (phase == "learn" and exploration is not None) else pi
-            q = model.q_value(mpc, s, a) if phase == "learn" else None  # Q(s_k, a_k), with V(s_k)'s model
+            # 2. Q_theta(s_k, a_k), with V(s_k)'s model of the current
+            q = model.q_value(mpc, s, a) if phase == "learn" else None
+            # 3. the plant: L(s_k, a_k) and s_{k+1}; the observer sees the transition
             _, _, terminated, truncated, info = env.step(a)
             s_next = env.state
             model.observe(s, a, s_next)
             cost = info["cost"]
+            # 4-5. V(s_{k+1}), the TD error and the update; else just V(s_{k+1}) for the next action
             update = None
             if phase == "learn":
                 v_next, update = self._learning_step(mpc, model, q, cost["total"], s_next, terminated, truncated)
-            elif not (terminated or truncated):
-                v_next = model.value(term if phase == "terminal" else mpc, s_next, phase)
             else:
-                v_next = None
+                v_next = None if (terminated or truncated) else model.value(ctrl, s_next, phase)
             rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update, mpc,
                                model.num_solves - solves_before, source, record_predictions)
             steps.append(rec)
