@@ -578,3 +578,21 @@ def test_the_training_bar_is_the_distance_to_the_target(capsys):
     assert bar.bar.n == pytest.approx(0.25 * (d0 + m.target_radius), abs=0.05)
     bar.close()
     assert "mission 1/7" in capsys.readouterr().err
+
+
+def test_resuming_a_finished_run_does_nothing_unless_asked(reference_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "finished"
+    shutil.copytree(reference_run, out)
+    before = (out / "summary.json").read_text()
+    said = []
+    summary = run_experiment(small_config(), out, resume=True, progress=False, log=said.append)
+    assert said == [f"{out}: the run is complete (2 of 2 training missions, evaluated); nothing to do "
+                    "(--redo-evaluation evaluates again, --missions N > 2 trains on)"]
+    assert (out / "summary.json").read_text() == before and summary == json.loads(before)
+    said.clear()
+    again = run_experiment(small_config(), out, resume=True, progress=False, figures=False, redo_evaluation=True,
+                           log=said.append)
+    assert said == [f"resuming {out}: all 2 training missions done: the evaluation only"]
+    assert _no_wall_time(again) == _no_wall_time(json.loads(before))
