@@ -617,45 +617,53 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
 def _evaluate_parallel(cfg: Mapping[str, Any], missions: Sequence[Mission], thetas: Mapping[str, Mapping[str, torch.Tensor]],
                        jobs: Sequence[tuple[str, int]], workers: int, bar: EvaluationProgress) -> list[list[MissionRecord]]:
     import multiprocessing as mp
-    import queue
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     ctx = mp.get_context("spawn")
     steps = ctx.Queue()  # the workers' step counts, for the progress bar
     plain = {name: {k: v.numpy() for k, v in theta.items()} for name, theta in thetas.items()}
-    # the workers inherit the mask: no Ctrl-C while they import (SIGTERM stays deliverable: it is
-    # how they are ended, at once, even then)
+    others = set(mp.active_children())
+    # the workers (started by the submits) inherit the mask: no Ctrl-C while they import;
+    # SIGTERM stays deliverable: it is how they are ended, at once, even then
     signal.pthread_sigmask(signal.SIG_BLOCK, (signal.SIGINT,))
     try:
-        pool = ctx.Pool(processes=workers, initializer=_worker_init, initargs=(steps,))
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(steps,))
+        futures = {pool.submit(_evaluate_one, dict(cfg), plain[name], missions[i].to_dict()): (name, i)
+                   for name, i in jobs}
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))  # a Ctrl-C that came meanwhile is raised here
     out: dict[tuple[str, int], MissionRecord] = {}
+    pending = set(futures)
     try:
-        pending = {(name, i): pool.apply_async(_evaluate_one, (dict(cfg), plain[name], missions[i].to_dict()))
-                   for name, i in jobs}
         while pending:
-            try:
-                bar.steps(steps.get(timeout=0.2))
-            except queue.Empty:
-                pass
-            for key in [k for k, r in pending.items() if r.ready()]:
-                rec = MissionRecord.from_dict(pending.pop(key).get())
-                rec.index = key[1]
-                out[key] = rec
+            done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            _drain(steps, bar)
+            for fut in done:
+                name, i = futures[fut]
+                rec = MissionRecord.from_dict(fut.result())  # a crashed worker: BrokenProcessPool
+                rec.index = i
+                out[name, i] = rec
                 bar.mission_done()
-        while True:  # the last missions' step counts
-            try:
-                bar.steps(steps.get_nowait())
-            except queue.Empty:
-                break
+        _drain(steps, bar)
     finally:
-        # every result is in, or the evaluation is being abandoned (Ctrl-C, an error): end the
-        # workers now (SIGTERM) rather than wait for their interpreters' teardown, pending
-        # missions dropped
-        pool.terminate()
-        pool.join()
+        if pending:  # Ctrl-C or an error: drop the pending missions, end the workers now (SIGTERM)
+            for fut in pending:
+                fut.cancel()
+            for proc in set(mp.active_children()) - others:
+                proc.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
         steps.cancel_join_thread()
     return [[out[name, i] for i in range(len(missions))] for name in thetas]
+
+
+def _drain(steps: Any, bar: EvaluationProgress) -> None:
+    import queue
+
+    while True:
+        try:
+            bar.steps(steps.get_nowait())
+        except queue.Empty:
+            return
 
 
 _STEPS = None  # in an evaluation worker: the queue its step counts go to
