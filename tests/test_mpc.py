@@ -30,7 +30,7 @@ DISTANCE = {"terminal_distance_weights": (2.0, 0.2, 0.3), "terminal_smoothing": 
 NEAR_OBSTACLE = torch.tensor([7.0, 3.0, 0.1, 0.8, 0.0, 0.0], dtype=DT)
 START = torch.tensor([0.0, 0.0, 0.245, 0.3, 0.0, 0.0], dtype=DT)
 # faster and closer: obstacle constraints strictly active and input bounds active (both sides)
-FAST = torch.tensor([6.5, 3.0, 0.1, 1.3, 0.0, 0.0], dtype=DT)
+FAST = torch.tensor([6.5, 3.5, 0.1, 1.3, 0.0, 0.0], dtype=DT)
 
 
 @pytest.fixture(scope="module")
@@ -200,10 +200,20 @@ def test_batched_states(mpc):
     assert sol.value.shape == (2,) and sol.action.shape == (2, 3) and sol.states.shape[0] == 2
     single = mpc.value(NEAR_OBSTACLE, warm_start=None)
     assert abs(float(sol.value[1].detach()) - float(single.value.detach())) <= 1e-8 * abs(float(single.value.detach()))
+    assert sol.solver == ["sqp", "sqp"] and len(sol) == 2
+    # each element warm-starts from its own entry of a batched solution: at the same states a
+    # converged primal-dual point needs no QP, and element 1 is element 1
+    again = mpc.value(states, warm_start=sol)
+    assert again.iterations == [0, 0] and torch.equal(again.states, sol.states)
+    assert torch.equal(sol[1].states, sol.states[1]) and sol[1].status == sol.status[1]
+    with pytest.raises(ValueError, match="batch of 2"):
+        mpc.value(states[:1], warm_start=sol)
+    with pytest.raises(IndexError):
+        sol[2]
 
 
 def test_failure_is_a_status_and_a_warning_never_a_gradient():
-    mpc = make_mpc(horizon=8)
+    mpc = make_mpc(horizon=8, fallback=None)
     mpc.settings = SCPSettings(max_iter=1, kkt_tol=1e-12)
     with pytest.warns(MPCSolveWarning, match="status"):
         sol = mpc.value(START, warm_start=None)
@@ -318,10 +328,10 @@ def test_observer_converges_geometrically_to_a_constant_model_error():
         ts.mpc.PredictionErrorObserver(vessel, 0.5, gain=0.0)
 
 
-# 1.5 m west of obstacle 1's centre line, heading north at it, warm-started from a plan made
-# 3 m further west: the warm and the cold solve converge to different local optima (the cold
-# one lower), so the restart must take the cold one
-HEAD_ON = torch.tensor([8.0, 4.5, 0.0, 0.8, 0.0, 0.0], dtype=DT)
+# 0.5 m east of obstacle 1's centre line, heading north at it, warm-started from a plan made
+# 3.5 m further west: the warm and the cold solve converge to different local optima (the cold
+# one lower: 3980.07 against 4132.37), so the restart must take the cold one
+HEAD_ON = torch.tensor([8.0, 5.0, 0.0, 0.8, 0.0, 0.0], dtype=DT)
 HEAD_ON_FROM = torch.tensor([8.0, 1.5, 0.0, 0.8, 0.0, 0.0], dtype=DT)
 
 
@@ -338,7 +348,7 @@ def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept(s, so
     cold = plain.value(s, warm_start=None)
     assert warm.status == cold.status == "converged"
     gap = float(warm.value.detach()) - float(cold.value.detach())
-    assert (abs(gap) > 1e-6) == differ  # measured: 0 and 0.11
+    assert (abs(gap) > 1e-6) == differ  # measured: 0 and 152
     progress = d0 - float((warm.states[0, -1, :2] - plain.x_ref[:2]).detach().norm())
     # a threshold above the warm plan's progress (and below d0 / 2): the restart must run
     rp = min(progress + 1.0, 0.49 * d0)
@@ -439,7 +449,7 @@ def test_numpy_sqp_pieces_equal_the_torch_definitions(any_mpc):
     mpc = any_mpc
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
     theta = {k: v.detach() for k, v in mpc.theta.named_parameters() if "." not in k}
-    pb = SCPProblem(mpc, mpc._subproblem(False), theta)
+    pb = SCPProblem(mpc.nlp, mpc._subproblem(False), theta, mpc.theta.terminal_cost)
     g = torch.Generator().manual_seed(0)
     X = sol.states.detach().reshape(-1, 6) + 0.3 * torch.randn(sol.states.numel() // 6, 6, generator=g, dtype=DT)
     U = torch.rand(mpc.tree.num_nodes, 3, generator=g, dtype=DT) * 3.0

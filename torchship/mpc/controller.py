@@ -44,6 +44,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from torchship.mpc.guess import heading_rollout
+from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.scp import Iterate, SCPProblem, SCPResult, SCPSettings, run_scp
 from torchship.mpc.sensitivity import attach_sensitivity
@@ -54,6 +56,7 @@ from torchship.vessel import CyberShip2
 __all__ = ["ScenarioTreeMPC", "Solution", "MPCSolveError", "MPCSolveWarning"]
 
 DTYPE = torch.float64
+FALLBACKS = ("ipopt", None)
 
 
 class MPCSolveError(RuntimeError):
@@ -88,6 +91,27 @@ class Solution:
     iterations: Union[int, list[int]]
     kkt_residual: Union[float, list[float]]
     timings: dict[str, float] = field(default_factory=dict)
+    #: who found the returned point: ``"sqp"``, or ``"ipopt"`` (the fallback, its point
+    #: polished by the SQP's KKT check); a batch gives one entry per state
+    solver: Union[str, list[str]] = "sqp"
+
+    def __len__(self) -> int:
+        if self.states.ndim != 4:
+            raise TypeError("a single Solution has no length; batched ones (from [B, 6] states) do")
+        return self.states.shape[0]
+
+    def __getitem__(self, b: int) -> Solution:
+        """Element ``b`` of a batched Solution (autograd kept), e.g. a per-element warm start."""
+        n = len(self)
+        if not -n <= b < n:
+            raise IndexError(f"batch index {b} out of range for a batch of {n}")
+        pick = lambda v: v[b] if isinstance(v, list) else v  # noqa: E731
+        return Solution(
+            value=self.value[b], action=self.action[b], states=self.states[b], inputs=self.inputs[b],
+            slacks=self.slacks[b], duals={k: v[b] for k, v in self.duals.items()}, status=pick(self.status),
+            iterations=pick(self.iterations), kkt_residual=pick(self.kkt_residual), timings=dict(self.timings),
+            solver=pick(self.solver),
+        )
 
     @property
     def ok(self) -> bool:
@@ -125,6 +149,14 @@ class ScenarioTreeMPC(nn.Module):
             minimum the warm start cannot leave, while the cold start's heading controller
             turns to the target.  Both are KKT points, so V's gradients hold either way; the
             lower value is the better approximation of V's global minimum.
+        fallback: ``"ipopt"`` (default) or None.  When the SQP does not converge, the same NLP
+            is solved by IPOPT through CasADi (:mod:`torchship.mpc.ipopt`), warm-started from
+            the SQP's last iterate and, if that fails, cold; its primal-dual point is then
+            checked (and polished) by the SQP's own KKT test, so the value gradient and the
+            sensitivities are those of a verified KKT point.  ``Solution.solver`` says which
+            solver found it.  Needs the paper's terminal cost
+            (:class:`~torchship.mpc.parameters.QuadraticTerminalCost`); with another one the
+            fallback is skipped.
     """
 
     def __init__(
@@ -141,8 +173,13 @@ class ScenarioTreeMPC(nn.Module):
         raise_on_failure: bool = False,
         num_threads: int | None = 1,
         restart_progress: float | None = None,
+        fallback: str | None = "ipopt",
     ) -> None:
         super().__init__()
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+        self.fallback = fallback
+        self._ipopt: Any = None  # (terminal cost, the fallback's IpoptNLP), built on first use
         number = isinstance(restart_progress, (int, float)) and not isinstance(restart_progress, bool)
         if restart_progress is not None and not (number and math.isfinite(restart_progress) and restart_progress > 0):
             raise ValueError(f"restart_progress must be None or a number > 0 (metres), got {restart_progress!r}")
@@ -171,7 +208,8 @@ class ScenarioTreeMPC(nn.Module):
         self.solver, self.qp_tol = solver, float(qp_tol)
         self.settings = scp if scp is not None else SCPSettings()
         self.raise_on_failure = raise_on_failure
-        self.health = torch.stack([vessel.health(b.failed) for b in tree.branches])  # [m_d, 3]
+        #: the NLP's model and data, the one definition every solver of it is built from
+        self.nlp = ScenarioTreeNLP.build(vessel, self.dt, tree, x_ref_t.numpy(), self.obstacles)
         self._node_index = torch.as_tensor(tree.node_index)  # [M, N] input node of (k, i)
         self._subproblems: dict[bool, ConvexSubproblem] = {}
         self._last: dict[str, Any] | None = None
@@ -270,7 +308,7 @@ class ScenarioTreeMPC(nn.Module):
         if fix not in self._subproblems:
             self._subproblems[fix] = ConvexSubproblem(
                 self.tree, len(self.obstacles), self.vessel.a_min.numpy(), self.vessel.a_max.numpy(),
-                fix_first_input=fix, dead_inputs=self._dead_inputs(), solver=self.solver, tol=self.qp_tol,
+                fix_first_input=fix, dead_inputs=self.nlp.dead_inputs(), solver=self.solver, tol=self.qp_tol,
             )
         return self._subproblems[fix]
 
@@ -283,11 +321,17 @@ class ScenarioTreeMPC(nn.Module):
             return self._solve(s, a, warm_start, d)
         acts = None if action is None else self._check_action(action, (s.shape[0],))
         # The states of a batch are not a closed loop: "auto" must not chain them (nor leave
-        # the last one as this instance's warm start), so each starts cold unless told otherwise.
+        # the last one as this instance's warm start), so each starts cold unless told otherwise;
+        # a batched Solution warm-starts each element from its own entry.
         last = self._last
-        per = None if warm_start == "auto" else warm_start
+        if isinstance(warm_start, Solution) and warm_start.states.ndim == 4:
+            if len(warm_start) != s.shape[0]:
+                raise ValueError(f"warm_start has a batch of {len(warm_start)}, the states {s.shape[0]}")
+            per = [warm_start[b] for b in range(s.shape[0])]
+        else:
+            per = [None if warm_start == "auto" else warm_start] * s.shape[0]
         sols = [
-            self._solve(s[b], None if acts is None else acts[b], per, None if d is None else d[b])
+            self._solve(s[b], None if acts is None else acts[b], per[b], None if d is None else d[b])
             for b in range(s.shape[0])
         ]
         self._last = last
@@ -307,14 +351,14 @@ class ScenarioTreeMPC(nn.Module):
         t_start = time.perf_counter()
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
-        problem = SCPProblem(self, sub, theta, d)
+        problem = SCPProblem(self.nlp, sub, theta, self.theta.terminal_cost, d)
         turns = _whole_turns(float(s[2]) - float(self.x_ref[2]))
         if turns:  # solve in the frame where psi is nearest psi_ref (module docstring)
             s = s.clone()
             s[2] -= turns
         s_np, a_np = s.numpy(), None if a is None else a.numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
-        res = run_scp(problem, init, s_np, a_np, self.settings)
+        res = self._solve_nlp(problem, init, s_np, a_np)
         if a is None and init.duals is not None and self._stalled(problem, s_np, res):
             res = self._restart(problem, s_np, res)
         # a failed solve is no warm start: the next one starts cold
@@ -334,13 +378,63 @@ class ScenarioTreeMPC(nn.Module):
     def _restart(self, problem: SCPProblem, s: np.ndarray, warm: SCPResult) -> SCPResult:
         """The cold solve if it converges lower than the stalled warm one, else the warm one;
         the timings count both (``restart_iterations``: the SQP iterations of the other)."""
-        cold = run_scp(problem, self._cold_start(problem, s, None), s, None, self.settings)
+        cold = self._solve_nlp(problem, self._cold_start(problem, s, None), s, None)
         cost = lambda r: problem.cost(r.X, r.U, r.S)  # noqa: E731
         better = cold.status == "converged" and cost(cold) < cost(warm)
         kept, other = (cold, warm) if better else (warm, cold)
         kept.timings = {k: kept.timings.get(k, 0.0) + other.timings.get(k, 0.0) for k in kept.timings}
         kept.timings.update(restart=1.0, restart_taken=float(better), restart_iterations=float(other.iterations))
         return kept
+
+    def _solve_nlp(self, problem: SCPProblem, init: Iterate, s: np.ndarray, a: np.ndarray | None) -> SCPResult:
+        """The SQP from ``init``, and the fallback solver where it does not converge."""
+        res = run_scp(problem, init, s, a, self.settings)
+        if res.status != "converged" and self.fallback == "ipopt":
+            res = self._ipopt_fallback(problem, s, a, res)
+        return res
+
+    def _ipopt_fallback(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None, failed: SCPResult) -> SCPResult:
+        """The NLP solved by IPOPT from the SQP's last iterate (then cold), its point verified
+        by the SQP; ``failed`` (with the attempt's timings) when neither converges."""
+        from torchship.mpc.ipopt import IpoptNLP, theta_vector
+        from torchship.mpc.parameters import QuadraticTerminalCost
+
+        if not isinstance(self.theta.terminal_cost, QuadraticTerminalCost):
+            return failed
+        t0 = time.perf_counter()
+        if self._ipopt is None or self._ipopt[0] is not self.theta.terminal_cost:
+            # one per terminal cost (its reference and smoothing are baked in), shared in the process
+            self._ipopt = (self.theta.terminal_cost, IpoptNLP.shared(self.nlp, self.theta.terminal_cost, max_iter=500))
+        nlp, theta = self._ipopt[1], theta_vector(self.theta)
+        guesses = []
+        if np.isfinite(failed.X).all() and np.isfinite(failed.U).all():
+            S = problem.slack(problem.obstacles(failed.X[:, :2])[0])
+            usable = failed.duals is not None and all(
+                np.isfinite(v).all() for v in (failed.duals.lam_dyn, failed.duals.mu_obs, failed.duals.z_lo))
+            guesses.append(nlp.guess_from(failed.X, failed.U, S, failed.duals if usable else None, a))
+        guesses.append(None)  # cold: the rollout guess
+        result, iterations = failed, 0
+        for guess in guesses:
+            sol = nlp.solve(s, theta, a, disturbance=problem.disturbance, guess=guess)
+            iterations += sol.iterations
+            if not sol.success:
+                continue
+            parts = nlp.to_result(sol, problem.sub.dead)
+            duals = QPResult(**parts, status=sol.status, iterations=sol.iterations, solve_time=sol.seconds)
+            # the SQP's KKT test at IPOPT's point (a few Newton steps if it is short of it)
+            polished = run_scp(problem, Iterate(parts["X"], parts["U"], duals), s, a,
+                               dataclasses.replace(self.settings, max_iter=min(self.settings.max_iter, 10)))
+            if polished.status == "converged":
+                result = dataclasses.replace(polished, solver="ipopt", iterations=failed.iterations + polished.iterations)
+                break
+        timings = dict(failed.timings)
+        for k, v in result.timings.items():
+            if result is not failed:
+                timings[k] = timings.get(k, 0.0) + v
+        timings.update(fallback=time.perf_counter() - t0, fallback_iterations=float(iterations),
+                       sqp_iterations=float(failed.iterations))
+        result.timings = timings
+        return result
 
     def _stalled(self, problem: SCPProblem, s: np.ndarray, res) -> bool:
         """A converged plan that leaves the nominal scenario about as far from X_ref as it is
@@ -351,15 +445,6 @@ class ScenarioTreeMPC(nn.Module):
         d0 = float(np.linalg.norm(s[:2] - ref))
         dN = float(np.linalg.norm(res.X[problem.sub.terminal[0], :2] - ref))
         return d0 > 2.0 * self.restart_progress and d0 - dN < self.restart_progress
-
-    def _dead_inputs(self) -> np.ndarray:
-        """[num_nodes, 3]: True where every scenario through the node has that thruster dead."""
-        dead = np.ones((self.tree.num_nodes, 3), dtype=bool)
-        health = self.health.numpy() > 0  # [m_d, 3]
-        for k in range(self.tree.num_scenarios):
-            for i in range(self.tree.horizon):
-                dead[self.tree.node_index[k, i]] &= ~health[self.tree.branch_index[k, i]]
-        return dead
 
     def _initial_guess(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None, warm_start: WarmStart) -> Iterate:
         sub = problem.sub
@@ -393,7 +478,7 @@ class ScenarioTreeMPC(nn.Module):
         Xs = X.reshape(M, N + 1, 6)
         U_sc = U[self.tree.node_index]  # [M, N, 3]
         U_new = np.concatenate((U_sc[:, 1:], U_sc[:, -1:]), axis=1)
-        health = self.health.numpy()[self.tree.branch_index[:, -1]]
+        health = self.nlp.masks[:, -1]
         X_last = problem.step(Xs[:, -1], U_sc[:, -1] * health)
         X_new = np.concatenate((Xs[:, 1:], X_last[:, None]), axis=1)
         return X_new.reshape(-1, 6), _nodes_from_inputs(self.tree, U_new)
@@ -440,29 +525,10 @@ class ScenarioTreeMPC(nn.Module):
         )
 
     def _cold_start(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None) -> Iterate:
-        """Roll out a heading controller towards X_ref on every scenario's model."""
-        M, N = self.tree.num_scenarios, self.tree.horizon
-        lo, hi = problem.a_min, problem.a_max
-        mean = 0.5 * (lo + hi)
-        x = np.repeat(s[None, :], M, axis=0)
-        X = [x]
-        U_sc = np.empty((M, N, 3))
-        health = self.health.numpy()[self.tree.branch_index]  # [M, N, 3]
-        for i in range(N):
-            d = problem.x_ref[:2] - x[0, :2]
-            err = np.arctan2(d[1], d[0]) - x[0, 2]
-            err = np.arctan2(np.sin(err), np.cos(err))
-            u = mean.copy()
-            # + 1e-3 N: exact-Hessian SQP keeps a mirror-symmetric guess symmetric, and on a
-            # symmetric course that point is a saddle between two mirror minima (found by the
-            # IPOPT cross-check); a tiny bias breaks the tie
-            u[0] = np.clip(2.0 * err - 1.0 * x[0, 5] + 1e-3, lo[0], hi[0])
-            if i == 0 and a is not None:
-                u = a
-            U_sc[:, i] = u
-            x = problem.step(x, u * health[:, i])
-            X.append(x)
-        Xs = np.stack(X, axis=1)
+        """The heading controller's rollout on every scenario's model (:mod:`torchship.mpc.guess`)."""
+        nlp = self.nlp
+        Xs, U_sc = heading_rollout(problem.step, s, self.tree.horizon, nlp.masks, nlp.a_min, nlp.a_max,
+                                   nlp.x_ref[:2], nlp.centres, nlp.radii, problem.theta_h_row[0], a)
         return Iterate(Xs.reshape(-1, 6), _nodes_from_inputs(self.tree, U_sc), None)
 
     def _make_solution(self, problem: SCPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:
@@ -498,6 +564,7 @@ class ScenarioTreeMPC(nn.Module):
             iterations=res.iterations,
             kkt_residual=res.kkt_residual,
             timings=timings,
+            solver=res.solver,
         )
 
     def cost(self, X: Tensor, U: Tensor, S: Tensor) -> Tensor:
@@ -560,5 +627,6 @@ def _stack(sols: list[Solution]) -> Solution:
         status=[s.status for s in sols],
         iterations=[s.iterations for s in sols],
         kkt_residual=[s.kkt_residual for s in sols],
-        timings={k: float(sum(s.timings.get(k, 0.0) for s in sols)) for k in sols[0].timings},
+        solver=[s.solver for s in sols],
+        timings={k: float(sum(s.timings.get(k, 0.0) for s in sols)) for k in dict.fromkeys(k for s in sols for k in s.timings)},
     )

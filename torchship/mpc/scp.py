@@ -16,9 +16,12 @@ Each iteration, at the guess z̄ = (x̄, ū) of every scenario's trajectory:
 4. globalise by a proximal trust region on the augmented-Lagrangian merit function
    :math:`\phi = \Phi + \lambda^\top c + \tfrac{\mu}{2}\|c\|^2`, :math:`c = x_{+} - f(x, u)`
    (slacks eliminated at their optimal value): a step that increases it is rejected and rho
-   grows (see :func:`run_scp`).  The trial point's linearisation (with the QP's multipliers)
+   grows, and the iteration retries with the curvature's negative part removed (a convex QP;
+   see :func:`run_scp`).  The trial point's linearisation (with the QP's multipliers)
    gives the merit's f(x, u) and, once accepted, is the next iteration's model: one RK4
-   derivative pass per iteration.
+   derivative pass per iteration;
+5. stop as ``"stalled"`` when the residual has not fallen tenfold in ``stall_iter``
+   iterations (the MPC's fallback solver takes over, :mod:`torchship.mpc.ipopt`).
 
 Everything here is numpy float64 on the SCP's row layout: the iteration works on ~60-row
 arrays, where torch's per-operation overhead was most of an iteration's glue (measured:
@@ -37,8 +40,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from numba import njit
 
-from torchship.mpc.parameters import QuadraticTerminalCost
+from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal_model_np, quadratic_terminal_np
+from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.subproblem import ConvexSubproblem, QPResult
 
 __all__ = ["SCPResult", "SCPSettings", "Iterate", "run_scp"]
@@ -61,6 +66,10 @@ class SCPSettings:
             only; linear convergence at a rate ~0.5 on the paper problem).
         min_iter: SQP iterations to take before the convergence check may stop (polishing a
             warm start, e.g. for finite differences of a slightly perturbed theta).
+        stall_iter: stop with status ``"stalled"`` when the KKT residual is not below a tenth
+            of its value ``stall_iter`` iterations earlier (None: never).  Near obstacles with
+            active slacks the trust region can crawl for a hundred iterations; the MPC's
+            fallback solver then takes over at a fraction of that time.
         inexact_qp: solve each QP to min(1e-6, 1e-2 residual^2) (the merit decrease a step
             can show is of order residual^2; a looser QP drowns it), never
             tighter than the MPC's ``qp_tol``: early iterates need no 1e-9 QP.
@@ -73,8 +82,11 @@ class SCPSettings:
     hessian: str = "exact"
     inexact_qp: bool = True
     min_iter: int = 0
+    stall_iter: int | None = 15
 
     def __post_init__(self) -> None:
+        if self.stall_iter is not None and (isinstance(self.stall_iter, bool) or self.stall_iter < 1):
+            raise ValueError(f"stall_iter must be None or an integer >= 1, got {self.stall_iter!r}")
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
         if not 0 < self.kkt_tol < 1:
@@ -104,6 +116,7 @@ class SCPResult:
     iterations: int
     kkt_residual: float
     timings: dict[str, float] = field(default_factory=dict)
+    solver: str = "sqp"  # who found the point: "sqp", or "ipopt" (the MPC's fallback)
 
 
 @dataclass
@@ -120,6 +133,7 @@ class _Linearisation:
     Lt: Array  # sqrt(gamma^N / 2 * Hpsd) factor [M, 6, 6]: |Lt dx|^2 = gamma^N/2 dx^T Hpsd dx
     H: Array | None = None  # dynamics curvature [nd, 9, 9] (exact Hessian mode with duals)
     pos_diag: Array | None = None  # obstacles' curvature on (x, y) [nx, 2]
+    H_convex: Array | None = None  # H projected onto the PSD cone, on demand (_convexified)
 
 
 def _rowwise(Mat: Array, v: Array) -> Array:
@@ -127,20 +141,118 @@ def _rowwise(Mat: Array, v: Array) -> Array:
     return np.einsum("nij,nj->ni", Mat, v)
 
 
-class SCPProblem:
-    """The NLP data the SCP needs, as numpy arrays: model, costs, obstacles, tree layout.
+# Compiled helpers of the ~60-row arrays: a numpy call on them costs a few microseconds of
+# dispatch each, which summed to most of an iteration's non-QP time (measured).
+@njit(cache=True)
+def _rowwise_t(Mat: Array, v: Array) -> Array:
+    """[n, a, b]^T @ [n, a] -> [n, b] (each row's transposed matrix times its vector)."""
+    n, a, b = Mat.shape
+    out = np.zeros((n, b))
+    for r in range(n):
+        for i in range(a):
+            vi = v[r, i]
+            for j in range(b):
+                out[r, j] += Mat[r, i, j] * vi
+    return out
 
-    Built by :class:`~torchship.mpc.controller.ScenarioTreeMPC` from theta (detached).
+
+@njit(cache=True)
+def _sum_to_nodes(node_of_row: Array, v: Array, num_nodes: int) -> Array:
+    """sum of the rows v [nd, k] sharing an input node -> [num_nodes, k], in row order (as the
+    sparse node-sum product adds them)."""
+    out = np.zeros((num_nodes, v.shape[1]))
+    for r in range(v.shape[0]):
+        for j in range(v.shape[1]):
+            out[node_of_row[r], j] += v[r, j]
+    return out
+
+
+@njit(cache=True)
+def _quadratic_cost(X: Array, x_ref: Array, Wx: Array, U: Array, Wu: Array, S: Array, omega: Array) -> float:
+    """sum Wx (X - x_ref)^2 + sum Wu U^2 + sum omega S: Phi without the terminal cost."""
+    a = 0.0
+    for r in range(X.shape[0]):
+        for j in range(X.shape[1]):
+            e = X[r, j] - x_ref[j]
+            a += Wx[r, j] * e * e
+    b = 0.0
+    for r in range(U.shape[0]):
+        for j in range(U.shape[1]):
+            b += Wu[r, j] * U[r, j] * U[r, j]
+    c = 0.0
+    for r in range(S.shape[0]):
+        for j in range(S.shape[1]):
+            c += omega[r, j] * S[r, j]
+    return a + b + c
+
+
+@njit(cache=True)
+def _defect_terms(X: Array, nxt: Array, F: Array, lam: Array) -> tuple[float, float]:
+    """(lam^T c, |c|^2) of the dynamics defects c = X[nxt] - F."""
+    lin = 0.0
+    sq = 0.0
+    for r in range(F.shape[0]):
+        for j in range(F.shape[1]):
+            c = X[nxt[r], j] - F[r, j]
+            lin += lam[r, j] * c
+            sq += c * c
+    return lin, sq
+
+
+@njit(cache=True)
+def _scale_curvature(H: Array, mask: Array) -> None:
+    """H <- -diag(s) H diag(s) in place, s = [1] * 6 + mask per row: the Lagrangian's sign and
+    d(u * mask)/du on the thrust rows and columns."""
+    n = H.shape[0]
+    for r in range(n):
+        for i in range(9):
+            si = 1.0 if i < 6 else mask[r, i - 6]
+            for j in range(9):
+                sj = 1.0 if j < 6 else mask[r, j - 6]
+                H[r, i, j] = -(H[r, i, j] * si * sj)
+
+
+@njit(cache=True)
+def _abs_max(v: Array) -> float:
+    m = 0.0
+    for x in v:
+        a = abs(x)
+        if a > m or a != a:  # nan propagates, as numpy's max does
+            m = a
+    return m
+
+
+@njit(cache=True)
+def _pos_max(v: Array) -> float:
+    m = 0.0
+    for x in v:
+        if x > m or x != x:
+            m = x
+    return m
+
+
+class SCPProblem:
+    """One solve's NLP as the SQP needs it, numpy arrays in the QP's row layout: the model,
+    obstacles and bounds of ``nlp``, the costs of ``theta`` and ``terminal_cost``, the
+    disturbance d.
+
+    Args:
+        nlp: the NLP's model and data (:class:`~torchship.mpc.nlp.ScenarioTreeNLP`).
+        sub: the compiled QP (its row layout).
+        theta: theta's tensors by name (detached here).
+        terminal_cost: the terminal cost V^f (a closed form for the paper's, torch otherwise).
+        disturbance: the additive d [6] of the prediction model (None: 0).
     """
 
     def __init__(
-        self, mpc, sub: ConvexSubproblem, theta: dict[str, torch.Tensor], disturbance: Array | None = None
+        self, nlp: ScenarioTreeNLP, sub: ConvexSubproblem, theta: dict[str, torch.Tensor],
+        terminal_cost: torch.nn.Module, disturbance: Array | None = None,
     ) -> None:
-        self.mpc, self.sub = mpc, sub
+        self.nlp, self.sub, self.terminal_cost = nlp, sub, terminal_cost
         #: additive one-step disturbance d of the prediction model x+ = f(x, u) + d (0: none)
         self.disturbance = np.zeros(6) if disturbance is None else np.asarray(disturbance, dtype=float)
         th = {k: v.detach().numpy() for k, v in theta.items()}
-        tree = mpc.tree
+        tree = nlp.tree
         M, N = tree.num_scenarios, tree.horizon
         self.M, self.N = M, N
         disc = float(th["gamma"]) ** np.arange(N + 1)  # gamma^i
@@ -156,38 +268,36 @@ class SCPProblem:
         self.Wu_row = th["input_weights"][np.repeat(np.arange(M), N)] * np.tile(disc[:N], M)[:, None]
         self.node_sum = sub.node_sum  # [nn, nd] sparse: sums dynamics rows onto their input nodes
         self.Wu_node = self.node_sum @ self.Wu_row
-        self.mask_row = mpc.health.numpy()[tree.branch_index.reshape(-1)]  # [nd, 3]
+        self.mask_row = nlp.health[tree.branch_index.reshape(-1)]  # [nd, 3]
         No = sub.No
         self.omega_row = np.where(
             (self.stage_of_row == N)[:, None], th["omega_f"][None, :], th["omega"][None, :]
         ) * np.ones((1, No))
         self.theta_h_row = th["theta_h"][self.scen_of_row]  # [nx, No]
-        self.x_ref = mpc.x_ref.numpy()
-        self.a_min, self.a_max = mpc.vessel.a_min.numpy(), mpc.vessel.a_max.numpy()
-        if No:
-            self.centres = np.stack([ob.center.numpy() for ob in mpc.obstacles])  # [No, 2]
-            radii = np.stack([ob.inflated_radii.numpy() for ob in mpc.obstacles])
-            self.inv_a2 = 1.0 / (radii * radii)
-        terminal = mpc.theta.terminal_cost
+        self.x_ref = nlp.x_ref
+        self.a_min, self.a_max = nlp.a_min, nlp.a_max
+        self.centres, self.inv_a2 = nlp.centres, nlp.inv_a2  # [No, 2]
+        terminal = terminal_cost
         # the paper's V^f has a closed form (QuadraticTerminalCost.model_np); any other module
         # (a subclass too: it may override forward) goes through torch.  _vf_weights: the pure
         # quadratic, whose model is exact and whose Hessian is diagonal (a diagonal factor Lt)
         self._vf_closed = terminal if type(terminal) is QuadraticTerminalCost else None
         quadratic = self._vf_closed is not None and terminal.is_quadratic
         self._vf_weights = terminal.weights.detach().numpy() if quadratic else None
-        self.ones_prev = np.ones((len(sub.prev), 6))
+        #: the closed form's arrays, taken once: theta is fixed within a solve
+        self._vf_arrays = self._vf_closed.numpy_arrays() if self._vf_closed is not None else None
+        if quadratic:  # the pure quadratic's factor |Lt dx|^2 = gamma^N/2 dx^T H dx is constant
+            self._Lt_quadratic = np.einsum("ki,ij->kij", np.sqrt(self.gamma_N * self._vf_weights), np.eye(6))
+        self._num_nodes = int(sub.nn)
 
     # ---------------------------------------------------------------- model pieces
     def step(self, x: Array, thrust: Array) -> Array:
         """The prediction model f(x, a) + d on rows x [n, 6] with effective thrusts [n, 3]."""
-        return self.mpc.vessel.step_np(x, thrust, self.mpc.dt) + self.disturbance
+        return self.nlp.step(x, thrust) + self.disturbance
 
     def obstacles(self, P: Array) -> tuple[Array, Array]:
         """h_j(p) [n, No] and dh_j/dp [n, No, 2] (eq. obs) for positions P [n, 2]."""
-        if not self.sub.No:
-            return np.zeros((P.shape[0], 0)), np.zeros((P.shape[0], 0, 2))
-        d = P[:, None, :] - self.centres
-        return 1.0 - (d * d * self.inv_a2).sum(-1), -2.0 * d * self.inv_a2
+        return self.nlp.obstacles(P)
 
     def slack(self, h: Array) -> Array:
         """The slacks' optimum max(0, h + theta^h) for obstacle values h [nx, No]."""
@@ -195,23 +305,21 @@ class SCPProblem:
 
     def terminal(self, XN: Array) -> tuple[Array, Array, Array]:
         """(V^f [M], dV^f/dx [M, 6], d2V^f/dx2 [M, 6, 6]) at the terminal states XN [M, 6]."""
-        if self._vf_closed is not None:
-            return self._vf_closed.model_np(XN)
-        V, g, H = self.mpc.theta.terminal_cost.quadratic_model(torch.from_numpy(XN))
+        if self._vf_arrays is not None:
+            return quadratic_terminal_model_np(XN, *self._vf_arrays)
+        V, g, H = self.terminal_cost.quadratic_model(torch.from_numpy(XN))
         return V.numpy(), g.numpy(), H.numpy()
 
     def terminal_value(self, XN: Array) -> Array:
-        if self._vf_closed is not None:
-            return self._vf_closed.value_np(XN)
+        if self._vf_arrays is not None:
+            return quadratic_terminal_np(XN, *self._vf_arrays)
         with torch.no_grad():
-            return self.mpc.theta.terminal_cost(torch.from_numpy(XN)).numpy()
+            return self.terminal_cost(torch.from_numpy(XN)).numpy()
 
     def cost(self, X: Array, U: Array, S: Array) -> float:
         """Phi of eq. MPC (the same sum as :meth:`ScenarioTreeMPC.cost`, in numpy)."""
-        e = X - self.x_ref
-        phi = (self.Wx * e * e).sum() + (self.Wu_node * U * U).sum()
-        phi += self.gamma_N * self.terminal_value(X[self.sub.terminal]).sum()
-        return float(phi + (self.omega_row * S).sum())
+        phi = _quadratic_cost(X, self.x_ref, self.Wx, U, self.Wu_node, S, self.omega_row)
+        return float(phi + self.gamma_N * self.terminal_value(X[self.sub.terminal]).sum())
 
     def linearise(self, X: Array, U: Array, duals: QPResult | None = None, exact: bool = False) -> _Linearisation:
         """Dynamics, obstacles and terminal cost to first order at (X, U) -- and, in exact
@@ -219,20 +327,18 @@ class SCPProblem:
         sub = self.sub
         Xp, Up = X[sub.prev], U[self.node_of_row] * self.mask_row
         curvature = exact and duals is not None
-        F, A, B, H = self.mpc.vessel.step_derivatives_np(Xp, Up, self.mpc.dt, duals.lam_dyn if curvature else None)
+        F, A, B, H = self.nlp.step_derivatives(Xp, Up, duals.lam_dyn if curvature else None)
         pos_diag = None
         if curvature:
             # sign: the Lagrangian has +lam^T (x_+ - F); d(u*mask)/du scales the thrust rows
-            scale = np.concatenate((self.ones_prev, self.mask_row), axis=1)
-            H = -H * scale[:, :, None] * scale[:, None, :]
+            _scale_curvature(H, self.mask_row)  # in place: the kernel's array is this call's own
             pos_diag = self.obstacle_curvature(duals)
         B = B * self.mask_row[:, None, :]
         F = F + self.disturbance
         h, dh = self.obstacles(X[:, :2])
         Vf, dVf, d2Vf = self.terminal(X[sub.terminal])
         if self._vf_weights is not None:  # diagonal and PSD by the weights' sign
-            Hpsd = d2Vf
-            Lt = np.einsum("ki,ij->kij", np.sqrt(self.gamma_N * self._vf_weights), np.eye(6))
+            Hpsd, Lt = d2Vf, self._Lt_quadratic
         else:
             evals, evecs = np.linalg.eigh(0.5 * (d2Vf + d2Vf.transpose(0, 2, 1)))
             evals = np.maximum(evals, 0.0)
@@ -259,9 +365,8 @@ class SCPProblem:
         effect: defects grow as O(step^2) on the curved kinematics); the smooth augmented
         Lagrangian with the QP's multipliers accepts them.  Slacks enter at their optimum.
         """
-        defect = X[self.sub.next] - lin.F
-        phi = self.cost(X, U, self.slack(lin.h))
-        return float(phi + (lam * defect).sum() + 0.5 * penalty * (defect * defect).sum())
+        lam_c, c2 = _defect_terms(X, self.sub.next, lin.F, lam)
+        return float(self.cost(X, U, self.slack(lin.h)) + lam_c + 0.5 * penalty * c2)
 
     # ---------------------------------------------------------------- QP data
     def obstacle_curvature(self, duals: QPResult) -> Array | None:
@@ -300,7 +405,7 @@ class SCPProblem:
         if hess is not None:  # centre 0.5 (z - z̄)^T H (z - z̄) at the guess
             Hz = _rowwise(hess, np.concatenate((Xp, Up), axis=1))
             qx[sub.prev] -= Hz[:, :6]  # each state row is the "prev" of one dynamics row
-            qu = qu - self.node_sum @ Hz[:, 6:]
+            qu = qu - _sum_to_nodes(self.node_of_row, Hz[:, 6:], self._num_nodes)
         values = {
             "A": lin.A.reshape(-1, 36), "B": lin.B.reshape(-1, 18), "c": c, "W": W, "qx": qx,
             "Wu": Wu, "qu": qu, "Lt": lin.Lt.reshape(-1, 6), "x0": x0,
@@ -332,10 +437,10 @@ class SCPProblem:
         gX = 2.0 * self.Wx * (X - self.x_ref)
         gX[sub.terminal] += self.gamma_N * lin.dVf
         gX[sub.next] += lam
-        gX[sub.prev] -= _rowwise(lin.A.transpose(0, 2, 1), lam)
+        gX[sub.prev] -= _rowwise_t(lin.A, lam)
         gX[:, :2] += (mu[..., None] * lin.dh).sum(1)
         gX[sub.first] = 0.0  # x_0 = s: its multiplier absorbs these rows
-        gU = 2.0 * self.Wu_node * U - self.node_sum @ _rowwise(lin.B.transpose(0, 2, 1), lam)
+        gU = 2.0 * self.Wu_node * U - _sum_to_nodes(self.node_of_row, _rowwise_t(lin.B, lam), self._num_nodes)
         gU += d.z_hi - d.z_lo
         if d.lam_a is not None:
             gU[0] += d.lam_a
@@ -363,7 +468,7 @@ class SCPProblem:
 
 def _max_norm(equal: list[Array], at_most_zero: list[Array]) -> float:
     """max(|e|) over ``equal`` and max(0, g) over ``at_most_zero`` (0 for empty arrays)."""
-    return max([float(np.abs(t).max(initial=0.0)) for t in equal] + [float(t.max(initial=0.0)) for t in at_most_zero])
+    return max([_abs_max(np.ravel(t)) for t in equal] + [_pos_max(np.ravel(t)) for t in at_most_zero])
 
 
 def run_scp(
@@ -376,10 +481,18 @@ def run_scp(
     """Run SCP from ``init`` until the NLP's KKT residual is below ``settings.kkt_tol``.
 
     Globalisation is a proximal trust region (Levenberg-Marquardt): a QP step is accepted when
-    the augmented-Lagrangian merit falls by at least 1e-4 of the model's predicted decrease;
-    otherwise (or when the QP solver fails) rho grows (Nielsen: by a factor doubling with each
-    rejection) and the QP is solved again, after three rejections with partly relaxed defects.
-    Good steps shrink rho, so near the solution the iteration is plain SQP.
+    the augmented-Lagrangian merit falls by at least 1e-4 of the model's predicted decrease
+    (the model the QP minimised); otherwise (or when the QP solver fails) rho grows (Nielsen:
+    by a factor doubling with each rejection) and the QP is solved again -- after a rejected
+    exact-Hessian step with each 9x9 curvature block projected onto the PSD cone, first at
+    the rho that failed, and after three rejections with partly relaxed defects.  Good exact
+    steps shrink rho, so near the solution the iteration is plain SQP.
+
+    Measured on 30 warm closed-loop solves of ``ScenarioTreeMPC.paper(Mission.paper(0))``:
+    median 4 SQP iterations and 5 QPs (5 and 6 with rho growth alone); from cold states 1-2 m
+    outside obstacle 1 heading in at 0.8 m/s, where rho growth alone crawled to the iteration
+    limit, the iteration gets close enough for the fallback to finish in ~15 IPOPT
+    iterations (``scripts/hard_states.py``).
     """
     sub = problem.sub
     exact = settings.hessian == "exact"
@@ -391,15 +504,21 @@ def run_scp(
     lin = problem.linearise(X, U, duals, exact=exact)
     timings["linearise"] += time.perf_counter() - t0
     S = problem.slack(lin.h)
+    history: list[float] = []  # the KKT residual of every iteration, for the stall test
     for it in range(settings.max_iter + 1):
         if duals is not None:
             residual = problem.kkt_residual(X, U, S, duals, lin)
             if residual <= settings.kkt_tol and it >= settings.min_iter:
                 status = "converged"
                 break
+            history.append(residual)
+            window = settings.stall_iter
+            if window is not None and len(history) > window and residual > 0.1 * history[-1 - window]:
+                status = "stalled"
+                break
         if it == settings.max_iter:
             break
-        relax = 0.0
+        relax, convex, rho_c = 0.0, False, rho
         for attempt in range(settings.ls_max):
             if attempt >= 3:
                 # Three rejected steps.  With x_0 fixed, the linearised dynamics of this
@@ -413,29 +532,43 @@ def run_scp(
             t0 = time.perf_counter()
             # inexact SQP: the QP tolerance follows the NLP's residual down to qp_tol
             qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
-            values = problem.qp_values(X, U, lin, x0, a, rho, lin.H, lin.pos_diag, relax)
-            qp = sub.solve(values, lin.H, lin.pos_diag, qp_tol)
+            hess, pos_diag = _convexified(lin) if convex else (lin.H, lin.pos_diag)
+            timings["convex_qp"] = timings.get("convex_qp", 0.0) + float(convex)
+            values = problem.qp_values(X, U, lin, x0, a, rho_c if convex else rho, hess, pos_diag, relax)
+            qp = sub.solve(values, hess, pos_diag, qp_tol)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
             if qp.status == "solved":
                 t0 = time.perf_counter()
-                ratio, trial = _step_quality(problem, X, U, lin, qp, x0, a, exact, relax)
+                ratio, trial = _step_quality(problem, X, U, lin, qp, x0, a, exact, relax, hess, pos_diag)
                 timings["globalise"] += time.perf_counter() - t0
                 if ratio >= 1e-4:
                     # Nielsen's update: after a good step the region grows gently, so rho
                     # does not fall back below a value that just failed (which made it
                     # cycle between a rejected long step and a short one on saddles)
                     shrink = max(1.0 / 3.0, 1.0 - (2.0 * min(ratio, 1.0) - 1.0) ** 3)
-                    rho = max(rho * shrink, settings.prox)
-                    grow = 2.0
+                    if not convex:  # a convexified step leaves the exact steps' region as it is
+                        rho, grow = max(rho * shrink, settings.prox), 2.0
                     break
             # a rejected step, or a QP the indefinite curvature made too hard: shrink the region
             # (Nielsen: rho times a factor doubling with each rejection; from a negligible rho
             # straight to 1e-3.  A floor of 1e-2 made the iteration cycle between a rejected
             # step at ~4e-3 and a short accepted one at 1e-2 near flat optima: 7 % more failed
             # solves on 4 replayed training segments, 1188 solves)
-            rho = max(grow * rho, 1e-3)
-            grow *= 2.0
+            if convex:
+                rho_c = rho = max(grow * rho, 1e-3)
+                grow *= 2.0
+                continue
+            rho_c = rho  # the convexified retry at the rho of the rejected exact step
+            rho, grow = max(grow * rho, 1e-3), 2.0 * grow
+            # A rejected exact-Hessian step.  Its QP is not convex, and where the multipliers
+            # are large (slacks active, omega of 1e2-1e3) it jumps to a far KKT point of the
+            # QP (an input flipping bound to bound); a larger rho alone shortens every other
+            # direction too and the iteration crawls.  The rest of this iteration retries
+            # with each curvature block's negative part removed (a convex QP, in its own
+            # trust region); the next iteration tries the exact Hessian again at the grown
+            # rho (Newton near the solution).
+            convex = lin.H is not None
         else:
             status = "no_progress" if qp.status == "solved" else f"qp_failed:{qp.status}"
             break
@@ -445,6 +578,17 @@ def run_scp(
         duals = qp
     timings["qp_solves"] = qp_solves
     return SCPResult(X, U, S, duals, status, it, residual, timings)
+
+
+def _convexified(lin: _Linearisation) -> tuple[Array | None, Array | None]:
+    """The Lagrangian's curvature with its negative part removed, per block: the dynamics'
+    9x9 blocks projected onto the PSD cone (eigenvalues clipped at 0) and the concave
+    obstacles' curvature dropped.  The QP is then convex (its other terms are PSD)."""
+    if lin.H_convex is None and lin.H is not None:
+        w, V = np.linalg.eigh(lin.H)
+        lin.H_convex = (V * np.maximum(w, 0.0)[:, None, :]) @ V.transpose(0, 2, 1)
+    pos = None if lin.pos_diag is None else np.maximum(lin.pos_diag, 0.0)
+    return lin.H_convex, pos
 
 
 def _clean(problem: SCPProblem, qp: QPResult, x0: Array, a: Array | None) -> tuple[Array, Array]:
@@ -461,7 +605,7 @@ def _clean(problem: SCPProblem, qp: QPResult, x0: Array, a: Array | None) -> tup
 
 def _step_quality(
     problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, x0: Array, a: Array | None, exact: bool,
-    relax: float = 0.0,
+    relax: float = 0.0, hess: Array | None = None, pos_diag: Array | None = None,
 ) -> tuple[float, tuple[Array, Array, _Linearisation] | None]:
     """Ratio of the actual to the predicted decrease of the merit function for a QP step, and
     the trial point (X, U, its linearisation with the QP's multipliers)."""
@@ -470,25 +614,27 @@ def _step_quality(
         return -1.0, None
     # a wild trial step of the unstable model can overflow: its merit is then inf, a rejection
     with np.errstate(over="ignore", invalid="ignore"):
-        return _ratio(problem, X, U, lin, qp, Xq, Uq, problem.linearise(Xq, Uq, qp, exact=exact), relax)
+        lin_q = problem.linearise(Xq, Uq, qp, exact=exact)
+        return _ratio(problem, X, U, lin, qp, Xq, Uq, lin_q, relax, hess, pos_diag)
 
 
 def _ratio(problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq, lin_q: _Linearisation,
-           relax: float):
+           relax: float, hess: Array | None = None, pos_diag: Array | None = None):
     """Actual over predicted merit decrease of the trial point (Xq, Uq), see _step_quality.
-    The model's merit counts the defects the QP leaves (tau d, linearly)."""
+    The model is the one the QP minimised (curvature ``hess``, ``pos_diag``); it counts the
+    defects the QP leaves (tau d, linearly)."""
     trial = (Xq, Uq, lin_q)
     lam = qp.lam_dyn
     penalty = 10.0 + float(np.abs(lam).max(initial=0.0))
     phi0 = problem.merit(X, U, lam, penalty, lin)
     phi1 = problem.merit(Xq, Uq, lam, penalty, lin_q)
     model1 = problem.model_cost(Xq, Uq, qp.S, X, lin)
-    if lin.H is not None:
+    if hess is not None:
         dz = np.concatenate((Xq[problem.sub.prev] - X[problem.sub.prev], (Uq - U)[problem.node_of_row]), axis=1)
-        model1 += 0.5 * float((dz * _rowwise(lin.H, dz)).sum())
-    if lin.pos_diag is not None:
+        model1 += 0.5 * float((dz * _rowwise(hess, dz)).sum())
+    if pos_diag is not None:
         dp = Xq[:, :2] - X[:, :2]
-        model1 += 0.5 * float((lin.pos_diag * dp * dp).sum())
+        model1 += 0.5 * float((pos_diag * dp * dp).sum())
     if relax:
         kept = relax * (X[problem.sub.next] - lin.F)
         model1 += float((lam * kept).sum() + 0.5 * penalty * (kept * kept).sum())
