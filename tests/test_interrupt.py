@@ -229,3 +229,29 @@ def test_a_swallowed_interrupt_stops_the_trainer_after_the_solve():
             trainer.train()
     assert len(calls) == 3 and not trainer.records  # stopped after the third solve, mid-mission
     assert isinstance(trainer.mpc.theta.theta_h, torch.Tensor)
+
+
+def test_an_interrupt_casadi_turns_into_a_failed_ipopt_solve_is_raised_by_check():
+    """CasADi's IPOPT interface catches the KeyboardInterrupt of a Ctrl-C during a solve and
+    returns a failed solve (``NonIpopt_Exception_Thrown``): the interrupt stays pending and
+    :func:`interrupt.check` (the trainer calls it after every solve) raises it."""
+    ca = pytest.importorskip("casadi")
+    n = 3000
+    x = ca.MX.sym("x", n)
+    rosenbrock = ca.sum1(100 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2)
+    solver = ca.nlpsol("s", "ipopt", {"x": x, "f": rosenbrock},
+                       {"ipopt.print_level": 0, "print_time": 0, "ipopt.max_iter": 5000, "ipopt.tol": 1e-14})
+    timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+    with interrupt.handling():
+        timer.start()
+        try:
+            solver(x0=[-1.2] * n)
+        except KeyboardInterrupt:  # raised through: nothing to show here
+            pytest.skip("this CasADi raises the interrupt itself")
+        finally:
+            timer.cancel()
+        if interrupt.pending() is None:
+            pytest.skip("the solve ended before the signal")
+        assert not solver.stats()["success"]  # the interrupt became a failed solve ...
+        with pytest.raises(interrupt.Interrupted):
+            interrupt.check()  # ... and is raised after it

@@ -5,9 +5,12 @@ checkpoint.
 at once, as Python's own does, except inside :func:`deferred` sections (the writing of a
 mission's checkpoint and metric files), where it is raised when the section ends.  The signal
 also stays *pending* until :func:`clear`: :func:`check`, called after every MPC solve, raises it
-again, so an interrupt that some code swallowed (a ``KeyboardInterrupt`` raised inside a
-destructor or a C callback is only printed as "Exception ignored") still stops the run at the
-next solve.
+again, so an interrupt that some code swallowed still stops the run at the next solve.
+Measured: CasADi's IPOPT interface (the MPC's fallback NLP solver) catches the
+``KeyboardInterrupt`` of a Ctrl-C during a solve and returns a failed solve
+(``NonIpopt_Exception_Thrown``); a ``KeyboardInterrupt`` raised inside a destructor is only
+printed as "Exception ignored".  (PIQP and Clarabel install no signal handling: a Ctrl-C
+during their solve is raised when it returns.)
 
 The handler is installed also where SIGINT was inherited as *ignored*: a shell without job
 control (a script, ``cmd &``) starts background commands that way, and ``kill -INT PID`` on
