@@ -646,11 +646,12 @@ def _evaluate_parallel(cfg: Mapping[str, Any], missions: Sequence[Mission], thet
                 bar.mission_done()
         _drain(steps, bar)
     finally:
-        if pending:  # Ctrl-C or an error: drop the pending missions, end the workers now (SIGTERM)
-            for fut in pending:
-                fut.cancel()
-            for proc in set(mp.active_children()) - others:
-                proc.terminate()
+        # every result is in, or the evaluation is abandoned (Ctrl-C, an error): drop what is
+        # pending and end the workers now (SIGTERM) instead of waiting for their teardown
+        for fut in pending:
+            fut.cancel()
+        for proc in set(mp.active_children()) - others:
+            proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
         steps.cancel_join_thread()
     return [[out[name, i] for i in range(len(missions))] for name in thetas]
