@@ -259,6 +259,18 @@ def test_run_folder_has_everything(reference_run):
     assert ckpt["env"]["wind"]["generator"].dtype == torch.uint8  # the plant's wind process state
     assert (f.records / "eval_initial_001.npz").exists() and (f.records / "eval_final_001.npz").exists()
     assert ckpt["theta"]["theta_h"].tolist() == summary["theta_h_final"]
+    # theta^h before any update (the first step's record is after the first update)
+    initial = build_mpc(small_config(), ts.Mission.paper(0)).theta.theta_h.tolist()
+    after_first_update = [[float(rows[0][f"theta_h_{i}_{j}"]) for j in (1, 2)] for i in (1, 2, 3)]
+    assert summary["theta_h_initial"] == initial != after_first_update
+    # missions numbered from 1 in every file
+    assert {r["mission"] for r in rows} == {"1", "2"}
+    import csv
+
+    assert [r["number"] for r in csv.DictReader((f.metrics / "missions.csv").open())] == ["1", "2"]
+    assert [m["number"] for m in json.loads((f.metrics / "missions.json").read_text())] == [1, 2]
+    assert [r["number"] for r in json.loads((f.metrics / "evaluation.json").read_text())["initial"]] == [1]
+    assert sorted(p.name for p in f.records.glob("mission_*.npz")) == ["mission_001.npz", "mission_002.npz"]
 
 
 def test_figures_are_written_and_not_blank(reference_run, tmp_path):
@@ -320,6 +332,8 @@ def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypa
     assert _no_wall_time(a) == _no_wall_time(b)
     assert _steps_without_timing(ref) == _steps_without_timing(f)
     assert _missions_without_timing(ref) == _missions_without_timing(f)
+    # memory after each mission, mission 1's measured before the crash (kept in the checkpoint)
+    assert sorted(b["resources"]["rss_mb_after_mission"]) == ["1", "2"]
     ta = ref.load_checkpoint(ref.latest_checkpoint())["theta"]
     tb = f.load_checkpoint(f.latest_checkpoint())["theta"]
     assert all(torch.equal(ta[k], tb[k]) for k in ta)
@@ -465,3 +479,120 @@ def test_a_failed_solve_falls_back_on_the_last_converged_plan():
     assert all(s.policy_source == ("solve" if s.v_status == "converged" else s.policy_source) for s in rec.steps)
     assert {s.policy_source for s in rec.steps} <= {"solve", "plan", "iterate", "mid-range"}
     assert "policy_source" in rec.steps[0].scalars()
+
+
+def test_scientific_notation_reads_as_a_number_in_yaml_and_toml(tmp_path):
+    """PyYAML's YAML 1.1 resolver reads 1e-4 (no dot) as a string; the loader reads it as YAML
+    1.2 and TOML do."""
+    (tmp_path / "c.yaml").write_text("optimizer:\n  lr: {theta_h: 1e-4, terminal: 2E-5}\nmission: {time_limit: 1e2}\n")
+    (tmp_path / "c.toml").write_text("[optimizer.lr]\ntheta_h = 1e-4\nterminal = 2E-5\n[mission]\ntime_limit = 1e2\n")
+    for name in ("c.yaml", "c.toml"):
+        cfg = load_config(tmp_path / name)
+        assert cfg["optimizer"]["lr"] == {"theta_h": 1e-4, "terminal": 2e-5} and cfg["mission"]["time_limit"] == 100.0
+    (tmp_path / "s.yaml").write_text("optimizer: {name: '1e-4'}\n")  # quoted: still a string
+    with pytest.raises(ConfigError, match="optimizer.name: must be one of"):
+        load_config(tmp_path / "s.yaml")
+
+
+def test_every_invalid_field_is_reported_at_once(tmp_path, capsys):
+    (tmp_path / "bad.yaml").write_text(
+        "missions: 0\nmpc: {horizon: 1.5}\noptimizer: {lr: {theta_h: -1}, learning_rate: 3}\n"
+        "theta: {omega: [1, 2, 3]}\ntrainer: {observe_in_learning: 1}\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(tmp_path / "bad.yaml")
+    lines = str(err.value).splitlines()
+    assert lines[0] == f"{tmp_path / 'bad.yaml'}: 6 invalid configuration fields:"
+    assert [line.split(":")[0].strip() for line in lines[1:]] == [
+        "missions", "mpc.horizon", "theta.omega", "optimizer.lr.theta_h", "optimizer.learning_rate",
+        "trainer.observe_in_learning"]
+    assert "  optimizer.lr.theta_h: must be a number > 0, got -1" in lines
+    assert "  trainer.observe_in_learning: must be true or false, got 1" in lines
+    assert cli.main(["--config", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "r")]) == 2
+    assert "6 invalid configuration fields" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
+def test_a_missing_config_file_is_a_clear_error(tmp_path, capsys):
+    assert cli.main(["--config", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "r")]) == 2
+    assert capsys.readouterr().err.strip() == f"torchship-train: error: {tmp_path / 'nope.yaml'}: no such configuration file"
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="must hold a table/mapping"):
+        load_config(tmp_path / "list.yaml")
+
+
+def test_the_defaults_are_the_schema_models():
+    from trainers.config import Config
+
+    cfg = validate_config()
+    assert cfg == Config().model_dump() and cfg["optimizer"]["lr"]["theta_h"] == 1e-4
+    assert cfg["theta"]["learn"] == ["theta_h", "terminal"] and cfg["evaluation"] == {"missions": 8, "workers": 2}
+    # strict types: a quoted number, a 0/1 for a boolean are errors, an int for a real is fine
+    with pytest.raises(ConfigError, match="mission.time_limit: must be a number >= 0.5, got '100'"):
+        validate_config({"mission": {"time_limit": "100"}})
+    assert validate_config({"mission": {"time_limit": 100}})["mission"]["time_limit"] == 100.0
+
+
+# ---------------------------------------------------------------------- the front door
+def test_help_is_plain_text_and_explains_every_option(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["--help"])
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    assert "``" not in text and ":mod:" not in text and ":class:" not in text  # no Sphinx markup
+    assert "theta^h" in text and "terminal cost's weights" in text  # what the default learns
+    for option in ("--config", "--print-config", "--seed", "--missions", "--out", "--resume", "--redo-evaluation",
+                   "--no-progress"):
+        line = next(ln for ln in text.splitlines() if ln.strip().startswith(option))
+        assert len(line.split(maxsplit=2)) >= 2, line  # each with its explanation
+    assert "torchship-train --resume" in text and "130" in text
+
+
+def test_the_result_is_a_short_human_readable_report(reference_run):
+    from trainers.report import format_duration, improvement_ci, mean_ci, result_text
+
+    summary = json.loads((reference_run / "summary.json").read_text())
+    text = result_text(summary, reference_run, learned=["theta_h", "terminal"])
+    assert text.splitlines()[0] == f"Result ({reference_run})"
+    assert "theta^h and the terminal weights over 2 training mission(s)" in text
+    assert "improvement" in text and "collisions" in text and "wall time" in text
+    assert "{" not in text and len(text.splitlines()) <= 12  # no JSON, no 16 digits
+    assert format_duration(42.4) == "42 s" and format_duration(192) == "3 min 12 s"
+    lo, hi = mean_ci([1.0, 2.0, 3.0])
+    assert lo < 2.0 < hi and mean_ci([1.0]) is None
+    lo, hi = improvement_ci([100.0, 200.0, 300.0, 400.0], [90.0, 170.0, 280.0, 330.0])
+    assert 0.0 < lo < 1 - 870 / 1000 < hi < 0.3
+
+
+def test_the_training_bar_is_the_distance_to_the_target(capsys):
+    from types import SimpleNamespace
+
+    from trainers.run import ProgressBar
+
+    m = ts.Mission.paper(0)
+    bar = ProgressBar(7)
+    bar.on_mission_start(None, 0, m)
+    d0 = float(torch.linalg.vector_norm(m.start[:2] - m.target)) - m.target_radius
+    assert bar.bar.total == pytest.approx(d0, abs=0.05)
+    closer = (m.start[:2] + 0.25 * (m.target - m.start[:2])).tolist()
+    bar.on_step(None, SimpleNamespace(cost=10.0, theta_h=[[1.0, 1.0]], delta=0.1, step=0, phase="learn",
+                                      state=closer + [0.0] * 4))
+    assert bar.bar.n == pytest.approx(0.25 * (d0 + m.target_radius), abs=0.05)
+    bar.close()
+    assert "mission 1/7" in capsys.readouterr().err
+
+
+def test_resuming_a_finished_run_does_nothing_unless_asked(reference_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "finished"
+    shutil.copytree(reference_run, out)
+    before = (out / "summary.json").read_text()
+    said = []
+    summary = run_experiment(small_config(), out, resume=True, progress=False, log=said.append)
+    assert said == [f"{out}: the run is complete (2 of 2 training missions, evaluated); nothing to do "
+                    "(--redo-evaluation evaluates again, --missions N > 2 trains on)"]
+    assert (out / "summary.json").read_text() == before and summary == json.loads(before)
+    said.clear()
+    again = run_experiment(small_config(), out, resume=True, progress=False, figures=False, redo_evaluation=True,
+                           log=said.append)
+    assert said == [f"resuming {out}: all 2 training missions done: the evaluation only"]
+    assert _no_wall_time(again) == _no_wall_time(json.loads(before))

@@ -1,15 +1,31 @@
 """Trainers built on torchship (Q-learning over missions); torchship never imports this.
 
-- :mod:`trainers.trainer`: :class:`QLearningTrainer` (the loop, records, callbacks);
+- :mod:`trainers.trainer`: :class:`QLearningTrainer` (the loop, the observed model, callbacks);
+- :mod:`trainers.records`: :class:`StepRecord`, :class:`MissionRecord` (what a run records);
 - :mod:`trainers.config`: the configuration (defaults = the paper's experiment, validation,
   TOML/YAML files) and the objects it builds;
 - :mod:`trainers.run`: a run folder (metrics, TensorBoard, checkpoints, figures, summary);
 - :mod:`trainers.cli`: ``torchship-train`` and ``torchship-plot``.
 """
 
-from trainers.config import ConfigError, default_config, load_config, validate_config
-from trainers.run import plot_run, run_experiment
-from trainers.trainer import MissionRecord, QLearningTrainer, StepRecord
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+# imported on first use: ``torchship-train --help`` and a Ctrl-C while torch loads need none of it
+_WHERE = {
+    "ConfigError": "trainers.config", "default_config": "trainers.config", "load_config": "trainers.config",
+    "validate_config": "trainers.config", "plot_run": "trainers.run", "run_experiment": "trainers.run",
+    "MissionRecord": "trainers.records", "StepRecord": "trainers.records", "QLearningTrainer": "trainers.trainer",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        return getattr(importlib.import_module(_WHERE[name]), name)
+    raise AttributeError(f"module 'trainers' has no attribute {name!r}")
+
 
 __all__ = [
     "ConfigError", "MissionRecord", "QLearningTrainer", "StepRecord", "default_config", "load_config",
