@@ -37,8 +37,11 @@ is what it is (measured on the paper's missions; the scripts named reproduce it)
   seeds, none with it).
 - ``theta.omega = omega_f = 100``: at 1000 the SQP failed in clusters where slacks are active
   (153 -> 97 failed solves at 100, ``scripts/replay_solves.py``); still above kappa c = 40.
-- ``mpc.kkt_tol = 1e-5``, ``max_iter = 50``: failed solves stalled at 1e-6..1e-5; converged
-  ones take a median 7 SQP iterations (99 % < 65).
+- ``mpc.kkt_tol = 1e-5``, ``max_iter = 50``: failed solves stalled at 1e-6..1e-5.
+- ``mpc.solver = riccati``: the structured interior point converges the SQP at hard states
+  where PIQP's far KKT points of the nonconvex QPs made it crawl (``scripts/hard_states.py``),
+  at a third of PIQP's time per QP; ``mpc.stall_iter = 15``, ``mpc.fallback = ipopt``: an SQP
+  whose residual has not fallen tenfold in 15 iterations hands the NLP to IPOPT.
 - ``mpc.restart_progress = 1`` m: a warm V solve whose plan gains < 1 m in the horizon is
   also solved cold (a ship sat 174 steps with its mains off on a stalled warm start).
 - ``evaluation.missions = 8``: single missions change by +-50 % between nearby thetas; with 4
@@ -196,10 +199,12 @@ class MPCConfig(_Section):
     """The scenario-tree RMPC's horizon and solver."""
 
     horizon: Integer(2) = 20
-    solver: Choice("piqp", "clarabel") = "piqp"
+    solver: Choice("riccati", "piqp", "clarabel") = "riccati"
     qp_tol: Real(gt=0.0, le=1e-3) = 1e-9
     kkt_tol: Real(gt=0.0, le=0.1) = 1e-5
     max_iter: Integer(1) = 50
+    stall_iter: Integer(1) = 15
+    fallback: Choice("ipopt", "none") = "ipopt"
     restart_progress: OptionalReal(0.0, unit="(metres)") = 1.0
 
 
@@ -444,9 +449,10 @@ def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
     theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th.items() if k not in plain}
     theta_kwargs["terminal_smoothing"] = th["terminal_smoothing"]
     theta_kwargs["learn"] = tuple(th["learn"])
-    scp = SCPSettings(kkt_tol=m["kkt_tol"], max_iter=m["max_iter"])
+    scp = SCPSettings(kkt_tol=m["kkt_tol"], max_iter=m["max_iter"], stall_iter=m["stall_iter"])
     return ScenarioTreeMPC.paper(mission, horizon=m["horizon"], solver=m["solver"], qp_tol=m["qp_tol"], scp=scp,
-                                 restart_progress=m["restart_progress"], theta_kwargs=theta_kwargs)
+                                 restart_progress=m["restart_progress"], theta_kwargs=theta_kwargs,
+                                 fallback=None if m["fallback"] == "none" else m["fallback"])
 
 
 def build_optimizer(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC) -> torch.optim.Optimizer:

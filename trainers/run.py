@@ -430,41 +430,12 @@ def plot_run(root: str | Path) -> list[Path]:
     missions = json.loads((folder.metrics / "missions.json").read_text())
     if not missions:
         raise ValueError(f"{root}: no completed training mission to plot")
-    n = len(missions)
-    chosen = [i for i in PAPER_MISSIONS if i <= n] or [1]
-    arrays = {i: folder.read_mission_arrays(i) for i in sorted(set(chosen) | {1})}
-    mission1 = Mission.from_dict(missions[0]["mission"])
-    dt = mission1.dt
-    a = arrays[1]
-    out = folder.figures
-    paths = [
-        out / "a_mission1_predictions.png",
-        out / "b_paths.png",
-        out / "c_velocities.png",
-        out / "d_thrusts.png",
-        out / "e_theta_h.png",
-        out / "f_performance.png",
-    ]
-    plotting.plot_learning_mission(mission1, a["states"], a.get("predictions"), missions[0]["learning_stop_step"],
-                                   a.get("stop_prediction"), path=paths[0])
-    label = lambda i: f"mission {i}"  # noqa: E731
-    plotting.plot_paths(mission1, {label(i): arrays[i]["states"] for i in chosen}, path=paths[1])
-    plotting.plot_velocities({label(i): arrays[i]["states"] for i in chosen}, dt, path=paths[2])
-    from torchship.vessel import CyberShip2
-
-    vessel = CyberShip2()
-    plotting.plot_thrusts({label(i): arrays[i]["actions"] for i in chosen}, dt, vessel.a_min, vessel.a_max,
-                          path=paths[3])
-    plotting.plot_theta_h({label(i): arrays[i]["theta_h"] for i in chosen}, dt, path=paths[4])
-    evaluation = None
+    arrays = [folder.read_mission_arrays(i) for i in range(1, len(missions) + 1)]
     ev_path = folder.metrics / "evaluation.json"
-    if ev_path.exists():
-        ev = json.loads(ev_path.read_text())
-        if ev["initial"] and ev["final"]:
-            evaluation = {"initial theta": [r["cost"] for r in ev["initial"]],
-                          "learned theta": [r["cost"] for r in ev["final"]]}
-    plotting.plot_performance([m["cost"] for m in missions], path=paths[5], evaluation=evaluation)
-    return paths
+    evaluation = json.loads(ev_path.read_text()) if ev_path.exists() else None
+    theta0 = resume_config(folder.root)["theta"]["theta_h"]
+    return plotting.plot_experiment(missions, arrays, folder.figures, evaluation=evaluation,
+                                    theta_h_initial=theta0, shown=PAPER_MISSIONS)
 
 
 # ---------------------------------------------------------------------- the experiment
