@@ -1,5 +1,6 @@
 """ScenarioTreeMPC: the converged SCP against the NLP (eq. MPC), value gradients by finite differences."""
 
+import dataclasses
 import math
 import warnings
 
@@ -141,28 +142,35 @@ def test_value_gradient_matches_finite_differences(any_mpc, state, action):
 
     sol = solve(None)
     assert sol.status == "converged"
+    # the perturbed solves polish two SQP steps past the tolerance: a solve stopped just
+    # below kkt_tol = 1e-10 carries ~1e-6 of noise into a 0.1 % difference (measured)
+    nominal = mpc.settings
     # the case covers what it claims: active obstacle constraints and (for Q) active input bounds
     mu = sol.duals["obstacles"]
     if state is not START:
         assert ((mu > 1e-3) & (mu < mpc.theta.omega.max() - 1e-3)).any()
     if state is FAST:
         assert sol.duals["input_upper"].max() > 1e-3 and sol.duals["input_lower"].max() > 1e-3
-    params = _flat_params(mpc)
-    grads = torch.autograd.grad(sol.value, params, allow_unused=True)
-    checked = 0
-    for p, g in zip(params, grads):
-        g = torch.zeros_like(p) if g is None else g
-        for idx in range(0, p.numel(), 1 if p.numel() <= 6 else 4):  # every entry of small tensors
-            base = p.detach().reshape(-1)[idx].item()
-            # a step of 0.1 % of the parameter (weights are ~1e-3, slack weights ~1e3) and a
-            # fourth-order central stencil: truncation stays far below the 1e-6 tolerance
-            h = 1e-3 * max(abs(base), 1e-2)
-            if base - 2 * h < 0:  # stay inside the feasible set of theta
-                continue
-            fd = central_difference(_converged_value(solve), p, idx, h)
-            an = float(g.reshape(-1)[idx])
-            assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
-            checked += 1
+    try:
+        mpc.settings = dataclasses.replace(nominal, min_iter=2)
+        params = _flat_params(mpc)
+        grads = torch.autograd.grad(sol.value, params, allow_unused=True)
+        checked = 0
+        for p, g in zip(params, grads):
+            g = torch.zeros_like(p) if g is None else g
+            for idx in range(0, p.numel(), 1 if p.numel() <= 6 else 4):  # every entry of small tensors
+                base = p.detach().reshape(-1)[idx].item()
+                # a step of 0.1 % of the parameter (weights are ~1e-3, slack weights ~1e3) and a
+                # fourth-order central stencil: truncation stays far below the 1e-6 tolerance
+                h = 1e-3 * max(abs(base), 1e-2)
+                if base - 2 * h < 0:  # stay inside the feasible set of theta
+                    continue
+                fd = central_difference(_converged_value(solve), p, idx, h)
+                an = float(g.reshape(-1)[idx])
+                assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
+                checked += 1
+    finally:
+        mpc.settings = nominal
     assert checked >= 14
 
 
@@ -247,8 +255,9 @@ def test_bad_input(mpc):
         mpc.theta.set_learnable(["nonsense"])
 
 
-@pytest.mark.parametrize("state", [START, NEAR_OBSTACLE, FAST], ids=["start", "obstacle active", "obstacle and bounds"])
-def test_solution_sensitivities_match_finite_differences(any_mpc, state):
+@pytest.mark.parametrize("state, rel_step", [(START, 1e-2), (NEAR_OBSTACLE, 1e-2), (FAST, 1e-3)],
+                         ids=["start", "obstacle active", "obstacle and bounds"])
+def test_solution_sensitivities_match_finite_differences(any_mpc, state, rel_step):
     """d pi/d theta and d x*/d theta by implicit differentiation of the KKT conditions."""
     mpc = any_mpc
     probe = torch.tensor([1.0, -2.0, 3.0], dtype=DT)
@@ -270,7 +279,12 @@ def test_solution_sensitivities_match_finite_differences(any_mpc, state):
             base = p.detach().reshape(-1)[idx].item()
             if base <= 0:  # zero weights sit on the boundary of theta's feasible set
                 continue
-            h = 1e-3 * base  # relative: weights span 1e-4 .. 1e3
+            # relative (weights span 1e-4 .. 1e3).  The step is a trade: the perturbed solves'
+            # KKT floor (~3e-11) puts ~2e-6 of noise into a 0.1 % difference (measured at the
+            # obstacle state, theta_h: 1.79085650 / 1.79085610 / 1.79085773 at 0.1 / 0.03 /
+            # 0.01 % against 1.79085841 analytic; 1.79085835 at 1 %), while at FAST an input
+            # bound changes its activity within 1 % (a kink): 1 % there, 0.1 % at FAST
+            h = rel_step * base
             d_loss = central_difference(_converged_value(lambda: mpc.value(state), of=loss), p, idx, h)
             # compare d loss / d log(theta_i) = theta_i d loss / d theta_i: the unit in which
             # a 1e-4 weight and a 1e3 slack weight are alike (and FD noise is 1e-11 / 1e-3)

@@ -50,15 +50,18 @@ def test_sgd_step_equals_the_papers_update_on_the_mpc(mpc):
     """theta <- theta + alpha delta grad_theta Q (eq. Qlearning), with grad Q from the MPC."""
     lr, cost = 1e-4, 21.3
     a = torch.tensor([0.5, 6.0, 5.0], dtype=DT)
-    s_next = mpc.vessel.step(NEAR_OBSTACLE, a, mpc.dt)
+    # closer than NEAR_OBSTACLE: within this 3 s horizon the tightened obstacle is active, so
+    # theta^h has a real gradient (at NEAR_OBSTACLE its multipliers are ~1e-12)
+    s = torch.tensor([7.5, 3.5, 0.1, 0.8, 0.0, 0.0], dtype=DT)
+    s_next = mpc.vessel.step(s, a, mpc.dt)
     params = [p for p in mpc.theta.parameters() if p.requires_grad]
     before = [p.detach().clone() for p in params]
-    q = mpc.q_value(NEAR_OBSTACLE, a, warm_start=None)
+    q = mpc.q_value(s, a, warm_start=None)
     v = mpc.value(s_next, warm_start=None)
     assert q.ok and v.ok
     grad_q = torch.autograd.grad(q.value, params, retain_graph=True)
     delta = cost + float(v.value.detach()) - float(q.value.detach())
-    assert max(float(g.abs().max()) for g in grad_q) > 1e-3  # the formula is tested with a real gradient
+    assert min(float(g.abs().max()) for g in grad_q) > 1e-3  # every part has a real gradient
     opt = torch.optim.SGD(params, lr=lr)
     res = QLearningUpdate(opt, project=mpc.theta.project_)(cost, q.value, v.value, ok=True)
     assert res.applied and res.skipped is None and res.delta == pytest.approx(delta, rel=1e-12)
@@ -138,7 +141,7 @@ def test_unsafe_updates_are_skipped_counted_and_leave_theta_alone(case):
 def test_failed_mpc_solve_is_skipped(mpc):
     """A solve stopped before convergence: not ok, detached value, and no update."""
     short = ts.ScenarioTreeMPC.paper(ts.Mission.paper(0), horizon=6, theta=mpc.theta,
-                                     scp=SCPSettings(max_iter=1, kkt_tol=1e-12))
+                                     scp=SCPSettings(max_iter=1, kkt_tol=1e-12), fallback=None)
     with pytest.warns(ts.MPCSolveWarning):
         q = short.q_value(NEAR_OBSTACLE, torch.tensor([0.0, 4.0, 4.0], dtype=DT), warm_start=None)
     assert not q.ok and not q.value.requires_grad
