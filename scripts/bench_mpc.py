@@ -12,7 +12,7 @@ the TD step's Q, V and Lagrangian-jacobian gradients.  Then a batch of states th
     python scripts/bench_mpc.py --json FILE [--steps 40] [--batch 64] [--profile FILE] [--experiment]
 
 ``--experiment`` uses the experiment's MPC (``torchship-train``'s default configuration: its
-theta with the distance-weighted terminal cost, omega = 100, its SCP tolerances) instead of the
+theta with the distance-weighted terminal cost, omega = 100, its SQP tolerances) instead of the
 library's ``ScenarioTreeMPC.paper`` defaults; the closed-loop logic of the trainer (the model of
 the current, the cold restart of stalled solves) stays out: the benchmark times the NLP.
 
@@ -109,7 +109,7 @@ def build(args):
     if not learn:
         raise SystemExit(f"--learn {args.learn}: no parameters")
     others = {name: ts.ScenarioTreeMPC.paper(mission, theta=theta, solver=policy.solver, qp_tol=policy.qp_tol,
-                                             scp=policy.settings) for name in ("cold", "td", "batch")}
+                                             sqp=policy.settings) for name in ("cold", "td", "batch")}
     peer = IpoptNLP(policy.nlp, policy.theta.terminal_cost, tol=args.ipopt_tol, max_iter=args.ipopt_max_iter, warm_mu=args.ipopt_warm_mu)
     return mission, policy, others, peer, learn
 
@@ -485,7 +485,7 @@ def code_fingerprint() -> dict:
     import subprocess
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    files = ["torchship/mpc/controller.py", "torchship/mpc/scp.py", "torchship/mpc/subproblem.py",
+    files = ["torchship/mpc/controller.py", "torchship/mpc/sqp.py", "torchship/mpc/subproblem.py",
              "torchship/mpc/parameters.py", "torchship/mpc/tree.py", "torchship/vessel/model.py"]
     h = hashlib.sha256()
     for f in files:

@@ -1,4 +1,4 @@
-"""Time the Cybership II simulator and its Jacobians (what the MPC linearises per SCP iteration).
+"""Time the Cybership II simulator and its Jacobians (what the MPC linearises per SQP iteration).
 
 For batch 1 and batch 60 (3 scenarios x 20 stages) it measures ``dynamics``, ``step`` (RK4,
 dt = 0.5 s), the analytic ``step_jacobian`` and its torch.func peers ``vmap(jacrev(step))`` and

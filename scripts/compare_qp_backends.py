@@ -34,7 +34,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import torchship as ts  # noqa: E402
 from torchship.mpc.backends.riccati import RiccatiSubproblem  # noqa: E402
-from torchship.mpc.subproblem import ConvexSubproblem  # noqa: E402
+from torchship.mpc.subproblem import QPSubproblem  # noqa: E402
 from test_riccati_qp import canonical_kkt, objective  # noqa: E402
 
 
@@ -51,9 +51,9 @@ def hard_states(mission) -> list[torch.Tensor]:
 
 
 def record(steps: int) -> list[dict]:
-    """Every ConvexSubproblem.solve of the PIQP-run SQP, with the guess the SQP holds."""
+    """Every QPSubproblem.solve of the PIQP-run SQP, with the guess the SQP holds."""
     recorded, tag = [], ["V"]
-    original = ConvexSubproblem.solve
+    original = QPSubproblem.solve
 
     def rec(self, values, hessian=None, pos_diag=None, tol=None, guess=None):
         recorded.append({"fix": self._fix_rows is not None, "values": {k: np.array(v) for k, v in values.items()},
@@ -64,7 +64,7 @@ def record(steps: int) -> list[dict]:
 
     mission = ts.Mission.paper(0)
     mpc = ts.ScenarioTreeMPC.paper(mission)
-    ConvexSubproblem.solve, ConvexSubproblem.accepts_guess = rec, True  # the SQP hands its guess over
+    QPSubproblem.solve, QPSubproblem.accepts_guess = rec, True  # the SQP hands its guess over
     try:
         env = ts.ShipEnv(mission)
         env.reset(seed=0)
@@ -77,20 +77,20 @@ def record(steps: int) -> list[dict]:
             a = sol.action.detach()
             mpc.q_value(s, torch.clamp(a + 0.1 * (hi - lo) * torch.as_tensor(rng.standard_normal(3)), lo, hi), warm_start=sol)
             env.step(a.numpy())
-        cold = ts.ScenarioTreeMPC.paper(mission, scp=ts.SCPSettings(max_iter=12))
+        cold = ts.ScenarioTreeMPC.paper(mission, sqp=ts.SQPSettings(max_iter=12))
         tag[0] = "hard cold"
         for s in hard_states(mission):
             cold.value(s, warm_start=None)
     finally:
-        ConvexSubproblem.solve = original
-        del ConvexSubproblem.accepts_guess
+        QPSubproblem.solve = original
+        del QPSubproblem.accepts_guess
     return recorded
 
 
 def compare_qps(recorded: list[dict], tol: float, repeats: int) -> dict:
     mpc = ts.ScenarioTreeMPC.paper(ts.Mission.paper(0))
     args = (mpc.tree, len(mpc.obstacles), mpc.vessel.a_min.numpy(), mpc.vessel.a_max.numpy())
-    subs = {fix: (ConvexSubproblem(*args, fix_first_input=fix, dead_inputs=mpc.nlp.dead_inputs(), tol=tol),
+    subs = {fix: (QPSubproblem(*args, fix_first_input=fix, dead_inputs=mpc.nlp.dead_inputs(), tol=tol),
                   RiccatiSubproblem(*args, fix_first_input=fix, dead_inputs=mpc.nlp.dead_inputs(), tol=tol, fallback=False,
                                     riccati_max_iter=200)) for fix in (False, True)}
     r0 = recorded[0]

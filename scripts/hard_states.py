@@ -193,7 +193,7 @@ def main(argv=None) -> int:
         mpc = ts.ScenarioTreeMPC.paper(mission)
         # the SQP on its own: no fallback and no stall test, up to its iteration limit
         alone = dataclasses.replace(mpc.settings, stall_iter=None)
-        mpc_sqp = ts.ScenarioTreeMPC.paper(mission, theta=mpc.theta, fallback=None, scp=alone)
+        mpc_sqp = ts.ScenarioTreeMPC.paper(mission, theta=mpc.theta, fallback=None, sqp=alone)
         peer = IpoptNLP(mpc.nlp, mpc.theta.terminal_cost)
         for kind, s in suite_states(mission, mpc, rng, args.quick):
             rows += [dict(r, mission=k) for r in run_state(mpc_sqp, mpc, peer, kind, s, rng)]

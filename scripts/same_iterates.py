@@ -44,7 +44,7 @@ def run(steps: int, experiment: bool, seed: int, replay: list[dict] | None = Non
     else:
         policy = ts.ScenarioTreeMPC.paper(mission)
     q_mpc = ts.ScenarioTreeMPC.paper(mission, theta=policy.theta, solver=policy.solver, qp_tol=policy.qp_tol,
-                                     scp=policy.settings)
+                                     sqp=policy.settings)
     env = ts.ShipEnv(mission)
     env.reset(seed=seed)
     records = []

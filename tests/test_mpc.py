@@ -1,4 +1,4 @@
-"""ScenarioTreeMPC: the converged SCP against the NLP (eq. MPC), value gradients by finite differences."""
+"""ScenarioTreeMPC: the converged SQP against the NLP (eq. MPC), value gradients by finite differences."""
 
 import dataclasses
 import math
@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import torchship as ts
-from torchship.mpc import MPCSolveError, MPCSolveWarning, SCPSettings
+from torchship.mpc import MPCSolveError, MPCSolveWarning, SQPSettings
 
 DT = torch.float64
 
@@ -17,8 +17,8 @@ DT = torch.float64
 def make_mpc(horizon: int = 8, learn=("theta_h", "state_weights", "input_weights", "terminal", "omega", "omega_f"),
              theta_kwargs=None, **kwargs) -> ts.ScenarioTreeMPC:
     mission = ts.Mission.paper(0)
-    scp = SCPSettings(kkt_tol=1e-10, max_iter=200)
-    return ts.ScenarioTreeMPC.paper(mission, horizon=horizon, scp=scp, qp_tol=1e-12,
+    sqp = SQPSettings(kkt_tol=1e-10, max_iter=200)
+    return ts.ScenarioTreeMPC.paper(mission, horizon=horizon, sqp=sqp, qp_tol=1e-12,
                                     theta_kwargs={"learn": learn, "theta_h": 0.3, **(theta_kwargs or {})}, **kwargs)
 
 
@@ -191,7 +191,7 @@ def test_neural_terminal_cost_gradient():
 
     theta = ts.MPCParameters(3, 2, x_ref, theta_h=0.3, terminal_cost=ts.NeuralTerminalCost(Shifted()),
                              learn=("terminal",))
-    mpc = ts.ScenarioTreeMPC.paper(mission, horizon=6, theta=theta, scp=SCPSettings(kkt_tol=1e-10, max_iter=200),
+    mpc = ts.ScenarioTreeMPC.paper(mission, horizon=6, theta=theta, sqp=SQPSettings(kkt_tol=1e-10, max_iter=200),
                                    qp_tol=1e-12)
     sol = mpc.value(START, warm_start=None)
     assert sol.status == "converged"
@@ -222,7 +222,7 @@ def test_batched_states(mpc):
 
 def test_failure_is_a_status_and_a_warning_never_a_gradient():
     mpc = make_mpc(horizon=8, fallback=None)
-    mpc.settings = SCPSettings(max_iter=1, kkt_tol=1e-12)
+    mpc.settings = SQPSettings(max_iter=1, kkt_tol=1e-12)
     with pytest.warns(MPCSolveWarning, match="status"):
         sol = mpc.value(START, warm_start=None)
     assert sol.status == "max_iter" and not sol.ok
@@ -269,7 +269,7 @@ def test_solution_sensitivities_match_finite_differences(any_mpc, state, rel_ste
     assert sol.status == "converged" and sol.action.requires_grad
     # a perturbation of 1e-3 of a 1e-4 weight moves the KKT residual less than the tolerance:
     # polish every perturbed solve with two SQP steps from the nominal optimum
-    mpc.settings = SCPSettings(kkt_tol=1e-10, max_iter=200, min_iter=2)
+    mpc.settings = SQPSettings(kkt_tol=1e-10, max_iter=200, min_iter=2)
     params = _flat_params(mpc)
     grads = torch.autograd.grad(loss(sol), params, allow_unused=True)
     checked = 0
@@ -292,7 +292,7 @@ def test_solution_sensitivities_match_finite_differences(any_mpc, state, rel_ste
             an = base * float(g.reshape(-1)[idx])
             assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
             checked += 1
-    mpc.settings = SCPSettings(kkt_tol=1e-10, max_iter=200)
+    mpc.settings = SQPSettings(kkt_tol=1e-10, max_iter=200)
     assert checked >= 12
 
 
@@ -458,12 +458,12 @@ def test_sqp_recovers_where_the_trust_region_alone_stalled():
 def test_numpy_sqp_pieces_equal_the_torch_definitions(any_mpc):
     """The SQP's numpy cost, obstacles and terminal model are near-copies of the torch ones
     (for speed): they must agree to rounding at an arbitrary point."""
-    from torchship.mpc.scp import SCPProblem
+    from torchship.mpc.sqp import SQPProblem
 
     mpc = any_mpc
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
     theta = {k: v.detach() for k, v in mpc.theta.named_parameters() if "." not in k}
-    pb = SCPProblem(mpc.nlp, mpc._subproblem(False), theta, mpc.theta.terminal_cost)
+    pb = SQPProblem(mpc.nlp, mpc._subproblem(False), theta, mpc.theta.terminal_cost)
     g = torch.Generator().manual_seed(0)
     X = sol.states.detach().reshape(-1, 6) + 0.3 * torch.randn(sol.states.numel() // 6, 6, generator=g, dtype=DT)
     U = torch.rand(mpc.tree.num_nodes, 3, generator=g, dtype=DT) * 3.0

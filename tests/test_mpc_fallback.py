@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import torchship as ts
-from torchship.mpc import MPCSolveWarning, SCPSettings
+from torchship.mpc import MPCSolveWarning, SQPSettings
 from torchship.mpc.ipopt import IpoptNLP, theta_vector
 
 from test_mpc import NEAR_OBSTACLE, START, _converged_value, _flat_params, central_difference, make_mpc
@@ -20,7 +20,7 @@ DT = torch.float64
 def forced_fallback(**kwargs) -> ts.ScenarioTreeMPC:
     """An MPC whose SQP stops after two iterations: every cold solve needs the fallback."""
     mpc = make_mpc(horizon=8, **kwargs)
-    mpc.settings = SCPSettings(kkt_tol=1e-10, max_iter=2)
+    mpc.settings = SQPSettings(kkt_tol=1e-10, max_iter=2)
     return mpc
 
 
@@ -102,7 +102,7 @@ def test_fallback_bad_input_and_unsupported_terminal_cost():
         make_mpc(horizon=4, fallback="snopt")
     net = torch.nn.Sequential(torch.nn.Linear(6, 4, dtype=DT), torch.nn.Tanh(), torch.nn.Linear(4, 1, dtype=DT))
     mpc = make_mpc(horizon=4, theta_kwargs={"terminal_cost": ts.NeuralTerminalCost(net)})
-    mpc.settings = SCPSettings(kkt_tol=1e-10, max_iter=1)
+    mpc.settings = SQPSettings(kkt_tol=1e-10, max_iter=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MPCSolveWarning)
         sol = mpc.value(START, warm_start=None)

@@ -6,14 +6,14 @@ import pytest
 import scipy.sparse as sp
 import torch
 
-from torchship.mpc.subproblem import ConvexSubproblem
+from torchship.mpc.subproblem import QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 from torchship.vessel import CyberShip2
 
 A_MIN, A_MAX = np.array([-2.0, 0.0, 0.0]), np.array([2.0, 8.0, 8.0])
 
 
-def _values(sub: ConvexSubproblem, seed: int = 0) -> dict[str, np.ndarray]:
+def _values(sub: QPSubproblem, seed: int = 0) -> dict[str, np.ndarray]:
     """A realistic linearisation of the Cybership II along a slow straight rollout."""
     rng = np.random.default_rng(seed)
     ship = CyberShip2()
@@ -39,7 +39,7 @@ def _values(sub: ConvexSubproblem, seed: int = 0) -> dict[str, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def sub():
-    return ConvexSubproblem(ScenarioTree(3, 1, 20), 2, A_MIN, A_MAX)
+    return QPSubproblem(ScenarioTree(3, 1, 20), 2, A_MIN, A_MAX)
 
 
 def test_is_dpp(sub):
@@ -49,7 +49,7 @@ def test_is_dpp(sub):
 @pytest.mark.parametrize("solver", ["piqp", "clarabel"])
 def test_matches_cvxpy_solve(sub, solver):
     vals = _values(sub)
-    mine = ConvexSubproblem(sub.tree, 2, A_MIN, A_MAX, solver=solver).solve(vals)
+    mine = QPSubproblem(sub.tree, 2, A_MIN, A_MAX, solver=solver).solve(vals)
     assert mine.status == "solved"
     for k, v in vals.items():
         sub.params[k].value = v
@@ -100,13 +100,13 @@ def test_curvature_blocks_enter_P(sub):
 def test_bad_options():
     tree = ScenarioTree(1, 0, 3)
     with pytest.raises(ValueError, match="solver"):
-        ConvexSubproblem(tree, 0, A_MIN, A_MAX, solver="gurobi")
+        QPSubproblem(tree, 0, A_MIN, A_MAX, solver="gurobi")
     with pytest.raises(ValueError, match="tol"):
-        ConvexSubproblem(tree, 0, A_MIN, A_MAX, tol=1.0)
+        QPSubproblem(tree, 0, A_MIN, A_MAX, tol=1.0)
 
 
 # =========================================================================== direct data map
-def _random_call(sub: ConvexSubproblem, seed: int):
+def _random_call(sub: QPSubproblem, seed: int):
     """Random values of every parameter (right signs), random curvature blocks and diagonal."""
     rng = np.random.default_rng(seed)
     vals = {}
@@ -117,7 +117,7 @@ def _random_call(sub: ConvexSubproblem, seed: int):
     return vals, H + H.transpose(0, 2, 1), rng.standard_normal((sub.nx, 2))
 
 
-def _cvxpy_canonical(sub: ConvexSubproblem, vals):
+def _cvxpy_canonical(sub: QPSubproblem, vals):
     """cvxpy's own canonical data through apply_parameters: (P full, q, A_eq, b, G, h) with
     A x + b in K split into A_eq x = b and G x <= h."""
     prog = sub._prog
@@ -126,7 +126,7 @@ def _cvxpy_canonical(sub: ConvexSubproblem, vals):
     return sp.csr_matrix(P), q, A[: sub.n_eq], -b[: sub.n_eq], -A[sub.n_eq :], b[sub.n_eq :]
 
 
-def _scatter_blocks(sub: ConvexSubproblem, H, D) -> np.ndarray:
+def _scatter_blocks(sub: QPSubproblem, H, D) -> np.ndarray:
     """0.5 z^T K z of the curvature blocks and the position diagonal as a dense symmetric K."""
     K = np.zeros((sub.n_var, sub.n_var))
     cols9 = np.concatenate((sub._xcol[sub.prev], sub._ucol[sub.node_of_row]), axis=1)
@@ -145,7 +145,7 @@ def test_direct_data_equals_cvxpy_canonical_data(fix, seed):
     tree = ScenarioTree(3, 1, 6)
     dead = np.zeros((tree.num_nodes, 3), dtype=bool)
     dead[-1, 1] = True
-    sub = ConvexSubproblem(tree, 2, A_MIN, A_MAX, fix_first_input=fix, dead_inputs=dead)
+    sub = QPSubproblem(tree, 2, A_MIN, A_MAX, fix_first_input=fix, dead_inputs=dead)
     vals, H, D = _random_call(sub, seed)
     d = sub.canonical
     d.fill(vals, H, D)
@@ -203,7 +203,7 @@ def test_backends_solve_the_reference_data(sub, solver):
     vals = _values(sub, seed=5)
     H = np.zeros((sub.nd, 9, 9))
     H[:, 6:, 6:] = 0.1 * np.eye(3)
-    mine = ConvexSubproblem(sub.tree, 2, A_MIN, A_MAX, solver=solver)
+    mine = QPSubproblem(sub.tree, 2, A_MIN, A_MAX, solver=solver)
     got = mine.solve(vals, H)
     assert got.status == "solved"
     P, q, A, b, G, h = mine.reference_data(vals, H)
@@ -221,5 +221,5 @@ def test_backends_solve_the_reference_data(sub, solver):
         assert np.array_equal(got.lam_dyn, np.asarray(ref.result.y)[mine._dyn_rows])
     else:
         # against PIQP's solution of the same QP
-        other = ConvexSubproblem(sub.tree, 2, A_MIN, A_MAX, solver="piqp").solve(vals, H)
+        other = QPSubproblem(sub.tree, 2, A_MIN, A_MAX, solver="piqp").solve(vals, H)
         assert np.abs(got.X - other.X).max() < 1e-6 and np.abs(got.lam_dyn - other.lam_dyn).max() < 1e-5

@@ -15,13 +15,13 @@ import torch
 
 import torchship as ts
 from torchship.mpc.backends.riccati import RiccatiSubproblem
-from torchship.mpc.subproblem import ConvexSubproblem, QPResult
+from torchship.mpc.subproblem import QPSubproblem, QPResult
 from torchship.mpc.tree import ScenarioTree
 
 A_MIN, A_MAX = np.array([-2.0, 0.0, 0.0]), np.array([2.0, 8.0, 8.0])
 
 
-def canonical_kkt(sub: ConvexSubproblem, values, hessian, pos_diag, res: QPResult) -> dict[str, float]:
+def canonical_kkt(sub: QPSubproblem, values, hessian, pos_diag, res: QPResult) -> dict[str, float]:
     """Max-norm KKT residuals of ``res`` in the canonical data of ``sub``'s cvxpy problem.
 
     cvxpy's auxiliary variables (the terminal sum of squares) follow from their equalities and
@@ -66,7 +66,7 @@ def canonical_kkt(sub: ConvexSubproblem, values, hessian, pos_diag, res: QPResul
     }
 
 
-def objective(sub: ConvexSubproblem, values, hessian, pos_diag, res: QPResult) -> float:
+def objective(sub: QPSubproblem, values, hessian, pos_diag, res: QPResult) -> float:
     X, U = res.X, res.U
     f = (values["W"] * X**2).sum() + (values["qx"] * X).sum() + (values["Wu"] * U**2).sum() + (values["qu"] * U).sum()
     Lt = values["Lt"].reshape(-1, 6, 6)
@@ -105,7 +105,7 @@ def random_qp(tree: ScenarioTree, No: int, seed: int, fix: bool) -> dict[str, np
 
 def pair(tree, No, fix, dead=None, tol=1e-10, **kw):
     args = (tree, No, A_MIN, A_MAX)
-    ref = ConvexSubproblem(*args, fix_first_input=fix, dead_inputs=dead, tol=tol)
+    ref = QPSubproblem(*args, fix_first_input=fix, dead_inputs=dead, tol=tol)
     ric = RiccatiSubproblem(*args, fix_first_input=fix, dead_inputs=dead, tol=tol, fallback=False, **kw)
     return ref, ric
 
@@ -123,7 +123,7 @@ def test_random_convex_qp_matches_piqp_and_clarabel(fix):
     dead = np.zeros((tree.num_nodes, 3), bool)
     dead[tree.node_index[1, 1:], 1] = True  # scenario 1's u_2 dead after the branching
     ref, ric = pair(tree, 2, fix, dead)
-    cla = ConvexSubproblem(tree, 2, A_MIN, A_MAX, fix_first_input=fix, dead_inputs=dead, solver="clarabel", tol=1e-10)
+    cla = QPSubproblem(tree, 2, A_MIN, A_MAX, fix_first_input=fix, dead_inputs=dead, solver="clarabel", tol=1e-10)
     for seed in range(3):
         values = random_qp(tree, 2, seed, fix)
         a = ref.solve(values)
@@ -166,7 +166,7 @@ def sqp_qps():
     """The QPs (values, hessian, pos_diag, fix, guess) of short-horizon SQP solves with this
     backend at a state heading at the first obstacle, exact Hessian (nonconvex blocks)."""
     mission = ts.Mission.paper(0)
-    mpc = ts.ScenarioTreeMPC.paper(mission, horizon=5, solver="riccati", scp=ts.SCPSettings(max_iter=6))
+    mpc = ts.ScenarioTreeMPC.paper(mission, horizon=5, solver="riccati", sqp=ts.SQPSettings(max_iter=6))
     recorded = []
     original = RiccatiSubproblem.solve
 

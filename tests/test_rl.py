@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import torchship as ts
-from torchship.mpc import SCPSettings
+from torchship.mpc import SQPSettings
 from torchship.rl import (
     GaussianExploration,
     NoExploration,
@@ -29,7 +29,7 @@ NEAR_OBSTACLE = torch.tensor([7.0, 3.0, 0.1, 0.8, 0.0, 0.0], dtype=DT)
 @pytest.fixture(scope="module")
 def mpc() -> ts.ScenarioTreeMPC:
     mission = ts.Mission.paper(0)
-    return ts.ScenarioTreeMPC.paper(mission, horizon=6, scp=SCPSettings(kkt_tol=1e-7, max_iter=100),
+    return ts.ScenarioTreeMPC.paper(mission, horizon=6, sqp=SQPSettings(kkt_tol=1e-7, max_iter=100),
                                     theta_kwargs={"theta_h": 0.3, "learn": ("theta_h", "state_weights")})
 
 
@@ -141,7 +141,7 @@ def test_unsafe_updates_are_skipped_counted_and_leave_theta_alone(case):
 def test_failed_mpc_solve_is_skipped(mpc):
     """A solve stopped before convergence: not ok, detached value, and no update."""
     short = ts.ScenarioTreeMPC.paper(ts.Mission.paper(0), horizon=6, theta=mpc.theta,
-                                     scp=SCPSettings(max_iter=1, kkt_tol=1e-12), fallback=None)
+                                     sqp=SQPSettings(max_iter=1, kkt_tol=1e-12), fallback=None)
     with pytest.warns(ts.MPCSolveWarning):
         q = short.q_value(NEAR_OBSTACLE, torch.tensor([0.0, 4.0, 4.0], dtype=DT), warm_start=None)
     assert not q.ok and not q.value.requires_grad

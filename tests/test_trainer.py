@@ -12,7 +12,7 @@ import torch
 import yaml
 
 import torchship as ts
-from torchship.mpc import SCPSettings
+from torchship.mpc import SQPSettings
 from torchship.rl import GaussianExploration
 from trainers import cli
 from trainers.config import (
@@ -36,7 +36,7 @@ def mission(seed: int = 0, start=NEAR_OBSTACLE, time_limit: float = 3.0) -> ts.M
 
 
 def make_trainer(missions, lr=3e-3, **kwargs) -> QLearningTrainer:
-    mpc = ts.ScenarioTreeMPC.paper(missions[0], horizon=HORIZON, scp=SCPSettings(kkt_tol=1e-6, max_iter=50),
+    mpc = ts.ScenarioTreeMPC.paper(missions[0], horizon=HORIZON, sqp=SQPSettings(kkt_tol=1e-6, max_iter=50),
                                    theta_kwargs={"theta_h": 1.0})
     opt = torch.optim.SGD([mpc.theta.theta_h], lr=lr)
     ex = GaussianExploration(mpc.vessel.a_min, mpc.vessel.a_max, [0.1, 0.3, 0.3], seed=5)

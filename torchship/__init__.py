@@ -13,7 +13,7 @@ from torchship.mpc import (
     QuadraticTerminalCost,
     ScenarioTree,
     ScenarioTreeMPC,
-    SCPSettings,
+    SQPSettings,
     Solution,
     TerminalCost,
 )
@@ -21,7 +21,7 @@ from torchship.vessel import CyberShip2, CyberShip2Params
 
 __all__ = [
     "Branch", "CurrentField", "CyberShip2", "CyberShip2Params", "Ellipse", "GaussMarkovWind", "MPCParameters",
-    "MPCSolveError", "MPCSolveWarning", "Mission", "NeuralTerminalCost", "QuadraticTerminalCost", "SCPSettings",
+    "MPCSolveError", "MPCSolveWarning", "Mission", "NeuralTerminalCost", "QuadraticTerminalCost", "SQPSettings",
     "ScenarioTree", "ScenarioTreeMPC", "ShipEnv", "Solution", "StageCost", "TerminalCost", "stage_cost",
 ]
 __version__ = "0.1.0"

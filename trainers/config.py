@@ -67,7 +67,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 from pydantic_core import PydanticCustomError
 
 from torchship.environment import Mission
-from torchship.mpc import MPCParameters, ScenarioTreeMPC, SCPSettings
+from torchship.mpc import MPCParameters, ScenarioTreeMPC, SQPSettings
 from torchship.rl import GaussianExploration, NoExploration, OrnsteinUhlenbeckExploration
 from trainers.trainer import QLearningTrainer
 
@@ -449,8 +449,8 @@ def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
     theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th.items() if k not in plain}
     theta_kwargs["terminal_smoothing"] = th["terminal_smoothing"]
     theta_kwargs["learn"] = tuple(th["learn"])
-    scp = SCPSettings(kkt_tol=m["kkt_tol"], max_iter=m["max_iter"], stall_iter=m["stall_iter"])
-    return ScenarioTreeMPC.paper(mission, horizon=m["horizon"], solver=m["solver"], qp_tol=m["qp_tol"], scp=scp,
+    sqp = SQPSettings(kkt_tol=m["kkt_tol"], max_iter=m["max_iter"], stall_iter=m["stall_iter"])
+    return ScenarioTreeMPC.paper(mission, horizon=m["horizon"], solver=m["solver"], qp_tol=m["qp_tol"], sqp=sqp,
                                  restart_progress=m["restart_progress"], theta_kwargs=theta_kwargs,
                                  fallback=None if m["fallback"] == "none" else m["fallback"])
 

@@ -93,7 +93,7 @@ def clone_mpc(mpc: ScenarioTreeMPC, theta_state: Mapping[str, Tensor] | None = N
     if theta_state is not None:
         theta.load_state_dict(theta_state)
     return ScenarioTreeMPC(mpc.vessel, mpc.tree, mpc.obstacles, mpc.x_ref, dt=mpc.dt, theta=theta,
-                           solver=mpc.solver, qp_tol=mpc.qp_tol, scp=mpc.settings, raise_on_failure=mpc.raise_on_failure,
+                           solver=mpc.solver, qp_tol=mpc.qp_tol, sqp=mpc.settings, raise_on_failure=mpc.raise_on_failure,
                            num_threads=mpc.num_threads, restart_progress=mpc.restart_progress, fallback=mpc.fallback)
 
 

@@ -13,7 +13,7 @@ so :math:`h \le 0` is safe.  The gradient is :math:`\partial h/\partial p = -2 (
 (r + r_o)^2` (elementwise).  :math:`h` is concave, so its linearisation at any
 :math:`\bar p` over-estimates it, :math:`h(p) \le h(\bar p) + \nabla h(\bar p)^\top (p - \bar p)`:
 the linearised constraint ``<= 0`` is an *inner* convex approximation of the safe set — a point
-feasible for it is feasible for eq. obs.  This is what the SCP in ``torchship.mpc`` relies on.
+feasible for it is feasible for eq. obs.  This is what the SQP in ``torchship.mpc`` relies on.
 
 :meth:`Ellipse.distance` is the true signed Euclidean clearance between the ship's circle and the
 physical ellipse (radii :math:`r`): the distance from :math:`p` to the ellipse boundary (negative

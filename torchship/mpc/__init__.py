@@ -1,13 +1,13 @@
-"""Differentiable scenario-tree robust MPC (paper eq. MPC): tree, theta, SCP over cvxpy."""
+"""Differentiable scenario-tree robust MPC (paper eq. MPC): tree, theta, SQP over cvxpy."""
 
 from torchship.mpc.controller import MPCSolveError, MPCSolveWarning, ScenarioTreeMPC, Solution
 from torchship.mpc.observer import CurrentObserver, PredictionErrorObserver
 from torchship.mpc.parameters import MPCParameters, NeuralTerminalCost, QuadraticTerminalCost, TerminalCost
-from torchship.mpc.scp import SCPSettings
+from torchship.mpc.sqp import SQPSettings
 from torchship.mpc.tree import Branch, ScenarioTree
 
 __all__ = [
     "Branch", "MPCParameters", "MPCSolveError", "MPCSolveWarning", "NeuralTerminalCost",
-    "CurrentObserver", "PredictionErrorObserver", "QuadraticTerminalCost", "SCPSettings", "ScenarioTree",
+    "CurrentObserver", "PredictionErrorObserver", "QuadraticTerminalCost", "SQPSettings", "ScenarioTree",
     "ScenarioTreeMPC", "Solution", "TerminalCost",
 ]

@@ -21,7 +21,7 @@ to the caller's psi.  Without it a learned heading weight made the ship unwind i
 
 Gradients:
 
-* ``Solution.value`` is the Lagrangian of eq. MPC evaluated in torch at the SCP's converged
+* ``Solution.value`` is the Lagrangian of eq. MPC evaluated in torch at the SQP's converged
   primal-dual point, with the point detached: its value is the optimal cost (complementarity)
   and its gradient is :math:`\nabla_\theta Q = \nabla_\theta \mathcal{L}_\theta(s, a, y^\star)`
   (the paper's sensitivity, envelope theorem) -- no backward solve, and it works for any
@@ -47,9 +47,9 @@ from torch import Tensor, nn
 from torchship.mpc.guess import heading_rollout
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
-from torchship.mpc.scp import Iterate, SCPProblem, SCPResult, SCPSettings, run_scp
+from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
 from torchship.mpc.sensitivity import attach_sensitivity
-from torchship.mpc.subproblem import SOLVERS, ConvexSubproblem, QPResult
+from torchship.mpc.subproblem import SOLVERS, QPSubproblem, QPResult
 from torchship.mpc.tree import Branch, ScenarioTree
 from torchship.vessel import CyberShip2
 
@@ -63,11 +63,11 @@ FALLBACKS = ("ipopt", None)
 
 
 class MPCSolveError(RuntimeError):
-    """Raised (with ``raise_on_failure=True``) when SCP does not converge."""
+    """Raised (with ``raise_on_failure=True``) when SQP does not converge."""
 
 
 class MPCSolveWarning(RuntimeWarning):
-    """Warned when SCP does not converge; the Solution's status says why."""
+    """Warned when SQP does not converge; the Solution's status says why."""
 
 
 @dataclass
@@ -81,7 +81,7 @@ class Solution:
     default ``kkt_tol = 1e-6``; the sensitivities of ``states``/``inputs``/``action`` are
     evaluated at the returned point and can be off by percent at 1e-6 (measured at one closed
     -loop state: 7 % at 1e-6, 1e-7 relative at 1e-10).  For policy gradients, tighten
-    ``SCPSettings(kkt_tol=1e-10)`` and ``qp_tol=1e-12``.
+    ``SQPSettings(kkt_tol=1e-10)`` and ``qp_tol=1e-12``.
     """
 
     value: Tensor
@@ -127,7 +127,7 @@ WarmStart = Union[Literal["auto"], None, Solution]
 
 
 class ScenarioTreeMPC(nn.Module):
-    """The differentiable scenario-tree robust MPC (paper eq. MPC), solved by SCP.
+    """The differentiable scenario-tree robust MPC (paper eq. MPC), solved by SQP.
 
     Args:
         vessel: the prediction model (:class:`~torchship.vessel.CyberShip2`).
@@ -143,7 +143,7 @@ class ScenarioTreeMPC(nn.Module):
             the SQP converges at 28 of 28 cold states with ``"riccati"`` against 13 with
             ``"piqp"`` (``scripts/hard_states.py``), and its QPs take a third of the time.
         qp_tol: QP solver tolerance.
-        scp: SCP options (:class:`~torchship.mpc.scp.SCPSettings`).
+        sqp: SQP options (:class:`~torchship.mpc.sqp.SQPSettings`).
         raise_on_failure: raise :class:`MPCSolveError` instead of warning.
         num_threads: torch intra-op threads during a solve (restored after); ``None`` leaves
             torch's setting alone.  The SQP works on tiny tensors (its hot loop on numpy), so
@@ -177,7 +177,7 @@ class ScenarioTreeMPC(nn.Module):
         theta: MPCParameters | None = None,
         solver: str | None = None,
         qp_tol: float = 1e-9,
-        scp: SCPSettings | None = None,
+        sqp: SQPSettings | None = None,
         raise_on_failure: bool = False,
         num_threads: int | None = 1,
         restart_progress: float | None = None,
@@ -216,12 +216,12 @@ class ScenarioTreeMPC(nn.Module):
             )
         self.theta = theta
         self.solver, self.qp_tol = solver, float(qp_tol)
-        self.settings = scp if scp is not None else SCPSettings()
+        self.settings = sqp if sqp is not None else SQPSettings()
         self.raise_on_failure = raise_on_failure
         #: the NLP's model and data, the one definition every solver of it is built from
         self.nlp = ScenarioTreeNLP.build(vessel, self.dt, tree, x_ref_t.numpy(), self.obstacles)
         self._node_index = torch.as_tensor(tree.node_index)  # [M, N] input node of (k, i)
-        self._subproblems: dict[bool, ConvexSubproblem] = {}
+        self._subproblems: dict[bool, QPSubproblem] = {}
         self._last: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ constructors
@@ -314,7 +314,7 @@ class ScenarioTreeMPC(nn.Module):
             raise ValueError(f"action must lie in [a_min, a_max] = [{lo.tolist()}, {hi.tolist()}], got {a.tolist()}")
         return torch.minimum(torch.maximum(a, lo), hi)
 
-    def _subproblem(self, fix: bool) -> ConvexSubproblem:
+    def _subproblem(self, fix: bool) -> QPSubproblem:
         if fix not in self._subproblems and self.solver == "riccati":
             from torchship.mpc.backends.riccati import RiccatiSubproblem  # numba: imported on use
 
@@ -323,7 +323,7 @@ class ScenarioTreeMPC(nn.Module):
                 fix_first_input=fix, dead_inputs=self.nlp.dead_inputs(), tol=self.qp_tol,
             )
         if fix not in self._subproblems:
-            self._subproblems[fix] = ConvexSubproblem(
+            self._subproblems[fix] = QPSubproblem(
                 self.tree, len(self.obstacles), self.vessel.a_min.numpy(), self.vessel.a_max.numpy(),
                 fix_first_input=fix, dead_inputs=self.nlp.dead_inputs(), solver=self.solver, tol=self.qp_tol,
             )
@@ -368,7 +368,7 @@ class ScenarioTreeMPC(nn.Module):
         t_start = time.perf_counter()
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
-        problem = SCPProblem(self.nlp, sub, theta, self.theta.terminal_cost, d)
+        problem = SQPProblem(self.nlp, sub, theta, self.theta.terminal_cost, d)
         turns = _whole_turns(float(s[2]) - float(self.x_ref[2]))
         if turns:  # solve in the frame where psi is nearest psi_ref (module docstring)
             s = s.clone()
@@ -386,13 +386,13 @@ class ScenarioTreeMPC(nn.Module):
         if turns:
             sol.states = sol.states + torch.tensor([0.0, 0.0, turns, 0.0, 0.0, 0.0], dtype=DTYPE)
         if res.status != "converged":
-            msg = f"MPC did not converge: status {res.status}, KKT residual {res.kkt_residual:.3g} after {res.iterations} SCP iterations"
+            msg = f"MPC did not converge: status {res.status}, KKT residual {res.kkt_residual:.3g} after {res.iterations} SQP iterations"
             if self.raise_on_failure:
                 raise MPCSolveError(msg)
             warnings.warn(msg, MPCSolveWarning, stacklevel=3)
         return sol
 
-    def _restart(self, problem: SCPProblem, s: np.ndarray, warm: SCPResult) -> SCPResult:
+    def _restart(self, problem: SQPProblem, s: np.ndarray, warm: SQPResult) -> SQPResult:
         """The cold solve if it converges lower than the stalled warm one, else the warm one;
         the timings count both (``restart_iterations``: the SQP iterations of the other)."""
         cold = self._solve_nlp(problem, self._cold_start(problem, s, None), s, None)
@@ -403,14 +403,14 @@ class ScenarioTreeMPC(nn.Module):
         kept.timings.update(restart=1.0, restart_taken=float(better), restart_iterations=float(other.iterations))
         return kept
 
-    def _solve_nlp(self, problem: SCPProblem, init: Iterate, s: np.ndarray, a: np.ndarray | None) -> SCPResult:
+    def _solve_nlp(self, problem: SQPProblem, init: Iterate, s: np.ndarray, a: np.ndarray | None) -> SQPResult:
         """The SQP from ``init``, and the fallback solver where it does not converge."""
-        res = run_scp(problem, init, s, a, self.settings)
+        res = run_sqp(problem, init, s, a, self.settings)
         if res.status != "converged" and self.fallback == "ipopt":
             res = self._ipopt_fallback(problem, s, a, res)
         return res
 
-    def _ipopt_fallback(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None, failed: SCPResult) -> SCPResult:
+    def _ipopt_fallback(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None, failed: SQPResult) -> SQPResult:
         """The NLP solved by IPOPT from the SQP's last iterate (then cold), its point verified
         by the SQP; ``failed`` (with the attempt's timings) when neither converges."""
         from torchship.mpc.ipopt import IpoptNLP, theta_vector
@@ -439,7 +439,7 @@ class ScenarioTreeMPC(nn.Module):
             parts = nlp.to_result(sol, problem.sub.dead)
             duals = QPResult(**parts, status=sol.status, iterations=sol.iterations, solve_time=sol.seconds)
             # the SQP's KKT test at IPOPT's point (a few Newton steps if it is short of it)
-            polished = run_scp(problem, Iterate(parts["X"], parts["U"], duals), s, a,
+            polished = run_sqp(problem, Iterate(parts["X"], parts["U"], duals), s, a,
                                dataclasses.replace(self.settings, max_iter=min(self.settings.max_iter, 10)))
             if polished.status == "converged":
                 result = dataclasses.replace(polished, solver="ipopt", iterations=failed.iterations + polished.iterations)
@@ -453,7 +453,7 @@ class ScenarioTreeMPC(nn.Module):
         result.timings = timings
         return result
 
-    def _stalled(self, problem: SCPProblem, s: np.ndarray, res) -> bool:
+    def _stalled(self, problem: SQPProblem, s: np.ndarray, res) -> bool:
         """A converged plan that leaves the nominal scenario about as far from X_ref as it is
         (see ``restart_progress``)."""
         if self.restart_progress is None or res.status != "converged":
@@ -463,7 +463,7 @@ class ScenarioTreeMPC(nn.Module):
         dN = float(np.linalg.norm(res.X[problem.sub.terminal[0], :2] - ref))
         return d0 > 2.0 * self.restart_progress and d0 - dN < self.restart_progress
 
-    def _initial_guess(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None, warm_start: WarmStart) -> Iterate:
+    def _initial_guess(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None, warm_start: WarmStart) -> Iterate:
         sub = problem.sub
         last = None
         if isinstance(warm_start, Solution):
@@ -489,7 +489,7 @@ class ScenarioTreeMPC(nn.Module):
             U[0] = a
         return Iterate(X, U, duals)
 
-    def _shift(self, problem: SCPProblem, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _shift(self, problem: SQPProblem, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shift a solution one stage ahead; the last stage is extrapolated with the model."""
         M, N = self.tree.num_scenarios, self.tree.horizon
         Xs = X.reshape(M, N + 1, 6)
@@ -541,14 +541,14 @@ class ScenarioTreeMPC(nn.Module):
             z_hi=shift_nodes(d.z_hi),
         )
 
-    def _cold_start(self, problem: SCPProblem, s: np.ndarray, a: np.ndarray | None) -> Iterate:
+    def _cold_start(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None) -> Iterate:
         """The heading controller's rollout on every scenario's model (:mod:`torchship.mpc.guess`)."""
         nlp = self.nlp
         Xs, U_sc = heading_rollout(problem.step, s, self.tree.horizon, nlp.masks, nlp.a_min, nlp.a_max,
                                    nlp.x_ref[:2], nlp.centres, nlp.radii, problem.theta_h_row[0], a)
         return Iterate(Xs.reshape(-1, 6), _nodes_from_inputs(self.tree, U_sc), None)
 
-    def _make_solution(self, problem: SCPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:
+    def _make_solution(self, problem: SQPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:
         M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
         d = res.duals
         duals = {
@@ -602,7 +602,7 @@ class ScenarioTreeMPC(nn.Module):
             phi = phi + (th.omega * Ss[:, :N]).sum() + (th.omega_f * Ss[:, N]).sum()
         return phi
 
-    def _lagrangian(self, problem: SCPProblem, X: Tensor, U: Tensor, S: Tensor, mu: Tensor) -> Tensor:
+    def _lagrangian(self, problem: SQPProblem, X: Tensor, U: Tensor, S: Tensor, mu: Tensor) -> Tensor:
         """The Lagrangian of eq. MPC at a detached primal-dual point, as a function of theta.
 
         Only theta-dependent terms matter for the gradient: Phi and the tightened obstacle

@@ -7,7 +7,7 @@ nominal scenario's position :math:`p`: the bearing of the target, or -- when the
 crosses a tightened obstacle -- the tangent to that obstacle on the side of the target
 (:func:`heading_reference`).  A guess straight through an obstacle puts the first SQP iterates
 deep in the slacks (multipliers ~1e4, a strongly nonconvex QP); one around it starts near a
-local optimum.  The SQP (:mod:`torchship.mpc.scp`) and its IPOPT fallback
+local optimum.  The SQP (:mod:`torchship.mpc.sqp`) and its IPOPT fallback
 (:mod:`torchship.mpc.ipopt`) start from the same guess.
 """
 

@@ -13,7 +13,7 @@ k at stage i (eq. non-ant), h_j the elliptic obstacles (eq. obs) and Phi the cos
 
 :class:`ScenarioTreeNLP` holds what does not change from solve to solve -- the model, the
 tree, the obstacles, the reference and the bounds -- as data.  Every solver of the NLP is built
-from it: the SQP's numpy problem (:class:`torchship.mpc.scp.SCPProblem`), the IPOPT fallback and
+from it: the SQP's numpy problem (:class:`torchship.mpc.sqp.SQPProblem`), the IPOPT fallback and
 peer (:class:`torchship.mpc.ipopt.IpoptNLP`) and the cold start (:mod:`torchship.mpc.guess`);
 theta, the terminal cost and the disturbance d are passed per solve.
 """

@@ -11,7 +11,7 @@ r"""The learnable parameters theta of the scenario-tree MPC (paper eq. MPC and S
                + c_k \left(\sqrt{\|p - p_{ref}\|^2 + \epsilon^2} - \epsilon\right).
 
 The paper writes the costs as "weighted vector norms"; we take the squared weighted norm, which
-keeps every SCP subproblem a QP; the terminal cost may add the norm itself on the position
+keeps every SQP subproblem a QP; the terminal cost may add the norm itself on the position
 error (smoothed; ``terminal_distance_weights`` c_k, default 0), the shape of a time-to-go
 (see :class:`QuadraticTerminalCost`).  The SQP models it by its gradient and Hessian, which
 is PSD: each subproblem stays a convex QP.  Positivity is kept by a *projection* (:meth:`project_`) that
@@ -40,7 +40,7 @@ class TerminalCost(nn.Module):
     """V^f(x): maps terminal states x [M, 6] (one per scenario) to costs [M].
 
     Subclasses may override :meth:`quadratic_model`; the default takes the exact gradient and
-    Hessian with torch.func (the SCP clips the Hessian to PSD).
+    Hessian with torch.func (the SQP clips the Hessian to PSD).
     """
 
     def quadratic_model(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:

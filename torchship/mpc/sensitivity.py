@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 if TYPE_CHECKING:  # pragma: no cover
-    from torchship.mpc.scp import SCPProblem, SCPResult
+    from torchship.mpc.sqp import SQPProblem, SQPResult
 
 __all__ = ["attach_sensitivity"]
 
@@ -45,7 +45,7 @@ ACTIVE_RESIDUAL = 1e-7
 class _KKTSystem:
     """The KKT matrix of the converged NLP and what backward needs; factorised on demand."""
 
-    def __init__(self, mpc: Any, problem: SCPProblem, res: SCPResult, fixed_action: bool) -> None:
+    def __init__(self, mpc: Any, problem: SQPProblem, res: SQPResult, fixed_action: bool) -> None:
         self.mpc, self.problem = mpc, problem
         self.X, self.U, self.S = res.X, res.U, res.S  # numpy, the converged point
         self.duals, self.fixed = res.duals, fixed_action
@@ -196,7 +196,7 @@ class _Sensitivity(torch.autograd.Function):
         return (None, *grads)
 
 
-def attach_sensitivity(mpc: Any, problem: SCPProblem, res: SCPResult, fixed_action: bool) -> tuple[Tensor, Tensor]:
+def attach_sensitivity(mpc: Any, problem: SQPProblem, res: SQPResult, fixed_action: bool) -> tuple[Tensor, Tensor]:
     """X* [M*(N+1), 6] and input nodes U* with autograd to the learnable theta (lazy KKT)."""
     params = [p for p in mpc.parameters() if p.requires_grad]
     system = _KKTSystem(mpc, problem, res, fixed_action)

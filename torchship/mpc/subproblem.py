@@ -1,6 +1,6 @@
-r"""The convex SCP subproblem of the scenario-tree MPC, written once in cvxpy (paper eq. MPC).
+r"""The QP subproblem of the scenario-tree MPC, written once in cvxpy (paper eq. MPC).
 
-Around a guess (x̄, ū) the SCP replaces eq. con-e by its linearisation and eq. con-si1i /
+Around a guess (x̄, ū) the SQP replaces eq. con-e by its linearisation and eq. con-si1i /
 con-si2i by the linearisation of the concave h (an inner approximation), giving the QP
 
 .. math::
@@ -20,7 +20,7 @@ cvxpy problem is the one definition of the QP.  Its canonical data are affine in
     \mathrm{vec}(P, q, A, b, G, h) = T\, [\,v;\ \mathrm{vec}\,H;\ \mathrm{vec}\,D;\ 1\,],
 
 with v the parameter values, H the curvature blocks and D the position diagonal (which cvxpy
-cannot express in DPP form, see :meth:`ConvexSubproblem._build_hessian_pattern`).  At
+cannot express in DPP form, see :meth:`QPSubproblem._build_hessian_pattern`).  At
 construction :class:`CanonicalData` reads T off cvxpy's own maps (``reduced_mat`` of A and P,
 ``q``, the slicing of ``apply_parameters``), composed once with the permutation from the
 parameters' C-order values to cvxpy's Fortran-order parameter vector and the scatter of H and D
@@ -51,14 +51,14 @@ from numba import njit
 from torchship.mpc.backends import BACKENDS, make_backend
 from torchship.mpc.tree import ScenarioTree
 
-__all__ = ["CanonicalData", "ConvexSubproblem", "QPResult", "SOLVERS"]
+__all__ = ["CanonicalData", "QPSubproblem", "QPResult", "SOLVERS"]
 
 SOLVERS = tuple(BACKENDS)  # ("piqp", "clarabel")
 
 
 @dataclass
 class QPResult:
-    """Primal-dual solution of one subproblem (numpy, layouts as in :class:`ConvexSubproblem`)."""
+    """Primal-dual solution of one subproblem (numpy, layouts as in :class:`QPSubproblem`)."""
 
     X: np.ndarray  # [M*(N+1), 6]
     U: np.ndarray  # [num_nodes, 3]
@@ -76,7 +76,7 @@ class QPResult:
     info: dict = field(default_factory=dict)
 
 
-class ConvexSubproblem:
+class QPSubproblem:
     """One compiled QP structure: a tree, N_o obstacles, input bounds, with/without u_0 = a.
 
     Args:
@@ -411,7 +411,7 @@ class CanonicalData:
     vector [v; vec H; vec D; 1] (C order) and one compiled product T @ source.
     """
 
-    def __init__(self, sub: ConvexSubproblem) -> None:
+    def __init__(self, sub: QPSubproblem) -> None:
         prog = sub._prog
         self.n_var, self.n_eq, self.n_ineq = sub.n_var, sub.n_eq, sub.n_ineq
         self.x_lb, self.x_ub = np.asarray(sub._lb, dtype=float), np.asarray(sub._ub, dtype=float)

@@ -22,7 +22,7 @@ with :math:`\nu_r = \nu - \nu_c`, :math:`\nu_c = J(\psi)^\top v_c(p)` and
 The time derivative of the current in the body frame matters: the heading turns a uniform
 current, and a spatially varying current changes along the path.
 
-The MPC linearises :func:`CyberShip2.step` at 60 points per SCP iteration, so
+The MPC linearises :func:`CyberShip2.step` at 60 points per SQP iteration, so
 :meth:`CyberShip2.step_jacobian` chains an analytic Jacobian of the continuous dynamics through
 RK4 (exact to rounding; ~4x faster than ``vmap(jacrev(step))`` at batch 60, scripts/bench_sim.py).  With a current it falls back
 to ``torch.func`` (still exact), since only the plant, never the MPC model, sees the current.
@@ -321,7 +321,7 @@ class CyberShip2:
         """sum_r weights_r * d2 f_r / d(s, a)^2  [..., 9, 9] without current, analytic
         (``compact``: only its non-zero (psi, u, v, r) block [..., 4, 4]).
 
-        Thrust enters f linearly, so only the (psi, u, v, r) block is non-zero.  The SCP uses
+        Thrust enters f linearly, so only the (psi, u, v, r) block is non-zero.  The SQP uses
         dt times this as the curvature of the RK4 step in its Lagrangian Hessian.  Second
         derivatives of |z| at 0 (Dirac terms) are dropped.
         """

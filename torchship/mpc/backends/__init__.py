@@ -1,4 +1,4 @@
-r"""QP backends of :class:`~torchship.mpc.subproblem.ConvexSubproblem`: one interface, one file
+r"""QP backends of :class:`~torchship.mpc.subproblem.QPSubproblem`: one interface, one file
 per solver.
 
 A backend solves the subproblem of one compiled structure,
@@ -7,7 +7,7 @@ A backend solves the subproblem of one compiled structure,
 
     backend.solve(values, hessian, pos_diag, tol) -> QPResult
 
-with the arguments of :meth:`ConvexSubproblem.solve` (the structured linearisation: A, B, c, W,
+with the arguments of :meth:`QPSubproblem.solve` (the structured linearisation: A, B, c, W,
 qx, Wu, qu, Lt, x0, G, g, omega[, a], the curvature blocks [M*N, 9, 9] and the position
 diagonal [M*(N+1), 2]) and returns the primal-dual point in the subproblem's layout and sign
 convention.  ``reset()`` drops any state kept between solves (a solver's workspace).
@@ -23,7 +23,7 @@ in cvxpy's variable and constraint order from the subproblem's direct data map
 (:class:`~torchship.mpc.subproblem.CanonicalData`), which writes it into fixed arrays (P upper
 triangular CSC with the union pattern of cvxpy's P and the curvature blocks).  The structure-
 exploiting interior point (:mod:`torchship.mpc.backends.riccati`) takes ``values``/``hessian``/
-``pos_diag`` as they come, as a :class:`ConvexSubproblem` of its own (``solver="riccati"``).
+``pos_diag`` as they come, as a :class:`QPSubproblem` of its own (``solver="riccati"``).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ BACKENDS = {
 
 
 def make_backend(name: str, sub, max_iter: int) -> QPBackend:
-    """The backend ``name`` for the subproblem ``sub`` (a :class:`ConvexSubproblem`)."""
+    """The backend ``name`` for the subproblem ``sub`` (a :class:`QPSubproblem`)."""
     import importlib
 
     if name not in BACKENDS:

@@ -23,7 +23,7 @@ class CanonicalSolution(NamedTuple):
 
 
 class QPBackend(abc.ABC):
-    """Solves the QP of one :class:`~torchship.mpc.subproblem.ConvexSubproblem`.
+    """Solves the QP of one :class:`~torchship.mpc.subproblem.QPSubproblem`.
 
     Args:
         sub: the subproblem (its layout, bounds and, for canonical backends, its data map).

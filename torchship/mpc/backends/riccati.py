@@ -1,7 +1,7 @@
 r"""A structure-exploiting primal-dual interior point for the SQP's QP: a Riccati recursion over
 the scenario tree's stages, compiled with numba, with an inertia test and regularisation.
 
-The QP is the one :class:`~torchship.mpc.subproblem.ConvexSubproblem` defines (same parameter
+The QP is the one :class:`~torchship.mpc.subproblem.QPSubproblem` defines (same parameter
 values, same layouts, same sign convention of the multipliers):
 
 .. math::
@@ -92,7 +92,7 @@ import time
 import numpy as np
 from numba import njit
 
-from torchship.mpc.subproblem import ConvexSubproblem, QPResult
+from torchship.mpc.subproblem import QPSubproblem, QPResult
 from torchship.mpc.tree import ScenarioTree
 
 __all__ = ["RiccatiSubproblem", "STATUS"]
@@ -996,15 +996,15 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
 
 
 # ---------------------------------------------------------------------------- the class
-class RiccatiSubproblem(ConvexSubproblem):
-    """:class:`ConvexSubproblem`'s QP solved by the Riccati interior point of this module.
+class RiccatiSubproblem(QPSubproblem):
+    """:class:`QPSubproblem`'s QP solved by the Riccati interior point of this module.
 
     Same constructor arguments (without ``solver``), layouts, ``solve``/``reset`` and result
     convention.  The base class's cvxpy structure is still built: it defines the layout, serves
     the PIQP fallback and keeps the canonical data for checks; a solve that succeeds here
     never touches it.
 
-    Args (beyond :class:`ConvexSubproblem`'s):
+    Args (beyond :class:`QPSubproblem`'s):
         convexify: correct wrong inertia too (IPOPT's rule, delta I until every H_uu is
             positive definite) and report a converged point whose reduced Hessian is not
             positive definite as ``"saddle"``.  Off (the default), negative curvature is kept
@@ -1081,7 +1081,7 @@ class RiccatiSubproblem(ConvexSubproblem):
         tol: float | None = None,
         guess: tuple | None = None,
     ) -> QPResult:
-        """Solve the QP with parameter ``values`` (see :meth:`ConvexSubproblem.solve`).
+        """Solve the QP with parameter ``values`` (see :meth:`QPSubproblem.solve`).
 
         ``guess`` (X [M*(N+1), 6], U [num_nodes, 3], duals: QPResult or None): a starting
         point, the SQP's linearisation point and multipliers; slacks and multipliers are pushed

@@ -1,4 +1,4 @@
-r"""Sequential convex programming for the scenario-tree NLP (paper eq. MPC).
+r"""Sequential quadratic programming for the scenario-tree NLP (paper eq. MPC).
 
 Each iteration, at the guess z̄ = (x̄, ū) of every scenario's trajectory:
 
@@ -9,7 +9,7 @@ Each iteration, at the guess z̄ = (x̄, ū) of every scenario's trajectory:
    model a non-quadratic terminal cost by its gradient and PSD-clipped Hessian;
 2. check the NLP's KKT conditions at z̄ with the current multipliers (stationarity of the
    Lagrangian of eq. MPC, primal feasibility, complementarity); stop when below tolerance;
-3. solve the QP (:class:`~torchship.mpc.subproblem.ConvexSubproblem`) with a proximal
+3. solve the QP (:class:`~torchship.mpc.subproblem.QPSubproblem`) with a proximal
    term rho |z - z̄|^2 (vanishes at a fixed point, so it does not move the optimum); the QP's
    Hessian is the exact Hessian of the Lagrangian (SQP; the dynamics' curvature from
    :meth:`~torchship.vessel.CyberShip2.step_hessian` with the current multipliers);
@@ -17,13 +17,13 @@ Each iteration, at the guess z̄ = (x̄, ū) of every scenario's trajectory:
    :math:`\phi = \Phi + \lambda^\top c + \tfrac{\mu}{2}\|c\|^2`, :math:`c = x_{+} - f(x, u)`
    (slacks eliminated at their optimal value): a step that increases it is rejected and rho
    grows, and the iteration retries with the curvature's negative part removed (a convex QP;
-   see :func:`run_scp`).  The trial point's linearisation (with the QP's multipliers)
+   see :func:`run_sqp`).  The trial point's linearisation (with the QP's multipliers)
    gives the merit's f(x, u) and, once accepted, is the next iteration's model: one RK4
    derivative pass per iteration;
 5. stop as ``"stalled"`` when the residual has not fallen tenfold in ``stall_iter``
    iterations (the MPC's fallback solver takes over, :mod:`torchship.mpc.ipopt`).
 
-Everything here is numpy float64 on the SCP's row layout: the iteration works on ~60-row
+Everything here is numpy float64 on the SQP's row layout: the iteration works on ~60-row
 arrays, where torch's per-operation overhead was most of an iteration's glue (measured:
 2.9 -> ~1 ms per iteration).  Torch and autograd enter only after convergence
 (:mod:`torchship.mpc.controller`, :mod:`torchship.mpc.sensitivity`).
@@ -44,20 +44,20 @@ from numba import njit
 
 from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal_model_np, quadratic_terminal_np
 from torchship.mpc.nlp import ScenarioTreeNLP
-from torchship.mpc.subproblem import ConvexSubproblem, QPResult
+from torchship.mpc.subproblem import QPSubproblem, QPResult
 
-__all__ = ["SCPResult", "SCPSettings", "Iterate", "run_scp"]
+__all__ = ["SQPResult", "SQPSettings", "Iterate", "run_sqp"]
 
 DTYPE = torch.float64
 Array = np.ndarray
 
 
 @dataclass(frozen=True)
-class SCPSettings:
-    """Options of the SCP loop.
+class SQPSettings:
+    """Options of the SQP loop.
 
     Args:
-        max_iter: SCP iteration limit (status ``"max_iter"`` when reached).
+        max_iter: SQP iteration limit (status ``"max_iter"`` when reached).
         kkt_tol: tolerance on the NLP's scaled KKT residual.
         prox: smallest proximal weight rho (the trust region's; no effect on the optimum).
         ls_max: QP re-solves with a larger rho per iteration before giving up.
@@ -99,7 +99,7 @@ class SCPSettings:
 
 @dataclass
 class Iterate:
-    """Primal-dual SCP iterate, in the subproblem's row layout (numpy float64)."""
+    """Primal-dual SQP iterate, in the subproblem's row layout (numpy float64)."""
 
     X: Array  # [M*(N+1), 6]
     U: Array  # [num_nodes, 3]
@@ -107,7 +107,7 @@ class Iterate:
 
 
 @dataclass
-class SCPResult:
+class SQPResult:
     X: Array
     U: Array
     S: Array
@@ -231,7 +231,7 @@ def _pos_max(v: Array) -> float:
     return m
 
 
-class SCPProblem:
+class SQPProblem:
     """One solve's NLP as the SQP needs it, numpy arrays in the QP's row layout: the model,
     obstacles and bounds of ``nlp``, the costs of ``theta`` and ``terminal_cost``, the
     disturbance d.
@@ -245,7 +245,7 @@ class SCPProblem:
     """
 
     def __init__(
-        self, nlp: ScenarioTreeNLP, sub: ConvexSubproblem, theta: dict[str, torch.Tensor],
+        self, nlp: ScenarioTreeNLP, sub: QPSubproblem, theta: dict[str, torch.Tensor],
         terminal_cost: torch.nn.Module, disturbance: Array | None = None,
     ) -> None:
         self.nlp, self.sub, self.terminal_cost = nlp, sub, terminal_cost
@@ -471,14 +471,14 @@ def _max_norm(equal: list[Array], at_most_zero: list[Array]) -> float:
     return max([_abs_max(np.ravel(t)) for t in equal] + [_pos_max(np.ravel(t)) for t in at_most_zero])
 
 
-def run_scp(
-    problem: SCPProblem,
+def run_sqp(
+    problem: SQPProblem,
     init: Iterate,
     x0: Array,
     a: Array | None,
-    settings: SCPSettings,
-) -> SCPResult:
-    """Run SCP from ``init`` until the NLP's KKT residual is below ``settings.kkt_tol``.
+    settings: SQPSettings,
+) -> SQPResult:
+    """Run SQP from ``init`` until the NLP's KKT residual is below ``settings.kkt_tol``.
 
     Globalisation is a proximal trust region (Levenberg-Marquardt): a QP step is accepted when
     the augmented-Lagrangian merit falls by at least 1e-4 of the model's predicted decrease
@@ -579,7 +579,7 @@ def run_scp(
     if duals is None:  # the QP failed on the first iteration: no multipliers at all
         duals = qp
     timings["qp_solves"] = qp_solves
-    return SCPResult(X, U, S, duals, status, it, residual, timings)
+    return SQPResult(X, U, S, duals, status, it, residual, timings)
 
 
 def _convexified(lin: _Linearisation) -> tuple[Array | None, Array | None]:
@@ -593,7 +593,7 @@ def _convexified(lin: _Linearisation) -> tuple[Array | None, Array | None]:
     return lin.H_convex, pos
 
 
-def _clean(problem: SCPProblem, qp: QPResult, x0: Array, a: Array | None) -> tuple[Array, Array]:
+def _clean(problem: SQPProblem, qp: QPResult, x0: Array, a: Array | None) -> tuple[Array, Array]:
     """The QP's primal point with what is exactly known held exactly, not to the interior-point
     solver's tolerance (a slack of 1e-11 against its multiplier omega = 1e3 alone is a 1e-8
     residual): x_{k,0} = s, u_0 = a, the bounds (the slacks follow from X at their optimum)."""
@@ -606,7 +606,7 @@ def _clean(problem: SCPProblem, qp: QPResult, x0: Array, a: Array | None) -> tup
 
 
 def _step_quality(
-    problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, x0: Array, a: Array | None, exact: bool,
+    problem: SQPProblem, X, U, lin: _Linearisation, qp: QPResult, x0: Array, a: Array | None, exact: bool,
     relax: float = 0.0, hess: Array | None = None, pos_diag: Array | None = None,
 ) -> tuple[float, tuple[Array, Array, _Linearisation] | None]:
     """Ratio of the actual to the predicted decrease of the merit function for a QP step, and
@@ -620,7 +620,7 @@ def _step_quality(
         return _ratio(problem, X, U, lin, qp, Xq, Uq, lin_q, relax, hess, pos_diag)
 
 
-def _ratio(problem: SCPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq, lin_q: _Linearisation,
+def _ratio(problem: SQPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq, lin_q: _Linearisation,
            relax: float, hess: Array | None = None, pos_diag: Array | None = None):
     """Actual over predicted merit decrease of the trial point (Xq, Uq), see _step_quality.
     The model is the one the QP minimised (curvature ``hess``, ``pos_diag``); it counts the
