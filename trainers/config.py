@@ -40,8 +40,9 @@ is what it is (measured on the paper's missions; the scripts named reproduce it)
 - ``mpc.kkt_tol = 1e-5``, ``max_iter = 50``: failed solves stalled at 1e-6..1e-5.
 - ``mpc.solver = riccati``: the structured interior point converges the SQP at hard states
   where PIQP's far KKT points of the nonconvex QPs made it crawl (``scripts/hard_states.py``),
-  at a third of PIQP's time per QP; ``mpc.stall_iter = 15``, ``mpc.fallback = ipopt``: an SQP
-  whose residual has not fallen tenfold in 15 iterations hands the NLP to IPOPT.
+  at a third of PIQP's time per QP; ``mpc.stall_iter = 30``, ``mpc.fallback = ipopt``: an SQP
+  whose residual has not fallen tenfold in 30 iterations hands the NLP to IPOPT (at 15 it
+  handed over 49 of 376 hard-state solves, 45 of which the SQP finishes; at 30, 17).
 - ``mpc.restart_progress = 1`` m: a warm V solve whose plan gains < 1 m in the horizon is
   also solved cold (a ship sat 174 steps with its mains off on a stalled warm start).
 - ``evaluation.missions = 8``: single missions change by +-50 % between nearby thetas; with 4
@@ -203,7 +204,7 @@ class MPCConfig(_Section):
     qp_tol: Real(gt=0.0, le=1e-3) = 1e-9
     kkt_tol: Real(gt=0.0, le=0.1) = 1e-5
     max_iter: Integer(1) = 50
-    stall_iter: Integer(1) = 15
+    stall_iter: Integer(1) = 30
     fallback: Choice("ipopt", "none") = "ipopt"
     restart_progress: OptionalReal(0.0, unit="(metres)") = 1.0
 

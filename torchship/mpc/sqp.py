@@ -82,7 +82,7 @@ class SQPSettings:
     hessian: str = "exact"
     inexact_qp: bool = True
     min_iter: int = 0
-    stall_iter: int | None = 15
+    stall_iter: int | None = 30
 
     def __post_init__(self) -> None:
         if self.stall_iter is not None and (isinstance(self.stall_iter, bool) or self.stall_iter < 1):
