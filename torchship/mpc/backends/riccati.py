@@ -678,6 +678,19 @@ def _step_to_boundary(v, dv, mask, alpha):
 
 
 @njit(cache=True)
+def _step_all(alpha, ta, dta, tb, dtb, th, dth, tl, dtl, ya, dya, yb, dyb, yh, dyh, yl, dyl, ones, hmask, lmask):
+    """The largest step <= alpha keeping every slack (t) and multiplier (y) nonnegative."""
+    alpha = _step_to_boundary(ta, dta, ones, alpha)
+    alpha = _step_to_boundary(tb, dtb, ones, alpha)
+    alpha = _step_to_boundary(th, dth, hmask, alpha)
+    alpha = _step_to_boundary(tl, dtl, lmask, alpha)
+    alpha = _step_to_boundary(ya, dya, ones, alpha)
+    alpha = _step_to_boundary(yb, dyb, ones, alpha)
+    alpha = _step_to_boundary(yh, dyh, hmask, alpha)
+    return _step_to_boundary(yl, dyl, lmask, alpha)
+
+
+@njit(cache=True)
 def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed, ufix, tol, max_iter,
          X, U, S, lam, ya, yb, yh, yl, ta, tb, th, tl, warm, push, convexify, prox, trace, nu, eta):
     """Mehrotra predictor-corrector; X..tl are in/out (the start when ``warm``).
@@ -847,15 +860,8 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
                         rch[n, a] = th[n, a] * yh[n, a] if hmask[n, a] else 0.0
                         rcl[n, a] = tl[n, a] * yl[n, a] if lmask[n, a] else 0.0
             else:
-                alpha = 1.0
-                alpha = _step_to_boundary(ta, dta, ones, alpha)
-                alpha = _step_to_boundary(tb, dtb, ones, alpha)
-                alpha = _step_to_boundary(th, dth, hmask, alpha)
-                alpha = _step_to_boundary(tl, dtl, lmask, alpha)
-                alpha = _step_to_boundary(ya, dya, ones, alpha)
-                alpha = _step_to_boundary(yb, dyb, ones, alpha)
-                alpha = _step_to_boundary(yh, dyh, hmask, alpha)
-                alpha = _step_to_boundary(yl, dyl, lmask, alpha)
+                alpha = _step_all(1.0, ta, dta, tb, dtb, th, dth, tl, dtl, ya, dya, yb, dyb, yh, dyh, yl, dyl,
+                                  ones, hmask, lmask)
                 mu_aff = 0.0
                 for r in range(nx):
                     for j in range(No):
@@ -948,15 +954,8 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
             trace[it, 5] = delta
             continue
         tau = 1.0 - min(1.0 - _TAU, max(mu, 1e-12))
-        alpha = 1.0 / tau
-        alpha = _step_to_boundary(ta, dta, ones, alpha)
-        alpha = _step_to_boundary(tb, dtb, ones, alpha)
-        alpha = _step_to_boundary(th, dth, hmask, alpha)
-        alpha = _step_to_boundary(tl, dtl, lmask, alpha)
-        alpha = _step_to_boundary(ya, dya, ones, alpha)
-        alpha = _step_to_boundary(yb, dyb, ones, alpha)
-        alpha = _step_to_boundary(yh, dyh, hmask, alpha)
-        alpha = _step_to_boundary(yl, dyl, lmask, alpha)
+        alpha = _step_all(1.0 / tau, ta, dta, tb, dtb, th, dth, tl, dtl, ya, dya, yb, dyb, yh, dyh, yl, dyl,
+                          ones, hmask, lmask)
         # fraction to the boundary 1 - min(0.005, mu): near-full steps in the superlinear tail
         alpha = min(1.0, tau * alpha)
         trace[it, 4] = alpha
