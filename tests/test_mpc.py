@@ -39,9 +39,15 @@ def mpc():
     return make_mpc()
 
 
-@pytest.fixture(scope="module", params=["quadratic V^f", "distance V^f"])
+@pytest.fixture(scope="module", params=["quadratic V^f", "distance V^f", "quadratic V^f, PIQP"])
 def any_mpc(request, mpc):
-    return mpc if request.param == "quadratic V^f" else make_mpc(theta_kwargs=DISTANCE)
+    """The default MPC (the Riccati QP solver), the experiment's terminal cost, and the sparse
+    QP path (PIQP through the cvxpy-compiled data, the solver of trees with N_r >= 2)."""
+    if request.param == "quadratic V^f":
+        return mpc
+    if request.param == "distance V^f":
+        return make_mpc(theta_kwargs=DISTANCE)
+    return make_mpc(solver="piqp")
 
 
 def test_solution_satisfies_the_nlp(mpc):
@@ -269,30 +275,33 @@ def test_solution_sensitivities_match_finite_differences(any_mpc, state, rel_ste
     assert sol.status == "converged" and sol.action.requires_grad
     # a perturbation of 1e-3 of a 1e-4 weight moves the KKT residual less than the tolerance:
     # polish every perturbed solve with two SQP steps from the nominal optimum
-    mpc.settings = SQPSettings(kkt_tol=1e-10, max_iter=200, min_iter=2)
-    params = _flat_params(mpc)
-    grads = torch.autograd.grad(loss(sol), params, allow_unused=True)
-    checked = 0
-    for p, g in zip(params, grads):
-        g = torch.zeros_like(p) if g is None else g
-        for idx in range(0, p.numel(), 1 if p.numel() <= 6 else 5):
-            base = p.detach().reshape(-1)[idx].item()
-            if base <= 0:  # zero weights sit on the boundary of theta's feasible set
-                continue
-            # relative (weights span 1e-4 .. 1e3).  The step is a trade: the perturbed solves'
-            # KKT floor (~3e-11) puts ~2e-6 of noise into a 0.1 % difference (measured at the
-            # obstacle state, theta_h: 1.79085650 / 1.79085610 / 1.79085773 at 0.1 / 0.03 /
-            # 0.01 % against 1.79085841 analytic; 1.79085835 at 1 %), while at FAST an input
-            # bound changes its activity within 1 % (a kink): 1 % there, 0.1 % at FAST
-            h = rel_step * base
-            d_loss = central_difference(_converged_value(lambda: mpc.value(state), of=loss), p, idx, h)
-            # compare d loss / d log(theta_i) = theta_i d loss / d theta_i: the unit in which
-            # a 1e-4 weight and a 1e3 slack weight are alike (and FD noise is 1e-11 / 1e-3)
-            fd = base * d_loss
-            an = base * float(g.reshape(-1)[idx])
-            assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
-            checked += 1
-    mpc.settings = SQPSettings(kkt_tol=1e-10, max_iter=200)
+    nominal = mpc.settings
+    try:
+        mpc.settings = dataclasses.replace(nominal, min_iter=2)
+        params = _flat_params(mpc)
+        grads = torch.autograd.grad(loss(sol), params, allow_unused=True)
+        checked = 0
+        for p, g in zip(params, grads):
+            g = torch.zeros_like(p) if g is None else g
+            for idx in range(0, p.numel(), 1 if p.numel() <= 6 else 5):
+                base = p.detach().reshape(-1)[idx].item()
+                if base <= 0:  # zero weights sit on the boundary of theta's feasible set
+                    continue
+                # relative (weights span 1e-4 .. 1e3).  The step is a trade: the perturbed solves'
+                # KKT floor (~3e-11) puts ~2e-6 of noise into a 0.1 % difference (measured at the
+                # obstacle state, theta_h: 1.79085650 / 1.79085610 / 1.79085773 at 0.1 / 0.03 /
+                # 0.01 % against 1.79085841 analytic; 1.79085835 at 1 %), while at FAST an input
+                # bound changes its activity within 1 % (a kink): 1 % elsewhere, 0.1 % at FAST
+                h = rel_step * base
+                d_loss = central_difference(_converged_value(lambda: mpc.value(state), of=loss), p, idx, h)
+                # compare d loss / d log(theta_i) = theta_i d loss / d theta_i: the unit in which
+                # a 1e-4 weight and a 1e3 slack weight are alike (and FD noise is 1e-11 / 1e-3)
+                fd = base * d_loss
+                an = base * float(g.reshape(-1)[idx])
+                assert abs(an - fd) <= 1e-6 * max(abs(fd), 1.0), (p.shape, idx, an, fd)
+                checked += 1
+    finally:
+        mpc.settings = nominal
     assert checked >= 12
 
 

@@ -10,7 +10,7 @@ import torch
 
 import torchship as ts
 from torchship.mpc import MPCSolveWarning, SQPSettings
-from torchship.mpc.ipopt import IpoptNLP, theta_vector
+from torchship.mpc.ipopt import IpoptNLP, theta_vector, verify_model
 
 from test_mpc import NEAR_OBSTACLE, START, _converged_value, _flat_params, central_difference, make_mpc
 
@@ -31,6 +31,10 @@ def test_fallback_converges_where_the_sqp_stops_and_says_so():
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
     assert sol.status == "converged" and sol.solver == "ipopt" and sol.kkt_residual <= 1e-10
     assert sol.timings["fallback"] > 0 and sol.timings["fallback_iterations"] >= 1
+    # IPOPT's primal-dual point, mapped into the SQP's layout and signs, passes the SQP's KKT
+    # test as it is: the SQP's 2 iterations, no polishing step (a sign or layout error in
+    # IpoptNLP.to_result would need Newton steps to repair, or fail)
+    assert sol.iterations == 2
     # the same local optimum as the SQP's own, to the tolerance
     v, v_ref = float(sol.value.detach()), float(ref.value.detach())
     assert abs(v - v_ref) <= 1e-9 * abs(v_ref)
@@ -47,6 +51,7 @@ def test_fallback_with_fixed_action_and_disturbance():
     ref = make_mpc(horizon=8).q_value(NEAR_OBSTACLE, a, warm_start=None, disturbance=d)
     sol = forced_fallback().q_value(NEAR_OBSTACLE, a, warm_start=None, disturbance=d)
     assert ref.solver == "sqp" and sol.solver == "ipopt" and sol.status == "converged"
+    assert sol.iterations == 2  # IPOPT's point passes the SQP's KKT test unpolished (u_0 = a, d)
     assert torch.equal(sol.action, a)
     assert abs(float(sol.value.detach()) - float(ref.value.detach())) <= 1e-9 * abs(float(ref.value.detach()))
 
@@ -87,10 +92,11 @@ def test_policy_sensitivity_at_a_fallback_solution_matches_finite_differences():
         assert abs(float(g.reshape(-1)[idx]) - fd) <= 1e-6 * max(abs(fd), 1.0), (idx, float(g.reshape(-1)[idx]), fd)
 
 
-def test_when_the_fallback_fails_too_the_sqp_status_stands_and_no_gradient_flows():
+def test_when_the_fallback_fails_too_the_sqp_status_stands_and_no_gradient_flows(monkeypatch):
     mpc = forced_fallback()
     # an IPOPT that cannot converge either
-    mpc._ipopt = (mpc.theta.terminal_cost, IpoptNLP(mpc.nlp, mpc.theta.terminal_cost, max_iter=1))
+    weak = IpoptNLP(mpc.nlp, mpc.theta.terminal_cost, max_iter=1)
+    monkeypatch.setattr(IpoptNLP, "shared", classmethod(lambda cls, *args, **kw: weak))
     with pytest.warns(MPCSolveWarning, match="max_iter"):
         sol = mpc.value(START, warm_start=None)
     assert sol.status == "max_iter" and sol.solver == "sqp" and not sol.value.requires_grad
@@ -147,3 +153,31 @@ def test_mpcs_of_one_nlp_share_one_ipopt_solver():
     assert IpoptNLP.shared(b.nlp, b.theta.terminal_cost, max_iter=500) is first
     assert IpoptNLP.shared(c.nlp, c.theta.terminal_cost, max_iter=500) is not first
     assert IpoptNLP.shared(a.nlp, a.theta.terminal_cost, max_iter=50) is not first
+
+
+def test_casadi_model_equals_the_vessel_model():
+    """The IPOPT NLP's RK4 step (CasADi SX from the model's own force code) against
+    CyberShip2.step at random states, thrusts and failures (verify_model raises above 1e-12)."""
+    mpc = make_mpc(horizon=4)
+    diffs = verify_model(mpc.vessel, mpc.dt)
+    assert diffs["step_max_abs_diff"] <= 1e-12 and diffs["dynamics_max_abs_diff"] <= 1e-12
+
+
+def test_ipopt_theta_gradient_equals_the_envelope_gradient():
+    """IpoptNLP.gradient (d/dtheta of CasADi's Lagrangian at IPOPT's point) against the MPC's
+    envelope gradient at the same optimum."""
+    from torchship.mpc.ipopt import torch_grad_vector
+
+    mpc = make_mpc(horizon=8)
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    named = dict(mpc.theta.named_parameters())
+    grads = torch.autograd.grad(sol.value, [named[k] for k in named if named[k].requires_grad], allow_unused=True)
+    ours = torch_grad_vector(mpc.theta, {k: g for k, g in zip([k for k in named if named[k].requires_grad], grads)
+                                         if g is not None})
+    nlp = IpoptNLP(mpc.nlp, mpc.theta.terminal_cost)
+    ip = nlp.solve(NEAR_OBSTACLE.numpy(), theta_vector(mpc.theta))
+    assert ip.success and abs(ip.value - float(sol.value.detach())) <= 1e-8 * abs(ip.value)
+    g_ip = nlp.gradient(ip)
+    learn = np.flatnonzero(ours != 0.0)  # the learnable parts (the others have no gradient here)
+    assert learn.size >= 10
+    assert np.allclose(ours[learn], g_ip[learn], rtol=1e-6, atol=1e-6)

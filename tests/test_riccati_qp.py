@@ -244,8 +244,9 @@ def test_sqp_with_riccati_matches_piqp():
     with PIQP, cold and warm."""
     mission = ts.Mission.paper(0)
     kw = dict(horizon=8)
-    piqp = ts.ScenarioTreeMPC.paper(mission, **kw)
+    piqp = ts.ScenarioTreeMPC.paper(mission, solver="piqp", **kw)
     ric = ts.ScenarioTreeMPC.paper(mission, solver="riccati", **kw)
+    assert piqp.solver == "piqp" and ric.solver == "riccati"
     for m in (piqp, ric):
         m.theta.set_learnable(ts.MPCParameters.PARTS)
     s = mission.start.clone()

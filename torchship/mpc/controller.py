@@ -112,7 +112,7 @@ class Solution:
         return Solution(
             value=self.value[b], action=self.action[b], states=self.states[b], inputs=self.inputs[b],
             slacks=self.slacks[b], duals={k: v[b] for k, v in self.duals.items()}, status=pick(self.status),
-            iterations=pick(self.iterations), kkt_residual=pick(self.kkt_residual), timings=dict(self.timings),
+            iterations=pick(self.iterations), kkt_residual=pick(self.kkt_residual), timings={},  # the batch's are summed
             solver=pick(self.solver),
         )
 
@@ -187,7 +187,6 @@ class ScenarioTreeMPC(nn.Module):
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
         self.fallback = fallback
-        self._ipopt: Any = None  # (terminal cost, the fallback's IpoptNLP), built on first use
         number = isinstance(restart_progress, (int, float)) and not isinstance(restart_progress, bool)
         if restart_progress is not None and not (number and math.isfinite(restart_progress) and restart_progress > 0):
             raise ValueError(f"restart_progress must be None or a number > 0 (metres), got {restart_progress!r}")
@@ -416,19 +415,21 @@ class ScenarioTreeMPC(nn.Module):
         from torchship.mpc.ipopt import IpoptNLP, theta_vector
         from torchship.mpc.parameters import QuadraticTerminalCost
 
-        if not isinstance(self.theta.terminal_cost, QuadraticTerminalCost):
+        # the closed form only: a subclass may override forward, which CasADi would not see
+        if type(self.theta.terminal_cost) is not QuadraticTerminalCost:
             return failed
         t0 = time.perf_counter()
-        if self._ipopt is None or self._ipopt[0] is not self.theta.terminal_cost:
-            # one per terminal cost (its reference and smoothing are baked in), shared in the process
-            self._ipopt = (self.theta.terminal_cost, IpoptNLP.shared(self.nlp, self.theta.terminal_cost, max_iter=500))
-        nlp, theta = self._ipopt[1], theta_vector(self.theta)
+        # shared in the process, keyed by the NLP's structure and the terminal cost's reference
+        # and smoothing (baked into the CasADi expressions), so a changed target gets its own
+        nlp = IpoptNLP.shared(self.nlp, self.theta.terminal_cost, max_iter=500)
+        theta = theta_vector(self.theta)
         guesses = []
         if np.isfinite(failed.X).all() and np.isfinite(failed.U).all():
             S = problem.slack(problem.obstacles(failed.X[:, :2])[0])
-            usable = failed.duals is not None and all(
-                np.isfinite(v).all() for v in (failed.duals.lam_dyn, failed.duals.mu_obs, failed.duals.z_lo))
-            guesses.append(nlp.guess_from(failed.X, failed.U, S, failed.duals if usable else None, a))
+            d = failed.duals
+            arrays = () if d is None else (d.lam_dyn, d.lam_x0, d.lam_a, d.mu_obs, d.zeta, d.z_lo, d.z_hi)
+            usable = d is not None and all(v is None or np.isfinite(v).all() for v in arrays)
+            guesses.append(nlp.guess_from(failed.X, failed.U, S, d if usable else None, a))
         guesses.append(None)  # cold: the rollout guess
         result, iterations = failed, 0
         for guess in guesses:

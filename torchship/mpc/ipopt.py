@@ -87,7 +87,8 @@ def verify_model(vessel, dt: float, n: int = 500, tol: float = 1e-12, seed: int 
     hi = np.array([50.0, 50.0, 7.0, 1.5, 0.5, 0.6])
     X = lo + (hi - lo) * rng.random((n, 6))
     X[: n // 5, 3:] *= 1e-2  # near the smoothing's kink
-    A = np.array(vessel.a_min) + (np.array(vessel.a_max) - np.array(vessel.a_min)) * rng.random((n, 3))
+    lo_a, hi_a = vessel.a_min.numpy(), vessel.a_max.numpy()
+    A = lo_a + (hi_a - lo_a) * rng.random((n, 3))
     masks = np.stack([vessel.health(None).numpy(), vessel.health(2).numpy(), vessel.health(3).numpy()])
     Mk = masks[rng.integers(0, 3, n)]
     f, F = casadi_dynamics(vessel).map(n), casadi_step(vessel, dt).map(n)
@@ -106,7 +107,7 @@ def verify_model(vessel, dt: float, n: int = 500, tol: float = 1e-12, seed: int 
 # ---------------------------------------------------------------------------- theta
 def theta_vector(theta) -> np.ndarray:
     """theta flattened in THETA_PARTS order (row-major), float64."""
-    if not isinstance(theta.terminal_cost, QuadraticTerminalCost):
+    if type(theta.terminal_cost) is not QuadraticTerminalCost:
         raise TypeError("the IPOPT peer models QuadraticTerminalCost only (quadratic + distance term)")
     named = dict(theta.named_parameters())
     return np.concatenate([named[k].detach().numpy().ravel() for k in THETA_PARTS])
@@ -154,7 +155,7 @@ class IpoptNLP:
 
     def __init__(self, nlp: ScenarioTreeNLP, terminal_cost: Any, tol: float = 1e-10, max_iter: int = 1000,
                  warm_mu: float = 1e-6) -> None:
-        if not isinstance(terminal_cost, QuadraticTerminalCost):
+        if type(terminal_cost) is not QuadraticTerminalCost:
             raise TypeError("the IPOPT NLP models QuadraticTerminalCost only (quadratic + distance term), "
                             f"got {type(terminal_cost).__name__}")
         tree = nlp.tree

@@ -1099,12 +1099,7 @@ class RiccatiSubproblem(QPSubproblem):
         res = self._solve_riccati(values, hessian, pos_diag, tol, guess)
         if res.status == "solved" or not self.fallback:
             return res
-        # the base class dispatches on self.solver: PIQP for this one call
-        self.solver = "piqp"
-        try:
-            ref = super().solve(values, hessian, pos_diag, tol)
-        finally:
-            self.solver = "riccati"
+        ref = super().solve(values, hessian, pos_diag, tol)  # the base class's backend is PIQP
 
         ref.info.update(fallback=res.status, riccati_iterations=res.iterations, riccati_time=res.solve_time)
         ref.solve_time += res.solve_time
