@@ -63,7 +63,7 @@ def record(steps: int) -> list[dict]:
         return original(self, values, hessian, pos_diag, tol)
 
     mission = ts.Mission.paper(0)
-    mpc = ts.ScenarioTreeMPC.paper(mission)
+    mpc = ts.ScenarioTreeMPC.paper(mission, solver="piqp")  # the PIQP-run SQP records its QPs
     QPSubproblem.solve, QPSubproblem.accepts_guess = rec, True  # the SQP hands its guess over
     try:
         env = ts.ShipEnv(mission)
@@ -77,7 +77,7 @@ def record(steps: int) -> list[dict]:
             a = sol.action.detach()
             mpc.q_value(s, torch.clamp(a + 0.1 * (hi - lo) * torch.as_tensor(rng.standard_normal(3)), lo, hi), warm_start=sol)
             env.step(a.numpy())
-        cold = ts.ScenarioTreeMPC.paper(mission, sqp=ts.SQPSettings(max_iter=12))
+        cold = ts.ScenarioTreeMPC.paper(mission, solver="piqp", sqp=ts.SQPSettings(max_iter=12))
         tag[0] = "hard cold"
         for s in hard_states(mission):
             cold.value(s, warm_start=None)

@@ -19,7 +19,7 @@ solution's action, plus a small position/heading offset standing in for the curr
 solve of each, warm-started from the cold one.  Prints one JSON object: per kind and in total,
 how often each converged, the median times, and how close the values are where both converged.
 
-    python scripts/hard_states.py --json FILE [--missions 4] [--quick]
+    python scripts/hard_states.py --json FILE [--missions 4] [--quick] [--solver piqp] [--stall-iter N]
 """
 
 from __future__ import annotations
@@ -182,6 +182,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="a few states per mission (a smoke run)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random states and offsets")
     ap.add_argument("--rows", action="store_true", help="include every solve's row in the JSON")
+    ap.add_argument("--solver", default=None, choices=("riccati", "piqp", "clarabel"),
+                    help="the QP solver (default: the MPC's default, riccati for these trees)")
+    ap.add_argument("--stall-iter", type=int, default=None,
+                    help="the shipped MPC's SQPSettings.stall_iter (default: the library's)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     torch.set_num_threads(1)
@@ -190,10 +194,11 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     for k in range(args.missions):
         mission = ts.Mission.paper(0) if k == 0 else ts.Mission.random(k)
-        mpc = ts.ScenarioTreeMPC.paper(mission)
+        shipped = ts.SQPSettings() if args.stall_iter is None else ts.SQPSettings(stall_iter=args.stall_iter)
+        mpc = ts.ScenarioTreeMPC.paper(mission, solver=args.solver, sqp=shipped)
         # the SQP on its own: no fallback and no stall test, up to its iteration limit
         alone = dataclasses.replace(mpc.settings, stall_iter=None)
-        mpc_sqp = ts.ScenarioTreeMPC.paper(mission, theta=mpc.theta, fallback=None, sqp=alone)
+        mpc_sqp = ts.ScenarioTreeMPC.paper(mission, theta=mpc.theta, fallback=None, sqp=alone, solver=args.solver)
         peer = IpoptNLP(mpc.nlp, mpc.theta.terminal_cost)
         for kind, s in suite_states(mission, mpc, rng, args.quick):
             rows += [dict(r, mission=k) for r in run_state(mpc_sqp, mpc, peer, kind, s, rng)]

@@ -41,8 +41,9 @@ is what it is (measured on the paper's missions; the scripts named reproduce it)
 - ``mpc.solver = riccati``: the structured interior point converges the SQP at hard states
   where PIQP's far KKT points of the nonconvex QPs made it crawl (``scripts/hard_states.py``),
   at a third of PIQP's time per QP; ``mpc.stall_iter = 30``, ``mpc.fallback = ipopt``: an SQP
-  whose residual has not fallen tenfold in 30 iterations hands the NLP to IPOPT (at 15 it
-  handed over 49 of 376 hard-state solves, 45 of which the SQP finishes; at 30, 17).
+  whose residual has not fallen tenfold in 30 iterations hands the NLP to IPOPT (``python
+  scripts/hard_states.py --stall-iter 15``: 49 of 376 hard-state solves handed over, 45 of
+  which the SQP alone finishes; at 30, 17).
 - ``mpc.restart_progress = 1`` m: a warm V solve whose plan gains < 1 m in the horizon is
   also solved cold (a ship sat 174 steps with its mains off on a stalled warm start).
 - ``evaluation.missions = 8``: single missions change by +-50 % between nearby thetas; with 4

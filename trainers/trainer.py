@@ -37,9 +37,8 @@ in a 0.25-0.3 m/s current: measured, see :mod:`torchship.mpc.observer`.)
 ``observe_in_learning`` (default on) gives the learning MPC -- its acting V, the V and Q of
 the TD error, and the evaluation -- the observer's model as well; off, the learning phase is
 the paper's RMPC, which meets the unknown current by tightening alone.  On is what works here:
-the 5-seed campaign of the README (e483434 against 0eb09d7) went from collisions in 4 of 5
-seeds, min clearance -2.4 m, and stalls of up to 317 steps to none at all, min clearance
-0.86 m, no mission over 134 steps, and mean evaluation J 3349 -> 2703 (initial theta).
+with it the five-seed campaign has no collision (docs/results.md); off, the ship drifted into
+obstacles in 4 of 5 seeds (docs/design.md).
 
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser state,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a

@@ -1,4 +1,5 @@
-"""Differentiable scenario-tree robust MPC (paper eq. MPC): tree, theta, SQP over cvxpy."""
+"""Differentiable scenario-tree robust MPC (paper eq. MPC): the tree, theta, the NLP, its SQP
+(the QP defined in cvxpy, solved by a Riccati interior point) and the IPOPT fallback."""
 
 from torchship.mpc.controller import MPCSolveError, MPCSolveWarning, ScenarioTreeMPC, Solution
 from torchship.mpc.observer import CurrentObserver, PredictionErrorObserver

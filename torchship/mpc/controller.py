@@ -139,9 +139,11 @@ class ScenarioTreeMPC(nn.Module):
         solver: QP solver: ``"riccati"`` (the structured interior point of
             :mod:`torchship.mpc.backends.riccati`, robust horizons N_r <= 1), ``"piqp"`` or
             ``"clarabel"`` (sparse, through the cvxpy-compiled data); None (default) takes
-            ``"riccati"`` where the tree allows it, else ``"piqp"``.  On the hard-state suite
-            the SQP converges at 28 of 28 cold states with ``"riccati"`` against 13 with
-            ``"piqp"`` (``scripts/hard_states.py``), and its QPs take a third of the time.
+            ``"riccati"`` where the tree allows it, else ``"piqp"``.  Its QPs take a third of
+            PIQP's time, and at hard states the SQP converges with it where PIQP's far KKT
+            points of the nonconvex QPs make it crawl: ``scripts/hard_states.py --quick``,
+            the SQP alone converges at 55 of 56 solves (median 48 ms), with ``--solver piqp``
+            at 28 (427 ms).
         qp_tol: QP solver tolerance.
         sqp: SQP options (:class:`~torchship.mpc.sqp.SQPSettings`).
         raise_on_failure: raise :class:`MPCSolveError` instead of warning.

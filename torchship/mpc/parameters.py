@@ -14,7 +14,7 @@ The paper writes the costs as "weighted vector norms"; we take the squared weigh
 keeps every SQP subproblem a QP; the terminal cost may add the norm itself on the position
 error (smoothed; ``terminal_distance_weights`` c_k, default 0), the shape of a time-to-go
 (see :class:`QuadraticTerminalCost`).  The SQP models it by its gradient and Hessian, which
-is PSD: each subproblem stays a convex QP.  Positivity is kept by a *projection* (:meth:`project_`) that
+is PSD: each subproblem stays a QP (its only nonconvexity is the dynamics' curvature).  Positivity is kept by a *projection* (:meth:`project_`) that
 the trainer calls after each optimiser step, not by a reparametrisation, so that a plain SGD
 step is exactly the paper's update theta <- theta + alpha delta grad_theta Q (eq. Qlearning).
 

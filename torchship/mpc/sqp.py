@@ -488,11 +488,9 @@ def run_sqp(
     the rho that failed, and after three rejections with partly relaxed defects.  Good exact
     steps shrink rho, so near the solution the iteration is plain SQP.
 
-    Measured on 30 warm closed-loop solves of ``ScenarioTreeMPC.paper(Mission.paper(0))``:
-    median 4 SQP iterations and 5 QPs (5 and 6 with rho growth alone); from cold states 1-2 m
-    outside obstacle 1 heading in at 0.8 m/s, where rho growth alone crawled to the iteration
-    limit, the iteration gets close enough for the fallback to finish in ~15 IPOPT
-    iterations (``scripts/hard_states.py``).
+    Measured (with the default Riccati QP solver): warm closed-loop V solves take a median 5
+    iterations and 5 QPs (``scripts/bench_mpc.py``), and the iteration alone converges at 372
+    of 376 cold and warm hard states near obstacles (``scripts/hard_states.py``).
     """
     sub = problem.sub
     exact = settings.hessian == "exact"
