@@ -94,6 +94,9 @@ def main() -> None:
     if args.config:
         raw = deep_merge(raw, read_config_file(args.config))
     cfg = validate_config(raw)
+    bad = [m for m in args.missions if not 1 <= m <= cfg["missions"]]
+    if bad:
+        raise SystemExit(f"--missions {bad}: training missions are numbered 1..{cfg['missions']} in {args.run}")
     segments = [replay(cfg, m, *recorded(run, m, args.steps)) for m in args.missions]
     out = {
         "run": str(args.run), "config_override": None if args.config is None else str(args.config),
