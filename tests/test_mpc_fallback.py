@@ -86,7 +86,6 @@ def test_policy_sensitivity_at_a_fallback_solution_matches_finite_differences():
     p = mpc.theta.theta_h
     (g,) = torch.autograd.grad((sol.action * probe).sum(), [p])
     for idx in range(p.numel()):
-        base = p.detach().reshape(-1)[idx].item()
         fd = central_difference(_converged_value(lambda: mpc.value(NEAR_OBSTACLE, warm_start=None),
                                                  of=lambda s: (s.action * probe).sum()), p, idx, 1e-4)
         assert abs(float(g.reshape(-1)[idx]) - fd) <= 1e-6 * max(abs(fd), 1.0), (idx, float(g.reshape(-1)[idx]), fd)

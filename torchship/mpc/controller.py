@@ -50,7 +50,7 @@ from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
 from torchship.mpc.sensitivity import attach_sensitivity
 from torchship.mpc.subproblem import SOLVERS, QPSubproblem, QPResult
-from torchship.mpc.tree import Branch, ScenarioTree
+from torchship.mpc.tree import ScenarioTree
 from torchship.vessel import CyberShip2
 
 #: the QP backends ScenarioTreeMPC accepts: the cvxpy-compiled ones and the Riccati interior point

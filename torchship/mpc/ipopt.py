@@ -200,7 +200,7 @@ class IpoptNLP:
 
     # ------------------------------------------------------------------ construction
     def _build(self, x_ref_terminal: np.ndarray) -> None:
-        M, N, No, nn = self.M, self.N, self.No, self.nn
+        M, N, No = self.M, self.N, self.No
         w = ca.SX.sym("w", self.n_w)
         s = ca.SX.sym("s", 6)
         th = ca.SX.sym("theta", self.n_theta)

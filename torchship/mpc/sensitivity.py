@@ -187,7 +187,7 @@ class _Sensitivity(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gX: Tensor, gU: Tensor):  # type: ignore[override]
-        params = list(ctx.saved_tensors)
+        ctx.saved_tensors  # unpacking checks that theta was not modified in place since forward
         system: _KKTSystem = ctx.system
         gX = torch.zeros(system.X.shape, dtype=torch.float64) if gX is None else gX
         gU = torch.zeros(system.U.shape, dtype=torch.float64) if gU is None else gU
