@@ -255,3 +255,25 @@ def test_an_interrupt_casadi_turns_into_a_failed_ipopt_solve_is_raised_by_check(
         assert not solver.stats()["success"]  # the interrupt became a failed solve ...
         with pytest.raises(interrupt.Interrupted):
             interrupt.check()  # ... and is raised after it
+
+
+def test_an_interrupt_a_compiled_extension_swallowed_is_still_an_interrupt():
+    """numba's dispatcher, interrupted while it compiles, raises 'SystemError: ... returned a
+    result with an exception set' (seen in a fresh install): the run treats it as the
+    interruption it is, and a SystemError of its own as an error."""
+    stop = interrupt.Interrupted(signal.SIGINT)
+    try:
+        try:
+            raise stop
+        except interrupt.Interrupted as inner:
+            raise SystemError("CPUDispatcher(<function f>) returned a result with an exception set") from inner
+    except SystemError as err:
+        assert interrupt.behind(err) is stop
+    interrupt.clear()
+    assert interrupt.behind(SystemError("a bug of its own")) is None
+    interrupt._pending = signal.SIGINT  # the handler ran; its exception was lost
+    try:
+        found = interrupt.behind(SystemError("returned a result with an exception set"))
+        assert isinstance(found, interrupt.Interrupted) and found.signum == signal.SIGINT
+    finally:
+        interrupt.clear()

@@ -84,6 +84,23 @@ def check() -> None:
         raise Interrupted(_pending)
 
 
+def behind(err: BaseException) -> Interrupted | None:
+    """The interruption behind ``err``: the handler's :class:`Interrupted` in its chain of
+    causes, or -- when a compiled extension swallowed it (numba's dispatcher, interrupted
+    while it compiles a kernel, raises ``SystemError: ... returned a result with an exception
+    set``) -- the pending signal.  None for an error of its own."""
+    seen: set[int] = set()
+    e: BaseException | None = err
+    while e is not None and id(e) not in seen:
+        if isinstance(e, Interrupted):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    if isinstance(err, SystemError) and _pending is not None:
+        return Interrupted(_pending)
+    return None
+
+
 def clear() -> None:
     """Forget a pending signal (after the interruption has been handled)."""
     global _pending

@@ -544,8 +544,11 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
                                     "peak_rss_mb_main_process": peak_rss_mb(),
                                     "evaluation_workers": cfg["evaluation"]["workers"]}
             atomic_write_text(folder.summary, _json(summary))
-    except KeyboardInterrupt as err:
-        signum = err.signum if isinstance(err, interrupt.Interrupted) else signal.SIGINT
+    except (KeyboardInterrupt, SystemError) as err:
+        stop = err if isinstance(err, KeyboardInterrupt) else interrupt.behind(err)
+        if stop is None:
+            raise
+        signum = stop.signum if isinstance(stop, interrupt.Interrupted) else signal.SIGINT
         interrupt.clear()
         done = trainer.next_mission if trainer is not None else (len(state["records"]) if state else 0)
         raise interrupt.RunInterrupted(signum, folder.root, what(), done, n) from None
