@@ -501,7 +501,7 @@ class ScenarioTreeMPC(nn.Module):
         health = self.nlp.masks[:, -1]
         X_last = problem.step(Xs[:, -1], U_sc[:, -1] * health)
         X_new = np.concatenate((Xs[:, 1:], X_last[:, None]), axis=1)
-        return X_new.reshape(-1, 6), _nodes_from_inputs(self.tree, U_new)
+        return X_new.reshape(-1, 6), self.tree.to_nodes(U_new)
 
     def _from_solution(self, sol: Solution) -> dict[str, Any]:
         """A warm start (primal and multipliers) from a single, unbatched Solution."""
@@ -510,7 +510,7 @@ class ScenarioTreeMPC(nn.Module):
         d = {k: v.detach().numpy() for k, v in sol.duals.items()}
         M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
         X = sol.states.detach().numpy().reshape(-1, 6)
-        U = _nodes_from_inputs(self.tree, sol.inputs.detach().numpy())
+        U = self.tree.to_nodes(sol.inputs.detach().numpy())
         duals = QPResult(
             X=X, U=U, S=sol.slacks.detach().numpy().reshape(M * (N + 1), No),
             lam_dyn=d["dynamics"].reshape(M * N, 6), lam_x0=d["initial_state"],
@@ -533,7 +533,7 @@ class ScenarioTreeMPC(nn.Module):
 
         def shift_nodes(z: np.ndarray) -> np.ndarray:
             per = z[self.tree.node_index]
-            return _nodes_from_inputs(self.tree, np.concatenate((per[:, 1:], per[:, -1:]), axis=1))
+            return self.tree.to_nodes(np.concatenate((per[:, 1:], per[:, -1:]), axis=1))
 
         return dataclasses.replace(
             d,
@@ -549,7 +549,7 @@ class ScenarioTreeMPC(nn.Module):
         nlp = self.nlp
         Xs, U_sc = heading_rollout(problem.step, s, self.tree.horizon, nlp.masks, nlp.a_min, nlp.a_max,
                                    nlp.x_ref[:2], nlp.centres, nlp.radii, problem.theta_h_row[0], a)
-        return Iterate(Xs.reshape(-1, 6), _nodes_from_inputs(self.tree, U_sc), None)
+        return Iterate(Xs.reshape(-1, 6), self.tree.to_nodes(U_sc), None)
 
     def _make_solution(self, problem: SQPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:
         M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
@@ -624,16 +624,6 @@ class ScenarioTreeMPC(nn.Module):
 def _whole_turns(angle: float) -> float:
     """The multiple of 2 pi nearest ``angle`` (rad)."""
     return 2.0 * np.pi * round(float(angle) / (2.0 * np.pi))
-
-
-def _nodes_from_inputs(tree: ScenarioTree, inputs: np.ndarray) -> np.ndarray:
-    """Input nodes [num_nodes, 3] from per-scenario inputs [M, N, 3]; shared nodes take the
-    lowest scenario index (the nominal one at stage 0)."""
-    U = np.empty((tree.num_nodes, 3))
-    node = tree.node_index
-    for k in reversed(range(tree.num_scenarios)):
-        U[node[k]] = inputs[k]
-    return U
 
 
 def _stack(sols: list[Solution]) -> Solution:

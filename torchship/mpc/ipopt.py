@@ -167,7 +167,7 @@ class IpoptNLP:
         self.x_ref = nlp.x_ref
         self.dt = nlp.dt
         self.F = casadi_step(nlp.vessel, nlp.dt)
-        self.centers, self.radii = nlp.centres, nlp.radii
+        self.tree, self.centres, self.radii = tree, nlp.centres, nlp.radii
         # variable layout: X [M, N+1, 6], U [nn, 3], S [M, N+1, No] (row-major)
         nX, nU, nS = M * (N + 1) * 6, nn * 3, M * (N + 1) * No
         self.iX = np.arange(nX).reshape(M, N + 1, 6)
@@ -237,8 +237,8 @@ class IpoptNLP:
             for i in range(N + 1):
                 x = X(k, i)
                 for j in range(No):
-                    z0 = (x[0] - self.centers[j, 0]) / self.radii[j, 0]
-                    z1 = (x[1] - self.centers[j, 1]) / self.radii[j, 1]
+                    z0 = (x[0] - self.centres[j, 0]) / self.radii[j, 0]
+                    z1 = (x[1] - self.centres[j, 1]) / self.radii[j, 1]
                     sig = w[int(self.iS[k, i, j])]
                     gobs.append(1 - z0 * z0 - z1 * z1 + theta_h[k, j] - sig)
                     f += (parts["omega_f"][j] if i == N else parts["omega"][j]) * sig
@@ -262,7 +262,7 @@ class IpoptNLP:
 
     def _slacks(self, X: np.ndarray, theta_h: np.ndarray) -> np.ndarray:
         """max(0, h + theta_h) for X [M, N+1, 6] -> [M, N+1, No]."""
-        z = (X[:, :, None, :2] - self.centers) / self.radii
+        z = (X[:, :, None, :2] - self.centres) / self.radii
         return np.maximum(0.0, 1.0 - (z * z).sum(-1) + theta_h[:, None, :])
 
     def _theta_h(self, theta: np.ndarray) -> np.ndarray:
@@ -276,15 +276,8 @@ class IpoptNLP:
             return np.stack([self._step(x[k], thrust[k], ones, d) for k in range(self.M)])
 
         X, Usc = heading_rollout(step, s, self.N, self.health[self.branch_index], self.a_min, self.a_max,
-                                 self.x_ref[:2], self.centers, self.radii, self._theta_h(theta)[0], a)
-        return self._pack(X, self._nodes(Usc), self._slacks(X, self._theta_h(theta)))
-
-    def _nodes(self, per_scenario: np.ndarray) -> np.ndarray:
-        """Node values [nn, ...] from per-scenario values [M, N, ...]; lowest scenario wins."""
-        out = np.empty((self.nn, *per_scenario.shape[2:]))
-        for k in reversed(range(self.M)):
-            out[self.node_index[k]] = per_scenario[k]
-        return out
+                                 self.x_ref[:2], self.centres, self.radii, self._theta_h(theta)[0], a)
+        return self._pack(X, self.tree.to_nodes(Usc), self._slacks(X, self._theta_h(theta)))
 
     def _pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray) -> np.ndarray:
         w = np.empty(self.n_w)
@@ -301,10 +294,10 @@ class IpoptNLP:
                              for k in range(self.M)])
             Xn = np.concatenate((X[:, 1:], last[:, None]), axis=1)
             Un = np.concatenate((Usc[:, 1:], Usc[:, -1:]), axis=1)
-            w = self._pack(Xn, self._nodes(Un), self._slacks(Xn, self._theta_h(theta)))
+            w = self._pack(Xn, self.tree.to_nodes(Un), self._slacks(Xn, self._theta_h(theta)))
             lx = lam_x[self.iU][self.node_index]
             lam_x = np.zeros(self.n_w)
-            lam_x[self.iU] = self._nodes(np.concatenate((lx[:, 1:], lx[:, -1:]), axis=1))
+            lam_x[self.iU] = self.tree.to_nodes(np.concatenate((lx[:, 1:], lx[:, -1:]), axis=1))
             lS = sol.lam_x[self.iS]
             lam_x[self.iS] = np.concatenate((lS[:, 1:], lS[:, -1:]), axis=1)
             lE, lO = lam_g[self.gE], lam_g[self.gO]
@@ -461,9 +454,7 @@ class IpoptNLP:
     # ------------------------------------------------------------------ second order
     def from_mpc(self, sol) -> tuple[np.ndarray, np.ndarray]:
         """(w, lam_g) of a torchship ``Solution`` in this NLP's layout (same sign convention)."""
-        U = np.empty((self.nn, 3))
-        for k in reversed(range(self.M)):
-            U[self.node_index[k]] = sol.inputs[k].detach().numpy()
+        U = self.tree.to_nodes(sol.inputs.detach().numpy())
         w = self._pack(sol.states.detach().numpy(), U, sol.slacks.detach().numpy())
         lam = np.zeros(self.n_g)
         lam[self.gE[:, 0].ravel()] = sol.duals["initial_state"].numpy().ravel()

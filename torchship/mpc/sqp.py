@@ -276,7 +276,6 @@ class SQPProblem:
         self.theta_h_row = th["theta_h"][self.scen_of_row]  # [nx, No]
         self.x_ref = nlp.x_ref
         self.a_min, self.a_max = nlp.a_min, nlp.a_max
-        self.centres, self.inv_a2 = nlp.centres, nlp.inv_a2  # [No, 2]
         terminal = terminal_cost
         # the paper's V^f has a closed form (QuadraticTerminalCost.model_np); any other module
         # (a subclass too: it may override forward) goes through torch.  _vf_weights: the pure
@@ -378,7 +377,7 @@ class SQPProblem:
         """
         if not self.sub.No:
             return None
-        return duals.mu_obs @ (-2.0 * self.inv_a2)
+        return duals.mu_obs @ (-2.0 * self.nlp.inv_a2)
 
     def qp_values(
         self, X: Array, U: Array, lin: _Linearisation, x0: Array, a: Array | None, prox: float,

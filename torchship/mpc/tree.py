@@ -113,6 +113,15 @@ class ScenarioTree:
             raise ValueError(f"stage must be in [0, {self.horizon - 1}], got {stage}")
         return [list(g) for g in self._groups[stage]]
 
+    def to_nodes(self, per_scenario: np.ndarray) -> np.ndarray:
+        """Node values [num_nodes, ...] from per-scenario values [M, N, ...] (inputs, their
+        multipliers); where scenarios share a node the lowest index wins (the nominal one at
+        stage 0)."""
+        out = np.empty((self.num_nodes, *per_scenario.shape[2:]))
+        for k in reversed(range(self.num_scenarios)):
+            out[self.node_index[k]] = per_scenario[k]
+        return out
+
     def node_stage(self) -> np.ndarray:
         """Stage of every input node [num_nodes]."""
         stage = np.empty(self.num_nodes, dtype=np.int64)
