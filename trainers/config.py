@@ -12,8 +12,12 @@ target, obstacles; a new current and wind each), the scenario-tree RMPC with N =
 Q-learning of theta^h and the terminal cost's weights.  Why each value the paper leaves open
 is what it is (measured on the paper's missions; the scripts named reproduce it):
 
-- ``theta.theta_h = 1``: each tightened ellipse is the inflated one scaled by sqrt(2), 1.1-1.7
-  m of extra clearance on its axes (:func:`tightening_clearance`): conservative, RL reduces it.
+- ``theta.theta_h = 3``: the paper's conservative start, "a fairly large distance from the
+  obstacles": each tightened ellipse is the inflated one scaled by sqrt(1 + 3) = 2, 2.7-4.2 m of
+  extra clearance on its axes (:func:`tightening_clearance`), and RL is to find the tightening.
+  It costs: mean J 2897 on 16 evaluation missions of seeds 0 and 1 against 2760 at theta^h = 2
+  and 2702 at 1 (``scripts/evaluate_theta.py``); ``configs/tuned.yaml`` starts at 1 and
+  ``configs/rmpc.yaml`` is the paper's RMPC, which meets the current by tightening alone.
 - Costs: L prices time (20 per step) and energy, so V^f carries the time-to-go as a norm
   term c (sqrt(|p - p_ref|^2 + 1) - 1), c = 10 per metre, with weak quadratic position weights
   (1e-3 stage, 1e-2 terminal): V then drops ~c per metre of progress everywhere.  Quadratic
@@ -46,8 +50,9 @@ is what it is (measured on the paper's missions; the scripts named reproduce it)
   which the SQP alone finishes; at 30, 17).
 - ``mpc.restart_progress = 1`` m: a warm V solve whose plan gains < 1 m in the horizon is
   also solved cold (a ship sat 174 steps with its mains off on a stalled warm start).
-- ``evaluation.missions = 8``: single missions change by +-50 % between nearby thetas; with 4
-  a run's evaluated improvement moved by tens of percent between small solver changes.
+- ``evaluation.missions = 16``: single missions change by +-50 % between nearby thetas; with 4
+  a run's evaluated improvement moved by tens of percent between small solver changes, and 8
+  gave paired 95 % intervals ~15 % wide.
 - ``mission.time_limit = 240`` s: the robust closed loop needs 44-67 s for the 41 m.
 """
 
@@ -213,7 +218,7 @@ class MPCConfig(_Section):
 class ThetaConfig(_Section):
     """The MPC's parameters theta (initial values) and which parts are learned."""
 
-    theta_h: Weights(NUM_OBSTACLES, 0.0) = 1.0
+    theta_h: Weights(NUM_OBSTACLES, 0.0) = 3.0
     state_weights: Weights(6, 0.0) = _per_scenario([1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4])
     input_weights: Weights(3, 0.0, strict=True) = [[1e-2, 1e-2, 1e-2]] * NUM_SCENARIOS  # not / 10: see above
     terminal_weights: Weights(6, 0.0) = _per_scenario([1e-2, 1e-2, 0.0, 1e-2, 1e-2, 1e-2])
@@ -260,7 +265,7 @@ class TrainerConfig(_Section):
 class EvaluationConfig(_Section):
     """The evaluation of the initial and the learned theta (learning off)."""
 
-    missions: Integer(0) = 8
+    missions: Integer(0) = 16
     workers: Integer(1) = 2
 
 
