@@ -16,7 +16,7 @@ is what it is (measured on the paper's missions; the scripts named reproduce it)
   obstacles": each tightened ellipse is the inflated one scaled by sqrt(1 + 3) = 2, 2.7-4.2 m of
   extra clearance on its axes (:func:`tightening_clearance`), and RL is to find the tightening.
   It costs: mean J 2897 on 16 evaluation missions of seeds 0 and 1 against 2760 at theta^h = 2
-  and 2702 at 1 (``scripts/evaluate_theta.py``); ``configs/tuned.yaml`` starts at 1 and
+  and 2693 at 1 (``scripts/evaluate_theta.py``); ``configs/tuned.yaml`` starts at 1 and
   ``configs/rmpc.yaml`` is the paper's RMPC, which meets the current by tightening alone.
 - Costs: L prices time (20 per step) and energy, so V^f carries the time-to-go as a norm
   term c (sqrt(|p - p_ref|^2 + 1) - 1), c = 10 per metre, with weak quadratic position weights
