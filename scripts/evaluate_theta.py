@@ -15,21 +15,51 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
+
+import torch
 
 from trainers.config import build_trainer, deep_merge, read_config_file, validate_config
 from trainers.run import evaluate
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 
-def evaluate_seed(overrides: dict, seed: int, missions: int) -> dict:
-    cfg = validate_config(deep_merge(overrides, {"seed": seed, "evaluation": {"missions": missions}}))
+def evaluate_missions(cfg: Mapping[str, Any], thetas: Mapping[str, Mapping[str, torch.Tensor]] | None = None,
+                      indices: Sequence[int] | None = None) -> dict[str, list[dict[str, Any]]]:
+    """Each theta on the configuration's evaluation missions, learning off (the evaluation
+    ``torchship-train`` ends with, in ``evaluation.workers`` processes).
+
+    Parameters
+    ----------
+    cfg
+        A validated configuration: its seed and ``evaluation.missions`` give the missions.
+    thetas
+        Name -> theta state dict; default ``{"initial": the configuration's theta}``.
+    indices
+        Which of the evaluation missions to run (default all), e.g. those not yet cached.
+
+    Returns
+    -------
+    Name -> one summary row per mission run (``MissionRecord.summary``: cost, steps, seed, ...).
+    """
     trainer, evals = build_trainer(cfg)
-    theta = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
+    if thetas is None:
+        thetas = {"initial": {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}}
+    chosen = evals if indices is None else [evals[i] for i in indices]
+    if not chosen:
+        return {name: [] for name in thetas}
+    records = evaluate(cfg, trainer, chosen, thetas, workers=cfg["evaluation"]["workers"], progress=False)
+    return {name: [r.summary() for r in recs] for name, recs in zip(thetas, records)}
+
+
+def evaluate_seed(overrides: Mapping[str, Any], seed: int, missions: int) -> dict[str, Any]:
+    """The configuration ``overrides`` (over the defaults) on ``missions`` evaluation missions
+    of ``seed``, its initial theta: per mission J, steps, failed solves, collisions, and the means."""
+    cfg = validate_config(deep_merge(overrides, {"seed": seed, "evaluation": {"missions": missions}}))
     t0 = time.perf_counter()
-    (records,) = evaluate(cfg, trainer, evals, {"initial": theta}, workers=cfg["evaluation"]["workers"],
-                          progress=False)
-    rows = [r.summary() for r in records]
+    rows = evaluate_missions(cfg)["initial"]
     return {
         "seed": seed,
         "J": [r["cost"] for r in rows],

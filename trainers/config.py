@@ -81,7 +81,7 @@ from trainers.trainer import QLearningTrainer
 __all__ = [
     "Config", "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
     "build_missions", "build_mpc", "build_optimizer", "build_exploration", "build_trainer", "tightening_clearance",
-    "read_config_file", "deep_merge",
+    "read_config_file", "deep_merge", "parse_override",
 ]
 
 NUM_SCENARIOS = 3  # the paper's tree: nominal, f2 dead, f3 dead
@@ -532,4 +532,21 @@ def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str
     out = copy.deepcopy(dict(base))
     for k, v in override.items():
         out[k] = deep_merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+    return out
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """``"a.b.c=value"`` as the nested table ``{"a": {"b": {"c": value}}}``, the value read as
+    YAML (as in a config file: ``1e-3`` and ``[0.5, 1.0]`` are numbers, ``none`` a string), to
+    :func:`deep_merge` over a configuration.  Raises :class:`ConfigError` without ``=`` or a key."""
+    key, sep, value = text.partition("=")
+    parts = key.strip().split(".")
+    if not sep or not all(parts):
+        raise ConfigError(f"{text!r}: an override is key=value with a dotted key, e.g. mpc.horizon=8")
+    try:
+        out: Any = yaml.load(value, Loader=_Loader)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{text!r}: the value is not valid YAML ({err})") from None
+    for part in reversed(parts):
+        out = {part: out}
     return out

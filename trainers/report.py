@@ -1,9 +1,18 @@
-"""The few lines ``torchship-train`` ends with: a run's result, read from its ``summary.json``.
+"""A run's result (the few lines ``torchship-train`` ends with) and the statistics of the
+evaluation, for one run and for several seeds.
 
 The evaluation's mean closed-loop cost J of each theta comes with a 95 % t-interval over the
 evaluation missions, the improvement 1 - mean J(learned) / mean J(initial) with a 95 %
 percentile-bootstrap interval over the same missions resampled in pairs (each mission is run
 with both thetas, so the pairs carry the missions' difficulty out of the comparison).
+
+Over several seeds (:func:`pooled_improvement_ci`) the statistic is the mean over the seeds of
+each seed's improvement, and its interval comes from one of two resamplings: the missions
+within each seed (the seeds' learned thetas held fixed: how sure the evaluation is of them),
+or the seeds and then the missions within each drawn seed (also the spread between training
+runs: how sure one is of the method).  :func:`gap_closed` puts a learned theta between the
+initial theta and the oracle's best.  Every bootstrap has a fixed seed: the same numbers give
+the same interval.
 """
 
 from __future__ import annotations
@@ -15,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["mean_ci", "improvement_ci", "format_duration", "result_text"]
+__all__ = ["mean_ci", "relative_improvement", "improvement_ci", "pooled_improvement_ci", "gap_closed",
+           "format_duration", "result_text"]
 
 BOOTSTRAP_SAMPLES = 10_000
 
@@ -31,17 +41,93 @@ def mean_ci(xs: Sequence[float], level: float = 0.95) -> tuple[float, float] | N
     return float(x.mean() - half), float(x.mean() + half)
 
 
+def relative_improvement(initial: Sequence[float], learned: Sequence[float]) -> float:
+    """1 - mean(learned) / mean(initial): the summary's ``improvement_eval``."""
+    return 1.0 - float(np.mean(learned)) / float(np.mean(initial))
+
+
 def improvement_ci(initial: Sequence[float], learned: Sequence[float], level: float = 0.95,
                    seed: int = 0) -> tuple[float, float] | None:
     """Percentile-bootstrap interval of 1 - mean(learned) / mean(initial), missions resampled
     in pairs (fixed ``seed``: the same run prints the same interval); None for < 2 pairs."""
-    a, b = np.asarray(initial, dtype=float), np.asarray(learned, dtype=float)
-    if a.size < 2 or a.size != b.size:
+    if len(initial) < 2 or len(initial) != len(learned):
         return None
-    idx = np.random.default_rng(seed).integers(0, a.size, size=(BOOTSTRAP_SAMPLES, a.size))
-    ratios = 1.0 - b[idx].mean(axis=1) / a[idx].mean(axis=1)
-    lo, hi = np.quantile(ratios, [0.5 - level / 2, 0.5 + level / 2])
+    return pooled_improvement_ci([initial], [learned], level=level, seed=seed, resample="missions")
+
+
+def pooled_improvement_ci(initial: Sequence[Sequence[float]], learned: Sequence[Sequence[float]],
+                          level: float = 0.95, seed: int = 0, resample: str = "missions",
+                          samples: int = BOOTSTRAP_SAMPLES) -> tuple[float, float] | None:
+    """Paired percentile-bootstrap interval of the mean over seeds of each seed's improvement
+    1 - mean J(learned) / mean J(initial).
+
+    Parameters
+    ----------
+    initial, learned
+        Per seed, J of each evaluation mission under the initial and the learned theta (the
+        same missions in the same order: a mission's two costs stay together in every draw).
+    level
+        Coverage of the interval.
+    seed
+        Seed of the resampling (the same inputs give the same interval).
+    resample
+        ``"missions"``: each seed's missions are resampled on their own, the seeds kept (the
+        uncertainty of evaluating these learned thetas on finitely many missions);
+        ``"seeds"``: the seeds are drawn with replacement, then the missions of each drawn
+        seed (adds the spread between training runs; needs the same number of missions per
+        seed).
+    samples
+        Bootstrap replicates.
+
+    Returns
+    -------
+    (low, high), or None when there is nothing to resample: fewer than 2 missions in a seed
+    (``"missions"``), fewer than 2 seeds (``"seeds"``).
+    """
+    ji = [np.asarray(x, dtype=float) for x in initial]
+    jl = [np.asarray(x, dtype=float) for x in learned]
+    if not ji or len(ji) != len(jl) or any(a.shape != b.shape or a.ndim != 1 for a, b in zip(ji, jl)):
+        raise ValueError("initial and learned must hold, per seed, equally long 1-D lists of costs")
+    rng = np.random.default_rng(seed)
+    if resample == "missions":
+        if min(a.size for a in ji) < 2:
+            return None
+        per_seed = np.zeros(samples)
+        for a, b in zip(ji, jl):
+            idx = rng.integers(0, a.size, size=(samples, a.size))
+            per_seed += 1.0 - b[idx].mean(axis=1) / a[idx].mean(axis=1)
+        stats_ = per_seed / len(ji)
+    elif resample == "seeds":
+        if len(ji) < 2:
+            return None
+        if len({a.size for a in ji}) != 1:
+            raise ValueError("resample='seeds' needs the same number of missions in every seed")
+        A, B = np.stack(ji), np.stack(jl)  # [seeds, missions]
+        s, k = A.shape
+        seeds = rng.integers(0, s, size=(samples, s, 1))
+        missions = rng.integers(0, k, size=(samples, s, k))
+        stats_ = (1.0 - B[seeds, missions].mean(axis=2) / A[seeds, missions].mean(axis=2)).mean(axis=1)
+    else:
+        raise ValueError(f"resample must be 'missions' or 'seeds', got {resample!r}")
+    lo, hi = np.quantile(stats_, [0.5 - level / 2, 0.5 + level / 2])
     return float(lo), float(hi)
+
+
+def gap_closed(J0: float, J_learned: float, J_star: float) -> float | None:
+    """The share of the oracle's gain learning got: (J0 - J_learned) / (J0 - J_star).
+
+    1 means learning reached the oracle's best J, 0 the initial theta's, < 0 worse than the
+    start, > 1 better than the oracle's best (it searched a grid over part of theta).  None
+    when J0 == J_star: the oracle found nothing better than the initial theta, so there is no
+    gap to close and no share of it.  An oracle above J0 cannot come from the same missions
+    (the initial theta is one of its candidates): ValueError.
+    """
+    if J_star > J0:
+        raise ValueError(f"J_star = {J_star} above J0 = {J0}: the oracle's J must include the initial theta's "
+                         "on the same missions")
+    if J_star == J0:
+        return None
+    return (J0 - J_learned) / (J0 - J_star)
 
 
 def format_duration(seconds: float) -> str:
