@@ -77,7 +77,8 @@ def evaluate_seed(overrides: Mapping[str, Any], seed: int, missions: int) -> dic
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", type=Path, help="YAML/TOML entries overriding the default configuration")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
+                    help="the runs' seeds whose evaluation missions are run (default 0 1)")
     ap.add_argument("--missions", type=int, default=8, help="evaluation missions per seed")
     ap.add_argument("--json", type=Path, help="also write the result here")
     args = ap.parse_args()

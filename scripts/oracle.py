@@ -8,7 +8,8 @@ that moves J most: theta^h per obstacle (one value per obstacle, the same in eve
 and the nominal scenario's terminal distance weight c (``theta.terminal_distance_weights[0]``);
 everything else is the configuration's.  J(theta) is the mean closed-loop cost over the
 missions, and every candidate sees the same missions (common random numbers: differences
-between candidates are the thetas', not the missions').
+between candidates are the thetas', not the missions').  A theta with a collision step in
+any mission is listed but not chosen (``--allow-collisions`` lets it be).
 
 A point costs one evaluation per mission (~4-6 s of a core each), so the default strategy is
 a coordinate search over the grid's values: from the configuration's theta (added to the
@@ -162,16 +163,21 @@ def run_points(cfg: Mapping[str, Any], points: Mapping[str, Point], indices: Seq
 
 
 class SeedObjective:
-    """J(point) on one seed's evaluation missions: the mean cost over them.
+    """J(point) on one seed's evaluation missions: the mean cost over them; infinite for a
+    point with a collision step in any of them unless ``allow_collisions`` (J prices a
+    collision only through the obstacle penalty, and no collision is a target of its own: an
+    oracle that buys cost with collisions is not one learning should be measured against).
 
     Each (point, mission) runs at most once over all invocations (``cache``); a call with
     several points runs the missing ones together (``runner``, default :func:`run_points`).
     """
 
-    def __init__(self, cfg: Mapping[str, Any], cache: Cache, runner: Runner | None = None) -> None:
+    def __init__(self, cfg: Mapping[str, Any], cache: Cache, runner: Runner | None = None,
+                 allow_collisions: bool = False) -> None:
         self.cfg = validate_config(cfg)
         self.cache = cache
         self.runner = runner or run_points
+        self.allow_collisions = allow_collisions
         self.eval_seeds = mission_seeds(self.cfg["seed"], self.cfg["missions"], self.cfg["evaluation"]["missions"])[1]
         self.ran = 0  # mission evaluations run by this object (not read from the cache)
         self.cached = 0
@@ -194,6 +200,7 @@ class SeedObjective:
             if missing:
                 groups.setdefault(missing, {})[k] = p
         for missing, named in groups.items():
+            t0 = time.perf_counter()
             results = self.runner(self.cfg, named, missing)
             for k, p in named.items():
                 rows = list(results[k])
@@ -202,7 +209,19 @@ class SeedObjective:
                 self.cache.add(k, _theta_dict(p), rows)
                 self.ran += len(rows)
             self.cache.save()
-        return [float(np.mean([r["cost"] for r in self.rows(p)])) for p in points]
+            # a long search says where it is (stderr: stdout is the JSON)
+            print(f"oracle: seed {self.cfg['seed']}: {len(named)} point(s) x {len(missing)} mission(s) in "
+                  f"{time.perf_counter() - t0:.0f} s: " + ", ".join(
+                      f"{_theta_dict(p)} J {np.mean([r['cost'] for r in self.rows(p)]):.1f}" for p in named.values()),
+                  file=sys.stderr, flush=True)
+        return [self.value(p) for p in points]
+
+    def value(self, point: Point) -> float:
+        """The search's J of a cached point (see the class)."""
+        rows = self.rows(point)
+        if not self.allow_collisions and any(r["collisions"] for r in rows):
+            return math.inf
+        return float(np.mean([r["cost"] for r in rows]))
 
 
 # ---------------------------------------------------------------------- the searches
@@ -277,11 +296,12 @@ def grid_search(axes: Sequence[Sequence[float]], objective: Callable[[Sequence[P
 
 # ---------------------------------------------------------------------- one seed
 def search_seed(cfg: Mapping[str, Any], axes: Sequence[Sequence[float]], strategy: str, cache: Cache,
-                max_rounds: int = 10, runner: Runner | None = None) -> dict[str, Any]:
+                max_rounds: int = 10, runner: Runner | None = None, allow_collisions: bool = False) -> dict[str, Any]:
     """The oracle on one seed (``cfg["seed"]``): the search from the configuration's theta and
-    its JSON-ready result."""
+    its JSON-ready result (J_0 and J_star are the mean costs, also where a collision made the
+    search's J infinite)."""
     t0 = time.perf_counter()
-    objective = SeedObjective(cfg, cache, runner)
+    objective = SeedObjective(cfg, cache, runner, allow_collisions)
     start = theta_point(objective.cfg)
     if strategy == "coordinate":
         res = coordinate_search(axes, start, objective, max_rounds=max_rounds)
@@ -292,11 +312,12 @@ def search_seed(cfg: Mapping[str, Any], axes: Sequence[Sequence[float]], strateg
     j0_rows, js_rows = objective.rows(start), objective.rows(res.best)
     j0, js = [r["cost"] for r in j0_rows], [r["cost"] for r in js_rows]
 
-    def point_entry(p: Point, j: float) -> dict[str, Any]:
+    def point_entry(p: Point) -> dict[str, Any]:
         rows = objective.rows(p)
-        return {**_theta_dict(p), "J_mean": j, "J": [r["cost"] for r in rows],
+        return {**_theta_dict(p), "J_mean": float(np.mean([r["cost"] for r in rows])), "J": [r["cost"] for r in rows],
                 "arrived": sum(bool(r["terminated"]) for r in rows),
                 "collisions": sum(r["collisions"] for r in rows),
+                "collisions_per_mission": [r["collisions"] for r in rows],
                 "failed_solves": sum(r["solve_failures"] for r in rows),
                 "min_clearance": min(r["min_clearance"] for r in rows)}
 
@@ -308,15 +329,16 @@ def search_seed(cfg: Mapping[str, Any], axes: Sequence[Sequence[float]], strateg
         "rounds": res.rounds,
         "axes": dict(zip(AXES, [sorted(set(map(float, a)) | {s}) for a, s in zip(axes, start)])),
         "theta_0": _theta_dict(start),
-        "J_0": res.values[start],
+        "J_0": float(np.mean(j0)),
         "J_0_per_mission": j0,
         "theta_star": _theta_dict(res.best),
-        "J_star": res.value,
+        "J_star": float(np.mean(js)),
+        "collisions_allowed": allow_collisions,
         "J_star_per_mission": js,
         "improvement_star": relative_improvement(j0, js),
         "improvement_star_ci": improvement_ci(j0, js),
         "points_evaluated": len(res.values),
-        "points": sorted((point_entry(p, j) for p, j in res.values.items()), key=lambda e: e["J_mean"]),
+        "points": sorted((point_entry(p) for p in res.values), key=lambda e: e["J_mean"]),
         "mission_evaluations": {"run": objective.ran, "from_cache": objective.cached},
         "wall_s": time.perf_counter() - t0,
     }
@@ -341,6 +363,10 @@ def plot_landscape(result: Mapping[str, Any], path: str | Path) -> Path:
             if line:
                 x, y = zip(*line)
                 ax.plot(x, y, "o-", color=color, label=f"c = {c:g}")
+        bad = [(p[d], e["J_mean"]) for e in result["points"] if e["collisions"]
+               for p in [(e["theta_h"][0], e["theta_h"][1], e["c"])] if p[other] == star[other]]
+        if bad:
+            ax.plot(*zip(*bad), "x", color="tab:red", markersize=11, mew=2, label="collision steps: not chosen", zorder=6)
         ax.plot([star[d]], [result["J_star"]], "*", color="k", markersize=14, label="theta*", zorder=5)
         if zero[other] == star[other]:
             ax.plot([zero[d]], [result["J_0"]], "s", mfc="none", color="k", markersize=10, label="theta_0", zorder=5)
@@ -395,6 +421,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                     help="coordinate: axis by axis from theta_0 until nothing moves (default); grid: every point")
     ap.add_argument("--max-rounds", type=int, default=10, metavar="R",
                     help="coordinate search: at most R rounds over the three axes (default 10)")
+    ap.add_argument("--allow-collisions", action="store_true",
+                    help="let a theta with collision steps be theta* (default: it is evaluated and listed, not chosen)")
     ap.add_argument("--out", type=Path, default=Path("runs/oracle"), metavar="DIR",
                     help="folder of oracle.json, the cache and the figures (default runs/oracle)")
     ap.add_argument("--cache", type=Path, default=None, metavar="FILE",
@@ -408,7 +436,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     for seed in args.seeds:
         cfg = validate_config(deep_merge(overrides, {"seed": seed, "evaluation": {"missions": args.missions,
                                                                                   "workers": args.workers}}))
-        res = search_seed(cfg, axes, args.strategy, cache, max_rounds=args.max_rounds)
+        res = search_seed(cfg, axes, args.strategy, cache, max_rounds=args.max_rounds,
+                          allow_collisions=args.allow_collisions)
         res["figure"] = str(plot_landscape(res, args.out / f"landscape_seed_{seed}.png"))
         per_seed.append(res)
         print(f"oracle: seed {seed}: J0 {res['J_0']:.1f} -> J* {res['J_star']:.1f} at {res['theta_star']} "

@@ -220,7 +220,9 @@ def theta_h_path(folder: Path, summary: Mapping[str, Any]) -> list[list[list[flo
 def oracle_for(row: Mapping[str, Any], oracles: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
     """J0 and J* of the oracle run on this run's evaluation missions, or None: no oracle of
     the seed holds all of them, or its J(theta_0) differs from the run's initial J (another
-    configuration).  J* is the best evaluated point's mean over the run's missions."""
+    configuration).  J* is the best evaluated point's mean over the run's missions, among the
+    points without a collision step in them (as the oracle chose, unless it allowed collisions)
+    and theta_0 (so J* <= J0)."""
     for o in oracles:
         for entry in o.get("seeds", []):
             if entry["seed"] != row["seed"] or not set(row["eval_seeds"]) <= set(entry["eval_seeds"]):
@@ -228,7 +230,11 @@ def oracle_for(row: Mapping[str, Any], oracles: Sequence[Mapping[str, Any]]) -> 
             at = [entry["eval_seeds"].index(s) for s in row["eval_seeds"]]
             if [entry["J_0_per_mission"][i] for i in at] != list(row["eval_cost_initial"]):
                 continue
-            best = min(entry["points"], key=lambda p: np.mean([p["J"][i] for i in at]))
+            zero = entry["theta_0"]
+            eligible = [p for p in entry["points"]
+                        if entry.get("collisions_allowed") or {"theta_h": p["theta_h"], "c": p["c"]} == zero
+                        or not any(p["collisions_per_mission"][i] for i in at)]
+            best = min(eligible, key=lambda p: np.mean([p["J"][i] for i in at]))
             return {"J_0": float(np.mean([entry["J_0_per_mission"][i] for i in at])),
                     "J_star": float(np.mean([best["J"][i] for i in at])),
                     "theta_star": {"theta_h": best["theta_h"], "c": best["c"]}}
@@ -316,8 +322,12 @@ def plot_learning_curves(curves: Mapping[str, Sequence[Mapping[str, Any]]], path
     for j, ax in enumerate(axes[1:]):
         ax.set_ylabel(f"theta^h, nominal scenario, obstacle {j + 1}")
         ax.set_title(f"theta^h (obstacle {j + 1}) after each mission (0: initial)", fontsize=10)
+    from matplotlib.ticker import MaxNLocator
+
     for ax in axes:
         ax.set_xlabel("training mission")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.ticklabel_format(axis="y", useOffset=False)
         ax.grid(True, linewidth=0.3, alpha=0.6)
     axes[0].legend(fontsize=8)
     return save_figure(fig, path)
@@ -352,8 +362,7 @@ def plot_paired_differences(rows: Mapping[str, Sequence[Mapping[str, Any]]], tab
     ax.set_xticks(ticks, labels)
     ax.set_xlabel("seed (grouped by config / method)")
     ax.set_ylabel("1 - J_learned / J_initial [%]  (> 0: learned cheaper)")
-    ax.set_title("per seed: improvement_eval (bar) and each evaluation mission's paired difference (dots)",
-                 fontsize=10)
+    ax.set_title("per seed: improvement_eval (bar),\neach evaluation mission's paired difference (dots)", fontsize=10)
     ax.grid(True, axis="y", linewidth=0.3, alpha=0.6)
     ax.legend(fontsize=8, loc="best")
     return save_figure(fig, path)

@@ -105,6 +105,26 @@ def test_the_cache_runs_each_point_and_mission_once_over_runs(tmp_path):
     assert json.loads(path.read_text())["format"] == oracle.CACHE_FORMAT
 
 
+def test_a_point_with_a_collision_is_listed_not_chosen(tmp_path):
+    cfg = validate_config({"evaluation": {"missions": 2}})
+    run = _fake_runner([])
+
+    def colliding(cfg, points, indices):  # the grid's minimum collides
+        out = run(cfg, points, indices)
+        for k, p in points.items():
+            for r in out[k]:
+                r["collisions"] = int(p == (0.5, 1.5, 20.0))
+        return out
+
+    res = oracle.search_seed(cfg, AXES, "grid", oracle.Cache(None), runner=colliding)
+    assert res["theta_star"] != {"theta_h": [0.5, 1.5], "c": 20.0} and not res["collisions_allowed"]
+    listed = {(tuple(e["theta_h"]), e["c"]): e for e in res["points"]}
+    assert listed[(0.5, 1.5), 20.0]["collisions"] == 2 and listed[(0.5, 1.5), 20.0]["J_mean"] < res["J_star"]
+    allowed = oracle.search_seed(cfg, AXES, "grid", oracle.Cache(None), runner=colliding, allow_collisions=True)
+    assert allowed["theta_star"] == {"theta_h": [0.5, 1.5], "c": 20.0}
+    oracle.plot_landscape(res, tmp_path / "landscape.png")
+
+
 def test_points_map_to_the_configuration():
     cfg = validate_config()
     assert oracle.theta_point(cfg) == (1.0, 1.0, 10.0)

@@ -54,12 +54,18 @@ def _summary(seed: int, ji, jl) -> dict:
 def test_the_table_pools_the_seeds_and_reads_the_oracle():
     rows = [sweep.run_row(_summary(0, [100.0, 200.0], [90.0, 190.0]), 0),
             sweep.run_row(_summary(1, [100.0, 300.0], [100.0, 280.0]), 1)]
+    def point(th, J, collisions=None):
+        return {"theta_h": th, "c": 10, "J": J, "collisions_per_mission": collisions or [0] * len(J)}
+
+    zero = {"theta_h": [1, 1], "c": 10}
     oracle = {"seeds": [{"seed": 0, "eval_seeds": [100, 200, 300], "J_0_per_mission": [100.0, 200.0, 50.0],
-                         "points": [{"theta_h": [1, 1], "c": 10, "J": [100.0, 200.0, 50.0]},
-                                    {"theta_h": [0.5, 1], "c": 10, "J": [80.0, 180.0, 10.0]}]},
+                         "theta_0": zero,
+                         "points": [point([1, 1], [100.0, 200.0, 50.0]), point([0.5, 1], [80.0, 180.0, 10.0]),
+                                    # cheaper, but it collides on the run's missions: not J*
+                                    point([0.2, 1], [10.0, 10.0, 10.0], [0, 3, 0])]},
                         # seed 1's oracle saw another configuration: its J(theta_0) is not the run's
-                        {"seed": 1, "eval_seeds": [101, 201], "J_0_per_mission": [100.0, 301.0],
-                         "points": [{"theta_h": [1, 1], "c": 10, "J": [100.0, 301.0]}]}]}
+                        {"seed": 1, "eval_seeds": [101, 201], "J_0_per_mission": [100.0, 301.0], "theta_0": zero,
+                         "points": [point([1, 1], [100.0, 301.0])]}]}
     e = sweep.aggregate(rows, [oracle])
     assert e["improvement_eval_mean"] == pytest.approx(np.mean([1 - 140 / 150, 1 - 190 / 200]))
     assert e["gap_closed"][0]["gap_closed"] == pytest.approx((150 - 140) / (150 - 130))  # J* on the run's 2 missions
