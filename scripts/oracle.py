@@ -29,7 +29,7 @@ J(theta*), the improvement 1 - J*/J0 with its paired bootstrap interval, and eve
 evaluated; and ``OUT/landscape_seed_S.png``: J over each obstacle's theta^h (one line per c,
 the other theta^h at theta*'s value) and a heat map over both theta^h at c*.
 
-    python scripts/oracle.py --seeds 0 --missions 16 [--theta-h 0.25 0.5 1 1.5 2] [--c 5 10 20]
+    python scripts/oracle.py --seeds 0 [--missions 16] [--theta-h 0.5 1 1.5 2 3] [--c 5 10 20]
                              [--strategy coordinate|grid] [--config FILE] [--out runs/oracle]
 """
 
@@ -407,12 +407,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                     help="YAML/TOML entries over the default configuration (its theta is theta_0, the start)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], metavar="S",
                     help="the runs' seeds whose evaluation missions the oracle searches on, one search each (default 0)")
-    ap.add_argument("--missions", type=int, default=16, metavar="K",
-                    help="evaluation missions per seed (default 16; torchship-train's first K of the seed)")
+    ap.add_argument("--missions", type=int, default=None, metavar="K",
+                    help="evaluation missions per seed: torchship-train's first K of the seed (default: the "
+                         "configuration's evaluation.missions)")
     ap.add_argument("--workers", type=int, default=2, metavar="N",
                     help="processes of the evaluation (default 2; results are the same in any number)")
-    ap.add_argument("--theta-h", type=float, nargs="+", default=[0.25, 0.5, 1.0, 1.5, 2.0], metavar="V",
-                    help="grid values of theta^h, for each obstacle (default 0.25 0.5 1 1.5 2)")
+    ap.add_argument("--theta-h", type=float, nargs="+", default=[0.5, 1.0, 1.5, 2.0, 3.0], metavar="V",
+                    help="grid values of theta^h, for each obstacle (default 0.5 1 1.5 2 3)")
     ap.add_argument("--theta-h2", type=float, nargs="+", default=None, metavar="V",
                     help="other grid values for obstacle 2's theta^h (default: those of --theta-h)")
     ap.add_argument("--c", type=float, nargs="+", default=[5.0, 10.0, 20.0], metavar="V",
@@ -434,8 +435,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     axes = [args.theta_h, args.theta_h2 or args.theta_h, args.c]
     per_seed = []
     for seed in args.seeds:
-        cfg = validate_config(deep_merge(overrides, {"seed": seed, "evaluation": {"missions": args.missions,
-                                                                                  "workers": args.workers}}))
+        evaluation = {"workers": args.workers, **({} if args.missions is None else {"missions": args.missions})}
+        cfg = validate_config(deep_merge(overrides, {"seed": seed, "evaluation": evaluation}))
         res = search_seed(cfg, axes, args.strategy, cache, max_rounds=args.max_rounds,
                           allow_collisions=args.allow_collisions)
         res["figure"] = str(plot_landscape(res, args.out / f"landscape_seed_{seed}.png"))

@@ -91,7 +91,8 @@ def test_the_cache_runs_each_point_and_mission_once_over_runs(tmp_path):
     ran = sum(len(points) * len(idx) for points, idx in calls)
     assert first["mission_evaluations"] == {"run": ran, "from_cache": 0}
     assert ran == 2 * first["points_evaluated"]
-    assert first["theta_star"] == {"theta_h": [0.5, 1.5], "c": 20.0} and first["theta_0"] == {"theta_h": [1.0, 1.0], "c": 10.0}
+    th0 = cfg["theta"]["theta_h"]
+    assert first["theta_star"] == {"theta_h": [0.5, 1.5], "c": 20.0} and first["theta_0"] == {"theta_h": [th0, th0], "c": 10.0}
     assert first["J_0"] == pytest.approx(np.mean(first["J_0_per_mission"]))
     assert first["J_star"] <= first["J_0"] and first["improvement_star"] > 0
     # a re-run: nothing runs
@@ -127,7 +128,7 @@ def test_a_point_with_a_collision_is_listed_not_chosen(tmp_path):
 
 def test_points_map_to_the_configuration():
     cfg = validate_config()
-    assert oracle.theta_point(cfg) == (1.0, 1.0, 10.0)
+    assert oracle.theta_point(cfg) == (cfg["theta"]["theta_h"], cfg["theta"]["theta_h"], 10.0)
     moved = validate_config({"theta": oracle.point_overrides((0.5, 1.5, 20.0), cfg)["theta"]})
     assert moved["theta"]["theta_h"] == [0.5, 1.5] and moved["theta"]["terminal_distance_weights"] == [20.0, 1.0, 1.0]
     assert oracle.evaluation_key(cfg) == oracle.evaluation_key(validate_config({"seed": 4, "evaluation": {"workers": 1}}))
