@@ -7,7 +7,7 @@ settings on the same missions (e.g. ``--config`` with other ``theta`` weights) b
 learning is run.  Prints one JSON object: per seed the missions' J, steps, failed solves,
 collision steps and minimum clearance, and the means.
 
-    python scripts/evaluate_theta.py [--config FILE] [--seeds 0 1] [--missions 8] [--json FILE]
+    python scripts/evaluate_theta.py [--config FILE] [--seeds 0 1] [--missions K] [--json FILE]
 """
 
 from __future__ import annotations
@@ -54,10 +54,12 @@ def evaluate_missions(cfg: Mapping[str, Any], thetas: Mapping[str, Mapping[str, 
     return {name: [r.summary() for r in recs] for name, recs in zip(thetas, records)}
 
 
-def evaluate_seed(overrides: Mapping[str, Any], seed: int, missions: int) -> dict[str, Any]:
+def evaluate_seed(overrides: Mapping[str, Any], seed: int, missions: int | None = None) -> dict[str, Any]:
     """The configuration ``overrides`` (over the defaults) on ``missions`` evaluation missions
-    of ``seed``, its initial theta: per mission J, steps, failed solves, collisions, and the means."""
-    cfg = validate_config(deep_merge(overrides, {"seed": seed, "evaluation": {"missions": missions}}))
+    of ``seed`` (None: the configuration's ``evaluation.missions``), its initial theta: per
+    mission J, steps, failed solves, collisions, and the means."""
+    count = {} if missions is None else {"evaluation": {"missions": missions}}
+    cfg = validate_config(deep_merge(deep_merge(overrides, {"seed": seed}), count))
     t0 = time.perf_counter()
     rows = evaluate_missions(cfg)["initial"]
     return {
@@ -79,7 +81,8 @@ def main() -> None:
     ap.add_argument("--config", type=Path, help="YAML/TOML entries overriding the default configuration")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
                     help="the runs' seeds whose evaluation missions are run (default 0 1)")
-    ap.add_argument("--missions", type=int, default=8, help="evaluation missions per seed")
+    ap.add_argument("--missions", type=int, default=None,
+                    help="evaluation missions per seed (default: the configuration's evaluation.missions)")
     ap.add_argument("--json", type=Path, help="also write the result here")
     args = ap.parse_args()
     overrides = read_config_file(args.config) if args.config else {}
