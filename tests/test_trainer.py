@@ -370,6 +370,18 @@ def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypa
     ({"trainer": {"terminal_position_weights": [1.0, -1.0, 0.0]}}, "trainer.terminal_position_weights", ">= 0"),
     ({"theta": {"terminal_distance_weights": [1.0, 2.0]}}, "theta.terminal_distance_weights", "3 numbers"),
     ({"theta": {"terminal_smoothing": 0.0}}, "theta.terminal_smoothing", "> 0"),
+    ({"optimizer": {"schedule": {"gamma": 1.5}}}, "optimizer.schedule.gamma", "> 0 and <= 1"),
+    ({"optimizer": {"schedule": {"every": "steps"}}}, "optimizer.schedule.every", "'missions', 'updates'"),
+    ({"optimizer": {"schedule": {"kind": "cosine"}}}, "optimizer.schedule.kind", "'constant', 'exponential', 'step'"),
+    ({"optimizer": {"schedule": {"parts": {"theta_h": {"step_size": 0}}}}},
+     "optimizer.schedule.parts.theta_h.step_size", "integer >= 1"),
+    ({"optimizer": {"schedule": {"parts": {"speed": {"gamma": 0.5}}}}}, "optimizer.schedule.parts", "theta_h"),
+    ({"optimizer": {"schedule": {"decay": 0.5}}}, "optimizer.schedule", "unknown field"),
+    ({"trainer": {"method": "ppo"}}, "trainer.method", "'q', 'lstdq'"),
+    ({"trainer": {"lstd": {"ridge": 0.0}}}, "trainer.lstd.ridge", "> 0"),
+    ({"trainer": {"lstd": {"batch_size": 0}}}, "trainer.lstd.batch_size", "integer >= 1"),
+    ({"trainer": {"lstd": {"max_step_norm": -1.0}}}, "trainer.lstd.max_step_norm", "null"),
+    ({"trainer": {"method": "lstdq"}, "optimizer": {"name": "adam"}}, "optimizer.name", "sgd"),
     # an older run folder's field: the error says what replaced it
     ({"trainer": {"terminal_position_scale": 10.0}}, "trainer.terminal_position_scale", "terminal_position_weights"),
 ])
@@ -424,6 +436,62 @@ def test_per_part_learning_rates_give_one_group_per_part():
     cfg = validate_config({"theta": {"learn": ["theta_h", "omega"]}, "optimizer": {"lr": 0.01}})
     opt = build_optimizer(cfg, build_mpc(cfg, ts.Mission.paper(0)))
     assert [(g["part"], g["lr"]) for g in opt.param_groups] == [("theta_h", 0.01), ("omega", 0.01)]
+
+
+def _lrs(trainer) -> dict:
+    return {g["part"]: g["lr"] for g in trainer.optimizer.param_groups}
+
+
+def test_the_schedule_sets_each_parts_lr_per_mission_and_survives_a_checkpoint():
+    """optimizer.schedule: exponential for every part, a step schedule for the terminal cost;
+    lr after k missions = lr * factor(k); the scheduler is in the checkpoint, and a trainer
+    restored from it continues with the same rates and theta."""
+    import io
+
+    cfg = small_config(optimizer={"lr": {"theta_h": 1e-3, "terminal": 1e-4}, "schedule": {
+        "kind": "exponential", "gamma": 0.5, "parts": {"terminal": {"kind": "step", "gamma": 0.1, "step_size": 2}}}})
+    assert cfg["optimizer"]["schedule"]["parts"]["terminal"] == {"kind": "step", "gamma": 0.1, "step_size": 2}
+    trainer, _ = build_trainer(cfg)
+    assert _lrs(trainer) == {"theta_h": 1e-3, "terminal": 1e-4}
+    trainer.train(max_missions=1)
+    assert _lrs(trainer) == {"theta_h": 1e-3 * 0.5, "terminal": 1e-4}  # step: 0.1^(1 // 2) = 1
+    buf = io.BytesIO()
+    torch.save(trainer.state_dict(), buf)
+    buf.seek(0)
+    resumed, _ = build_trainer(cfg)
+    resumed.load_state_dict(torch.load(buf, weights_only=True))
+    assert _lrs(resumed) == _lrs(trainer) and resumed.lr_scheduler.last_epoch == 1
+    for t in (trainer, resumed):
+        t.train()
+        assert _lrs(t) == {"theta_h": 1e-3 * 0.25, "terminal": 1e-4 * 0.1}
+    assert all(torch.equal(a, b) for a, b in zip(trainer.mpc.theta.parameters(), resumed.mpc.theta.parameters()))
+    # per update: the factor's k counts the applied updates
+    cfg = small_config(missions=1, mission={"time_limit": 1.5},
+                       optimizer={"lr": 1e-3, "schedule": {"every": "updates", "kind": "exponential", "gamma": 0.9}})
+    trainer, _ = build_trainer(cfg)
+    (rec,) = trainer.train()
+    k = rec.updates["applied"]
+    assert k >= 2 and trainer.lr_scheduler.last_epoch == k
+    assert _lrs(trainer) == pytest.approx({"theta_h": 1e-3 * 0.9 ** k, "terminal": 1e-3 * 0.9 ** k}, rel=1e-15)
+
+
+def test_trainer_method_builds_the_learner():
+    from torchship.rl import LstdQLearningUpdate, QLearningUpdate
+
+    trainer, _ = build_trainer(small_config())
+    assert type(trainer.update) is QLearningUpdate and trainer.update.max_grad_norm == 50.0
+    cfg = small_config(trainer={"method": "lstdq", "lstd": {"buffer_size": 64, "batch_size": 8, "update_every": 4,
+                                                            "ridge": 0.5, "max_step_norm": None}})
+    trainer, _ = build_trainer(cfg)
+    upd = trainer.update
+    assert isinstance(upd, LstdQLearningUpdate) and upd.optimizer is trainer.optimizer
+    assert (upd.buffer_size, upd.batch_size, upd.update_every, upd.ridge, upd.max_step_norm) == (64, 8, 4, 0.5, None)
+    assert torch.equal(upd.generator.get_state(), build_trainer(cfg)[0].update.generator.get_state())  # seeded
+    other = build_trainer(small_config(seed=1, trainer=cfg["trainer"]))[0].update.generator.get_state()
+    assert not torch.equal(upd.generator.get_state(), other)
+    opt = torch.optim.SGD([trainer.mpc.theta.theta_h], lr=0.1)
+    with pytest.raises(ValueError, match="optimizer"):
+        QLearningTrainer(trainer.mpc, trainer.missions, opt, update=upd)
 
 
 def test_terminal_controller_scales_terminal_and_sets_position_weights():

@@ -70,12 +70,15 @@ from pydantic_core import PydanticCustomError
 
 from torchship.environment import Mission
 from torchship.mpc import MPCParameters, ScenarioTreeMPC, SQPSettings
-from torchship.rl import GaussianExploration, NoExploration, OrnsteinUhlenbeckExploration
+from torchship.rl import (
+    GaussianExploration, LstdQLearningUpdate, NoExploration, OrnsteinUhlenbeckExploration, QLearningUpdate,
+)
 from trainers.trainer import QLearningTrainer
 
 __all__ = [
     "Config", "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
-    "build_missions", "build_mpc", "build_optimizer", "build_exploration", "build_trainer", "tightening_clearance",
+    "build_missions", "build_mpc", "build_optimizer", "build_scheduler", "build_update", "build_exploration",
+    "build_trainer", "tightening_clearance",
     "read_config_file", "deep_merge",
 ]
 
@@ -181,6 +184,54 @@ def _learn(v: Any) -> list[str]:
     return list(v)
 
 
+SCHEDULE_KINDS = ("constant", "exponential", "step")
+SCHEDULE_UNITS = ("missions", "updates")
+_SCHEDULE_SPEC = ("kind", "gamma", "step_size")
+_SCHEDULE_DEFAULT = {"every": "missions", "kind": "constant", "gamma": 1.0, "step_size": 1, "parts": {}}
+
+
+def _schedule_spec(v: Mapping[str, Any], base: Mapping[str, Any], sub: str) -> dict[str, Any]:
+    """kind / gamma / step_size of ``v`` over ``base``, checked (errors at ``sub``)."""
+    out = {k: base[k] for k in _SCHEDULE_SPEC}
+    for key, x in v.items():
+        if key == "kind" and x not in SCHEDULE_KINDS:
+            raise _invalid(f"one of {list(SCHEDULE_KINDS)}", x, f"{sub}.kind")
+        if key == "gamma" and (isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)
+                               or not 0.0 < x <= 1.0):
+            raise _invalid("a number > 0 and <= 1", x, f"{sub}.gamma")
+        if key == "step_size" and (isinstance(x, bool) or not isinstance(x, int) or x < 1):
+            raise _invalid("an integer >= 1", x, f"{sub}.step_size")
+        out[key] = float(x) if key == "gamma" else x
+    return out
+
+
+def _schedule(v: Any) -> dict[str, Any]:
+    """The learning-rate schedule: ``every`` (missions | updates), the ``kind``, ``gamma`` and
+    ``step_size`` of every part, and ``parts``: a table per part overriding them (under its own
+    key, as ``gamma`` is also the name of a part of theta)."""
+    allowed = ["every", *_SCHEDULE_SPEC, "parts"]
+    if not isinstance(v, Mapping):
+        raise _invalid(f"a table of {allowed}", v)
+    unknown = sorted(set(v) - set(allowed))
+    if unknown:
+        raise PydanticCustomError("torchship", "unknown field(s) {unknown}; allowed: {allowed}",
+                                  {"unknown": unknown, "allowed": allowed, "sub": "", "value": _show(dict(v))})
+    every = v.get("every", _SCHEDULE_DEFAULT["every"])
+    if every not in SCHEDULE_UNITS:
+        raise _invalid(f"one of {list(SCHEDULE_UNITS)}", every, ".every")
+    out = {"every": every, **_schedule_spec({k: v[k] for k in _SCHEDULE_SPEC if k in v}, _SCHEDULE_DEFAULT, "")}
+    per_part = v.get("parts", {})
+    parts = list(MPCParameters.PARTS)
+    if not isinstance(per_part, Mapping) or set(per_part) - set(parts):
+        raise _invalid(f"a table from parts of {parts} to tables of {list(_SCHEDULE_SPEC)}", per_part, ".parts")
+    out["parts"] = {}
+    for part, spec in per_part.items():
+        if not isinstance(spec, Mapping) or set(spec) - set(_SCHEDULE_SPEC):
+            raise _invalid(f"a table of {list(_SCHEDULE_SPEC)}", spec, f".parts.{part}")
+        out["parts"][part] = _schedule_spec(spec, out, f".parts.{part}")
+    return out
+
+
 # ---------------------------------------------------------------------- the schema
 class _Section(BaseModel):
     # strict: no "1" -> 1, no 1 -> True; extra fields are errors; defaults pass the same checks
@@ -231,6 +282,9 @@ class OptimizerConfig(_Section):
     lr: Annotated[Any, AfterValidator(_learning_rate)] = {"theta_h": 1e-4, "state_weights": 1e-5, "terminal": 1e-4}
     momentum: Real(ge=0.0, le=1.0) = 0.0
     max_grad_norm: OptionalReal(0.0) = 50.0
+    # lr of each part after k missions (or applied updates): lr * factor(k), with factor 1
+    # (constant), gamma^k (exponential) or gamma^(k // step_size) (step)
+    schedule: Annotated[Any, AfterValidator(_schedule)] = dict(_SCHEDULE_DEFAULT)
 
 
 class ExplorationConfig(_Section):
@@ -243,9 +297,24 @@ class ExplorationConfig(_Section):
     time_constant: Real(gt=0.0) = 2.0
 
 
-class TrainerConfig(_Section):
-    """:class:`~trainers.trainer.QLearningTrainer`'s options."""
+class LstdConfig(_Section):
+    """:class:`~torchship.rl.LstdQLearningUpdate`'s options (``trainer.method: lstdq``)."""
 
+    buffer_size: Integer(1) = 1000
+    batch_size: Integer(1) = 100
+    update_every: Integer(1) = 10
+    ridge: Real(gt=0.0) = 1e-2
+    max_step_norm: OptionalReal(0.0) = 1.0
+
+
+class TrainerConfig(_Section):
+    """:class:`~trainers.trainer.QLearningTrainer`'s options.  ``method``: ``q`` is the paper's
+    update (:class:`~torchship.rl.QLearningUpdate`), ``lstdq`` the second-order one over a replay
+    buffer (:class:`~torchship.rl.LstdQLearningUpdate`, options in ``lstd``; its step is
+    ``optimizer.lr`` times the Gauss-Newton direction, so the rates are step fractions, ~0.01-1)."""
+
+    method: Choice("q", "lstdq") = "q"
+    lstd: LstdConfig = LstdConfig()
     gamma: Real(gt=0.0, le=1.0) = 1.0
     cost_scale: Real(gt=0.0) = 0.2
     terminal_weight_scale: Real(ge=1.0) = 10.0
@@ -284,6 +353,10 @@ class Config(_Section):
             raise PydanticCustomError(
                 "torchship_cross", "optimizer.lr: has no learning rate for the learned part(s) {missing} "
                 "(theta.learn = {learn})", {"missing": sorted(set(learn) - set(lr)), "learn": learn})
+        if self.trainer.method == "lstdq" and self.optimizer.name != "sgd":
+            raise PydanticCustomError(
+                "torchship_cross", "optimizer.name: must be sgd with trainer.method: lstdq (its step is lr times the "
+                "Newton direction; {name} would rescale it), got {name}", {"name": self.optimizer.name})
         ex = self.exploration
         if np.any(np.asarray(ex.sigma_min) > np.max(np.asarray(ex.sigma))):
             raise PydanticCustomError("torchship_cross", "exploration.sigma_min: must be <= exploration.sigma, got {v}",
@@ -478,6 +551,53 @@ def build_optimizer(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC) -> torch.optim
     return torch.optim.Adam(groups, lr=groups[0]["lr"])
 
 
+@dataclass
+class ScheduleFactor:
+    """lr factor after k missions or updates: 1 (constant), gamma^k (exponential), gamma^(k //
+    step_size) (step), the closed forms of torch's ``ExponentialLR`` and ``StepLR``.  A callable
+    object, not a closure, so ``LambdaLR.state_dict`` keeps it."""
+
+    kind: str
+    gamma: float
+    step_size: int
+
+    def __call__(self, k: int) -> float:
+        if self.kind == "exponential":
+            return self.gamma ** k
+        if self.kind == "step":
+            return self.gamma ** (k // self.step_size)
+        return 1.0
+
+
+def build_scheduler(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LambdaLR:
+    """``optimizer.schedule`` as one ``LambdaLR`` with a factor per parameter group (its
+    ``group["part"]``'s schedule); :class:`~trainers.trainer.QLearningTrainer` steps it per
+    ``optimizer.schedule.every``."""
+    sched = cfg["optimizer"]["schedule"]
+    factors = []
+    for group in optimizer.param_groups:
+        spec = sched["parts"].get(group.get("part"), sched)
+        factors.append(ScheduleFactor(spec["kind"], spec["gamma"], spec["step_size"]))
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factors)
+
+
+def lstd_seed(seed: int) -> int:
+    """The LSTD learner's batch-sampling seed (its own SeedSequence stream)."""
+    return int(np.random.SeedSequence(seed).spawn(4)[3].generate_state(1)[0])
+
+
+def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
+                 mpc: ScenarioTreeMPC) -> QLearningUpdate | LstdQLearningUpdate:
+    """The learner of ``trainer.method``: ``q`` (:class:`~torchship.rl.QLearningUpdate`) or
+    ``lstdq`` (:class:`~torchship.rl.LstdQLearningUpdate` with ``trainer.lstd``)."""
+    t = cfg["trainer"]
+    if t["method"] == "lstdq":
+        return LstdQLearningUpdate(optimizer, project=mpc.theta.project_, gamma=t["gamma"],
+                                   seed=lstd_seed(cfg["seed"]), **t["lstd"])
+    return QLearningUpdate(optimizer, project=mpc.theta.project_, gamma=t["gamma"],
+                           max_grad_norm=cfg["optimizer"]["max_grad_norm"])
+
+
 def build_exploration(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC, dt: float):
     e = cfg["exploration"]
     lo, hi, seed = mpc.vessel.a_min, mpc.vessel.a_max, exploration_seed(cfg["seed"])
@@ -494,9 +614,12 @@ def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tupl
     train, evals = build_missions(cfg)
     mpc = build_mpc(cfg, train[0])
     t = cfg["trainer"]
+    optimizer = build_optimizer(cfg, mpc)
     trainer = QLearningTrainer(
-        mpc, train, build_optimizer(cfg, mpc), build_exploration(cfg, mpc, train[0].dt),
-        gamma=t["gamma"], cost_scale=t["cost_scale"], max_grad_norm=cfg["optimizer"]["max_grad_norm"],
+        mpc, train, optimizer, build_exploration(cfg, mpc, train[0].dt),
+        update=build_update(cfg, optimizer, mpc), lr_scheduler=build_scheduler(cfg, optimizer),
+        schedule_every=cfg["optimizer"]["schedule"]["every"],
+        gamma=t["gamma"], cost_scale=t["cost_scale"],
         terminal_weight_scale=t["terminal_weight_scale"],
         terminal_position_weights=np.broadcast_to(t["terminal_position_weights"], (NUM_SCENARIOS,)).tolist(),
         observer=None if t["observer"] == "none" else t["observer"], observer_gain=t["observer_gain"],

@@ -11,10 +11,12 @@ is this loop, :meth:`QLearningTrainer._learning_step` steps 4-5):
 3. the plant steps to :math:`s_{k+1}` and returns :math:`L(s_k, a_k)`; the observer sees the
    transition (:class:`ObservedModel`);
 4. [V] :math:`V_\theta(s_{k+1})` (warm-started from the Q solve, shifted one stage);
-5. :math:`\delta_k = \kappa L + \gamma V_\theta(s_{k+1}) - Q_\theta(s_k, a_k)` and one guarded
-   optimiser step (:class:`torchship.rl.QLearningUpdate`: semi-gradient, projection, skip on
-   failed solves).  :math:`\kappa` (``cost_scale``, default 1 = the paper's rule) converts L's
-   unit (W per step) into the MPC's cost unit, see the constructor.
+5. :math:`\delta_k = \kappa L + \gamma V_\theta(s_{k+1}) - Q_\theta(s_k, a_k)` and the learner's
+   guarded step (:class:`torchship.rl.QLearningUpdate`: semi-gradient, projection, skip on
+   failed solves; or :class:`torchship.rl.LstdQLearningUpdate`, which stores the transition and
+   takes a Gauss-Newton step over its replay buffer every few transitions).  :math:`\kappa`
+   (``cost_scale``, default 1 = the paper's rule) converts L's unit (W per step) into the MPC's
+   cost unit, see the constructor.
 
 The V solve of step 4 is step k+1's V solve of step 1, so a step costs **two** solves
 (``reuse_value_solve=True``, the default).  The price: the action at :math:`s_{k+1}` is the
@@ -40,7 +42,8 @@ the paper's RMPC, which meets the unknown current by tightening alone.  On is wh
 with it the five-seed campaign has no collision (docs/results.md); off, the ship drifted into
 obstacles in 4 of 5 seeds (docs/design.md).
 
-Every mission starts with a cold solve, so a mission is a function of (theta, optimiser state,
+Every mission starts with a cold solve, so a mission is a function of (theta, optimiser and
+learning-rate schedule state, the learner's state -- an LSTD learner's buffer and generator --,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a
 resumed run is bit-identical to an uninterrupted one.
 """
@@ -61,7 +64,7 @@ from torchship.environment import Mission, ShipEnv
 from torchship.mpc import (
     CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
 )
-from torchship.rl import Exploration, NoExploration, QLearningUpdate, UpdateResult
+from torchship.rl import Exploration, LstdQLearningUpdate, NoExploration, QLearningUpdate, UpdateResult
 from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
 
@@ -74,6 +77,9 @@ DTYPE = torch.float64
 
 #: the models of the current the MPCs can predict with (``QLearningTrainer(observer=...)``)
 OBSERVERS = {"current": CurrentObserver, "additive": PredictionErrorObserver}
+
+#: when ``QLearningTrainer(lr_scheduler=...)`` steps: after each training mission or each applied update
+SCHEDULE_UNITS = ("missions", "updates")
 
 
 class Callback(Protocol):
@@ -238,6 +244,13 @@ class QLearningTrainer:
             policy unchanged (it scales Q* and V*), so it only says which Q_theta the MPC's
             cost scale can fit; J is always reported in L's own units.
         max_grad_norm: gradient-norm clipping (> 0), or None.
+        update: the learner (:class:`~torchship.rl.QLearningUpdate` or
+            :class:`~torchship.rl.LstdQLearningUpdate`) over ``optimizer``; None builds a
+            ``QLearningUpdate`` from ``gamma`` and ``max_grad_norm``, which are then the
+            learner's own business.
+        lr_scheduler: a ``torch.optim.lr_scheduler`` scheduler of ``optimizer``, stepped after
+            each training mission or each applied update (``schedule_every``), or None.
+        schedule_every: ``"missions"`` or ``"updates"``.
         terminal_weight_scale: factor (>= 1) on the terminal controller's quadratic terminal
             weights; 1 gives the plain learned MPC.
         terminal_position_weights: its stage weights on the position (x, y), one per
@@ -255,7 +268,7 @@ class QLearningTrainer:
 
     Attributes:
         records: completed training missions (:class:`MissionRecord`), in order.
-        update: the :class:`~torchship.rl.QLearningUpdate` (its ``counts`` are the skip counts).
+        update: the learner (its ``counts`` are the skip counts).
     """
 
     def __init__(
@@ -268,6 +281,9 @@ class QLearningTrainer:
         gamma: float = 1.0,
         cost_scale: float = 1.0,
         max_grad_norm: float | None = None,
+        update: QLearningUpdate | LstdQLearningUpdate | None = None,
+        lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
+        schedule_every: str = "missions",
         terminal_weight_scale: float = 10.0,
         terminal_position_weights: Sequence[float] | Tensor | None = None,
         observer: str | None = "current",
@@ -300,7 +316,16 @@ class QLearningTrainer:
         self.optimizer = optimizer
         lo, hi = mpc.vessel.a_min, mpc.vessel.a_max
         self.exploration = exploration if exploration is not None else NoExploration(lo, hi)
-        self.update = QLearningUpdate(optimizer, project=mpc.theta.project_, gamma=gamma, max_grad_norm=max_grad_norm)
+        if update is None:
+            update = QLearningUpdate(optimizer, project=mpc.theta.project_, gamma=gamma, max_grad_norm=max_grad_norm)
+        if update.optimizer is not optimizer:
+            raise ValueError("update must step the trainer's optimizer")
+        if lr_scheduler is not None and lr_scheduler.optimizer is not optimizer:
+            raise ValueError("lr_scheduler must schedule the trainer's optimizer")
+        if schedule_every not in SCHEDULE_UNITS:
+            raise ValueError(f"schedule_every must be one of {list(SCHEDULE_UNITS)}, got {schedule_every!r}")
+        self.update = update
+        self.lr_scheduler, self.schedule_every = lr_scheduler, schedule_every
         self.cost_scale = float(cost_scale)
         self.terminal_weight_scale = float(terminal_weight_scale)
         self.reuse_value_solve = bool(reuse_value_solve)
@@ -340,6 +365,8 @@ class QLearningTrainer:
         rec = self._rollout(self.mpc, self.terminal, self.missions[index], index, "train", learn=True,
                             exploration=self.exploration, record_predictions=self.record_predictions,
                             callbacks=self.callbacks)
+        if self.schedule_every == "missions":
+            self._schedule()
         self.records.append(rec)
         self._emit("on_mission_end", rec)
         return rec
@@ -362,7 +389,8 @@ class QLearningTrainer:
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:
-        """theta, optimiser, exploration (RNG included), update counters, the records so far and
+        """theta, optimiser, learning-rate schedule, exploration (RNG included), the learner's state
+        (counters; an LSTD learner's buffer and generator), the records so far and
         torch's global RNG: everything a bit-identical resume between missions needs.  ``env``
         is where the last mission's plant and wind ended (for inspection: the next mission's
         env is reset from its own seed)."""
@@ -372,6 +400,7 @@ class QLearningTrainer:
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
             "exploration": self.exploration.state_dict(),
             "update": self.update.state_dict(),
+            "lr_scheduler": None if self.lr_scheduler is None else self.lr_scheduler.state_dict(),
             "records": [r.to_dict() for r in self.records],
             "missions": [m.to_dict() for m in self.missions[: self.next_mission]],
             "torch_rng": torch.get_rng_state(),
@@ -387,6 +416,8 @@ class QLearningTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.exploration.load_state_dict(state["exploration"])
         self.update.load_state_dict(state["update"])
+        if self.lr_scheduler is not None and state.get("lr_scheduler") is not None:
+            self.lr_scheduler.load_state_dict(state["lr_scheduler"])
         self.records = [MissionRecord.from_dict(r) for r in state["records"]]
         self.env_state = state.get("env")
         torch.set_rng_state(state["torch_rng"])
@@ -397,6 +428,14 @@ class QLearningTrainer:
             fn = getattr(cb, hook, None)
             if fn is not None:
                 fn(self, *args)
+
+    def _schedule(self) -> None:
+        """One step of the learning-rate schedule (before this mission's checkpoint)."""
+        if self.lr_scheduler is None:
+            return
+        with warnings.catch_warnings():  # a mission without an applied update is no misuse
+            warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler.step\(\)` before")
+            self.lr_scheduler.step()
 
     def _new_model(self) -> ObservedModel:
         """A fresh observed model for one mission (the observer starts from zero current)."""
@@ -444,6 +483,8 @@ class QLearningTrainer:
         ok = q.ok and (v_next is None or v_next.ok)
         res = self.update(self.cost_scale * cost, q.value, 0.0 if v_next is None else v_next.value,
                           ok=ok, terminal=terminated)
+        if res.applied and self.schedule_every == "updates":
+            self._schedule()
         if v_next is not None and not self.reuse_value_solve and not truncated:
             v_next = model.value(mpc, next_state, "learn")  # the updated theta's own policy
         return v_next, res
