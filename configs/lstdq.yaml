@@ -10,4 +10,5 @@ trainer:
   method: lstdq
   lstd: {buffer_size: 1000, batch_size: 100, update_every: 10, ridge: 30.0, max_step_norm: 1.0}
 evaluation:
+  missions: 8
   workers: 1
