@@ -85,11 +85,22 @@ def point_overrides(point: Point, cfg: Mapping[str, Any]) -> dict[str, Any]:
     return {"theta": {"theta_h": [point[0], point[1]], "terminal_distance_weights": [point[2], *c_rest]}}
 
 
+#: what only the learning reads: an evaluation (learning off) is the same whatever they are
+LEARNING_ONLY = {"optimizer": None, "exploration": None, "theta": ("learn",),
+                 "trainer": ("method", "lstd", "dpg", "gamma", "cost_scale", "reuse_value_solve")}
+
+
 def evaluation_key(cfg: Mapping[str, Any]) -> str:
     """What an evaluation mission's result depends on besides the mission's own seed: the whole
-    configuration but the run's seed, its training missions and the evaluation's count and
-    workers (the evaluation is bit-identical in any number of processes)."""
+    configuration but the run's seed, its training missions, the evaluation's count and
+    workers (the evaluation is bit-identical in any number of processes) and the settings only
+    the learning reads (:data:`LEARNING_ONLY`: the learning method, its step sizes, ...)."""
     rest = {k: v for k, v in cfg.items() if k not in ("seed", "missions", "evaluation")}
+    for section, fields in LEARNING_ONLY.items():
+        if fields is None:
+            rest.pop(section, None)
+        elif section in rest:
+            rest[section] = {k: v for k, v in rest[section].items() if k not in fields}
     return hashlib.sha256(json.dumps(rest, sort_keys=True).encode()).hexdigest()[:20]
 
 

@@ -133,6 +133,10 @@ def test_points_map_to_the_configuration():
     assert moved["theta"]["theta_h"] == [0.5, 1.5] and moved["theta"]["terminal_distance_weights"] == [20.0, 1.0, 1.0]
     assert oracle.evaluation_key(cfg) == oracle.evaluation_key(validate_config({"seed": 4, "evaluation": {"workers": 1}}))
     assert oracle.evaluation_key(cfg) != oracle.evaluation_key(moved)
+    # the learning's settings are not the evaluation's: one cache serves every learning method
+    learner = validate_config({"trainer": {"method": "lstdq"}, "optimizer": {"lr": 1.0}, "theta": {"learn": ["theta_h"]}})
+    assert oracle.evaluation_key(cfg) == oracle.evaluation_key(learner)
+    assert oracle.evaluation_key(cfg) != oracle.evaluation_key(validate_config({"trainer": {"observe_in_learning": False}}))
     with pytest.raises(Exception, match="one theta\\^h per obstacle"):
         oracle.theta_point(validate_config({"theta": {"theta_h": [[1, 1], [0.5, 1], [1, 1]]}}))
 
