@@ -35,9 +35,9 @@ def mission(seed: int = 0, start=NEAR_OBSTACLE, time_limit: float = 3.0) -> ts.M
     return ts.Mission.paper(seed, start=torch.tensor(start, dtype=DT), time_limit=time_limit)
 
 
-def make_trainer(missions, lr=3e-3, **kwargs) -> QLearningTrainer:
+def make_trainer(missions, lr=3e-3, theta_h=1.0, **kwargs) -> QLearningTrainer:
     mpc = ts.ScenarioTreeMPC.paper(missions[0], horizon=HORIZON, sqp=SQPSettings(kkt_tol=1e-6, max_iter=50),
-                                   theta_kwargs={"theta_h": 1.0})
+                                   theta_kwargs={"theta_h": theta_h})
     opt = torch.optim.SGD([mpc.theta.theta_h], lr=lr)
     ex = GaussianExploration(mpc.vessel.a_min, mpc.vessel.a_max, [0.1, 0.3, 0.3], seed=5)
     return QLearningTrainer(mpc, missions, opt, ex, cost_scale=0.15, max_grad_norm=50.0, **kwargs)

@@ -71,7 +71,7 @@ from pydantic_core import PydanticCustomError
 from torchship.environment import Mission
 from torchship.mpc import MPCParameters, ScenarioTreeMPC, SQPSettings
 from torchship.rl import GaussianExploration, NoExploration, OrnsteinUhlenbeckExploration
-from trainers.trainer import QLearningTrainer
+from trainers.trainer import DPG_FEATURES, QLearningTrainer
 
 __all__ = [
     "Config", "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
@@ -174,6 +174,13 @@ def _learning_rate(v: Any) -> float | dict[str, float]:
     return {k: positive(x, f".{k}") for k, x in v.items()}
 
 
+def _dpg_features(v: Any) -> list[str]:
+    if isinstance(v, str) or not isinstance(v, Sequence) or not v or any(f not in DPG_FEATURES for f in v) \
+            or len(set(v)) != len(v):
+        raise _invalid(f"a non-empty list of distinct names from {list(DPG_FEATURES)}", v)
+    return list(v)
+
+
 def _learn(v: Any) -> list[str]:
     parts = MPCParameters.PARTS
     if isinstance(v, str) or not isinstance(v, Sequence) or any(p not in parts for p in v) or len(set(v)) != len(v):
@@ -243,9 +250,22 @@ class ExplorationConfig(_Section):
     time_constant: Real(gt=0.0) = 2.0
 
 
+class DPGConfig(_Section):
+    """``trainer.method: dpg``: when theta steps, the critic's ridge and the baseline's features
+    (:class:`~torchship.rl.DPGUpdate`)."""
+
+    batch_missions: Integer(1) = 1  # an update at the end of every n-th mission's learning phase ...
+    batch_steps: Integer(0) = 0  # ... or every n learning transitions (0: missions only)
+    min_samples: Integer(1) = 10  # a batch with fewer kept transitions is dropped
+    ridge: Real(ge=0.0) = 1e-6
+    features: Annotated[Any, AfterValidator(_dpg_features)] = ["distance", "value"]
+
+
 class TrainerConfig(_Section):
     """:class:`~trainers.trainer.QLearningTrainer`'s options."""
 
+    method: Choice("q", "dpg") = "q"
+    dpg: DPGConfig = DPGConfig()
     gamma: Real(gt=0.0, le=1.0) = 1.0
     cost_scale: Real(gt=0.0) = 0.2
     terminal_weight_scale: Real(ge=1.0) = 10.0
@@ -502,8 +522,19 @@ def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tupl
         observer=None if t["observer"] == "none" else t["observer"], observer_gain=t["observer_gain"],
         observe_in_learning=t["observe_in_learning"], reuse_value_solve=t["reuse_value_solve"],
         record_predictions=t["record_predictions"], callbacks=callbacks,
+        method=t["method"], method_options=method_options(cfg), dpg_features=t["dpg"]["features"],
     )
     return trainer, evals
+
+
+def method_options(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The keyword arguments of ``trainer.method``'s learner (:data:`trainers.trainer.METHODS`)."""
+    t = cfg["trainer"]
+    if t["method"] == "dpg":
+        d = t["dpg"]
+        return {"ridge": d["ridge"], "batch_episodes": d["batch_missions"],
+                "batch_steps": d["batch_steps"] or None, "min_samples": d["min_samples"]}
+    return {}
 
 
 def tightening_clearance(mission: Mission, theta_h: Any) -> list[dict[str, float]]:

@@ -23,9 +23,14 @@ __all__ = ["StepRecord", "MissionRecord"]
 class StepRecord:
     """One control step. ``state`` is s_k (where a_k is applied); costs are L(s_k, a_k)'s parts.
 
-    ``mission`` is the mission's 0-based index (its files number it from 1); ``delta`` is NaN
-    where no TD error was formed (terminal phase, evaluation); ``theta_h`` is after this
-    step's update.  ``prediction`` is the acting solve's scenario positions
+    ``mission`` is the mission's 0-based index (its files number it from 1); ``delta`` is the
+    TD error: of Q_theta (``trainer.method`` q, the update's delta) or of the DPG critic with
+    its last fit (dpg: kappa L + gamma V_v(s+) - A_w(s, a) - V_v(s)), NaN where none was formed
+    (terminal phase, evaluation, before DPG's first fit, a transition left out);
+    ``update_applied`` says theta changed at this step (with DPG: a batch update),
+    ``update_skipped`` why the step's sample or update was left out, ``grad_norm`` the norm of
+    the step's gradient (DPG: of the estimate, at update steps; else NaN), and the ``q_*``
+    fields are empty without a Q solve (DPG).  ``theta_h`` is after this step's update.  ``prediction`` is the acting solve's scenario positions
     [M, N+1, 2] (None when predictions are not recorded).
     """
 

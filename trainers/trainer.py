@@ -40,8 +40,19 @@ the paper's RMPC, which meets the unknown current by tightening alone.  On is wh
 with it the five-seed campaign has no collision (docs/results.md); off, the ship drifted into
 obstacles in 4 of 5 seeds (docs/design.md).
 
+**The learning method** (``method``, :data:`METHODS`): ``"q"`` is the above; ``"dpg"`` is the
+deterministic policy gradient with a compatible critic (:class:`torchship.rl.DPGUpdate`): step 2
+is dropped (no Q solve, so a learning step costs **one** solve), the acting V solve of step 1
+also gives :math:`\nabla_\theta \pi_\theta(s_k)` through the MPC's sensitivities, each
+transition (its exploration :math:`a_k - \pi_\theta(s_k)`, :math:`\kappa L`, the state
+features :math:`\phi(s_k)`, :math:`\phi(s_{k+1})` of ``dpg_features``) goes into a batch, and
+at the end of the learning phase of every ``batch_episodes``-th mission (or every
+``batch_steps`` transitions) the critic is fitted by LSTD and theta takes one optimiser step
+:math:`\theta \leftarrow \theta - \alpha \widehat{\nabla_\theta J}`.
+
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser state,
-exploration state, mission) alone; checkpoints are therefore taken between missions and a
+exploration state, mission) alone (with DPG, the batch collected so far is part of the
+learner's state); checkpoints are therefore taken between missions and a
 resumed run is bit-identical to an uninterrupted one.
 """
 
@@ -61,19 +72,37 @@ from torchship.environment import Mission, ShipEnv
 from torchship.mpc import (
     CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
 )
-from torchship.rl import Exploration, NoExploration, QLearningUpdate, UpdateResult
+from torchship.rl import DPGUpdate, Exploration, NoExploration, QLearningUpdate, UpdateResult
 from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
 
 __all__ = [
     "QLearningTrainer", "ObservedModel", "StepRecord", "MissionRecord", "Callback", "clone_mpc",
-    "sync_terminal_controller", "reset_solver_state", "theta_snapshot",
+    "sync_terminal_controller", "reset_solver_state", "theta_snapshot", "METHODS", "DPG_FEATURES", "dpg_features",
 ]
 
 DTYPE = torch.float64
 
 #: the models of the current the MPCs can predict with (``QLearningTrainer(observer=...)``)
 OBSERVERS = {"current": CurrentObserver, "additive": PredictionErrorObserver}
+
+#: the learning methods (``QLearningTrainer(method=...)``): the learner's class, built as
+#: ``cls(optimizer, project=..., gamma=..., max_grad_norm=..., **method_options)``, and whether a
+#: learning step solves Q(s_k, a_k) and calls it as ``update(kappa L, Q, V(s+), ok=, terminal=)``
+#: (the TD learners) or is a DPG step (:meth:`QLearningTrainer._dpg_step`)
+METHODS: dict[str, tuple[type, bool]] = {"q": (QLearningUpdate, True), "dpg": (DPGUpdate, False)}
+
+#: the DPG baseline's state features phi(s) (:func:`dpg_features`)
+DPG_FEATURES = ("constant", "distance", "value")
+
+
+def dpg_features(names: Sequence[str], state: Tensor, value: Tensor, target: Tensor) -> Tensor:
+    """The DPG baseline's features phi(s) [len(names)]: ``constant`` 1, ``distance`` the
+    distance to the target (m; L prices time, so the cost-to-go grows with it), ``value`` the
+    MPC's own V_theta(s) (detached; kappa makes it about the cost-to-go in the MPC's units)."""
+    table = {"constant": 1.0, "distance": float(torch.linalg.vector_norm(state[:2] - target)),
+             "value": float(value.detach())}
+    return torch.tensor([table[n] for n in names], dtype=DTYPE)
 
 
 class Callback(Protocol):
@@ -249,13 +278,20 @@ class QLearningTrainer:
         observer_gain: beta in (0, 1] of the observer's filter.
         observe_in_learning: the learning MPC (and its V, Q in the TD error) uses it too.
         reuse_value_solve: V(s+) of the TD error is also the next step's acting solve (two solves
-            per step); False re-solves V after each update (three).
+            per step); False re-solves V after each update (three).  DPG ignores it: it re-solves
+            V(s+) after an update within a learning phase, and only then.
+        method: the learning method, a key of :data:`METHODS` (``"q"``: semi-gradient
+            Q-learning, ``"dpg"``: deterministic policy gradient).
+        method_options: keyword arguments of the method's learner (e.g. DPG's ``ridge``,
+            ``batch_episodes``, ``batch_steps``, ``min_samples``).
+        dpg_features: the DPG baseline's state features, names from :data:`DPG_FEATURES`.
         record_predictions: keep each step's predicted scenario positions (for the figures).
         callbacks: objects with any of ``on_mission_start``, ``on_step``, ``on_mission_end``.
 
     Attributes:
         records: completed training missions (:class:`MissionRecord`), in order.
-        update: the :class:`~torchship.rl.QLearningUpdate` (its ``counts`` are the skip counts).
+        update: the method's learner, :class:`~torchship.rl.QLearningUpdate` or
+            :class:`~torchship.rl.DPGUpdate` (its ``counts`` are the update and skip counts).
     """
 
     def __init__(
@@ -276,6 +312,9 @@ class QLearningTrainer:
         reuse_value_solve: bool = True,
         record_predictions: bool = True,
         callbacks: Sequence[Any] = (),
+        method: str = "q",
+        method_options: Mapping[str, Any] | None = None,
+        dpg_features: Sequence[str] = ("distance", "value"),
     ) -> None:
         if not isinstance(mpc, ScenarioTreeMPC):
             raise ValueError(f"mpc must be a ScenarioTreeMPC, got {type(mpc).__name__}")
@@ -300,7 +339,16 @@ class QLearningTrainer:
         self.optimizer = optimizer
         lo, hi = mpc.vessel.a_min, mpc.vessel.a_max
         self.exploration = exploration if exploration is not None else NoExploration(lo, hi)
-        self.update = QLearningUpdate(optimizer, project=mpc.theta.project_, gamma=gamma, max_grad_norm=max_grad_norm)
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
+        learner, self.solves_q = METHODS[method]
+        self.method = method
+        self.update = learner(optimizer, project=mpc.theta.project_, gamma=gamma, max_grad_norm=max_grad_norm,
+                              **dict(method_options or {}))
+        names = list(dpg_features)
+        if not names or any(n not in DPG_FEATURES for n in names) or len(set(names)) != len(names):
+            raise ValueError(f"dpg_features must be distinct names from {list(DPG_FEATURES)}, got {names}")
+        self.dpg_features = names
         self.cost_scale = float(cost_scale)
         self.terminal_weight_scale = float(terminal_weight_scale)
         self.reuse_value_solve = bool(reuse_value_solve)
@@ -448,6 +496,30 @@ class QLearningTrainer:
             v_next = model.value(mpc, next_state, "learn")  # the updated theta's own policy
         return v_next, res
 
+    def _dpg_step(self, mpc: ScenarioTreeMPC, model: ObservedModel, mission: Mission, v: Solution, pi: Tensor,
+                  action: Tensor, cost: float, state: Tensor, next_state: Tensor, terminated: bool,
+                  truncated: bool) -> tuple[Solution | None, UpdateResult]:
+        """DPG at s_k: V(s_{k+1}), the transition (d pi / d theta from the acting solve ``v``,
+        a_k - pi(s_k), phi(s_k), kappa L, phi(s_{k+1})) into the learner's batch, and its update
+        when one is due.  The learning phase ends with this transition when the mission ends or
+        V(s_{k+1}) predicts the target (the rollout then hands over).  Returns the solve that
+        acts at s_{k+1} (None at the end of the mission; re-solved after an update) and what the
+        learner did."""
+        v_next = None if terminated else model.value(mpc, next_state, "learn")  # on the target set V = 0
+        ok = v.ok and (v_next is None or v_next.ok)
+        ends = terminated or truncated or (v_next is not None and v_next.ok and self._predicts_target(v_next, mission))
+        jac = self.update.jacobian(v.action) if ok else None
+        phi = dpg_features(self.dpg_features, state, v.value, mission.target)
+        phi_next = (torch.zeros_like(phi) if v_next is None
+                    else dpg_features(self.dpg_features, next_state, v_next.value, mission.target))
+        res = self.update(jac, action - pi, phi, self.cost_scale * cost, phi_next, ok=ok, terminal=terminated,
+                          end_episode=ends)
+        if res.applied and not ends:
+            # the next transition is the new batch's: its policy and d pi / d theta must be the
+            # updated theta's (autograd refuses a graph whose theta changed in place anyway)
+            v_next = model.value(mpc, next_state, "learn")
+        return v_next, res
+
     def _rollout(self, mpc: ScenarioTreeMPC, term: ScenarioTreeMPC, mission: Mission, index: int, kind: str,
                  *, learn: bool, exploration: Exploration | None, record_predictions: bool,
                  callbacks: Sequence[Any]) -> MissionRecord:
@@ -481,17 +553,21 @@ class QLearningTrainer:
             # 1. pi_theta(s_k) from V(s_k); a_k with exploration noise when learning
             pi, source, plan, plan_age = self._act(v, plan, plan_age)
             a = exploration(pi) if (phase == "learn" and exploration is not None) else pi
-            # 2. Q_theta(s_k, a_k), with V(s_k)'s model of the current
-            q = model.q_value(mpc, s, a) if phase == "learn" else None
+            # 2. Q_theta(s_k, a_k), with V(s_k)'s model of the current (TD methods only)
+            q = model.q_value(mpc, s, a) if phase == "learn" and self.solves_q else None
             # 3. the plant: L(s_k, a_k) and s_{k+1}; the observer sees the transition
             _, _, terminated, truncated, info = env.step(a)
             s_next = env.state
             model.observe(s, a, s_next)
             cost = info["cost"]
-            # 4-5. V(s_{k+1}), the TD error and the update; else just V(s_{k+1}) for the next action
+            # 4-5. V(s_{k+1}), the TD error and the update (Q-learning) or the transition into the
+            # batch (DPG); else just V(s_{k+1}) for the next action
             update = None
-            if phase == "learn":
+            if phase == "learn" and self.solves_q:
                 v_next, update = self._learning_step(mpc, model, q, cost["total"], s_next, terminated, truncated)
+            elif phase == "learn":
+                v_next, update = self._dpg_step(mpc, model, mission, v, pi, a, cost["total"], s, s_next,
+                                                terminated, truncated)
             else:
                 v_next = None if (terminated or truncated) else model.value(ctrl, s_next, phase)
             rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update, mpc,

@@ -1,10 +1,12 @@
-"""Q-learning pieces (paper eq. Qlearning), pure torch and no I/O: the TD error, exploration
-noise on the MPC policy, and one guarded optimiser step with projection.
+"""Learning pieces, pure torch and no I/O: the TD error, exploration noise on the MPC policy,
+one guarded Q-learning step with projection (paper eq. Qlearning), and the deterministic
+policy gradient with a compatible LSTD critic (:mod:`torchship.rl.dpg`).
 
 The loop that drives them (missions, solves, logging, checkpoints) is ``trainers``; this layer
 never imports it.
 """
 
+from torchship.rl.dpg import DPGUpdate, lstd_critic, policy_jacobian
 from torchship.rl.exploration import (
     Exploration,
     GaussianExploration,
@@ -15,6 +17,7 @@ from torchship.rl.td import td_error, td_loss
 from torchship.rl.update import SKIP_REASONS, QLearningUpdate, UpdateResult
 
 __all__ = [
-    "Exploration", "GaussianExploration", "NoExploration", "OrnsteinUhlenbeckExploration",
-    "QLearningUpdate", "SKIP_REASONS", "UpdateResult", "td_error", "td_loss",
+    "DPGUpdate", "Exploration", "GaussianExploration", "NoExploration", "OrnsteinUhlenbeckExploration",
+    "QLearningUpdate", "SKIP_REASONS", "UpdateResult", "lstd_critic", "policy_jacobian", "td_error",
+    "td_loss",
 ]

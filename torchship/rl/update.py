@@ -41,9 +41,44 @@ from torch import Tensor
 
 from torchship.rl.td import td_error, td_loss
 
-__all__ = ["QLearningUpdate", "UpdateResult", "SKIP_REASONS"]
+__all__ = ["QLearningUpdate", "UpdateResult", "SKIP_REASONS", "clip_per_group", "guarded_step"]
 
 SKIP_REASONS = ("solve_failed", "nonfinite_delta", "nonfinite_grad", "no_gradient", "nonfinite_theta")
+
+
+def clip_per_group(optimizer: torch.optim.Optimizer, params: list[Tensor], grads: list[Tensor],
+                   max_norm: float) -> tuple[list[Tensor], bool]:
+    """Each of the optimiser's parameter groups' gradient scaled to a 2-norm of at most
+    ``max_norm``; returns the gradients and whether any group was scaled."""
+    group_of = {id(p): i for i, g in enumerate(optimizer.param_groups) for p in g["params"]}
+    sq: dict[int, float] = {}
+    for p, g in zip(params, grads):
+        sq[group_of[id(p)]] = sq.get(group_of[id(p)], 0.0) + float((g * g).sum())
+    scale = {i: min(1.0, max_norm / math.sqrt(v)) if v > 0 else 1.0 for i, v in sq.items()}
+    return [g * scale[group_of[id(p)]] for p, g in zip(params, grads)], any(c < 1.0 for c in scale.values())
+
+
+def guarded_step(optimizer: torch.optim.Optimizer, params: list[Tensor], grads: list[Tensor],
+                 project: Callable[[], None] | None) -> bool:
+    """One optimiser step with ``p.grad = g``, then ``project()``.  A step that leaves any of
+    the optimiser's parameters NaN/inf is rolled back (the parameters and the optimiser's
+    state as they were) and False returned."""
+    saved_params = [p.detach().clone() for p in params]
+    saved_opt = copy.deepcopy(optimizer.state_dict())
+    optimizer.zero_grad(set_to_none=True)
+    for p, g in zip(params, grads):
+        p.grad = g
+    optimizer.step()
+    optimizer.zero_grad(set_to_none=True)
+    if project is not None:
+        project()
+    if not all(bool(torch.isfinite(p).all()) for g in optimizer.param_groups for p in g["params"]):
+        with torch.no_grad():
+            for p, s in zip(params, saved_params):
+                p.copy_(s)
+        optimizer.load_state_dict(saved_opt)
+        return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -124,35 +159,11 @@ class QLearningUpdate:
             return self._skip("nonfinite_grad", delta_value, norm)
         clipped = False
         if self.max_grad_norm is not None:
-            grads, clipped = self._clip(params, grads)
-
-        # a step that yields NaN/inf is rolled back: theta and the optimiser state as they were
-        saved_params = [p.detach().clone() for p in params]
-        saved_opt = copy.deepcopy(self.optimizer.state_dict())
-        self.optimizer.zero_grad(set_to_none=True)
-        for p, g in zip(params, grads):
-            p.grad = g
-        self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=True)
-        if self.project is not None:
-            self.project()
-        if not all(bool(torch.isfinite(p).all()) for p in self.params):
-            with torch.no_grad():
-                for p, s in zip(params, saved_params):
-                    p.copy_(s)
-            self.optimizer.load_state_dict(saved_opt)
+            grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
+        if not guarded_step(self.optimizer, params, grads, self.project):
             return self._skip("nonfinite_theta", delta_value, norm)
         self.counts["applied"] += 1
         return UpdateResult(delta_value, True, None, norm, clipped)
-
-    def _clip(self, params: list[Tensor], grads: list[Tensor]) -> tuple[list[Tensor], bool]:
-        """Each parameter group's gradient scaled to a 2-norm of at most max_grad_norm."""
-        group_of = {id(p): i for i, g in enumerate(self.optimizer.param_groups) for p in g["params"]}
-        sq: dict[int, float] = {}
-        for p, g in zip(params, grads):
-            sq[group_of[id(p)]] = sq.get(group_of[id(p)], 0.0) + float((g * g).sum())
-        scale = {i: min(1.0, self.max_grad_norm / math.sqrt(v)) if v > 0 else 1.0 for i, v in sq.items()}
-        return [g * scale[group_of[id(p)]] for p, g in zip(params, grads)], any(c < 1.0 for c in scale.values())
 
     def _skip(self, reason: str, delta: float, norm: float = math.nan) -> UpdateResult:
         self.counts[reason] += 1

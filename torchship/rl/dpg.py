@@ -1,0 +1,403 @@
+r"""Deterministic policy gradient with a compatible advantage function fitted by LSTD (pure
+torch, no I/O): the policy is the MPC's first input, its gradient the MPC's sensitivity.
+
+The policy is :math:`\pi_\theta(s) = u^\star_{k,0}(s, \theta)` (the paper's
+:math:`\pi_\theta`, eq. MPC without eq. action-cons), the applied action
+:math:`a = \mathrm{clip}(\pi_\theta(s) + e)` with exploration noise :math:`e`, and L a cost, so
+:math:`J(\theta) = \mathbb E[\sum_k \gamma^k L(s_k, \pi_\theta(s_k))]` is *minimised*.  The
+deterministic policy gradient theorem (Silver et al., ICML 2014, Theorem 1; for an MPC policy
+Gros and Zanon, "Data-driven economic NMPC using reinforcement learning", IEEE TAC 2020,
+Section IV) gives
+
+.. math::
+
+    \nabla_\theta J = \mathbb E_s\big[\nabla_\theta \pi_\theta(s)\,
+        \nabla_a Q^{\pi}(s, a)\big|_{a = \pi_\theta(s)}\big],
+    \qquad \nabla_\theta \pi_\theta(s) \in \mathbb R^{n_\theta \times n_a}.
+
+With the *compatible* critic (Silver et al., Theorem 3)
+
+.. math::
+
+    Q_{w,v}(s, a) = \underbrace{(a - \pi_\theta(s))^\top \nabla_\theta\pi_\theta(s)^\top w}_{A_w(s, a)
+        \,=\, \psi(s, a)^\top w} + \underbrace{\phi(s)^\top v}_{V_v(s)},
+
+:math:`\nabla_a Q_{w,v} = \nabla_\theta\pi_\theta^\top w` and the gradient is a matrix times w:
+
+.. math::
+
+    \widehat{\nabla_\theta J} = \frac1n \sum_{i=1}^n \nabla_\theta\pi_\theta(s_i)\,
+        \nabla_\theta\pi_\theta(s_i)^\top w .
+
+It is the per-transition mean, i.e. :math:`\nabla_\theta J` up to a positive factor (the
+expected number of steps of an episode for :math:`\gamma = 1`; :math:`1/(1-\gamma)` for a
+discounted task whose states are drawn from the normalised discounted occupancy), which the
+step size absorbs.  The step :math:`\theta \leftarrow \theta - \alpha \widehat{\nabla_\theta J}`
+is made by the torch optimiser (``p.grad`` is the estimate; any optimiser uses it), followed by
+the projection onto theta's feasible set.
+
+**The critic (LSTD-Q of the target policy).**  With :math:`f = [\psi(s, a); \phi(s)]` and the
+successor's :math:`f' = [0; \phi(s_+)]` (the critic's value of :math:`s_+` under
+:math:`\pi_\theta`: :math:`Q_{w,v}(s_+, \pi_\theta(s_+)) = V_v(s_+)`; :math:`f' = 0` when
+:math:`s_+` ends the episode), :math:`(w, v)` solves the sample projected Bellman equation with
+a ridge term :math:`\lambda`:
+
+.. math::
+
+    \Big(\frac1n \sum_i f_i (f_i - \gamma f'_i)^\top + \lambda I\Big) \begin{bmatrix} w \\ v \end{bmatrix}
+        = \frac1n \sum_i f_i\, c_i,
+
+:math:`c_i` the transition's cost (here :math:`\kappa L`, in the MPC's cost units).  The
+critic's TD error of a transition is :math:`\delta = c + \gamma V_v(s_+) - A_w(s, a) - V_v(s)`.
+A batch is the transitions of one or more episodes (or a fixed number of steps) collected at one
+theta; the critic is fitted on it, theta takes one step, and the batch is emptied.
+
+DPG needs no :math:`Q_\theta(s, a)` solve: the V solve that gives :math:`\pi_\theta(s)` also gives
+:math:`\nabla_\theta \pi_\theta(s)` (:func:`policy_jacobian`: one backward pass per input
+component through the MPC's KKT sensitivities, one LU of the KKT matrix shared by all three).
+
+Guards, counted by reason in :attr:`DPGUpdate.counts`: a transition whose solves failed
+(``solve_failed``), whose policy has no autograd graph (``no_gradient``) or whose data
+are not finite (``nonfinite_sample``) is left out of the batch; an update whose batch is too
+small (``too_few_samples``), whose critic or estimate is not finite (``nonfinite_estimate``) or
+whose step makes theta non-finite (``nonfinite_theta``, rolled back) changes nothing.
+``samples`` counts the transitions kept, ``applied`` the updates made.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchship.rl.update import UpdateResult, clip_per_group, guarded_step
+
+__all__ = ["DPGUpdate", "policy_jacobian", "lstd_critic", "DPG_SAMPLE_SKIPS", "DPG_UPDATE_SKIPS"]
+
+DTYPE = torch.float64
+#: why a transition is left out of the batch
+DPG_SAMPLE_SKIPS = ("solve_failed", "no_gradient", "nonfinite_sample")
+#: why a due update changes nothing
+DPG_UPDATE_SKIPS = ("too_few_samples", "nonfinite_estimate", "nonfinite_theta")
+
+
+def policy_jacobian(action: Tensor, params: Sequence[Tensor]) -> Tensor | None:
+    r"""d pi / d theta [n_a, n_theta] of an action with autograd to ``params`` (flattened in
+    their order), or None when the action has no autograd graph (nothing learnable, or a
+    failed solve).  A parameter the graph does not reach has zero columns: e.g. theta^h while no
+    tightened constraint is active, where the policy does not depend on it.
+
+    One backward pass per action component (``retain_graph`` keeps the graph for the next):
+    through the MPC's sensitivity each pass is one triangular solve with the KKT matrix's LU,
+    which the first pass factorises, so the whole Jacobian costs about one vector-Jacobian
+    product more than a single one (measured: 7 ms for 3 rows against 120-160 ms per V solve).
+
+    Parameters
+    ----------
+    action : Tensor
+        pi_theta(s) [n_a], e.g. ``mpc.value(s).action``.
+    params : sequence of Tensor
+        the parameters to differentiate with respect to.
+
+    Returns
+    -------
+    Tensor or None
+        The Jacobian, float64 [n_a, sum of the parameters' numel]; rows of a component without
+        a gradient path are zero.
+    """
+    if not action.requires_grad or not params:
+        return None
+    rows = []
+    n = action.numel()
+    for i in range(n):
+        grads = torch.autograd.grad(action.reshape(-1)[i], list(params), retain_graph=i < n - 1, allow_unused=True)
+        rows.append(torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1).to(DTYPE)
+                               for p, g in zip(params, grads)]))
+    return torch.stack(rows)
+
+
+def lstd_critic(psi: Tensor, phi: Tensor, phi_next: Tensor, cost: Tensor, gamma: float,
+                ridge: float) -> tuple[Tensor, Tensor]:
+    r"""The compatible critic's (w, v) by LSTD-Q of the target policy (module docstring).
+
+    Parameters
+    ----------
+    psi : Tensor
+        compatible features psi_i = grad pi(s_i) (a_i - pi(s_i)) [n, n_theta].
+    phi : Tensor
+        state features phi(s_i) [n, n_phi].
+    phi_next : Tensor
+        phi(s_{i+1}) [n, n_phi], zero rows where s_{i+1} ends the episode.
+    cost : Tensor
+        the transitions' costs c_i [n].
+    gamma : float
+        the discount in (0, 1].
+    ridge : float
+        lambda >= 0 added to the diagonal of the (1/n-normalised) LSTD matrix.
+
+    Returns
+    -------
+    tuple of Tensor
+        w [n_theta] and v [n_phi].
+    """
+    n, n_theta = psi.shape
+    f = torch.cat((psi, phi), dim=1)
+    f_next = torch.cat((torch.zeros_like(psi), phi_next), dim=1)
+    A = f.T @ (f - gamma * f_next) / n + ridge * torch.eye(f.shape[1], dtype=f.dtype)
+    b = f.T @ cost / n
+    x = torch.linalg.solve(A, b)
+    return x[:n_theta], x[n_theta:]
+
+
+class DPGUpdate:
+    r"""Batch DPG: collect transitions at one theta, fit the compatible critic, step theta.
+
+    Parameters
+    ----------
+    optimizer : torch.optim.Optimizer
+        over (a part of) theta; its parameters with ``requires_grad`` are theta here, flattened
+        in the optimiser's order (that of :func:`policy_jacobian`'s columns).
+    project : callable or None
+        called after each applied step (e.g. ``mpc.theta.project_``).
+    gamma : float
+        the MDP discount in (0, 1].
+    ridge : float
+        lambda >= 0 of the LSTD solve (see :func:`lstd_critic`).
+    batch_episodes : int
+        an update is due at the end of every ``batch_episodes``-th episode (>= 1) ...
+    batch_steps : int or None
+        ... or as soon as the batch holds ``batch_steps`` transitions (>= 1; None: episodes only).
+    min_samples : int
+        an update with fewer kept transitions (>= 1) is skipped (``too_few_samples``) and its
+        batch discarded.
+    max_grad_norm : float or None
+        clip each parameter group's estimate to this 2-norm (> 0), as
+        :class:`~torchship.rl.QLearningUpdate` does.
+
+    Attributes
+    ----------
+    w, v : Tensor or None
+        the last fitted critic (None before the first fit).
+    estimate : Tensor or None
+        the last gradient estimate [n_theta] (before clipping).
+    counts : dict
+        ``applied``, ``samples`` and the skip reasons (module docstring).
+    """
+
+    def __init__(
+        self,
+        optimizer: torch.optim.Optimizer,
+        *,
+        project: Callable[[], None] | None = None,
+        gamma: float = 1.0,
+        ridge: float = 1e-6,
+        batch_episodes: int = 1,
+        batch_steps: int | None = None,
+        min_samples: int = 1,
+        max_grad_norm: float | None = None,
+    ) -> None:
+        if not isinstance(optimizer, torch.optim.Optimizer):
+            raise ValueError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
+        if not 0.0 < float(gamma) <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        if not (math.isfinite(ridge) and ridge >= 0):
+            raise ValueError(f"ridge must be a number >= 0, got {ridge}")
+        for name, value in (("batch_episodes", batch_episodes), ("min_samples", min_samples)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if batch_steps is not None and (isinstance(batch_steps, bool) or not isinstance(batch_steps, int)
+                                        or batch_steps < 1):
+            raise ValueError(f"batch_steps must be an integer >= 1 or None, got {batch_steps!r}")
+        if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
+            raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
+        self.optimizer, self.project = optimizer, project
+        self.gamma, self.ridge = float(gamma), float(ridge)
+        self.batch_episodes, self.batch_steps, self.min_samples = batch_episodes, batch_steps, min_samples
+        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
+        self.counts: dict[str, int] = {"applied": 0, "samples": 0,
+                                       **{r: 0 for r in DPG_SAMPLE_SKIPS + DPG_UPDATE_SKIPS}}
+        self.w: Tensor | None = None
+        self.v: Tensor | None = None
+        self.estimate: Tensor | None = None
+        self._clear()
+
+    @property
+    def params(self) -> list[Tensor]:
+        """theta: the optimiser's parameters that require a gradient, in its order."""
+        return [p for g in self.optimizer.param_groups for p in g["params"] if p.requires_grad]
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions in the current batch."""
+        return len(self._psi)
+
+    def jacobian(self, action: Tensor) -> Tensor | None:
+        """d pi / d theta [n_a, n_theta] of ``action`` w.r.t. :attr:`params` (:func:`policy_jacobian`)."""
+        return policy_jacobian(action, self.params)
+
+    # ------------------------------------------------------------------ one transition
+    def __call__(
+        self,
+        jacobian: Tensor | None,
+        exploration: Tensor,
+        features: Tensor,
+        cost: float,
+        next_features: Tensor,
+        *,
+        ok: bool = True,
+        terminal: bool = False,
+        end_episode: bool = False,
+    ) -> UpdateResult:
+        r"""Add one transition s --a--> s+ to the batch; update theta when one is due.
+
+        Parameters
+        ----------
+        jacobian : Tensor or None
+            d pi / d theta at s [n_a, n_theta] (None: no autograd graph).
+        exploration : Tensor
+            a - pi(s) [n_a] (the applied action's deviation from the policy, after clipping).
+        features : Tensor
+            phi(s) [n_phi].
+        cost : float
+            the transition's cost c (minimised).
+        next_features : Tensor
+            phi(s+) [n_phi] (ignored when ``terminal``).
+        ok : bool
+            every solve behind pi(s), its Jacobian and the features converged.
+        terminal : bool
+            s+ ends the episode (its value is 0); a truncation is not terminal.
+        end_episode : bool
+            this is the episode's last transition (terminal, truncated, or learning stops).
+
+        Returns
+        -------
+        UpdateResult
+            ``delta``: the critic's TD error of this transition with the critic fitted last
+            (NaN before the first fit or for a transition left out); ``applied``: theta was
+            updated at this call; ``skipped``: why the transition was left out, else why a due
+            update changed nothing, else None; ``grad_norm``: the estimate's norm when an
+            update was due (NaN otherwise).
+        """
+        skipped = self._add(jacobian, exploration, features, cost, next_features, ok, terminal)
+        delta = math.nan if skipped else self._td_error(self._psi[-1], self._phi[-1], self._cost[-1],
+                                                        self._phi_next[-1])
+        if end_episode:
+            self._episodes += 1
+        due = self._episodes >= self.batch_episodes or (
+            self.batch_steps is not None and self.batch_size >= self.batch_steps)
+        if not due:
+            return UpdateResult(delta, False, skipped, math.nan, False)
+        res = self.update()
+        return UpdateResult(delta, res.applied, skipped or res.skipped, res.grad_norm, res.clipped)
+
+    def _add(self, jacobian: Tensor | None, exploration: Tensor, features: Tensor, cost: float,
+             next_features: Tensor, ok: bool, terminal: bool) -> str | None:
+        if not ok:
+            return self._skip_sample("solve_failed")
+        if jacobian is None:
+            return self._skip_sample("no_gradient")
+        jac = jacobian.detach().to(DTYPE)
+        e = torch.as_tensor(exploration, dtype=DTYPE).detach().reshape(-1)
+        phi = torch.as_tensor(features, dtype=DTYPE).detach().reshape(-1)
+        phi_next = torch.zeros_like(phi) if terminal else torch.as_tensor(next_features, dtype=DTYPE).detach().reshape(-1)
+        n_theta = sum(p.numel() for p in self.params)
+        if jac.shape != (e.numel(), n_theta):
+            raise ValueError(f"jacobian must have shape ({e.numel()}, {n_theta}), got {tuple(jac.shape)}")
+        if phi_next.shape != phi.shape or (self._phi and phi.shape != self._phi[0].shape):
+            raise ValueError(f"features and next_features must have one shape throughout, got {tuple(phi.shape)} "
+                             f"and {tuple(phi_next.shape)}")
+        c = torch.tensor(float(cost), dtype=DTYPE)
+        if not all(bool(torch.isfinite(t).all()) for t in (jac, e, phi, phi_next, c)):
+            return self._skip_sample("nonfinite_sample")
+        self._psi.append(jac.T @ e)
+        self._gram.append(jac.T @ jac)
+        self._phi.append(phi)
+        self._phi_next.append(phi_next)
+        self._cost.append(c)
+        self.counts["samples"] += 1
+        return None
+
+    def _skip_sample(self, reason: str) -> str:
+        self.counts[reason] += 1
+        return reason
+
+    def _td_error(self, psi: Tensor, phi: Tensor, cost: Tensor, phi_next: Tensor) -> float:
+        if self.w is None or self.v is None:
+            return math.nan
+        return float(cost + self.gamma * (phi_next @ self.v) - psi @ self.w - phi @ self.v)
+
+    # ------------------------------------------------------------------ the update
+    def update(self) -> UpdateResult:
+        """Fit the critic on the batch, step theta by -lr * estimate, empty the batch."""
+        n = self.batch_size
+        if n < self.min_samples or n == 0:
+            self._clear()
+            return self._skip_update("too_few_samples")
+        psi, phi, phi_next = torch.stack(self._psi), torch.stack(self._phi), torch.stack(self._phi_next)
+        cost, gram = torch.stack(self._cost), torch.stack(self._gram).mean(0)
+        self._clear()
+        try:
+            w, v = lstd_critic(psi, phi, phi_next, cost, self.gamma, self.ridge)
+        except RuntimeError:  # a singular LSTD matrix (torch.linalg.LinAlgError is a RuntimeError)
+            return self._skip_update("nonfinite_estimate")
+        estimate = gram @ w
+        norm = float(torch.linalg.vector_norm(estimate))
+        if not (math.isfinite(norm) and bool(torch.isfinite(v).all())):
+            return self._skip_update("nonfinite_estimate", norm)
+        self.w, self.v, self.estimate = w, v, estimate
+        params = self.params
+        grads = [g.reshape(p.shape).to(p.dtype) for p, g in zip(params, torch.split(estimate, [p.numel() for p in params]))]
+        clipped = False
+        if self.max_grad_norm is not None:
+            grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
+        if not guarded_step(self.optimizer, params, grads, self.project):
+            return self._skip_update("nonfinite_theta", norm)
+        self.counts["applied"] += 1
+        return UpdateResult(math.nan, True, None, norm, clipped)
+
+    def _skip_update(self, reason: str, norm: float = math.nan) -> UpdateResult:
+        self.counts[reason] += 1
+        return UpdateResult(math.nan, False, reason, norm, False)
+
+    def _clear(self) -> None:
+        self._psi: list[Tensor] = []
+        self._gram: list[Tensor] = []
+        self._phi: list[Tensor] = []
+        self._phi_next: list[Tensor] = []
+        self._cost: list[Tensor] = []
+        self._episodes = 0
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        """The counters, the last critic and the batch collected so far (the optimiser
+        checkpoints itself): a resume between episodes continues bit-identically."""
+        return {
+            "counts": dict(self.counts),
+            **{k: _clone(getattr(self, k)) for k in ("w", "v", "estimate")},
+            "batch": {**{k: _clone(getattr(self, f"_{k}")) for k in _BATCH}, "episodes": self._episodes},
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        counts = dict(state["counts"])
+        if set(counts) != set(self.counts):
+            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
+        self.counts = {k: int(v) for k, v in counts.items()}
+        for k in ("w", "v", "estimate"):
+            setattr(self, k, _clone(state[k]))
+        for k in _BATCH:
+            setattr(self, f"_{k}", _clone(state["batch"][k]))
+        self._episodes = int(state["batch"]["episodes"])
+
+
+#: the batch's per-transition lists (attributes ``_psi`` ...)
+_BATCH = ("psi", "gram", "phi", "phi_next", "cost")
+
+
+def _clone(x: Tensor | list[Tensor] | None) -> Tensor | list[Tensor] | None:
+    """A copy of a tensor, of a list of tensors, or None."""
+    if x is None:
+        return None
+    return [t.clone() for t in x] if isinstance(x, list) else x.clone()
