@@ -38,6 +38,56 @@ def test_lstd_is_ridge_least_squares_without_bootstrap_and_recovers_consistent_d
     torch.testing.assert_close(torch.cat((w, v)), torch.linalg.lstsq(D, c).solution, rtol=1e-10, atol=1e-10)
 
 
+def test_lstd_lambda_one_regresses_the_observed_cost_to_go():
+    """LSTD(1) over an episode that ends in the target set is (ridge) least squares of the
+    discounted cost-to-go G_k on the features (Boyan's identity; exact for a value critic,
+    psi = 0); on
+    Bellman-consistent data every lambda has the same solution."""
+    g = torch.Generator().manual_seed(1)
+    n, nt, nf, gamma = 60, 2, 3, 0.95
+    phi = torch.randn(n, nf, generator=g, dtype=DT)
+    phi_next = torch.cat((phi[1:], torch.zeros(1, nf, dtype=DT)))  # the last transition is terminal
+    cost = torch.randn(n, generator=g, dtype=DT)
+    psi = torch.zeros(n, nt, dtype=DT)
+    f = torch.cat((psi, phi), 1)
+    z, Z = torch.zeros(nt + nf, dtype=DT), []
+    for fk in f:
+        z = gamma * z + fk
+        Z.append(z)
+    Z = torch.stack(Z)
+    G = torch.stack([sum(gamma ** (j - k) * cost[j] for j in range(k, n)) for k in range(n)])
+    rho = 1e-3  # psi = 0 leaves w to the ridge alone: w = 0, v = ridge regression of G on phi
+    w, v = lstd_critic(psi, phi, phi_next, cost, gamma, rho, traces=Z)
+    ridge_ls = torch.linalg.solve(phi.T @ phi / n + rho * torch.eye(nf, dtype=DT), phi.T @ G / n)
+    torch.testing.assert_close(v, ridge_ls, rtol=1e-9, atol=1e-9)
+    assert torch.equal(w, torch.zeros(nt, dtype=DT))
+    # consistent data: lambda does not matter
+    psi = torch.randn(n, nt, generator=g, dtype=DT)
+    x = torch.randn(nt + nf, generator=g, dtype=DT)
+    f = torch.cat((psi, phi), 1)
+    c = (f - gamma * torch.cat((torch.zeros(n, nt, dtype=DT), phi_next), 1)) @ x
+    z, Z = torch.zeros(nt + nf, dtype=DT), []
+    for fk in f:
+        z = gamma * 0.7 * z + fk
+        Z.append(z)
+    w, v = lstd_critic(psi, phi, phi_next, c, gamma, 0.0, traces=torch.stack(Z))
+    torch.testing.assert_close(torch.cat((w, v)), x, rtol=1e-9, atol=1e-9)
+
+
+def test_the_learner_keeps_the_trace_of_the_episode():
+    """DPGUpdate(trace_decay=lambda) builds z_k = gamma lambda z_{k-1} + f_k within an episode,
+    restarts it after an episode's end and after a transition left out."""
+    theta = torch.tensor([0.5, -0.2], dtype=DT, requires_grad=True)
+    dpg = _learner(theta, trace_decay=0.5, gamma=0.9, batch_episodes=5)
+    data = _transitions(6)
+    _feed(dpg, theta, data[:3])  # an episode of 3
+    _feed(dpg, theta, data[3:], end=False, bad={1: "failed"})  # 1 kept, 1 left out, 1 kept
+    f = [torch.cat((p, q)) for p, q in zip(dpg._psi, dpg._phi)]
+    expect = [f[0], 0.45 * f[0] + f[1], 0.45 * (0.45 * f[0] + f[1]) + f[2], f[3], f[4]]
+    for a, b in zip(dpg._z, expect):
+        torch.testing.assert_close(a, b, rtol=1e-14, atol=1e-14)
+
+
 # ---------------------------------------------------------------------- LQ: the gradient of J
 class LQ:
     """x+ = A x + B u, cost x'Qx + u'Ru, discount gamma, u = -K x; x_0 ~ N(0, S0)."""
@@ -236,6 +286,7 @@ def test_bad_arguments_name_the_argument():
     opt = torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)
     for kw, name in (({"gamma": 0.0}, "gamma"), ({"ridge": -1.0}, "ridge"), ({"batch_episodes": 0}, "batch_episodes"),
                      ({"batch_steps": 0}, "batch_steps"), ({"min_samples": 0}, "min_samples"),
+                     ({"trace_decay": 1.5}, "trace_decay"),
                      ({"max_grad_norm": 0.0}, "max_grad_norm")):
         with pytest.raises(ValueError, match=name):
             DPGUpdate(opt, **kw)

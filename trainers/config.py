@@ -258,6 +258,7 @@ class DPGConfig(_Section):
     batch_steps: Integer(0) = 0  # ... or every n learning transitions (0: missions only)
     min_samples: Integer(1) = 10  # a batch with fewer kept transitions is dropped
     ridge: Real(ge=0.0) = 1e-6
+    trace_decay: Real(ge=0.0, le=1.0) = 0.0  # lambda of LSTD(lambda); 1: the observed cost-to-go
     features: Annotated[Any, AfterValidator(_dpg_features)] = ["distance", "value"]
 
 
@@ -532,7 +533,7 @@ def method_options(cfg: Mapping[str, Any]) -> dict[str, Any]:
     t = cfg["trainer"]
     if t["method"] == "dpg":
         d = t["dpg"]
-        return {"ridge": d["ridge"], "batch_episodes": d["batch_missions"],
+        return {"ridge": d["ridge"], "trace_decay": d["trace_decay"], "batch_episodes": d["batch_missions"],
                 "batch_steps": d["batch_steps"] or None, "min_samples": d["min_samples"]}
     return {}
 

@@ -36,18 +36,26 @@ step size absorbs.  The step :math:`\theta \leftarrow \theta - \alpha \widehat{\
 is made by the torch optimiser (``p.grad`` is the estimate; any optimiser uses it), followed by
 the projection onto theta's feasible set.
 
-**The critic (LSTD-Q of the target policy).**  With :math:`f = [\psi(s, a); \phi(s)]` and the
-successor's :math:`f' = [0; \phi(s_+)]` (the critic's value of :math:`s_+` under
+**The critic (LSTD(lambda)-Q of the target policy).**  With :math:`f = [\psi(s, a); \phi(s)]`
+and the successor's :math:`f' = [0; \phi(s_+)]` (the critic's value of :math:`s_+` under
 :math:`\pi_\theta`: :math:`Q_{w,v}(s_+, \pi_\theta(s_+)) = V_v(s_+)`; :math:`f' = 0` when
 :math:`s_+` ends the episode), :math:`(w, v)` solves the sample projected Bellman equation with
-a ridge term :math:`\lambda`:
+a ridge term :math:`\rho` and the eligibility trace
+:math:`z_i = \gamma\lambda z_{i-1} + f_i` (:math:`z = f` at an episode's first transition):
 
 .. math::
 
-    \Big(\frac1n \sum_i f_i (f_i - \gamma f'_i)^\top + \lambda I\Big) \begin{bmatrix} w \\ v \end{bmatrix}
-        = \frac1n \sum_i f_i\, c_i,
+    \Big(\frac1n \sum_i z_i (f_i - \gamma f'_i)^\top + \rho I\Big) \begin{bmatrix} w \\ v \end{bmatrix}
+        = \frac1n \sum_i z_i\, c_i,
 
-:math:`c_i` the transition's cost (here :math:`\kappa L`, in the MPC's cost units).  The
+:math:`c_i` the transition's cost (here :math:`\kappa L`, in the MPC's cost units).
+:math:`\lambda = 0` (``trace_decay``) is LSTD-Q: the advantage's dependence on the action then
+comes through :math:`\gamma V_v(s_+)`, i.e. from the baseline's features, and w inherits their
+error.  :math:`\lambda = 1` regresses the observed cost-to-go of the episode (bootstrapped only
+where it is truncated) on f: since :math:`\mathbb E[\psi \mid s] = 0` for zero-mean
+exploration, w is then consistent whatever the baseline, which only reduces its variance (for
+the exploring policy's returns, whose slope in a differs from the target policy's by the
+exploration's own effect on the future).  The
 critic's TD error of a transition is :math:`\delta = c + \gamma V_v(s_+) - A_w(s, a) - V_v(s)`.
 A batch is the transitions of one or more episodes (or a fixed number of steps) collected at one
 theta; the critic is fitted on it, theta takes one step, and the batch is emptied.
@@ -120,8 +128,8 @@ def policy_jacobian(action: Tensor, params: Sequence[Tensor]) -> Tensor | None:
 
 
 def lstd_critic(psi: Tensor, phi: Tensor, phi_next: Tensor, cost: Tensor, gamma: float,
-                ridge: float) -> tuple[Tensor, Tensor]:
-    r"""The compatible critic's (w, v) by LSTD-Q of the target policy (module docstring).
+                ridge: float, traces: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    r"""The compatible critic's (w, v) by LSTD(lambda)-Q of the target policy (module docstring).
 
     Parameters
     ----------
@@ -136,7 +144,9 @@ def lstd_critic(psi: Tensor, phi: Tensor, phi_next: Tensor, cost: Tensor, gamma:
     gamma : float
         the discount in (0, 1].
     ridge : float
-        lambda >= 0 added to the diagonal of the (1/n-normalised) LSTD matrix.
+        rho >= 0 added to the diagonal of the (1/n-normalised) LSTD matrix.
+    traces : Tensor or None
+        the eligibility traces z_i [n, n_theta + n_phi]; None is z = f (lambda = 0).
 
     Returns
     -------
@@ -146,8 +156,9 @@ def lstd_critic(psi: Tensor, phi: Tensor, phi_next: Tensor, cost: Tensor, gamma:
     n, n_theta = psi.shape
     f = torch.cat((psi, phi), dim=1)
     f_next = torch.cat((torch.zeros_like(psi), phi_next), dim=1)
-    A = f.T @ (f - gamma * f_next) / n + ridge * torch.eye(f.shape[1], dtype=f.dtype)
-    b = f.T @ cost / n
+    z = f if traces is None else traces
+    A = z.T @ (f - gamma * f_next) / n + ridge * torch.eye(f.shape[1], dtype=f.dtype)
+    b = z.T @ cost / n
     x = torch.linalg.solve(A, b)
     return x[:n_theta], x[n_theta:]
 
@@ -165,7 +176,9 @@ class DPGUpdate:
     gamma : float
         the MDP discount in (0, 1].
     ridge : float
-        lambda >= 0 of the LSTD solve (see :func:`lstd_critic`).
+        rho >= 0 of the LSTD solve (see :func:`lstd_critic`).
+    trace_decay : float
+        lambda in [0, 1] of LSTD(lambda) (module docstring); 0 is LSTD-Q.
     batch_episodes : int
         an update is due at the end of every ``batch_episodes``-th episode (>= 1) ...
     batch_steps : int or None
@@ -194,6 +207,7 @@ class DPGUpdate:
         project: Callable[[], None] | None = None,
         gamma: float = 1.0,
         ridge: float = 1e-6,
+        trace_decay: float = 0.0,
         batch_episodes: int = 1,
         batch_steps: int | None = None,
         min_samples: int = 1,
@@ -205,6 +219,8 @@ class DPGUpdate:
             raise ValueError(f"gamma must be in (0, 1], got {gamma}")
         if not (math.isfinite(ridge) and ridge >= 0):
             raise ValueError(f"ridge must be a number >= 0, got {ridge}")
+        if not (math.isfinite(trace_decay) and 0.0 <= trace_decay <= 1.0):
+            raise ValueError(f"trace_decay must be a number in [0, 1], got {trace_decay}")
         for name, value in (("batch_episodes", batch_episodes), ("min_samples", min_samples)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -214,7 +230,10 @@ class DPGUpdate:
         if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
             raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
         self.optimizer, self.project = optimizer, project
-        self.gamma, self.ridge = float(gamma), float(ridge)
+        self.gamma, self.ridge, self.trace_decay = float(gamma), float(ridge), float(trace_decay)
+        # the eligibility trace z of the episode's transitions so far (None at its start);
+        # it runs across batches, and a transition left out restarts it
+        self._trace: Tensor | None = None
         self.batch_episodes, self.batch_steps, self.min_samples = batch_episodes, batch_steps, min_samples
         self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
         self.counts: dict[str, int] = {"applied": 0, "samples": 0,
@@ -284,6 +303,8 @@ class DPGUpdate:
         skipped = self._add(jacobian, exploration, features, cost, next_features, ok, terminal)
         delta = math.nan if skipped else self._td_error(self._psi[-1], self._phi[-1], self._cost[-1],
                                                         self._phi_next[-1])
+        if skipped or end_episode or terminal:
+            self._trace = None
         if end_episode:
             self._episodes += 1
         due = self._episodes >= self.batch_episodes or (
@@ -312,7 +333,11 @@ class DPGUpdate:
         c = torch.tensor(float(cost), dtype=DTYPE)
         if not all(bool(torch.isfinite(t).all()) for t in (jac, e, phi, phi_next, c)):
             return self._skip_sample("nonfinite_sample")
-        self._psi.append(jac.T @ e)
+        psi = jac.T @ e
+        f = torch.cat((psi, phi))
+        self._trace = f if self._trace is None else self.gamma * self.trace_decay * self._trace + f
+        self._z.append(self._trace)
+        self._psi.append(psi)
         self._gram.append(jac.T @ jac)
         self._phi.append(phi)
         self._phi_next.append(phi_next)
@@ -337,10 +362,10 @@ class DPGUpdate:
             self._clear()
             return self._skip_update("too_few_samples")
         psi, phi, phi_next = torch.stack(self._psi), torch.stack(self._phi), torch.stack(self._phi_next)
-        cost, gram = torch.stack(self._cost), torch.stack(self._gram).mean(0)
+        cost, gram, z = torch.stack(self._cost), torch.stack(self._gram).mean(0), torch.stack(self._z)
         self._clear()
         try:
-            w, v = lstd_critic(psi, phi, phi_next, cost, self.gamma, self.ridge)
+            w, v = lstd_critic(psi, phi, phi_next, cost, self.gamma, self.ridge, traces=z)
         except RuntimeError:  # a singular LSTD matrix (torch.linalg.LinAlgError is a RuntimeError)
             return self._skip_update("nonfinite_estimate")
         estimate = gram @ w
@@ -363,6 +388,7 @@ class DPGUpdate:
         return UpdateResult(math.nan, False, reason, norm, False)
 
     def _clear(self) -> None:
+        self._z: list[Tensor] = []
         self._psi: list[Tensor] = []
         self._gram: list[Tensor] = []
         self._phi: list[Tensor] = []
@@ -376,7 +402,7 @@ class DPGUpdate:
         checkpoints itself): a resume between episodes continues bit-identically."""
         return {
             "counts": dict(self.counts),
-            **{k: _clone(getattr(self, k)) for k in ("w", "v", "estimate")},
+            **{k: _clone(getattr(self, k)) for k in ("w", "v", "estimate")}, "trace": _clone(self._trace),
             "batch": {**{k: _clone(getattr(self, f"_{k}")) for k in _BATCH}, "episodes": self._episodes},
         }
 
@@ -390,10 +416,11 @@ class DPGUpdate:
         for k in _BATCH:
             setattr(self, f"_{k}", _clone(state["batch"][k]))
         self._episodes = int(state["batch"]["episodes"])
+        self._trace = _clone(state["trace"])
 
 
 #: the batch's per-transition lists (attributes ``_psi`` ...)
-_BATCH = ("psi", "gram", "phi", "phi_next", "cost")
+_BATCH = ("z", "psi", "gram", "phi", "phi_next", "cost")
 
 
 def _clone(x: Tensor | list[Tensor] | None) -> Tensor | list[Tensor] | None:
