@@ -46,6 +46,11 @@ is what it is (measured on the paper's missions; the scripts named reproduce it)
   which the SQP alone finishes; at 30, 17).
 - ``mpc.restart_progress = 1`` m: a warm V solve whose plan gains < 1 m in the horizon is
   also solved cold (a ship sat 174 steps with its mains off on a stalled warm start).
+- ``trainer.method = q``; with ``dpg`` (docs/design.md, "Policy gradient"): ``dpg.trace_decay
+  = 1`` (w from the observed cost-to-go: with 0 it inherits the baseline's error), the
+  baseline ``features = [value]`` (V_theta with a fitted factor ~1; distance and V_theta
+  together are collinear within a mission), ``ridge = 1e-2`` (the failure scenarios' theta^h
+  are barely excited), ``batch_missions = 2``.
 - ``evaluation.missions = 8``: single missions change by +-50 % between nearby thetas; with 4
   a run's evaluated improvement moved by tens of percent between small solver changes.
 - ``mission.time_limit = 240`` s: the robust closed loop needs 44-67 s for the 41 m.
@@ -254,12 +259,12 @@ class DPGConfig(_Section):
     """``trainer.method: dpg``: when theta steps, the critic's ridge and the baseline's features
     (:class:`~torchship.rl.DPGUpdate`)."""
 
-    batch_missions: Integer(1) = 1  # an update at the end of every n-th mission's learning phase ...
+    batch_missions: Integer(1) = 2  # an update at the end of every n-th mission's learning phase ...
     batch_steps: Integer(0) = 0  # ... or every n learning transitions (0: missions only)
     min_samples: Integer(1) = 10  # a batch with fewer kept transitions is dropped
-    ridge: Real(ge=0.0) = 1e-6
-    trace_decay: Real(ge=0.0, le=1.0) = 0.0  # lambda of LSTD(lambda); 1: the observed cost-to-go
-    features: Annotated[Any, AfterValidator(_dpg_features)] = ["distance", "value"]
+    ridge: Real(ge=0.0) = 1e-2
+    trace_decay: Real(ge=0.0, le=1.0) = 1.0  # lambda of LSTD(lambda); 1: the observed cost-to-go
+    features: Annotated[Any, AfterValidator(_dpg_features)] = ["value"]
 
 
 class TrainerConfig(_Section):
