@@ -47,8 +47,8 @@ also gives :math:`\nabla_\theta \pi_\theta(s_k)` through the MPC's sensitivities
 transition (its exploration :math:`a_k - \pi_\theta(s_k)`, :math:`\kappa L`, the state
 features :math:`\phi(s_k)`, :math:`\phi(s_{k+1})` of ``dpg_features``) goes into a batch, and
 at the end of the learning phase of every ``batch_episodes``-th mission (or every
-``batch_steps`` transitions) the critic is fitted by LSTD and theta takes one optimiser step
-:math:`\theta \leftarrow \theta - \alpha \widehat{\nabla_\theta J}`.
+``batch_steps`` transitions) the critic is fitted by LSTD(lambda) and theta takes one optimiser
+step :math:`\theta \leftarrow \theta - \alpha \widehat{\nabla_\theta J}`.
 
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser state,
 exploration state, mission) alone (with DPG, the batch collected so far is part of the
@@ -283,7 +283,7 @@ class QLearningTrainer:
         method: the learning method, a key of :data:`METHODS` (``"q"``: semi-gradient
             Q-learning, ``"dpg"``: deterministic policy gradient).
         method_options: keyword arguments of the method's learner (e.g. DPG's ``ridge``,
-            ``batch_episodes``, ``batch_steps``, ``min_samples``).
+            ``trace_decay``, ``batch_episodes``, ``batch_steps``, ``min_samples``).
         dpg_features: the DPG baseline's state features, names from :data:`DPG_FEATURES`.
         record_predictions: keep each step's predicted scenario positions (for the figures).
         callbacks: objects with any of ``on_mission_start``, ``on_step``, ``on_mission_end``.
@@ -314,7 +314,7 @@ class QLearningTrainer:
         callbacks: Sequence[Any] = (),
         method: str = "q",
         method_options: Mapping[str, Any] | None = None,
-        dpg_features: Sequence[str] = ("distance", "value"),
+        dpg_features: Sequence[str] = ("value",),
     ) -> None:
         if not isinstance(mpc, ScenarioTreeMPC):
             raise ValueError(f"mpc must be a ScenarioTreeMPC, got {type(mpc).__name__}")

@@ -323,7 +323,9 @@ class DPGUpdate:
         jac = jacobian.detach().to(DTYPE)
         e = torch.as_tensor(exploration, dtype=DTYPE).detach().reshape(-1)
         phi = torch.as_tensor(features, dtype=DTYPE).detach().reshape(-1)
-        phi_next = torch.zeros_like(phi) if terminal else torch.as_tensor(next_features, dtype=DTYPE).detach().reshape(-1)
+        phi_next = torch.as_tensor(next_features, dtype=DTYPE).detach().reshape(-1)
+        if terminal:  # s+ ends the episode: its value is 0
+            phi_next = torch.zeros_like(phi)
         n_theta = sum(p.numel() for p in self.params)
         if jac.shape != (e.numel(), n_theta):
             raise ValueError(f"jacobian must have shape ({e.numel()}, {n_theta}), got {tuple(jac.shape)}")
@@ -374,7 +376,8 @@ class DPGUpdate:
             return self._skip_update("nonfinite_estimate", norm)
         self.w, self.v, self.estimate = w, v, estimate
         params = self.params
-        grads = [g.reshape(p.shape).to(p.dtype) for p, g in zip(params, torch.split(estimate, [p.numel() for p in params]))]
+        parts = torch.split(estimate, [p.numel() for p in params])
+        grads = [g.reshape(p.shape).to(p.dtype) for p, g in zip(params, parts)]
         clipped = False
         if self.max_grad_norm is not None:
             grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
