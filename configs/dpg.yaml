@@ -1,8 +1,8 @@
 # Deterministic policy gradient from the conservative start theta^h = 3 (docs/design.md,
-# "Policy gradient"): 14 missions, one update per 2 missions' learning phases, temporally
+# "Policy gradient", run h): 20 missions, one update per 2 missions' learning phases, temporally
 # correlated exploration, Adam on theta^h.  Every other value is the embedded default.
 #   torchship-train --config configs/dpg.yaml --out runs/dpg
-missions: 14
+missions: 20
 theta:
   theta_h: 3.0
   learn: [theta_h]
