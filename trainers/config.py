@@ -50,6 +50,11 @@ is what it is (measured on the paper's missions; the scripts named reproduce it)
   which the SQP alone finishes; at 30, 17).
 - ``mpc.restart_progress = 1`` m: a warm V solve whose plan gains < 1 m in the horizon is
   also solved cold (a ship sat 174 steps with its mains off on a stalled warm start).
+- ``trainer.method = q``; with ``dpg`` (docs/design.md, "Policy gradient"): ``dpg.trace_decay
+  = 1`` (w from the observed cost-to-go: with 0 it inherits the baseline's error), the
+  baseline ``features = [value]`` (V_theta with a fitted factor ~1; distance and V_theta
+  together are collinear within a mission), ``ridge = 1e-2`` (the failure scenarios' theta^h
+  are barely excited), ``batch_missions = 2``.
 - ``evaluation.missions = 16``: single missions change by +-50 % between nearby thetas; with 4
   a run's evaluated improvement moved by tens of percent between small solver changes, and 8
   gave paired 95 % intervals ~15 % wide.
@@ -76,9 +81,10 @@ from pydantic_core import PydanticCustomError
 from torchship.environment import Mission
 from torchship.mpc import MPCParameters, ScenarioTreeMPC, SQPSettings
 from torchship.rl import (
-    GaussianExploration, LstdQLearningUpdate, NoExploration, OrnsteinUhlenbeckExploration, QLearningUpdate,
+    DPGUpdate, GaussianExploration, LstdQLearningUpdate, NoExploration, OrnsteinUhlenbeckExploration,
+    QLearningUpdate,
 )
-from trainers.trainer import QLearningTrainer
+from trainers.trainer import DPG_FEATURES, QLearningTrainer
 
 __all__ = [
     "Config", "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
@@ -179,6 +185,13 @@ def _learning_rate(v: Any) -> float | dict[str, float]:
         raise PydanticCustomError("torchship", "unknown part(s) {unknown}; choose from {parts}",
                                   {"unknown": unknown, "parts": parts, "sub": "", "value": _show(v)})
     return {k: positive(x, f".{k}") for k, x in v.items()}
+
+
+def _dpg_features(v: Any) -> list[str]:
+    if isinstance(v, str) or not isinstance(v, Sequence) or not v or any(f not in DPG_FEATURES for f in v) \
+            or len(set(v)) != len(v):
+        raise _invalid(f"a non-empty list of distinct names from {list(DPG_FEATURES)}", v)
+    return list(v)
 
 
 def _learn(v: Any) -> list[str]:
@@ -311,14 +324,29 @@ class LstdConfig(_Section):
     max_step_norm: OptionalReal(0.0) = 1.0
 
 
+class DPGConfig(_Section):
+    """``trainer.method: dpg``: when theta steps, the critic's ridge and the baseline's features
+    (:class:`~torchship.rl.DPGUpdate`)."""
+
+    batch_missions: Integer(1) = 2  # an update at the end of every n-th mission's learning phase ...
+    batch_steps: Integer(0) = 0  # ... or every n learning transitions (0: missions only)
+    min_samples: Integer(1) = 10  # a batch with fewer kept transitions is dropped
+    ridge: Real(ge=0.0) = 1e-2
+    trace_decay: Real(ge=0.0, le=1.0) = 1.0  # lambda of LSTD(lambda); 1: the observed cost-to-go
+    features: Annotated[Any, AfterValidator(_dpg_features)] = ["value"]
+
+
 class TrainerConfig(_Section):
     """:class:`~trainers.trainer.QLearningTrainer`'s options.  ``method``: ``q`` is the paper's
     update (:class:`~torchship.rl.QLearningUpdate`), ``lstdq`` the second-order one over a replay
     buffer (:class:`~torchship.rl.LstdQLearningUpdate`, options in ``lstd``; its step is
-    ``optimizer.lr`` times the Gauss-Newton direction, so the rates are step fractions, ~0.01-1)."""
+    ``optimizer.lr`` times the Gauss-Newton direction, so the rates are step fractions, ~0.01-1),
+    ``dpg`` the deterministic policy gradient (:class:`~torchship.rl.DPGUpdate`, options in
+    ``dpg``; no Q solve)."""
 
-    method: Choice("q", "lstdq") = "q"
+    method: Choice("q", "lstdq", "dpg") = "q"
     lstd: LstdConfig = LstdConfig()
+    dpg: DPGConfig = DPGConfig()
     gamma: Real(gt=0.0, le=1.0) = 1.0
     cost_scale: Real(gt=0.0) = 0.2
     terminal_weight_scale: Real(ge=1.0) = 10.0
@@ -591,15 +619,20 @@ def lstd_seed(seed: int) -> int:
 
 
 def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
-                 mpc: ScenarioTreeMPC) -> QLearningUpdate | LstdQLearningUpdate:
-    """The learner of ``trainer.method``: ``q`` (:class:`~torchship.rl.QLearningUpdate`) or
-    ``lstdq`` (:class:`~torchship.rl.LstdQLearningUpdate` with ``trainer.lstd``)."""
+                 mpc: ScenarioTreeMPC) -> QLearningUpdate | LstdQLearningUpdate | DPGUpdate:
+    """The learner of ``trainer.method``: ``q`` (:class:`~torchship.rl.QLearningUpdate`),
+    ``lstdq`` (:class:`~torchship.rl.LstdQLearningUpdate` with ``trainer.lstd``) or ``dpg``
+    (:class:`~torchship.rl.DPGUpdate` with ``trainer.dpg``)."""
     t = cfg["trainer"]
+    common = dict(project=mpc.theta.project_, gamma=t["gamma"])
     if t["method"] == "lstdq":
-        return LstdQLearningUpdate(optimizer, project=mpc.theta.project_, gamma=t["gamma"],
-                                   seed=lstd_seed(cfg["seed"]), **t["lstd"])
-    return QLearningUpdate(optimizer, project=mpc.theta.project_, gamma=t["gamma"],
-                           max_grad_norm=cfg["optimizer"]["max_grad_norm"])
+        return LstdQLearningUpdate(optimizer, seed=lstd_seed(cfg["seed"]), **common, **t["lstd"])
+    if t["method"] == "dpg":
+        d = t["dpg"]
+        return DPGUpdate(optimizer, max_grad_norm=cfg["optimizer"]["max_grad_norm"], ridge=d["ridge"],
+                         trace_decay=d["trace_decay"], batch_episodes=d["batch_missions"],
+                         batch_steps=d["batch_steps"] or None, min_samples=d["min_samples"], **common)
+    return QLearningUpdate(optimizer, max_grad_norm=cfg["optimizer"]["max_grad_norm"], **common)
 
 
 def build_exploration(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC, dt: float):
@@ -629,6 +662,7 @@ def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tupl
         observer=None if t["observer"] == "none" else t["observer"], observer_gain=t["observer_gain"],
         observe_in_learning=t["observe_in_learning"], reuse_value_solve=t["reuse_value_solve"],
         record_predictions=t["record_predictions"], callbacks=callbacks,
+        dpg_features=t["dpg"]["features"],
     )
     return trainer, evals
 

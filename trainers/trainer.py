@@ -42,6 +42,17 @@ the paper's RMPC, which meets the unknown current by tightening alone.  On is wh
 with it the five-seed campaign has no collision (docs/results.md); off, the ship drifted into
 obstacles in 4 of 5 seeds (docs/design.md).
 
+**The learner** (``update``): :class:`torchship.rl.QLearningUpdate` is the above,
+:class:`torchship.rl.LstdQLearningUpdate` its second-order replacement (same steps).  The
+deterministic policy gradient with a compatible critic (:class:`torchship.rl.DPGUpdate`) drops
+step 2 (no Q solve, so a learning step costs **one** solve): the acting V solve of step 1
+also gives :math:`\nabla_\theta \pi_\theta(s_k)` through the MPC's sensitivities, each
+transition (its exploration :math:`a_k - \pi_\theta(s_k)`, :math:`\kappa L`, the state
+features :math:`\phi(s_k)`, :math:`\phi(s_{k+1})` of ``dpg_features``) goes into a batch, and
+at the end of the learning phase of every ``batch_episodes``-th mission (or every
+``batch_steps`` transitions) the critic is fitted by LSTD(lambda) and theta takes one optimiser
+step :math:`\theta \leftarrow \theta - \alpha \widehat{\nabla_\theta J}`.
+
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser and
 learning-rate schedule state, the learner's state -- an LSTD learner's buffer and generator --,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a
@@ -64,13 +75,13 @@ from torchship.environment import Mission, ShipEnv
 from torchship.mpc import (
     CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
 )
-from torchship.rl import Exploration, LstdQLearningUpdate, NoExploration, QLearningUpdate, UpdateResult
+from torchship.rl import DPGUpdate, Exploration, LstdQLearningUpdate, NoExploration, QLearningUpdate, UpdateResult
 from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
 
 __all__ = [
     "QLearningTrainer", "ObservedModel", "StepRecord", "MissionRecord", "Callback", "clone_mpc",
-    "sync_terminal_controller", "reset_solver_state", "theta_snapshot",
+    "sync_terminal_controller", "reset_solver_state", "theta_snapshot", "DPG_FEATURES", "dpg_features",
 ]
 
 DTYPE = torch.float64
@@ -80,6 +91,18 @@ OBSERVERS = {"current": CurrentObserver, "additive": PredictionErrorObserver}
 
 #: when ``QLearningTrainer(lr_scheduler=...)`` steps: after each training mission or each applied update
 SCHEDULE_UNITS = ("missions", "updates")
+
+#: the DPG baseline's state features phi(s) (:func:`dpg_features`)
+DPG_FEATURES = ("constant", "distance", "value")
+
+
+def dpg_features(names: Sequence[str], state: Tensor, value: Tensor, target: Tensor) -> Tensor:
+    """The DPG baseline's features phi(s) [len(names)]: ``constant`` 1, ``distance`` the
+    distance to the target (m; L prices time, so the cost-to-go grows with it), ``value`` the
+    MPC's own V_theta(s) (detached; kappa makes it about the cost-to-go in the MPC's units)."""
+    table = {"constant": 1.0, "distance": float(torch.linalg.vector_norm(state[:2] - target)),
+             "value": float(value.detach())}
+    return torch.tensor([table[n] for n in names], dtype=DTYPE)
 
 
 class Callback(Protocol):
@@ -244,8 +267,9 @@ class QLearningTrainer:
             policy unchanged (it scales Q* and V*), so it only says which Q_theta the MPC's
             cost scale can fit; J is always reported in L's own units.
         max_grad_norm: gradient-norm clipping (> 0), or None.
-        update: the learner (:class:`~torchship.rl.QLearningUpdate` or
-            :class:`~torchship.rl.LstdQLearningUpdate`) over ``optimizer``; None builds a
+        update: the learner over ``optimizer``: a TD learner (:class:`~torchship.rl.QLearningUpdate`,
+            :class:`~torchship.rl.LstdQLearningUpdate`: Q and V solves per step) or
+            :class:`~torchship.rl.DPGUpdate` (one V solve per step); None builds a
             ``QLearningUpdate`` from ``gamma`` and ``max_grad_norm``, which are then the
             learner's own business.
         lr_scheduler: a ``torch.optim.lr_scheduler`` scheduler of ``optimizer``, stepped after
@@ -262,13 +286,17 @@ class QLearningTrainer:
         observer_gain: beta in (0, 1] of the observer's filter.
         observe_in_learning: the learning MPC (and its V, Q in the TD error) uses it too.
         reuse_value_solve: V(s+) of the TD error is also the next step's acting solve (two solves
-            per step); False re-solves V after each update (three).
+            per step); False re-solves V after each update (three).  DPG ignores it: it re-solves
+            V(s+) after an update within a learning phase, and only then.
+        dpg_features: the DPG baseline's state features, names from :data:`DPG_FEATURES`.
         record_predictions: keep each step's predicted scenario positions (for the figures).
         callbacks: objects with any of ``on_mission_start``, ``on_step``, ``on_mission_end``.
 
     Attributes:
         records: completed training missions (:class:`MissionRecord`), in order.
-        update: the learner (its ``counts`` are the skip counts).
+        update: the learner, :class:`~torchship.rl.QLearningUpdate`,
+            :class:`~torchship.rl.LstdQLearningUpdate` or :class:`~torchship.rl.DPGUpdate` (its
+            ``counts`` are the update and skip counts).
     """
 
     def __init__(
@@ -281,7 +309,7 @@ class QLearningTrainer:
         gamma: float = 1.0,
         cost_scale: float = 1.0,
         max_grad_norm: float | None = None,
-        update: QLearningUpdate | LstdQLearningUpdate | None = None,
+        update: QLearningUpdate | LstdQLearningUpdate | DPGUpdate | None = None,
         lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
         schedule_every: str = "missions",
         terminal_weight_scale: float = 10.0,
@@ -292,6 +320,7 @@ class QLearningTrainer:
         reuse_value_solve: bool = True,
         record_predictions: bool = True,
         callbacks: Sequence[Any] = (),
+        dpg_features: Sequence[str] = ("value",),
     ) -> None:
         if not isinstance(mpc, ScenarioTreeMPC):
             raise ValueError(f"mpc must be a ScenarioTreeMPC, got {type(mpc).__name__}")
@@ -326,6 +355,12 @@ class QLearningTrainer:
             raise ValueError(f"schedule_every must be one of {list(SCHEDULE_UNITS)}, got {schedule_every!r}")
         self.update = update
         self.lr_scheduler, self.schedule_every = lr_scheduler, schedule_every
+        # a TD learner's step needs Q(s_k, a_k); DPG's only the acting V solve and its sensitivity
+        self.solves_q = not isinstance(update, DPGUpdate)
+        names = list(dpg_features)
+        if not names or any(n not in DPG_FEATURES for n in names) or len(set(names)) != len(names):
+            raise ValueError(f"dpg_features must be distinct names from {list(DPG_FEATURES)}, got {names}")
+        self.dpg_features = names
         self.cost_scale = float(cost_scale)
         self.terminal_weight_scale = float(terminal_weight_scale)
         self.reuse_value_solve = bool(reuse_value_solve)
@@ -489,6 +524,30 @@ class QLearningTrainer:
             v_next = model.value(mpc, next_state, "learn")  # the updated theta's own policy
         return v_next, res
 
+    def _dpg_step(self, mpc: ScenarioTreeMPC, model: ObservedModel, mission: Mission, v: Solution, pi: Tensor,
+                  action: Tensor, cost: float, state: Tensor, next_state: Tensor, terminated: bool,
+                  truncated: bool) -> tuple[Solution | None, UpdateResult]:
+        """DPG at s_k: V(s_{k+1}), the transition (d pi / d theta from the acting solve ``v``,
+        a_k - pi(s_k), phi(s_k), kappa L, phi(s_{k+1})) into the learner's batch, and its update
+        when one is due.  The learning phase ends with this transition when the mission ends or
+        V(s_{k+1}) predicts the target (the rollout then hands over).  Returns the solve that
+        acts at s_{k+1} (None at the end of the mission; re-solved after an update) and what the
+        learner did."""
+        v_next = None if terminated else model.value(mpc, next_state, "learn")  # on the target set V = 0
+        ok = v.ok and (v_next is None or v_next.ok)
+        ends = terminated or truncated or (v_next is not None and v_next.ok and self._predicts_target(v_next, mission))
+        jac = self.update.jacobian(v.action) if ok else None
+        phi = dpg_features(self.dpg_features, state, v.value, mission.target)
+        phi_next = (torch.zeros_like(phi) if v_next is None
+                    else dpg_features(self.dpg_features, next_state, v_next.value, mission.target))
+        res = self.update(jac, action - pi, phi, self.cost_scale * cost, phi_next, ok=ok, terminal=terminated,
+                          end_episode=ends)
+        if res.applied and not ends:
+            # the next transition is the new batch's: its policy and d pi / d theta must be the
+            # updated theta's (autograd refuses a graph whose theta changed in place anyway)
+            v_next = model.value(mpc, next_state, "learn")
+        return v_next, res
+
     def _rollout(self, mpc: ScenarioTreeMPC, term: ScenarioTreeMPC, mission: Mission, index: int, kind: str,
                  *, learn: bool, exploration: Exploration | None, record_predictions: bool,
                  callbacks: Sequence[Any]) -> MissionRecord:
@@ -522,17 +581,21 @@ class QLearningTrainer:
             # 1. pi_theta(s_k) from V(s_k); a_k with exploration noise when learning
             pi, source, plan, plan_age = self._act(v, plan, plan_age)
             a = exploration(pi) if (phase == "learn" and exploration is not None) else pi
-            # 2. Q_theta(s_k, a_k), with V(s_k)'s model of the current
-            q = model.q_value(mpc, s, a) if phase == "learn" else None
+            # 2. Q_theta(s_k, a_k), with V(s_k)'s model of the current (TD methods only)
+            q = model.q_value(mpc, s, a) if phase == "learn" and self.solves_q else None
             # 3. the plant: L(s_k, a_k) and s_{k+1}; the observer sees the transition
             _, _, terminated, truncated, info = env.step(a)
             s_next = env.state
             model.observe(s, a, s_next)
             cost = info["cost"]
-            # 4-5. V(s_{k+1}), the TD error and the update; else just V(s_{k+1}) for the next action
+            # 4-5. V(s_{k+1}), the TD error and the update (Q-learning) or the transition into the
+            # batch (DPG); else just V(s_{k+1}) for the next action
             update = None
-            if phase == "learn":
+            if phase == "learn" and self.solves_q:
                 v_next, update = self._learning_step(mpc, model, q, cost["total"], s_next, terminated, truncated)
+            elif phase == "learn":
+                v_next, update = self._dpg_step(mpc, model, mission, v, pi, a, cost["total"], s, s_next,
+                                                terminated, truncated)
             else:
                 v_next = None if (terminated or truncated) else model.value(ctrl, s_next, phase)
             rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update, mpc,

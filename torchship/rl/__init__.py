@@ -1,11 +1,13 @@
-"""Q-learning pieces (paper eq. Qlearning), pure torch and no I/O: the TD error, exploration
-noise on the MPC policy, one guarded optimiser step with projection, and its second-order
-(LSTD, Gauss-Newton over a replay buffer) drop-in replacement.
+"""Learning pieces, pure torch and no I/O: the TD error, exploration noise on the MPC policy,
+one guarded Q-learning step with projection (paper eq. Qlearning), its second-order (LSTD,
+Gauss-Newton over a replay buffer) drop-in replacement, and the deterministic policy gradient
+with a compatible LSTD critic (:mod:`torchship.rl.dpg`).
 
 The loop that drives them (missions, solves, logging, checkpoints) is ``trainers``; this layer
 never imports it.
 """
 
+from torchship.rl.dpg import DPGUpdate, lstd_critic, policy_jacobian
 from torchship.rl.exploration import (
     Exploration,
     GaussianExploration,
@@ -17,6 +19,7 @@ from torchship.rl.td import td_error, td_loss
 from torchship.rl.update import SKIP_REASONS, QLearningUpdate, UpdateResult
 
 __all__ = [
-    "Exploration", "GaussianExploration", "LstdQLearningUpdate", "NoExploration", "OrnsteinUhlenbeckExploration",
-    "QLearningUpdate", "SKIP_REASONS", "UpdateResult", "td_error", "td_loss",
+    "DPGUpdate", "Exploration", "GaussianExploration", "LstdQLearningUpdate", "NoExploration",
+    "OrnsteinUhlenbeckExploration", "QLearningUpdate", "SKIP_REASONS", "UpdateResult", "lstd_critic",
+    "policy_jacobian", "td_error", "td_loss",
 ]

@@ -76,7 +76,6 @@ put into the buffer; ``applied`` counts Newton steps.
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -85,7 +84,7 @@ import torch
 from torch import Tensor
 
 from torchship.rl.td import td_error
-from torchship.rl.update import SKIP_REASONS, UpdateResult
+from torchship.rl.update import SKIP_REASONS, UpdateResult, clip_per_group, guarded_step
 
 __all__ = ["LstdQLearningUpdate"]
 
@@ -267,24 +266,9 @@ class LstdQLearningUpdate:
             return self._skip("nonfinite_grad", delta, norm)
         blocks = self._split(params, d)
         clipped = False
-        if self.max_step_norm is not None:
-            blocks, clipped = self._clip(params, blocks)
-
-        # a step that yields NaN/inf is rolled back: theta and the optimiser state as they were
-        saved_params = [p.detach().clone() for p in params]
-        saved_opt = copy.deepcopy(self.optimizer.state_dict())
-        self.optimizer.zero_grad(set_to_none=True)
-        for p, b in zip(params, blocks):
-            p.grad = b
-        self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=True)
-        if self.project is not None:
-            self.project()
-        if not all(bool(torch.isfinite(p).all()) for p in self.params):
-            with torch.no_grad():
-                for p, s in zip(params, saved_params):
-                    p.copy_(s)
-            self.optimizer.load_state_dict(saved_opt)
+        if self.max_step_norm is not None:  # a trust region per part (parameter group)
+            blocks, clipped = clip_per_group(self.optimizer, params, blocks, self.max_step_norm)
+        if not guarded_step(self.optimizer, params, blocks, self.project):
             return self._skip("nonfinite_theta", delta, norm)
         self.counts["applied"] += 1
         return UpdateResult(delta, True, None, norm, clipped)
@@ -297,15 +281,6 @@ class LstdQLearningUpdate:
             out.append(flat[i: i + p.numel()].reshape(p.shape).to(p.dtype).clone())
             i += p.numel()
         return out
-
-    def _clip(self, params: list[Tensor], blocks: list[Tensor]) -> tuple[list[Tensor], bool]:
-        """Each parameter group's block of d scaled to a 2-norm of at most max_step_norm."""
-        group_of = {id(p): i for i, g in enumerate(self.optimizer.param_groups) for p in g["params"]}
-        sq: dict[int, float] = {}
-        for p, b in zip(params, blocks):
-            sq[group_of[id(p)]] = sq.get(group_of[id(p)], 0.0) + float((b * b).sum())
-        scale = {i: min(1.0, self.max_step_norm / math.sqrt(v)) if v > 0 else 1.0 for i, v in sq.items()}
-        return [b * scale[group_of[id(p)]] for p, b in zip(params, blocks)], any(c < 1.0 for c in scale.values())
 
     def _skip(self, reason: str, delta: float, norm: float = math.nan) -> UpdateResult:
         self.counts[reason] += 1
