@@ -330,7 +330,7 @@ def test_method_and_dpg_options_are_checked():
         make_trainer([mission()], dpg_features=["speed"])
     with pytest.raises(ConfigError, match=r"trainer\.dpg\.ridge: must be a number >= 0"):
         validate_config({"trainer": {"dpg": {"ridge": -1.0}}})
-    with pytest.raises(ConfigError, match=r"trainer\.method: must be one of \['q', 'dpg'\]"):
+    with pytest.raises(ConfigError, match=r"trainer\.method: must be one of \['q', 'lstdq', 'dpg'\]"):
         validate_config({"trainer": {"method": "pg"}})
 
 
