@@ -157,6 +157,9 @@ def run_all(runs: Sequence[Run], out: Path, *, serial: bool = False, address: st
     if address is None:
         # a local Ray: its workers import this checkout (and this folder's modules) as the driver does
         path = os.pathsep.join([str(ROOT), str(ROOT / "scripts"), *filter(None, [os.environ.get("PYTHONPATH")])])
+        # the runs are the sweep's work: at Ray's default worker niceness (15) any other job on
+        # the machine takes their cores (measured: a fifth of a core each beside one niced job)
+        os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
                  runtime_env={"env_vars": {"PYTHONPATH": path}})
     else:
