@@ -1,5 +1,5 @@
-# Second-order (LSTD) Q-learning from a conservative tightening: run E of docs/results.md
-# (section "Second-order Q-learning from theta^h = 3").  Every other value is the embedded
+# Second-order (LSTD) Q-learning from the default conservative tightening theta^h = 3: run E
+# of docs/results.md (section "Second-order Q-learning from theta^h = 3").  Every other value is the embedded
 # default (torchship-train --print-config).
 #   torchship-train --config configs/lstdq.yaml --out runs/lstdq --seed 0
 theta:
@@ -9,6 +9,3 @@ optimizer:
 trainer:
   method: lstdq
   lstd: {buffer_size: 1000, batch_size: 100, update_every: 10, ridge: 30.0, max_step_norm: 1.0}
-evaluation:
-  missions: 8
-  workers: 1
