@@ -98,8 +98,10 @@ def _alive(pid: int) -> bool:
 
 def _config(tmp_path: Path, missions: int, workers: int, time_limit: float = 20.0) -> str:
     path = tmp_path / "tiny.yaml"
+    # theta^h = 1 (the tuned start), the tightening the exit times below were measured with: an
+    # exit waits for the current solve to end, and solves differ between tightenings
     path.write_text(f"missions: {missions}\nmission: {{time_limit: {time_limit}}}\nmpc: {{horizon: 6}}\n"
-                    f"evaluation: {{missions: 1, workers: {workers}}}\n")
+                    f"theta: {{theta_h: 1.0}}\nevaluation: {{missions: 1, workers: {workers}}}\n")
     return str(path)
 
 
