@@ -109,9 +109,13 @@ _DELTA_FIRST, _DELTA_MIN, _DELTA_MAX = 1e-4, 1e-20, 1e20
 # reassociation and contraction (FMA) for the small dense products; no finite-math
 # assumptions: NaN and inf must survive to the checks that turn them into a status
 _FAST = {"reassoc", "contract", "nsz", "arcp"}
+# numpy's floating-point rules in every kernel: a slack that reaches 0 makes inf/NaN, which the
+# iteration's finiteness check turns into "numerical_error" (and the PIQP fallback), instead of
+# Python's ZeroDivisionError escaping the solve (seen in a closed loop of the paper's RMPC)
+_NUMPY = "numpy"
 
 # ---------------------------------------------------------------------------- dense kernels
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model=_NUMPY)
 def _ldl(Amat, L, dv, perm, n, W, diag):
     """Symmetric LDL^T with diagonal pivoting: Amat[perm][:, perm] = L diag(dv) L^T.
 
@@ -168,7 +172,7 @@ def _ldl(Amat, L, dv, perm, n, W, diag):
     return nneg
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model=_NUMPY)
 def _ldl_solve(L, dv, perm, b, out, n, w):
     """out = Amat^{-1} b from _ldl's factors (w [n] scratch: no allocation in the hot loop)."""
     for i in range(n):
@@ -188,7 +192,7 @@ def _ldl_solve(L, dv, perm, b, out, n, w):
 
 
 # ---------------------------------------------------------------------------- the QP pieces
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _grad_f(X, U, S, W, qx, Wu, qu, LtL, G, om, Hs, pd, node, M, N, gX, gU, gS):
     """Gradient of the objective f (without the constraints' terms)."""
     nx = X.shape[0]
@@ -226,7 +230,7 @@ def _grad_f(X, U, S, W, qx, Wu, qu, LtL, G, om, Hs, pd, node, M, N, gX, gU, gS):
                     gU[n, a - 6] += v
 
 
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _dyn_residual(X, U, A, B, c, node, M, N, out):
     """out = x_{k,i+1} - A x_{k,i} - B u - c per dynamics row."""
     for k in range(M):
@@ -243,7 +247,7 @@ def _dyn_residual(X, U, A, B, c, node, M, N, out):
                 out[d, a] = v
 
 
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _ineq(X, U, S, G, g, lb, ub, ca, cb, ch, cl):
     """Inequality values c <= 0: obstacle rows, -S, U - ub, lb - U (inf for absent bounds)."""
     for r in range(X.shape[0]):
@@ -257,7 +261,7 @@ def _ineq(X, U, S, G, g, lb, ub, ca, cb, ch, cl):
 
 
 # ---------------------------------------------------------------------------- factorisation
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _fixed_blocks(W, Wu, LtL, Hs, pd, node, M, N, Q0, R0, Ssx):
     """The stage blocks of the objective's Hessian (once per solve): Q0 [M, N+1, 6, 6],
     R0 [nn, 3, 3] (a node's own input curvature plus that of every dynamics row using it),
@@ -291,7 +295,7 @@ def _fixed_blocks(W, Wu, LtL, Hs, pd, node, M, N, Q0, R0, Ssx):
                     R0[n, a, b] += Hs[d, 6 + a, 6 + b]
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model=_NUMPY)
 def _factor(A, B, G, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask, delta,
             Q0, R0, Ssx, Q, R, P, Luu, Duu, Puu, Kmat, Hux):
     """Riccati factorisation of the condensed Newton matrix.
@@ -422,7 +426,7 @@ def _factor(A, B, G, node, fixed, M, N, wa, wb, wh, wl, hmask, lmask, delta,
     return -1 if neg < 0 else nneg + neg
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True, fastmath=_FAST, error_model=_NUMPY)
 def _solve(A, B, G, node, fixed, M, N, wa, wb, delta, e, gx, gu, gs,
            P, Luu, Duu, Puu, Kmat, Hux, dX, dU, dS, lam):
     """Backward vector pass and forward pass of the factored system.
@@ -536,7 +540,7 @@ def _solve(A, B, G, node, fixed, M, N, wa, wb, delta, e, gx, gu, gs,
 
 
 # ---------------------------------------------------------------------------- the iteration
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _max_abs(x):
     m = 0.0
     xf = x.ravel()
@@ -545,7 +549,7 @@ def _max_abs(x):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _kkt(X, U, S, lam, ya, yb, yh, yl, A, B, c, W, qx, Wu, qu, LtL, G, g, om, Hs, pd, node, lb, ub,
          fixed, hmask, lmask, M, N, gX, gU, gS, rX, rU, rS, rdyn, ca, cb, ch, cl):
     """Residuals of the QP's KKT conditions at a primal-dual point.
@@ -625,7 +629,7 @@ def _kkt(X, U, S, lam, ya, yb, yh, yl, A, B, c, W, qx, Wu, qu, LtL, G, g, om, Hs
     return stat, prim, comp, max(sd, cons), sp_
 
 
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _shift(t, y, mask):
     """Mehrotra's starting point for one group of slacks and multipliers: the affine step's
     (t, y), shifted into the interior and balanced (Nocedal & Wright, eq. 16.60 ff.)."""
@@ -665,7 +669,7 @@ def _shift(t, y, mask):
             yf[idx] = max(yf[idx] + dy + dy2, floor_y)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _step_to_boundary(v, dv, mask, alpha):
     """Largest step <= alpha keeping v + step dv >= 0 where mask."""
     vf = v.ravel()
@@ -677,7 +681,7 @@ def _step_to_boundary(v, dv, mask, alpha):
     return alpha
 
 
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _step_all(alpha, ta, dta, tb, dtb, th, dth, tl, dtl, ya, dya, yb, dyb, yh, dyh, yl, dyl, ones, hmask, lmask):
     """The largest step <= alpha keeping every slack (t) and multiplier (y) nonnegative."""
     alpha = _step_to_boundary(ta, dta, ones, alpha)
@@ -690,7 +694,7 @@ def _step_all(alpha, ta, dta, tb, dtb, th, dth, tl, dtl, ya, dya, yb, dyb, yh, d
     return _step_to_boundary(yl, dyl, lmask, alpha)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model=_NUMPY)
 def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed, ufix, tol, max_iter,
          X, U, S, lam, ya, yb, yh, yl, ta, tb, th, tl, warm, push, convexify, prox, trace, nu, eta):
     """Mehrotra predictor-corrector; X..tl are in/out (the start when ``warm``).
