@@ -81,7 +81,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.rl.update import UpdateResult, clip_per_group, guarded_step
+from torchship.rl.update import (
+    UpdateResult,
+    check_learner,
+    clip_per_group,
+    guarded_step,
+)
 
 __all__ = ["DPGUpdate", "policy_jacobian", "lstd_critic", "DPG_SAMPLE_SKIPS", "DPG_UPDATE_SKIPS"]
 
@@ -213,10 +218,7 @@ class DPGUpdate:
         min_samples: int = 1,
         max_grad_norm: float | None = None,
     ) -> None:
-        if not isinstance(optimizer, torch.optim.Optimizer):
-            raise ValueError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
-        if not 0.0 < float(gamma) <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        check_learner(optimizer, gamma)
         if not (math.isfinite(ridge) and ridge >= 0):
             raise ValueError(f"ridge must be a number >= 0, got {ridge}")
         if not (math.isfinite(trace_decay) and 0.0 <= trace_decay <= 1.0):

@@ -84,7 +84,7 @@ import torch
 from torch import Tensor
 
 from torchship.rl.td import td_error
-from torchship.rl.update import SKIP_REASONS, UpdateResult, clip_per_group, guarded_step
+from torchship.rl.update import SKIP_REASONS, UpdateResult, check_learner, clip_per_group, guarded_step
 
 __all__ = ["LstdQLearningUpdate"]
 
@@ -129,10 +129,7 @@ class LstdQLearningUpdate:
         max_step_norm: float | None = None,
         seed: int = 0,
     ) -> None:
-        if not isinstance(optimizer, torch.optim.Optimizer):
-            raise ValueError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
-        if not 0.0 < float(gamma) <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        check_learner(optimizer, gamma)
         for name, v in (("buffer_size", buffer_size), ("batch_size", batch_size), ("update_every", update_every)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")

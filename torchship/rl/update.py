@@ -58,6 +58,14 @@ def clip_per_group(optimizer: torch.optim.Optimizer, params: list[Tensor], grads
     return [g * scale[group_of[id(p)]] for p, g in zip(params, grads)], any(c < 1.0 for c in scale.values())
 
 
+def check_learner(optimizer: torch.optim.Optimizer, gamma: float) -> None:
+    """The arguments every learner shares: a torch optimiser and the discount in (0, 1]."""
+    if not isinstance(optimizer, torch.optim.Optimizer):
+        raise ValueError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
+    if not 0.0 < float(gamma) <= 1.0:
+        raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+
+
 def guarded_step(optimizer: torch.optim.Optimizer, params: list[Tensor], grads: list[Tensor],
                  project: Callable[[], None] | None) -> bool:
     """One optimiser step with ``p.grad = g``, then ``project()``.  A step that leaves any of
@@ -111,10 +119,7 @@ class QLearningUpdate:
         gamma: float = 1.0,
         max_grad_norm: float | None = None,
     ) -> None:
-        if not isinstance(optimizer, torch.optim.Optimizer):
-            raise ValueError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
-        if not 0.0 < float(gamma) <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        check_learner(optimizer, gamma)
         if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
             raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
         self.optimizer, self.project = optimizer, project
