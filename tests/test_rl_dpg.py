@@ -345,7 +345,6 @@ def test_a_dpg_run_moves_theta_and_resumes_bit_identically(tmp_path, monkeypatch
         _steps_without_timing,
     )
 
-    import trainers.run as run_mod
     from trainers.config import validate_config
     from trainers.run import RunFolder, run_experiment
 
@@ -362,17 +361,9 @@ def test_a_dpg_run_moves_theta_and_resumes_bit_identically(tmp_path, monkeypatch
     ckpt = RunFolder(tmp_path / "ref").load_checkpoint(RunFolder(tmp_path / "ref").checkpoint_path(1))
     assert len(ckpt["update"]["batch"]["psi"]) > 0  # mission 1 ended with a part-filled batch
 
-    class Crash(RuntimeError):
-        pass
+    from test_trainer import Crash, crash_in_mission_2
 
-    log_step = run_mod.TensorBoardLogger.on_step
-
-    def crash_in_mission_2(self, trainer, rec):
-        log_step(self, trainer, rec)
-        if trainer.next_mission == 1 and rec.step == 3:
-            raise Crash
-
-    monkeypatch.setattr(run_mod.TensorBoardLogger, "on_step", crash_in_mission_2)
+    crash_in_mission_2(monkeypatch, step=3)
     out = tmp_path / "crashed"
     with pytest.raises(Crash):
         run_experiment(cfg, out, progress=False, figures=False)

@@ -222,7 +222,6 @@ def test_a_short_lstdq_run_moves_theta_and_resumes_bit_identically(tmp_path, mon
     """configs/quick.yaml-sized (horizon 8, short missions, 1 evaluation mission) with
     trainer.method: lstdq: theta^h moves, and a run crashed after its first checkpoint resumes to
     the same summary, steps and theta as an uninterrupted one."""
-    import trainers.run as run_mod
     from test_trainer import _missions_without_timing, _no_wall_time, _steps_without_timing
     from trainers.config import validate_config
     from trainers.run import RunFolder, run_experiment
@@ -242,18 +241,10 @@ def test_a_short_lstdq_run_moves_theta_and_resumes_bit_identically(tmp_path, mon
     assert ckpt["update"]["grads"].shape[0] == min(12, summary["updates"]["stored"])
     assert [g["lr"] for g in ckpt["optimizer"]["param_groups"]] == [0.05, 0.05]  # 0.2 * 0.5^2 after 2 missions
 
-    class Crash(RuntimeError):
-        pass
-
-    log_step = run_mod.TensorBoardLogger.on_step
-
-    def crash_in_mission_2(self, trainer, rec):
-        log_step(self, trainer, rec)
-        if trainer.next_mission == 1 and rec.step == 3:
-            raise Crash
+    from test_trainer import Crash, crash_in_mission_2
 
     out = tmp_path / "crashed"
-    monkeypatch.setattr(run_mod.TensorBoardLogger, "on_step", crash_in_mission_2)
+    crash_in_mission_2(monkeypatch, step=3)
     with pytest.raises(Crash):
         run_experiment(cfg, out, progress=False, figures=False)
     monkeypatch.undo()

@@ -45,6 +45,25 @@ def make_trainer(missions, lr=3e-3, theta_h=1.0, learner=None, **kwargs) -> QLea
     return QLearningTrainer(mpc, missions, opt, ex, cost_scale=0.15, max_grad_norm=50.0, update=update, **kwargs)
 
 
+class Crash(RuntimeError):
+    """The crash :func:`crash_in_mission_2` raises."""
+
+
+def crash_in_mission_2(monkeypatch, step: int) -> None:
+    """Make a run raise :class:`Crash` at ``step`` of its second mission: an interruption
+    mid-mission, after mission 1's checkpoint."""
+    import trainers.run as run_mod
+
+    log_step = run_mod.TensorBoardLogger.on_step
+
+    def crash(self, trainer, rec):
+        log_step(self, trainer, rec)
+        if trainer.next_mission == 1 and rec.step == step:
+            raise Crash
+
+    monkeypatch.setattr(run_mod.TensorBoardLogger, "on_step", crash)
+
+
 class Recorder:
     def __init__(self):
         self.steps, self.ends, self.starts = [], [], []
@@ -308,21 +327,8 @@ def test_same_seed_gives_the_same_summary(reference_run, tmp_path):
 
 
 def test_resume_after_a_crash_is_bit_identical(reference_run, tmp_path, monkeypatch):
-    import trainers.run as run_mod
-
     out = tmp_path / "crashed"
-
-    class Crash(RuntimeError):
-        pass
-
-    log_step = run_mod.TensorBoardLogger.on_step
-
-    def crash_in_mission_2(self, trainer, rec):  # an interruption mid-mission, after a checkpoint
-        log_step(self, trainer, rec)
-        if trainer.next_mission == 1 and rec.step == 2:
-            raise Crash
-
-    monkeypatch.setattr(run_mod.TensorBoardLogger, "on_step", crash_in_mission_2)
+    crash_in_mission_2(monkeypatch, step=2)
     with pytest.raises(Crash):
         run_experiment(small_config(), out, progress=False, figures=False)
     monkeypatch.undo()
