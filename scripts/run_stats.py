@@ -7,7 +7,7 @@ share of failed V solves and the median SQP iterations per V solve; and the chan
 nominal scenario's theta^h on obstacle 1 summed by the ship's clearance at the step (does the
 tightening move near the obstacles, or far from them?).  Prints one JSON object.
 
-    python scripts/run_stats.py runs/seeds/default/default/seed_0 [.../seed_1 ...] [--json FILE]
+    python scripts/run_stats.py runs/sweep/default/default/seed_0 [.../seed_1 ...] [--json FILE]
 """
 
 from __future__ import annotations
