@@ -30,8 +30,9 @@ class StepRecord:
     ``update_applied`` says theta changed at this step (with DPG: a batch update),
     ``update_skipped`` why the step's sample or update was left out, ``grad_norm`` the norm of
     the step's gradient (DPG: of the estimate, at update steps; else NaN), and the ``q_*``
-    fields are empty without a Q solve (DPG).  ``theta_h`` is after this step's update.  ``prediction`` is the acting solve's scenario positions
-    [M, N+1, 2] (None when predictions are not recorded).
+    fields are empty without a Q solve (DPG).  ``theta_h`` is after this step's update.
+    ``prediction`` is the acting solve's scenario positions [M, N+1, 2] (None when predictions
+    are not recorded).
     """
 
     mission: int

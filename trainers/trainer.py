@@ -518,8 +518,6 @@ class QLearningTrainer:
         ok = q.ok and (v_next is None or v_next.ok)
         res = self.update(self.cost_scale * cost, q.value, 0.0 if v_next is None else v_next.value,
                           ok=ok, terminal=terminated)
-        if res.applied and self.schedule_every == "updates":
-            self._schedule()
         if v_next is not None and not self.reuse_value_solve and not truncated:
             v_next = model.value(mpc, next_state, "learn")  # the updated theta's own policy
         return v_next, res
@@ -598,6 +596,8 @@ class QLearningTrainer:
                                                 terminated, truncated)
             else:
                 v_next = None if (terminated or truncated) else model.value(ctrl, s_next, phase)
+            if update is not None and update.applied and self.schedule_every == "updates":
+                self._schedule()  # one place for every learner (a schedule per update counts DPG's too)
             rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update, mpc,
                                model.num_solves - solves_before, source, record_predictions)
             steps.append(rec)
