@@ -87,7 +87,7 @@ def point_overrides(point: Point, cfg: Mapping[str, Any]) -> dict[str, Any]:
 
 #: what only the learning reads: an evaluation (learning off) is the same whatever they are
 LEARNING_ONLY = {"optimizer": None, "exploration": None, "theta": ("learn",),
-                 "trainer": ("method", "lstd", "dpg", "gamma", "cost_scale", "reuse_value_solve")}
+                 "trainer": ("method", "lstd", "dpg", "spsa", "gamma", "cost_scale", "reuse_value_solve")}
 
 
 def evaluation_key(cfg: Mapping[str, Any]) -> str:

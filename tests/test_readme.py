@@ -35,6 +35,22 @@ def test_config_example_builds_the_experiments_mpc():
     assert len(namespace["missions"]) == cfg["missions"] and namespace["v"].ok
 
 
+def test_spsa_example_steps_theta_h():
+    import torch
+
+    import torchship as ts
+
+    block = next(b for b in _python_blocks() if "SPSAUpdate" in b)
+    mpc = ts.ScenarioTreeMPC.paper(ts.Mission.paper(0))
+    before = mpc.theta.theta_h.detach().clone()
+    namespace: dict = {"torch": torch, "mpc": mpc, "J": lambda point: float(point["theta_h"].sum())}
+    exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - our own README
+    assert namespace["result"].applied
+    # J grows with theta^h, so one Adam step of lr 0.3 lowers every entry by 0.3 (then theta^h >= 0)
+    torch.testing.assert_close(mpc.theta.theta_h.detach(), (before - 0.3).clamp(min=0.0))
+    assert bool((mpc.theta.theta_h < before).all())
+
+
 def test_ci_runs_the_readme_test_command():
     readme = (ROOT / "README.md").read_text()
     ci = (ROOT / ".ci" / "run").read_text()

@@ -82,7 +82,7 @@ from torchship.environment import Mission
 from torchship.mpc import MPCParameters, ScenarioTreeMPC, SQPSettings
 from torchship.rl import (
     DPGUpdate, GaussianExploration, LstdQLearningUpdate, NoExploration, OrnsteinUhlenbeckExploration,
-    QLearningUpdate,
+    QLearningUpdate, SPSAUpdate,
 )
 from trainers.trainer import DPG_FEATURES, QLearningTrainer
 
@@ -336,17 +336,50 @@ class DPGConfig(_Section):
     features: Annotated[Any, AfterValidator(_dpg_features)] = ["value"]
 
 
+def _perturbation(v: Any) -> dict[str, Any]:
+    """A table from theta's parameter names to perturbation sizes: a number or a (nested)
+    list of numbers, each finite and >= 0 (shapes are checked against theta when built)."""
+    if not isinstance(v, Mapping) or not v:
+        raise _invalid("a non-empty table from theta's parameter names (e.g. theta_h, "
+                       "terminal_cost.distance_weights) to sizes >= 0", v)
+    out = {}
+    for name, size in v.items():
+        try:
+            a = np.asarray(size, dtype=float)
+        except (TypeError, ValueError):
+            raise _invalid("a number or a list of numbers >= 0", size, f".{name}") from None
+        if isinstance(size, bool) or a.dtype == object or not np.isfinite(a).all() or (a < 0).any():
+            raise _invalid("a number or a list of numbers >= 0", size, f".{name}")
+        out[str(name)] = a.tolist()
+    return out
+
+
+class SPSAConfig(_Section):
+    """``trainer.method: spsa`` (:class:`~torchship.rl.SPSAUpdate`): the perturbation size c
+    per parameter of theta; Delta has the shape of the size given (a number: one sign for the
+    whole tensor; ``[[1, 1]]`` for theta^h [3, 2]: one per obstacle, shared by the scenarios; a
+    0 leaves a coordinate out).  The default: one theta^h for all obstacles and scenarios (+-1)
+    and the nominal terminal distance weight c (+-5); with one theta^h per obstacle, the other
+    obstacle's effect on J+ - J- drowned the weaker one's in 6 pairs (docs/design.md)."""
+
+    perturbation: Annotated[Any, AfterValidator(_perturbation)] = {
+        "theta_h": 1.0, "terminal_cost.distance_weights": [5.0, 0.0, 0.0]}
+
+
 class TrainerConfig(_Section):
     """:class:`~trainers.trainer.QLearningTrainer`'s options.  ``method``: ``q`` is the paper's
     update (:class:`~torchship.rl.QLearningUpdate`), ``lstdq`` the second-order one over a replay
     buffer (:class:`~torchship.rl.LstdQLearningUpdate`, options in ``lstd``; its step is
     ``optimizer.lr`` times the Gauss-Newton direction, so the rates are step fractions, ~0.01-1),
     ``dpg`` the deterministic policy gradient (:class:`~torchship.rl.DPGUpdate`, options in
-    ``dpg``; no Q solve)."""
+    ``dpg``; no Q solve), ``spsa`` the closed-loop cost's gradient from two rollouts of each
+    training mission at theta +- c Delta (:class:`~torchship.rl.SPSAUpdate`, options in
+    ``spsa``; learning and exploration off in them)."""
 
-    method: Choice("q", "lstdq", "dpg") = "q"
+    method: Choice("q", "lstdq", "dpg", "spsa") = "q"
     lstd: LstdConfig = LstdConfig()
     dpg: DPGConfig = DPGConfig()
+    spsa: SPSAConfig = SPSAConfig()
     gamma: Real(gt=0.0, le=1.0) = 1.0
     cost_scale: Real(gt=0.0) = 0.2
     terminal_weight_scale: Real(ge=1.0) = 10.0
@@ -618,12 +651,25 @@ def lstd_seed(seed: int) -> int:
     return int(np.random.SeedSequence(seed).spawn(4)[3].generate_state(1)[0])
 
 
+def spsa_seed(seed: int) -> int:
+    """The SPSA learner's sign generator's seed (its own SeedSequence stream)."""
+    return int(np.random.SeedSequence(seed).spawn(5)[4].generate_state(1)[0])
+
+
 def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
-                 mpc: ScenarioTreeMPC) -> QLearningUpdate | LstdQLearningUpdate | DPGUpdate:
+                 mpc: ScenarioTreeMPC) -> QLearningUpdate | LstdQLearningUpdate | DPGUpdate | SPSAUpdate:
     """The learner of ``trainer.method``: ``q`` (:class:`~torchship.rl.QLearningUpdate`),
-    ``lstdq`` (:class:`~torchship.rl.LstdQLearningUpdate` with ``trainer.lstd``) or ``dpg``
-    (:class:`~torchship.rl.DPGUpdate` with ``trainer.dpg``)."""
+    ``lstdq`` (:class:`~torchship.rl.LstdQLearningUpdate` with ``trainer.lstd``), ``dpg``
+    (:class:`~torchship.rl.DPGUpdate` with ``trainer.dpg``) or ``spsa``
+    (:class:`~torchship.rl.SPSAUpdate` with ``trainer.spsa``)."""
     t = cfg["trainer"]
+    if t["method"] == "spsa":
+        try:
+            return SPSAUpdate(optimizer, dict(mpc.theta.named_parameters()), t["spsa"]["perturbation"],
+                              project=mpc.theta.project_, seed=spsa_seed(cfg["seed"]),
+                              max_grad_norm=cfg["optimizer"]["max_grad_norm"])
+        except ValueError as err:
+            raise ConfigError(f"trainer.spsa.perturbation: {err} (theta.learn = {cfg['theta']['learn']})") from None
     common = dict(project=mpc.theta.project_, gamma=t["gamma"])
     if t["method"] == "lstdq":
         return LstdQLearningUpdate(optimizer, seed=lstd_seed(cfg["seed"]), **common, **t["lstd"])

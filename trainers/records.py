@@ -88,7 +88,9 @@ class MissionRecord:
     """One mission's closed loop: summary numbers and its steps.
 
     ``cost`` is the closed-loop performance J = sum_k L(s_k, a_k) over the whole mission
-    (learning and terminal phases).  ``final_state`` is the last state reached.
+    (learning and terminal phases).  ``final_state`` is the last state reached.  ``paired``:
+    a training mission of paired rollouts (SPSA) is the theta+ rollout's record, and this the
+    theta- rollout's summary (cost, steps, collisions, ...); None otherwise.
     """
 
     index: int
@@ -108,6 +110,7 @@ class MissionRecord:
     solve_failures: int
     updates: dict[str, int]
     wall_time: float
+    paired: dict[str, Any] | None = None
 
     @property
     def num_steps(self) -> int:
@@ -129,6 +132,7 @@ class MissionRecord:
             "solves_per_step": sum(self.solves.values()) / n, "solve_failures": self.solve_failures,
             "updates": dict(self.updates), "theta_end": self.theta_end, "final_state": self.final_state,
             "wall_time": self.wall_time,
+            **({} if self.paired is None else {"paired": self.paired}),
         }
 
     def arrays(self) -> dict[str, np.ndarray]:

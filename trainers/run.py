@@ -341,6 +341,13 @@ def peak_rss_mb() -> float | None:
 
 
 # ---------------------------------------------------------------------- summary
+def _both(rec: MissionRecord, key: str, combine: Callable[[Sequence[float]], float]) -> Any:
+    """A training mission's ``key`` over its rollouts: the record's own and, for paired
+    rollouts (SPSA), the theta- rollout's."""
+    own = getattr(rec, key)
+    return own if rec.paired is None else combine([own, rec.paired[key]])
+
+
 def make_summary(
     config: Mapping[str, Any],
     records: Sequence[MissionRecord],
@@ -358,7 +365,9 @@ def make_summary(
     evaluation missions (own seeds) with learning and exploration off;
     ``improvement_eval_median`` = the median over those missions of 1 - J_learned / J_initial,
     mission by mission: one mission that stalls or loops (2-5x the others' J) moves the mean
-    ratio by tens of percent, the paired median by little.
+    ratio by tens of percent, the paired median by little.  A training mission of paired
+    rollouts (SPSA) counts the collisions, failed solves and clearance of both rollouts; its
+    ``mission_costs`` entry is the theta+ rollout's, ``paired_costs`` the theta- one's.
     """
     costs = [r.cost for r in records]
     steps = sum(r.num_steps for r in records)
@@ -398,23 +407,25 @@ def make_summary(
         "solves_per_step": sum(solves.values()) / max(steps, 1),
         "solves_per_learning_step": learn_solves / max(learn_steps, 1),
         "solves_per_terminal_step": solves["terminal"] / max(term_steps, 1),
-        "solve_failures": sum(r.solve_failures for r in records),
+        "solve_failures": sum(_both(r, "solve_failures", sum) for r in records),
         "eval_solves_per_step": (sum(sum(r.solves.values()) for r in [*eval_initial, *eval_final])
                                  / max(sum(r.num_steps for r in [*eval_initial, *eval_final]), 1)),
         "eval_solve_failures": sum(r.solve_failures for r in [*eval_initial, *eval_final]),
         "updates": dict(counts),
-        "collisions": sum(r.collisions for r in records),
-        "collisions_per_mission": [r.collisions for r in records],
+        "collisions": sum(_both(r, "collisions", sum) for r in records),
+        "collisions_per_mission": [_both(r, "collisions", sum) for r in records],
         "eval_collisions": {"initial": sum(r.collisions for r in eval_initial),
                             "final": sum(r.collisions for r in eval_final)},
-        "min_clearance": min_clear(records),
-        "min_clearance_per_mission": [r.min_clearance for r in records],
+        "min_clearance": float(min(_both(r, "min_clearance", min) for r in records)) if records else None,
+        "min_clearance_per_mission": [_both(r, "min_clearance", min) for r in records],
         "eval_min_clearance": {"initial": min_clear(eval_initial), "final": min_clear(eval_final)},
         "theta_h_initial": theta0,
         "theta_h_final": records[-1].theta_end["theta_h"] if records else None,
         "theta_final": records[-1].theta_end if records else None,
         "wall_time": dict(wall_time),
     }
+    if any(r.paired is not None for r in records):
+        out["paired_costs"] = [None if r.paired is None else r.paired["cost"] for r in records]
     if records:
         mission = Mission.from_dict(records[0].mission)
         out["initial_tightening_clearance_m"] = tightening_clearance(mission, config["theta"]["theta_h"])

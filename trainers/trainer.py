@@ -53,6 +53,14 @@ at the end of the learning phase of every ``batch_episodes``-th mission (or ever
 ``batch_steps`` transitions) the critic is fitted by LSTD(lambda) and theta takes one optimiser
 step :math:`\theta \leftarrow \theta - \alpha \widehat{\nabla_\theta J}`.
 
+**Paired rollouts** (:class:`torchship.rl.SPSAUpdate`): a training mission is run twice, at
+:math:`\theta \pm c \odot \Delta`, learning and exploration off (the evaluation's closed loop,
+terminal controller included), and theta takes one optimiser step on
+:math:`(J^+ - J^-) / (\theta^+ - \theta^-)` per perturbed coordinate: the closed-loop cost's own
+gradient, estimated with common random numbers (both rollouts have the mission's current, wind
+and start).  The mission's record is the theta+ rollout's, with the theta- rollout's summary in
+``MissionRecord.paired`` and theta after the step in ``theta_end``.
+
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser and
 learning-rate schedule state, the learner's state -- an LSTD learner's buffer and generator --,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a
@@ -75,7 +83,9 @@ from torchship.environment import Mission, ShipEnv
 from torchship.mpc import (
     CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
 )
-from torchship.rl import DPGUpdate, Exploration, LstdQLearningUpdate, NoExploration, QLearningUpdate, UpdateResult
+from torchship.rl import (
+    DPGUpdate, Exploration, LstdQLearningUpdate, NoExploration, QLearningUpdate, SPSAUpdate, UpdateResult,
+)
 from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
 
@@ -269,7 +279,8 @@ class QLearningTrainer:
         max_grad_norm: gradient-norm clipping (> 0), or None.
         update: the learner over ``optimizer``: a TD learner (:class:`~torchship.rl.QLearningUpdate`,
             :class:`~torchship.rl.LstdQLearningUpdate`: Q and V solves per step) or
-            :class:`~torchship.rl.DPGUpdate` (one V solve per step); None builds a
+            :class:`~torchship.rl.DPGUpdate` (one V solve per step) or
+            :class:`~torchship.rl.SPSAUpdate` (two rollouts per mission, learning off); None builds a
             ``QLearningUpdate`` from ``gamma`` and ``max_grad_norm``, which are then the
             learner's own business.
         lr_scheduler: a ``torch.optim.lr_scheduler`` scheduler of ``optimizer``, stepped after
@@ -309,7 +320,7 @@ class QLearningTrainer:
         gamma: float = 1.0,
         cost_scale: float = 1.0,
         max_grad_norm: float | None = None,
-        update: QLearningUpdate | LstdQLearningUpdate | DPGUpdate | None = None,
+        update: QLearningUpdate | LstdQLearningUpdate | DPGUpdate | SPSAUpdate | None = None,
         lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
         schedule_every: str = "missions",
         terminal_weight_scale: float = 10.0,
@@ -355,8 +366,10 @@ class QLearningTrainer:
             raise ValueError(f"schedule_every must be one of {list(SCHEDULE_UNITS)}, got {schedule_every!r}")
         self.update = update
         self.lr_scheduler, self.schedule_every = lr_scheduler, schedule_every
-        # a TD learner's step needs Q(s_k, a_k); DPG's only the acting V solve and its sensitivity
+        # a TD learner's step needs Q(s_k, a_k); DPG's only the acting V solve and its sensitivity;
+        # SPSA learns from whole rollouts, learning off
         self.solves_q = not isinstance(update, DPGUpdate)
+        self.paired = isinstance(update, SPSAUpdate)
         names = list(dpg_features)
         if not names or any(n not in DPG_FEATURES for n in names) or len(set(names)) != len(names):
             raise ValueError(f"dpg_features must be distinct names from {list(DPG_FEATURES)}, got {names}")
@@ -397,9 +410,12 @@ class QLearningTrainer:
         if self.done:
             raise RuntimeError("all training missions have been run")
         index = self.next_mission
-        rec = self._rollout(self.mpc, self.terminal, self.missions[index], index, "train", learn=True,
-                            exploration=self.exploration, record_predictions=self.record_predictions,
-                            callbacks=self.callbacks)
+        if self.paired:
+            rec = self._paired_mission(index)
+        else:
+            rec = self._rollout(self.mpc, self.terminal, self.missions[index], index, "train", learn=True,
+                                exploration=self.exploration, record_predictions=self.record_predictions,
+                                callbacks=self.callbacks)
         if self.schedule_every == "missions":
             self._schedule()
         self.records.append(rec)
@@ -617,6 +633,29 @@ class QLearningTrainer:
             solves=dict(model.solves), solve_failures=model.failures, updates=counts if learn else {},
             wall_time=time.perf_counter() - t_start,
         )
+
+    def _paired_mission(self, index: int) -> MissionRecord:
+        """SPSA on mission ``index``: its closed loop at theta+ and theta- (learning off, fresh
+        MPC copies, so each is a function of its theta and the mission alone), then one step."""
+        plus, minus = self.update.perturb()
+        base = self.mpc.theta.state_dict()
+        recs = []
+        for point in (plus, minus):
+            mpc = clone_mpc(self.mpc, {**base, **point})
+            recs.append(self._rollout(mpc, clone_mpc(mpc), self.missions[index], index, "train", learn=False,
+                                      exploration=None, record_predictions=self.record_predictions,
+                                      callbacks=self.callbacks))
+        before = dict(self.update.counts)
+        res = self.update(recs[0].cost, recs[1].cost)
+        if res.applied and self.schedule_every == "updates":
+            self._schedule()
+        rec = recs[0]
+        rec.updates = {k: self.update.counts[k] - before[k] for k in self.update.counts}
+        rec.theta_end = theta_snapshot(self.mpc.theta)
+        own = ("theta_end", "updates", "kind", "number", "wall_time")  # the mission's, or machine time
+        rec.paired = {k: v for k, v in recs[1].summary().items() if k not in own}
+        rec.wall_time = recs[0].wall_time + recs[1].wall_time
+        return rec
 
     @staticmethod
     def _predicts_target(sol: Solution, mission: Mission) -> bool:

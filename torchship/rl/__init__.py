@@ -1,7 +1,8 @@
 """Learning pieces, pure torch and no I/O: the TD error, exploration noise on the MPC policy,
 one guarded Q-learning step with projection (paper eq. Qlearning), its second-order (LSTD,
 Gauss-Newton over a replay buffer) drop-in replacement, and the deterministic policy gradient
-with a compatible LSTD critic (:mod:`torchship.rl.dpg`).
+with a compatible LSTD critic (:mod:`torchship.rl.dpg`), and the closed-loop cost's gradient
+from paired rollouts on the same mission (:mod:`torchship.rl.spsa`).
 
 The loop that drives them (missions, solves, logging, checkpoints) is ``trainers``; this layer
 never imports it.
@@ -15,11 +16,12 @@ from torchship.rl.exploration import (
     OrnsteinUhlenbeckExploration,
 )
 from torchship.rl.lstd import LstdQLearningUpdate
+from torchship.rl.spsa import SPSAUpdate
 from torchship.rl.td import td_error, td_loss
 from torchship.rl.update import SKIP_REASONS, QLearningUpdate, UpdateResult
 
 __all__ = [
     "DPGUpdate", "Exploration", "GaussianExploration", "LstdQLearningUpdate", "NoExploration",
-    "OrnsteinUhlenbeckExploration", "QLearningUpdate", "SKIP_REASONS", "UpdateResult", "lstd_critic",
+    "OrnsteinUhlenbeckExploration", "QLearningUpdate", "SKIP_REASONS", "SPSAUpdate", "UpdateResult", "lstd_critic",
     "policy_jacobian", "td_error", "td_loss",
 ]

@@ -1,0 +1,247 @@
+"""torchship.rl.spsa: the estimate against the true gradient of known functions, tied
+coordinates, the projection, the guarded step, checkpoints; and SPSA behind the trainer."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchship.rl import SPSAUpdate
+
+DT = torch.float64
+
+
+def _learner(values, sizes, lr=0.1, seed=0, project=None, **kw):
+    """An SPSA learner over one parameter ``x`` (SGD, so the step is -lr * the estimate)."""
+    x = torch.nn.Parameter(torch.tensor(values, dtype=DT))
+    opt = torch.optim.SGD([x], lr=lr)
+    return x, SPSAUpdate(opt, {"x": x}, {"x": sizes}, project=project, seed=seed, **kw)
+
+
+def _pair(upd, x, J):
+    """One SPSA step with J evaluated at the pair the learner draws; returns the result and
+    the two points."""
+    plus, minus = upd.perturb()
+    return upd(J(plus["x"]), J(minus["x"])), plus["x"], minus["x"]
+
+
+def test_one_coordinate_gives_the_central_difference_exactly_and_sgd_steps_by_it():
+    """J quadratic: the central difference is its derivative exactly, and SGD moves x by -lr times it."""
+    x, upd = _learner([2.0], 0.5, lr=0.1)
+    J = lambda v: float(3.0 * (v[0] - 0.5) ** 2 + 7.0)  # noqa: E731
+    x0 = x.detach().clone()
+    res, plus, minus = _pair(upd, x, J)
+    assert res.applied and upd.counts["applied"] == 1
+    assert abs(float(plus[0] - minus[0])) == pytest.approx(1.0)  # 2 c
+    grad = 6.0 * (2.0 - 0.5)
+    torch.testing.assert_close(x.detach(), x0 - 0.1 * grad, rtol=0, atol=1e-12)
+    assert res.delta == pytest.approx(J(plus) - J(minus)) and res.grad_norm == pytest.approx(grad)
+
+
+def test_the_estimate_averages_to_the_gradient_in_several_coordinates():
+    """E[(J+ - J-) / (2 c Delta_i)] = dJ/du_i for a quadratic J in three coordinates (the other
+    coordinates' terms, Delta_j / Delta_i times their derivatives, average out)."""
+    A = torch.tensor([[2.0, 0.3, 0.0], [0.3, 1.0, -0.2], [0.0, -0.2, 4.0]], dtype=DT)
+    b = torch.tensor([1.0, -2.0, 0.5], dtype=DT)
+    J = lambda v: float(0.5 * v @ A @ v + b @ v)  # noqa: E731
+    x, upd = _learner([0.4, -0.3, 1.2], [0.1, 0.2, 0.05], lr=1e-12)  # theta barely moves
+    true = A @ x.detach() + b
+    est = []
+    for _ in range(4000):
+        plus, minus = upd.perturb()
+        d = plus["x"] - minus["x"]
+        est.append((J(plus["x"]) - J(minus["x"])) / d)
+        upd._spread = None
+    est = torch.stack(est)
+    # each coordinate's estimate is unbiased; its spread is that of the others' terms
+    sem = est.std(dim=0) / math.sqrt(len(est))
+    assert bool(((est.mean(dim=0) - true).abs() < 5 * sem).all()), (est.mean(dim=0), true, sem)
+
+
+def test_a_size_of_smaller_shape_ties_the_coordinates_it_broadcasts_over():
+    """sizes [1, 2] on a [3, 2] parameter: one sign per column, shared by the rows; every entry
+    of a column gets its coordinate's estimate, so equal rows stay equal."""
+    x, upd = _learner([[1.0, 2.0]] * 3, [[0.2, 0.0]], lr=0.5)
+    J = lambda v: float(v[:, 0].sum() ** 2 + v[:, 1].sum())  # noqa: E731
+    res, plus, minus = _pair(upd, x, J)
+    assert res.applied
+    assert bool((plus[:, 0] == plus[0, 0]).all()) and bool((plus[:, 1] == 2.0).all())  # column 1 not perturbed
+    moved = x.detach()
+    assert bool((moved[:, 0] == moved[0, 0]).all()) and bool((moved[:, 1] == 2.0).all())
+    # the tied coordinate u (x[:, 0] = u): J = (3u)^2, the central difference is exactly 18 u
+    assert float(moved[0, 0]) == pytest.approx(1.0 - 0.5 * 18.0 * 1.0)
+
+
+def test_the_projection_clips_a_point_and_the_estimate_uses_the_actual_spread():
+    """x = 0.2 with c = 0.5 and x >= 0: theta- is 0, not -0.3; the estimate divides by 0.7."""
+    x, upd = _learner([0.2], 0.5, lr=1.0, project=lambda: x.data.clamp_(min=0.0))
+    J = lambda v: float(v[0])  # noqa: E731  slope 1
+    res, plus, minus = _pair(upd, x, J)
+    assert sorted([float(plus[0]), float(minus[0])]) == pytest.approx([0.0, 0.7])
+    assert res.grad_norm == pytest.approx(1.0)  # (0.7 - 0) / 0.7 either way round
+    assert float(x.detach()) == 0.0  # 0.2 - 1.0, projected
+
+
+def test_spsa_with_sgd_converges_on_a_quadratic():
+    x, upd = _learner([3.0, 3.0, 10.0], [0.3, 0.3, 1.0], lr=0.05, seed=3)
+    target = torch.tensor([0.5, 1.0, 20.0], dtype=DT)
+    scale = torch.tensor([1.0, 1.0, 0.1], dtype=DT)
+    J = lambda v: float((scale * (v - target) ** 2).sum())  # noqa: E731
+    for _ in range(300):
+        _pair(upd, x, J)
+    torch.testing.assert_close(x.detach()[:2], target[:2], rtol=0, atol=0.05)
+    assert abs(float(x.detach()[2]) - 20.0) < 1.0
+
+
+@pytest.mark.parametrize("j_plus", [math.nan, math.inf])
+def test_a_nonfinite_cost_changes_nothing(j_plus):
+    x, upd = _learner([1.0, 2.0], 0.1)
+    x0 = x.detach().clone()
+    upd.perturb()
+    res = upd(j_plus, 1.0)
+    assert not res.applied and res.skipped == "nonfinite_cost" and upd.counts["nonfinite_cost"] == 1
+    assert torch.equal(x.detach(), x0)
+
+
+def test_a_step_that_makes_theta_nonfinite_is_rolled_back():
+    x, upd = _learner([1.0], 0.1, lr=1e308)
+    x0 = x.detach().clone()
+    upd.perturb()
+    res = upd(1e300, -1e300)
+    assert res.skipped == "nonfinite_theta" and torch.equal(x.detach(), x0)
+
+
+def test_update_needs_a_pair_and_the_live_theta_is_untouched_by_perturb():
+    x, upd = _learner([1.0, 2.0], 0.1)
+    with pytest.raises(RuntimeError, match="perturb"):
+        upd(1.0, 2.0)
+    x0 = x.detach().clone()
+    upd.perturb()
+    assert torch.equal(x.detach(), x0)
+    upd(1.0, 2.0)
+    with pytest.raises(RuntimeError, match="perturb"):  # one update per pair
+        upd(1.0, 2.0)
+
+
+def test_state_dict_round_trip_continues_bit_identically():
+    J = lambda v: float((v ** 2).sum())  # noqa: E731
+    x, upd = _learner([1.0, -1.0, 0.5], 0.2, seed=11)
+    for _ in range(3):
+        _pair(upd, x, J)
+    state, theta = upd.state_dict(), x.detach().clone()
+    ref = [_pair(upd, x, J)[1] for _ in range(3)]
+    y, other = _learner(theta.tolist(), 0.2, seed=99)
+    other.load_state_dict(state)
+    assert other.counts == state["counts"]
+    again = [_pair(other, y, J)[1] for _ in range(3)]
+    assert all(torch.equal(a, b) for a, b in zip(ref, again))
+    with pytest.raises(ValueError, match="counts"):
+        other.load_state_dict({"counts": {"applied": 1}, "generator": state["generator"]})
+
+
+def test_bad_arguments_name_the_argument():
+    x = torch.nn.Parameter(torch.ones(3, 2, dtype=DT))
+    frozen = torch.ones(2, dtype=DT)
+    opt = torch.optim.SGD([x], lr=0.1)
+    params = {"x": x, "frozen": frozen}
+    with pytest.raises(ValueError, match=r"sizes\['y'\]: no parameter"):
+        SPSAUpdate(opt, params, {"y": 0.1})
+    with pytest.raises(ValueError, match=r"sizes\['frozen'\]: frozen is not learned"):
+        SPSAUpdate(opt, params, {"frozen": 0.1})
+    with pytest.raises(ValueError, match=r">= 0"):
+        SPSAUpdate(opt, params, {"x": -0.1})
+    with pytest.raises(ValueError, match="not broadcastable"):
+        SPSAUpdate(opt, params, {"x": [0.1, 0.1, 0.1]})
+    with pytest.raises(ValueError, match="larger than"):
+        SPSAUpdate(opt, params, {"x": [[[0.1, 0.1]]] * 2})
+    with pytest.raises(ValueError, match="at least one"):
+        SPSAUpdate(opt, params, {"x": 0.0})
+    with pytest.raises(ValueError, match="max_grad_norm"):
+        SPSAUpdate(opt, params, {"x": 0.1}, max_grad_norm=0.0)
+
+
+# ---------------------------------------------------------------------- behind the trainer
+def _spsa_config(**changes):
+    from trainers.config import validate_config
+
+    return validate_config({
+        "missions": 2, "mission": {"time_limit": 6.0}, "mpc": {"horizon": 8},
+        "theta": {"theta_h": 1.0},
+        "optimizer": {"name": "sgd", "lr": {"theta_h": 1e-3, "terminal": 1e-3}, "max_grad_norm": None},
+        "trainer": {"method": "spsa"}, "evaluation": {"missions": 1, "workers": 1}, **changes,
+    })
+
+
+def test_a_spsa_mission_is_two_rollouts_learning_off_and_one_step():
+    """Each training mission runs at theta+ and theta- (evaluation closed loops: no Q solve, no
+    exploration), theta takes the step -lr (J+ - J-) / (theta+ - theta-) on the perturbed
+    coordinates (one theta^h for all obstacles and scenarios, and the nominal c), and the
+    record says both rollouts' costs."""
+    from trainers.config import build_trainer
+
+    cfg = _spsa_config(missions=1)
+    trainer, _ = build_trainer(cfg)
+    th = trainer.mpc.theta
+    h0, c0 = th.theta_h.detach().clone(), th.terminal_cost.distance_weights.detach().clone()
+    w0 = th.terminal_cost.weights.detach().clone()
+    probe = build_trainer(cfg)[0].update  # the same seed: the same pair
+    plus, minus = probe.perturb()
+    (rec,) = trainer.train()
+    assert rec.solves["q"] == 0 and all(s.phase in ("eval", "terminal") for s in rec.steps)
+    assert all(s.action == s.policy_action for s in rec.steps)
+    # the record is the theta+ rollout's; the paired one is the same mission at theta-
+    evaluated = [trainer.evaluate([trainer.missions[0]], {**th.state_dict(), **p})[0] for p in (plus, minus)]
+    assert rec.cost == evaluated[0].cost and rec.paired["cost"] == evaluated[1].cost
+    assert rec.paired["seed"] == rec.mission["seed"] and rec.paired["steps"] == evaluated[1].num_steps
+    assert rec.updates["applied"] == 1
+    diff = evaluated[0].cost - evaluated[1].cost
+    dh = plus["theta_h"] - minus["theta_h"]
+    dc = plus["terminal_cost.distance_weights"] - minus["terminal_cost.distance_weights"]
+    assert bool((dh == dh[0, 0]).all()) and float(dh[0, 0].abs()) == 2.0  # one sign for all, c = 1
+    assert float(dc[0].abs()) == 10.0 and bool((dc[1:] == 0).all())
+    torch.testing.assert_close(th.theta_h.detach(), (h0 - 1e-3 * diff / dh).clamp(min=0.0), rtol=0, atol=1e-12)
+    c_new = c0.clone()
+    c_new[0] -= 1e-3 * diff / dc[0]
+    torch.testing.assert_close(th.terminal_cost.distance_weights.detach(), c_new, rtol=0, atol=1e-12)
+    assert torch.equal(th.terminal_cost.weights.detach(), w0)  # learned but not perturbed: no step
+    assert rec.theta_end["theta_h"] == th.theta_h.detach().tolist()
+
+
+def test_spsa_options_are_checked():
+    from trainers.config import ConfigError, build_trainer, validate_config
+
+    with pytest.raises(ConfigError, match=r"trainer\.spsa\.perturbation\.theta_h: must be a number or a list"):
+        validate_config({"trainer": {"spsa": {"perturbation": {"theta_h": -1.0}}}})
+    with pytest.raises(ConfigError, match=r"trainer\.spsa\.perturbation: must be a non-empty table"):
+        validate_config({"trainer": {"spsa": {"perturbation": {}}}})
+    with pytest.raises(ConfigError, match=r"trainer\.spsa\.perturbation: .*no parameter of that name"):
+        build_trainer(_spsa_config(trainer={"method": "spsa", "spsa": {"perturbation": {"speed": 1.0}}}))
+    with pytest.raises(ConfigError, match=r"omega is not learned .*theta\.learn"):
+        build_trainer(_spsa_config(trainer={"method": "spsa", "spsa": {"perturbation": {"omega": 1.0}}}))
+
+
+@pytest.mark.slow
+def test_a_spsa_run_resumes_bit_identically(tmp_path, monkeypatch):
+    """torchship-train with trainer.method: spsa; a crash in mission 2's first rollout and the
+    resume give the uninterrupted run's every number (the signs' generator is checkpointed)."""
+    from test_trainer import Crash, _missions_without_timing, _no_wall_time, _steps_without_timing, crash_in_mission_2
+
+    from trainers.run import RunFolder, run_experiment
+
+    cfg = _spsa_config()
+    ref = run_experiment(cfg, tmp_path / "ref", progress=False, figures=False)
+    assert ref["updates"]["applied"] == 2 and ref["solves"]["q"] == 0
+    assert ref["theta_h_final"] != ref["theta_h_initial"]
+    assert len(ref["paired_costs"]) == 2 and ref["paired_costs"] != ref["mission_costs"]
+    crash_in_mission_2(monkeypatch, step=3)
+    out = tmp_path / "crashed"
+    with pytest.raises(Crash):
+        run_experiment(cfg, out, progress=False, figures=False)
+    monkeypatch.undo()
+    again = run_experiment(cfg, out, resume=True, progress=False, figures=False)
+    assert _no_wall_time(again) == _no_wall_time(ref)
+    a, b = RunFolder(tmp_path / "ref"), RunFolder(out)
+    assert _steps_without_timing(a) == _steps_without_timing(b)
+    assert _missions_without_timing(a) == _missions_without_timing(b)

@@ -1,0 +1,176 @@
+r"""Closed-loop gradient estimate by simultaneous perturbation (SPSA) with common random
+numbers: theta moves where the closed-loop cost J itself falls (pure torch, no I/O).
+
+The paper's learning goal is the closed-loop performance
+:math:`J(\theta) = \sum_k L(s_k, \pi_\theta(s_k))` of a mission (eq. Qlearning learns it
+through Q_theta; DPG through the policy's sensitivity).  Simultaneous perturbation stochastic
+approximation (Spall, IEEE TAC 37(3), 1992) estimates its gradient from two closed-loop
+rollouts of the *same mission* at :math:`\theta \pm c \odot \Delta`, :math:`\Delta` a vector
+of independent signs:
+
+.. math::
+
+    \widehat{\partial_{u_i} J} = \frac{J(\theta^+) - J(\theta^-)}{u^+_i - u^-_i},
+    \qquad \theta^\pm = \mathrm{proj}(\theta \pm c \odot \Delta),
+
+where :math:`u_i` is a perturbed coordinate and :math:`u^+_i - u^-_i = 2 c_i \Delta_i` unless
+the projection onto theta's feasible set clipped it.  Both rollouts see the same current, wind
+and start (the mission's seed: *common random numbers*), so the difference is the thetas', not
+the missions' -- measured on the evaluation missions, the paired differences between two
+tightenings keep their sign in nearly every mission while the missions' own J varies by tens
+of percent.  Its expectation is the gradient of J smoothed over the perturbation
+(:math:`\mathbb E[\widehat{\nabla J}] = \nabla J + O(c^2)`), and the other coordinates' terms
+average out over the draws of :math:`\Delta`; J needs no derivative (a collision, the arrival
+time and the terminal controller's hand-over are all in it), and two rollouts suffice whatever
+the number of coordinates.
+
+**Coordinates.**  ``sizes`` gives c per named parameter; :math:`\Delta` has the shape of the
+size given and is broadcast over the parameter, so a size of shape [1, n_obs] for theta^h
+[M, n_obs] is one coordinate per obstacle shared by the scenarios (their theta^h stay equal),
+a scalar one coordinate for the whole tensor, and a 0 entry leaves its coordinate out.  Every
+entry a coordinate moves gets that coordinate's estimate as its gradient (so SGD moves the
+coordinate by :math:`-\alpha \widehat{\partial_u J}`); entries of learned parameters that are
+not perturbed get 0.
+
+The step :math:`\theta \leftarrow \mathrm{proj}(\theta - \alpha \widehat{\nabla J})` is the torch
+optimiser's (``p.grad`` is the estimate), guarded as every learner's
+(:func:`~torchship.rl.update.guarded_step`): a non-finite J skips it (``nonfinite_cost``), a
+non-finite result is rolled back (``nonfinite_theta``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchship.rl.update import UpdateResult, check_learner, clip_per_group, guarded_step
+
+__all__ = ["SPSAUpdate", "SPSA_SKIP_REASONS"]
+
+SPSA_SKIP_REASONS = ("nonfinite_cost", "nonfinite_theta", "no_perturbation")
+
+
+class SPSAUpdate:
+    """theta <- optimiser step on the SPSA estimate of dJ/dtheta from a pair of rollouts.
+
+    Use: ``plus, minus = update.perturb()`` gives the perturbed values of the perturbed
+    parameters; run the same mission with each; ``update(J_plus, J_minus)`` takes the step.
+
+    Args:
+        optimizer: any ``torch.optim.Optimizer`` over (a part of) theta.
+        parameters: name -> parameter tensor (``dict(theta.named_parameters())``): the names
+            ``sizes`` uses; each perturbed one must be among the optimiser's.
+        sizes: name -> perturbation size c (>= 0, finite, broadcastable to the parameter; its
+            shape is the coordinates' shape, see the module docstring), at least one > 0.
+        project: called on the live parameters after each step and on each perturbed point
+            (e.g. ``theta.project_``), or None.
+        seed: seed of the signs' generator.
+        max_grad_norm: clip each parameter group's gradient 2-norm to this (> 0), or None.
+    """
+
+    def __init__(self, optimizer: torch.optim.Optimizer, parameters: Mapping[str, Tensor],
+                 sizes: Mapping[str, Tensor | float], *, project: Callable[[], None] | None = None,
+                 seed: int = 0, max_grad_norm: float | None = None) -> None:
+        check_learner(optimizer, 1.0)
+        if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
+            raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
+        learned = {id(p) for g in optimizer.param_groups for p in g["params"] if p.requires_grad}
+        self.sizes: dict[str, Tensor] = {}
+        for name, size in sizes.items():
+            if name not in parameters:
+                raise ValueError(f"sizes[{name!r}]: no parameter of that name; choose from {sorted(parameters)}")
+            p = parameters[name]
+            if id(p) not in learned:
+                raise ValueError(f"sizes[{name!r}]: {name} is not learned (not among the optimiser's parameters)")
+            c = torch.as_tensor(size, dtype=p.dtype)
+            if not bool(torch.isfinite(c).all()) or bool((c < 0).any()):
+                raise ValueError(f"sizes[{name!r}] must be finite and >= 0, got {c.tolist()}")
+            try:
+                torch.broadcast_shapes(c.shape, p.shape)
+            except RuntimeError:
+                raise ValueError(f"sizes[{name!r}] has shape {list(c.shape)}, not broadcastable to {name}'s "
+                                 f"{list(p.shape)}") from None
+            if torch.broadcast_shapes(c.shape, p.shape) != p.shape:
+                raise ValueError(f"sizes[{name!r}] has shape {list(c.shape)}: larger than {name}'s {list(p.shape)}")
+            if bool((c > 0).any()):
+                self.sizes[name] = c
+        if not self.sizes:
+            raise ValueError("sizes: at least one perturbation size must be > 0")
+        self.optimizer, self.project = optimizer, project
+        self.parameters = {name: parameters[name] for name in self.sizes}
+        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.counts: dict[str, int] = {"applied": 0, **{r: 0 for r in SPSA_SKIP_REASONS}}
+        self._spread: dict[str, Tensor] | None = None  # theta+ - theta- of the pending pair
+
+    @property
+    def params(self) -> list[Tensor]:
+        return [p for g in self.optimizer.param_groups for p in g["params"]]
+
+    @torch.no_grad()
+    def perturb(self) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Draw Delta and return (theta+, theta-): name -> value of each perturbed parameter,
+        each point projected onto the feasible set.  The live parameters are left as they were."""
+        signs = {n: torch.randint(0, 2, c.shape, generator=self.generator, dtype=torch.int64).to(c.dtype) * 2 - 1
+                 for n, c in self.sizes.items()}
+        points = []
+        for sign in (1.0, -1.0):
+            saved = {n: p.detach().clone() for n, p in self.parameters.items()}
+            for n, p in self.parameters.items():
+                p.add_(sign * self.sizes[n] * signs[n])
+            if self.project is not None:
+                self.project()
+            points.append({n: p.detach().clone() for n, p in self.parameters.items()})
+            for n, p in self.parameters.items():
+                p.copy_(saved[n])
+        plus, minus = points
+        self._spread = {n: plus[n] - minus[n] for n in self.parameters}
+        return plus, minus
+
+    def __call__(self, j_plus: float, j_minus: float) -> UpdateResult:
+        """One step from J(theta+) and J(theta-) of the pair :meth:`perturb` drew last."""
+        if self._spread is None:
+            raise RuntimeError("SPSAUpdate: call perturb() before each update")
+        spread, self._spread = self._spread, None
+        diff = float(j_plus) - float(j_minus)
+        if not math.isfinite(diff):
+            return self._skip("nonfinite_cost", diff)
+        if not any(bool((d != 0).any()) for d in spread.values()):
+            return self._skip("no_perturbation", diff)
+        estimate = {}
+        for n, d in spread.items():
+            moved = d != 0  # a coordinate both points clipped to the same value has no estimate
+            estimate[n] = torch.where(moved, diff / torch.where(moved, d, torch.ones_like(d)), torch.zeros_like(d))
+        by_id = {id(p): estimate[n] for n, p in self.parameters.items()}
+        params = [p for p in self.params if p.requires_grad]
+        grads = [by_id.get(id(p), torch.zeros_like(p)) for p in params]
+        norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+        clipped = False
+        if self.max_grad_norm is not None:
+            grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
+        if not guarded_step(self.optimizer, params, grads, self.project):
+            return self._skip("nonfinite_theta", diff, norm)
+        self.counts["applied"] += 1
+        return UpdateResult(diff, True, None, norm, clipped)
+
+    def _skip(self, reason: str, diff: float, norm: float = math.nan) -> UpdateResult:
+        self.counts[reason] += 1
+        return UpdateResult(diff, False, reason, norm, False)
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        """The counters and the signs' generator (the optimiser checkpoints itself); taken
+        between pairs, so no pending perturbation."""
+        return {"counts": dict(self.counts), "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        counts = dict(state["counts"])
+        if set(counts) != set(self.counts):
+            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
+        self.counts = {k: int(v) for k, v in counts.items()}
+        self.generator.set_state(state["generator"])
+        self._spread = None
