@@ -33,3 +33,11 @@ def test_the_three_starts_differ_from_the_default_in_their_fields_only():
     root = CONFIGS[0].parent
     assert _changed(load_config(root / "tuned.yaml"), default) == {"theta.theta_h"}
     assert _changed(load_config(root / "rmpc.yaml"), default) == {"theta.theta_h", "trainer.observe_in_learning"}
+
+
+def test_the_spsa_configuration_changes_only_the_learning_from_the_default_start():
+    """configs/spsa.yaml starts where the default does (its evaluation of the initial theta is
+    the default's, so the oracle's J(theta_0) applies) and changes the learner and its budget."""
+    changed = _changed(load_config(CONFIGS[0].parent / "spsa.yaml"), default_config())
+    assert not any(p.startswith(("theta.", "mpc.", "mission.", "evaluation.")) for p in changed), changed
+    assert {"trainer.method", "missions", "optimizer.name"} <= changed
