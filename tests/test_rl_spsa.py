@@ -11,6 +11,7 @@ import torch
 from torchship.rl import SPSAUpdate
 
 DT = torch.float64
+STEP_TAG = "step/cost"  # a scalar TensorBoardLogger writes at every step
 
 
 def _learner(values, sizes, lr=0.1, seed=0, project=None, **kw):
@@ -42,22 +43,25 @@ def test_one_coordinate_gives_the_central_difference_exactly_and_sgd_steps_by_it
 
 def test_the_estimate_averages_to_the_gradient_in_several_coordinates():
     """E[(J+ - J-) / (2 c Delta_i)] = dJ/du_i for a quadratic J in three coordinates (the other
-    coordinates' terms, Delta_j / Delta_i times their derivatives, average out)."""
+    coordinates' terms, Delta_j / Delta_i times their derivatives, average out).  The estimate is
+    read off the step: SGD with lr 1 moves x by minus it, and x is put back after each pair."""
     A = torch.tensor([[2.0, 0.3, 0.0], [0.3, 1.0, -0.2], [0.0, -0.2, 4.0]], dtype=DT)
     b = torch.tensor([1.0, -2.0, 0.5], dtype=DT)
     J = lambda v: float(0.5 * v @ A @ v + b @ v)  # noqa: E731
-    x, upd = _learner([0.4, -0.3, 1.2], [0.1, 0.2, 0.05], lr=1e-12)  # theta barely moves
-    true = A @ x.detach() + b
+    x, upd = _learner([0.4, -0.3, 1.2], [0.1, 0.2, 0.05], lr=1.0)
+    x0 = x.detach().clone()
+    true = A @ x0 + b
     est = []
     for _ in range(4000):
-        plus, minus = upd.perturb()
-        d = plus["x"] - minus["x"]
-        est.append((J(plus["x"]) - J(minus["x"])) / d)
-        upd._spread = None
+        assert _pair(upd, x, J)[0].applied
+        est.append(x0 - x.detach())
+        with torch.no_grad():
+            x.copy_(x0)
     est = torch.stack(est)
     # each coordinate's estimate is unbiased; its spread is that of the others' terms
     sem = est.std(dim=0) / math.sqrt(len(est))
     assert bool(((est.mean(dim=0) - true).abs() < 5 * sem).all()), (est.mean(dim=0), true, sem)
+    assert bool((est.std(dim=0) > 0.1).all())  # not the exact gradient: the other coordinates' terms are in it
 
 
 def test_a_size_of_smaller_shape_ties_the_coordinates_it_broadcasts_over():
@@ -75,13 +79,28 @@ def test_a_size_of_smaller_shape_ties_the_coordinates_it_broadcasts_over():
 
 
 def test_the_projection_clips_a_point_and_the_estimate_uses_the_actual_spread():
-    """x = 0.2 with c = 0.5 and x >= 0: theta- is 0, not -0.3; the estimate divides by 0.7."""
+    """x = 0.2 with c = 0.5 and x >= 0: the point at x - 0.5 is projected to 0, so the spread
+    is 0.7, not 1, and the estimate divides by it."""
     x, upd = _learner([0.2], 0.5, lr=1.0, project=lambda: x.data.clamp_(min=0.0))
     J = lambda v: float(v[0])  # noqa: E731  slope 1
     res, plus, minus = _pair(upd, x, J)
     assert sorted([float(plus[0]), float(minus[0])]) == pytest.approx([0.0, 0.7])
     assert res.grad_norm == pytest.approx(1.0)  # (0.7 - 0) / 0.7 either way round
     assert float(x.detach()) == 0.0  # 0.2 - 1.0, projected
+
+
+def test_a_tied_coordinate_clipped_in_some_entries_stays_tied():
+    """Entries 0.2 and 2.0 tied by a scalar size 0.5, projected onto x >= 0: the point below
+    clips only the first, the coordinate's spread is the unclipped 1.0, and both entries take
+    the same step."""
+    x, upd = _learner([0.2, 2.0], 0.5, lr=0.1, project=lambda: x.data.clamp_(min=0.0))
+    J = lambda v: float(v.sum())  # noqa: E731
+    x0 = x.detach().clone()
+    res, plus, minus = _pair(upd, x, J)
+    assert res.applied
+    step = x0 - x.detach()
+    assert float(step[0]) == pytest.approx(float(step[1]), abs=1e-14) and float(step[1]) != 0.0
+    assert float(step[1]) == pytest.approx(0.1 * (J(plus) - J(minus)) / float((plus - minus)[1]))
 
 
 def test_spsa_with_sgd_converges_on_a_quadratic():
@@ -111,6 +130,15 @@ def test_a_step_that_makes_theta_nonfinite_is_rolled_back():
     upd.perturb()
     res = upd(1e300, -1e300)
     assert res.skipped == "nonfinite_theta" and torch.equal(x.detach(), x0)
+
+
+def test_an_estimate_that_overflows_changes_nothing():
+    x, upd = _learner([0.0], 1e-300, lr=1.0)
+    x0 = x.detach().clone()
+    upd.perturb()
+    res = upd(1e300, -1e300)  # 2e300 / +-2e-300
+    assert res.skipped == "nonfinite_estimate" and upd.counts["nonfinite_estimate"] == 1
+    assert torch.equal(x.detach(), x0)
 
 
 def test_update_needs_a_pair_and_the_live_theta_is_untouched_by_perturb():
@@ -207,19 +235,24 @@ def test_a_spsa_mission_is_two_rollouts_learning_off_and_one_step():
     torch.testing.assert_close(th.terminal_cost.distance_weights.detach(), c_new, rtol=0, atol=1e-12)
     assert torch.equal(th.terminal_cost.weights.detach(), w0)  # learned but not perturbed: no step
     assert rec.theta_end["theta_h"] == th.theta_h.detach().tolist()
+    assert all(st.theta_h == h0.tolist() for st in rec.steps)  # the theta the pair is centred on
 
 
 def test_spsa_options_are_checked():
     from trainers.config import ConfigError, build_trainer, validate_config
 
-    with pytest.raises(ConfigError, match=r"trainer\.spsa\.perturbation\.theta_h: must be a number or a list"):
-        validate_config({"trainer": {"spsa": {"perturbation": {"theta_h": -1.0}}}})
+    for bad in (-1.0, "1", [True, False, 0.0], [[1.0, 2.0], [3.0]], float("nan")):
+        with pytest.raises(ConfigError, match=r"trainer\.spsa\.perturbation\.theta_h: must be a number or a \(nested\) list"):
+            validate_config({"trainer": {"spsa": {"perturbation": {"theta_h": bad}}}})
     with pytest.raises(ConfigError, match=r"trainer\.spsa\.perturbation: must be a non-empty table"):
         validate_config({"trainer": {"spsa": {"perturbation": {}}}})
-    with pytest.raises(ConfigError, match=r"trainer\.spsa\.perturbation: .*no parameter of that name"):
+    with pytest.raises(ConfigError, match=r"^trainer\.spsa\.perturbation\.speed: no parameter of that name") as err:
         build_trainer(_spsa_config(trainer={"method": "spsa", "spsa": {"perturbation": {"speed": 1.0}}}))
-    with pytest.raises(ConfigError, match=r"omega is not learned .*theta\.learn"):
+    assert "theta.learn" not in str(err.value)
+    with pytest.raises(ConfigError, match=r"^trainer\.spsa\.perturbation\.omega: omega is not learned .*theta\.learn"):
         build_trainer(_spsa_config(trainer={"method": "spsa", "spsa": {"perturbation": {"omega": 1.0}}}))
+    with pytest.raises(ConfigError, match=r"^trainer\.spsa\.perturbation\.theta_h: .*not broadcastable"):
+        build_trainer(_spsa_config(trainer={"method": "spsa", "spsa": {"perturbation": {"theta_h": [1.0, 1.0, 1.0]}}}))
 
 
 @pytest.mark.slow
@@ -235,6 +268,8 @@ def test_a_spsa_run_resumes_bit_identically(tmp_path, monkeypatch):
     assert ref["updates"]["applied"] == 2 and ref["solves"]["q"] == 0
     assert ref["theta_h_final"] != ref["theta_h_initial"]
     assert len(ref["paired_costs"]) == 2 and ref["paired_costs"] != ref["mission_costs"]
+    steps = sum(ref["mission_steps"]) + sum(ref["paired_steps"])
+    assert sum(ref["solves"].values()) >= steps  # both rollouts' solves
     crash_in_mission_2(monkeypatch, step=3)
     out = tmp_path / "crashed"
     with pytest.raises(Crash):
@@ -245,3 +280,13 @@ def test_a_spsa_run_resumes_bit_identically(tmp_path, monkeypatch):
     a, b = RunFolder(tmp_path / "ref"), RunFolder(out)
     assert _steps_without_timing(a) == _steps_without_timing(b)
     assert _missions_without_timing(a) == _missions_without_timing(b)
+    assert _tensorboard_steps(a.tb) == _tensorboard_steps(b.tb) == list(range(steps))
+
+
+def _tensorboard_steps(log_dir) -> list[int]:
+    """The global steps of the per-step scalar "J/step" in a run's TensorBoard events, in order."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(log_dir))
+    acc.Reload()
+    return sorted(e.step for e in acc.Scalars(STEP_TAG))

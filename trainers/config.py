@@ -342,14 +342,22 @@ def _perturbation(v: Any) -> dict[str, Any]:
     if not isinstance(v, Mapping) or not v:
         raise _invalid("a non-empty table from theta's parameter names (e.g. theta_h, "
                        "terminal_cost.distance_weights) to sizes >= 0", v)
+    def numbers(x: Any) -> bool:  # no strings, no booleans (YAML's true is not 1), at any depth
+        if isinstance(x, (list, tuple)):
+            return all(numbers(e) for e in x)
+        return isinstance(x, (int, float)) and not isinstance(x, bool)
+
     out = {}
     for name, size in v.items():
+        want = "a number or a (nested) list of numbers >= 0"
+        if not numbers(size):
+            raise _invalid(want, size, f".{name}")
         try:
             a = np.asarray(size, dtype=float)
-        except (TypeError, ValueError):
-            raise _invalid("a number or a list of numbers >= 0", size, f".{name}") from None
-        if isinstance(size, bool) or a.dtype == object or not np.isfinite(a).all() or (a < 0).any():
-            raise _invalid("a number or a list of numbers >= 0", size, f".{name}")
+        except ValueError:  # ragged lists
+            raise _invalid(want, size, f".{name}") from None
+        if not np.isfinite(a).all() or (a < 0).any():
+            raise _invalid(want, size, f".{name}")
         out[str(name)] = a.tolist()
     return out
 
@@ -669,7 +677,13 @@ def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
                               project=mpc.theta.project_, seed=spsa_seed(cfg["seed"]),
                               max_grad_norm=cfg["optimizer"]["max_grad_norm"])
         except ValueError as err:
-            raise ConfigError(f"trainer.spsa.perturbation: {err} (theta.learn = {cfg['theta']['learn']})") from None
+            # SPSAUpdate names sizes['NAME']; the configuration's field is trainer.spsa.perturbation.NAME
+            text = re.sub(r"^sizes\['([^']+)'\]", r"trainer.spsa.perturbation.\1", str(err))
+            if not text.startswith("trainer.spsa"):
+                text = f"trainer.spsa.perturbation: {text}"
+            if "is not learned" in text:
+                text += f" (theta.learn = {cfg['theta']['learn']})"
+            raise ConfigError(text) from None
     common = dict(project=mpc.theta.project_, gamma=t["gamma"])
     if t["method"] == "lstdq":
         return LstdQLearningUpdate(optimizer, seed=lstd_seed(cfg["seed"]), **common, **t["lstd"])

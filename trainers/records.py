@@ -30,7 +30,8 @@ class StepRecord:
     ``update_applied`` says theta changed at this step (with DPG: a batch update),
     ``update_skipped`` why the step's sample or update was left out, ``grad_norm`` the norm of
     the step's gradient (DPG: of the estimate, at update steps; else NaN), and the ``q_*``
-    fields are empty without a Q solve (DPG).  ``theta_h`` is after this step's update.
+    fields are empty without a Q solve (DPG).  ``theta_h`` is after this step's update (in a
+    paired rollout, SPSA: the theta^h the pair is centred on, not the perturbed one).
     ``prediction`` is the acting solve's scenario positions [M, N+1, 2] (None when predictions
     are not recorded).
     """

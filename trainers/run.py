@@ -140,6 +140,8 @@ class RunFolder:
         for s, f in zip(summaries, flat):
             f["solves_total"] = sum(s["solves"].values())
             f["updates_applied"] = s["updates"].get("applied", 0)
+            if "paired" in s:  # the theta- rollout of a paired mission (SPSA)
+                f.update({f"paired_{k}": v for k, v in s["paired"].items() if not isinstance(v, (dict, list))})
             f.update({f"theta_h_end_{i + 1}_{j + 1}": x for i, row in enumerate(s["theta_end"]["theta_h"])
                       for j, x in enumerate(row)})
         atomic_write_text(self.metrics / "missions.csv", _csv(flat))
@@ -165,18 +167,25 @@ class ProgressBar:
 
     def __init__(self, total: int, enabled: bool = True, label: str = "mission") -> None:
         self.total, self.enabled, self.label, self.bar, self.J = total, enabled, label, None, 0.0
-        self.target, self.start = None, 0.0
+        self.target, self.start, self.last_index = None, 0.0, None
 
     def on_mission_start(self, trainer: QLearningTrainer, index: int, mission: Mission) -> None:
         if not self.enabled:
             return
         from tqdm import tqdm
 
+        # a paired mission (SPSA) starts twice, once per rollout, and ends once
+        second = getattr(trainer, "paired", False) and index == self.last_index
+        self.last_index = index
+        if self.bar is not None:  # the theta+ rollout's bar
+            self.bar.set_postfix_str(f"J {self.J:.0f}")
+            self.bar.close()
+        rollout = (" theta-" if second else " theta+") if getattr(trainer, "paired", False) else ""
         self.J = 0.0
         self.target = mission.target.numpy()
         self.start = float(np.linalg.norm(mission.start[:2].numpy() - self.target))
         # full at arrival, i.e. within the target radius
-        self.bar = tqdm(total=round(max(self.start - mission.target_radius, 0.0), 1), desc=f"{self.label} {index + 1}/{self.total}", unit="m",
+        self.bar = tqdm(total=round(max(self.start - mission.target_radius, 0.0), 1), desc=f"{self.label} {index + 1}/{self.total}{rollout}", unit="m",
                         dynamic_ncols=True, leave=True, bar_format=_BAR)
 
     def on_step(self, trainer: QLearningTrainer, rec: StepRecord) -> None:
@@ -361,17 +370,21 @@ def make_summary(
 
     ``improvement_paper`` = 1 - J_last / J_first over the training missions (each mission has
     its own current and wind, so it mixes learning with the missions' difficulty);
+    (for paired rollouts, SPSA: the first pair's and the last pair's mean J);
     ``improvement_eval`` = 1 - mean J(learned theta) / mean J(initial theta) on the same K
     evaluation missions (own seeds) with learning and exploration off;
     ``improvement_eval_median`` = the median over those missions of 1 - J_learned / J_initial,
     mission by mission: one mission that stalls or loops (2-5x the others' J) moves the mean
     ratio by tens of percent, the paired median by little.  A training mission of paired
-    rollouts (SPSA) counts the collisions, failed solves and clearance of both rollouts; its
-    ``mission_costs`` entry is the theta+ rollout's, ``paired_costs`` the theta- one's.
+    rollouts (SPSA) counts the solves, failed solves, collisions and clearance of both
+    rollouts; its ``mission_costs``, ``mission_steps`` and ``mission_arrived`` entries are the
+    theta+ rollout's, ``paired_costs``, ``paired_steps`` and ``paired_arrived`` the theta- one's.
     """
     costs = [r.cost for r in records]
-    steps = sum(r.num_steps for r in records)
-    solves = {k: sum(r.solves[k] for r in records) for k in ("value", "q", "terminal")}
+    pair_means = [r.cost if r.paired is None else 0.5 * (r.cost + r.paired["cost"]) for r in records]
+    steps = sum(r.num_steps + (0 if r.paired is None else r.paired["steps"]) for r in records)
+    solves = {k: sum(r.solves[k] + (0 if r.paired is None else r.paired["solves"][k]) for r in records)
+              for k in ("value", "q", "terminal")}
     learn_steps = sum(1 for r in records for s in r.steps if s.phase == "learn")
     term_steps = steps - learn_steps
     learn_solves = sum(s.solves for r in records for s in r.steps if s.phase == "learn")
@@ -392,7 +405,7 @@ def make_summary(
         "mission_steps": [r.num_steps for r in records],
         "mission_arrived": [r.terminated for r in records],
         "learning_stop_steps": [r.learning_stop_step for r in records],
-        "improvement_paper": (1.0 - costs[-1] / costs[0]) if len(costs) >= 2 else None,
+        "improvement_paper": (1.0 - pair_means[-1] / pair_means[0]) if len(costs) >= 2 else None,
         "eval_seeds": [r.mission["seed"] for r in eval_initial],
         "eval_cost_initial": ev_i,
         "eval_cost_final": ev_f,
@@ -425,7 +438,8 @@ def make_summary(
         "wall_time": dict(wall_time),
     }
     if any(r.paired is not None for r in records):
-        out["paired_costs"] = [None if r.paired is None else r.paired["cost"] for r in records]
+        for key, field in (("paired_costs", "cost"), ("paired_steps", "steps"), ("paired_arrived", "terminated")):
+            out[key] = [None if r.paired is None else r.paired[field] for r in records]
     if records:
         mission = Mission.from_dict(records[0].mission)
         out["initial_tightening_clearance_m"] = tightening_clearance(mission, config["theta"]["theta_h"])
@@ -506,7 +520,9 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
             return f"training mission {trainer.next_mission + 1} of {n}"
         return "the evaluation" if phase == "evaluation" else "writing the results"
 
-    done_steps = sum(len(r["steps"]) for r in state["records"]) if state else 0
+    # TensorBoard numbers every step of every rollout (a paired mission's theta- rollout too)
+    done_steps = sum(len(r["steps"]) + (r["paired"]["steps"] if r.get("paired") else 0)
+                     for r in state["records"]) if state else 0
     elapsed = float(state["train_wall_time"]) if state else 0.0
     bar = ProgressBar(n, enabled=progress)
     tb = None

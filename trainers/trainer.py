@@ -59,10 +59,12 @@ terminal controller included), and theta takes one optimiser step on
 :math:`(J^+ - J^-) / (\theta^+ - \theta^-)` per perturbed coordinate: the closed-loop cost's own
 gradient, estimated with common random numbers (both rollouts have the mission's current, wind
 and start).  The mission's record is the theta+ rollout's, with the theta- rollout's summary in
-``MissionRecord.paired`` and theta after the step in ``theta_end``.
+``MissionRecord.paired``, the theta^h the pair is centred on in its steps and theta after the
+step in ``theta_end``.
 
 Every mission starts with a cold solve, so a mission is a function of (theta, optimiser and
-learning-rate schedule state, the learner's state -- an LSTD learner's buffer and generator --,
+learning-rate schedule state, the learner's state -- an LSTD learner's buffer and generator, an
+SPSA learner's sign generator --,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a
 resumed run is bit-identical to an uninterrupted one.
 """
@@ -441,7 +443,7 @@ class QLearningTrainer:
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:
         """theta, optimiser, learning-rate schedule, exploration (RNG included), the learner's state
-        (counters; an LSTD learner's buffer and generator), the records so far and
+        (counters; an LSTD learner's buffer and generator; an SPSA learner's sign generator), the records so far and
         torch's global RNG: everything a bit-identical resume between missions needs.  ``env``
         is where the last mission's plant and wind ended (for inspection: the next mission's
         env is reset from its own seed)."""
@@ -564,9 +566,11 @@ class QLearningTrainer:
 
     def _rollout(self, mpc: ScenarioTreeMPC, term: ScenarioTreeMPC, mission: Mission, index: int, kind: str,
                  *, learn: bool, exploration: Exploration | None, record_predictions: bool,
-                 callbacks: Sequence[Any]) -> MissionRecord:
+                 callbacks: Sequence[Any], theta_of: ScenarioTreeMPC | None = None) -> MissionRecord:
         """One mission's closed loop: learning (or evaluating) until the hand-over, then the
-        terminal controller until the target or the time limit."""
+        terminal controller until the target or the time limit.  The step records show the
+        theta^h of ``theta_of`` (default ``mpc``: a paired rollout shows the theta it is centred
+        on, not its perturbed one)."""
         t_start = time.perf_counter()
         self._emit("on_mission_start", index, mission, callbacks=callbacks)
         env = ShipEnv(mission)
@@ -614,7 +618,7 @@ class QLearningTrainer:
                 v_next = None if (terminated or truncated) else model.value(ctrl, s_next, phase)
             if update is not None and update.applied and self.schedule_every == "updates":
                 self._schedule()  # one place for every learner (a schedule per update counts DPG's too)
-            rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update, mpc,
+            rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update, theta_of or mpc,
                                model.num_solves - solves_before, source, record_predictions)
             steps.append(rec)
             self._emit("on_step", rec, callbacks=callbacks)
@@ -644,7 +648,7 @@ class QLearningTrainer:
             mpc = clone_mpc(self.mpc, {**base, **point})
             recs.append(self._rollout(mpc, clone_mpc(mpc), self.missions[index], index, "train", learn=False,
                                       exploration=None, record_predictions=self.record_predictions,
-                                      callbacks=self.callbacks))
+                                      callbacks=self.callbacks, theta_of=self.mpc))
         before = dict(self.update.counts)
         res = self.update(recs[0].cost, recs[1].cost)
         if res.applied and self.schedule_every == "updates":

@@ -29,12 +29,15 @@ size given and is broadcast over the parameter, so a size of shape [1, n_obs] fo
 [M, n_obs] is one coordinate per obstacle shared by the scenarios (their theta^h stay equal),
 a scalar one coordinate for the whole tensor, and a 0 entry leaves its coordinate out.  Every
 entry a coordinate moves gets that coordinate's estimate as its gradient (so SGD moves the
-coordinate by :math:`-\alpha \widehat{\partial_u J}`); entries of learned parameters that are
-not perturbed get 0.
+coordinate by :math:`-\alpha \widehat{\partial_u J}`, and the entries stay tied); entries of
+learned parameters that are not perturbed get 0.  The gradient norm (``UpdateResult.grad_norm``
+and ``max_grad_norm``'s clipping per parameter group) is over the entries, as every learner's:
+a coordinate tied over n entries counts :math:`\sqrt n` times its estimate.
 
 The step :math:`\theta \leftarrow \mathrm{proj}(\theta - \alpha \widehat{\nabla J})` is the torch
 optimiser's (``p.grad`` is the estimate), guarded as every learner's
-(:func:`~torchship.rl.update.guarded_step`): a non-finite J skips it (``nonfinite_cost``), a
+(:func:`~torchship.rl.update.guarded_step`): a non-finite J skips it (``nonfinite_cost``), as
+does a non-finite estimate (``nonfinite_estimate``: J+ - J- overflowing a tiny spread), and a
 non-finite result is rolled back (``nonfinite_theta``).
 """
 
@@ -51,7 +54,20 @@ from torchship.rl.update import UpdateResult, check_learner, clip_per_group, gua
 
 __all__ = ["SPSAUpdate", "SPSA_SKIP_REASONS"]
 
-SPSA_SKIP_REASONS = ("nonfinite_cost", "nonfinite_theta", "no_perturbation")
+SPSA_SKIP_REASONS = ("nonfinite_cost", "nonfinite_estimate", "nonfinite_theta", "no_perturbation")
+
+
+def _coordinate_spread(spread: Tensor, shape: torch.Size) -> Tensor:
+    """theta+ - theta- of each coordinate [shape] from the parameter's entries' [P]: the largest
+    in magnitude over the entries a coordinate moves (they are equal unless the projection
+    clipped some; the largest is then the unclipped one's; all have the coordinate's sign)."""
+    lead = tuple(range(spread.dim() - len(shape)))
+    dims = lead + tuple(len(lead) + i for i, n in enumerate(shape) if n == 1)
+    if not dims:
+        return spread
+    hi = spread.amax(dim=dims, keepdim=True)
+    lo = spread.amin(dim=dims, keepdim=True)
+    return torch.where(hi >= -lo, hi, lo).reshape(shape)
 
 
 class SPSAUpdate:
@@ -92,10 +108,10 @@ class SPSAUpdate:
             try:
                 torch.broadcast_shapes(c.shape, p.shape)
             except RuntimeError:
-                raise ValueError(f"sizes[{name!r}] has shape {list(c.shape)}, not broadcastable to {name}'s "
+                raise ValueError(f"sizes[{name!r}]: shape {list(c.shape)} is not broadcastable to {name}'s "
                                  f"{list(p.shape)}") from None
             if torch.broadcast_shapes(c.shape, p.shape) != p.shape:
-                raise ValueError(f"sizes[{name!r}] has shape {list(c.shape)}: larger than {name}'s {list(p.shape)}")
+                raise ValueError(f"sizes[{name!r}]: shape {list(c.shape)} is larger than {name}'s {list(p.shape)}")
             if bool((c > 0).any()):
                 self.sizes[name] = c
         if not self.sizes:
@@ -128,7 +144,7 @@ class SPSAUpdate:
             for n, p in self.parameters.items():
                 p.copy_(saved[n])
         plus, minus = points
-        self._spread = {n: plus[n] - minus[n] for n in self.parameters}
+        self._spread = {n: _coordinate_spread(plus[n] - minus[n], self.sizes[n].shape) for n in self.parameters}
         return plus, minus
 
     def __call__(self, j_plus: float, j_minus: float) -> UpdateResult:
@@ -145,10 +161,12 @@ class SPSAUpdate:
         for n, d in spread.items():
             moved = d != 0  # a coordinate both points clipped to the same value has no estimate
             estimate[n] = torch.where(moved, diff / torch.where(moved, d, torch.ones_like(d)), torch.zeros_like(d))
-        by_id = {id(p): estimate[n] for n, p in self.parameters.items()}
+        by_id = {id(p): estimate[n].expand_as(p) for n, p in self.parameters.items()}
         params = [p for p in self.params if p.requires_grad]
-        grads = [by_id.get(id(p), torch.zeros_like(p)) for p in params]
+        grads = [by_id.get(id(p), torch.zeros_like(p)).clone() for p in params]
         norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+        if not math.isfinite(norm):
+            return self._skip("nonfinite_estimate", diff, norm)
         clipped = False
         if self.max_grad_norm is not None:
             grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
