@@ -290,3 +290,27 @@ def _tensorboard_steps(log_dir) -> list[int]:
     acc = EventAccumulator(str(log_dir))
     acc.Reload()
     return sorted(e.step for e in acc.Scalars(STEP_TAG))
+
+
+def test_the_progress_bar_shows_each_rollout_of_a_paired_mission(capsys):
+    """Two starts (theta+, theta-) and one end per paired mission: each rollout gets its own
+    labelled bar, and the first is closed when the second starts."""
+    from types import SimpleNamespace
+
+    import torchship as ts
+    from trainers.run import ProgressBar
+
+    mission = ts.Mission.paper(0)
+    bar = ProgressBar(total=2)
+    paired = SimpleNamespace(paired=True)
+    bar.on_mission_start(paired, 0, mission)
+    first = bar.bar
+    assert first.desc.endswith("1/2 theta+")
+    bar.on_mission_start(paired, 0, mission)
+    assert first.disable  # closed: tqdm disables a bar it has closed
+    assert bar.bar is not first and bar.bar.desc.endswith("1/2 theta-")
+    bar.close()
+    bar.on_mission_start(SimpleNamespace(paired=False), 1, mission)
+    assert bar.bar.desc.endswith("mission 2/2")
+    bar.close()
+    assert "theta+" in capsys.readouterr().err
