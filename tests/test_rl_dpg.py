@@ -339,11 +339,7 @@ def test_a_dpg_run_moves_theta_and_resumes_bit_identically(tmp_path, monkeypatch
     """torchship-train with trainer.method: dpg, quick.yaml-sized (horizon 8, 12 s missions),
     an update every 15 transitions, so that the checkpoint after mission 1 holds a part-filled
     batch; a crash in mission 2 and the resume give the uninterrupted run's every number."""
-    from test_trainer import (
-        _missions_without_timing,
-        _no_wall_time,
-        _steps_without_timing,
-    )
+    from test_trainer import resume_after_crash_matches
 
     from trainers.config import validate_config
     from trainers.run import RunFolder, run_experiment
@@ -361,15 +357,4 @@ def test_a_dpg_run_moves_theta_and_resumes_bit_identically(tmp_path, monkeypatch
     ckpt = RunFolder(tmp_path / "ref").load_checkpoint(RunFolder(tmp_path / "ref").checkpoint_path(1))
     assert len(ckpt["update"]["batch"]["psi"]) > 0  # mission 1 ended with a part-filled batch
 
-    from test_trainer import Crash, crash_in_mission_2
-
-    crash_in_mission_2(monkeypatch, step=3)
-    out = tmp_path / "crashed"
-    with pytest.raises(Crash):
-        run_experiment(cfg, out, progress=False, figures=False)
-    monkeypatch.undo()
-    again = run_experiment(cfg, out, resume=True, progress=False, figures=False)
-    assert _no_wall_time(again) == _no_wall_time(ref)
-    a, b = RunFolder(tmp_path / "ref"), RunFolder(out)
-    assert _steps_without_timing(a) == _steps_without_timing(b)
-    assert _missions_without_timing(a) == _missions_without_timing(b)
+    resume_after_crash_matches(cfg, tmp_path / "ref", tmp_path / "crashed", monkeypatch, step=3)

@@ -222,7 +222,6 @@ def test_a_short_lstdq_run_moves_theta_and_resumes_bit_identically(tmp_path, mon
     """configs/quick.yaml-sized (horizon 8, short missions, 1 evaluation mission) with
     trainer.method: lstdq: theta^h moves, and a run crashed after its first checkpoint resumes to
     the same summary, steps and theta as an uninterrupted one."""
-    from test_trainer import _missions_without_timing, _no_wall_time, _steps_without_timing
     from trainers.config import validate_config
     from trainers.run import RunFolder, run_experiment
 
@@ -241,17 +240,10 @@ def test_a_short_lstdq_run_moves_theta_and_resumes_bit_identically(tmp_path, mon
     assert ckpt["update"]["grads"].shape[0] == min(12, summary["updates"]["stored"])
     assert [g["lr"] for g in ckpt["optimizer"]["param_groups"]] == [0.05, 0.05]  # 0.2 * 0.5^2 after 2 missions
 
-    from test_trainer import Crash, crash_in_mission_2
+    from test_trainer import resume_after_crash_matches
 
     out = tmp_path / "crashed"
-    crash_in_mission_2(monkeypatch, step=3)
-    with pytest.raises(Crash):
-        run_experiment(cfg, out, progress=False, figures=False)
-    monkeypatch.undo()
-    resumed = run_experiment(cfg, out, resume=True, progress=False, figures=False)
-    assert _no_wall_time(resumed) == _no_wall_time(summary)
-    assert _steps_without_timing(RunFolder(ref)) == _steps_without_timing(RunFolder(out))
-    assert _missions_without_timing(RunFolder(ref)) == _missions_without_timing(RunFolder(out))
+    resume_after_crash_matches(cfg, ref, out, monkeypatch, step=3)
     a = RunFolder(ref).load_checkpoint(RunFolder(ref).latest_checkpoint())
     b = RunFolder(out).load_checkpoint(RunFolder(out).latest_checkpoint())
     assert all(torch.equal(a["theta"][k], b["theta"][k]) for k in a["theta"])

@@ -259,7 +259,7 @@ def test_spsa_options_are_checked():
 def test_a_spsa_run_resumes_bit_identically(tmp_path, monkeypatch):
     """torchship-train with trainer.method: spsa; a crash in mission 2's first rollout and the
     resume give the uninterrupted run's every number (the signs' generator is checkpointed)."""
-    from test_trainer import Crash, _missions_without_timing, _no_wall_time, _steps_without_timing, crash_in_mission_2
+    from test_trainer import resume_after_crash_matches
 
     from trainers.run import RunFolder, run_experiment
 
@@ -270,16 +270,8 @@ def test_a_spsa_run_resumes_bit_identically(tmp_path, monkeypatch):
     assert len(ref["paired_costs"]) == 2 and ref["paired_costs"] != ref["mission_costs"]
     steps = sum(ref["mission_steps"]) + sum(ref["paired_steps"])
     assert sum(ref["solves"].values()) >= steps  # both rollouts' solves
-    crash_in_mission_2(monkeypatch, step=3)
-    out = tmp_path / "crashed"
-    with pytest.raises(Crash):
-        run_experiment(cfg, out, progress=False, figures=False)
-    monkeypatch.undo()
-    again = run_experiment(cfg, out, resume=True, progress=False, figures=False)
-    assert _no_wall_time(again) == _no_wall_time(ref)
-    a, b = RunFolder(tmp_path / "ref"), RunFolder(out)
-    assert _steps_without_timing(a) == _steps_without_timing(b)
-    assert _missions_without_timing(a) == _missions_without_timing(b)
+    resume_after_crash_matches(cfg, tmp_path / "ref", tmp_path / "crashed", monkeypatch, step=3)
+    a, b = RunFolder(tmp_path / "ref"), RunFolder(tmp_path / "crashed")
     assert _tensorboard_steps(a.tb) == _tensorboard_steps(b.tb) == list(range(steps))
 
 

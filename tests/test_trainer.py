@@ -64,6 +64,24 @@ def crash_in_mission_2(monkeypatch, step: int) -> None:
     monkeypatch.setattr(run_mod.TensorBoardLogger, "on_step", crash)
 
 
+def resume_after_crash_matches(cfg: dict, ref: Path, out: Path, monkeypatch, step: int = 3) -> dict:
+    """Run ``cfg`` into ``out``, crash it at ``step`` of mission 2, resume it, and assert that
+    its summary, steps and missions are the uninterrupted run's in ``ref`` (but for timings);
+    returns the resumed summary."""
+    from trainers.run import RunFolder, run_experiment
+
+    crash_in_mission_2(monkeypatch, step)
+    with pytest.raises(Crash):
+        run_experiment(cfg, out, progress=False, figures=False)
+    monkeypatch.undo()
+    again = run_experiment(cfg, out, resume=True, progress=False, figures=False)
+    a, b = RunFolder(ref), RunFolder(out)
+    assert _no_wall_time(json.loads(b.summary.read_text())) == _no_wall_time(json.loads(a.summary.read_text()))
+    assert _steps_without_timing(a) == _steps_without_timing(b)
+    assert _missions_without_timing(a) == _missions_without_timing(b)
+    return again
+
+
 class Recorder:
     def __init__(self):
         self.steps, self.ends, self.starts = [], [], []

@@ -350,11 +350,10 @@ def peak_rss_mb() -> float | None:
 
 
 # ---------------------------------------------------------------------- summary
-def _both(rec: MissionRecord, key: str, combine: Callable[[Sequence[float]], float]) -> Any:
-    """A training mission's ``key`` over its rollouts: the record's own and, for paired
-    rollouts (SPSA), the theta- rollout's."""
-    own = getattr(rec, key)
-    return own if rec.paired is None else combine([own, rec.paired[key]])
+def _rollouts(rec: MissionRecord) -> list[dict[str, Any]]:
+    """A training mission's rollouts' summaries: its own and, for paired rollouts (SPSA), the
+    theta- rollout's."""
+    return [rec.summary()] + ([] if rec.paired is None else [rec.paired])
 
 
 def make_summary(
@@ -382,9 +381,9 @@ def make_summary(
     """
     costs = [r.cost for r in records]
     pair_means = [r.cost if r.paired is None else 0.5 * (r.cost + r.paired["cost"]) for r in records]
-    steps = sum(r.num_steps + (0 if r.paired is None else r.paired["steps"]) for r in records)
-    solves = {k: sum(r.solves[k] + (0 if r.paired is None else r.paired["solves"][k]) for r in records)
-              for k in ("value", "q", "terminal")}
+    rollouts = [_rollouts(r) for r in records]
+    steps = sum(x["steps"] for rs in rollouts for x in rs)
+    solves = {k: sum(x["solves"][k] for rs in rollouts for x in rs) for k in ("value", "q", "terminal")}
     learn_steps = sum(1 for r in records for s in r.steps if s.phase == "learn")
     term_steps = steps - learn_steps
     learn_solves = sum(s.solves for r in records for s in r.steps if s.phase == "learn")
@@ -420,17 +419,17 @@ def make_summary(
         "solves_per_step": sum(solves.values()) / max(steps, 1),
         "solves_per_learning_step": learn_solves / max(learn_steps, 1),
         "solves_per_terminal_step": solves["terminal"] / max(term_steps, 1),
-        "solve_failures": sum(_both(r, "solve_failures", sum) for r in records),
+        "solve_failures": sum(x["solve_failures"] for rs in rollouts for x in rs),
         "eval_solves_per_step": (sum(sum(r.solves.values()) for r in [*eval_initial, *eval_final])
                                  / max(sum(r.num_steps for r in [*eval_initial, *eval_final]), 1)),
         "eval_solve_failures": sum(r.solve_failures for r in [*eval_initial, *eval_final]),
         "updates": dict(counts),
-        "collisions": sum(_both(r, "collisions", sum) for r in records),
-        "collisions_per_mission": [_both(r, "collisions", sum) for r in records],
+        "collisions": sum(x["collisions"] for rs in rollouts for x in rs),
+        "collisions_per_mission": [sum(x["collisions"] for x in rs) for rs in rollouts],
         "eval_collisions": {"initial": sum(r.collisions for r in eval_initial),
                             "final": sum(r.collisions for r in eval_final)},
-        "min_clearance": float(min(_both(r, "min_clearance", min) for r in records)) if records else None,
-        "min_clearance_per_mission": [_both(r, "min_clearance", min) for r in records],
+        "min_clearance": float(min(x["min_clearance"] for rs in rollouts for x in rs)) if records else None,
+        "min_clearance_per_mission": [min(x["min_clearance"] for x in rs) for rs in rollouts],
         "eval_min_clearance": {"initial": min_clear(eval_initial), "final": min_clear(eval_final)},
         "theta_h_initial": theta0,
         "theta_h_final": records[-1].theta_end["theta_h"] if records else None,

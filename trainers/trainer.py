@@ -490,6 +490,12 @@ class QLearningTrainer:
             warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler.step\(\)` before")
             self.lr_scheduler.step()
 
+    def _after_update(self, result: UpdateResult | None) -> None:
+        """The schedule per applied update, for every learner (DPG's batch updates and SPSA's
+        pair updates count as TD steps do)."""
+        if result is not None and result.applied and self.schedule_every == "updates":
+            self._schedule()
+
     def _new_model(self) -> ObservedModel:
         """A fresh observed model for one mission (the observer starts from zero current)."""
         observer = None if self.observer is None else OBSERVERS[self.observer](self.mpc.vessel, self.mpc.dt,
@@ -616,9 +622,9 @@ class QLearningTrainer:
                                                 terminated, truncated)
             else:
                 v_next = None if (terminated or truncated) else model.value(ctrl, s_next, phase)
-            if update is not None and update.applied and self.schedule_every == "updates":
-                self._schedule()  # one place for every learner (a schedule per update counts DPG's too)
-            rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update, theta_of or mpc,
+            self._after_update(update)
+            rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update,
+                               mpc if theta_of is None else theta_of,
                                model.num_solves - solves_before, source, record_predictions)
             steps.append(rec)
             self._emit("on_step", rec, callbacks=callbacks)
@@ -650,9 +656,7 @@ class QLearningTrainer:
                                       exploration=None, record_predictions=self.record_predictions,
                                       callbacks=self.callbacks, theta_of=self.mpc))
         before = dict(self.update.counts)
-        res = self.update(recs[0].cost, recs[1].cost)
-        if res.applied and self.schedule_every == "updates":
-            self._schedule()
+        self._after_update(self.update(recs[0].cost, recs[1].cost))
         rec = recs[0]
         rec.updates = {k: self.update.counts[k] - before[k] for k in self.update.counts}
         rec.theta_end = theta_snapshot(self.mpc.theta)

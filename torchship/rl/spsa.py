@@ -133,9 +133,9 @@ class SPSAUpdate:
         each point projected onto the feasible set.  The live parameters are left as they were."""
         signs = {n: torch.randint(0, 2, c.shape, generator=self.generator, dtype=torch.int64).to(c.dtype) * 2 - 1
                  for n, c in self.sizes.items()}
+        saved = {n: p.detach().clone() for n, p in self.parameters.items()}
         points = []
         for sign in (1.0, -1.0):
-            saved = {n: p.detach().clone() for n, p in self.parameters.items()}
             for n, p in self.parameters.items():
                 p.add_(sign * self.sizes[n] * signs[n])
             if self.project is not None:
