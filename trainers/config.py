@@ -292,12 +292,24 @@ class ThetaConfig(_Section):
     learn: Annotated[Any, AfterValidator(_learn)] = ["theta_h", "terminal"]
 
 
+def _betas(v: Any) -> list[float]:
+    """Adam's two decay rates, each in [0, 1)."""
+    want = "two numbers, each >= 0 and < 1"
+    if (not isinstance(v, (list, tuple)) or len(v) != 2
+            or not all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in v)):
+        raise _invalid(want, v)
+    if not all(math.isfinite(b) and 0.0 <= b < 1.0 for b in v):
+        raise _invalid(want, v)
+    return [float(b) for b in v]
+
+
 class OptimizerConfig(_Section):
     """The optimiser over the learned parts (one parameter group per part)."""
 
     name: Choice("sgd", "adam", "rmsprop") = "sgd"
     lr: Annotated[Any, AfterValidator(_learning_rate)] = {"theta_h": 1e-4, "state_weights": 1e-5, "terminal": 1e-4}
-    momentum: Real(ge=0.0, le=1.0) = 0.0
+    momentum: Real(ge=0.0, le=1.0) = 0.0  # sgd and rmsprop
+    betas: Annotated[Any, AfterValidator(_betas)] = [0.9, 0.999]  # adam's decay rates of its two moments
     max_grad_norm: OptionalReal(0.0) = 50.0
     # lr of each part after k missions (or applied updates): lr * factor(k), with factor 1
     # (constant), gamma^k (exponential) or gamma^(k // step_size) (step)
@@ -372,6 +384,7 @@ class SPSAConfig(_Section):
 
     perturbation: Annotated[Any, AfterValidator(_perturbation)] = {
         "theta_h": 1.0, "terminal_cost.distance_weights": [5.0, 0.0, 0.0]}
+    decay: Real(ge=0.0) = 0.0  # the k-th pair's size is perturbation / (k + 1)^decay
 
 
 class TrainerConfig(_Section):
@@ -621,7 +634,7 @@ def build_optimizer(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC) -> torch.optim
         return torch.optim.SGD(groups, lr=groups[0]["lr"], momentum=o["momentum"])
     if o["name"] == "rmsprop":
         return torch.optim.RMSprop(groups, lr=groups[0]["lr"], momentum=o["momentum"])
-    return torch.optim.Adam(groups, lr=groups[0]["lr"])
+    return torch.optim.Adam(groups, lr=groups[0]["lr"], betas=tuple(o["betas"]))
 
 
 @dataclass
@@ -675,7 +688,7 @@ def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
         try:
             return SPSAUpdate(optimizer, dict(mpc.theta.named_parameters()), t["spsa"]["perturbation"],
                               project=mpc.theta.project_, seed=spsa_seed(cfg["seed"]),
-                              max_grad_norm=cfg["optimizer"]["max_grad_norm"])
+                              max_grad_norm=cfg["optimizer"]["max_grad_norm"], decay=t["spsa"]["decay"])
         except ValueError as err:
             # SPSAUpdate names sizes['NAME']; the configuration's field is trainer.spsa.perturbation.NAME
             text = re.sub(r"^sizes\['([^']+)'\]", r"trainer.spsa.perturbation.\1", str(err))

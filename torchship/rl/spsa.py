@@ -24,6 +24,13 @@ average out over the draws of :math:`\Delta`; J needs no derivative (a collision
 time and the terminal controller's hand-over are all in it), and two rollouts suffice whatever
 the number of coordinates.
 
+**Gains.**  The perturbation shrinks as Spall's gain sequence does,
+:math:`c_k = c / (k + 1)^\gamma` at the k-th pair (``decay`` = gamma; 0 keeps c).  A fixed c
+estimates the slope of the secant over :math:`[\theta - c, \theta + c]`, whose zero lies where
+:math:`J(\theta + c) = J(\theta - c)`: for theta^h, whose J is far steeper below the optimum
+(collisions) than above it, that is above the optimum by a fraction of c; a shrinking c moves
+the zero to J's own.
+
 **Coordinates.**  ``sizes`` gives c per named parameter; :math:`\Delta` has the shape of the
 size given and is broadcast over the parameter, so a size of shape [1, n_obs] for theta^h
 [M, n_obs] is one coordinate per obstacle shared by the scenarios (their theta^h stay equal),
@@ -86,12 +93,16 @@ class SPSAUpdate:
             (e.g. ``theta.project_``), or None.
         seed: seed of the signs' generator.
         max_grad_norm: clip each parameter group's gradient 2-norm to this (> 0), or None.
+        decay: gamma >= 0 of the perturbation's gain sequence c / (k + 1)^gamma, k the number of
+            pairs taken so far (Spall recommends 0.101; 0: constant c).
     """
 
     def __init__(self, optimizer: torch.optim.Optimizer, parameters: Mapping[str, Tensor],
                  sizes: Mapping[str, Tensor | float], *, project: Callable[[], None] | None = None,
-                 seed: int = 0, max_grad_norm: float | None = None) -> None:
+                 seed: int = 0, max_grad_norm: float | None = None, decay: float = 0.0) -> None:
         check_learner(optimizer, 1.0)
+        if not (math.isfinite(decay) and decay >= 0):
+            raise ValueError(f"decay must be finite and >= 0, got {decay}")
         if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
             raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
         learned = {id(p) for g in optimizer.param_groups for p in g["params"] if p.requires_grad}
@@ -119,6 +130,7 @@ class SPSAUpdate:
         self.optimizer, self.project = optimizer, project
         self.parameters = {name: parameters[name] for name in self.sizes}
         self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
+        self.decay = float(decay)
         self.generator = torch.Generator().manual_seed(int(seed))
         self.counts: dict[str, int] = {"applied": 0, **{r: 0 for r in SPSA_SKIP_REASONS}}
         self._spread: dict[str, Tensor] | None = None  # theta+ - theta- of the pending pair
@@ -127,6 +139,12 @@ class SPSAUpdate:
     def params(self) -> list[Tensor]:
         return [p for g in self.optimizer.param_groups for p in g["params"]]
 
+    @property
+    def gain(self) -> float:
+        """The factor 1 / (k + 1)^gamma of the next pair's perturbation (k pairs taken so far:
+        every applied or skipped update)."""
+        return (sum(self.counts.values()) + 1.0) ** -self.decay
+
     @torch.no_grad()
     def perturb(self) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """Draw Delta and return (theta+, theta-): name -> value of each perturbed parameter,
@@ -134,10 +152,10 @@ class SPSAUpdate:
         signs = {n: torch.randint(0, 2, c.shape, generator=self.generator, dtype=torch.int64).to(c.dtype) * 2 - 1
                  for n, c in self.sizes.items()}
         saved = {n: p.detach().clone() for n, p in self.parameters.items()}
-        points = []
+        gain, points = self.gain, []
         for sign in (1.0, -1.0):
             for n, p in self.parameters.items():
-                p.add_(sign * self.sizes[n] * signs[n])
+                p.add_(sign * gain * self.sizes[n] * signs[n])
             if self.project is not None:
                 self.project()
             points.append({n: p.detach().clone() for n, p in self.parameters.items()})
