@@ -406,11 +406,12 @@ def test_step_reward_info_and_plant(paper: Mission) -> None:
     assert np.array_equal(info["tau_wind"], wind)  # the wind held over the step
     expected = env.vessel.step(paper.start, t(a), paper.dt, current=paper.current, tau_wind=t(wind),
                                substeps=paper.substeps)
-    assert np.array_equal(obs2, expected.numpy())
-    assert np.array_equal(info["current"], paper.current.velocity(expected[:2]).numpy())
+    # the env integrates with the compiled kernel: torch's RK4 to rounding
+    np.testing.assert_allclose(obs2, expected.numpy(), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(info["current"], paper.current.velocity(expected[:2]).numpy(), rtol=1e-12, atol=1e-15)
     assert info["time"] == env.t == 0.5 and not terminated and not truncated
     assert info["clearance"] == pytest.approx(float(paper.clearance(expected[:2]).min()))
-    assert torch.equal(env.state, expected)
+    assert np.array_equal(env.state.numpy(), obs2)
 
 
 def test_terminates_at_target_and_truncates_at_time_limit() -> None:
@@ -493,3 +494,21 @@ def test_plot_mission_writes_png_without_pyplot(tmp_path, paper: Mission) -> Non
     line = next(l for l in ax.get_lines() if l.get_label() == "straight")
     assert np.allclose(line.get_xdata(), traj[:, 1].numpy())  # east is horizontal
     assert Gcf.get_num_fig_managers() == 0
+
+
+def test_a_vessel_subclass_integrates_through_its_own_step(paper: Mission) -> None:
+    """The compiled plant is CyberShip2's; a subclass (changed dynamics) is stepped by its own
+    ``step``, whose result the env returns."""
+    from torchship.vessel import CyberShip2
+
+    class Pushed(CyberShip2):
+        def step(self, state, thrust, dt, **kw):
+            return super().step(state, thrust, dt, **kw) + torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+
+    a = np.array([0.5, 6.0, 7.0])
+    plain, pushed = ShipEnv(paper), ShipEnv(paper, vessel=Pushed())
+    plain.reset(seed=5)
+    pushed.reset(seed=5)
+    o1, o2 = plain.step(a)[0], pushed.step(a)[0]
+    assert o2[0] - o1[0] == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(o2[1:], o1[1:], rtol=1e-13, atol=1e-13)

@@ -883,3 +883,28 @@ def test_step_hessian_equals_torch_func(eps):
 
     ref = torch.func.vmap(torch.func.hessian(weighted))(torch.cat((s, a), dim=1), w)
     assert (ship.step_hessian(s, a, 0.5, w) - ref).abs().max() < 1e-12 * max(1.0, float(ref.abs().max()))
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.01])
+@pytest.mark.parametrize("substeps", [1, 10])
+def test_compiled_plant_equals_torch_step_with_the_current_field(eps, substeps):
+    """The plant's compiled integrator (the environment's) is :meth:`CyberShip2.step` with the
+    RBF current evaluated at every RK4 stage and the wind in tau, to rounding; without a
+    current it is the plain model's step; at rest too (the |.| kinks)."""
+    ship = CyberShip2(abs_smoothing=eps)
+    from torchship.environment import CurrentField as RBFField
+
+    field = RBFField.random(7, n=3)
+    s, a = random_states(40, seed=61), random_thrust(40, seed=62)
+    s[:5, 3:] = 0.0
+    s[:, 0], s[:, 1] = 20.0 + 5.0 * s[:, 0], 5.0 + 4.0 * s[:, 1]  # where the field's centres are
+    w = 0.3 * torch.randn(40, 3, generator=torch.Generator().manual_seed(63), dtype=torch.float64)
+    for i in range(40):
+        ref = ship.step(s[i], a[i], 0.5, current=field, tau_wind=w[i], substeps=substeps).numpy()
+        got = ship.plant_step_np(s[i].numpy(), a[i].numpy(), 0.5, current_rbf=field.rbf_arrays(),
+                                 tau_wind=w[i].numpy(), substeps=substeps)
+        assert np.abs(got - ref).max() <= 1e-13 * max(1.0, float(np.abs(ref).max()))
+        bare = ship.plant_step_np(s[i].numpy(), a[i].numpy(), 0.5, substeps=substeps)
+        assert np.abs(bare - ship.step(s[i], a[i], 0.5, substeps=substeps).numpy()).max() <= 1e-13
+    # the field matters: the same step without it differs
+    assert np.abs(got - bare).max() > 1e-6

@@ -30,6 +30,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -126,6 +127,11 @@ class CurrentField:
         eye = torch.eye(2, dtype=DTYPE)
         jac = (coef[..., None, None] * (outer - eye)).sum(-3)
         return v, jac
+
+    def rbf_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q [N_c], b [N_c, 2], rho [N_c]) as contiguous float64 arrays: the field's data for the
+        vessel's compiled plant (``CyberShip2.plant_step_np``)."""
+        return tuple(np.ascontiguousarray(t.detach().numpy(), dtype=float) for t in (self._q, self._b, self._rho))
 
     def speed_and_angle(self, position: Tensor) -> tuple[Tensor, Tensor]:
         """(V_c, beta_c) [...]: magnitude and earth-frame angle atan2(v_east, v_north)."""

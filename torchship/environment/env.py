@@ -81,6 +81,10 @@ class ShipEnv(gym.Env[np.ndarray, np.ndarray]):
         self._wind = GaussMarkovWind.from_dict(mission.wind.to_dict())
         # a zero map is passed as None so the plant skips the current terms entirely
         self._current = mission.current if mission.current.n > 0 else None
+        # the plant's compiled integrator (~0.03 ms a step against ~20 ms of torch RK4 on 3-vectors);
+        # a subclass of CyberShip2 may change the dynamics, so it integrates through its own step
+        self._compiled = type(self.vessel) is CyberShip2
+        self._rbf = None if self._current is None else self._current.rbf_arrays()
         self._state: Tensor | None = None
         self._steps = 0
         self._done = False
@@ -142,9 +146,7 @@ class ShipEnv(gym.Env[np.ndarray, np.ndarray]):
         a = self.check_action(action)
         tau_w = self._wind.value
         cost = stage_cost(s, a, self.mission, self.vessel)
-        s_next = self.vessel.step(
-            s, a, self.mission.dt, current=self._current, tau_wind=tau_w, substeps=self.mission.substeps
-        )
+        s_next = self._integrate(s, a, tau_w)
         if not bool(torch.isfinite(s_next).all()):
             raise RuntimeError(f"the plant diverged (non-finite state) from s = {s.tolist()}, a = {a.tolist()}")
         self._wind.sample(self.mission.dt)
@@ -154,6 +156,14 @@ class ShipEnv(gym.Env[np.ndarray, np.ndarray]):
         truncated = self._steps >= self.mission.max_steps
         self._done = terminated or truncated
         return self._obs(), -float(cost.total), terminated, truncated, self._info(cost, tau_w)
+
+    def _integrate(self, s: Tensor, a: Tensor, tau_w: Tensor) -> Tensor:
+        """s_{k+1}: RK4 over dt in ``mission.substeps`` steps, the current at every stage."""
+        m = self.mission
+        if self._compiled:
+            return torch.from_numpy(self.vessel.plant_step_np(
+                s.numpy(), a.numpy(), m.dt, current_rbf=self._rbf, tau_wind=tau_w.numpy(), substeps=m.substeps))
+        return self.vessel.step(s, a, m.dt, current=self._current, tau_wind=tau_w, substeps=m.substeps)
 
     def check_action(self, action: np.ndarray | Tensor) -> Tensor:
         """The action as a float64 tensor (3,), clipped within 1e-9 of the bounds; else ValueError."""

@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["pack_constants", "rk4_step_rows", "rk4_derivative_rows"]
+__all__ = ["pack_constants", "rk4_step_rows", "rk4_derivative_rows", "plant_step"]
 
 # layout of the constants vector
 _NAMES = (
@@ -47,10 +47,12 @@ _NAMES = (
 _EPS = len(_NAMES)  # abs smoothing eps
 _MINV = _EPS + 1  # M^-1, 9 entries, row-major
 _BMAT = _MINV + 9  # M^-1 T (accelerations per thrust), 9 entries, row-major
-_SIZE = _BMAT + 9
+_MADD = _BMAT + 9  # M_A (added mass), 9 entries, row-major: the plant's current term
+_SIZE = _MADD + 9
 
 
-def pack_constants(params, abs_smoothing: float, mass_inv: np.ndarray, accel_per_thrust: np.ndarray) -> np.ndarray:
+def pack_constants(params, abs_smoothing: float, mass_inv: np.ndarray, accel_per_thrust: np.ndarray,
+                   added_mass: np.ndarray) -> np.ndarray:
     """The kernels' constants vector from a :class:`CyberShip2Params` and the model's matrices."""
     c = np.empty(_SIZE)
     for i, name in enumerate(_NAMES):
@@ -58,6 +60,7 @@ def pack_constants(params, abs_smoothing: float, mass_inv: np.ndarray, accel_per
     c[_EPS] = float(abs_smoothing)
     c[_MINV : _MINV + 9] = np.asarray(mass_inv, dtype=float).reshape(9)
     c[_BMAT : _BMAT + 9] = np.asarray(accel_per_thrust, dtype=float).reshape(9)
+    c[_MADD : _MADD + 9] = np.asarray(added_mass, dtype=float).reshape(9)
     return c
 
 
@@ -302,3 +305,90 @@ def rk4_derivative_rows(state, tau, h, c, weights, want_hessian):
             for q in range(p):
                 H[row, p, q] = H[row, q, p]
     return nxt, Aout, Bout, H
+
+
+# ---------------------------------------------------------------------------- the plant
+@njit(cache=True, inline="always")
+def _rbf_current(px, py, q, b, rho, vj):
+    """v_c(p) and dv_c/dp of the Gaussian RBF potential field into vj = [vx, vy, J00, J01, J10,
+    J11] (the formulas of ``torchship.environment.CurrentField.velocity_and_jacobian``)."""
+    for i in range(6):
+        vj[i] = 0.0
+    for l in range(q.shape[0]):
+        dx, dy = px - b[l, 0], py - b[l, 1]
+        r2 = rho[l] * rho[l]
+        coef = q[l] * np.exp(-(dx * dx + dy * dy) / (2.0 * r2)) / r2
+        vj[0] -= coef * dx
+        vj[1] -= coef * dy
+        vj[2] += coef * (dx * dx / r2 - 1.0)
+        vj[3] += coef * (dx * dy / r2)
+        vj[4] += coef * (dy * dx / r2)
+        vj[5] += coef * (dy * dy / r2 - 1.0)
+
+
+@njit(cache=True)
+def _f_current(x, tau, c, q, b, rho, vj, f):
+    """The continuous dynamics with the current (``CyberShip2._dynamics``) into f [6]:
+    nu_r = nu - J(psi)^T v_c(p) in the damping and C_A, and M_A d/dt(J^T v_c)."""
+    m, x_g, X_udot, Y_vdot, Y_rdot, N_vdot = c[0], c[1], c[2], c[3], c[4], c[5]
+    X_u, X_uu, X_uuu = c[6], c[7], c[8]
+    Y_v, Y_vv, Y_rv, Y_r, Y_vr, Y_rr = c[9], c[10], c[11], c[12], c[13], c[14]
+    N_v, N_vv, N_rv, N_r, N_vr, N_rr = c[15], c[16], c[17], c[18], c[19], c[20]
+    eps = c[_EPS]
+    psi, u, v, r = x[2], x[3], x[4], x[5]
+    cs, sn = np.cos(psi), np.sin(psi)
+    pdx, pdy = cs * u - sn * v, sn * u + cs * v
+    _rbf_current(x[0], x[1], q, b, rho, vj)
+    vcx, vcy = vj[0], vj[1]
+    ur = u - (cs * vcx + sn * vcy)
+    vr = v - (-sn * vcx + cs * vcy)
+    vdx = vj[2] * pdx + vj[3] * pdy  # dv_c/dp p_dot
+    vdy = vj[4] * pdx + vj[5] * pdy
+    dnu1 = (-sn * vcx + cs * vcy) * r + cs * vdx + sn * vdy
+    dnu2 = (-cs * vcx - sn * vcy) * r - sn * vdx + cs * vdy
+    aur, _, _ = _abs3(ur, eps)
+    avr, _, _ = _abs3(vr, eps)
+    ar, _, _ = _abs3(r, eps)
+    # hydrodynamic_forces(u, v, r, ur, vr)
+    c13 = Y_vdot * vr + 0.5 * (N_vdot + Y_rdot) * r
+    c23 = -X_udot * ur
+    d11 = X_u + X_uu * aur + X_uuu * ur * ur
+    d22 = Y_v + Y_vv * avr + Y_rv * ar
+    d23 = Y_r + Y_vr * avr + Y_rr * ar
+    d32 = N_v + N_vv * avr + N_rv * ar
+    d33 = N_r + N_vr * avr + N_rr * ar
+    n1 = -m * (x_g * r + v) * r + c13 * r - d11 * ur
+    n2 = m * u * r + c23 * r - (d22 * vr + d23 * r)
+    n3 = m * (x_g * r + v) * u - m * u * v - c13 * ur - c23 * vr - (d32 * vr + d33 * r)
+    e1 = tau[0] - n1 + (c[_MADD] * dnu1 + c[_MADD + 1] * dnu2)
+    e2 = tau[1] - n2 + (c[_MADD + 3] * dnu1 + c[_MADD + 4] * dnu2)
+    e3 = tau[2] - n3 + (c[_MADD + 6] * dnu1 + c[_MADD + 7] * dnu2)
+    f[0], f[1], f[2] = pdx, pdy, r
+    for i in range(3):
+        f[3 + i] = c[_MINV + 3 * i] * e1 + c[_MINV + 3 * i + 1] * e2 + c[_MINV + 3 * i + 2] * e3
+
+
+@njit(cache=True)
+def plant_step(state, tau, dt, substeps, c, q, b, rho):
+    """``substeps`` RK4 steps of length dt / substeps of one state [6] with tau [3] (thrust and
+    wind) held and the RBF current (q [N], b [N, 2], rho [N]; N = 0: none) at every stage."""
+    h = dt / substeps
+    coef = (0.0, 0.5 * h, 0.5 * h, h)
+    w = (h / 6.0, h / 3.0, h / 3.0, h / 6.0)
+    s = state.copy()
+    k = np.zeros(6)
+    x = np.empty(6)
+    acc = np.empty(6)
+    vj = np.empty(6)
+    for _ in range(substeps):
+        for i in range(6):
+            acc[i] = 0.0
+        for j in range(4):
+            for i in range(6):
+                x[i] = s[i] + coef[j] * k[i]
+            _f_current(x, tau, c, q, b, rho, vj, k)
+            for i in range(6):
+                acc[i] += w[j] * k[i]
+        for i in range(6):
+            s[i] = s[i] + acc[i]
+    return s

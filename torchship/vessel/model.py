@@ -43,6 +43,7 @@ from torchship.vessel.parameters import CyberShip2Params
 __all__ = ["CyberShip2", "CurrentField", "Current"]
 
 DTYPE = torch.float64
+_NO_CURRENT = (np.zeros(0), np.zeros((0, 2)), np.ones(0))  # an RBF field of no terms
 
 
 @runtime_checkable
@@ -143,7 +144,7 @@ class CyberShip2:
         self._np_allocation_T = self.allocation.numpy().T
         # the same constants for the compiled row kernels of step_np / step_derivatives_np
         self._kernel_constants = _kernels.pack_constants(
-            p, self.abs_smoothing, self._np["mass_inv"], self._np["accel_per_thrust"]
+            p, self.abs_smoothing, self._np["mass_inv"], self._np["accel_per_thrust"], self.added_mass.numpy()
         )
 
     def __repr__(self) -> str:
@@ -460,6 +461,23 @@ class CyberShip2:
         s2, tau2 = self._rows(state, thrust)
         batch = np.broadcast_shapes(np.shape(state)[:-1], np.shape(thrust)[:-1])
         return _kernels.rk4_step_rows(s2, tau2, float(dt), self._kernel_constants).reshape(*batch, 6)
+
+    def plant_step_np(self, state: np.ndarray, thrust: np.ndarray, dt: float, *,
+                      current_rbf: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                      tau_wind: np.ndarray | None = None, substeps: int = 1) -> np.ndarray:
+        """:meth:`step` of one state [6] on numpy arrays, compiled (unvalidated): the plant's
+        integrator, 40 evaluations of the dynamics per 0.5 s step at the default 10 substeps.
+
+        ``current_rbf`` = (q [N], b [N, 2], rho [N]) is the current field
+        v_c = grad sum_l q_l exp(-|p - b_l|^2 / 2 rho_l^2), evaluated at every RK4 stage (the
+        environment's ``CurrentField.rbf_arrays()``); None: no current.  Equal to :meth:`step`
+        with that field to rounding (tested)."""
+        tau = np.asarray(thrust, dtype=float) @ self._np_allocation_T
+        if tau_wind is not None:
+            tau = tau + np.asarray(tau_wind, dtype=float)
+        q, b, rho = _NO_CURRENT if current_rbf is None else current_rbf
+        return _kernels.plant_step(np.asarray(state, dtype=float), tau, float(dt), int(substeps),
+                                   self._kernel_constants, q, b, rho)
 
     def _rows(self, state: np.ndarray, thrust: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Broadcast (state, thrust) to C-contiguous float64 rows [n, 6] and tau = T a [n, 3]."""
