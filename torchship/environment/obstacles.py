@@ -33,7 +33,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
+from numba import njit
 from torch import Tensor
 
 from torchship.environment._checks import DTYPE, as_float, as_tensor, as_vector, check_keys
@@ -43,7 +45,7 @@ __all__ = ["Ellipse", "obstacles_h", "obstacles_h_and_grad", "obstacles_distance
 # Newton on the secular function: the root is bracketed, so these bounds only guard against
 # pathological input; ~5-8 iterations reach machine precision for ordinary points.
 _NEWTON_MAX_ITERS = 100
-_EPS = torch.finfo(DTYPE).eps
+_EPS = float(torch.finfo(DTYPE).eps)
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,25 +157,32 @@ class Ellipse:
 
 # ---------------------------------------------------------------------- point-to-ellipse
 def _closest_point(d: Tensor, radii: Tensor) -> Tensor:
-    """Closest boundary point [..., 2] of the centred ellipse with radii [2] to points d [..., 2].
-
-    Reduces to the first quadrant with the larger radius first (the problem is symmetric in
-    both axes), solves there, and maps back.
-    """
-    swap = bool(radii[1] > radii[0])
-    order = [1, 0] if swap else [0, 1]
-    e0, e1 = radii[order[0]], radii[order[1]]
-    y0, y1 = d[..., order[0]].abs(), d[..., order[1]].abs()
-    x0, x1 = _closest_point_quadrant(y0, y1, e0, e1)
-    # restore the signs (the closest point lies in the same quadrant as the query point)
-    x0 = torch.copysign(x0, d[..., order[0]])
-    x1 = torch.copysign(x1, d[..., order[1]])
-    return torch.stack((x1, x0) if swap else (x0, x1), dim=-1)
+    """Closest boundary point [..., 2] of the centred ellipse with radii [2] to points d [..., 2]
+    (detached; a compiled loop over the points: the ~300 tensor operations of a vectorised
+    Newton cost ~5 ms per position, the clearance of every simulated step)."""
+    rows = np.ascontiguousarray(d.detach().reshape(-1, 2).numpy(), dtype=float)
+    x = _closest_point_rows(rows, float(radii[0]), float(radii[1]))
+    return torch.from_numpy(x).reshape(d.shape)
 
 
-def _closest_point_quadrant(
-    y0: Tensor, y1: Tensor, e0: Tensor, e1: Tensor
-) -> tuple[Tensor, Tensor]:
+@njit(cache=True)
+def _closest_point_rows(d, r0, r1):
+    """:func:`_closest_point` of each row of d [n, 2]: reduced to the first quadrant with the
+    larger radius first (the problem is symmetric in both axes), solved there, mapped back (the
+    closest point lies in the query point's quadrant)."""
+    swap = r1 > r0
+    i0, i1 = (1, 0) if swap else (0, 1)
+    e0, e1 = (r1, r0) if swap else (r0, r1)
+    out = np.empty_like(d)
+    for k in range(d.shape[0]):
+        x0, x1 = _closest_point_quadrant(abs(d[k, i0]), abs(d[k, i1]), e0, e1)
+        out[k, i0] = np.copysign(x0, d[k, i0])
+        out[k, i1] = np.copysign(x1, d[k, i1])
+    return out
+
+
+@njit(cache=True)
+def _closest_point_quadrant(y0, y1, e0, e1):
     """First quadrant, e0 >= e1 > 0, y >= 0 (D. Eberly, "Distance from a point to an ellipse").
 
     Generic case (y0, y1 > 0): with z = y / e and r0 = (e0 / e1)^2, the closest point is
@@ -183,62 +192,52 @@ def _closest_point_quadrant(
     Degenerate cases: y0 = 0 -> (0, e1); y1 = 0 -> on the major axis, or the "evolute" point
     x0 = e0^2 y0 / (e0^2 - e1^2) when y0 is close enough to the centre.
     """
-    z0, z1 = y0 / e0, y1 / e1
-    r0 = (e0 / e1) ** 2
-    g = z0 * z0 + z1 * z1 - 1.0
-    outside = g > 0
-    lo = torch.where(outside, torch.zeros_like(g), z1 - 1.0)
-    hi = torch.where(outside, torch.hypot(r0 * z0, z1) - 1.0, torch.zeros_like(g))
-    s = _secular_root(r0 * z0, z1, r0, lo, hi)
-    s = torch.where(g == 0, torch.zeros_like(s), s)  # on the boundary already
-    gx0 = r0 * y0 / (s + r0)
-    gx1 = y1 / (s + 1.0)
-
-    # y1 = 0: the secular function degenerates; use the closed form
+    if y0 > 0.0 and y1 > 0.0:
+        z0, z1 = y0 / e0, y1 / e1
+        r0 = (e0 / e1) ** 2
+        g = z0 * z0 + z1 * z1 - 1.0
+        s = 0.0  # g == 0: on the boundary already
+        if g > 0.0:
+            s = _secular_root(r0 * z0, z1, r0, 0.0, np.hypot(r0 * z0, z1) - 1.0)
+        elif g < 0.0:
+            s = _secular_root(r0 * z0, z1, r0, z1 - 1.0, 0.0)
+        return r0 * y0 / (s + r0), y1 / (s + 1.0)
+    if y0 == 0.0 and y1 > 0.0:
+        return 0.0, e1
+    # y1 = 0: the secular function degenerates; the closed form
     denom = e0 * e0 - e1 * e1
-    near_centre = e0 * y0 < denom
-    xde0 = torch.where(near_centre, e0 * y0 / torch.where(denom > 0, denom, 1.0), torch.ones_like(y0))
-    ax0 = e0 * xde0
-    ax1 = e1 * torch.sqrt(torch.clamp(1.0 - xde0 * xde0, min=0.0))
-
-    generic = (y0 > 0) & (y1 > 0)
-    on_minor = (y0 == 0) & (y1 > 0)
-    x0 = torch.where(generic, gx0, torch.where(on_minor, torch.zeros_like(y0), ax0))
-    x1 = torch.where(generic, gx1, torch.where(on_minor, e1.expand_as(y1), ax1))
-    return x0, x1
+    xde0 = e0 * y0 / denom if e0 * y0 < denom else 1.0
+    return e0 * xde0, e1 * np.sqrt(max(1.0 - xde0 * xde0, 0.0))
 
 
-def _secular_root(a: Tensor, b: Tensor, r0: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
-    """Root of G(s) = (a / (s + r0))^2 + (b / (s + 1))^2 - 1 in [lo, hi], elementwise.
+@njit(cache=True)
+def _secular_root(a, b, r0, lo, hi):
+    """Root of G(s) = (a / (s + r0))^2 + (b / (s + 1))^2 - 1 in [lo, hi] (a, b > 0).
 
     G is convex and decreasing there, so Newton from the left is monotone; the bracket is kept
-    up to date and any Newton iterate leaving it is replaced by bisection (safeguard).  Entries
-    stop moving once the step is at rounding level.  Only entries with a, b > 0 are meaningful;
-    the others are frozen from the start (the caller uses closed forms for them).
+    up to date and any Newton iterate leaving it is replaced by bisection (safeguard).  It
+    stops once the step or the bracket is at rounding level.
     """
-    a, b, lo, hi = torch.broadcast_tensors(a, b, lo, hi)
-    lo, hi = lo.clone(), hi.clone()
-    s = lo.clone()
-    done = ~((a > 0) & (b > 0))
-    tiny = torch.finfo(DTYPE).tiny
+    tiny = 2.2250738585072014e-308
+    s = lo
     for _ in range(_NEWTON_MAX_ITERS):
         qa = a / (s + r0)
-        qb = b / torch.clamp(s + 1.0, min=tiny)
+        qb = b / max(s + 1.0, tiny)
         G = qa * qa + qb * qb - 1.0
-        dG = -2.0 * (qa * qa / (s + r0) + qb * qb / torch.clamp(s + 1.0, min=tiny))
-        lo = torch.where(G > 0, s, lo)
-        hi = torch.where(G < 0, s, hi)
-        newton = s - G / torch.where(dG < 0, dG, -1.0)
-        mid = 0.5 * (lo + hi)
-        inside = (newton > lo) & (newton < hi)
-        s_new = torch.where(inside, newton, mid)
-        s_new = torch.where(done | (G == 0), s, s_new)
-        step_small = (s_new - s).abs() <= 4.0 * _EPS * torch.clamp(s.abs(), min=1.0)
-        bracket_small = (hi - lo) <= 4.0 * _EPS * torch.clamp(s.abs(), min=1.0)
-        done = done | step_small | bracket_small | (G == 0)
+        if G == 0.0:
+            return s
+        dG = -2.0 * (qa * qa / (s + r0) + qb * qb / max(s + 1.0, tiny))
+        if G > 0.0:
+            lo = s
+        else:
+            hi = s
+        newton = s - G / (dG if dG < 0.0 else -1.0)
+        s_new = newton if lo < newton < hi else 0.5 * (lo + hi)
+        scale = max(abs(s), 1.0)
+        small = abs(s_new - s) <= 4.0 * _EPS * scale or hi - lo <= 4.0 * _EPS * scale
         s = s_new
-        if bool(done.all()):
-            break
+        if small:
+            return s
     return s
 
 
