@@ -180,3 +180,58 @@ def test_ipopt_theta_gradient_equals_the_envelope_gradient():
     learn = np.flatnonzero(ours != 0.0)  # the learnable parts (the others have no gradient here)
     assert learn.size >= 10
     assert np.allclose(ours[learn], g_ip[learn], rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("max_iter", [1, 6])
+def test_the_fallback_starts_from_the_sqp_iterate_only_near_a_kkt_point(monkeypatch, max_iter):
+    """IPOPT starts from the SQP's last iterate when its KKT residual is <= 0.1, else cold (the
+    rollout guess): far from a KKT point the iterate cost IPOPT more iterations than the cold
+    start (measured)."""
+    starts, residuals = [], []
+    solve, run = IpoptNLP.solve, ts.mpc.controller.run_sqp
+
+    def recording_solve(self, *args, guess=None, **kw):
+        starts.append("iterate" if guess is not None else "cold")
+        return solve(self, *args, guess=guess, **kw)
+
+    def recording_run(problem, init, s, a, settings):
+        res = run(problem, init, s, a, settings)
+        residuals.append(res.kkt_residual)
+        return res
+
+    monkeypatch.setattr(IpoptNLP, "solve", recording_solve)
+    monkeypatch.setattr(ts.mpc.controller, "run_sqp", recording_run)
+    mpc = forced_fallback()
+    mpc.settings = SQPSettings(kkt_tol=1e-10, max_iter=max_iter)
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    assert sol.status == "converged" and sol.solver == "ipopt"
+    failed = residuals[0]
+    assert failed > 1e-10
+    # one iteration from the cold start is far from the optimum (0.41), six are near it (0.004)
+    assert (failed > 0.1) == (max_iter == 1)
+    assert starts[0] == ("iterate" if failed <= 0.1 else "cold")
+
+
+def test_a_diverging_sqp_stops_early_with_its_status(monkeypatch):
+    """SQPSettings.diverge_factor: the SQP stops ("diverged") once the KKT residual exceeds that
+    multiple of the starting point's; the fallback then solves the NLP."""
+    from torchship.mpc import sqp
+
+    calls = []
+    kkt = sqp.SQPProblem.kkt_residual
+
+    def growing(self, *args, **kw):  # the true residual, inflated 100x per iteration
+        calls.append(None)
+        return kkt(self, *args, **kw) * 100.0 ** len(calls)
+
+    monkeypatch.setattr(sqp.SQPProblem, "kkt_residual", growing)
+    mpc = make_mpc(horizon=8)
+    mpc.settings = SQPSettings(diverge_factor=1e3)
+    mpc.fallback = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MPCSolveWarning)
+        sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    assert sol.status == "diverged"
+    assert len(calls) <= 8  # stopped within a few iterations, not at stall_iter or max_iter
+    with pytest.raises(ValueError, match="diverge_factor"):
+        SQPSettings(diverge_factor=1.0)

@@ -59,6 +59,7 @@ QP_SOLVERS = SOLVERS + ("riccati",)
 __all__ = ["ScenarioTreeMPC", "Solution", "MPCSolveError", "MPCSolveWarning"]
 
 DTYPE = torch.float64
+_FALLBACK_GUESS_RESIDUAL = 0.1  # the largest scaled KKT residual of an SQP iterate IPOPT starts from
 FALLBACKS = ("ipopt", None)
 
 
@@ -124,6 +125,19 @@ class Solution:
 
 
 WarmStart = Union[Literal["auto"], None, Solution]
+
+
+_COMPILED: dict[tuple, QPSubproblem] = {}  # the process's compiled subproblems, by structure
+
+
+def _compile_subproblem(tree: ScenarioTree, num_obstacles: int, a_min: np.ndarray, a_max: np.ndarray, fix: bool,
+                        dead: np.ndarray, solver: str, tol: float) -> QPSubproblem:
+    if solver == "riccati":
+        from torchship.mpc.backends.riccati import RiccatiSubproblem  # numba: imported on use
+
+        return RiccatiSubproblem(tree, num_obstacles, a_min, a_max, fix_first_input=fix, dead_inputs=dead, tol=tol)
+    return QPSubproblem(tree, num_obstacles, a_min, a_max, fix_first_input=fix, dead_inputs=dead, solver=solver,
+                        tol=tol)
 
 
 class ScenarioTreeMPC(nn.Module):
@@ -316,18 +330,17 @@ class ScenarioTreeMPC(nn.Module):
         return torch.minimum(torch.maximum(a, lo), hi)
 
     def _subproblem(self, fix: bool) -> QPSubproblem:
-        if fix not in self._subproblems and self.solver == "riccati":
-            from torchship.mpc.backends.riccati import RiccatiSubproblem  # numba: imported on use
-
-            self._subproblems[fix] = RiccatiSubproblem(
-                self.tree, len(self.obstacles), self.vessel.a_min.numpy(), self.vessel.a_max.numpy(),
-                fix_first_input=fix, dead_inputs=self.nlp.dead_inputs(), tol=self.qp_tol,
-            )
+        """This controller's QP subproblem (V: ``fix`` False, Q: True), a copy of the process's
+        compiled one of the same structure: every MPC copy of a run (evaluation missions,
+        the terminal controller) would otherwise compile the same cvxpy problem again."""
         if fix not in self._subproblems:
-            self._subproblems[fix] = QPSubproblem(
-                self.tree, len(self.obstacles), self.vessel.a_min.numpy(), self.vessel.a_max.numpy(),
-                fix_first_input=fix, dead_inputs=self.nlp.dead_inputs(), solver=self.solver, tol=self.qp_tol,
-            )
+            lo, hi, dead = self.vessel.a_min.numpy(), self.vessel.a_max.numpy(), self.nlp.dead_inputs()
+            key = (self.solver, self.tree.node_index.tobytes(), self.tree.node_index.shape, len(self.obstacles),
+                   lo.tobytes(), hi.tobytes(), dead.tobytes(), bool(fix), self.qp_tol)
+            if key not in _COMPILED:
+                _COMPILED[key] = _compile_subproblem(self.tree, len(self.obstacles), lo, hi, fix, dead,
+                                                     self.solver, self.qp_tol)
+            self._subproblems[fix] = _COMPILED[key].copy()
         return self._subproblems[fix]
 
     def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStart, disturbance: Tensor | None) -> Solution:
@@ -426,7 +439,11 @@ class ScenarioTreeMPC(nn.Module):
         nlp = IpoptNLP.shared(self.nlp, self.theta.terminal_cost, max_iter=500)
         theta = theta_vector(self.theta)
         guesses = []
-        if np.isfinite(failed.X).all() and np.isfinite(failed.U).all():
+        # the SQP's last iterate is a start only near a KKT point: measured on the closed loops
+        # of the experiment's MPC, from iterates with a residual <= 0.1 IPOPT took 11-27
+        # iterations against 34-65 cold, from worse ones 35-282 against 24-45
+        near = np.isfinite(failed.kkt_residual) and failed.kkt_residual <= _FALLBACK_GUESS_RESIDUAL
+        if near and np.isfinite(failed.X).all() and np.isfinite(failed.U).all():
             S = problem.slack(problem.obstacles(failed.X[:, :2])[0])
             d = failed.duals
             arrays = () if d is None else (d.lam_dyn, d.lam_x0, d.lam_a, d.mu_obs, d.zeta, d.z_lo, d.z_hi)

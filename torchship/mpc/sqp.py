@@ -70,6 +70,11 @@ class SQPSettings:
             of its value ``stall_iter`` iterations earlier (None: never).  Near obstacles with
             active slacks the trust region can crawl for a hundred iterations; the MPC's
             fallback solver then takes over at a fraction of that time.
+        diverge_factor: stop with status ``"diverged"`` when the KKT residual exceeds this
+            multiple of the starting point's (None: never).  Measured on the closed loops of
+            the experiment's MPC: a solve whose residual rose 100-fold (an accepted step into
+            a region of the unstable model where the merit still fell) never came back within
+            150 iterations, while the fallback solves it in 24-45 IPOPT iterations cold.
         inexact_qp: solve each QP to min(1e-6, 1e-2 residual^2) (the merit decrease a step
             can show is of order residual^2; a looser QP drowns it), never
             tighter than the MPC's ``qp_tol``: early iterates need no 1e-9 QP.
@@ -83,10 +88,13 @@ class SQPSettings:
     inexact_qp: bool = True
     min_iter: int = 0
     stall_iter: int | None = 30
+    diverge_factor: float | None = 100.0
 
     def __post_init__(self) -> None:
         if self.stall_iter is not None and (isinstance(self.stall_iter, bool) or self.stall_iter < 1):
             raise ValueError(f"stall_iter must be None or an integer >= 1, got {self.stall_iter!r}")
+        if self.diverge_factor is not None and not self.diverge_factor > 1:
+            raise ValueError(f"diverge_factor must be None or > 1, got {self.diverge_factor!r}")
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
         if not 0 < self.kkt_tol < 1:
@@ -512,6 +520,9 @@ def run_sqp(
             window = settings.stall_iter
             if window is not None and len(history) > window and residual > 0.1 * history[-1 - window]:
                 status = "stalled"
+                break
+            if settings.diverge_factor is not None and residual > settings.diverge_factor * history[0]:
+                status = "diverged"
                 break
         if it == settings.max_iter:
             break
