@@ -223,3 +223,21 @@ def test_backends_solve_the_reference_data(sub, solver):
         # against PIQP's solution of the same QP
         other = QPSubproblem(sub.tree, 2, A_MIN, A_MAX, solver="piqp").solve(vals, H)
         assert np.abs(got.X - other.X).max() < 1e-6 and np.abs(got.lam_dyn - other.lam_dyn).max() < 1e-5
+
+
+def test_a_subproblem_copy_solves_like_a_fresh_compilation_and_keeps_its_own_data():
+    """QPSubproblem.copy shares the compiled structure, not the data buffers or the solver: a
+    copy's solve equals the original's bit for bit, and filling one leaves the other's data."""
+    from torchship.mpc.controller import _compile_subproblem
+
+    for solver in ("riccati", "piqp"):
+        sub = _compile_subproblem(ScenarioTree(3, 1, 20), 2, A_MIN, A_MAX, False, None, solver, 1e-9)
+        twin = sub.copy()
+        assert twin.canonical is not sub.canonical and twin.backend is not sub.backend
+        values = _values(sub, seed=3)
+        a, b = sub.solve(values), twin.solve(values)
+        assert a.status == b.status == "solved"
+        assert np.array_equal(a.X, b.X) and np.array_equal(a.U, b.U) and np.array_equal(a.lam_dyn, b.lam_dyn)
+        before = sub.canonical.G_data.copy()  # the obstacle rows: _values' seed draws them
+        twin.canonical.fill(_values(sub, seed=4), None, None)
+        assert np.array_equal(sub.canonical.G_data, before) and not np.array_equal(twin.canonical.G_data, before)

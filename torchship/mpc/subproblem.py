@@ -40,6 +40,7 @@ f + lambda^T (x_{+} - A x - B u - c) + nu^T (x_0 - s) + mu^T (G p + g - S) - zet
 
 from __future__ import annotations
 
+import copy as _copy
 import time
 from dataclasses import dataclass, field
 
@@ -209,6 +210,7 @@ class QPSubproblem:
         self._build_hessian_pattern()
         #: the direct map to the canonical QP data, which the generic backends read
         self.canonical = CanonicalData(self)
+        self.backend_name = solver
         self.backend = make_backend(solver, self, self.max_iter)
 
     def _build_data_maps(self) -> None:
@@ -319,6 +321,15 @@ class QPSubproblem:
     def reset(self) -> None:
         """Drop the solver's state: the next solve sets it up afresh."""
         self.backend.reset()
+
+    def copy(self) -> QPSubproblem:
+        """A subproblem of the same structure with its own data buffers and a fresh solver:
+        the compiled structure (cvxpy's canonicalisation, the data maps; read-only after
+        construction) is shared, so a copy costs ~0.1 ms against ~0.2 s of compiling."""
+        new = _copy.copy(self)
+        new.canonical = self.canonical.copy()
+        new.backend = make_backend(self.backend_name, new, self.max_iter)
+        return new
 
     def _fill_defaults(self) -> None:
         # get_problem_data needs values; any with the right signs will do.
@@ -471,6 +482,16 @@ class CanonicalData:
         self.P_indices, self.P_indptr = sub._P_indices, sub._P_indptr
         self.A_indices, self.A_indptr, self.A_shape = sub._A_pat
         self.G_indices, self.G_indptr, self.G_shape = sub._F_pat
+
+    def copy(self) -> CanonicalData:
+        """The same map with buffers of its own (the map's arrays are shared, read-only)."""
+        new = _copy.copy(self)
+        new._src, new._out = self._src.copy(), np.zeros_like(self._out)
+        cuts = np.cumsum([0, *(len(v) for v in (self.P_data, self.q, self.A_data, self.b, self.G_data, self.h))])
+        new.P_data, new.q, new.A_data, new.b, new.G_data, new.h = (
+            new._out[a:b] for a, b in zip(cuts[:-1], cuts[1:])
+        )
+        return new
 
     def fill(self, values: dict[str, np.ndarray], hessian: np.ndarray | None, pos_diag: np.ndarray | None) -> None:
         """Write the canonical data at ``values`` (every parameter of the subproblem, by name,
