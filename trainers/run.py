@@ -510,6 +510,7 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
         folder.summary.unlink()
 
     trainer: QLearningTrainer | None = None
+    pool: EvaluationPool | None = None
     phase = "starting"
 
     def what() -> str:
@@ -531,6 +532,13 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
         ckpt_cb = Checkpointer(folder, cfg, elapsed, memory)
         trainer, eval_missions = build_trainer(cfg, callbacks=[bar, tb, ckpt_cb])
         theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
+        workers = cfg["evaluation"]["workers"]
+        if workers > 1 and eval_missions:
+            # the initial theta's evaluation runs beside the training, on the other core(s)
+            pool = EvaluationPool(cfg, eval_missions, min(workers, 2 * len(eval_missions)))
+            pool.add("initial", theta_initial)
+            pool.pump(pool.workers - 1)
+            trainer.callbacks = [*trainer.callbacks, pool]
         if state is not None:
             trainer.load_state_dict(state)
         phase = "training"
@@ -546,8 +554,12 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
         phase = "evaluation"
         t_eval = time.perf_counter()
         theta_final = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
-        ev_initial, ev_final = evaluate(cfg, trainer, eval_missions, {"initial": theta_initial, "final": theta_final},
-                                        workers=cfg["evaluation"]["workers"], progress=progress)
+        if pool is not None:
+            pool.add("final", theta_final)
+            ev_initial, ev_final = pool.results(["initial", "final"], progress=progress)
+        else:
+            ev_initial, ev_final = evaluate(cfg, trainer, eval_missions, {"initial": theta_initial, "final": theta_final},
+                                            workers=workers, progress=progress)
         eval_time = time.perf_counter() - t_eval
         phase = "results"
         with interrupt.deferred():  # the evaluation's files and the summary: all or none
@@ -579,6 +591,8 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
         done = trainer.next_mission if trainer is not None else (len(state["records"]) if state else 0)
         raise interrupt.RunInterrupted(signum, folder.root, what(), done, n) from None
     finally:
+        if pool is not None:
+            pool.close()
         if tb is not None:
             tb.close()
     if figures:
@@ -598,73 +612,143 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
     """Each theta of ``thetas`` on every mission, learning off; returns one list per theta.
 
     Every evaluation mission is a function of (theta, mission) alone (fresh MPC copies, solver
-    state reset at its start), so ``workers`` > 1 runs them in that many processes (spawned:
-    no forked torch/OpenMP state) with the same bits as one after the other (tested).  The
-    workers never see Ctrl-C (blocked while they start, ignored in them): the main process
-    takes it, drops the pending missions and ends the workers.
+    state reset at its start), so ``workers`` > 1 runs them in that many processes
+    (:class:`EvaluationPool`) with the same bits as one after the other (tested).
     """
-    jobs = [(name, i) for name in thetas for i in range(len(missions))]
-    bar = EvaluationProgress(len(jobs), progress,
-                             "evaluation" + (f" ({min(workers, len(jobs))} processes)" if workers > 1 and len(jobs) > 1 else ""))
-    try:
-        if workers <= 1 or len(jobs) <= 1:
-            return [trainer.evaluate(missions, theta, callbacks=[bar]) for theta in thetas.values()]
-        return _evaluate_parallel(cfg, missions, thetas, jobs, min(workers, len(jobs)), bar)
-    finally:
-        bar.close()
-
-
-def _evaluate_parallel(cfg: Mapping[str, Any], missions: Sequence[Mission], thetas: Mapping[str, Mapping[str, torch.Tensor]],
-                       jobs: Sequence[tuple[str, int]], workers: int, bar: EvaluationProgress) -> list[list[MissionRecord]]:
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-    ctx = mp.get_context("spawn")
-    steps = ctx.Queue()  # the workers' step counts, for the progress bar
-    plain = {name: {k: v.numpy() for k, v in theta.items()} for name, theta in thetas.items()}
-    others = set(mp.active_children())
-    # the workers (started by the submits) inherit the mask: no Ctrl-C while they import;
-    # SIGTERM stays deliverable: it is how they are ended, at once, even then
-    signal.pthread_sigmask(signal.SIG_BLOCK, (signal.SIGINT,))
-    try:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(steps,))
-        futures = {pool.submit(_evaluate_one, dict(cfg), plain[name], missions[i].to_dict()): (name, i)
-                   for name, i in jobs}
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))  # a Ctrl-C that came meanwhile is raised here
-    out: dict[tuple[str, int], MissionRecord] = {}
-    pending = set(futures)
-    try:
-        while pending:
-            done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-            _drain(steps, bar)
-            for fut in done:
-                name, i = futures[fut]
-                rec = MissionRecord.from_dict(fut.result())  # a crashed worker: BrokenProcessPool
-                rec.index = i
-                out[name, i] = rec
-                bar.mission_done()
-        _drain(steps, bar)
-    finally:
-        # every result is in, or the evaluation is abandoned (Ctrl-C, an error): drop what is
-        # pending and end the workers now (SIGTERM) instead of waiting for their teardown
-        for fut in pending:
-            fut.cancel()
-        for proc in set(mp.active_children()) - others:
-            proc.terminate()
-        pool.shutdown(wait=True, cancel_futures=True)
-        steps.cancel_join_thread()
-    return [[out[name, i] for i in range(len(missions))] for name in thetas]
-
-
-def _drain(steps: Any, bar: EvaluationProgress) -> None:
-    import queue
-
-    while True:
+    jobs = len(thetas) * len(missions)
+    if workers <= 1 or jobs <= 1:
+        bar = EvaluationProgress(jobs, progress)
         try:
-            bar.steps(steps.get_nowait())
-        except queue.Empty:
+            return [trainer.evaluate(missions, theta, callbacks=[bar]) for theta in thetas.values()]
+        finally:
+            bar.close()
+    pool = EvaluationPool(cfg, missions, min(workers, jobs))
+    try:
+        for name, theta in thetas.items():
+            pool.add(name, theta)
+        return pool.results(list(thetas), progress=progress)
+    finally:
+        pool.close()
+
+
+class EvaluationPool:
+    """Evaluation missions in ``workers`` spawned processes (no forked torch/OpenMP state),
+    queued per theta and submitted up to a limit of missions in flight.
+
+    The run queues the initial theta's missions before training and, as a trainer callback,
+    keeps ``workers - 1`` of them in flight while the training holds the other core
+    (:meth:`on_step`); the learned theta's join after it, all ``workers`` then busy.  The
+    workers never see Ctrl-C (blocked while they start, ignored in them): the main process
+    takes it, and :meth:`close` drops the pending missions and ends the workers.
+    """
+
+    def __init__(self, cfg: Mapping[str, Any], missions: Sequence[Mission], workers: int) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.cfg, self.missions, self.workers = dict(cfg), [m.to_dict() for m in missions], int(workers)
+        ctx = mp.get_context("spawn")
+        self._steps = ctx.Queue()  # the workers' step counts, for the progress bar
+        self._others = set(mp.active_children())
+        self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_worker_init,
+                                         initargs=(self._steps,))
+        self._queued: list[tuple[str, int, dict[str, np.ndarray]]] = []
+        self._running: dict[Any, tuple[str, int]] = {}
+        self._out: dict[tuple[str, int], MissionRecord] = {}
+        self._bar: EvaluationProgress | None = None
+        self._early_steps = 0  # steps reported before the bar was shown
+
+    def add(self, name: str, theta: Mapping[str, torch.Tensor]) -> None:
+        """Queue ``theta`` on every mission (a copy: the caller's theta may move on)."""
+        plain = {k: v.detach().numpy().copy() for k, v in theta.items()}
+        self._queued += [(name, i, plain) for i in range(len(self.missions))]
+
+    def pump(self, limit: int | None = None) -> None:
+        """Collect finished missions and submit queued ones until ``limit`` (default: all
+        workers) are in flight."""
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        if self._running:
+            done, _ = wait(list(self._running), timeout=0, return_when=FIRST_COMPLETED)
+            self._collect(done)
+        self._drain()
+        limit = self.workers if limit is None else limit
+        if len(self._running) >= limit or not self._queued:
             return
+        # a worker a submit starts inherits the mask: no Ctrl-C while it imports; SIGTERM
+        # stays deliverable (it is how workers are ended, at once, even then)
+        signal.pthread_sigmask(signal.SIG_BLOCK, (signal.SIGINT,))
+        try:
+            while len(self._running) < limit and self._queued:
+                name, i, theta = self._queued.pop(0)
+                self._running[self._pool.submit(_evaluate_one, self.cfg, theta, self.missions[i])] = (name, i)
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))  # a Ctrl-C that came meanwhile is raised here
+
+    # as a trainer callback: keep one core for the training
+    def on_step(self, trainer: QLearningTrainer, rec: StepRecord) -> None:
+        self.pump(self.workers - 1)
+
+    def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
+        self.pump(self.workers - 1)
+
+    def results(self, names: Sequence[str], progress: bool = True) -> list[list[MissionRecord]]:
+        """Every queued mission's record (waiting for them, all workers busy), per name."""
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        total = len(names) * len(self.missions)
+        label = f"evaluation ({self.workers} processes)"
+        self._bar = bar = EvaluationProgress(total, progress, label)
+        try:
+            bar.steps(self._early_steps)
+            for _ in range(len(self._out)):
+                bar.mission_done()
+            self.pump()
+            while self._running:
+                done, _ = wait(list(self._running), timeout=0.2, return_when=FIRST_COMPLETED)
+                self._collect(done)
+                self._drain()
+                self.pump()
+            self._drain()
+        finally:
+            bar.close()
+            self._bar = None
+        return [[self._out[name, i] for i in range(len(self.missions))] for name in names]
+
+    def _collect(self, done: Any) -> None:
+        for fut in done:
+            name, i = self._running.pop(fut)
+            rec = MissionRecord.from_dict(fut.result())  # a crashed worker: BrokenProcessPool
+            rec.index = i
+            self._out[name, i] = rec
+            if self._bar is not None:
+                self._bar.mission_done()
+
+    def _drain(self) -> None:
+        import queue
+
+        while True:
+            try:
+                n = self._steps.get_nowait()
+            except queue.Empty:
+                return
+            if self._bar is not None:
+                self._bar.steps(n)
+            else:
+                self._early_steps += n
+
+    def close(self) -> None:
+        """Drop what is pending and end the workers now (SIGTERM) instead of waiting for their
+        teardown: every result is in, or the evaluation is abandoned (Ctrl-C, an error)."""
+        import multiprocessing as mp
+
+        for fut in self._running:
+            fut.cancel()
+        self._queued.clear()
+        for proc in set(mp.active_children()) - self._others:
+            proc.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._steps.cancel_join_thread()
 
 
 _STEPS = None  # in an evaluation worker: the queue its step counts go to
