@@ -384,7 +384,7 @@ class SPSAConfig(_Section):
 
     perturbation: Annotated[Any, AfterValidator(_perturbation)] = {
         "theta_h": 1.0, "terminal_cost.distance_weights": [5.0, 0.0, 0.0]}
-    decay: Real(ge=0.0) = 0.0  # the k-th pair's size is perturbation / (k + 1)^decay
+    decay: Real(ge=0.0) = 0.3  # the k-th pair's size is perturbation / (k + 1)^decay
 
 
 class TrainerConfig(_Section):
