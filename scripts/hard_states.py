@@ -196,8 +196,8 @@ def main(argv=None) -> int:
         mission = ts.Mission.paper(0) if k == 0 else ts.Mission.random(k)
         shipped = ts.SQPSettings() if args.stall_iter is None else ts.SQPSettings(stall_iter=args.stall_iter)
         mpc = ts.ScenarioTreeMPC.paper(mission, solver=args.solver, sqp=shipped)
-        # the SQP on its own: no fallback and no stall test, up to its iteration limit
-        alone = dataclasses.replace(mpc.settings, stall_iter=None)
+        # the SQP on its own: no fallback, no stall or divergence test, up to its iteration limit
+        alone = dataclasses.replace(mpc.settings, stall_iter=None, diverge_factor=None)
         mpc_sqp = ts.ScenarioTreeMPC.paper(mission, theta=mpc.theta, fallback=None, sqp=alone, solver=args.solver)
         peer = IpoptNLP(mpc.nlp, mpc.theta.terminal_cost)
         for kind, s in suite_states(mission, mpc, rng, args.quick):

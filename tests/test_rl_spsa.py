@@ -169,6 +169,29 @@ def test_state_dict_round_trip_continues_bit_identically():
         other.load_state_dict({"counts": {"applied": 1}, "generator": state["generator"]})
 
 
+def test_the_perturbation_shrinks_by_spalls_gain_sequence():
+    """The k-th pair (applied or skipped) is perturbed by c / (k + 1)^decay; the count is in the
+    checkpoint, so a resumed learner continues the sequence."""
+    J = lambda v: float((v ** 2).sum())  # noqa: E731
+    x, upd = _learner([3.0], 0.5, decay=0.5)
+    spreads = []
+    for k in range(5):
+        plus, minus = upd.perturb()
+        spreads.append(abs(float(plus["x"][0] - minus["x"][0])))
+        upd(J(plus["x"]), math.nan if k == 2 else J(minus["x"]))  # the third pair is skipped
+    assert upd.counts["applied"] == 4 and upd.counts["nonfinite_cost"] == 1
+    assert spreads == pytest.approx([2 * 0.5 * (k + 1) ** -0.5 for k in range(5)], rel=1e-12)
+    _, other = _learner([3.0], 0.5, decay=0.5)
+    other.load_state_dict(upd.state_dict())
+    assert other.gain == pytest.approx(6 ** -0.5) == upd.gain
+    _, constant = _learner([3.0], 0.5)
+    for _ in range(3):
+        constant(*(J(p["x"]) for p in constant.perturb()))
+    assert constant.gain == 1.0  # decay 0: c throughout
+    with pytest.raises(ValueError, match="decay"):
+        _learner([3.0], 0.5, decay=-0.1)
+
+
 def test_bad_arguments_name_the_argument():
     x = torch.nn.Parameter(torch.ones(3, 2, dtype=DT))
     frozen = torch.ones(2, dtype=DT)
@@ -251,6 +274,14 @@ def test_spsa_options_are_checked():
     assert "theta.learn" not in str(err.value)
     with pytest.raises(ConfigError, match=r"^trainer\.spsa\.perturbation\.omega: omega is not learned .*theta\.learn"):
         build_trainer(_spsa_config(trainer={"method": "spsa", "spsa": {"perturbation": {"omega": 1.0}}}))
+    with pytest.raises(ConfigError, match=r"trainer\.spsa\.decay: must be a number >= 0"):
+        validate_config({"trainer": {"spsa": {"decay": -0.3}}})
+    for bad in ([0.9], [0.9, 1.0], "0.9", [True, 0.9], [0.5, float("nan")]):
+        with pytest.raises(ConfigError, match=r"optimizer\.betas: must be two numbers, each >= 0 and < 1"):
+            validate_config({"optimizer": {"betas": bad}})
+    adam = build_trainer(_spsa_config(optimizer={"name": "adam", "lr": 0.1, "betas": [0.5, 0.99]}))[0].optimizer
+    assert isinstance(adam, torch.optim.Adam) and adam.defaults["betas"] == (0.5, 0.99)
+    assert build_trainer(_spsa_config())[0].update.decay == 0.3  # the configuration's default
     with pytest.raises(ConfigError, match=r"^trainer\.spsa\.perturbation\.theta_h: .*not broadcastable"):
         build_trainer(_spsa_config(trainer={"method": "spsa", "spsa": {"perturbation": {"theta_h": [1.0, 1.0, 1.0]}}}))
 
