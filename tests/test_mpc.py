@@ -530,3 +530,14 @@ def test_heading_cost_is_periodic_in_psi():
     assert plain.status == jumped.status == "converged"
     assert jumped.iterations == plain.iterations
     assert jumped.value.item() == pytest.approx(plain.value.item(), rel=1e-9)
+
+
+def test_under_no_grad_a_solve_is_the_same_without_autograd():
+    """torch.no_grad(): the same solution bit for bit, no graph to theta (value, states)."""
+    mpc = make_mpc(horizon=8)
+    ref = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    with torch.no_grad():
+        sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    assert ref.value.requires_grad and ref.states.requires_grad
+    assert not sol.value.requires_grad and not sol.states.requires_grad
+    assert torch.equal(sol.value, ref.value.detach()) and torch.equal(sol.states, ref.states.detach())

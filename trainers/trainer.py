@@ -215,8 +215,11 @@ class ObservedModel:
         was measured worse: without multipliers the first SQP steps overshoot and failures
         cascade.)"""
         ms, md = self.model(state, phase)
-        return self._counted("terminal" if phase == "terminal" else "value",
-                             lambda: mpc.value(ms, warm_start, md))
+        if phase in ("eval", "terminal"):  # acting only: no graph to theta, no KKT sensitivity
+            with torch.no_grad():
+                return self._counted("terminal" if phase == "terminal" else "value",
+                                     lambda: mpc.value(ms, warm_start, md))
+        return self._counted("value", lambda: mpc.value(ms, warm_start, md))
 
     def q_value(self, mpc: ScenarioTreeMPC, state: Tensor, action: Tensor) -> Solution:
         """Q(s, a) of the learning MPC, warm from its last solve (V(s), the same model)."""

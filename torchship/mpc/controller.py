@@ -261,6 +261,8 @@ class ScenarioTreeMPC(nn.Module):
         ``disturbance`` d [6] (or [B, 6]): an additive term of the prediction model,
         x_{k,i+1} = f_k(x_{k,i}, u_{k,i}) + d, e.g. an observer's estimate of the plant's
         one-step prediction error (offset-free MPC); None is the paper's model (d = 0).
+        Under ``torch.no_grad()`` the Solution carries no autograd (no KKT sensitivity is
+        attached): the cheaper solve for acting only.
         """
         return self._batched(state, None, warm_start, disturbance)
 
@@ -586,7 +588,7 @@ class ScenarioTreeMPC(nn.Module):
         value = self._lagrangian(problem, X, U, S, duals["obstacles"].reshape(M * (N + 1), No))
         if not converged:
             value = value.detach()
-        if converged and any(p.requires_grad for p in self.theta.parameters()):
+        if converged and torch.is_grad_enabled() and any(p.requires_grad for p in self.theta.parameters()):
             X, U = attach_sensitivity(self, problem, res, a is not None)
         states = X.reshape(M, N + 1, 6)
         inputs = U[self._node_index]
