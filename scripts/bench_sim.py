@@ -99,6 +99,29 @@ def bench_numpy(ship: CyberShip2, s: np.ndarray, a: np.ndarray, repeats: int) ->
     }
 
 
+def bench_plant(ship: CyberShip2, repeats: int) -> dict:
+    """The environment's step of the plant: 10 RK4 substeps with the RBF current of
+    ``Mission.paper(0)`` at every stage and a wind force, torch against the compiled kernel."""
+    from torchship.environment import Mission
+
+    mission = Mission.paper(0)
+    field, rbf = mission.current, mission.current.rbf_arrays()
+    s = torch.tensor([12.0, 3.0, 0.3, 0.8, 0.05, 0.02], dtype=torch.float64)
+    a, w = torch.tensor([0.5, 6.0, 7.0], dtype=torch.float64), torch.tensor([0.1, -0.2, 0.05], dtype=torch.float64)
+    kw = dict(substeps=mission.substeps)
+    ref = ship.step(s, a, DT, current=field, tau_wind=w, **kw)
+    got = ship.plant_step_np(s.numpy(), a.numpy(), DT, current_rbf=rbf, tau_wind=w.numpy(), **kw)
+    return {
+        "substeps": mission.substeps,
+        "ms": {
+            "step_torch": time_ms(lambda: ship.step(s, a, DT, current=field, tau_wind=w, **kw), max(1, repeats // 4)),
+            "plant_step_np": time_ms(lambda: ship.plant_step_np(s.numpy(), a.numpy(), DT, current_rbf=rbf,
+                                                                tau_wind=w.numpy(), **kw), repeats),
+        },
+        "max_abs_diff_kernel_vs_torch": float(np.abs(got - ref.numpy()).max()),
+    }
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=200, help="timed calls per measurement")
@@ -127,6 +150,7 @@ def main(argv: list[str] | None = None) -> dict:
         "dt": DT,
         "repeats": args.repeats,
         **{name: bench(ship, n, args.repeats) for name, n in BATCHES.items()},
+        "plant": bench_plant(ship, args.repeats),
     }
     emit_json(result, args.json)
     return result
