@@ -186,6 +186,9 @@ def main(argv=None) -> int:
                     help="the QP solver (default: the MPC's default, riccati for these trees)")
     ap.add_argument("--stall-iter", type=int, default=None,
                     help="the shipped MPC's SQPSettings.stall_iter (default: the library's)")
+    ap.add_argument("--kkt-tol", type=float, default=None,
+                    help="the SQP's SQPSettings.kkt_tol (default: the library's 1e-6); the values "
+                         "at the same optimum agree to about this")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     torch.set_num_threads(1)
@@ -194,7 +197,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     for k in range(args.missions):
         mission = ts.Mission.paper(0) if k == 0 else ts.Mission.random(k)
-        shipped = ts.SQPSettings() if args.stall_iter is None else ts.SQPSettings(stall_iter=args.stall_iter)
+        options = {k: v for k, v in (("stall_iter", args.stall_iter), ("kkt_tol", args.kkt_tol)) if v is not None}
+        shipped = ts.SQPSettings(**options)
         mpc = ts.ScenarioTreeMPC.paper(mission, solver=args.solver, sqp=shipped)
         # the SQP on its own: no fallback, no stall or divergence test, up to its iteration limit
         alone = dataclasses.replace(mpc.settings, stall_iter=None, diverge_factor=None)
