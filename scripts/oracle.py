@@ -15,7 +15,8 @@ A point costs one evaluation per mission (~4-6 s of a core each), so the default
 a coordinate search over the grid's values: from the configuration's theta (added to the
 grid), along one axis at a time to its best value, until a full round moves nothing; it finds
 a coordinate-wise minimum of the grid (the grid's minimum when J is separable).
-``--strategy grid`` evaluates the whole product.  Every (point, mission) evaluated is kept in a
+``--strategy grid`` evaluates the whole product, ``--strategy points --point H1 H2 C ...`` the
+given candidates and theta_0 only (a re-evaluation after a change of the code).  Every (point, mission) evaluated is kept in a
 JSON cache (``OUT/cache.json``): a re-run, a finer grid or more missions (the evaluation
 missions of a seed are prefix-stable) only run what is missing.
 
@@ -305,9 +306,21 @@ def grid_search(axes: Sequence[Sequence[float]], objective: Callable[[Sequence[P
     return SearchResult(points[k], js[k], values, 1)
 
 
+def points_search(points: Sequence[Sequence[float]], objective: Callable[[Sequence[Point]], Sequence[float]],
+                  start: Sequence[float]) -> SearchResult:
+    """The best of ``start`` and the given points, evaluated in one call of ``objective``: a
+    re-evaluation of known candidates (after a change of the code, or on other missions)."""
+    values: dict[Point, float] = {}
+    candidates = [tuple(float(v) for v in start)] + [tuple(float(v) for v in p) for p in points]
+    js = _memo(objective, values, candidates)
+    k = int(np.argmin(js))
+    return SearchResult(candidates[k], js[k], values, 1)
+
+
 # ---------------------------------------------------------------------- one seed
 def search_seed(cfg: Mapping[str, Any], axes: Sequence[Sequence[float]], strategy: str, cache: Cache,
-                max_rounds: int = 10, runner: Runner | None = None, allow_collisions: bool = False) -> dict[str, Any]:
+                max_rounds: int = 10, runner: Runner | None = None, allow_collisions: bool = False,
+                points: Sequence[Sequence[float]] = ()) -> dict[str, Any]:
     """The oracle on one seed (``cfg["seed"]``): the search from the configuration's theta and
     its JSON-ready result (J_0 and J_star are the mean costs, also where a collision made the
     search's J infinite)."""
@@ -318,8 +331,10 @@ def search_seed(cfg: Mapping[str, Any], axes: Sequence[Sequence[float]], strateg
         res = coordinate_search(axes, start, objective, max_rounds=max_rounds)
     elif strategy == "grid":
         res = grid_search(axes, objective, start=start)
+    elif strategy == "points":
+        res = points_search(points, objective, start)
     else:
-        raise ValueError(f"strategy must be 'coordinate' or 'grid', got {strategy!r}")
+        raise ValueError(f"strategy must be 'coordinate', 'grid' or 'points', got {strategy!r}")
     j0_rows, js_rows = objective.rows(start), objective.rows(res.best)
     j0, js = [r["cost"] for r in j0_rows], [r["cost"] for r in js_rows]
 
@@ -429,8 +444,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                     help="other grid values for obstacle 2's theta^h (default: those of --theta-h)")
     ap.add_argument("--c", type=float, nargs="+", default=[5.0, 10.0, 20.0], metavar="V",
                     help="grid values of the nominal terminal distance weight (default 5 10 20)")
-    ap.add_argument("--strategy", choices=("coordinate", "grid"), default="coordinate",
-                    help="coordinate: axis by axis from theta_0 until nothing moves (default); grid: every point")
+    ap.add_argument("--strategy", choices=("coordinate", "grid", "points"), default="coordinate",
+                    help="coordinate: axis by axis from theta_0 until nothing moves (default); grid: every point; "
+                         "points: theta_0 and the --point values only")
+    ap.add_argument("--point", type=float, nargs=3, action="append", default=[], metavar=("H1", "H2", "C"),
+                    help="with --strategy points: a candidate (theta^h of obstacles 1 and 2, c); repeatable")
     ap.add_argument("--max-rounds", type=int, default=10, metavar="R",
                     help="coordinate search: at most R rounds over the three axes (default 10)")
     ap.add_argument("--allow-collisions", action="store_true",
@@ -440,6 +458,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--cache", type=Path, default=None, metavar="FILE",
                     help="the cache of evaluated (point, mission) results (default OUT/cache.json)")
     args = ap.parse_args(argv)
+    if (args.strategy == "points") != bool(args.point):
+        ap.error("--point goes with --strategy points, which needs at least one --point")
     overrides = read_config_file(args.config) if args.config else {}
     args.out.mkdir(parents=True, exist_ok=True)
     cache = Cache(args.cache or args.out / "cache.json")
@@ -449,7 +469,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         evaluation = {"workers": args.workers, **({} if args.missions is None else {"missions": args.missions})}
         cfg = validate_config(deep_merge(overrides, {"seed": seed, "evaluation": evaluation}))
         res = search_seed(cfg, axes, args.strategy, cache, max_rounds=args.max_rounds,
-                          allow_collisions=args.allow_collisions)
+                          allow_collisions=args.allow_collisions, points=args.point)
         res["figure"] = str(plot_landscape(res, args.out / f"landscape_seed_{seed}.png"))
         per_seed.append(res)
         print(f"oracle: seed {seed}: J0 {res['J_0']:.1f} -> J* {res['J_star']:.1f} at {res['theta_star']} "

@@ -70,6 +70,15 @@ def test_the_start_joins_the_grid_and_ties_keep_the_current_point():
     assert len(full.values) == 6 * 5 * 3 and full.best == (0.5, 1.5, 20.0)
 
 
+def test_the_points_strategy_evaluates_the_start_and_the_candidates_only():
+    f = Counting()
+    cands = [(0.5, 1.5, 20.0), (1.0, 1.0, 20.0)]
+    res = oracle.points_search(cands, f, (3.0, 3.0, 10.0))
+    assert sorted(f.asked) == sorted([(3.0, 3.0, 10.0), *cands]) and res.best == (0.5, 1.5, 20.0)
+    # the start is a candidate too: when nothing beats it, it is theta*
+    assert oracle.points_search([(3.0, 3.0, 5.0)], Counting(), (0.6, 1.4, 18.0)).best == (0.6, 1.4, 18.0)
+
+
 def _fake_runner(calls):
     """Per (point, mission): the synthetic J plus a mission's own offset (common to all points)."""
 
