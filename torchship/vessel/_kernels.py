@@ -78,13 +78,35 @@ def _abs3(z, eps):
     return root - eps, z / root, (eps * eps) / (root * root * root)
 
 
-@njit(cache=True)
-def _f_and_A(x, tau, c, f, A, want_A):
-    """f(x, tau) into f [6] and (``want_A``) df/dx into A [6, 6] (fully overwritten)."""
+@njit(cache=True, inline="always")
+def _hydrodynamics(c, u, v, r, ur, vr, aur, avr, ar):
+    """``model.hydrodynamic_forces`` on the constants vector: (n1, n2, n3) = C_RB(nu) nu +
+    C_A(nu_r) nu_r + D(nu_r) nu_r and the damping coefficients (d11, d22, d23, d32, d33);
+    aur, avr, ar are |u_r|, |v_r|, |r| (or their smoothing)."""
     m, x_g, X_udot, Y_vdot, Y_rdot, N_vdot = c[0], c[1], c[2], c[3], c[4], c[5]
     X_u, X_uu, X_uuu = c[6], c[7], c[8]
     Y_v, Y_vv, Y_rv, Y_r, Y_vr, Y_rr = c[9], c[10], c[11], c[12], c[13], c[14]
     N_v, N_vv, N_rv, N_r, N_vr, N_rr = c[15], c[16], c[17], c[18], c[19], c[20]
+    c13 = Y_vdot * vr + 0.5 * (N_vdot + Y_rdot) * r
+    c23 = -X_udot * ur
+    d11 = X_u + X_uu * aur + X_uuu * ur * ur
+    d22 = Y_v + Y_vv * avr + Y_rv * ar
+    d23 = Y_r + Y_vr * avr + Y_rr * ar
+    d32 = N_v + N_vv * avr + N_rv * ar
+    d33 = N_r + N_vr * avr + N_rr * ar
+    n1 = -m * (x_g * r + v) * r + c13 * r - d11 * ur
+    n2 = m * u * r + c23 * r - (d22 * vr + d23 * r)
+    n3 = m * (x_g * r + v) * u - m * u * v - c13 * ur - c23 * vr - (d32 * vr + d33 * r)
+    return n1, n2, n3, d11, d22, d23, d32, d33
+
+
+@njit(cache=True)
+def _f_and_A(x, tau, c, f, A, want_A):
+    """f(x, tau) into f [6] and (``want_A``) df/dx into A [6, 6] (fully overwritten)."""
+    m, x_g, X_udot, Y_vdot, Y_rdot, N_vdot = c[0], c[1], c[2], c[3], c[4], c[5]
+    X_uu, X_uuu = c[7], c[8]
+    Y_vv, Y_rv, Y_vr, Y_rr = c[10], c[11], c[13], c[14]
+    N_vv, N_rv, N_vr, N_rr = c[16], c[17], c[19], c[20]
     eps = c[_EPS]
     psi, u, v, r = x[2], x[3], x[4], x[5]
     cs, sn = np.cos(psi), np.sin(psi)
@@ -92,17 +114,7 @@ def _f_and_A(x, tau, c, f, A, want_A):
     av, sv, _ = _abs3(v, eps)
     ar, sr, _ = _abs3(r, eps)
     a = 0.5 * (N_vdot + Y_rdot)
-    # hydrodynamic_forces with nu_r = nu
-    c13 = Y_vdot * v + a * r
-    c23 = -X_udot * u
-    d11 = X_u + X_uu * au + X_uuu * u * u
-    d22 = Y_v + Y_vv * av + Y_rv * ar
-    d23 = Y_r + Y_vr * av + Y_rr * ar
-    d32 = N_v + N_vv * av + N_rv * ar
-    d33 = N_r + N_vr * av + N_rr * ar
-    n1 = -m * (x_g * r + v) * r + c13 * r - d11 * u
-    n2 = m * u * r + c23 * r - (d22 * v + d23 * r)
-    n3 = m * (x_g * r + v) * u - m * u * v - c13 * u - c23 * v - (d32 * v + d33 * r)
+    n1, n2, n3, d11, d22, d23, d32, d33 = _hydrodynamics(c, u, v, r, u, v, au, av, ar)  # nu_r = nu
     e1, e2, e3 = tau[0] - n1, tau[1] - n2, tau[2] - n3
     f[0] = cs * u - sn * v
     f[1] = sn * u + cs * v
@@ -330,10 +342,6 @@ def _rbf_current(px, py, q, b, rho, vj):
 def _f_current(x, tau, c, q, b, rho, vj, f):
     """The continuous dynamics with the current (``CyberShip2._dynamics``) into f [6]:
     nu_r = nu - J(psi)^T v_c(p) in the damping and C_A, and M_A d/dt(J^T v_c)."""
-    m, x_g, X_udot, Y_vdot, Y_rdot, N_vdot = c[0], c[1], c[2], c[3], c[4], c[5]
-    X_u, X_uu, X_uuu = c[6], c[7], c[8]
-    Y_v, Y_vv, Y_rv, Y_r, Y_vr, Y_rr = c[9], c[10], c[11], c[12], c[13], c[14]
-    N_v, N_vv, N_rv, N_r, N_vr, N_rr = c[15], c[16], c[17], c[18], c[19], c[20]
     eps = c[_EPS]
     psi, u, v, r = x[2], x[3], x[4], x[5]
     cs, sn = np.cos(psi), np.sin(psi)
@@ -349,17 +357,7 @@ def _f_current(x, tau, c, q, b, rho, vj, f):
     aur, _, _ = _abs3(ur, eps)
     avr, _, _ = _abs3(vr, eps)
     ar, _, _ = _abs3(r, eps)
-    # hydrodynamic_forces(u, v, r, ur, vr)
-    c13 = Y_vdot * vr + 0.5 * (N_vdot + Y_rdot) * r
-    c23 = -X_udot * ur
-    d11 = X_u + X_uu * aur + X_uuu * ur * ur
-    d22 = Y_v + Y_vv * avr + Y_rv * ar
-    d23 = Y_r + Y_vr * avr + Y_rr * ar
-    d32 = N_v + N_vv * avr + N_rv * ar
-    d33 = N_r + N_vr * avr + N_rr * ar
-    n1 = -m * (x_g * r + v) * r + c13 * r - d11 * ur
-    n2 = m * u * r + c23 * r - (d22 * vr + d23 * r)
-    n3 = m * (x_g * r + v) * u - m * u * v - c13 * ur - c23 * vr - (d32 * vr + d33 * r)
+    n1, n2, n3, _, _, _, _, _ = _hydrodynamics(c, u, v, r, ur, vr, aur, avr, ar)
     e1 = tau[0] - n1 + (c[_MADD] * dnu1 + c[_MADD + 1] * dnu2)
     e2 = tau[1] - n2 + (c[_MADD + 3] * dnu1 + c[_MADD + 4] * dnu2)
     e3 = tau[2] - n3 + (c[_MADD + 6] * dnu1 + c[_MADD + 7] * dnu2)
