@@ -71,6 +71,7 @@ resumed run is bit-identical to an uninterrupted one.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
@@ -215,11 +216,10 @@ class ObservedModel:
         was measured worse: without multipliers the first SQP steps overshoot and failures
         cascade.)"""
         ms, md = self.model(state, phase)
-        if phase in ("eval", "terminal"):  # acting only: no graph to theta, no KKT sensitivity
-            with torch.no_grad():
-                return self._counted("terminal" if phase == "terminal" else "value",
-                                     lambda: mpc.value(ms, warm_start, md))
-        return self._counted("value", lambda: mpc.value(ms, warm_start, md))
+        acting = phase in ("eval", "terminal")  # acting only: no graph to theta, no KKT sensitivity
+        with torch.no_grad() if acting else contextlib.nullcontext():
+            return self._counted("terminal" if phase == "terminal" else "value",
+                                 lambda: mpc.value(ms, warm_start, md))
 
     def q_value(self, mpc: ScenarioTreeMPC, state: Tensor, action: Tensor) -> Solution:
         """Q(s, a) of the learning MPC, warm from its last solve (V(s), the same model)."""

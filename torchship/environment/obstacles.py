@@ -46,6 +46,7 @@ __all__ = ["Ellipse", "obstacles_h", "obstacles_h_and_grad", "obstacles_distance
 # pathological input; ~5-8 iterations reach machine precision for ordinary points.
 _NEWTON_MAX_ITERS = 100
 _EPS = float(torch.finfo(DTYPE).eps)
+_TINY = float(torch.finfo(DTYPE).tiny)
 
 
 @dataclass(frozen=True, eq=False)
@@ -218,7 +219,7 @@ def _secular_root(a, b, r0, lo, hi):
     up to date and any Newton iterate leaving it is replaced by bisection (safeguard).  It
     stops once the step or the bracket is at rounding level.
     """
-    tiny = 2.2250738585072014e-308
+    tiny = _TINY
     s = lo
     for _ in range(_NEWTON_MAX_ITERS):
         qa = a / (s + r0)

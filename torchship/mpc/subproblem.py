@@ -474,23 +474,24 @@ class CanonicalData:
         T.sort_indices()
         self._T = (T.indptr.astype(np.int64), T.indices.astype(np.int64), T.data.astype(float))
         self._out = np.zeros(T.shape[0])
-        # ---- views of the output buffer
-        cuts = np.cumsum([0, size, self.n_var, len(sub._A_src), self.n_eq, len(sub._F_src), self.n_ineq])
-        self.P_data, self.q, self.A_data, self.b, self.G_data, self.h = (
-            self._out[a:b] for a, b in zip(cuts[:-1], cuts[1:])
-        )
+        self._cuts = np.cumsum([0, size, self.n_var, len(sub._A_src), self.n_eq, len(sub._F_src), self.n_ineq])
+        self._view_buffer()
         self.P_indices, self.P_indptr = sub._P_indices, sub._P_indptr
         self.A_indices, self.A_indptr, self.A_shape = sub._A_pat
         self.G_indices, self.G_indptr, self.G_shape = sub._F_pat
+
+    def _view_buffer(self) -> None:
+        """P_data, q, A_data, b, G_data, h: consecutive views of the output buffer."""
+        cuts = self._cuts
+        self.P_data, self.q, self.A_data, self.b, self.G_data, self.h = (
+            self._out[a:b] for a, b in zip(cuts[:-1], cuts[1:])
+        )
 
     def copy(self) -> CanonicalData:
         """The same map with buffers of its own (the map's arrays are shared, read-only)."""
         new = _copy.copy(self)
         new._src, new._out = self._src.copy(), np.zeros_like(self._out)
-        cuts = np.cumsum([0, *(len(v) for v in (self.P_data, self.q, self.A_data, self.b, self.G_data, self.h))])
-        new.P_data, new.q, new.A_data, new.b, new.G_data, new.h = (
-            new._out[a:b] for a, b in zip(cuts[:-1], cuts[1:])
-        )
+        new._view_buffer()
         return new
 
     def fill(self, values: dict[str, np.ndarray], hessian: np.ndarray | None, pos_diag: np.ndarray | None) -> None:
