@@ -533,11 +533,14 @@ def test_heading_cost_is_periodic_in_psi():
 
 
 def test_under_no_grad_a_solve_is_the_same_without_autograd():
-    """torch.no_grad(): the same solution bit for bit, no graph to theta (value, states)."""
+    """torch.no_grad(): the same solution bit for bit, no graph to theta (value, states); the
+    value is the same Lagrangian summed in numpy (equal to rounding)."""
     mpc = make_mpc(horizon=8)
     ref = mpc.value(NEAR_OBSTACLE, warm_start=None)
     with torch.no_grad():
         sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
     assert ref.value.requires_grad and ref.states.requires_grad
     assert not sol.value.requires_grad and not sol.states.requires_grad
-    assert torch.equal(sol.value, ref.value.detach()) and torch.equal(sol.states, ref.states.detach())
+    assert torch.equal(sol.states, ref.states.detach()) and torch.equal(sol.action, ref.action.detach())
+    assert sol.value.dtype == torch.float64 and sol.value.shape == ref.value.shape
+    assert abs(sol.value.item() - ref.value.item()) <= 1e-12 * abs(ref.value.item())

@@ -235,3 +235,32 @@ def test_a_diverging_sqp_stops_early_with_its_status(monkeypatch):
     assert len(calls) <= 8  # stopped within a few iterations, not at stall_iter or max_iter
     with pytest.raises(ValueError, match="diverge_factor"):
         SQPSettings(diverge_factor=1.0)
+
+
+def test_a_failed_warm_start_is_retried_cold_before_ipopt(monkeypatch):
+    """A warm-started SQP that stops (here: forced to one iteration) is run again from the cold
+    start; its converged point is the cold solve's, with no IPOPT call, and the solution says
+    so (``cold_retry``, the warm run's iterations)."""
+    from dataclasses import replace
+
+    from torchship.mpc import controller
+
+    mpc = make_mpc(horizon=8)
+    first = mpc.value(START, warm_start=None)
+    cold = make_mpc(horizon=8).value(NEAR_OBSTACLE, warm_start=None)
+    assert first.status == cold.status == "converged"
+    real = controller.run_sqp
+
+    def weak_when_warm(problem, init, x0, a, settings):
+        if init.duals is not None:  # the warm run stops after one iteration
+            settings = replace(settings, max_iter=1, kkt_tol=1e-12)
+        return real(problem, init, x0, a, settings)
+
+    monkeypatch.setattr(controller, "run_sqp", weak_when_warm)
+    monkeypatch.setattr(controller.ScenarioTreeMPC, "_ipopt_fallback", lambda *a: pytest.fail("IPOPT was called"))
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
+    assert sol.status == "converged" and sol.solver == "sqp"
+    assert sol.timings["cold_retry"] == 1.0 and sol.timings["warm_iterations"] == 1.0
+    assert sol.iterations == cold.iterations
+    torch.testing.assert_close(sol.states, cold.states.detach(), rtol=0, atol=0)
+    assert sol.value.item() == cold.value.item()

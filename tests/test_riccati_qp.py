@@ -154,6 +154,44 @@ def test_no_obstacles_and_single_scenario():
     assert_kkt(ref, values, None, None, r)
 
 
+def test_a_jammed_warm_start_restarts_cold():
+    """A guess with swapped complementarity (the whole omega on the inactive obstacle rows,
+    none on the active ones) blocks the first steps; the run stops after ``jam_window`` short
+    steps and restarts from Mehrotra's start, reaching the same solution in fewer iterations
+    than the blocked run needs."""
+    import dataclasses
+
+    tree = ScenarioTree(3, robust_horizon=1, horizon=3)
+    _, ric = pair(tree, 2, False)
+    values = random_qp(tree, 2, 5, False)
+    sol = ric.solve(values)
+    assert sol.status == "solved" and "restart" not in sol.info
+    viol = np.einsum("jrc,rc->rj", values["G"].reshape(2, -1, 2), sol.X[:, :2]) + values["g"]
+    active = viol - sol.S > -1e-6
+    bad = dataclasses.replace(
+        sol, mu_obs=np.where(active, 0.0, values["omega"]), zeta=np.where(active, values["omega"], 0.0),
+        z_lo=np.where(sol.z_lo > 1e-6, 0.0, 10.0), z_hi=np.where(sol.z_hi > 1e-6, 0.0, 10.0),
+    )
+    guess = (sol.X + 0.3, sol.U, bad)
+    ric.jam_window = 0
+    blocked = ric.solve(values, guess=guess)
+    ric.jam_window = 4
+    restarted = ric.solve(values, guess=guess)
+    assert blocked.status == restarted.status == "solved"
+    assert "restart" not in blocked.info and restarted.info["restart"] == "jammed"
+    assert 0 < restarted.info["warm_iterations"] < restarted.iterations < blocked.iterations
+    np.testing.assert_allclose(restarted.X, sol.X, atol=1e-8)
+    np.testing.assert_allclose(restarted.U, sol.U, atol=1e-8)
+
+
+def test_jam_settings_are_checked():
+    tree = ScenarioTree(3, robust_horizon=1, horizon=3)
+    with pytest.raises(ValueError, match="jam_window"):
+        RiccatiSubproblem(tree, 1, A_MIN, A_MAX, jam_window=-1)
+    with pytest.raises(ValueError, match="jam_step"):
+        RiccatiSubproblem(tree, 1, A_MIN, A_MAX, jam_step=1.5)
+
+
 def test_unsupported_tree_is_a_clear_error():
     tree = ScenarioTree(3, robust_horizon=2, horizon=4)
     with pytest.raises(ValueError, match="robust_horizon=2"):

@@ -173,7 +173,10 @@ class ScenarioTreeMPC(nn.Module):
             minimum the warm start cannot leave, while the cold start's heading controller
             turns to the target.  Both are KKT points, so V's gradients hold either way; the
             lower value is the better approximation of V's global minimum.
-        fallback: ``"ipopt"`` (default) or None.  When the SQP does not converge, the same NLP
+        fallback: ``"ipopt"`` (default) or None.  A warm-started SQP that does not converge
+            is first run once more from the cold start (measured on four evaluation missions
+            of the experiment: the cold SQP converged at 12 of 14 such states, at a fraction
+            of IPOPT's time).  When the SQP still does not converge, the same NLP
             is solved by IPOPT through CasADi (:mod:`torchship.mpc.ipopt`), warm-started from
             the SQP's last iterate and, if that fails, cold; its primal-dual point is then
             checked (and polished) by the SQP's own KKT test, so the value gradient and the
@@ -415,13 +418,23 @@ class ScenarioTreeMPC(nn.Module):
         cost = lambda r: problem.cost(r.X, r.U, r.S)  # noqa: E731
         better = cold.status == "converged" and cost(cold) < cost(warm)
         kept, other = (cold, warm) if better else (warm, cold)
-        kept.timings = {k: kept.timings.get(k, 0.0) + other.timings.get(k, 0.0) for k in kept.timings}
+        _with_timings_of(kept, kept, other)
         kept.timings.update(restart=1.0, restart_taken=float(better), restart_iterations=float(other.iterations))
         return kept
 
     def _solve_nlp(self, problem: SQPProblem, init: Iterate, s: np.ndarray, a: np.ndarray | None) -> SQPResult:
-        """The SQP from ``init``, and the fallback solver where it does not converge."""
+        """The SQP from ``init``, from the cold start where a warm start does not converge,
+        and the fallback solver where neither does."""
         res = run_sqp(problem, init, s, a, self.settings)
+        if res.status != "converged" and init.duals is not None:
+            # a warm start the iteration cannot leave (a stall or a divergence of the
+            # unstable model from a plan that no longer fits): the cold start's heading rollout
+            cold = run_sqp(problem, self._cold_start(problem, s, a), s, a, self.settings)
+            # the converged one, else the nearer to a KKT point (the fallback's start)
+            kept = cold if cold.status == "converged" or cold.kkt_residual < res.kkt_residual else res
+            warm_iterations = res.iterations
+            res = _with_timings_of(kept, cold, res)
+            res.timings.update(cold_retry=1.0, warm_iterations=float(warm_iterations))
         if res.status != "converged" and self.fallback == "ipopt":
             res = self._ipopt_fallback(problem, s, a, res)
         return res
@@ -585,9 +598,12 @@ class ScenarioTreeMPC(nn.Module):
             duals["action"] = torch.as_tensor(d.lam_a)
         X, U, S = (torch.from_numpy(t) for t in (res.X, res.U, res.S))
         converged = res.status == "converged"
-        value = self._lagrangian(problem, X, U, S, duals["obstacles"].reshape(M * (N + 1), No))
-        if not converged:
-            value = value.detach()
+        if torch.is_grad_enabled():
+            value = self._lagrangian(problem, X, U, S, duals["obstacles"].reshape(M * (N + 1), No))
+            if not converged:
+                value = value.detach()
+        else:  # no gradient wanted: the same value without torch's per-operation cost
+            value = torch.tensor(problem.lagrangian(res.X, res.U, res.S, d.mu_obs), dtype=DTYPE)
         if converged and torch.is_grad_enabled() and any(p.requires_grad for p in self.theta.parameters()):
             X, U = attach_sensitivity(self, problem, res, a is not None)
         states = X.reshape(M, N + 1, 6)
@@ -638,6 +654,13 @@ class ScenarioTreeMPC(nn.Module):
             tight = (mu.reshape(M, N + 1, -1) * (h + self.theta.theta_h[:, None, :] - S.reshape(M, N + 1, -1))).sum()
             lagr = lagr + tight
         return lagr
+
+
+def _with_timings_of(kept: SQPResult, *runs: SQPResult) -> SQPResult:
+    """``kept`` with the timings of all ``runs`` summed (the time the solve took)."""
+    keys = dict.fromkeys(k for r in runs for k in r.timings)
+    kept.timings = {k: float(sum(r.timings.get(k, 0.0) for r in runs)) for k in keys}
+    return kept
 
 
 def _whole_turns(angle: float) -> float:

@@ -208,6 +208,19 @@ def _defect_terms(X: Array, nxt: Array, F: Array, lam: Array) -> tuple[float, fl
 
 
 @njit(cache=True)
+def _inactive_part(h: Array, theta_h: Array, mu: Array) -> float:
+    """sum mu min(h + theta^h, 0): the obstacle constraints' Lagrangian term at the slacks'
+    optimum S = max(h + theta^h, 0)."""
+    out = 0.0
+    for r in range(h.shape[0]):
+        for j in range(h.shape[1]):
+            v = h[r, j] + theta_h[r, j]
+            if v < 0.0:
+                out += mu[r, j] * v
+    return out
+
+
+@njit(cache=True)
 def _scale_curvature(H: Array, mask: Array) -> None:
     """H <- -diag(s) H diag(s) in place, s = [1] * 6 + mask per row: the Lagrangian's sign and
     d(u * mask)/du on the thrust rows and columns."""
@@ -353,6 +366,16 @@ class SQPProblem:
             Lt = np.sqrt(0.5 * self.gamma_N * evals)[:, :, None] * evecs.transpose(0, 2, 1)
         return _Linearisation(F, A, B, h, dh, Vf, dVf, d2Vf, Hpsd, Lt, H, pos_diag)
 
+    def lagrangian(self, X: Array, U: Array, S: Array, mu: Array) -> float:
+        """Phi + mu^T (h + theta^h - S): the theta-dependent part of the Lagrangian of eq. MPC
+        (the value :meth:`ScenarioTreeMPC._lagrangian <torchship.mpc.controller.ScenarioTreeMPC>`
+        builds in torch for the gradients), in numpy for solves that need no gradient."""
+        phi = self.cost(X, U, S)
+        if self.sub.No:
+            h, _ = self.obstacles(X[:, :2])
+            phi += float((mu * (h + self.theta_h_row - S)).sum())
+        return phi
+
     def model_cost(self, X: Array, U: Array, S: Array, Xbar: Array, lin: _Linearisation) -> float:
         """Cost of the convex model at a QP point: Phi with the terminal cost replaced by its
         quadratic model around Xbar (quadratic terminal costs: the two are equal)."""
@@ -364,16 +387,26 @@ class SQPProblem:
         Vm = lin.Vf + (lin.dVf * dx).sum(-1) + 0.5 * (dx * _rowwise(lin.Hpsd, dx)).sum(-1)
         return phi + self.gamma_N * float((Vm - self.terminal_value(XN)).sum())
 
-    def merit(self, X: Array, U: Array, lam: Array, penalty: float, lin: _Linearisation) -> float:
-        """Augmented-Lagrangian merit Phi + lam^T c + penalty/2 |c|^2 of the dynamics defects
-        c = x_+ - f(x, u), with f and h from the point's linearisation ``lin``.
+    def merit(self, X: Array, U: Array, lam: Array, penalty: float, lin: _Linearisation,
+              mu: Array | None = None) -> float:
+        """Augmented-Lagrangian merit Phi + lam^T c + penalty/2 |c|^2 + mu^T min(h + theta^h, 0)
+        of the dynamics defects c = x_+ - f(x, u) and the obstacle constraints (eq. con-si1i,
+        slacks at their optimum), with f and h from the point's linearisation ``lin``.
 
         The exact L1 penalty rejected full SQP steps near the solution here (the Maratos
         effect: defects grow as O(step^2) on the curved kinematics); the smooth augmented
-        Lagrangian with the QP's multipliers accepts them.  Slacks enter at their optimum.
+        Lagrangian with the QP's multipliers accepts them.  The obstacle term is the same
+        Lagrangian term for the inequalities: the QP's model carries their curvature
+        mu d2h/dp2 (``pos_diag``), and without the term the merit does not, so along an active
+        ellipse the actual decrease was a fixed fraction of the predicted one (0.64 on the
+        experiment's start state), rho never shrank and the iteration converged linearly
+        (measured: 50 iterations to 1.6e-5 where it now takes far fewer).
         """
         lam_c, c2 = _defect_terms(X, self.sub.next, lin.F, lam)
-        return float(self.cost(X, U, self.slack(lin.h)) + lam_c + 0.5 * penalty * c2)
+        phi = self.cost(X, U, self.slack(lin.h)) + lam_c + 0.5 * penalty * c2
+        if mu is not None and self.sub.No:
+            phi += _inactive_part(lin.h, self.theta_h_row, mu)
+        return float(phi)
 
     # ---------------------------------------------------------------- QP data
     def obstacle_curvature(self, duals: QPResult) -> Array | None:
@@ -636,8 +669,8 @@ def _ratio(problem: SQPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq,
     trial = (Xq, Uq, lin_q)
     lam = qp.lam_dyn
     penalty = 10.0 + float(np.abs(lam).max(initial=0.0))
-    phi0 = problem.merit(X, U, lam, penalty, lin)
-    phi1 = problem.merit(Xq, Uq, lam, penalty, lin_q)
+    phi0 = problem.merit(X, U, lam, penalty, lin, qp.mu_obs)
+    phi1 = problem.merit(Xq, Uq, lam, penalty, lin_q, qp.mu_obs)
     model1 = problem.model_cost(Xq, Uq, qp.S, X, lin)
     if hess is not None:
         dz = np.concatenate((Xq[problem.sub.prev] - X[problem.sub.prev], (Uq - U)[problem.node_of_row]), axis=1)
