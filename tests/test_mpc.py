@@ -544,3 +544,141 @@ def test_under_no_grad_a_solve_is_the_same_without_autograd():
     assert torch.equal(sol.states, ref.states.detach()) and torch.equal(sol.action, ref.action.detach())
     assert sol.value.dtype == torch.float64 and sol.value.shape == ref.value.shape
     assert abs(sol.value.item() - ref.value.item()) <= 1e-12 * abs(ref.value.item())
+
+
+def _kkt_components_reference(problem, X, U, S, d, lin):
+    """SQPProblem.kkt_components written with numpy (the compiled kernel's reference)."""
+    from torchship.mpc.sqp import _rowwise_t, _sum_to_nodes
+
+    sub = problem.sub
+    lam, mu, zeta = d.lam_dyn, d.mu_obs, d.zeta
+    gX = 2.0 * problem.Wx * (X - problem.x_ref)
+    gX[sub.terminal] += problem.gamma_N * lin.dVf
+    gX[sub.next] += lam
+    gX[sub.prev] -= _rowwise_t(lin.A, lam)
+    gX[:, :2] += (mu[..., None] * lin.dh).sum(1)
+    gX[sub.first] = 0.0
+    gU = 2.0 * problem.Wu_node * U - _sum_to_nodes(problem.node_of_row, _rowwise_t(lin.B, lam), sub.nn)
+    gU += d.z_hi - d.z_lo
+    if d.lam_a is not None:
+        gU[0] += d.lam_a
+    lo, hi = problem.a_min, problem.a_max
+    viol = lin.h + problem.theta_h_row - S
+    free = slice(1, None) if d.lam_a is not None else slice(None)
+    pos = lambda *arrays: max(float(np.maximum(a, 0.0).max(initial=0.0)) for a in arrays)  # noqa: E731
+    absmax = lambda *arrays: max(float(np.abs(a).max(initial=0.0)) for a in arrays)  # noqa: E731
+    w = np.maximum(problem.omega_row, 1e-12)
+    duals = [d.lam_dyn, d.mu_obs, d.zeta, d.z_lo, d.z_hi] + ([d.lam_a] if d.lam_a is not None else [])
+    return {
+        "stationarity": max(absmax(gX, gU, problem.omega_row - mu - zeta), pos(-mu, -zeta)),
+        "primal": max(absmax(X[sub.next] - lin.F), pos(viol, -S, lo - U, U - hi)),
+        "complementarity": absmax(mu / w * viol, zeta / w * S, (d.z_lo * (U - lo))[free], (d.z_hi * (hi - U))[free]),
+        "mean": sum(float(np.abs(v).sum()) for v in duals) / sum(v.size for v in duals),
+    }
+
+
+def test_the_compiled_kkt_residual_equals_its_numpy_reference(monkeypatch):
+    """Every KKT evaluation of a V and a Q solve near an obstacle (and the same point with
+    multipliers of the wrong sign and perturbed bounds' multipliers): the kernel's parts equal
+    the numpy reference's to rounding."""
+    from torchship.mpc import sqp
+
+    compiled = sqp.SQPProblem.kkt_components
+    seen = []
+
+    def both(self, X, U, S, d, lin):
+        out = compiled(self, X, U, S, d, lin)
+        rng = np.random.default_rng(len(seen))
+        wrong = dataclasses.replace(d, mu_obs=d.mu_obs - rng.uniform(0, 1, d.mu_obs.shape),
+                                    z_lo=d.z_lo + rng.uniform(0, 1, d.z_lo.shape))
+        for duals in (d, wrong):
+            got, ref = compiled(self, X, U, S, duals, lin), _kkt_components_reference(self, X, U, S, duals, lin)
+            for key in ("stationarity", "primal", "complementarity"):
+                assert got[key] == pytest.approx(ref[key], rel=1e-12, abs=1e-300), key
+            assert got["scale"] == pytest.approx(max(100.0, ref["mean"]) / 100.0, rel=1e-12)
+        seen.append(d.lam_a is not None)
+        return out
+
+    monkeypatch.setattr(sqp.SQPProblem, "kkt_components", both)
+    mpc = make_mpc(horizon=8)
+    v = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    mpc.q_value(NEAR_OBSTACLE, v.action.detach() * 0.5, warm_start=None)
+    assert any(seen) and not all(seen)  # both problems were checked
+
+
+def _qp_values_reference(problem, X, U, lin, x0, a, prox, hess=None, pos_diag=None, relax=0.0):
+    """SQPProblem.qp_values written with numpy (the compiled kernels' reference)."""
+    from torchship.mpc.sqp import _rowwise, _sum_to_nodes
+
+    sub = problem.sub
+    Xp, Up = X[sub.prev], U[problem.node_of_row]
+    c = lin.F - _rowwise(lin.A, Xp) - _rowwise(lin.B, Up)
+    if relax:
+        c = c + relax * (X[sub.next] - lin.F)
+    rho_x = np.full_like(X, prox)
+    rho_x[sub.first] = 0.0
+    qx = -2.0 * problem.Wx * problem.x_ref - 2.0 * rho_x * X
+    qx[sub.terminal] += problem.gamma_N * (lin.dVf - _rowwise(lin.Hpsd, X[sub.terminal]))
+    qu = -2.0 * prox * U
+    if pos_diag is not None:
+        qx[:, :2] -= pos_diag * X[:, :2]
+    if hess is not None:
+        Hz = _rowwise(hess, np.concatenate((Xp, Up), axis=1))
+        qx[sub.prev] -= Hz[:, :6]
+        qu = qu - _sum_to_nodes(problem.node_of_row, Hz[:, 6:], sub.nn)
+    out = {"c": c, "W": problem.Wx + rho_x, "qx": qx, "Wu": problem.Wu_node + prox, "qu": qu}
+    if sub.No:
+        out["g"] = lin.h - (lin.dh * X[:, None, :2]).sum(-1) + problem.theta_h_row
+        out["G"] = lin.dh.transpose(1, 0, 2).reshape(-1, 2)
+    return out
+
+
+def test_the_compiled_qp_data_equals_its_numpy_reference(monkeypatch):
+    """Every QP of a V and a Q solve near an obstacle (exact, convexified and relaxed ones; the
+    same data also without curvature): the kernels' arrays equal the numpy reference's."""
+    from torchship.mpc import sqp
+
+    compiled = sqp.SQPProblem.qp_values
+    seen = set()
+
+    def both(self, X, U, lin, x0, a, prox, hess=None, pos_diag=None, relax=0.0):
+        out = compiled(self, X, U, lin, x0, a, prox, hess, pos_diag, relax)
+        for args in ((hess, pos_diag, relax), (None, None, 0.5)):
+            got = compiled(self, X, U, lin, x0, a, prox, *args)
+            ref = _qp_values_reference(self, X, U, lin, x0, a, prox, *args)
+            for key, want in ref.items():
+                np.testing.assert_allclose(got[key], want, rtol=1e-13, atol=1e-12, err_msg=key)
+        seen.add((hess is not None, a is not None))
+        return out
+
+    monkeypatch.setattr(sqp.SQPProblem, "qp_values", both)
+    mpc = make_mpc(horizon=8)
+    v = mpc.value(NEAR_OBSTACLE, warm_start=None)
+    mpc.q_value(NEAR_OBSTACLE, v.action.detach() * 0.5, warm_start=None)
+    assert {(True, False), (True, True)} <= seen
+
+
+def test_the_terminal_costs_closed_form_model_and_factor():
+    """QuadraticTerminalCost's compiled closed form against torch autograd (value, gradient,
+    Hessian) with a distance term, and its factor: Lt^T Lt = scale H (PSD), also where a
+    weight is 0 and where the state is at the reference."""
+    from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal_factor
+
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.0, 2.0, (3, 6))
+    w[1, 0] = 0.0  # a zero weight on x: the (x, y) block's pivot can vanish
+    vf = QuadraticTerminalCost(torch.tensor(w), torch.zeros(6, dtype=DT), distance_weights=[5.0, 0.0, 20.0],
+                               smoothing=0.5)
+    for x in (rng.normal(0, 3, (3, 6)), np.zeros((3, 6))):
+        V, g, H = vf.model_np(x)
+        xt = torch.tensor(x, requires_grad=True)
+        Vt = vf(xt)
+        gt = torch.autograd.grad(Vt.sum(), xt)[0]
+        Ht = torch.stack([torch.autograd.functional.hessian(lambda z, k=k: vf(z.expand(3, 6))[k], xt[k].detach())
+                          for k in range(3)])
+        np.testing.assert_allclose(V, Vt.detach().numpy(), rtol=1e-13)
+        np.testing.assert_allclose(vf.value_np(x), V, rtol=1e-15)
+        np.testing.assert_allclose(g, gt.numpy(), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(H, Ht.numpy(), rtol=1e-12, atol=1e-14)
+        Lt = quadratic_terminal_factor(H, 0.7)
+        np.testing.assert_allclose(np.einsum("kai,kaj->kij", Lt, Lt), 0.7 * H, rtol=1e-12, atol=1e-14)

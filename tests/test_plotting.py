@@ -222,6 +222,12 @@ def test_plot_experiment_writes_the_six_figures(mission, tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 20_000
     with pytest.raises(ValueError, match="one arrays entry per mission"):
         plotting.plot_experiment(missions, arrays[:1], tmp_path / "x")
+    # a subset: only those files are written (a run draws (a)-(e) while it evaluates)
+    part = plotting.plot_experiment(missions, arrays, tmp_path / "part", only=plotting.FIGURE_NAMES[1:3])
+    assert [p.name for p in part] == list(plotting.FIGURE_NAMES[1:3])
+    assert sorted(p.name for p in (tmp_path / "part").iterdir()) == sorted(plotting.FIGURE_NAMES[1:3])
+    with pytest.raises(ValueError, match="unknown figure names"):
+        plotting.plot_experiment(missions, arrays, tmp_path / "x", only=["g_nothing.png"])
 
 
 def test_theta_h_with_missions_that_never_learned():

@@ -32,7 +32,7 @@ with their last reference.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Union
 
@@ -775,8 +775,10 @@ def plot_experiment(
     a_min: ArrayLike | None = None,
     a_max: ArrayLike | None = None,
     shown: Sequence[int] = (1, 3, 5, 7),
+    only: Collection[str] | None = None,
 ) -> list[Path]:
-    """The paper's figures (a)-(f) of a learning run into ``out_dir`` (:data:`FIGURE_NAMES`).
+    """The paper's figures (a)-(f) of a learning run into ``out_dir`` (:data:`FIGURE_NAMES`);
+    returns the paths drawn.
 
     Args:
         missions: per training mission, in order: a mapping with ``mission`` (the
@@ -790,7 +792,13 @@ def plot_experiment(
         theta_h_initial: theta^h before the first update (the configuration's ``theta.theta_h``).
         a_min, a_max: the thrust bounds (default: Cybership II's).
         shown: the missions (numbered from 1) drawn in (b)-(d); the paper shows 1, 3, 5, 7.
+        only: the names of :data:`FIGURE_NAMES` to draw (None: all).  (a)-(e) need the
+            training missions alone, (f) also the evaluation: a run draws (a)-(e) while its
+            evaluation runs.
     """
+    unknown = set(only or ()) - set(FIGURE_NAMES)
+    if unknown:
+        raise ValueError(f"only: unknown figure names {sorted(unknown)}; the figures are {FIGURE_NAMES}")
     if not missions or len(missions) != len(arrays):
         raise ValueError(f"need one arrays entry per mission, got {len(missions)} missions and {len(arrays)} arrays")
     if a_min is None or a_max is None:
@@ -812,19 +820,26 @@ def plot_experiment(
     th1 = a1["theta_h"]
     theta_at_stop = th1[min(s1, len(th1)) - 1] if (s1 is not None and s1 > 0) else (
         th1[-1] if len(th1) else theta_h_initial)
-    plot_learning_mission(mission1, a1["states"], a1.get("predictions"), s1, a1.get("stop_prediction"),
-                          path=paths[0], theta_h=theta_at_stop, theta_h_initial=theta_h_initial)
+    drawn = [p for p in paths if only is None or p.name in only]
+    if paths[0] in drawn:
+        plot_learning_mission(mission1, a1["states"], a1.get("predictions"), s1, a1.get("stop_prediction"),
+                              path=paths[0], theta_h=theta_at_stop, theta_h_initial=theta_h_initial)
     sub = lambda key: {label[i]: arrays[i - 1][key] for i in chosen}  # noqa: E731
     sub_colors = [colors[i - 1] for i in chosen]
-    plot_paths(mission1, sub("states"), path=paths[1], colors=sub_colors,
-               theta_h={label[i]: missions[i - 1]["theta_end"]["theta_h"] for i in chosen})
-    plot_velocities(sub("states"), dt, path=paths[2], stop_steps=stop, colors=sub_colors)
-    plot_thrusts(sub("actions"), dt, a_min, a_max, path=paths[3], stop_steps=stop, colors=sub_colors)
-    plot_theta_h({label[i]: arrays[i - 1]["theta_h"] for i in range(1, n + 1)}, path=paths[4],
-                 initial=theta_h_initial, stop_steps=stop, colors=colors)
-    ev = None
-    if evaluation and evaluation.get("initial") and evaluation.get("final"):
-        ev = {"initial theta": [r["cost"] for r in evaluation["initial"]],
-              "learned theta": [r["cost"] for r in evaluation["final"]]}
-    plot_performance([m["cost"] for m in missions], path=paths[5], evaluation=ev, dt=dt)
-    return paths
+    if paths[1] in drawn:
+        plot_paths(mission1, sub("states"), path=paths[1], colors=sub_colors,
+                   theta_h={label[i]: missions[i - 1]["theta_end"]["theta_h"] for i in chosen})
+    if paths[2] in drawn:
+        plot_velocities(sub("states"), dt, path=paths[2], stop_steps=stop, colors=sub_colors)
+    if paths[3] in drawn:
+        plot_thrusts(sub("actions"), dt, a_min, a_max, path=paths[3], stop_steps=stop, colors=sub_colors)
+    if paths[4] in drawn:
+        plot_theta_h({label[i]: arrays[i - 1]["theta_h"] for i in range(1, n + 1)}, path=paths[4],
+                     initial=theta_h_initial, stop_steps=stop, colors=colors)
+    if paths[5] in drawn:
+        ev = None
+        if evaluation and evaluation.get("initial") and evaluation.get("final"):
+            ev = {"initial theta": [r["cost"] for r in evaluation["initial"]],
+                  "learned theta": [r["cost"] for r in evaluation["final"]]}
+        plot_performance([m["cost"] for m in missions], path=paths[5], evaluation=ev, dt=dt)
+    return drawn

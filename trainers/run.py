@@ -448,8 +448,13 @@ def make_summary(
 
 
 # ---------------------------------------------------------------------- figures
-def plot_run(root: str | Path) -> list[Path]:
-    """Draw the paper's figures (a)-(f) from a run folder's files into ``figures/``."""
+#: the figures a run draws from its training missions alone, while its evaluation runs
+TRAINING_FIGURES = plotting.FIGURE_NAMES[:5]
+
+
+def plot_run(root: str | Path, only: Sequence[str] | None = None) -> list[Path]:
+    """Draw the paper's figures (a)-(f) (or those named in ``only``) from a run folder's files
+    into ``figures/``."""
     folder = RunFolder(root)
     missions = json.loads((folder.metrics / "missions.json").read_text())
     if not missions:
@@ -459,7 +464,7 @@ def plot_run(root: str | Path) -> list[Path]:
     evaluation = json.loads(ev_path.read_text()) if ev_path.exists() else None
     theta0 = resume_config(folder.root)["theta"]["theta_h"]
     return plotting.plot_experiment(missions, arrays, folder.figures, evaluation=evaluation,
-                                    theta_h_initial=theta0, shown=PAPER_MISSIONS)
+                                    theta_h_initial=theta0, shown=PAPER_MISSIONS, only=only)
 
 
 # ---------------------------------------------------------------------- the experiment
@@ -511,6 +516,7 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
 
     trainer: QLearningTrainer | None = None
     pool: EvaluationPool | None = None
+    drawn: list[Path] = []  # figures drawn during the evaluation
     phase = "starting"
 
     def what() -> str:
@@ -556,6 +562,9 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
         theta_final = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
         if pool is not None:
             pool.add("final", theta_final)
+            pool.pump(pool.pending)  # every mission to the workers: they go on while the figures are drawn
+            if figures:
+                drawn = plot_run(folder.root, only=TRAINING_FIGURES)
             ev_initial, ev_final = pool.results(["initial", "final"], progress=progress)
         else:
             ev_initial, ev_final = evaluate(cfg, trainer, eval_missions, {"initial": theta_initial, "final": theta_final},
@@ -597,7 +606,7 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
             tb.close()
     if figures:
         try:
-            plot_run(folder.root)
+            plot_run(folder.root, only=[f for f in plotting.FIGURE_NAMES if folder.figures / f not in drawn])
         except KeyboardInterrupt as err:
             signum = err.signum if isinstance(err, interrupt.Interrupted) else signal.SIGINT
             interrupt.clear()
@@ -684,6 +693,11 @@ class EvaluationPool:
                 self._running[self._pool.submit(_evaluate_one, self.cfg, theta, self.missions[i])] = (name, i)
         finally:
             signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))  # a Ctrl-C that came meanwhile is raised here
+
+    @property
+    def pending(self) -> int:
+        """Missions queued or in flight."""
+        return len(self._queued) + len(self._running)
 
     # as a trainer callback: keep one core for the training
     def on_step(self, trainer: QLearningTrainer, rec: StepRecord) -> None:

@@ -29,6 +29,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 import torch
+from numba import njit
 from torch import Tensor, nn
 
 __all__ = ["MPCParameters", "TerminalCost", "QuadraticTerminalCost", "NeuralTerminalCost"]
@@ -125,33 +126,72 @@ class QuadraticTerminalCost(TerminalCost):
         return not bool((self.distance_weights.detach() != 0).any())
 
 
+@njit(cache=True)
 def quadratic_terminal_np(x: np.ndarray, w: np.ndarray, c: np.ndarray, x_ref: np.ndarray, eps: float) -> np.ndarray:
-    """:class:`QuadraticTerminalCost` V [M] at x [M, 6] from its :meth:`~QuadraticTerminalCost.numpy_arrays`."""
-    e = x - x_ref
-    rho = np.sqrt((e[:, :2] * e[:, :2]).sum(-1) + eps**2)
-    return (w * e * e).sum(-1) + c * (rho - eps)
+    """:class:`QuadraticTerminalCost` V [M] at x [M, 6] from its :meth:`~QuadraticTerminalCost.numpy_arrays`
+    (compiled: the SQP's merit evaluates it twice per step)."""
+    M = x.shape[0]
+    V = np.empty(M)
+    for k in range(M):
+        acc = 0.0
+        for j in range(6):
+            e = x[k, j] - x_ref[j]
+            acc += w[k, j] * e * e
+        ex, ey = x[k, 0] - x_ref[0], x[k, 1] - x_ref[1]
+        V[k] = acc + c[k] * (np.sqrt(ex * ex + ey * ey + eps * eps) - eps)
+    return V
 
 
+@njit(cache=True)
 def quadratic_terminal_model_np(
     x: np.ndarray, w: np.ndarray, c: np.ndarray, x_ref: np.ndarray, eps: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) of :class:`QuadraticTerminalCost` in closed form."""
-    e = x - x_ref
-    rho = np.sqrt((e[:, :2] * e[:, :2]).sum(-1) + eps**2)
-    V = (w * e * e).sum(-1) + c * (rho - eps)
-    ep = e[:, :2]
-    g = 2.0 * w * e
-    g[:, :2] += (c / rho)[:, None] * ep
-    H = np.zeros((x.shape[0], 6, 6))
-    H[:, _DIAG6, _DIAG6] = 2.0 * w
-    # the smoothed norm's Hessian c/rho (I - e e^T / rho^2): PSD, rank 2
-    outer = ep[:, :, None] * ep[:, None, :] / (rho * rho)[:, None, None]
-    H[:, :2, :2] += (c / rho)[:, None, None] * (_EYE2 - outer)
+    """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) of :class:`QuadraticTerminalCost` in closed form:
+    diag(2 w) plus, on (x, y), the smoothed norm's Hessian c/rho (I - e e^T / rho^2) (PSD,
+    rank 2)."""
+    M = x.shape[0]
+    V, g, H = np.empty(M), np.empty((M, 6)), np.zeros((M, 6, 6))
+    for k in range(M):
+        acc = 0.0
+        for j in range(6):
+            e = x[k, j] - x_ref[j]
+            acc += w[k, j] * e * e
+            g[k, j] = 2.0 * w[k, j] * e
+            H[k, j, j] = 2.0 * w[k, j]
+        ex, ey = x[k, 0] - x_ref[0], x[k, 1] - x_ref[1]
+        rho = np.sqrt(ex * ex + ey * ey + eps * eps)
+        V[k] = acc + c[k] * (rho - eps)
+        cr = c[k] / rho
+        g[k, 0] += cr * ex
+        g[k, 1] += cr * ey
+        r2 = rho * rho
+        H[k, 0, 0] += cr * (1.0 - ex * ex / r2)
+        H[k, 1, 1] += cr * (1.0 - ey * ey / r2)
+        H[k, 0, 1] -= cr * ex * ey / r2
+        H[k, 1, 0] -= cr * ex * ey / r2
     return V, g, H
 
 
-_DIAG6 = np.arange(6)
-_EYE2 = np.eye(2)
+@njit(cache=True)
+def quadratic_terminal_factor(H: np.ndarray, scale: float) -> np.ndarray:
+    """Lt [M, 6, 6] with |Lt dx|^2 = scale dx^T H dx for the closed form's Hessians H
+    (:func:`quadratic_terminal_model_np`: PSD, diagonal but for the (x, y) block): the square
+    roots of the diagonal and a Cholesky factor of the 2x2 block (its PSD limit at a zero
+    pivot).  The QP takes the terminal cost as |Lt x_N|^2."""
+    M = H.shape[0]
+    Lt = np.zeros((M, 6, 6))
+    for k in range(M):
+        for j in range(2, 6):
+            Lt[k, j, j] = np.sqrt(max(scale * H[k, j, j], 0.0))
+        a, b, d = scale * H[k, 0, 0], scale * H[k, 0, 1], scale * H[k, 1, 1]
+        if a > 0.0:
+            la = np.sqrt(a)
+            Lt[k, 0, 0] = la
+            Lt[k, 0, 1] = b / la
+            Lt[k, 1, 1] = np.sqrt(max(d - b * b / a, 0.0))
+        else:  # PSD: b = 0 when a = 0
+            Lt[k, 1, 1] = np.sqrt(max(d, 0.0))
+    return Lt
 
 
 class NeuralTerminalCost(TerminalCost):

@@ -42,7 +42,12 @@ import numpy as np
 import torch
 from numba import njit
 
-from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal_model_np, quadratic_terminal_np
+from torchship.mpc.parameters import (
+    QuadraticTerminalCost,
+    quadratic_terminal_factor,
+    quadratic_terminal_model_np,
+    quadratic_terminal_np,
+)
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.subproblem import QPSubproblem, QPResult
 
@@ -207,6 +212,90 @@ def _defect_terms(X: Array, nxt: Array, F: Array, lam: Array) -> tuple[float, fl
     return lin, sq
 
 
+_NO_HESSIAN = np.zeros((0, 9, 9))
+_NO_POS_DIAG = np.zeros((0, 2))
+
+
+@njit(cache=True)
+def _qp_arrays(X, U, F, A, B, dVf, Hpsd, Wx, x_ref, gamma_N, Wu_node, node_of_row, prox, relax, hess, has_hess,
+               pos_diag, has_pos, prev, nxt, terminal, first):
+    """The QP's c, W, qx, Wu, qu of :meth:`SQPProblem.qp_values` at the guess (X, U)."""
+    nx, nd, nn = X.shape[0], F.shape[0], U.shape[0]
+    c = np.empty((nd, 6))
+    for d in range(nd):
+        rp, n = prev[d], node_of_row[d]
+        for i in range(6):
+            acc = F[d, i]
+            for j in range(6):
+                acc -= A[d, i, j] * X[rp, j]
+            for j in range(3):
+                acc -= B[d, i, j] * U[n, j]
+            if relax != 0.0:
+                acc += relax * (X[nxt[d], i] - F[d, i])
+            c[d, i] = acc
+    rho = np.full(nx, prox)
+    for k in range(first.shape[0]):
+        rho[first[k]] = 0.0
+    W = np.empty((nx, 6))
+    qx = np.empty((nx, 6))
+    for r in range(nx):
+        for j in range(6):
+            W[r, j] = Wx[r, j] + rho[r]
+            qx[r, j] = -2.0 * Wx[r, j] * x_ref[j] - 2.0 * rho[r] * X[r, j]
+    # terminal model gamma^N [V + g^T dx + 0.5 dx^T H dx], H clipped to PSD
+    for k in range(terminal.shape[0]):
+        rt = terminal[k]
+        for i in range(6):
+            acc = 0.0
+            for j in range(6):
+                acc += Hpsd[k, i, j] * X[rt, j]
+            qx[rt, i] += gamma_N * (dVf[k, i] - acc)
+    Wu = np.empty((nn, 3))
+    qu = np.empty((nn, 3))
+    for n in range(nn):
+        for j in range(3):
+            Wu[n, j] = Wu_node[n, j] + prox
+            qu[n, j] = -2.0 * prox * U[n, j]
+    if has_pos:
+        for r in range(nx):
+            for j in range(2):
+                qx[r, j] -= pos_diag[r, j] * X[r, j]
+    if has_hess:  # centre 0.5 (z - z̄)^T H (z - z̄) at the guess
+        z = np.empty(9)
+        for d in range(nd):
+            rp, n = prev[d], node_of_row[d]
+            for j in range(6):
+                z[j] = X[rp, j]
+            for j in range(3):
+                z[6 + j] = U[n, j]
+            for i in range(9):
+                acc = 0.0
+                for j in range(9):
+                    acc += hess[d, i, j] * z[j]
+                if i < 6:
+                    qx[rp, i] -= acc  # each state row is the "prev" of one dynamics row
+                else:
+                    qu[n, i - 6] -= acc
+    return c, W, qx, Wu, qu
+
+
+@njit(cache=True)
+def _obstacle_rows(X, h, dh, theta_h):
+    """The linearised obstacle constraints G_j p + g <= S: G [No * nx, 2] (obstacle-major) and
+    g = h - dh . p + theta^h [nx, No]."""
+    nx, No = h.shape
+    G = np.empty((No * nx, 2))
+    g = np.empty((nx, No))
+    for o in range(No):
+        for r in range(nx):
+            G[o * nx + r, 0] = dh[r, o, 0]
+            G[o * nx + r, 1] = dh[r, o, 1]
+    for r in range(nx):
+        for o in range(No):
+            g[r, o] = h[r, o] - (dh[r, o, 0] * X[r, 0] + dh[r, o, 1] * X[r, 1]) + theta_h[r, o]
+    return G, g
+
+
 @njit(cache=True)
 def _inactive_part(h: Array, theta_h: Array, mu: Array) -> float:
     """sum mu min(h + theta^h, 0): the obstacle constraints' Lagrangian term at the slacks'
@@ -231,25 +320,6 @@ def _scale_curvature(H: Array, mask: Array) -> None:
             for j in range(9):
                 sj = 1.0 if j < 6 else mask[r, j - 6]
                 H[r, i, j] = -(H[r, i, j] * si * sj)
-
-
-@njit(cache=True)
-def _abs_max(v: Array) -> float:
-    m = 0.0
-    for x in v:
-        a = abs(x)
-        if a > m or a != a:  # nan propagates, as numpy's max does
-            m = a
-    return m
-
-
-@njit(cache=True)
-def _pos_max(v: Array) -> float:
-    m = 0.0
-    for x in v:
-        if x > m or x != x:
-            m = x
-    return m
 
 
 class SQPProblem:
@@ -359,6 +429,8 @@ class SQPProblem:
         Vf, dVf, d2Vf = self.terminal(X[sub.terminal])
         if self._vf_weights is not None:  # diagonal and PSD by the weights' sign
             Hpsd, Lt = d2Vf, self._Lt_quadratic
+        elif self._vf_arrays is not None:  # the closed form's Hessian is PSD by construction
+            Hpsd, Lt = d2Vf, quadratic_terminal_factor(d2Vf, 0.5 * self.gamma_N)
         else:
             evals, evecs = np.linalg.eigh(0.5 * (d2Vf + d2Vf.transpose(0, 2, 1)))
             evals = np.maximum(evals, 0.0)
@@ -428,33 +500,19 @@ class SQPProblem:
         fraction tau of the guess's dynamics defects d = x_+ - f(x, u) in the linearised
         constraint, x_+ = f + A dx + B du + tau d (tau = 0: Newton's full defect closing)."""
         sub = self.sub
-        Xp, Up = X[sub.prev], U[self.node_of_row]
-        c = lin.F - _rowwise(lin.A, Xp) - _rowwise(lin.B, Up)
-        if relax:
-            c = c + relax * (X[sub.next] - lin.F)
-        rho_x = np.full_like(X, prox)
-        rho_x[sub.first] = 0.0
-        W = self.Wx + rho_x
-        qx = -2.0 * self.Wx * self.x_ref - 2.0 * rho_x * X
-        # terminal model gamma^N [V + g^T dx + 0.5 dx^T H dx], H clipped to PSD
-        qx[sub.terminal] += self.gamma_N * (lin.dVf - _rowwise(lin.Hpsd, X[sub.terminal]))
-        Wu = self.Wu_node + prox
-        qu = -2.0 * prox * U
-        if pos_diag is not None:
-            qx[:, :2] -= pos_diag * X[:, :2]
-        if hess is not None:  # centre 0.5 (z - z̄)^T H (z - z̄) at the guess
-            Hz = _rowwise(hess, np.concatenate((Xp, Up), axis=1))
-            qx[sub.prev] -= Hz[:, :6]  # each state row is the "prev" of one dynamics row
-            qu = qu - _sum_to_nodes(self.node_of_row, Hz[:, 6:], self._num_nodes)
+        has_h, has_p = hess is not None, pos_diag is not None
+        c, W, qx, Wu, qu = _qp_arrays(
+            X, U, lin.F, lin.A, lin.B, lin.dVf, lin.Hpsd, self.Wx, self.x_ref, self.gamma_N, self.Wu_node,
+            self.node_of_row, float(prox), float(relax), hess if has_h else _NO_HESSIAN, has_h,
+            pos_diag if has_p else _NO_POS_DIAG, has_p, sub.prev, sub.next, sub.terminal, sub.first,
+        )
         values = {
             "A": lin.A.reshape(-1, 36), "B": lin.B.reshape(-1, 18), "c": c, "W": W, "qx": qx,
             "Wu": Wu, "qu": qu, "Lt": lin.Lt.reshape(-1, 6), "x0": x0,
         }
         if sub.No:
-            g = lin.h - (lin.dh * X[:, None, :2]).sum(-1) + self.theta_h_row
-            values["G"] = lin.dh.transpose(1, 0, 2).reshape(-1, 2)
-            values["g"] = g
-            values["omega"] = self.omega_row
+            G, g = _obstacle_rows(X, lin.h, lin.dh, self.theta_h_row)
+            values["G"], values["g"], values["omega"] = G, g, self.omega_row
         if a is not None:
             values["a"] = a
         return values
@@ -472,43 +530,134 @@ class SQPProblem:
         defects, tightened obstacle constraints, bounds, sigma >= 0); complementarity of the
         obstacle, slack and input-bound multipliers, which must be >= 0.
         """
-        sub = self.sub
-        lam, mu, zeta = d.lam_dyn, d.mu_obs, d.zeta
-        gX = 2.0 * self.Wx * (X - self.x_ref)
-        gX[sub.terminal] += self.gamma_N * lin.dVf
-        gX[sub.next] += lam
-        gX[sub.prev] -= _rowwise_t(lin.A, lam)
-        gX[:, :2] += (mu[..., None] * lin.dh).sum(1)
-        gX[sub.first] = 0.0  # x_0 = s: its multiplier absorbs these rows
-        gU = 2.0 * self.Wu_node * U - _sum_to_nodes(self.node_of_row, _rowwise_t(lin.B, lam), self._num_nodes)
-        gU += d.z_hi - d.z_lo
-        if d.lam_a is not None:
-            gU[0] += d.lam_a
-        lo, hi = self.a_min, self.a_max
-        viol = lin.h + self.theta_h_row - S
-        free = slice(1, None) if d.lam_a is not None else slice(None)  # u_0 = a makes its bounds redundant
-        # equalities count in absolute value, inequalities (mu, zeta >= 0, ...) only when violated
-        stat, stat_signed = [gX, gU, self.omega_row - mu - zeta], [-mu, -zeta]
-        prim, prim_signed = [X[sub.next] - lin.F], [viol, -S, lo - U, U - hi]
-        # mu + zeta = omega: the obstacle and slack multipliers are measured as fractions of
-        # omega, so a 1e-12 rounding of an active slack is not inflated by omega = 1e3
-        w = np.maximum(self.omega_row, 1e-12)
-        comp = [mu / w * viol, zeta / w * S, (d.z_lo * (U - lo))[free], (d.z_hi * (hi - U))[free]]
-        # IPOPT's scaling of dual infeasibility and complementarity by the multipliers' mean
-        # size: with u_0 = a the multiplier of a reaches 1e4, and rounding alone is 1e-12 of it
-        duals = [d.lam_dyn, d.mu_obs, d.zeta, d.z_lo, d.z_hi] + ([d.lam_a] if d.lam_a is not None else [])
-        mean = sum(float(np.abs(v).sum()) for v in duals) / max(1, sum(v.size for v in duals))
-        return {
-            "stationarity": _max_norm(stat, stat_signed),
-            "primal": _max_norm(prim, prim_signed),
-            "complementarity": _max_norm(comp, []),
-            "scale": max(100.0, mean) / 100.0,
-        }
+        sub, No = self.sub, self.sub.No
+        has_a = d.lam_a is not None
+        empty = np.zeros((X.shape[0], 0))
+        stat, prim, comp, mean = _kkt_kernel(
+            X, U, S if No else empty, d.lam_dyn, d.mu_obs if No else empty, d.zeta if No else empty,
+            d.z_lo, d.z_hi, d.lam_a if has_a else _NO_ACTION, has_a,
+            lin.A, lin.B, lin.F, lin.h if No else empty, lin.dh if No else np.zeros((X.shape[0], 0, 2)), lin.dVf,
+            self.Wx, self.x_ref, self.gamma_N, self.Wu_node, self.node_of_row,
+            self.omega_row if No else empty, self.theta_h_row if No else empty,
+            self.a_min, self.a_max, sub.prev, sub.next, sub.terminal, sub.first,
+        )
+        return {"stationarity": stat, "primal": prim, "complementarity": comp, "scale": max(100.0, mean) / 100.0}
 
 
-def _max_norm(equal: list[Array], at_most_zero: list[Array]) -> float:
-    """max(|e|) over ``equal`` and max(0, g) over ``at_most_zero`` (0 for empty arrays)."""
-    return max([_abs_max(np.ravel(t)) for t in equal] + [_pos_max(np.ravel(t)) for t in at_most_zero])
+_NO_ACTION = np.zeros(3)
+
+
+@njit(cache=True)
+def _kkt_kernel(X, U, S, lam, mu, zeta, z_lo, z_hi, lam_a, has_a, A, B, F, h, dh, dVf, Wx, x_ref, gamma_N,
+                Wu_node, node_of_row, omega_row, theta_h_row, a_min, a_max, prev, nxt, terminal, first_rows):
+    """(stationarity, primal, complementarity, mean |multiplier|) of :meth:`SQPProblem.kkt_components`.
+
+    Stationarity of the Lagrangian in x (the x_{k,0} = s rows excluded: their multiplier
+    absorbs them), u and sigma, and mu, zeta >= 0; primal feasibility (dynamics defects,
+    tightened obstacle constraints, sigma >= 0, bounds); complementarity with the obstacle and
+    slack multipliers as fractions of omega (mu + zeta = omega: a 1e-12 rounding of an active
+    slack is not inflated by omega = 1e3), the bounds of a fixed u_0 = a left out (redundant).
+    A NaN anywhere makes the part NaN.
+    """
+    nx, No = S.shape
+    nd = F.shape[0]
+    nn = U.shape[0]
+    gX = np.empty((nx, 6))
+    for r in range(nx):
+        for j in range(6):
+            gX[r, j] = 2.0 * Wx[r, j] * (X[r, j] - x_ref[j])
+    for k in range(terminal.shape[0]):
+        for j in range(6):
+            gX[terminal[k], j] += gamma_N * dVf[k, j]
+    for d in range(nd):
+        for j in range(6):
+            gX[nxt[d], j] += lam[d, j]
+    for d in range(nd):
+        for j in range(6):
+            acc = 0.0
+            for i in range(6):
+                acc += A[d, i, j] * lam[d, i]
+            gX[prev[d], j] -= acc
+    for r in range(nx):
+        for c in range(2):
+            acc = 0.0
+            for o in range(No):
+                acc += mu[r, o] * dh[r, o, c]
+            gX[r, c] += acc
+    first = np.zeros(nx, dtype=np.bool_)
+    for k in range(first_rows.shape[0]):
+        first[first_rows[k]] = True
+    gU = np.empty((nn, 3))
+    for n in range(nn):
+        for j in range(3):
+            gU[n, j] = 2.0 * Wu_node[n, j] * U[n, j]
+    BtL = np.zeros((nn, 3))
+    for d in range(nd):
+        for j in range(3):
+            acc = 0.0
+            for i in range(6):
+                acc += B[d, i, j] * lam[d, i]
+            BtL[node_of_row[d], j] += acc
+    stat = 0.0
+    nan = False
+    for n in range(nn):
+        for j in range(3):
+            v = gU[n, j] - BtL[n, j] + (z_hi[n, j] - z_lo[n, j])
+            if has_a and n == 0:
+                v += lam_a[j]
+            nan |= v != v
+            stat = max(stat, abs(v))
+    for r in range(nx):
+        if first[r]:
+            continue
+        for j in range(6):
+            v = gX[r, j]
+            nan |= v != v
+            stat = max(stat, abs(v))
+    prim = 0.0
+    comp = 0.0
+    for r in range(nx):
+        for o in range(No):
+            m, z, s_ = mu[r, o], zeta[r, o], S[r, o]
+            v = omega_row[r, o] - m - z
+            nan |= (v != v) | (m != m) | (z != z)
+            stat = max(stat, abs(v), -m, -z)
+            viol = h[r, o] + theta_h_row[r, o] - s_
+            nan |= viol != viol
+            prim = max(prim, viol, -s_)
+            w = max(omega_row[r, o], 1e-12)
+            comp = max(comp, abs(m / w * viol), abs(z / w * s_))
+    for d in range(nd):
+        for j in range(6):
+            v = X[nxt[d], j] - F[d, j]
+            nan |= v != v
+            prim = max(prim, abs(v))
+    total = 0.0
+    count = 0
+    for d in range(nd):
+        for j in range(6):
+            total += abs(lam[d, j])
+    count += nd * 6
+    for r in range(nx):
+        for o in range(No):
+            total += abs(mu[r, o]) + abs(zeta[r, o])
+    count += 2 * nx * No
+    for n in range(nn):
+        for j in range(3):
+            u = U[n, j]
+            nan |= u != u
+            prim = max(prim, a_min[j] - u, u - a_max[j])
+            total += abs(z_lo[n, j]) + abs(z_hi[n, j])
+            if not (has_a and n == 0):
+                comp = max(comp, abs(z_lo[n, j] * (u - a_min[j])), abs(z_hi[n, j] * (a_max[j] - u)))
+    count += 2 * nn * 3
+    if has_a:
+        for j in range(3):
+            total += abs(lam_a[j])
+        count += 3
+    if nan:
+        return np.nan, np.nan, np.nan, np.nan
+    return stat, prim, comp, total / max(1, count)
 
 
 def run_sqp(

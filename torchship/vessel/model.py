@@ -445,6 +445,12 @@ class CyberShip2:
         the SQP's inner loop.  A compiled kernel over the rows
         (:mod:`torchship.vessel._kernels`) runs the formulas of :meth:`_rk4_derivatives`,
         which stays the reference; A [n, 6, 6] and B [n, 6, 3] are contiguous arrays."""
+        if _are_rows(state, thrust) and (weights is None or np.shape(weights) == state.shape):
+            # the SQP's call: rows already, nothing to broadcast
+            nxt, A, B, H = _kernels.rk4_derivative_rows(
+                state, thrust @ self._np_allocation_T, float(dt), self._kernel_constants,
+                _NO_WEIGHTS if weights is None else np.ascontiguousarray(weights, dtype=float), weights is not None)
+            return nxt, A, B, (H if weights is not None else None)
         batch = np.broadcast_shapes(np.shape(state)[:-1], np.shape(thrust)[:-1])
         s2, tau2 = self._rows(state, thrust)
         want = weights is not None
@@ -481,6 +487,8 @@ class CyberShip2:
 
     def _rows(self, state: np.ndarray, thrust: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Broadcast (state, thrust) to C-contiguous float64 rows [n, 6] and tau = T a [n, 3]."""
+        if _are_rows(state, thrust):
+            return state, thrust @ self._np_allocation_T
         state, thrust = np.asarray(state, dtype=float), np.asarray(thrust, dtype=float)
         batch = np.broadcast_shapes(state.shape[:-1], thrust.shape[:-1])
         s2 = np.ascontiguousarray(np.broadcast_to(state, (*batch, 6)).reshape(-1, 6))
@@ -587,6 +595,15 @@ class CyberShip2:
 
 
 _NO_WEIGHTS = np.zeros((1, 6))  # the kernel's weights argument when no Hessian is wanted (one type)
+
+
+def _are_rows(state: object, thrust: object) -> bool:
+    """state [n, 6] and thrust [n, 3], both C-contiguous float64 arrays: the kernels take them
+    as they are (the SQP's per-iteration calls, where broadcasting was most of the time)."""
+    return (isinstance(state, np.ndarray) and isinstance(thrust, np.ndarray) and state.ndim == 2
+            and thrust.ndim == 2 and state.shape[0] == thrust.shape[0] and state.shape[1] == 6
+            and thrust.shape[1] == 3 and state.dtype == np.float64 and thrust.dtype == np.float64
+            and state.flags.c_contiguous and thrust.flags.c_contiguous)
 
 
 def _broadcast(state: Tensor, thrust: Tensor) -> tuple[Tensor, Tensor]:

@@ -1043,9 +1043,11 @@ class RiccatiSubproblem(QPSubproblem):
             than ``jam_step`` (0: never) and, from a ``guess``, restart once from Mehrotra's
             start before the fallback.  Measured on 4013 QPs of three closed-loop missions:
             187 warm runs ended at ``riccati_max_iter`` with steps of 1e-4-1e-9 (a start the
-            fraction to the boundary blocks); the rule (4, 0.05) stops each of them after a
-            median 7 iterations and stops 39 runs that would have converged; a cold restart
-            solved 80 of 98 such QPs in a median 19 iterations.
+            fraction to the boundary blocks); the rule (8, 0.01) stops them after a median 13
+            iterations and 6 runs that would have converged (after 23-58 iterations), and a
+            cold restart solves most of them (80 of 98 in a median 19 iterations).  A
+            quicker rule (4, 0.05) stopped 39 such runs, and the SQP alone then converged at
+            5 fewer of the 376 hard states (``scripts/hard_states.py``: 367 against 372).
 
     Raises:
         ValueError: for trees that share inputs beyond stage 0 (robust horizon >= 2).
@@ -1066,8 +1068,8 @@ class RiccatiSubproblem(QPSubproblem):
         push: float = 1e-2,
         fallback: bool = True,
         riccati_max_iter: int = 60,
-        jam_window: int = 4,
-        jam_step: float = 0.05,
+        jam_window: int = 8,
+        jam_step: float = 0.01,
     ) -> None:
         if not prox >= 0.0:
             raise ValueError(f"prox must be >= 0, got {prox!r}")
