@@ -74,8 +74,13 @@ class Run:
         self.out = self.proc.stdout.read().decode()
 
     def workers(self) -> list[int]:
-        """The evaluation's worker processes (children running multiprocessing's spawn_main)."""
+        """The evaluation's worker processes: children running multiprocessing's spawn_main,
+        or forked copies of the run (the same command line)."""
         out = []
+        try:
+            own = (Path("/proc") / str(self.proc.pid) / "cmdline").read_bytes()
+        except OSError:
+            return out
         for status in Path("/proc").glob("[0-9]*/status"):
             try:
                 fields = dict(line.split(":\t", 1) for line in status.read_text().splitlines() if ":\t" in line)
@@ -83,7 +88,7 @@ class Run:
                 continue
             if fields.get("PPid", "").strip() == str(self.proc.pid):
                 cmdline = (status.parent / "cmdline").read_bytes()
-                if b"spawn_main" in cmdline:
+                if b"spawn_main" in cmdline or cmdline == own:
                     out.append(int(status.parent.name))
         return out
 
@@ -96,12 +101,12 @@ def _alive(pid: int) -> bool:
     return "State:\tZ" not in state
 
 
-def _config(tmp_path: Path, missions: int, workers: int, time_limit: float = 20.0) -> str:
+def _config(tmp_path: Path, missions: int, workers: int, time_limit: float = 20.0, eval_missions: int = 1) -> str:
     path = tmp_path / "tiny.yaml"
     # theta^h = 1 (the tuned start), the tightening the exit times below were measured with: an
     # exit waits for the current solve to end, and solves differ between tightenings
     path.write_text(f"missions: {missions}\nmission: {{time_limit: {time_limit}}}\nmpc: {{horizon: 6}}\n"
-                    f"theta: {{theta_h: 1.0}}\nevaluation: {{missions: 1, workers: {workers}}}\n")
+                    f"theta: {{theta_h: 1.0}}\nevaluation: {{missions: {eval_missions}, workers: {workers}}}\n")
     return str(path)
 
 
@@ -138,7 +143,9 @@ def test_ctrl_c_in_training_stops_at_once_and_resume_completes(tmp_path):
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 def test_ctrl_c_in_the_evaluation_ends_the_workers_and_resume_evaluates(tmp_path):
     out = tmp_path / "run"
-    run = Run("--config", _config(tmp_path, missions=1, workers=2, time_limit=10.0), "--out", str(out))
+    # 2 x 6 evaluation missions: forked workers start at once, and the evaluation must outlast
+    # the search for them
+    run = Run("--config", _config(tmp_path, missions=1, workers=2, time_limit=30.0, eval_missions=6), "--out", str(out))
     run.wait_for("evaluation (2 processes)")
     t0 = time.monotonic()
     while len(workers := run.workers()) < 2 and time.monotonic() - t0 < 60:
@@ -159,6 +166,7 @@ def test_ctrl_c_in_the_evaluation_ends_the_workers_and_resume_evaluates(tmp_path
     assert resumed.finish() == 0, resumed.err[-3000:]
     assert "all 1 training missions done: the evaluation only" in resumed.err
     summary = (out / "summary.json").read_text()
+    assert len(json.loads(summary)["eval_cost_final"]) == 6
     # the memory after mission 1, measured by the interrupted process, kept in the checkpoint
     assert list(json.loads(summary)["resources"]["rss_mb_after_mission"]) == ["1"]
 

@@ -548,15 +548,24 @@ def test_parallel_evaluation_gives_the_same_records(tmp_path):
             assert [s.action for s in a.steps] == [s.action for s in b.steps]
 
 
-def test_a_run_evaluating_beside_its_training_equals_the_serial_run(tmp_path):
+@pytest.mark.parametrize("start", ["spawn", "fork"])
+def test_a_run_evaluating_beside_its_training_equals_the_serial_run(tmp_path, start):
     """evaluation.workers = 2: the initial theta's missions run in a worker while the trainer
-    trains (one in flight), the learned theta's after it; the results are the serial run's."""
+    trains (one in flight), the learned theta's after it; the results are the serial run's,
+    with workers spawned or forked (torchship-train's, after the solver is compiled)."""
     cfg = small_config(missions=2, evaluation={"missions": 2, "workers": 2})
-    parallel = run_experiment(cfg, tmp_path / "parallel", progress=False, figures=False)
+    parallel = run_experiment(cfg, tmp_path / "parallel", progress=False, figures=False, worker_start=start)
     serial = run_experiment(small_config(missions=2, evaluation={"missions": 2, "workers": 1}), tmp_path / "serial",
                             progress=False, figures=False)
     assert _no_wall_time(parallel) == _no_wall_time(serial)
     assert parallel["eval_cost_initial"] != parallel["eval_cost_final"]  # two thetas, both evaluated
+
+
+def test_evaluation_pool_start_method_is_checked():
+    from trainers.run import EvaluationPool
+
+    with pytest.raises(ValueError, match="start_method must be 'spawn' or 'fork'"):
+        EvaluationPool(small_config(missions=1), [], 2, start_method="forkserver")
 
 
 def test_a_failed_solve_falls_back_on_the_last_converged_plan():

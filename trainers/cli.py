@@ -116,14 +116,23 @@ def _train(args: argparse.Namespace) -> int:
             return 0
         from trainers.run import run_experiment
 
+        # this process is the run's own: its evaluation workers may be forked copies of it
+        # (its solver compiled once for all); elsewhere, fresh interpreters
+        start = "fork" if sys.platform.startswith("linux") else "spawn"
         summary = run_experiment(cfg, out, resume=args.resume is not None, progress=not args.no_progress,
-                                 redo_evaluation=args.redo_evaluation, log=lambda m: print(m, file=sys.stderr))
+                                 redo_evaluation=args.redo_evaluation, log=lambda m: print(m, file=sys.stderr),
+                                 worker_start=start)
     except ConfigError as err:
         print(f"torchship-train: error: {err}", file=sys.stderr)
         return 2
-    from trainers.report import result_text
+    try:
+        from trainers.report import result_text
 
-    print(result_text(summary, out, learned=cfg["theta"]["learn"]))
+        print(result_text(summary, out, learned=cfg["theta"]["learn"]))
+    except KeyboardInterrupt as err:  # the run is complete: only its printed summary is cut short
+        print(f"\ntorchship-train: interrupted while printing the result; the run in {out} is complete "
+              f"(its summary.json)", file=sys.stderr)
+        return err.exit_code if isinstance(err, interrupt.Interrupted) else 130
     return 0
 
 

@@ -43,6 +43,7 @@ from torchship import plotting
 from torchship.environment import Mission
 from trainers.config import (
     ConfigError,
+    build_mpc,
     build_trainer,
     dump_config,
     read_config_file,
@@ -475,14 +476,18 @@ def _say(log: Callable[[str], None] | None, message: str) -> None:
 
 def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool = False,
                    progress: bool = True, figures: bool = True, redo_evaluation: bool = False,
-                   log: Callable[[str], None] | None = None) -> dict[str, Any]:
+                   log: Callable[[str], None] | None = None, worker_start: str = "spawn") -> dict[str, Any]:
     """Train on the configured missions, evaluate, write everything into ``out``; returns the
     summary.
 
     ``resume``: continue ``out``'s run from its latest checkpoint (the configuration given must
     be the folder's, except ``missions``, which may grow).  A finished run (all missions and
     ``summary.json``) is left as it is and its summary returned, unless ``redo_evaluation``.
-    ``log`` receives one-line messages (what a resume continues).  Ctrl-C or SIGTERM raise
+    ``log`` receives one-line messages (what a resume continues).  ``worker_start``: how the
+    evaluation workers start, ``"spawn"`` (fresh interpreters: safe in any host process, e.g. a
+    Ray worker) or ``"fork"`` (``torchship-train`` on Linux: copies of this process after its
+    solver is compiled, before the run starts any thread; measured ~5 s of start-up saved per
+    worker, the results the same bits).  Ctrl-C or SIGTERM raise
     :class:`~trainers.interrupt.RunInterrupted` (checkpoints are only ever complete: see :mod:`trainers.interrupt`).
     """
     t_start = time.perf_counter()
@@ -530,21 +535,26 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     done_steps = sum(len(r["steps"]) + (r["paired"]["steps"] if r.get("paired") else 0)
                      for r in state["records"]) if state else 0
     elapsed = float(state["train_wall_time"]) if state else 0.0
-    bar = ProgressBar(n, enabled=progress)
+    bar = None
     tb = None
     try:
-        tb = TensorBoardLogger(folder.tb, done_steps)
-        memory = MemoryMonitor(state.get("rss_mb_after_mission") if state else None)
-        ckpt_cb = Checkpointer(folder, cfg, elapsed, memory)
-        trainer, eval_missions = build_trainer(cfg, callbacks=[bar, tb, ckpt_cb])
+        trainer, eval_missions = build_trainer(cfg)
         theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
         workers = cfg["evaluation"]["workers"]
         if workers > 1 and eval_missions:
+            if worker_start == "fork":
+                # forked workers inherit this process's compiled solver: compile it first, and
+                # fork before any thread of this run (progress bar, TensorBoard writer) starts
+                warm_up_solver(cfg, eval_missions[0])
             # the initial theta's evaluation runs beside the training, on the other core(s)
-            pool = EvaluationPool(cfg, eval_missions, min(workers, 2 * len(eval_missions)))
+            pool = EvaluationPool(cfg, eval_missions, min(workers, 2 * len(eval_missions)), start_method=worker_start)
             pool.add("initial", theta_initial)
             pool.pump(pool.workers - 1)
-            trainer.callbacks = [*trainer.callbacks, pool]
+        bar = ProgressBar(n, enabled=progress)
+        tb = TensorBoardLogger(folder.tb, done_steps)
+        memory = MemoryMonitor(state.get("rss_mb_after_mission") if state else None)
+        ckpt_cb = Checkpointer(folder, cfg, elapsed, memory)
+        trainer.callbacks = [bar, tb, ckpt_cb] + ([pool] if pool is not None else [])
         if state is not None:
             trainer.load_state_dict(state)
         phase = "training"
@@ -651,12 +661,15 @@ class EvaluationPool:
     takes it, and :meth:`close` drops the pending missions and ends the workers.
     """
 
-    def __init__(self, cfg: Mapping[str, Any], missions: Sequence[Mission], workers: int) -> None:
+    def __init__(self, cfg: Mapping[str, Any], missions: Sequence[Mission], workers: int,
+                 start_method: str = "spawn") -> None:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
+        if start_method not in ("spawn", "fork"):
+            raise ValueError(f"start_method must be 'spawn' or 'fork', got {start_method!r}")
         self.cfg, self.missions, self.workers = dict(cfg), [m.to_dict() for m in missions], int(workers)
-        ctx = mp.get_context("spawn")
+        ctx = mp.get_context(start_method)
         self._steps = ctx.Queue()  # the workers' step counts, for the progress bar
         self._others = set(mp.active_children())
         self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_worker_init,
@@ -790,11 +803,20 @@ class _StepCounter:
 
 def _worker_init(steps: Any) -> None:
     """An evaluation worker ignores Ctrl-C (the terminal sends it to the whole process group):
-    the main process decides and ends the workers."""
+    the main process decides and ends the workers (SIGTERM, default action: a forked worker
+    must not inherit the run's handler)."""
     global _STEPS
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))
     _STEPS = steps
+
+
+def warm_up_solver(cfg: Mapping[str, Any], mission: Mission) -> None:
+    """One cold V solve at ``mission``'s start on a throwaway MPC: the process's compiled QP
+    structure and numba kernels are then loaded (forked workers inherit them)."""
+    with torch.no_grad():
+        build_mpc(cfg, mission).value(torch.as_tensor(mission.start), warm_start=None)
 
 
 def _evaluate_one(cfg: dict[str, Any], theta: dict[str, np.ndarray], mission: dict[str, Any]) -> dict[str, Any]:
