@@ -63,17 +63,15 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def console() -> None:
-    """The ``torchship-train`` executable: :func:`main`; after an interruption the process ends
-    without the interpreter's teardown (torch's alone takes ~1 s, 2.5 s measured after a
-    training mission on a busy machine), everything having been written, flushed and closed
-    by then."""
+    """The ``torchship-train`` executable: :func:`main`.  The process ends without the
+    interpreter's teardown (torch's alone takes ~1 s; 1.9 s measured after the default run,
+    2.5 s after an interrupted training mission on a busy machine): by then everything is
+    written, flushed and closed (run folder, TensorBoard events, evaluation workers)."""
     code = main()
-    if code >= 128:  # 128 + the signal: interrupted
-        gc.collect()  # finalises the evaluation pool's semaphores (else the resource tracker warns)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
-    sys.exit(code)
+    gc.collect()  # finalises the evaluation pool's semaphores (else the resource tracker warns)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -571,7 +571,8 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
         t_eval = time.perf_counter()
         theta_final = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
         if pool is not None:
-            pool.add("final", theta_final)
+            pool.pump(0)  # collect the initial theta's finished missions: their times order the rest
+            pool.add("final", theta_final, longest_first_by="initial")
             pool.pump(pool.pending)  # every mission to the workers: they go on while the figures are drawn
             if figures:
                 drawn = plot_run(folder.root, only=TRAINING_FIGURES)
@@ -680,10 +681,19 @@ class EvaluationPool:
         self._bar: EvaluationProgress | None = None
         self._early_steps = 0  # steps reported before the bar was shown
 
-    def add(self, name: str, theta: Mapping[str, torch.Tensor]) -> None:
-        """Queue ``theta`` on every mission (a copy: the caller's theta may move on)."""
+    def add(self, name: str, theta: Mapping[str, torch.Tensor], longest_first_by: str | None = None) -> None:
+        """Queue ``theta`` on every mission (a copy: the caller's theta may move on).
+
+        ``longest_first_by``: the name of an earlier theta whose finished missions' wall times
+        order this one's, longest first (missions not finished there first of all), so the
+        last missions to end are short ones and no worker idles long at the end; the results
+        are the same (keyed by mission)."""
         plain = {k: v.detach().numpy().copy() for k, v in theta.items()}
-        self._queued += [(name, i, plain) for i in range(len(self.missions))]
+        order = list(range(len(self.missions)))
+        if longest_first_by is not None:
+            took = {i: rec.wall_time for (n, i), rec in self._out.items() if n == longest_first_by}
+            order.sort(key=lambda i: -took.get(i, math.inf))
+        self._queued += [(name, i, plain) for i in order]
 
     def pump(self, limit: int | None = None) -> None:
         """Collect finished missions and submit queued ones until ``limit`` (default: all
