@@ -568,6 +568,25 @@ def test_evaluation_pool_start_method_is_checked():
         EvaluationPool(small_config(missions=1), [], 2, start_method="forkserver")
 
 
+def test_evaluation_pool_queues_longest_first():
+    """``longest_first_by``: the missions in the order of that theta's wall times, longest first,
+    the missions it has not finished before them."""
+    from types import SimpleNamespace
+
+    from trainers.run import EvaluationPool
+
+    pool = EvaluationPool(small_config(missions=1), [ts.Mission.paper(s) for s in range(3)], 2)
+    try:
+        pool._out = {("initial", 0): SimpleNamespace(wall_time=1.0), ("initial", 2): SimpleNamespace(wall_time=3.0)}
+        theta = {"theta_h": torch.ones(2)}
+        pool.add("final", theta, longest_first_by="initial")
+        pool.add("plain", theta)
+        assert [(n, i) for n, i, _ in pool._queued] == [("final", 1), ("final", 2), ("final", 0),
+                                                         ("plain", 0), ("plain", 1), ("plain", 2)]
+    finally:
+        pool.close()
+
+
 def test_a_failed_solve_falls_back_on_the_last_converged_plan():
     """pi after a failed solve: the last converged plan's next input while it lasts (shifted by
     the steps since), then the failed iterate's first input, mid-range thrust if that is not
