@@ -143,15 +143,15 @@ def test_ctrl_c_in_training_stops_at_once_and_resume_completes(tmp_path):
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 def test_ctrl_c_in_the_evaluation_ends_the_workers_and_resume_evaluates(tmp_path):
     out = tmp_path / "run"
-    # 2 x 6 evaluation missions: forked workers start at once, and the evaluation must outlast
-    # the search for them
-    run = Run("--config", _config(tmp_path, missions=1, workers=2, time_limit=30.0, eval_missions=6), "--out", str(out))
+    # 2 x 12 evaluation missions: forked workers start at once, and the evaluation (~7 s on 2
+    # cores) must outlast the search for them on a fast minute of the machine too
+    run = Run("--config", _config(tmp_path, missions=1, workers=2, time_limit=30.0, eval_missions=12), "--out", str(out))
     run.wait_for("evaluation (2 processes)")
     t0 = time.monotonic()
     while len(workers := run.workers()) < 2 and time.monotonic() - t0 < 60:
         time.sleep(0.1)
     assert len(workers) >= 2, workers
-    time.sleep(1.0)  # the workers are importing or solving
+    time.sleep(0.3)  # the workers are solving
     took = run.stop()
     assert run.proc.returncode == 130, run.err[-3000:]
     assert took < EXIT_WITHIN_S, (took, run.err[-2000:])
@@ -166,7 +166,7 @@ def test_ctrl_c_in_the_evaluation_ends_the_workers_and_resume_evaluates(tmp_path
     assert resumed.finish() == 0, resumed.err[-3000:]
     assert "all 1 training missions done: the evaluation only" in resumed.err
     summary = (out / "summary.json").read_text()
-    assert len(json.loads(summary)["eval_cost_final"]) == 6
+    assert len(json.loads(summary)["eval_cost_final"]) == 12
     # the memory after mission 1, measured by the interrupted process, kept in the checkpoint
     assert list(json.loads(summary)["resources"]["rss_mb_after_mission"]) == ["1"]
 
