@@ -652,8 +652,10 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
 
 
 class EvaluationPool:
-    """Evaluation missions in ``workers`` spawned processes (no forked torch/OpenMP state),
-    queued per theta and submitted up to a limit of missions in flight.
+    """Evaluation missions in ``workers`` processes, queued per theta and submitted up to a
+    limit of missions in flight.  ``start_method``: ``"spawn"`` (fresh interpreters, no state
+    of the host process) or ``"fork"`` (copies of it: only from a process that has started no
+    thread of its own, as ``torchship-train`` does before its run's threads).
 
     The run queues the initial theta's missions before training and, as a trainer callback,
     keeps ``workers - 1`` of them in flight while the training holds the other core
@@ -824,7 +826,10 @@ def _worker_init(steps: Any) -> None:
 
 def warm_up_solver(cfg: Mapping[str, Any], mission: Mission) -> None:
     """One cold V solve at ``mission``'s start on a throwaway MPC: the process's compiled QP
-    structure and numba kernels are then loaded (forked workers inherit them)."""
+    structure and numba kernels are then loaded (forked workers inherit them).  The IPOPT
+    fallback's solvers are left to the first failed solve: building them here (~0.65 s each)
+    saved the workers nothing measurable (10 evaluation missions in two workers: 11.5 / 12.0 s
+    against 11.3 / 11.6 s without), the fallback being rare in evaluation."""
     with torch.no_grad():
         build_mpc(cfg, mission).value(torch.as_tensor(mission.start), warm_start=None)
 

@@ -468,11 +468,12 @@ class SQPProblem:
         The exact L1 penalty rejected full SQP steps near the solution here (the Maratos
         effect: defects grow as O(step^2) on the curved kinematics); the smooth augmented
         Lagrangian with the QP's multipliers accepts them.  The obstacle term is the same
-        Lagrangian term for the inequalities: the QP's model carries their curvature
-        mu d2h/dp2 (``pos_diag``), and without the term the merit does not, so along an active
-        ellipse the actual decrease was a fixed fraction of the predicted one (0.64 on the
-        experiment's start state), rho never shrank and the iteration converged linearly
-        (measured: 50 iterations to 1.6e-5 where it now takes far fewer).
+        Lagrangian term for the inequalities (``mu``: the QP's multipliers; None leaves it
+        out): the QP's model carries their curvature mu d2h/dp2 (``pos_diag``), and a merit
+        without the term does not, so along an active ellipse the actual decrease is a fixed
+        fraction of the predicted one (0.64 at the experiment's start state), rho never
+        shrinks and the iteration converges linearly (measured there: 50 iterations to a
+        residual of 1.6e-5 without the term, convergence in 20 with it).
         """
         lam_c, c2 = _defect_terms(X, self.sub.next, lin.F, lam)
         phi = self.cost(X, U, self.slack(lin.h)) + lam_c + 0.5 * penalty * c2
