@@ -264,3 +264,28 @@ def test_a_failed_warm_start_is_retried_cold_before_ipopt(monkeypatch):
     assert sol.iterations == cold.iterations
     torch.testing.assert_close(sol.states, cold.states.detach(), rtol=0, atol=0)
     assert sol.value.item() == cold.value.item()
+
+
+def test_a_cold_retry_is_not_solved_cold_again_by_the_stall_restart(monkeypatch):
+    """restart_progress re-solves a stalled warm plan from the cold start; when the warm start
+    failed and its cold retry converged, the plan already is that cold solve: one cold SQP run,
+    not two."""
+    from dataclasses import replace
+
+    from torchship.mpc import controller
+
+    mpc = make_mpc(horizon=8, restart_progress=15.0)  # 33 m from the target: every plan "stalls"
+    first = mpc.value(START, warm_start=None)
+    real, cold_runs = controller.run_sqp, []
+
+    def weak_when_warm(problem, init, x0, a, settings):
+        if init.duals is not None:
+            settings = replace(settings, max_iter=1, kkt_tol=1e-12)
+        else:
+            cold_runs.append(None)
+        return real(problem, init, x0, a, settings)
+
+    monkeypatch.setattr(controller, "run_sqp", weak_when_warm)
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
+    assert sol.status == "converged" and sol.timings["cold_retry_taken"] == 1.0
+    assert "restart" not in sol.timings and len(cold_runs) == 1

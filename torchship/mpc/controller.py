@@ -395,7 +395,9 @@ class ScenarioTreeMPC(nn.Module):
         s_np, a_np = s.numpy(), None if a is None else a.numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
         res = self._solve_nlp(problem, init, s_np, a_np)
-        if a is None and init.duals is not None and self._stalled(problem, s_np, res):
+        # a stalled plan is solved again from the cold start, unless it already is that solve
+        if a is None and init.duals is not None and not res.timings.get("cold_retry_taken") \
+                and self._stalled(problem, s_np, res):
             res = self._restart(problem, s_np, res)
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
@@ -434,7 +436,8 @@ class ScenarioTreeMPC(nn.Module):
             kept = cold if cold.status == "converged" or cold.kkt_residual < res.kkt_residual else res
             warm_iterations = res.iterations
             res = _with_timings_of(kept, cold, res)
-            res.timings.update(cold_retry=1.0, warm_iterations=float(warm_iterations))
+            res.timings.update(cold_retry=1.0, cold_retry_taken=float(kept is cold),
+                               warm_iterations=float(warm_iterations))
         if res.status != "converged" and self.fallback == "ipopt":
             res = self._ipopt_fallback(problem, s, a, res)
         return res
