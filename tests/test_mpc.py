@@ -548,17 +548,16 @@ def test_under_no_grad_a_solve_is_the_same_without_autograd():
 
 def _kkt_components_reference(problem, X, U, S, d, lin):
     """SQPProblem.kkt_components written with numpy (the compiled kernel's reference)."""
-    from torchship.mpc.sqp import _rowwise_t, _sum_to_nodes
-
     sub = problem.sub
+    At_lam = lambda M, v: np.einsum("nab,na->nb", M, v)  # noqa: E731  each row's M^T v
     lam, mu, zeta = d.lam_dyn, d.mu_obs, d.zeta
     gX = 2.0 * problem.Wx * (X - problem.x_ref)
     gX[sub.terminal] += problem.gamma_N * lin.dVf
     gX[sub.next] += lam
-    gX[sub.prev] -= _rowwise_t(lin.A, lam)
+    gX[sub.prev] -= At_lam(lin.A, lam)
     gX[:, :2] += (mu[..., None] * lin.dh).sum(1)
     gX[sub.first] = 0.0
-    gU = 2.0 * problem.Wu_node * U - _sum_to_nodes(problem.node_of_row, _rowwise_t(lin.B, lam), sub.nn)
+    gU = 2.0 * problem.Wu_node * U - problem.node_sum @ At_lam(lin.B, lam)
     gU += d.z_hi - d.z_lo
     if d.lam_a is not None:
         gU[0] += d.lam_a
@@ -608,7 +607,7 @@ def test_the_compiled_kkt_residual_equals_its_numpy_reference(monkeypatch):
 
 def _qp_values_reference(problem, X, U, lin, x0, a, prox, hess=None, pos_diag=None, relax=0.0):
     """SQPProblem.qp_values written with numpy (the compiled kernels' reference)."""
-    from torchship.mpc.sqp import _rowwise, _sum_to_nodes
+    from torchship.mpc.sqp import _rowwise
 
     sub = problem.sub
     Xp, Up = X[sub.prev], U[problem.node_of_row]
@@ -625,7 +624,7 @@ def _qp_values_reference(problem, X, U, lin, x0, a, prox, hess=None, pos_diag=No
     if hess is not None:
         Hz = _rowwise(hess, np.concatenate((Xp, Up), axis=1))
         qx[sub.prev] -= Hz[:, :6]
-        qu = qu - _sum_to_nodes(problem.node_of_row, Hz[:, 6:], sub.nn)
+        qu = qu - problem.node_sum @ Hz[:, 6:]
     out = {"c": c, "W": problem.Wx + rho_x, "qx": qx, "Wu": problem.Wu_node + prox, "qu": qu}
     if sub.No:
         out["g"] = lin.h - (lin.dh * X[:, None, :2]).sum(-1) + problem.theta_h_row
@@ -682,3 +681,38 @@ def test_the_terminal_costs_closed_form_model_and_factor():
         np.testing.assert_allclose(H, Ht.numpy(), rtol=1e-12, atol=1e-14)
         Lt = quadratic_terminal_factor(H, 0.7)
         np.testing.assert_allclose(np.einsum("kai,kaj->kij", Lt, Lt), 0.7 * H, rtol=1e-12, atol=1e-14)
+
+
+def test_the_experiments_start_state_converges_by_sqp_with_the_merits_obstacle_term(monkeypatch):
+    """The experiment's MPC at the missions' start state: the SQP converges on its own within
+    its 50 iterations. Without the obstacle term mu^T min(h + theta^h, 0) in the merit the
+    step ratio stays at ~0.64 along an active ellipse, rho never shrinks and the same solve
+    stops at max_iter (then IPOPT)."""
+    from torchship.mpc import sqp
+    from trainers.config import build_missions, build_mpc, validate_config
+
+    cfg = validate_config()
+    mission = build_missions(cfg)[1][1]
+    start = torch.as_tensor(mission.start)
+    mpc = build_mpc(cfg, mission)
+    mpc.fallback = None
+    with torch.no_grad():
+        sol = mpc.value(start, warm_start=None)
+    assert sol.status == "converged" and sol.solver == "sqp" and sol.iterations <= 30, (sol.status, sol.iterations)
+    merit = sqp.SQPProblem.merit
+    monkeypatch.setattr(sqp.SQPProblem, "merit", lambda self, X, U, lam, pen, lin, mu=None: merit(self, X, U, lam, pen, lin))
+    with torch.no_grad(), pytest.warns(MPCSolveWarning):
+        without = mpc.value(start, warm_start=None)
+    assert without.status != "converged" or without.iterations > 40
+
+
+def test_an_mpc_without_obstacles_solves_cold_warm_and_q():
+    """No obstacles: the compiled SQP kernels get [nx, 0] obstacle arrays; V cold and warm and
+    Q converge."""
+    mpc = make_mpc(horizon=8)
+    free = ts.ScenarioTreeMPC(mpc.vessel, mpc.tree, [], mpc.x_ref, dt=mpc.dt)
+    v = free.value(START, warm_start=None)
+    warm = free.value(START + 0.01)
+    q = free.q_value(START, v.action.detach())
+    assert v.status == warm.status == q.status == "converged"
+    assert v.slacks.shape[-1] == 0 and torch.isfinite(v.value)

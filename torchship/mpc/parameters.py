@@ -126,19 +126,25 @@ class QuadraticTerminalCost(TerminalCost):
         return not bool((self.distance_weights.detach() != 0).any())
 
 
+@njit(cache=True, inline="always")
+def _terminal_row(x: np.ndarray, k: int, w: np.ndarray, c: np.ndarray, x_ref: np.ndarray, eps: float):
+    """(V, rho) of scenario k: V = sum w e^2 + c (rho - eps), rho = sqrt(|e_p|^2 + eps^2)."""
+    acc = 0.0
+    for j in range(6):
+        e = x[k, j] - x_ref[j]
+        acc += w[k, j] * e * e
+    ex, ey = x[k, 0] - x_ref[0], x[k, 1] - x_ref[1]
+    rho = np.sqrt(ex * ex + ey * ey + eps * eps)
+    return acc + c[k] * (rho - eps), rho
+
+
 @njit(cache=True)
 def quadratic_terminal_np(x: np.ndarray, w: np.ndarray, c: np.ndarray, x_ref: np.ndarray, eps: float) -> np.ndarray:
     """:class:`QuadraticTerminalCost` V [M] at x [M, 6] from its :meth:`~QuadraticTerminalCost.numpy_arrays`
     (compiled: the SQP's merit evaluates it twice per step)."""
-    M = x.shape[0]
-    V = np.empty(M)
-    for k in range(M):
-        acc = 0.0
-        for j in range(6):
-            e = x[k, j] - x_ref[j]
-            acc += w[k, j] * e * e
-        ex, ey = x[k, 0] - x_ref[0], x[k, 1] - x_ref[1]
-        V[k] = acc + c[k] * (np.sqrt(ex * ex + ey * ey + eps * eps) - eps)
+    V = np.empty(x.shape[0])
+    for k in range(x.shape[0]):
+        V[k] = _terminal_row(x, k, w, c, x_ref, eps)[0]
     return V
 
 
@@ -152,15 +158,11 @@ def quadratic_terminal_model_np(
     M = x.shape[0]
     V, g, H = np.empty(M), np.empty((M, 6)), np.zeros((M, 6, 6))
     for k in range(M):
-        acc = 0.0
+        V[k], rho = _terminal_row(x, k, w, c, x_ref, eps)
         for j in range(6):
-            e = x[k, j] - x_ref[j]
-            acc += w[k, j] * e * e
-            g[k, j] = 2.0 * w[k, j] * e
+            g[k, j] = 2.0 * w[k, j] * (x[k, j] - x_ref[j])
             H[k, j, j] = 2.0 * w[k, j]
         ex, ey = x[k, 0] - x_ref[0], x[k, 1] - x_ref[1]
-        rho = np.sqrt(ex * ex + ey * ey + eps * eps)
-        V[k] = acc + c[k] * (rho - eps)
         cr = c[k] / rho
         g[k, 0] += cr * ex
         g[k, 1] += cr * ey

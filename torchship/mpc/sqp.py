@@ -157,30 +157,6 @@ def _rowwise(Mat: Array, v: Array) -> Array:
 # Compiled helpers of the ~60-row arrays: a numpy call on them costs a few microseconds of
 # dispatch each, which summed to most of an iteration's non-QP time (measured).
 @njit(cache=True)
-def _rowwise_t(Mat: Array, v: Array) -> Array:
-    """[n, a, b]^T @ [n, a] -> [n, b] (each row's transposed matrix times its vector)."""
-    n, a, b = Mat.shape
-    out = np.zeros((n, b))
-    for r in range(n):
-        for i in range(a):
-            vi = v[r, i]
-            for j in range(b):
-                out[r, j] += Mat[r, i, j] * vi
-    return out
-
-
-@njit(cache=True)
-def _sum_to_nodes(node_of_row: Array, v: Array, num_nodes: int) -> Array:
-    """sum of the rows v [nd, k] sharing an input node -> [num_nodes, k], in row order (as the
-    sparse node-sum product adds them)."""
-    out = np.zeros((num_nodes, v.shape[1]))
-    for r in range(v.shape[0]):
-        for j in range(v.shape[1]):
-            out[node_of_row[r], j] += v[r, j]
-    return out
-
-
-@njit(cache=True)
 def _quadratic_cost(X: Array, x_ref: Array, Wx: Array, U: Array, Wu: Array, S: Array, omega: Array) -> float:
     """sum Wx (X - x_ref)^2 + sum Wu U^2 + sum omega S: Phi without the terminal cost."""
     a = 0.0
@@ -378,7 +354,6 @@ class SQPProblem:
         self._vf_arrays = self._vf_closed.numpy_arrays() if self._vf_closed is not None else None
         if quadratic:  # the pure quadratic's factor |Lt dx|^2 = gamma^N/2 dx^T H dx is constant
             self._Lt_quadratic = np.einsum("ki,ij->kij", np.sqrt(self.gamma_N * self._vf_weights), np.eye(6))
-        self._num_nodes = int(sub.nn)
 
     # ---------------------------------------------------------------- model pieces
     def step(self, x: Array, thrust: Array) -> Array:
@@ -531,16 +506,14 @@ class SQPProblem:
         defects, tightened obstacle constraints, bounds, sigma >= 0); complementarity of the
         obstacle, slack and input-bound multipliers, which must be >= 0.
         """
-        sub, No = self.sub, self.sub.No
+        sub = self.sub
         has_a = d.lam_a is not None
-        empty = np.zeros((X.shape[0], 0))
+        # without obstacles the obstacle arrays are [nx, 0]: the kernel's loops over them are empty
         stat, prim, comp, mean = _kkt_kernel(
-            X, U, S if No else empty, d.lam_dyn, d.mu_obs if No else empty, d.zeta if No else empty,
-            d.z_lo, d.z_hi, d.lam_a if has_a else _NO_ACTION, has_a,
-            lin.A, lin.B, lin.F, lin.h if No else empty, lin.dh if No else np.zeros((X.shape[0], 0, 2)), lin.dVf,
-            self.Wx, self.x_ref, self.gamma_N, self.Wu_node, self.node_of_row,
-            self.omega_row if No else empty, self.theta_h_row if No else empty,
-            self.a_min, self.a_max, sub.prev, sub.next, sub.terminal, sub.first,
+            X, U, S, d.lam_dyn, d.mu_obs, d.zeta, d.z_lo, d.z_hi, d.lam_a if has_a else _NO_ACTION, has_a,
+            lin.A, lin.B, lin.F, lin.h, lin.dh, lin.dVf, self.Wx, self.x_ref, self.gamma_N, self.Wu_node,
+            self.node_of_row, self.omega_row, self.theta_h_row, self.a_min, self.a_max,
+            sub.prev, sub.next, sub.terminal, sub.first,
         )
         return {"stationarity": stat, "primal": prim, "complementarity": comp, "scale": max(100.0, mean) / 100.0}
 

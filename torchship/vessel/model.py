@@ -445,12 +445,6 @@ class CyberShip2:
         the SQP's inner loop.  A compiled kernel over the rows
         (:mod:`torchship.vessel._kernels`) runs the formulas of :meth:`_rk4_derivatives`,
         which stays the reference; A [n, 6, 6] and B [n, 6, 3] are contiguous arrays."""
-        if _are_rows(state, thrust) and (weights is None or np.shape(weights) == state.shape):
-            # the SQP's call: rows already, nothing to broadcast
-            nxt, A, B, H = _kernels.rk4_derivative_rows(
-                state, thrust @ self._np_allocation_T, float(dt), self._kernel_constants,
-                _NO_WEIGHTS if weights is None else np.ascontiguousarray(weights, dtype=float), weights is not None)
-            return nxt, A, B, (H if weights is not None else None)
         batch = np.broadcast_shapes(np.shape(state)[:-1], np.shape(thrust)[:-1])
         s2, tau2 = self._rows(state, thrust)
         want = weights is not None
