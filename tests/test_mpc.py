@@ -463,9 +463,10 @@ def test_sqp_recovers_where_the_trust_region_alone_stalled():
     assert sol.status == "converged", (sol.status, sol.kkt_residual)
 
 
-def test_numpy_sqp_pieces_equal_the_torch_definitions(any_mpc):
-    """The SQP's numpy cost, obstacles and terminal model are near-copies of the torch ones
-    (for speed): they must agree to rounding at an arbitrary point."""
+def test_compiled_sqp_pieces_equal_the_definitions(any_mpc):
+    """The SQP's compiled cost, obstacles and terminal model (for speed) agree with the NLP's
+    definition evaluated in torch and with the environment's ellipses, to rounding, at an
+    arbitrary point."""
     from torchship.mpc.sqp import SQPProblem
 
     mpc = any_mpc
@@ -480,8 +481,9 @@ def test_numpy_sqp_pieces_equal_the_torch_definitions(any_mpc):
         ref = float(mpc.cost(X, U, S))
     assert pb.cost(X.numpy(), U.numpy(), S.numpy()) == pytest.approx(ref, rel=1e-13)
     h, dh = pb.obstacles(X[:, :2].numpy())
-    h_ref, dh_ref = mpc.obstacle_h_and_grad(X[:, :2])
-    assert abs(h - h_ref.numpy()).max() < 1e-13 and abs(dh - dh_ref.numpy()).max() < 1e-13
+    for j, ob in enumerate(mpc.obstacles):  # the environment's own ellipses
+        h_ref, dh_ref = ob.h_and_grad(X[:, :2])
+        assert abs(h[:, j] - h_ref.numpy()).max() < 1e-13 and abs(dh[:, j] - dh_ref.numpy()).max() < 1e-13
     XN = X[pb.sub.terminal]
     # against autograd's gradient and Hessian of the module's forward (rows are separable:
     # the Hessian of the sum is block diagonal, one 6x6 block per scenario)

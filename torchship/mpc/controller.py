@@ -291,17 +291,10 @@ class ScenarioTreeMPC(nn.Module):
             sub.reset()
 
     # ------------------------------------------------------------------ geometry
-    def obstacle_h_and_grad(self, p: Tensor) -> tuple[Tensor, Tensor]:
-        """h_j(p) [n, N_o] and dh_j/dp [n, N_o, 2] for all obstacles."""
-        if not self.obstacles:
-            return p.new_zeros(p.shape[0], 0), p.new_zeros(p.shape[0], 0, 2)
-        hs, gs = zip(*(ob.h_and_grad(p) for ob in self.obstacles))
-        return torch.stack(hs, -1), torch.stack(gs, -2)
-
     def obstacle_h(self, p: Tensor) -> Tensor:
-        if not self.obstacles:
-            return p.new_zeros(*p.shape[:-1], 0)
-        return torch.stack([ob.h(p) for ob in self.obstacles], -1)
+        """h_j(p) [..., N_o] at positions p [..., 2] (eq. obs; :meth:`ScenarioTreeNLP.obstacle_h`)."""
+        p = torch.as_tensor(p, dtype=DTYPE)
+        return self.nlp.obstacle_h(p.reshape(-1, 2)).reshape(*p.shape[:-1], len(self.obstacles))
 
     # ------------------------------------------------------------------ internals
     def _check_state(self, state: Tensor) -> Tensor:
@@ -386,7 +379,7 @@ class ScenarioTreeMPC(nn.Module):
     def _solve_unthreaded(self, s: Tensor, a: Tensor | None, warm_start: WarmStart, d: np.ndarray | None) -> Solution:
         t_start = time.perf_counter()
         sub = self._subproblem(a is not None)
-        theta = {k: v.detach() for k, v in self.theta.named_parameters() if "." not in k}
+        theta = {k: v.detach() for k, v in self.theta.nlp_parameters().items()}
         problem = SQPProblem(self.nlp, sub, theta, self.theta.terminal_cost, d)
         turns = _whole_turns(float(s[2]) - float(self.x_ref[2]))
         if turns:  # solve in the frame where psi is nearest psi_ref (module docstring)
@@ -602,13 +595,13 @@ class ScenarioTreeMPC(nn.Module):
         X, U, S = (torch.from_numpy(t) for t in (res.X, res.U, res.S))
         converged = res.status == "converged"
         if torch.is_grad_enabled():
-            value = self._lagrangian(problem, X, U, S, duals["obstacles"].reshape(M * (N + 1), No))
+            value = self._lagrangian(X, U, S, duals["obstacles"].reshape(M * (N + 1), No))
             if not converged:
                 value = value.detach()
         else:  # no gradient wanted: the same value without torch's per-operation cost
             value = torch.tensor(problem.lagrangian(res.X, res.U, res.S, d.mu_obs), dtype=DTYPE)
         if converged and torch.is_grad_enabled() and any(p.requires_grad for p in self.theta.parameters()):
-            X, U = attach_sensitivity(self, problem, res, a is not None)
+            X, U = attach_sensitivity(problem, res, a is not None, self.theta, self.cost)
         states = X.reshape(M, N + 1, 6)
         inputs = U[self._node_index]
         return Solution(
@@ -627,36 +620,13 @@ class ScenarioTreeMPC(nn.Module):
 
     def cost(self, X: Tensor, U: Tensor, S: Tensor) -> Tensor:
         """The objective Phi of eq. MPC (cost) at X [M*(N+1), 6], input nodes U, slacks S,
-        differentiable in theta and in (X, U, S)."""
-        th = self.theta
-        M, N = self.tree.num_scenarios, self.tree.horizon
-        disc = th.gamma ** torch.arange(N + 1, dtype=DTYPE)
-        Xs = X.reshape(M, N + 1, 6)
-        e = Xs[:, :N] - self.x_ref
-        Us = U[self._node_index]
-        stage = (disc[:N, None] * (th.state_weights[:, None, :] * e * e)).sum() + (
-            disc[:N, None] * (th.input_weights[:, None, :] * Us * Us)
-        ).sum()
-        phi = stage + disc[N] * th.terminal_cost(Xs[:, N]).sum()
-        if S.numel():
-            Ss = S.reshape(M, N + 1, -1)
-            phi = phi + (th.omega * Ss[:, :N]).sum() + (th.omega_f * Ss[:, N]).sum()
-        return phi
+        differentiable in theta and in (X, U, S) (:meth:`ScenarioTreeNLP.objective`)."""
+        return self.nlp.objective(X, U, S, self.theta.nlp_parameters(), self.theta.terminal_cost)
 
-    def _lagrangian(self, problem: SQPProblem, X: Tensor, U: Tensor, S: Tensor, mu: Tensor) -> Tensor:
-        """The Lagrangian of eq. MPC at a detached primal-dual point, as a function of theta.
-
-        Only theta-dependent terms matter for the gradient: Phi and the tightened obstacle
-        constraints mu^T (h + theta^h - sigma); the dynamics, initial-state, action and bound
-        terms vanish at a feasible point and do not depend on theta.
-        """
-        lagr = self.cost(X, U, S)
-        if S.numel():
-            M, N = self.tree.num_scenarios, self.tree.horizon
-            h = self.obstacle_h(X[:, :2]).reshape(M, N + 1, -1)
-            tight = (mu.reshape(M, N + 1, -1) * (h + self.theta.theta_h[:, None, :] - S.reshape(M, N + 1, -1))).sum()
-            lagr = lagr + tight
-        return lagr
+    def _lagrangian(self, X: Tensor, U: Tensor, S: Tensor, mu: Tensor) -> Tensor:
+        """The Lagrangian of eq. MPC at a detached primal-dual point as a function of theta
+        (:meth:`ScenarioTreeNLP.lagrangian`: its terms that depend on theta)."""
+        return self.nlp.lagrangian(X, U, S, mu, self.theta.nlp_parameters(), self.theta.terminal_cost)
 
 
 def _with_timings_of(kept: SQPResult, *runs: SQPResult) -> SQPResult:

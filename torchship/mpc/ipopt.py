@@ -16,8 +16,11 @@ MUMPS.  (s, theta, d) are NLP parameters; the gradient of the optimal value w.r.
 :math:`\partial_\theta (f + \lambda_g^\top g)` at the solution (envelope theorem; the bounds do
 not depend on theta).
 
-The vessel's forces come from the model's own code (``hydrodynamic_forces``, generic over
-torch and SX); :func:`verify_model` checks the CasADi RK4 step against ``CyberShip2.step``.
+The objective and the obstacle constraints are the NLP's one definition
+(:meth:`ScenarioTreeNLP.objective <torchship.mpc.nlp.ScenarioTreeNLP.objective>`,
+``obstacle_h``, :func:`~torchship.mpc.parameters.quadratic_terminal`) evaluated on SX, the
+vessel's forces the model's own code (``hydrodynamic_forces``, generic over torch and SX);
+:func:`verify_model` checks the CasADi RK4 step against ``CyberShip2.step``.
 :meth:`IpoptNLP.to_result` turns IPOPT's primal-dual point into the SQP's layout and sign
 convention, so the MPC's envelope gradient and KKT sensitivities work on it unchanged.
 """
@@ -35,7 +38,7 @@ import torch
 
 from torchship.mpc.guess import heading_rollout
 from torchship.mpc.nlp import ScenarioTreeNLP
-from torchship.mpc.parameters import QuadraticTerminalCost
+from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal
 from torchship.vessel.model import hydrodynamic_forces
 
 __all__ = [
@@ -167,7 +170,7 @@ class IpoptNLP:
         self.x_ref = nlp.x_ref
         self.dt = nlp.dt
         self.F = casadi_step(nlp.vessel, nlp.dt)
-        self.tree, self.centres, self.radii = tree, nlp.centres, nlp.radii
+        self.nlp, self.tree, self.centres, self.radii = nlp, tree, nlp.centres, nlp.radii
         # variable layout: X [M, N+1, 6], U [nn, 3], S [M, N+1, No] (row-major)
         nX, nU, nS = M * (N + 1) * 6, nn * 3, M * (N + 1) * No
         self.iX = np.arange(nX).reshape(M, N + 1, 6)
@@ -211,37 +214,30 @@ class IpoptNLP:
                            ("omega", No), ("omega_f", No), ("gamma", 1), ("C", M)):
             parts[name] = th[o:o + size]
             o += size
-        theta_h = ca.reshape(parts["theta_h"], No, M).T if No else None  # row-major [M, No]
-        W = ca.reshape(parts["W"], 6, M).T
-        R = ca.reshape(parts["R"], 3, M).T
+        # theta's parts as the NLP's definition takes them (row-major matrices, columns)
+        theta = {"theta_h": ca.reshape(parts["theta_h"], No, M).T, "state_weights": ca.reshape(parts["W"], 6, M).T,
+                 "input_weights": ca.reshape(parts["R"], 3, M).T, "omega": parts["omega"],
+                 "omega_f": parts["omega_f"], "gamma": parts["gamma"]}
         P = ca.reshape(parts["P"], 6, M).T
-        gamma = parts["gamma"]
-        X = lambda k, i: w[self.iX[k, i].tolist()]  # noqa: E731
-        U = lambda n: w[self.iU[n].tolist()]  # noqa: E731
-        xr, xrT = ca.DM(self.x_ref), ca.DM(x_ref_terminal)
-        f = 0
-        geq, gobs = [], []
+        nx, nX, nU = M * (N + 1), self.iX.size, self.iU.size
+        # w's blocks as the row layout's matrices (w is row-major, ca.reshape column-major)
+        X = ca.reshape(w[:nX], 6, nx).T
+        U = ca.reshape(w[nX:nX + nU], 3, self.nn).T
+        S = ca.reshape(w[nX + nU:], No, nx).T
+        f = self.nlp.objective(
+            X, U, S, theta, lambda XN: quadratic_terminal(XN, x_ref_terminal, P, parts["C"], self.smoothing))
+        geq = []
         for k in range(M):
-            geq.append(X(k, 0) - s)
+            geq.append(X[k * (N + 1), :].T - s)
             for i in range(N):
-                x, u = X(k, i), U(self.node_index[k, i])
-                e = x - xr
-                f += gamma ** i * (ca.dot(W[k, :].T * e, e) + ca.dot(R[k, :].T * u, u))
+                r = k * (N + 1) + i
                 mask = ca.DM(self.health[self.branch_index[k, i]])
-                geq.append(X(k, i + 1) - self.F(x, u, mask) - d_sym)
-            eN = X(k, N) - xrT
-            eps = self.smoothing
-            dist = ca.sqrt(eN[0] * eN[0] + eN[1] * eN[1] + eps * eps) - eps
-            f += gamma ** N * (ca.dot(P[k, :].T * eN, eN) + parts["C"][k] * dist)
-        for k in range(M):
-            for i in range(N + 1):
-                x = X(k, i)
-                for j in range(No):
-                    z0 = (x[0] - self.centres[j, 0]) / self.radii[j, 0]
-                    z1 = (x[1] - self.centres[j, 1]) / self.radii[j, 1]
-                    sig = w[int(self.iS[k, i, j])]
-                    gobs.append(1 - z0 * z0 - z1 * z1 + theta_h[k, j] - sig)
-                    f += (parts["omega_f"][j] if i == N else parts["omega"][j]) * sig
+                x_next = self.F(X[r, :].T, U[int(self.node_index[k, i]), :].T, mask)
+                geq.append(X[r + 1, :].T - x_next - d_sym)
+        gobs = []
+        if No:  # h + theta^h - sigma <= 0, row-major [M, N+1, No] as gO
+            tight = self.nlp.obstacle_h(X[:, 0:2]) + self.nlp.row_weights(theta).tightening - S
+            gobs.append(ca.reshape(tight.T, -1, 1))
         g = ca.vertcat(*geq, *gobs)
         p = ca.vertcat(s, th, d_sym)
         self._nlp = {"x": w, "p": p, "f": f, "g": g}
@@ -262,8 +258,8 @@ class IpoptNLP:
 
     def _slacks(self, X: np.ndarray, theta_h: np.ndarray) -> np.ndarray:
         """max(0, h + theta_h) for X [M, N+1, 6] -> [M, N+1, No]."""
-        z = (X[:, :, None, :2] - self.centres) / self.radii
-        return np.maximum(0.0, 1.0 - (z * z).sum(-1) + theta_h[:, None, :])
+        h = self.nlp.obstacle_h(X.reshape(-1, 6)[:, :2]).reshape(*X.shape[:2], self.No)
+        return np.maximum(0.0, h + theta_h[:, None, :])
 
     def _theta_h(self, theta: np.ndarray) -> np.ndarray:
         return theta[: self.M * self.No].reshape(self.M, self.No)

@@ -9,28 +9,63 @@ r"""The scenario-tree NLP of paper eq. MPC, but for theta: one definition of its
 
 with f the RK4 step of the (smoothed) Cybership II model of length dt (eq. con-dyn), m_b the
 thruster mask of branch b (nominal, a main thruster dead), n(k, i) the input node of scenario
-k at stage i (eq. non-ant), h_j the elliptic obstacles (eq. obs) and Phi the cost of eq. MPC.
+k at stage i (eq. non-ant), h_j the elliptic obstacles (eq. obs) and Phi the cost of eq. MPC,
+
+.. math::
+
+    \Phi_\theta = \sum_{k}\Big[\sum_{i<N} \gamma^i \big(\|x_{k,i} - x_{ref}\|^2_{\Theta^{l,x}_k}
+        + \|u_{n(k,i)}\|^2_{\Theta^{l,u}_k}\big) + \gamma^N V^f_k(x_{k,N})\Big]
+        + \sum_{k, i<N} \omega^\top \sigma_{k,i} + \sum_k \omega_f^\top \sigma_{k,N},
+    \qquad h_j(p) = 1 - \|(p - c_j) / R_j\|^2 .
+
+Phi, h and the theta-dependent part of the Lagrangian are written here once
+(:meth:`ScenarioTreeNLP.objective`, :meth:`~ScenarioTreeNLP.obstacle_h`,
+:meth:`~ScenarioTreeNLP.lagrangian`), on the rows of the SQP's layout, in operations common to
+numpy, torch and CasADi (:mod:`torchship.mpc._ops`): the controller evaluates them in torch
+for the gradients in theta, IPOPT's NLP is built from them in CasADi SX, and the SQP's
+compiled kernels (the same sums as loops) are tested equal to them in numpy.
 
 :class:`ScenarioTreeNLP` holds what does not change from solve to solve -- the model, the
 tree, the obstacles, the reference and the bounds -- as data.  Every solver of the NLP is built
 from it: the SQP's numpy problem (:class:`torchship.mpc.sqp.SQPProblem`), the IPOPT fallback and
 peer (:class:`torchship.mpc.ipopt.IpoptNLP`) and the cold start (:mod:`torchship.mpc.guess`);
 theta, the terminal cost and the disturbance d are passed per solve.
+
+Row layout: the states X [M*(N+1), 6] scenario-major (row k(N+1) + i is x_{k,i}), the input
+nodes U [num_nodes, 3], the slacks S [M*(N+1), N_o] on the state rows, and M*N dynamics rows
+(row kN + i: the step from x_{k,i} with input node n(k, i)).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
+from numba import njit
 
+from torchship.mpc._ops import ops_of
 from torchship.mpc.tree import ScenarioTree
 from torchship.vessel import CyberShip2
 
-__all__ = ["ScenarioTreeNLP"]
+__all__ = ["RowWeights", "ScenarioTreeNLP"]
 
 Array = np.ndarray
+
+
+class RowWeights(NamedTuple):
+    """theta's weights spread onto the rows (numpy, torch or CasADi, as theta)."""
+
+    #: [M*(N+1), 6] gamma^i Theta^{l,x}_k on the state rows of stages i < N, 0 on the terminal rows
+    state: Any
+    #: [M*N, 3] gamma^i Theta^{l,u}_k on the dynamics rows
+    input: Any
+    #: [M*(N+1), N_o] omega on the state rows of stages i < N, omega_f on the terminal rows
+    slack: Any
+    #: [M*(N+1), N_o] the tightening theta^h_k on the state rows
+    tightening: Any
+    #: gamma^N, the terminal cost's discount
+    terminal_discount: Any
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +92,17 @@ class ScenarioTreeNLP:
     def __post_init__(self) -> None:
         # 1 / R^2, taken once: h and its gradient are evaluated at every SQP iterate
         object.__setattr__(self, "inv_a2", 1.0 / (self.radii * self.radii))
+        M, N = self.tree.num_scenarios, self.tree.horizon
+        layout = {
+            "scen_of_row": np.repeat(np.arange(M), N + 1),  # state rows
+            "stage_of_row": np.tile(np.arange(N + 1), M),
+            "scen_of_step": np.repeat(np.arange(M), N),  # dynamics rows
+            "stage_of_step": np.tile(np.arange(N), M),
+            "node_of_step": self.tree.node_index.reshape(-1),
+            "terminal_rows": np.arange(M) * (N + 1) + N,
+        }
+        for name, value in layout.items():
+            object.__setattr__(self, name, value)
 
     @classmethod
     def build(cls, vessel: CyberShip2, dt: float, tree: ScenarioTree, x_ref: Array,
@@ -104,6 +150,76 @@ class ScenarioTreeNLP:
         return self.vessel.step_derivatives_np(x, thrust, self.dt, weights)
 
     def obstacles(self, P: Array) -> tuple[Array, Array]:
-        """h_j(p) = 1 - |(p - c_j) / R_j|^2 [n, N_o] and dh_j/dp [n, N_o, 2] (eq. obs)."""
-        d = P[:, None, :] - self.centres
-        return 1.0 - (d * d * self.inv_a2).sum(-1), -2.0 * d * self.inv_a2
+        """h_j(p) [n, N_o] and dh_j/dp [n, N_o, 2] in numpy (eq. obs): the SQP's compiled
+        :meth:`obstacle_h` (tested equal to it) with its gradient, once per iterate."""
+        return _obstacle_kernel(np.ascontiguousarray(P), self.centres, self.inv_a2)
+
+    # ------------------------------------------------------------------ the NLP's functions
+    # Written once for numpy, torch and CasADi (module docstring): rows, not broadcasting.
+    def obstacle_h(self, P: Any) -> Any:
+        """h_j(p) = 1 - |(p - c_j) / R_j|^2 [n, N_o] at positions P [n, 2] (eq. obs)."""
+        ops, n, No = ops_of(P), P.shape[0], self.num_obstacles
+        h = 1.0
+        for a in range(2):
+            d = ops.outer(ops.col(P, a), np.ones(No)) - ops.const(self.centres[:, a], (n, No))
+            z = d * ops.const(1.0 / self.radii[:, a], (n, No))
+            h = h - z * z
+        return h
+
+    def row_weights(self, theta: Mapping[str, Any]) -> RowWeights:
+        """theta (``state_weights`` [M, 6], ``input_weights`` [M, 3], ``omega``, ``omega_f``
+        [N_o], ``theta_h`` [M, N_o], ``gamma``) on the rows of the layout."""
+        ops, N = ops_of(theta["state_weights"]), self.tree.horizon
+        disc = ops.powers(theta["gamma"], N + 1)  # gamma^i, i = 0..N
+        running = (self.stage_of_row < N).astype(float)
+        state = ops.rows(theta["state_weights"], self.scen_of_row) * ops.outer(
+            ops.rows(disc, self.stage_of_row) * ops.const(running, running.shape), np.ones(6))
+        inputs = ops.rows(theta["input_weights"], self.scen_of_step) * ops.outer(
+            ops.rows(disc, self.stage_of_step), np.ones(3))
+        slack = tightening = None
+        if self.num_obstacles:
+            slack = ops.outer(running, theta["omega"]) + ops.outer(1.0 - running, theta["omega_f"])
+            tightening = ops.rows(theta["theta_h"], self.scen_of_row)
+        return RowWeights(state, inputs, slack, tightening, disc[N])
+
+    def objective(self, X: Any, U: Any, S: Any, theta: Mapping[str, Any], terminal: Callable[[Any], Any]) -> Any:
+        """Phi of eq. MPC (module docstring) at the states X, input nodes U and slacks S of
+        the row layout; ``terminal``: V^f on the terminal states [M, 6] -> [M]."""
+        return self._objective(X, U, S, self.row_weights(theta), terminal)
+
+    def _objective(self, X: Any, U: Any, S: Any, w: RowWeights, terminal: Callable[[Any], Any]) -> Any:
+        ops = ops_of(X)
+        e = X - ops.const(self.x_ref, X.shape)
+        u = ops.rows(U, self.node_of_step)
+        phi = ops.total(w.state * e * e) + ops.total(w.input * u * u)
+        phi = phi + w.terminal_discount * ops.total(terminal(ops.rows(X, self.terminal_rows)))
+        if self.num_obstacles:
+            phi = phi + ops.total(w.slack * S)
+        return phi
+
+    def lagrangian(self, X: Any, U: Any, S: Any, mu: Any, theta: Mapping[str, Any],
+                   terminal: Callable[[Any], Any]) -> Any:
+        """Phi + mu^T (h + theta^h - S): the part of the Lagrangian of eq. MPC that depends on
+        theta (the dynamics, initial-state, action and bound terms vanish at a feasible point
+        and do not), for the obstacle multipliers mu [M*(N+1), N_o] >= 0."""
+        w = self.row_weights(theta)
+        phi = self._objective(X, U, S, w, terminal)
+        if not self.num_obstacles:
+            return phi
+        ops = ops_of(X)
+        return phi + ops.total(mu * (self.obstacle_h(ops.cols(X, 0, 2)) + w.tightening - S))
+
+
+@njit(cache=True)
+def _obstacle_kernel(P: Array, centres: Array, inv_a2: Array) -> tuple[Array, Array]:
+    """(h [n, N_o], dh/dp [n, N_o, 2]) of :meth:`ScenarioTreeNLP.obstacle_h` as loops: numpy's
+    broadcasting over ~60 x 3 entries costs more in dispatch than in arithmetic (measured)."""
+    n, No = P.shape[0], centres.shape[0]
+    h, dh = np.empty((n, No)), np.empty((n, No, 2))
+    for r in range(n):
+        for j in range(No):
+            d0, d1 = P[r, 0] - centres[j, 0], P[r, 1] - centres[j, 1]
+            h[r, j] = 1.0 - (d0 * d0 * inv_a2[j, 0] + d1 * d1 * inv_a2[j, 1])
+            dh[r, j, 0] = -2.0 * d0 * inv_a2[j, 0]
+            dh[r, j, 1] = -2.0 * d1 * inv_a2[j, 1]
+    return h, dh

@@ -25,14 +25,16 @@ paper's.  A neural V^f(x) (an MLP, an input-convex network) is one line:
 
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 import torch
 from numba import njit
 from torch import Tensor, nn
 
-__all__ = ["MPCParameters", "TerminalCost", "QuadraticTerminalCost", "NeuralTerminalCost"]
+from torchship.mpc._ops import ops_of
+
+__all__ = ["MPCParameters", "TerminalCost", "QuadraticTerminalCost", "NeuralTerminalCost", "quadratic_terminal"]
 
 DTYPE = torch.float64
 
@@ -96,10 +98,7 @@ class QuadraticTerminalCost(TerminalCost):
         self.register_buffer("x_ref", torch.as_tensor(x_ref, dtype=DTYPE).clone())
 
     def forward(self, x: Tensor) -> Tensor:
-        e = x - self.x_ref
-        eps = self.smoothing
-        dist = torch.sqrt((e[..., :2] * e[..., :2]).sum(-1) + eps * eps) - eps
-        return (self.weights * e * e).sum(-1) + self.distance_weights * dist
+        return quadratic_terminal(x, self.x_ref, self.weights, self.distance_weights, self.smoothing)
 
     def quadratic_model(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         V, g, H = self.model_np(x.detach().numpy())
@@ -124,6 +123,18 @@ class QuadraticTerminalCost(TerminalCost):
     def is_quadratic(self) -> bool:
         """No distance term: V^f is exactly its quadratic model (a diagonal Hessian)."""
         return not bool((self.distance_weights.detach() != 0).any())
+
+
+def quadratic_terminal(x: Any, x_ref: Any, weights: Any, distance_weights: Any, smoothing: float) -> Any:
+    """V^f_k(x) = e^T diag(w_k) e + c_k (sqrt(|e_p|^2 + eps^2) - eps), e = x - x_ref, on
+    x [M, 6] (numpy, torch with any leading dimensions, or CasADi SX) -> [M]: the one
+    definition of :class:`QuadraticTerminalCost`, which IPOPT's NLP is built from too; the
+    compiled rows below are tested equal to it."""
+    ops = ops_of(x)
+    e = x - ops.const(x_ref, x.shape)
+    ep = ops.cols(e, 0, 2)
+    dist = ops.sqrt(ops.rowsum(ep * ep) + smoothing * smoothing) - smoothing
+    return ops.rowsum(weights * e * e) + distance_weights * dist
 
 
 @njit(cache=True, inline="always")
@@ -291,6 +302,12 @@ class MPCParameters(nn.Module):
             raise TypeError("terminal_cost must be a TerminalCost (wrap a plain module in NeuralTerminalCost)")
         self.terminal_cost = terminal_cost
         self.set_learnable(learn)
+
+    def nlp_parameters(self) -> dict[str, Tensor]:
+        """theta's tensors but the terminal cost's, by name (``theta_h``, ``state_weights``,
+        ``input_weights``, ``omega``, ``omega_f``, ``gamma``): what
+        :meth:`ScenarioTreeNLP.row_weights <torchship.mpc.nlp.ScenarioTreeNLP.row_weights>` takes."""
+        return {k: v for k, v in self.named_parameters() if "." not in k}
 
     def set_learnable(self, parts: Iterable[str]) -> None:
         """Make exactly ``parts`` learnable (requires_grad), the rest fixed."""

@@ -22,7 +22,7 @@ as inactive: there the solution map is only directionally differentiable.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -45,8 +45,9 @@ ACTIVE_RESIDUAL = 1e-7
 class _KKTSystem:
     """The KKT matrix of the converged NLP and what backward needs; factorised on demand."""
 
-    def __init__(self, mpc: Any, problem: SQPProblem, res: SQPResult, fixed_action: bool) -> None:
-        self.mpc, self.problem = mpc, problem
+    def __init__(self, problem: SQPProblem, res: SQPResult, fixed_action: bool,
+                 objective: Callable[[Tensor, Tensor, Tensor], Tensor], theta_h: Tensor) -> None:
+        self.problem, self.objective, self.theta_h = problem, objective, theta_h
         self.X, self.U, self.S = res.X, res.U, res.S  # numpy, the converged point
         self.duals, self.fixed = res.duals, fixed_action
         self._lu = None
@@ -157,13 +158,13 @@ class _KKTSystem:
             X = torch.tensor(self.X, requires_grad=True)
             U = torch.tensor(self.U, requires_grad=True)
             S = torch.tensor(self.S, requires_grad=True)
-            phi = self.mpc.cost(X, U, S)
+            phi = self.objective(X, U, S)
             gX, gU, gS = torch.autograd.grad(phi, (X, U, S), create_graph=True, allow_unused=True)
             parts = [gX.reshape(-1), gU.reshape(-1)] + ([gS.reshape(-1)] if gS is not None and nS else [])
             directional = (torch.cat(parts) * wz[: sum(p.numel() for p in parts)]).sum()
             grads = torch.autograd.grad(directional, params, allow_unused=True)
         out = [None if g is None else -g for g in grads]
-        theta_h = self.mpc.theta.theta_h
+        theta_h = self.theta_h
         for i, p in enumerate(params):
             if p is theta_h and len(self.obs_active):
                 k = self.problem.scen_of_row[self.obs_active[:, 0]]
@@ -196,9 +197,11 @@ class _Sensitivity(torch.autograd.Function):
         return (None, *grads)
 
 
-def attach_sensitivity(mpc: Any, problem: SQPProblem, res: SQPResult, fixed_action: bool) -> tuple[Tensor, Tensor]:
-    """X* [M*(N+1), 6] and input nodes U* with autograd to the learnable theta (lazy KKT)."""
-    params = [p for p in mpc.parameters() if p.requires_grad]
-    system = _KKTSystem(mpc, problem, res, fixed_action)
+def attach_sensitivity(problem: SQPProblem, res: SQPResult, fixed_action: bool, theta: torch.nn.Module,
+                       objective: Callable[[Tensor, Tensor, Tensor], Tensor]) -> tuple[Tensor, Tensor]:
+    """X* [M*(N+1), 6] and input nodes U* with autograd to the learnable ``theta`` (lazy KKT);
+    ``objective``: Phi(X, U, S) of eq. MPC in torch, differentiable in theta."""
+    params = [p for p in theta.parameters() if p.requires_grad]
+    system = _KKTSystem(problem, res, fixed_action, objective, theta.theta_h)
     system.params = params
     return _Sensitivity.apply(system, *params)

@@ -322,25 +322,20 @@ class SQPProblem:
         tree = nlp.tree
         M, N = tree.num_scenarios, tree.horizon
         self.M, self.N = M, N
-        disc = float(th["gamma"]) ** np.arange(N + 1)  # gamma^i
-        self.scen_of_row = np.repeat(np.arange(M), N + 1)  # X rows
-        self.stage_of_row = np.tile(np.arange(N + 1), M)
-        self.gamma_N = float(disc[N])
-        # stage weights on the X rows (stage 0 constant, terminal by V^f)
-        Wx = th["state_weights"][self.scen_of_row] * disc[self.stage_of_row][:, None]
-        Wx[self.stage_of_row == N] = 0.0
-        self.Wx = Wx
+        self.scen_of_row = nlp.scen_of_row
+        # theta on the rows (the NLP's one definition, in numpy), taken once per solve
+        w = nlp.row_weights(th)
+        self.gamma_N = float(w.terminal_discount)
+        self.Wx = np.ascontiguousarray(w.state)
         # input weights per dynamics row, then summed onto the nodes that share them
         self.node_of_row = np.asarray(sub.node_of_row)
-        self.Wu_row = th["input_weights"][np.repeat(np.arange(M), N)] * np.tile(disc[:N], M)[:, None]
+        self.Wu_row = w.input
         self.node_sum = sub.node_sum  # [nn, nd] sparse: sums dynamics rows onto their input nodes
         self.Wu_node = self.node_sum @ self.Wu_row
         self.mask_row = nlp.health[tree.branch_index.reshape(-1)]  # [nd, 3]
         No = sub.No
-        self.omega_row = np.where(
-            (self.stage_of_row == N)[:, None], th["omega_f"][None, :], th["omega"][None, :]
-        ) * np.ones((1, No))
-        self.theta_h_row = th["theta_h"][self.scen_of_row]  # [nx, No]
+        self.omega_row = w.slack if No else np.zeros((M * (N + 1), 0))
+        self.theta_h_row = w.tightening if No else np.zeros((M * (N + 1), 0))  # [nx, No]
         self.x_ref = nlp.x_ref
         self.a_min, self.a_max = nlp.a_min, nlp.a_max
         terminal = terminal_cost
@@ -414,9 +409,9 @@ class SQPProblem:
         return _Linearisation(F, A, B, h, dh, Vf, dVf, d2Vf, Hpsd, Lt, H, pos_diag)
 
     def lagrangian(self, X: Array, U: Array, S: Array, mu: Array) -> float:
-        """Phi + mu^T (h + theta^h - S): the theta-dependent part of the Lagrangian of eq. MPC
-        (the value :meth:`ScenarioTreeMPC._lagrangian <torchship.mpc.controller.ScenarioTreeMPC>`
-        builds in torch for the gradients), in numpy for solves that need no gradient."""
+        """Phi + mu^T (h + theta^h - S): :meth:`ScenarioTreeNLP.lagrangian
+        <torchship.mpc.nlp.ScenarioTreeNLP.lagrangian>` from the compiled pieces (tested
+        equal to it), the value of a solve that needs no gradient."""
         phi = self.cost(X, U, S)
         if self.sub.No:
             h, _ = self.obstacles(X[:, :2])
