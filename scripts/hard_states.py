@@ -17,7 +17,9 @@ stall test, up to its 100 iterations -- and the MPC as shipped, SQP then IPOPT f
 CasADi + IPOPT on the same NLP; then one prediction step ahead (the cold
 solution's action, plus a small position/heading offset standing in for the current), a warm V
 solve of each, warm-started from the cold one.  Prints one JSON object: per kind and in total,
-how often each converged, the median times, and how close the values are where both converged.
+how often each converged, the median times, and how close the values are where both found
+the same KKT point (predicted states within ``SAME_POINT``; elsewhere the two found different
+local optima, and ``different_optimum_ours_lower`` counts where ours is the lower).
 
     python scripts/hard_states.py --json FILE [--missions 4] [--quick] [--solver piqp] [--stall-iter N]
 """
@@ -41,7 +43,13 @@ import torchship as ts  # noqa: E402
 from torchship.mpc.ipopt import IpoptNLP, theta_vector  # noqa: E402
 from _report import emit_json  # noqa: E402
 
-SAME_OPTIMUM = 1e-6  # |V - V_ipopt| / |V| above this: another local optimum
+# Predicted states farther apart than this (max-norm: m, rad, m/s, rad/s): another KKT point.
+# Measured on the suite: pairs are either <= 1e-5 apart (one KKT point to the solvers'
+# tolerances) or >= 2e-2 (distinct local optima, some with values 2.5e-7 apart)
+SAME_POINT = 1e-3
+# Where the values at one KKT point differ by more than this, IPOPT solves again at tol 1e-12
+# (a referee: the peer's default 1e-10 leaves values ~1e-8 off at some states)
+REFEREE_ABOVE = 1e-8
 
 
 def _ellipse_point(centre: np.ndarray, radii: np.ndarray, direction: np.ndarray, offset: float) -> np.ndarray:
@@ -108,8 +116,10 @@ def _timed(fn):
     return out, 1e3 * (time.perf_counter() - t0)
 
 
-def run_state(mpc_sqp, mpc, peer, kind: str, s: np.ndarray, rng: np.random.Generator) -> list[dict]:
-    """Cold then warm V solves at s of the SQP alone, the MPC (SQP + fallback) and IPOPT."""
+def run_state(mpc_sqp, mpc, peer, kind: str, s: np.ndarray, rng: np.random.Generator, referee=None) -> list[dict]:
+    """Cold then warm V solves at s of the SQP alone, the MPC (SQP + fallback) and IPOPT
+    (and the ``referee``, a tighter IPOPT started from the peer's solution, where the values
+    at one KKT point differ by more than REFEREE_ABOVE)."""
     th = theta_vector(mpc.theta)
     st = torch.as_tensor(s)
     rows = []
@@ -118,7 +128,7 @@ def run_state(mpc_sqp, mpc, peer, kind: str, s: np.ndarray, rng: np.random.Gener
     alone, t_alone = _timed(lambda: mpc_sqp.value(st, warm_start=None))
     ours, t_ours = _timed(lambda: mpc.value(st, warm_start=None))
     ip = peer.solve(s, th)
-    rows.append(_row(kind, "cold", s, alone, t_alone, ours, t_ours, ip))
+    rows.append(_refereed(_row(kind, "cold", s, alone, t_alone, ours, t_ours, ip, ip.w[peer.iX]), ip, th, referee))
     # one step ahead on the prediction model, with an offset the model does not know
     a = ours.action.detach().numpy()
     nxt = mpc.vessel.step_np(s[None], a[None], mpc.dt)[0]
@@ -128,22 +138,33 @@ def run_state(mpc_sqp, mpc, peer, kind: str, s: np.ndarray, rng: np.random.Gener
     alone_w, t_alone_w = _timed(lambda: mpc_sqp.value(sn))  # "auto": warm from its cold solve
     ours_w, t_ours_w = _timed(lambda: mpc.value(sn))
     ip_w = peer.solve(nxt, th, warm=ip) if ip.success else peer.solve(nxt, th)
-    rows.append(_row(kind, "warm", nxt, alone_w, t_alone_w, ours_w, t_ours_w, ip_w))
+    rows.append(_refereed(_row(kind, "warm", nxt, alone_w, t_alone_w, ours_w, t_ours_w, ip_w, ip_w.w[peer.iX]),
+                          ip_w, th, referee))
     return rows
 
 
-def _row(kind, mode, s, alone, t_alone, ours, t_ours, ip) -> dict:
+def _refereed(row: dict, ip, theta: np.ndarray, referee) -> dict:
+    """``row`` with ``referee_rel_value_diff`` where its values differ at one KKT point."""
+    if referee is not None and row["same_optimum"] and row["rel_value_diff"] > REFEREE_ABOVE:
+        ref = referee.solve(ip.state, theta, guess=(ip.w, ip.lam_g, ip.lam_x))
+        row["referee_rel_value_diff"] = abs(row["ours_value"] - ref.value) / abs(ref.value) if ref.success else None
+    return row
+
+
+def _row(kind, mode, s, alone, t_alone, ours, t_ours, ip, ip_states) -> dict:
     v_ours, v_ip = float(ours.value.detach()), ip.value
     both = ours.status == "converged" and ip.success
     rel = abs(v_ours - v_ip) / max(abs(v_ip), 1e-300) if both else None
+    # the largest difference of the predicted states (m, rad, m/s, rad/s): ~0 at one KKT point
+    dist = float(np.abs(ours.states.detach().numpy() - ip_states).max()) if both else None
     return {
         "kind": kind, "mode": mode, "state": [float(x) for x in s],
         "sqp_alone": alone.status, "sqp_alone_ms": t_alone, "sqp_alone_iterations": alone.iterations,
         "ours": ours.status, "ours_solver": ours.solver, "ours_ms": t_ours, "ours_value": v_ours,
         "ipopt": ip.status, "ipopt_ok": ip.success, "ipopt_ms": 1e3 * ip.seconds, "ipopt_iterations": ip.iterations,
-        "ipopt_value": v_ip, "rel_value_diff": rel,
-        "same_optimum": None if rel is None else rel <= SAME_OPTIMUM,
-        "ours_lower": None if rel is None or rel <= SAME_OPTIMUM else v_ours < v_ip,
+        "ipopt_value": v_ip, "rel_value_diff": rel, "max_state_diff": dist,
+        "same_optimum": None if dist is None else dist <= SAME_POINT,
+        "ours_lower": None if dist is None or dist <= SAME_POINT else v_ours < v_ip,
     }
 
 
@@ -170,6 +191,10 @@ def summarise(rows: list[dict]) -> dict:
             "ipopt": med([r["ipopt_ms"] for r in rows if r["ipopt_ok"]])},
         "same_optimum": len(same),
         "max_rel_value_diff_same_optimum": max(same) if same else None,
+        "same_optimum_within_1e-8": sum(v <= 1e-8 for v in same),
+        # the same maximum with the referee's value (IPOPT at tol 1e-12) where one was solved
+        "max_rel_value_diff_same_optimum_refereed": max(
+            (r.get("referee_rel_value_diff", r["rel_value_diff"]) for r in rows if r["same_optimum"]), default=None),
         "different_optimum": sum(r["same_optimum"] is False for r in rows),
         "different_optimum_ours_lower": sum(bool(r["ours_lower"]) for r in rows),
     }
@@ -204,8 +229,9 @@ def main(argv=None) -> int:
         alone = dataclasses.replace(mpc.settings, stall_iter=None, diverge_factor=None)
         mpc_sqp = ts.ScenarioTreeMPC.paper(mission, theta=mpc.theta, fallback=None, sqp=alone, solver=args.solver)
         peer = IpoptNLP(mpc.nlp, mpc.theta.terminal_cost)
+        referee = IpoptNLP(mpc.nlp, mpc.theta.terminal_cost, tol=1e-12)
         for kind, s in suite_states(mission, mpc, rng, args.quick):
-            rows += [dict(r, mission=k) for r in run_state(mpc_sqp, mpc, peer, kind, s, rng)]
+            rows += [dict(r, mission=k) for r in run_state(mpc_sqp, mpc, peer, kind, s, rng, referee)]
     kinds = sorted({r["kind"] for r in rows})
     result = {
         "script": "hard_states.py", "args": vars(args), "wall_s": time.perf_counter() - t0,

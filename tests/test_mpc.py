@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -689,7 +690,7 @@ def test_the_experiments_start_state_converges_by_sqp_with_the_merits_obstacle_t
     """The experiment's MPC at the missions' start state: the SQP converges on its own within
     its 50 iterations. Without the obstacle term mu^T min(h + theta^h, 0) in the merit the
     step ratio stays at ~0.64 along an active ellipse, rho never shrinks and the same solve
-    stops at max_iter (then IPOPT)."""
+    crawls (measured: 47 iterations, or max_iter with a fixed push of the QP's warm start)."""
     from torchship.mpc import sqp
     from trainers.config import build_missions, build_mpc, validate_config
 
@@ -703,9 +704,10 @@ def test_the_experiments_start_state_converges_by_sqp_with_the_merits_obstacle_t
     assert sol.status == "converged" and sol.solver == "sqp" and sol.iterations <= 30, (sol.status, sol.iterations)
     merit = sqp.SQPProblem.merit
     monkeypatch.setattr(sqp.SQPProblem, "merit", lambda self, X, U, lam, pen, lin, mu=None: merit(self, X, U, lam, pen, lin))
-    with torch.no_grad(), pytest.warns(MPCSolveWarning):
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", MPCSolveWarning)
         without = mpc.value(start, warm_start=None)
-    assert without.status != "converged" or without.iterations > 40
+    assert without.status != "converged" or without.iterations > 40, (without.status, without.iterations)
 
 
 def test_an_mpc_without_obstacles_solves_cold_warm_and_q():

@@ -184,8 +184,29 @@ def test_a_jammed_warm_start_restarts_cold():
     np.testing.assert_allclose(restarted.U, sol.U, atol=1e-8)
 
 
+def test_a_guess_near_the_nlps_solution_starts_nearer_complementarity():
+    """A guess at the QP's solution whose NLP residual is small is pushed push_scale * r inside
+    its bounds, not push: the same solution in fewer iterations; without a residual (or with
+    push_scale None) the push is the fixed one."""
+    tree = ScenarioTree(3, robust_horizon=1, horizon=4)
+    _, ric = pair(tree, 2, False)
+    values = random_qp(tree, 2, 3, False)
+    sol = ric.solve(values)
+    assert sol.status == "solved"
+    fixed = ric.solve(values, guess=(sol.X, sol.U, sol))
+    near = ric.solve(values, guess=(sol.X, sol.U, sol, 1e-6))
+    assert ric._push((sol.X, sol.U, sol, 1e-6)) == pytest.approx(1e-7) and ric._push((sol.X, sol.U, sol)) == ric.push
+    assert fixed.status == near.status == "solved"
+    assert near.iterations < fixed.iterations
+    np.testing.assert_allclose(near.X, sol.X, atol=1e-8)
+    ric.push_scale = None
+    assert ric._push((sol.X, sol.U, sol, 1e-6)) == ric.push
+
+
 def test_jam_settings_are_checked():
     tree = ScenarioTree(3, robust_horizon=1, horizon=3)
+    with pytest.raises(ValueError, match="push_scale"):
+        RiccatiSubproblem(tree, 1, A_MIN, A_MAX, push_scale=0.0)
     with pytest.raises(ValueError, match="jam_window"):
         RiccatiSubproblem(tree, 1, A_MIN, A_MAX, jam_window=-1)
     with pytest.raises(ValueError, match="jam_step"):

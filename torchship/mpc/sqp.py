@@ -695,7 +695,9 @@ def run_sqp(
             timings["convex_qp"] = timings.get("convex_qp", 0.0) + float(convex)
             values = problem.qp_values(X, U, lin, x0, a, rho_c if convex else rho, hess, pos_diag, relax)
             # a backend that can start from the linearisation point and its multipliers gets them
-            guess = {"guess": (X, U, duals)} if getattr(sub, "accepts_guess", False) else {}
+            # (with the NLP's residual there: near a solution the QP's start is near its end)
+            guess = {"guess": (X, U, duals, residual if duals is not None else None)} \
+                if getattr(sub, "accepts_guess", False) else {}
             qp = sub.solve(values, hess, pos_diag, qp_tol, **guess)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1

@@ -15,7 +15,7 @@ for the paper's figure example (:math:`N = 4, m_d = 3, N_r = 2`) stage 1 has the
 
 The MPC does not write non-anticipativity as equality constraints: it gives each group one
 input variable (a tree *node*), which satisfies eq. non-ant by construction and keeps the
-convex subproblem smaller.
+QP subproblem smaller.
 """
 
 from __future__ import annotations

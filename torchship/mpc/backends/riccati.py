@@ -1036,6 +1036,12 @@ class RiccatiSubproblem(QPSubproblem):
             Singular blocks are regularised in both modes.
         prox: a delta added to every Newton matrix (a proximal term on the step), >= 0.
         push: how far a ``guess``'s slacks and multipliers are pushed inside their bounds.
+        push_scale: with a ``guess`` that carries the NLP's KKT residual r at it (the SQP's),
+            the push is ``push_scale * r`` instead, within [1e-8, push]; None: always
+            ``push``.  Near the NLP's solution its guess is near the QP's, and a start that
+            close to complementarity needs fewer iterations: replaying 770 training solves of
+            the default run (``scripts/replay_solves.py``, missions 1-4), 0.1 took 15 % fewer
+            interior-point iterations and 3 % fewer SQP iterations than a fixed 1e-2.
         fallback: solve a QP this backend fails on with PIQP (the cvxpy structure of the base
             class); ``info["fallback"]`` then names the failure.
         riccati_max_iter: interior-point iterations before giving up (and falling back).
@@ -1066,6 +1072,7 @@ class RiccatiSubproblem(QPSubproblem):
         convexify: bool = False,
         prox: float = 0.0,
         push: float = 1e-2,
+        push_scale: float | None = 0.1,
         fallback: bool = True,
         riccati_max_iter: int = 60,
         jam_window: int = 8,
@@ -1096,6 +1103,9 @@ class RiccatiSubproblem(QPSubproblem):
         self.fallback, self.riccati_max_iter = bool(fallback), int(riccati_max_iter)
         self.jam_window, self.jam_step = int(jam_window), float(jam_step)
         self.prox, self.push = float(prox), float(push)
+        if push_scale is not None and not push_scale > 0.0:
+            raise ValueError(f"push_scale must be None or > 0, got {push_scale!r}")
+        self.push_scale = None if push_scale is None else float(push_scale)
         nn = self.nn
         self._node = np.ascontiguousarray(node, dtype=np.int64)
         dead = np.zeros((nn, 3), dtype=bool) if dead_inputs is None else np.asarray(dead_inputs, dtype=bool)
@@ -1121,9 +1131,10 @@ class RiccatiSubproblem(QPSubproblem):
     ) -> QPResult:
         """Solve the QP with parameter ``values`` (see :meth:`QPSubproblem.solve`).
 
-        ``guess`` (X [M*(N+1), 6], U [num_nodes, 3], duals: QPResult or None): a starting
-        point, the SQP's linearisation point and multipliers; slacks and multipliers are pushed
-        ``push`` inside their bounds.  Without it the start is Mehrotra's (an affine step from
+        ``guess`` (X [M*(N+1), 6], U [num_nodes, 3], duals: QPResult or None[, the NLP's
+        KKT residual there or None]): a starting point, the SQP's linearisation point and
+        multipliers; slacks and multipliers are pushed ``push`` inside their bounds (less near
+        the NLP's solution, see ``push_scale``).  Without it the start is Mehrotra's (an affine step from
         a crude point, shifted inside).  On the SQP's QPs the guess keeps the interior point at
         the KKT point near the linearisation point (measured: never farther from it than
         PIQP's) in fewer iterations.
@@ -1153,6 +1164,13 @@ class RiccatiSubproblem(QPSubproblem):
         ref.solve_time += res.solve_time
         return ref
 
+    def _push(self, guess: tuple | None) -> float:
+        """How far the guess is pushed inside (``push``, or ``push_scale`` times its residual)."""
+        residual = guess[3] if guess is not None and len(guess) > 3 else None
+        if self.push_scale is None or residual is None or not np.isfinite(residual):
+            return self.push
+        return float(min(max(self.push_scale * residual, 1e-8), self.push))
+
     def _solve_riccati(self, values, hessian, pos_diag, tol, guess) -> QPResult:
         M, No, nx, nd, nn = self.M, self.No, self.nx, self.nd, self.nn
         f64 = lambda a, shape: np.ascontiguousarray(np.asarray(a, dtype=float).reshape(shape))  # noqa: E731
@@ -1172,7 +1190,7 @@ class RiccatiSubproblem(QPSubproblem):
             ufix[0] = np.asarray(values["a"], dtype=float)
         tol = self.tol if tol is None else max(float(tol), self.tol)
         warm = guess is not None
-        push = self.push
+        push = self._push(guess)
         if guess is not None:
             # a primal guess (the SQP's linearisation point): slacks at their optimal value,
             # multipliers at a centred default
