@@ -339,8 +339,8 @@ def summarise(records, model_check, batch, profile, args) -> dict:
         },
         "solve_warm_ms": stats(col(warm, "warm", "ms")),
         "solve_cold_ms": stats(col(records, "cold", "ms")),
-        "scp_iterations_warm": stats(col(warm, "warm", "iterations")),
-        "scp_iterations_cold": stats(col(records, "cold", "iterations")),
+        "sqp_iterations_warm": stats(col(warm, "warm", "iterations")),
+        "sqp_iterations_cold": stats(col(records, "cold", "iterations")),
         "qp_solves_warm": stats(col(warm, "warm", "qp_solves")),
         "linearise_ms": stats(col(warm, "warm", "linearise_ms")),
         "qp_ms": stats(col(warm, "warm", "qp_ms")),
@@ -378,10 +378,10 @@ def summarise(records, model_check, batch, profile, args) -> dict:
         out["sensitivity_note"] = "Solution.states carries no autograd (requires_grad False): not measured"
     else:
         out["sensitivity_note"] = "autograd.grad(sol.states.sum(), learnable theta): first backward of a fresh solve"
-    for key in ("solve_warm_ms", "solve_cold_ms", "scp_iterations_warm", "linearise_ms", "qp_ms", "grad_ms",
+    for key in ("solve_warm_ms", "solve_cold_ms", "sqp_iterations_warm", "linearise_ms", "qp_ms", "grad_ms",
                 "td_step_ms", "ipopt_warm_ms", "ipopt_cold_ms", "ipopt_iterations_warm", "ipopt_td_step_ms"):
         out[f"{key}_median"] = None if out[key] is None else out[key]["median"]
-    out["scp_iterations_median"] = out["scp_iterations_warm_median"]
+    out["sqp_iterations_median"] = out["sqp_iterations_warm_median"]
     out["ipopt_iterations_median"] = out["ipopt_iterations_warm_median"]
     cpu = out["cpu_ms"]
     out["ratios"] = {
@@ -391,7 +391,7 @@ def summarise(records, model_check, batch, profile, args) -> dict:
         "cpu_ipopt_warm_over_ours_warm": ratio(med_of(cpu["ipopt_warm"]), med_of(cpu["solve_warm"])),
         "cpu_ipopt_cold_over_ours_cold": ratio(med_of(cpu["ipopt_cold"]), med_of(cpu["solve_cold"])),
         "cpu_ipopt_td_over_ours_td": ratio(med_of(cpu["ipopt_td_step"]), med_of(cpu["td_step"])),
-        "ours_warm_ms_per_scp_iteration": ratio(out["solve_warm_ms_median"], out["scp_iterations_warm_median"]),
+        "ours_warm_ms_per_sqp_iteration": ratio(out["solve_warm_ms_median"], out["sqp_iterations_warm_median"]),
         "ipopt_warm_ms_per_iteration": ratio(out["ipopt_warm_ms_median"], out["ipopt_iterations_warm_median"]),
     }
     out["value_rel_diff_vs_ipopt"] = value_diffs(records)

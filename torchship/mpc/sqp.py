@@ -647,7 +647,7 @@ def run_sqp(
     steps shrink rho, so near the solution the iteration is plain SQP.
 
     Measured (with the default Riccati QP solver): warm closed-loop V solves take a median 5
-    iterations and 5 QPs (``scripts/bench_mpc.py``), and the iteration alone converges at 372
+    iterations and 5 QPs (``scripts/bench_mpc.py``), and the iteration alone converges at 375
     of 376 cold and warm hard states near obstacles (``scripts/hard_states.py``).
     """
     sub = problem.sub
