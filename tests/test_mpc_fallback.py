@@ -289,3 +289,28 @@ def test_a_cold_retry_is_not_solved_cold_again_by_the_stall_restart(monkeypatch)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
     assert sol.status == "converged" and sol.timings["cold_retry_taken"] == 1.0
     assert "restart" not in sol.timings and len(cold_runs) == 1
+
+
+def test_the_stall_restarts_cold_solve_does_not_fall_back_to_ipopt(monkeypatch):
+    """restart_progress: the cold solve that looks for a lower optimum than a converged warm
+    plan is the SQP's alone; when it does not converge, the warm plan is kept, IPOPT is not
+    called, and the solve is the converged warm one."""
+    from dataclasses import replace
+
+    from torchship.mpc import controller
+
+    mpc = make_mpc(horizon=8, restart_progress=15.0)  # 33 m from the target: every plan "stalls"
+    first = mpc.value(START, warm_start=None)
+    real = controller.run_sqp
+
+    def cold_fails(problem, init, x0, a, settings):
+        if init.duals is None:  # the restart's cold start: one iteration, not converged
+            settings = replace(settings, max_iter=1, kkt_tol=1e-12)
+        return real(problem, init, x0, a, settings)
+
+    monkeypatch.setattr(controller, "run_sqp", cold_fails)
+    monkeypatch.setattr(controller.ScenarioTreeMPC, "_ipopt_fallback", lambda *a: pytest.fail("IPOPT was called"))
+    sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
+    assert sol.status == "converged" and sol.solver == "sqp"
+    assert sol.timings["restart"] == 1.0 and sol.timings["restart_taken"] == 0.0
+    assert sol.timings["restart_iterations"] == 1.0

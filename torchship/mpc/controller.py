@@ -168,7 +168,8 @@ class ScenarioTreeMPC(nn.Module):
         restart_progress: metres (> 0), or None (the default: off).  When a warm-started V
             solve converges to a plan whose nominal scenario gets less than this much closer
             to X_ref's position over the horizon (while farther than twice this from it), the
-            NLP is also solved from the cold start and the lower optimum is kept: a stalled
+            NLP is also solved from the cold start (by the SQP, without the fallback) and the
+            lower optimum is kept: a stalled
             plan of this unstable ship (stopped, pointing away, the current unknown) is a local
             minimum the warm start cannot leave, while the cold start's heading controller
             turns to the target.  Both are KKT points, so V's gradients hold either way; the
@@ -408,8 +409,14 @@ class ScenarioTreeMPC(nn.Module):
 
     def _restart(self, problem: SQPProblem, s: np.ndarray, warm: SQPResult) -> SQPResult:
         """The cold solve if it converges lower than the stalled warm one, else the warm one;
-        the timings count both (``restart_iterations``: the SQP iterations of the other)."""
-        cold = self._solve_nlp(problem, self._cold_start(problem, s, None), s, None)
+        the timings count both (``restart_iterations``: the SQP iterations of the other).
+
+        The cold solve is the SQP's alone, without the fallback: the warm plan is a verified
+        KKT point already, and the restart only looks for a lower one.  Replaying the default
+        run's 1312 training solves (``scripts/replay_solves.py``, 7 missions), 6 of the 18
+        restarts' cold SQPs stalled; IPOPT then converged every time, never lower than the
+        warm plan, and took 59 % of the restarts' time."""
+        cold = run_sqp(problem, self._cold_start(problem, s, None), s, None, self.settings)
         cost = lambda r: problem.cost(r.X, r.U, r.S)  # noqa: E731
         better = cold.status == "converged" and cost(cold) < cost(warm)
         kept, other = (cold, warm) if better else (warm, cold)
