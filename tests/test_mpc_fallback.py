@@ -237,27 +237,42 @@ def test_a_diverging_sqp_stops_early_with_its_status(monkeypatch):
         SQPSettings(diverge_factor=1.0)
 
 
-def test_a_failed_warm_start_is_retried_cold_before_ipopt(monkeypatch):
-    """A warm-started SQP that stops (here: forced to one iteration) is run again from the cold
-    start; its converged point is the cold solve's, with no IPOPT call, and the solution says
-    so (``cold_retry``, the warm run's iterations)."""
+def _stopping_after_one_iteration(monkeypatch, warm: bool) -> list[None]:
+    """The controller's SQP runs from a warm (``warm``) or a cold start stop after one
+    iteration, not converged; returns a list that grows by one at every other run."""
     from dataclasses import replace
 
     from torchship.mpc import controller
 
+    real, others = controller.run_sqp, []
+
+    def run(problem, init, x0, a, settings):
+        if (init.duals is not None) == warm:
+            settings = replace(settings, max_iter=1, kkt_tol=1e-12)
+        else:
+            others.append(None)
+        return real(problem, init, x0, a, settings)
+
+    monkeypatch.setattr(controller, "run_sqp", run)
+    return others
+
+
+def _no_ipopt(monkeypatch) -> None:
+    from torchship.mpc import controller
+
+    monkeypatch.setattr(controller.ScenarioTreeMPC, "_ipopt_fallback", lambda *a: pytest.fail("IPOPT was called"))
+
+
+def test_a_failed_warm_start_is_retried_cold_before_ipopt(monkeypatch):
+    """A warm-started SQP that stops (here: forced to one iteration) is run again from the cold
+    start; its converged point is the cold solve's, with no IPOPT call, and the solution says
+    so (``cold_retry``, the warm run's iterations)."""
     mpc = make_mpc(horizon=8)
     first = mpc.value(START, warm_start=None)
     cold = make_mpc(horizon=8).value(NEAR_OBSTACLE, warm_start=None)
     assert first.status == cold.status == "converged"
-    real = controller.run_sqp
-
-    def weak_when_warm(problem, init, x0, a, settings):
-        if init.duals is not None:  # the warm run stops after one iteration
-            settings = replace(settings, max_iter=1, kkt_tol=1e-12)
-        return real(problem, init, x0, a, settings)
-
-    monkeypatch.setattr(controller, "run_sqp", weak_when_warm)
-    monkeypatch.setattr(controller.ScenarioTreeMPC, "_ipopt_fallback", lambda *a: pytest.fail("IPOPT was called"))
+    _stopping_after_one_iteration(monkeypatch, warm=True)
+    _no_ipopt(monkeypatch)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
     assert sol.status == "converged" and sol.solver == "sqp"
     assert sol.timings["cold_retry"] == 1.0 and sol.timings["warm_iterations"] == 1.0
@@ -270,22 +285,9 @@ def test_a_cold_retry_is_not_solved_cold_again_by_the_stall_restart(monkeypatch)
     """restart_progress re-solves a stalled warm plan from the cold start; when the warm start
     failed and its cold retry converged, the plan already is that cold solve: one cold SQP run,
     not two."""
-    from dataclasses import replace
-
-    from torchship.mpc import controller
-
     mpc = make_mpc(horizon=8, restart_progress=15.0)  # 33 m from the target: every plan "stalls"
     first = mpc.value(START, warm_start=None)
-    real, cold_runs = controller.run_sqp, []
-
-    def weak_when_warm(problem, init, x0, a, settings):
-        if init.duals is not None:
-            settings = replace(settings, max_iter=1, kkt_tol=1e-12)
-        else:
-            cold_runs.append(None)
-        return real(problem, init, x0, a, settings)
-
-    monkeypatch.setattr(controller, "run_sqp", weak_when_warm)
+    cold_runs = _stopping_after_one_iteration(monkeypatch, warm=True)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
     assert sol.status == "converged" and sol.timings["cold_retry_taken"] == 1.0
     assert "restart" not in sol.timings and len(cold_runs) == 1
@@ -295,21 +297,10 @@ def test_the_stall_restarts_cold_solve_does_not_fall_back_to_ipopt(monkeypatch):
     """restart_progress: the cold solve that looks for a lower optimum than a converged warm
     plan is the SQP's alone; when it does not converge, the warm plan is kept, IPOPT is not
     called, and the solve is the converged warm one."""
-    from dataclasses import replace
-
-    from torchship.mpc import controller
-
     mpc = make_mpc(horizon=8, restart_progress=15.0)  # 33 m from the target: every plan "stalls"
     first = mpc.value(START, warm_start=None)
-    real = controller.run_sqp
-
-    def cold_fails(problem, init, x0, a, settings):
-        if init.duals is None:  # the restart's cold start: one iteration, not converged
-            settings = replace(settings, max_iter=1, kkt_tol=1e-12)
-        return real(problem, init, x0, a, settings)
-
-    monkeypatch.setattr(controller, "run_sqp", cold_fails)
-    monkeypatch.setattr(controller.ScenarioTreeMPC, "_ipopt_fallback", lambda *a: pytest.fail("IPOPT was called"))
+    _stopping_after_one_iteration(monkeypatch, warm=False)  # the restart's cold start
+    _no_ipopt(monkeypatch)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
     assert sol.status == "converged" and sol.solver == "sqp"
     assert sol.timings["restart"] == 1.0 and sol.timings["restart_taken"] == 0.0
