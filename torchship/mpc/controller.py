@@ -169,10 +169,9 @@ class ScenarioTreeMPC(nn.Module):
             solve converges to a plan whose nominal scenario gets less than this much closer
             to X_ref's position over the horizon (while farther than twice this from it), the
             NLP is also solved from the cold start (by the SQP, without the fallback) and the
-            lower optimum is kept: a stalled
-            plan of this unstable ship (stopped, pointing away, the current unknown) is a local
-            minimum the warm start cannot leave, while the cold start's heading controller
-            turns to the target.  Both are KKT points, so V's gradients hold either way; the
+            lower optimum is kept: a stalled plan of this unstable ship (stopped, pointing
+            away, the current unknown) is a local minimum the warm start cannot leave, while
+            the cold start's heading controller turns to the target.  Both are KKT points, so V's gradients hold either way; the
             lower value is the better approximation of V's global minimum.
         fallback: ``"ipopt"`` (default) or None.  A warm-started SQP that does not converge
             is first run once more from the cold start (measured on four evaluation missions
