@@ -720,3 +720,28 @@ def test_an_mpc_without_obstacles_solves_cold_warm_and_q():
     q = free.q_value(START, v.action.detach())
     assert v.status == warm.status == q.status == "converged"
     assert v.slacks.shape[-1] == 0 and torch.isfinite(v.value)
+
+
+def test_the_value_carries_the_dynamics_term_of_the_defects_left(monkeypatch):
+    """V is the Lagrangian at the returned point, lam^T c of the dynamics defects included: at
+    the default kkt_tol 1e-6 it equals the tightly converged value (kkt_tol 1e-10) to 1e-9
+    relative, where Phi + mu^T (h + theta^h - sigma) alone is 4e-8 off (a state near the
+    target with V ~ 3, from the hard-state suite)."""
+    from torchship.mpc import sqp
+
+    s = torch.tensor([35.66351196001362, 13.255111545554435, 0.6700123395200417,
+                      0.9483455292791979, 0.017449996586169136, 0.2610434542726609], dtype=DT)
+    terms = []
+    real = sqp.SQPProblem.dynamics_term
+    monkeypatch.setattr(sqp.SQPProblem, "dynamics_term", lambda self, *a: terms.append(real(self, *a)) or terms[-1])
+    mission = ts.Mission.paper(0)
+    values = []
+    for tol in (1e-6, 1e-10):
+        mpc = ts.ScenarioTreeMPC.paper(mission, sqp=SQPSettings(kkt_tol=tol, max_iter=200, stall_iter=None),
+                                       fallback=None)
+        sol = mpc.value(s, warm_start=None)
+        assert sol.status == "converged"
+        values.append(sol.value.item())
+    loose, tight = values
+    assert abs(loose - tight) <= 1e-9 * abs(tight), (loose, tight)
+    assert abs(loose - terms[0] - tight) > 1e-8 * abs(tight), (terms[0], loose, tight)

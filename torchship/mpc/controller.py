@@ -76,7 +76,10 @@ class Solution:
     """One MPC solution (or a batch of them, with a leading B dimension on every tensor).
 
     ``value`` has autograd to every parameter of the MPC when ``status == "converged"``; a
-    failed solve returns a detached value, so that no gradient flows from it silently.
+    failed solve returns a detached value, so that no gradient flows from it silently.  It
+    is the Lagrangian of eq. MPC at the returned primal-dual point (Phi plus the multipliers
+    times the constraints' residuals the tolerance leaves): equal to Phi at an exact KKT
+    point, and first-order closer to the optimal value than Phi at an inexact one.
 
     Accuracy: the value gradient is first-order accurate in the KKT residual and fine at the
     default ``kkt_tol = 1e-6``; the sensitivities of ``states``/``inputs``/``action`` are
@@ -600,12 +603,17 @@ class ScenarioTreeMPC(nn.Module):
             duals["action"] = torch.as_tensor(d.lam_a)
         X, U, S = (torch.from_numpy(t) for t in (res.X, res.U, res.S))
         converged = res.status == "converged"
+        # + lam^T c of the defects c the tolerance leaves: no theta in it, and the value is then
+        # the Lagrangian's at the returned point, first-order closer to the optimal value
+        defects = problem.dynamics_term(res.X, res.U, d.lam_dyn)
+        if not np.isfinite(defects):  # a failed solve's wild iterate: its value is Phi's, detached
+            defects = 0.0
         if torch.is_grad_enabled():
-            value = self._lagrangian(X, U, S, duals["obstacles"].reshape(M * (N + 1), No))
+            value = self._lagrangian(X, U, S, duals["obstacles"].reshape(M * (N + 1), No)) + defects
             if not converged:
                 value = value.detach()
         else:  # no gradient wanted: the same value without torch's per-operation cost
-            value = torch.tensor(problem.lagrangian(res.X, res.U, res.S, d.mu_obs), dtype=DTYPE)
+            value = torch.tensor(problem.lagrangian(res.X, res.U, res.S, d.mu_obs) + defects, dtype=DTYPE)
         if converged and torch.is_grad_enabled() and any(p.requires_grad for p in self.theta.parameters()):
             X, U = attach_sensitivity(problem, res, a is not None, self.theta, self.cost)
         states = X.reshape(M, N + 1, 6)
