@@ -59,3 +59,19 @@ def test_bad_input():
         Branch("x", failed=4)
     with pytest.raises(ValueError, match="stage"):
         ScenarioTree(3, 1, 4).input_groups(4)
+
+
+def test_row_layout_of_the_paper_tree():
+    """State rows k(N+1) + i, dynamics rows kN + i from x_{k,i} to x_{k,i+1}, their input
+    nodes the tree's: by hand for M = 3, N = 4."""
+    from torchship.mpc.tree import ScenarioTree
+
+    tree = ScenarioTree(3, robust_horizon=1, horizon=4)
+    rows = tree.row_layout()
+    assert rows.first.tolist() == [0, 5, 10] and rows.terminal.tolist() == [4, 9, 14]
+    assert rows.prev.tolist() == [0, 1, 2, 3, 5, 6, 7, 8, 10, 11, 12, 13]
+    assert (rows.next == rows.prev + 1).all()
+    assert rows.scen_of_row.tolist() == [0] * 5 + [1] * 5 + [2] * 5
+    assert rows.stage_of_step.tolist() == [0, 1, 2, 3] * 3
+    assert rows.node_of_step[[0, 4, 8]].tolist() == [0, 0, 0]  # the shared first input
+    assert rows.node_of_step.tolist() == tree.node_index.reshape(-1).tolist()

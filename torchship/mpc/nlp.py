@@ -92,17 +92,11 @@ class ScenarioTreeNLP:
     def __post_init__(self) -> None:
         # 1 / R^2, taken once: h and its gradient are evaluated at every SQP iterate
         object.__setattr__(self, "inv_a2", 1.0 / (self.radii * self.radii))
-        M, N = self.tree.num_scenarios, self.tree.horizon
-        layout = {
-            "scen_of_row": np.repeat(np.arange(M), N + 1),  # state rows
-            "stage_of_row": np.tile(np.arange(N + 1), M),
-            "scen_of_step": np.repeat(np.arange(M), N),  # dynamics rows
-            "stage_of_step": np.tile(np.arange(N), M),
-            "node_of_step": self.tree.node_index.reshape(-1),
-            "terminal_rows": np.arange(M) * (N + 1) + N,
-        }
-        for name, value in layout.items():
-            object.__setattr__(self, name, value)
+        # the tree's row layout (the QP subproblem's too), its index arrays as attributes
+        rows = self.tree.row_layout()
+        for name in ("scen_of_row", "stage_of_row", "scen_of_step", "stage_of_step", "node_of_step"):
+            object.__setattr__(self, name, getattr(rows, name))
+        object.__setattr__(self, "terminal_rows", rows.terminal)
 
     @classmethod
     def build(cls, vessel: CyberShip2, dt: float, tree: ScenarioTree, x_ref: Array,

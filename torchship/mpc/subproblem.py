@@ -116,13 +116,11 @@ class QPSubproblem:
         self.M, self.N, self.No = M, N, No
         nx, nd, nn = M * (N + 1), M * N, tree.num_nodes
         self.nx, self.nd, self.nn = nx, nd, nn
-        #: rows of X: scenario k, stage i -> k*(N+1) + i
-        self.prev = np.array([k * (N + 1) + i for k in range(M) for i in range(N)])
-        self.next = self.prev + 1
-        self.first = np.arange(M) * (N + 1)
-        self.terminal = self.first + N
+        # rows of X: scenario k, stage i -> k*(N+1) + i (the tree's layout, as the NLP's)
+        rows = tree.row_layout()
+        self.prev, self.next, self.first, self.terminal = rows.prev, rows.next, rows.first, rows.terminal
         #: input node of each dynamics row (k, i)
-        self.node_of_row = tree.node_index.reshape(-1)
+        self.node_of_row = rows.node_of_step
         #: [num_nodes, M*N] sparse: sums per-row quantities onto the input nodes that share them
         self.node_sum = sp.csr_matrix(
             (np.ones(nd), (self.node_of_row, np.arange(nd))), shape=(tree.num_nodes, nd)

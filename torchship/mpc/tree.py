@@ -25,7 +25,23 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Branch", "ScenarioTree"]
+__all__ = ["Branch", "RowLayout", "ScenarioTree"]
+
+
+@dataclass(frozen=True, eq=False)
+class RowLayout:
+    """The solvers' row layout of a tree's trajectories: state rows k(N+1) + i hold x_{k,i}
+    (scenario-major), dynamics rows kN + i the step from x_{k,i} to x_{k,i+1}."""
+
+    scen_of_row: np.ndarray  #: [M(N+1)] scenario of each state row
+    stage_of_row: np.ndarray  #: [M(N+1)] stage of each state row
+    prev: np.ndarray  #: [MN] the state row a dynamics row starts from
+    next: np.ndarray  #: [MN] the state row it ends at
+    scen_of_step: np.ndarray  #: [MN] scenario of each dynamics row
+    stage_of_step: np.ndarray  #: [MN] stage of each dynamics row
+    node_of_step: np.ndarray  #: [MN] input node of each dynamics row
+    first: np.ndarray  #: [M] the state rows of stage 0 (x_{k,0} = s)
+    terminal: np.ndarray  #: [M] the state rows of stage N
 
 
 @dataclass(frozen=True)
@@ -121,6 +137,17 @@ class ScenarioTree:
         for k in reversed(range(self.num_scenarios)):
             out[self.node_index[k]] = per_scenario[k]
         return out
+
+    def row_layout(self) -> RowLayout:
+        """The row layout every solver of the MPC's NLP uses (:class:`RowLayout`)."""
+        M, N = self.num_scenarios, self.horizon
+        first = np.arange(M) * (N + 1)
+        prev = (first[:, None] + np.arange(N)).reshape(-1)
+        return RowLayout(
+            scen_of_row=np.repeat(np.arange(M), N + 1), stage_of_row=np.tile(np.arange(N + 1), M),
+            prev=prev, next=prev + 1, scen_of_step=np.repeat(np.arange(M), N), stage_of_step=np.tile(np.arange(N), M),
+            node_of_step=self.node_index.reshape(-1), first=first, terminal=first + N,
+        )
 
     def node_stage(self) -> np.ndarray:
         """Stage of every input node [num_nodes]."""
