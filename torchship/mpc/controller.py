@@ -29,6 +29,10 @@ Gradients:
 * ``Solution.states`` / ``inputs`` / ``action`` carry autograd through
   :mod:`torchship.mpc.sensitivity`: implicit differentiation of the NLP's KKT conditions at
   the converged point (one sparse LU of the KKT matrix, only when backward is called).
+* In the state and the action (a ``state`` or ``action`` with ``requires_grad``): the value's
+  gradient is the multipliers of eq. state-cons and action-cons,
+  :math:`\nabla_s V = -\sum_k \lambda_{x_{k,0}}` and :math:`\nabla_a Q = -\lambda_a`, and
+  d pi / ds, d x* / ds, d x* / da come from the same KKT factorisation as d pi / d theta.
 """
 
 from __future__ import annotations
@@ -306,7 +310,7 @@ class ScenarioTreeMPC(nn.Module):
             raise ValueError(f"state must have shape [6] or [B, 6], got {tuple(s.shape)}")
         if not bool(torch.isfinite(s).all()):
             raise ValueError("state contains NaN or inf")
-        return s.detach()
+        return s  # autograd kept: dV/ds, dQ/ds and d pi/ds (module docstring)
 
     @staticmethod
     def _check_disturbance(disturbance: Tensor | None, batch: tuple[int, ...]) -> np.ndarray | None:
@@ -320,7 +324,7 @@ class ScenarioTreeMPC(nn.Module):
         return d.expand(*batch, 6).numpy().copy()
 
     def _check_action(self, action: Tensor, batch: tuple[int, ...]) -> Tensor:
-        a = torch.as_tensor(action, dtype=DTYPE).detach()
+        a = torch.as_tensor(action, dtype=DTYPE)
         if a.shape != (*batch, 3):
             raise ValueError(f"action must have shape {(*batch, 3)}, got {tuple(a.shape)}")
         if not bool(torch.isfinite(a).all()):
@@ -328,7 +332,7 @@ class ScenarioTreeMPC(nn.Module):
         lo, hi = self.vessel.a_min, self.vessel.a_max
         if bool((a < lo - 1e-9).any()) or bool((a > hi + 1e-9).any()):
             raise ValueError(f"action must lie in [a_min, a_max] = [{lo.tolist()}, {hi.tolist()}], got {a.tolist()}")
-        return torch.minimum(torch.maximum(a, lo), hi)
+        return a + (torch.minimum(torch.maximum(a, lo), hi) - a).detach()  # clipped by <= 1e-9, gradient 1
 
     def _subproblem(self, fix: bool) -> QPSubproblem:
         """This controller's QP subproblem (V: ``fix`` False, Q: True), a copy of the process's
@@ -384,11 +388,11 @@ class ScenarioTreeMPC(nn.Module):
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.nlp_parameters().items()}
         problem = SQPProblem(self.nlp, sub, theta, self.theta.terminal_cost, d)
-        turns = _whole_turns(float(s[2]) - float(self.x_ref[2]))
+        turns = _whole_turns(float(s[2].detach()) - float(self.x_ref[2]))
         if turns:  # solve in the frame where psi is nearest psi_ref (module docstring)
             s = s.clone()
             s[2] -= turns
-        s_np, a_np = s.numpy(), None if a is None else a.numpy()
+        s_np, a_np = s.detach().numpy(), None if a is None else a.detach().numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
         res = self._solve_nlp(problem, init, s_np, a_np)
         # a stalled plan is solved again from the cold start, unless it already is that solve
@@ -610,12 +614,15 @@ class ScenarioTreeMPC(nn.Module):
             defects = 0.0
         if torch.is_grad_enabled():
             value = self._lagrangian(X, U, S, duals["obstacles"].reshape(M * (N + 1), No)) + defects
+            value = value + self._boundary_term(s, a, duals)
             if not converged:
                 value = value.detach()
         else:  # no gradient wanted: the same value without torch's per-operation cost
             value = torch.tensor(problem.lagrangian(res.X, res.U, res.S, d.mu_obs) + defects, dtype=DTYPE)
-        if converged and torch.is_grad_enabled() and any(p.requires_grad for p in self.theta.parameters()):
-            X, U = attach_sensitivity(problem, res, a is not None, self.theta, self.cost)
+        wants = (s.requires_grad or (a is not None and a.requires_grad)
+                 or any(p.requires_grad for p in self.theta.parameters()))
+        if converged and torch.is_grad_enabled() and wants:
+            X, U = attach_sensitivity(problem, res, a is not None, self.theta, self.cost, s, a)
         states = X.reshape(M, N + 1, 6)
         inputs = U[self._node_index]
         return Solution(
@@ -631,6 +638,16 @@ class ScenarioTreeMPC(nn.Module):
             timings=timings,
             solver=res.solver,
         )
+
+    @staticmethod
+    def _boundary_term(s: Tensor, a: Tensor | None, duals: dict[str, Tensor]) -> Tensor:
+        """lam_x0^T (x_0 - s) + lam_a^T (u_0 - a) of eq. state-cons and action-cons: zero at the
+        solution (x_0 = s, u_0 = a hold exactly), its gradient dV/ds = -sum_k lam_{x,k,0} and
+        dQ/da = -lam_a (envelope theorem)."""
+        term = -(duals["initial_state"].sum(0) * (s - s.detach())).sum()
+        if a is not None:
+            term = term - (duals["action"] * (a - a.detach())).sum()
+        return term
 
     def cost(self, X: Tensor, U: Tensor, S: Tensor) -> Tensor:
         """The objective Phi of eq. MPC (cost) at X [M*(N+1), 6], input nodes U, slacks S,

@@ -15,6 +15,10 @@ For a loss with gradient g = dl/dz*, the vector-Jacobian product is
 symmetric).  Only Phi (weights, terminal cost) and the tightened obstacle constraints
 (:math:`\partial c / \partial \theta^h = 1`) depend on theta, so
 :math:`\bar\theta = -\nabla_\theta (w_z^\top \nabla_z \Phi) - \sum_{\text{active}} w_{\nu}`.
+The initial state and the fixed first input enter only through eq. state-cons
+(:math:`x_{k,0} - s = 0`) and eq. action-cons (:math:`u_{k,0} - a = 0`), so
+:math:`\bar s = \sum_k w_{\nu, x_{k,0}}` and :math:`\bar a = w_{\nu, u_0}`: d pi / ds is the same
+factorisation with one more right-hand side.
 The Lagrangian Hessian is the exact one the SQP uses (cost, dynamics' RK4 curvature with the
 multipliers, obstacles' curvature).  Weakly active constraints (zero multiplier) are treated
 as inactive: there the solution map is only directionally differentiable.
@@ -51,6 +55,7 @@ class _KKTSystem:
         self.X, self.U, self.S = res.X, res.U, res.S  # numpy, the converged point
         self.duals, self.fixed = res.duals, fixed_action
         self._lu = None
+        self.params: list[Tensor] = []
 
     # ------------------------------------------------------------------ layout
     def _layout(self) -> tuple[int, int, int]:
@@ -102,11 +107,14 @@ class _KKTSystem:
         con(np.repeat(eye6[:, :, None], 6, 2), np.repeat(xi[sub.prev][:, None, :], 6, 1), -A, 0)
         con(np.repeat(eye6[:, :, None], 3, 2), np.repeat(ui[sub.node_of_row][:, None, :], 6, 1), -B, nd * 6)
         first = xi[sub.first].ravel()
+        self.x0_row0 = m  # the rows of eq. state-cons, [M, 6] in order
         con(np.arange(first.size), first, np.ones(first.size), first.size)
         fixed = np.zeros_like(self.U, dtype=bool)
         fixed[self.problem.nlp.dead_inputs()] = True
         if self.fixed:
             fixed[0] = True
+        # the rows of eq. action-cons among the fixed inputs (boolean indexing is row-major)
+        self.a_rows = m + np.searchsorted(np.flatnonzero(fixed.ravel()), np.arange(3)) if self.fixed else None
         f_idx = ui[fixed]
         con(np.arange(f_idx.size), f_idx, np.ones(f_idx.size), f_idx.size)
         # strongly active inequalities become equalities
@@ -175,14 +183,24 @@ class _KKTSystem:
                 out[i] = (out[i] if out[i] is not None else torch.zeros_like(theta_h)) - extra
         return out
 
+    def state_vjp(self, w: np.ndarray) -> Tensor:
+        """s-bar = sum over the scenarios of w on the rows x_{k,0} - s = 0."""
+        M = self.problem.sub.first.size
+        rows = w[self.n + self.x0_row0 : self.n + self.x0_row0 + 6 * M]
+        return torch.as_tensor(rows.reshape(M, 6).sum(0))
+
+    def action_vjp(self, w: np.ndarray) -> Tensor:
+        """a-bar = w on the rows u_0 - a = 0 (a Q solve only)."""
+        return torch.as_tensor(w[self.n + self.a_rows])
+
 
 class _Sensitivity(torch.autograd.Function):
-    """(theta...) -> (X*, U*) with the KKT vjp as backward."""
+    """(s, a, theta...) -> (X*, U*) with the KKT vjp as backward."""
 
     @staticmethod
-    def forward(ctx, system: _KKTSystem, *params: Tensor) -> tuple[Tensor, Tensor]:  # type: ignore[override]
+    def forward(ctx, system: _KKTSystem, state: Tensor, action: Tensor | None,  # type: ignore[override]
+                *params: Tensor) -> tuple[Tensor, Tensor]:
         ctx.system = system
-        ctx.n_params = len(params)
         ctx.save_for_backward(*params)
         return torch.tensor(system.X), torch.tensor(system.U)
 
@@ -193,15 +211,19 @@ class _Sensitivity(torch.autograd.Function):
         gX = torch.zeros(system.X.shape, dtype=torch.float64) if gX is None else gX
         gU = torch.zeros(system.U.shape, dtype=torch.float64) if gU is None else gU
         w = system.adjoint(gX, gU)
-        grads = system.theta_vjp(w, [p for p in system.params])
-        return (None, *grads)
+        grads = system.theta_vjp(w, system.params) if any(ctx.needs_input_grad[3:]) else [None] * len(system.params)
+        g_s = system.state_vjp(w) if ctx.needs_input_grad[1] else None
+        g_a = system.action_vjp(w) if ctx.needs_input_grad[2] else None
+        return (None, g_s, g_a, *grads)
 
 
 def attach_sensitivity(problem: SQPProblem, res: SQPResult, fixed_action: bool, theta: torch.nn.Module,
-                       objective: Callable[[Tensor, Tensor, Tensor], Tensor]) -> tuple[Tensor, Tensor]:
-    """X* [M*(N+1), 6] and input nodes U* with autograd to the learnable ``theta`` (lazy KKT);
+                       objective: Callable[[Tensor, Tensor, Tensor], Tensor], state: Tensor,
+                       action: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """X* [M*(N+1), 6] and input nodes U* with autograd (lazy KKT) to the learnable ``theta``,
+    to the initial ``state`` s [6] and, for a Q solve, to the fixed first ``action`` a [3];
     ``objective``: Phi(X, U, S) of eq. MPC in torch, differentiable in theta."""
     params = [p for p in theta.parameters() if p.requires_grad]
     system = _KKTSystem(problem, res, fixed_action, objective, theta.theta_h)
     system.params = params
-    return _Sensitivity.apply(system, *params)
+    return _Sensitivity.apply(system, state, action, *params)
