@@ -82,8 +82,9 @@ from torchship.environment import Mission
 from torchship.mpc import MPCParameters, ScenarioTreeMPC, SQPSettings
 from torchship.rl import (
     DPGUpdate, GaussianExploration, LstdQLearningUpdate, NoExploration, OrnsteinUhlenbeckExploration,
-    QLearningUpdate, SPSAUpdate,
+    PathwiseUpdate, QLearningUpdate, SPSAUpdate, StateCritic,
 )
+from torchship.rl.pathwise import CRITIC_FEATURES
 from trainers.trainer import DPG_FEATURES, QLearningTrainer
 
 __all__ = [
@@ -387,6 +388,29 @@ class SPSAConfig(_Section):
     decay: Real(ge=0.0) = 0.3  # the k-th pair's size is perturbation / (k + 1)^decay
 
 
+def _critic_features(v: Any) -> list[str]:
+    names = list(v) if isinstance(v, (list, tuple)) else None
+    if names is None or any(n not in CRITIC_FEATURES for n in names) or len(set(names)) != len(names):
+        raise _invalid(f"a list of distinct names from {list(CRITIC_FEATURES)}", v)
+    return names
+
+
+class PathwiseConfig(_Section):
+    """``trainer.method: pathwise`` (:class:`~torchship.rl.PathwiseUpdate`): the closed loop's
+    pathwise gradient over windows of ``window`` steps (0: the whole learning phase), the tail
+    valued by a critic learned by LSTD(lambda) on the transitions.  ``coordinates`` names what
+    learns, as ``spsa.perturbation`` does (a scale whose shape is the coordinates' shape: a
+    number ties every entry, 0 leaves an entry out)."""
+
+    coordinates: Annotated[Any, AfterValidator(_perturbation)] = {
+        "theta_h": 1.0, "terminal_cost.distance_weights": [1.0, 0.0, 0.0]}
+    window: Integer(0) = 0
+    features: Annotated[Any, AfterValidator(_critic_features)] = ["distance"]
+    trace_decay: Real(ge=0.0, le=1.0) = 0.9
+    ridge: Real(ge=0.0) = 1e-3
+    buffer_size: Integer(1) = 5000
+
+
 class TrainerConfig(_Section):
     """:class:`~trainers.trainer.QLearningTrainer`'s options.  ``method``: ``q`` is the paper's
     update (:class:`~torchship.rl.QLearningUpdate`), ``lstdq`` the second-order one over a replay
@@ -395,12 +419,15 @@ class TrainerConfig(_Section):
     ``dpg`` the deterministic policy gradient (:class:`~torchship.rl.DPGUpdate`, options in
     ``dpg``; no Q solve), ``spsa`` the closed-loop cost's gradient from two rollouts of each
     training mission at theta +- c Delta (:class:`~torchship.rl.SPSAUpdate`, options in
-    ``spsa``; learning and exploration off in them)."""
+    ``spsa``; learning and exploration off in them), ``pathwise`` the closed loop's own
+    gradient through the MPC and the plant with a TD-learned critic for the tail
+    (:class:`~torchship.rl.PathwiseUpdate`, options in ``pathwise``; no Q solve)."""
 
-    method: Choice("q", "lstdq", "dpg", "spsa") = "q"
+    method: Choice("q", "lstdq", "dpg", "spsa", "pathwise") = "q"
     lstd: LstdConfig = LstdConfig()
     dpg: DPGConfig = DPGConfig()
     spsa: SPSAConfig = SPSAConfig()
+    pathwise: PathwiseConfig = PathwiseConfig()
     gamma: Real(gt=0.0, le=1.0) = 1.0
     cost_scale: Real(gt=0.0) = 0.2
     terminal_weight_scale: Real(ge=1.0) = 10.0
@@ -697,6 +724,20 @@ def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
             if "is not learned" in text:
                 text += f" (theta.learn = {cfg['theta']['learn']})"
             raise ConfigError(text) from None
+    if t["method"] == "pathwise":
+        w = t["pathwise"]
+        critic = StateCritic(w["features"], trace_decay=w["trace_decay"], ridge=w["ridge"],
+                             buffer_size=w["buffer_size"])
+        try:
+            return PathwiseUpdate(optimizer, dict(mpc.theta.named_parameters()), w["coordinates"], critic=critic,
+                                  project=mpc.theta.project_, max_grad_norm=cfg["optimizer"]["max_grad_norm"])
+        except ValueError as err:
+            text = re.sub(r"^coordinates\['([^']+)'\]", r"trainer.pathwise.coordinates.\1", str(err))
+            if not text.startswith("trainer.pathwise"):
+                text = f"trainer.pathwise.coordinates: {text}"
+            if "is not learned" in text:
+                text += f" (theta.learn = {cfg['theta']['learn']})"
+            raise ConfigError(text) from None
     common = dict(project=mpc.theta.project_, gamma=t["gamma"])
     if t["method"] == "lstdq":
         return LstdQLearningUpdate(optimizer, seed=lstd_seed(cfg["seed"]), **common, **t["lstd"])
@@ -735,7 +776,7 @@ def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tupl
         observer=None if t["observer"] == "none" else t["observer"], observer_gain=t["observer_gain"],
         observe_in_learning=t["observe_in_learning"], reuse_value_solve=t["reuse_value_solve"],
         record_predictions=t["record_predictions"], callbacks=callbacks,
-        dpg_features=t["dpg"]["features"],
+        dpg_features=t["dpg"]["features"], pathwise_window=t["pathwise"]["window"],
     )
     return trainer, evals
 

@@ -73,6 +73,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import math
 import time
 import warnings
@@ -86,8 +87,10 @@ from torchship.environment import Mission, ShipEnv
 from torchship.mpc import (
     CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
 )
+from torchship.environment.cost import stage_cost
 from torchship.rl import (
-    DPGUpdate, Exploration, LstdQLearningUpdate, NoExploration, QLearningUpdate, SPSAUpdate, UpdateResult,
+    DPGUpdate, Exploration, LstdQLearningUpdate, NoExploration, PathwiseUpdate, QLearningUpdate, SPSAUpdate,
+    UpdateResult,
 )
 from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
@@ -267,6 +270,25 @@ def _step_record(mission: int, step: int, dt: float, phase: str, state: Tensor, 
     )
 
 
+class _Window:
+    """A pathwise learner's open window: the summed stage costs with their graph, the state
+    s_k with its graph (None at the window's start: ds/dtheta = 0 there), the steps, and
+    whether every acting solve converged."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.cost: Tensor = torch.zeros((), dtype=DTYPE)
+        self.state: Tensor | None = None
+        self.length, self.ok = 0, True
+
+    def add(self, cost: Tensor, ok: bool) -> None:
+        self.cost = self.cost + cost
+        self.length += 1
+        self.ok = self.ok and ok
+
+
 # ---------------------------------------------------------------------- the trainer
 class QLearningTrainer:
     """Q-learning of the MPC's theta over a list of missions (see the module docstring).
@@ -305,6 +327,8 @@ class QLearningTrainer:
             per step); False re-solves V after each update (three).  DPG ignores it: it re-solves
             V(s+) after an update within a learning phase, and only then.
         dpg_features: the DPG baseline's state features, names from :data:`DPG_FEATURES`.
+        pathwise_window: K, the steps of a pathwise learner's window (0: the whole learning
+            phase, one step per mission); the window also ends at the hand-over.
         record_predictions: keep each step's predicted scenario positions (for the figures).
         callbacks: objects with any of ``on_mission_start``, ``on_step``, ``on_mission_end``.
 
@@ -325,7 +349,7 @@ class QLearningTrainer:
         gamma: float = 1.0,
         cost_scale: float = 1.0,
         max_grad_norm: float | None = None,
-        update: QLearningUpdate | LstdQLearningUpdate | DPGUpdate | SPSAUpdate | None = None,
+        update: QLearningUpdate | LstdQLearningUpdate | DPGUpdate | SPSAUpdate | PathwiseUpdate | None = None,
         lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
         schedule_every: str = "missions",
         terminal_weight_scale: float = 10.0,
@@ -337,6 +361,7 @@ class QLearningTrainer:
         record_predictions: bool = True,
         callbacks: Sequence[Any] = (),
         dpg_features: Sequence[str] = ("value",),
+        pathwise_window: int = 0,
     ) -> None:
         if not isinstance(mpc, ScenarioTreeMPC):
             raise ValueError(f"mpc must be a ScenarioTreeMPC, got {type(mpc).__name__}")
@@ -373,8 +398,13 @@ class QLearningTrainer:
         self.lr_scheduler, self.schedule_every = lr_scheduler, schedule_every
         # a TD learner's step needs Q(s_k, a_k); DPG's only the acting V solve and its sensitivity;
         # SPSA learns from whole rollouts, learning off
-        self.solves_q = not isinstance(update, DPGUpdate)
+        self.solves_q = not isinstance(update, (DPGUpdate, PathwiseUpdate))
         self.paired = isinstance(update, SPSAUpdate)
+        self.pathwise = isinstance(update, PathwiseUpdate)
+        if not (isinstance(pathwise_window, int) and not isinstance(pathwise_window, bool) and pathwise_window >= 0):
+            raise ValueError(f"pathwise_window must be an integer >= 0 (0: the whole learning phase), "
+                             f"got {pathwise_window!r}")
+        self.pathwise_window = pathwise_window
         names = list(dpg_features)
         if not names or any(n not in DPG_FEATURES for n in names) or len(set(names)) != len(names):
             raise ValueError(f"dpg_features must be distinct names from {list(DPG_FEATURES)}, got {names}")
@@ -573,6 +603,48 @@ class QLearningTrainer:
             v_next = model.value(mpc, next_state, "learn")
         return v_next, res
 
+    def _critic_step(self, mission: Mission, s: Tensor, cost: float, s_next: Tensor, terminated: bool,
+                     truncated: bool, update: UpdateResult | None) -> UpdateResult:
+        """The transition into the pathwise learner's critic; the step record's delta is the
+        critic's TD error of it (``update``: an update closed at this step, if any)."""
+        critic = self.update.critic
+        td = critic.td_error(s, mission.target, cost, s_next, terminal=terminated)
+        critic.add(s, mission.target, cost, s_next, terminal=terminated, truncated=truncated)
+        if update is None:
+            return UpdateResult(td, False, None, math.nan, False)
+        return dataclasses.replace(update, delta=td)
+
+    def _pathwise_step(self, mpc: ScenarioTreeMPC, model: ObservedModel, mission: Mission, env: ShipEnv,
+                       window: _Window, v: Solution, source: str, pi: Tensor, a: Tensor, s: Tensor, s_next: Tensor,
+                       info: Mapping[str, Any], terminated: bool, truncated: bool,
+                       update: UpdateResult) -> tuple[Solution | None, UpdateResult]:
+        """The transition s_k -> s_{k+1} with autograd (the MPC's action, the plant's Jacobians,
+        L) into the window; at its end the learner's step on the window's cost with the critic's
+        tail.  Returns the solve that acts at s_{k+1} (from s_{k+1} with its graph) and the step's
+        update record."""
+        lo, hi = mpc.vessel.a_min, mpc.vessel.a_max
+        s_g = s if window.state is None else window.state
+        # the MPC's action with its graph (the applied one's values: a - pi is exploration)
+        a_g = torch.minimum(torch.maximum(v.action, lo), hi) + (a - pi) if source == "solve" else a
+        window.add(stage_cost(s_g, a_g, mission, env.vessel).total, source == "solve")
+        F_s, F_a = env.transition_jacobians(s, a, info["tau_wind"])
+        s_next_g = s_next + F_s @ (s_g - s_g.detach()) + F_a @ (a_g - a_g.detach())
+        full = self.pathwise_window and window.length >= self.pathwise_window
+        if terminated or truncated or full:
+            closed = self._close_window(window, s_next_g, mission, terminal=terminated)
+            update = dataclasses.replace(closed, delta=update.delta)
+        else:
+            window.state = s_next_g
+        if terminated or truncated:
+            return None, update
+        return model.value(mpc, s_next if window.state is None else window.state, "learn"), update
+
+    def _close_window(self, window: _Window, end_state: Tensor, mission: Mission, *, terminal: bool) -> UpdateResult:
+        """The pathwise learner's step on the window (its graph then released)."""
+        result = self.update(window.cost, end_state, mission.target, terminal=terminal, ok=window.ok)
+        window.reset()
+        return result
+
     def _rollout(self, mpc: ScenarioTreeMPC, term: ScenarioTreeMPC, mission: Mission, index: int, kind: str,
                  *, learn: bool, exploration: Exploration | None, record_predictions: bool,
                  callbacks: Sequence[Any], theta_of: ScenarioTreeMPC | None = None) -> MissionRecord:
@@ -597,12 +669,16 @@ class QLearningTrainer:
         terminated = truncated = False
         s = env.state
         v = model.value(mpc, s, phase, warm_start=None)  # cold: nothing carries over from the last mission
+        window = _Window() if learn and self.pathwise else None
         k = 0
         while not (terminated or truncated):
             solves_before = model.num_solves if k else 0  # step 0 counts the first solve too
+            update = None
             if phase != "terminal" and v.ok and self._predicts_target(v, mission):  # learning stops
                 stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
                 phase = "terminal"
+                if window is not None and window.length:  # the pathwise window ends at the hand-over
+                    update = self._close_window(window, window.state, mission, terminal=False)
                 v = self._hand_over(term, mpc, model, s, v)
             ctrl = term if phase == "terminal" else mpc
             # 1. pi_theta(s_k) from V(s_k); a_k with exploration noise when learning
@@ -615,11 +691,15 @@ class QLearningTrainer:
             s_next = env.state
             model.observe(s, a, s_next)
             cost = info["cost"]
-            # 4-5. V(s_{k+1}), the TD error and the update (Q-learning) or the transition into the
-            # batch (DPG); else just V(s_{k+1}) for the next action
-            update = None
+            # 4-5. V(s_{k+1}), the TD error and the update (Q-learning), the transition into the
+            # batch (DPG) or the window (pathwise); else just V(s_{k+1}) for the next action
+            if window is not None:  # the critic sees every transition, the terminal phase's too
+                update = self._critic_step(mission, s, cost["total"], s_next, terminated, truncated, update)
             if phase == "learn" and self.solves_q:
                 v_next, update = self._learning_step(mpc, model, q, cost["total"], s_next, terminated, truncated)
+            elif phase == "learn" and window is not None:
+                v_next, update = self._pathwise_step(mpc, model, mission, env, window, v, source, pi, a, s, s_next,
+                                                     info, terminated, truncated, update)
             elif phase == "learn":
                 v_next, update = self._dpg_step(mpc, model, mission, v, pi, a, cost["total"], s, s_next,
                                                 terminated, truncated)

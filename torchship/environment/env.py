@@ -165,6 +165,31 @@ class ShipEnv(gym.Env[np.ndarray, np.ndarray]):
                 s.numpy(), a.numpy(), m.dt, current_rbf=self._rbf, tau_wind=tau_w.numpy(), substeps=m.substeps))
         return self.vessel.step(s, a, m.dt, current=self._current, tau_wind=tau_w, substeps=m.substeps)
 
+    def transition_jacobians(self, state: Tensor, action: Tensor, tau_wind: Tensor | np.ndarray,
+                             step: float = 1e-6) -> tuple[Tensor, Tensor]:
+        """dF/ds [6, 6] and dF/da [6, 3] of the step :meth:`step` made from ``state`` with
+        ``action`` and the wind it held (``info["tau_wind"]``): central differences of the
+        compiled plant (each 0.03 ms; relative error ~1e-9 at the default ``step``), or
+        autograd through the vessel's own torch step for a subclass of CyberShip2."""
+        s = torch.as_tensor(state, dtype=torch.float64).detach()
+        a = torch.as_tensor(action, dtype=torch.float64).detach()
+        tau = torch.as_tensor(tau_wind, dtype=torch.float64)
+        if not self._compiled:
+            m = self.mission
+            f = lambda x, u: self.vessel.step(x, u, m.dt, current=self._current, tau_wind=tau,  # noqa: E731
+                                              substeps=m.substeps)
+            return torch.func.jacrev(f, argnums=(0, 1))(s, a)
+        z = torch.cat((s, a)).numpy()
+        cols = []
+        for i in range(9):
+            e = np.zeros(9)
+            e[i] = step * max(1.0, abs(z[i]))
+            hi = self._integrate(torch.from_numpy(z[:6] + e[:6]), torch.from_numpy(z[6:] + e[6:]), tau)
+            lo = self._integrate(torch.from_numpy(z[:6] - e[:6]), torch.from_numpy(z[6:] - e[6:]), tau)
+            cols.append((hi - lo) / (2 * e[i]))
+        jac = torch.stack(cols, 1)
+        return jac[:, :6], jac[:, 6:]
+
     def check_action(self, action: np.ndarray | Tensor) -> Tensor:
         """The action as a float64 tensor (3,), clipped within 1e-9 of the bounds; else ValueError."""
         a = as_tensor(action, "action", 3).detach()

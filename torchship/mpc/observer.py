@@ -160,8 +160,17 @@ class CurrentObserver(_FilteredObserver):
         return torch.tensor(np.concatenate((self._x * self.dt, np.zeros(4))))
 
     def model_state(self, state: Tensor) -> Tensor:
-        """T_c(state) with the estimate: the velocities relative to the current."""
-        return torch.from_numpy(relative_state(np.asarray(state, dtype=float), self._x))
+        """T_c(state) with the estimate: the velocities relative to the current (with autograd
+        to a ``state`` that has it; the estimate is held fixed)."""
+        out = torch.from_numpy(relative_state(np.asarray(state.detach(), dtype=float), self._x))
+        if not (isinstance(state, Tensor) and state.requires_grad):
+            return out
+        # the same values, and dT_c/ds: T_c is the identity but for u, v's terms in psi
+        c, s = torch.cos(state[..., 2]), torch.sin(state[..., 2])
+        vc = torch.as_tensor(self._x, dtype=state.dtype)
+        shift = torch.stack((c * vc[0] + s * vc[1], -s * vc[0] + c * vc[1]), -1)
+        graph = torch.cat((state[..., :3], state[..., 3:5] - shift, state[..., 5:]), -1)
+        return out + (graph - graph.detach())
 
     def residual(self, s: np.ndarray, a: np.ndarray, s1: np.ndarray, currents: np.ndarray) -> np.ndarray:
         """T_c(s1) - f(T_c(s), a) - d(c) for each row of ``currents`` [n, 2] -> [n, 6]."""

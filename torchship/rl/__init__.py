@@ -2,7 +2,8 @@
 one guarded Q-learning step with projection (paper eq. Qlearning), its second-order (LSTD,
 Gauss-Newton over a replay buffer) drop-in replacement, and the deterministic policy gradient
 with a compatible LSTD critic (:mod:`torchship.rl.dpg`), and the closed-loop cost's gradient
-from paired rollouts on the same mission (:mod:`torchship.rl.spsa`).
+from paired rollouts on the same mission (:mod:`torchship.rl.spsa`) or by its pathwise derivative
+through the MPC and the plant with a TD-learned critic for the tail (:mod:`torchship.rl.pathwise`).
 
 The loop that drives them (missions, solves, logging, checkpoints) is ``trainers``; this layer
 never imports it.
@@ -16,12 +17,14 @@ from torchship.rl.exploration import (
     OrnsteinUhlenbeckExploration,
 )
 from torchship.rl.lstd import LstdQLearningUpdate
+from torchship.rl.pathwise import PathwiseUpdate, StateCritic
 from torchship.rl.spsa import SPSAUpdate
 from torchship.rl.td import td_error, td_loss
 from torchship.rl.update import SKIP_REASONS, QLearningUpdate, UpdateResult
 
 __all__ = [
     "DPGUpdate", "Exploration", "GaussianExploration", "LstdQLearningUpdate", "NoExploration",
-    "OrnsteinUhlenbeckExploration", "QLearningUpdate", "SKIP_REASONS", "SPSAUpdate", "UpdateResult", "lstd_critic",
+    "OrnsteinUhlenbeckExploration", "PathwiseUpdate", "QLearningUpdate", "SKIP_REASONS", "SPSAUpdate", "StateCritic",
+    "UpdateResult", "lstd_critic",
     "policy_jacobian", "td_error", "td_loss",
 ]
