@@ -10,6 +10,8 @@ optimizer:
   name: adam
   lr: {theta_h: 0.15}
   max_grad_norm: null
+  betas: [0.9, 0.999]
+  schedule: {every: missions, kind: constant, gamma: 1.0}
 exploration:
   kind: ou
   sigma: [0.3, 1.0, 1.0]

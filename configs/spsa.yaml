@@ -14,6 +14,7 @@ optimizer:
   lr: {theta_h: 0.3, terminal: 1.5}
   betas: [0.5, 0.999]
   max_grad_norm: 300.0
+  schedule: {every: missions, kind: constant, gamma: 1.0}
 exploration:
   kind: none
 trainer:

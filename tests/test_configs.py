@@ -14,7 +14,9 @@ def _changed(cfg: dict, base: dict, prefix: str = "") -> set[str]:
     out = set()
     for k, v in cfg.items():
         path = f"{prefix}{k}"
-        if isinstance(v, dict):
+        if k not in base:
+            out.add(path)
+        elif isinstance(v, dict):
             out |= _changed(v, base[k], path + ".")
         elif v != base[k]:
             out.add(path)
@@ -40,4 +42,16 @@ def test_the_spsa_configuration_changes_only_the_learning_from_the_default_start
     the default's, so the oracle's J(theta_0) applies) and changes the learner and its budget."""
     changed = _changed(load_config(CONFIGS[0].parent / "spsa.yaml"), default_config())
     assert not any(p.startswith(("theta.", "mpc.", "mission.", "evaluation.")) for p in changed), changed
-    assert {"trainer.method", "missions", "optimizer.name"} <= changed
+    assert {"trainer.method", "missions", "optimizer.schedule.kind"} <= changed
+
+
+@pytest.mark.parametrize("name", ["q.yaml", "q-theta-h-only.yaml", "q-theta-h-only-pessimistic.yaml"])
+def test_the_q_learning_configurations_start_where_the_default_does(name):
+    """The paper's procedure (and its two theta^h-only settings) from the default start: the same
+    MPC, missions and evaluation, only the learner, its optimiser and exploration differ."""
+    changed = _changed(load_config(CONFIGS[0].parent / name), default_config())
+    allowed = ("optimizer.", "exploration.", "trainer.method", "theta.learn", "theta.terminal_distance_weights")
+    assert all(p.startswith(allowed) for p in changed), changed
+    cfg = load_config(CONFIGS[0].parent / name)
+    assert cfg["trainer"]["method"] == "q" and cfg["optimizer"]["name"] == "sgd"
+    assert cfg["exploration"]["kind"] == "gaussian" and cfg["optimizer"]["schedule"]["kind"] == "constant"

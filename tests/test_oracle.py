@@ -143,7 +143,8 @@ def test_points_map_to_the_configuration():
     assert oracle.evaluation_key(cfg) == oracle.evaluation_key(validate_config({"seed": 4, "evaluation": {"workers": 1}}))
     assert oracle.evaluation_key(cfg) != oracle.evaluation_key(moved)
     # the learning's settings are not the evaluation's: one cache serves every learning method
-    learner = validate_config({"trainer": {"method": "lstdq"}, "optimizer": {"lr": 1.0}, "theta": {"learn": ["theta_h"]}})
+    learner = validate_config({"trainer": {"method": "lstdq"}, "optimizer": {"name": "sgd", "lr": 1.0},
+                               "theta": {"learn": ["theta_h"]}})
     assert oracle.evaluation_key(cfg) == oracle.evaluation_key(learner)
     assert oracle.evaluation_key(cfg) != oracle.evaluation_key(validate_config({"trainer": {"observe_in_learning": False}}))
     with pytest.raises(Exception, match="one theta\\^h per obstacle"):

@@ -324,13 +324,13 @@ def test_method_and_dpg_options_are_checked():
 
     from trainers.config import ConfigError, validate_config
 
-    with pytest.raises(ConfigError, match=r"trainer\.method: must be one of \['q', 'lstdq', 'dpg', 'spsa'\]"):
+    with pytest.raises(ConfigError, match=r"trainer\.method: must be one of \['q', 'lstdq', 'dpg', 'spsa', 'pathwise'\]"):
         validate_config({"trainer": {"method": "sarsa"}})
     with pytest.raises(ValueError, match="dpg_features"):
         make_trainer([mission()], dpg_features=["speed"])
     with pytest.raises(ConfigError, match=r"trainer\.dpg\.ridge: must be a number >= 0"):
         validate_config({"trainer": {"dpg": {"ridge": -1.0}}})
-    with pytest.raises(ConfigError, match=r"trainer\.method: must be one of \['q', 'lstdq', 'dpg', 'spsa'\]"):
+    with pytest.raises(ConfigError, match=r"trainer\.method: must be one of \['q', 'lstdq', 'dpg', 'spsa', 'pathwise'\]"):
         validate_config({"trainer": {"method": "pg"}})
 
 
@@ -346,7 +346,9 @@ def test_a_dpg_run_moves_theta_and_resumes_bit_identically(tmp_path, monkeypatch
 
     cfg = validate_config({
         "missions": 2, "mission": {"time_limit": 12.0}, "mpc": {"horizon": 8},
-        "theta": {"theta_h": 3.0, "learn": ["theta_h"]}, "optimizer": {"lr": {"theta_h": 1e-3}},
+        "theta": {"theta_h": 3.0, "learn": ["theta_h"]},
+        "optimizer": {"name": "sgd", "lr": {"theta_h": 1e-3}, "schedule": {"kind": "constant", "gamma": 1.0}},
+        "exploration": {"kind": "gaussian"},
         "trainer": {"method": "dpg", "dpg": {"batch_missions": 5, "batch_steps": 15}},
         "evaluation": {"missions": 1, "workers": 1},
     })

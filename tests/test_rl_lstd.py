@@ -228,7 +228,9 @@ def test_a_short_lstdq_run_moves_theta_and_resumes_bit_identically(tmp_path, mon
     cfg = validate_config({
         "missions": 2, "mission": {"time_limit": 4.0}, "mpc": {"horizon": 8},
         "theta": {"theta_h": 3.0},
-        "optimizer": {"lr": {"theta_h": 0.2, "terminal": 0.2}, "schedule": {"kind": "exponential", "gamma": 0.5}},
+        "optimizer": {"name": "sgd", "lr": {"theta_h": 0.2, "terminal": 0.2},
+                      "schedule": {"kind": "exponential", "gamma": 0.5}},
+        "exploration": {"kind": "gaussian"},
         "trainer": {"method": "lstdq", "lstd": {"buffer_size": 12, "batch_size": 6, "update_every": 2}},
         "evaluation": {"missions": 1, "workers": 1},
     })

@@ -166,3 +166,28 @@ def test_guards_leave_theta_alone():
         _learner({"nope": 1.0})
     with pytest.raises(ValueError, match="at least one"):
         _learner({"theta_h": 0.0})
+
+
+@pytest.mark.slow
+def test_a_pathwise_run_moves_theta_down_and_resumes_bit_identically(tmp_path, monkeypatch):
+    """torchship-train's default learner, quick-sized (horizon 8, 12 s missions, windows of 8
+    steps): theta^h falls from the conservative 3 (the closed loop is cheaper with less
+    tightening), the step records carry the critic's TD errors, and a crash in mission 2 with
+    the resume gives the uninterrupted run's every number (the critic's buffer is in the
+    checkpoint)."""
+    from test_trainer import resume_after_crash_matches
+
+    from trainers.run import RunFolder, run_experiment
+
+    cfg = validate_config({
+        "missions": 2, "mission": {"time_limit": 12.0}, "mpc": {"horizon": 8},
+        "trainer": {"pathwise": {"window": 8}}, "evaluation": {"missions": 1, "workers": 1},
+    })
+    ref = run_experiment(cfg, tmp_path / "ref", progress=False, figures=False)
+    assert ref["solves"]["q"] == 0 and ref["updates"]["applied"] >= 4
+    # one theta^h per obstacle, shared by the scenarios: obstacle 1's falls; obstacle 2 is not
+    # within the horizon of these 12 s missions, so nothing depends on its theta^h and it stays
+    assert all(row[0] < 2.5 and row[1] == 3.0 for row in ref["theta_h_final"])
+    ckpt = RunFolder(tmp_path / "ref").load_checkpoint(RunFolder(tmp_path / "ref").checkpoint_path(1))
+    assert len(ckpt["update"]["critic"]["rows"]) > 10
+    resume_after_crash_matches(cfg, tmp_path / "ref", tmp_path / "crashed", monkeypatch, step=3)

@@ -236,7 +236,10 @@ SMALL = {
     "missions": 2,
     "mission": {"time_limit": 2.5},
     "mpc": {"horizon": HORIZON, "kkt_tol": 1e-6},
-    "optimizer": {"lr": 3e-3},
+    # the paper's Q-learning (configs/q.yaml's learner): these tests are of its two solves a step
+    "optimizer": {"name": "sgd", "lr": 3e-3, "max_grad_norm": 50.0, "schedule": {"kind": "constant", "gamma": 1.0}},
+    "exploration": {"kind": "gaussian"},
+    "trainer": {"method": "q"},
     # the tuned start: within a 2.5 s mission its tightened ellipses are in the horizon, so the
     # first update moves theta^h (at the default 3 they are out of reach and its gradient is 0)
     "theta": {"theta_h": 1.0},
@@ -659,7 +662,8 @@ def test_the_defaults_are_the_schema_models():
     from trainers.config import Config
 
     cfg = validate_config()
-    assert cfg == Config().model_dump() and cfg["optimizer"]["lr"]["theta_h"] == 1e-4
+    assert cfg == Config().model_dump() and cfg["optimizer"]["lr"]["theta_h"] == 0.3
+    assert cfg["trainer"]["method"] == "pathwise" and cfg["optimizer"]["name"] == "adam"
     assert cfg["theta"]["learn"] == ["theta_h", "terminal"] and cfg["evaluation"] == {"missions": 16, "workers": 2}
     # strict types: a quoted number, a 0/1 for a boolean are errors, an int for a real is fine
     with pytest.raises(ConfigError, match="mission.time_limit: must be a number >= 0.5, got '100'"):

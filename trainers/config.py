@@ -307,20 +307,23 @@ def _betas(v: Any) -> list[float]:
 class OptimizerConfig(_Section):
     """The optimiser over the learned parts (one parameter group per part)."""
 
-    name: Choice("sgd", "adam", "rmsprop") = "sgd"
-    lr: Annotated[Any, AfterValidator(_learning_rate)] = {"theta_h": 1e-4, "state_weights": 1e-5, "terminal": 1e-4}
+    name: Choice("sgd", "adam", "rmsprop") = "adam"
+    # the pathwise learner's rates: Adam moves each coordinate by about lr per window while its
+    # gradient keeps its sign (theta^h from 3 to ~0.5 in three missions), c by 1.5
+    lr: Annotated[Any, AfterValidator(_learning_rate)] = {"theta_h": 0.3, "terminal": 1.5}
     momentum: Real(ge=0.0, le=1.0) = 0.0  # sgd and rmsprop
-    betas: Annotated[Any, AfterValidator(_betas)] = [0.9, 0.999]  # adam's decay rates of its two moments
-    max_grad_norm: OptionalReal(0.0) = 50.0
+    betas: Annotated[Any, AfterValidator(_betas)] = [0.5, 0.999]  # adam's decay rates of its two moments
+    max_grad_norm: OptionalReal(0.0) = None
     # lr of each part after k missions (or applied updates): lr * factor(k), with factor 1
-    # (constant), gamma^k (exponential) or gamma^(k // step_size) (step)
-    schedule: Annotated[Any, AfterValidator(_schedule)] = dict(_SCHEDULE_DEFAULT)
+    # (constant), gamma^k (exponential) or gamma^(k // step_size) (step); by default 0.75^k, so
+    # the last missions' noisy gradients move theta by a fifth of the first's
+    schedule: Annotated[Any, AfterValidator(_schedule)] = dict(_SCHEDULE_DEFAULT, kind="exponential", gamma=0.75)
 
 
 class ExplorationConfig(_Section):
     """Noise on the policy's thrust in the learning phase."""
 
-    kind: Choice("gaussian", "ou", "none") = "gaussian"
+    kind: Choice("gaussian", "ou", "none") = "none"  # the pathwise gradient needs none
     sigma: Weights(3, 0.0, per_scenario=False) = [0.1, 0.3, 0.3]
     decay: Real(gt=0.0, le=1.0) = 0.9995
     sigma_min: Weights(3, 0.0, per_scenario=False) = 0.0
@@ -402,9 +405,10 @@ class PathwiseConfig(_Section):
     learns, as ``spsa.perturbation`` does (a scale whose shape is the coordinates' shape: a
     number ties every entry, 0 leaves an entry out)."""
 
+    # one theta^h per obstacle (shared by the scenarios) and the nominal terminal distance weight c
     coordinates: Annotated[Any, AfterValidator(_perturbation)] = {
-        "theta_h": 1.0, "terminal_cost.distance_weights": [1.0, 0.0, 0.0]}
-    window: Integer(0) = 0
+        "theta_h": [[1.0, 1.0]], "terminal_cost.distance_weights": [1.0, 0.0, 0.0]}
+    window: Integer(0) = 20
     features: Annotated[Any, AfterValidator(_critic_features)] = ["distance"]
     trace_decay: Real(ge=0.0, le=1.0) = 0.9
     ridge: Real(ge=0.0) = 1e-3
@@ -423,7 +427,7 @@ class TrainerConfig(_Section):
     gradient through the MPC and the plant with a TD-learned critic for the tail
     (:class:`~torchship.rl.PathwiseUpdate`, options in ``pathwise``; no Q solve)."""
 
-    method: Choice("q", "lstdq", "dpg", "spsa", "pathwise") = "q"
+    method: Choice("q", "lstdq", "dpg", "spsa", "pathwise") = "pathwise"
     lstd: LstdConfig = LstdConfig()
     dpg: DPGConfig = DPGConfig()
     spsa: SPSAConfig = SPSAConfig()
