@@ -13,14 +13,14 @@ import yaml
 
 import torchship as ts
 from torchship.mpc import SQPSettings
-from torchship.rl import GaussianExploration
+from torchship.rl import GaussianExploration, Learner
 from trainers import cli
 from trainers.config import (
     ConfigError, build_missions, build_mpc, build_optimizer, build_trainer, load_config, mission_seeds,
     validate_config,
 )
 from trainers.run import RunFolder, evaluate, run_experiment
-from trainers.trainer import OBSERVERS, QLearningTrainer, clone_mpc, sync_terminal_controller
+from trainers.trainer import OBSERVERS, QLearningTrainer, Trainer, clone_mpc, sync_terminal_controller
 
 DT = torch.float64
 # 6 m south-west of obstacle 1, heading north-east at 0.8 m/s: the tightened constraints are
@@ -126,6 +126,53 @@ def test_short_mission_trains_end_to_end():
     assert arr["states"].shape == (7, 6) and arr["predictions"].shape == (6, M, N + 1, 2)
     assert arr["states"][0].tolist() == NEAR_OBSTACLE
     assert 0 < rec.min_clearance < 6
+
+
+class ConstantStep(Learner):
+    """A fifth learner, one class: no Q solve; each transition steps theta by -lr * 1 and is kept."""
+
+    needs_q_solve = False
+    count_keys = ("applied", "nonfinite_theta")
+
+    def __init__(self, optimizer, project=None):
+        super().__init__(optimizer, project=project)
+        self.seen = []
+
+    def learn(self, transition):
+        self.seen.append(transition)
+        params = [p for p in self.params if p.requires_grad]
+        return self._apply(params, [torch.ones_like(p) for p in params], transition.cost, 1.0, None)
+
+
+def test_a_new_learner_is_one_class_the_loop_runs_by_its_declarations():
+    assert QLearningTrainer is Trainer
+    trainer = make_trainer([mission()], lr=1e-3, learner=lambda opt, mpc: ConstantStep(opt))
+    theta0 = trainer.mpc.theta.theta_h.detach().clone()
+    (rec,) = trainer.train()
+    upd = trainer.update
+    # needs_q_solve = False: no Q solve, one V solve per step (+ the first V(s_0))
+    assert rec.solves == {"value": rec.num_steps + 1, "q": 0, "terminal": 0}
+    assert len(upd.seen) == rec.num_steps and all(t.q is None for t in upd.seen)
+    assert [t.cost for t in upd.seen] == [0.15 * s.cost for s in rec.steps]  # kappa L
+    assert [bool(t.terminal) for t in upd.seen] == [False] * rec.num_steps and upd.seen[-1].end_episode
+    for t, s in zip(upd.seen, rec.steps):
+        assert t.exploration.tolist() == (torch.tensor(s.action, dtype=DT) - torch.tensor(s.policy_action, dtype=DT)).tolist()
+    # every step applied through the shared tail and counted
+    assert rec.updates == {"applied": rec.num_steps, "nonfinite_theta": 0} == upd.counts
+    torch.testing.assert_close(trainer.mpc.theta.theta_h.detach(), theta0 - 1e-3 * rec.num_steps, rtol=0, atol=1e-15)
+    # its checkpoint is the base's: the counters, validated on load
+    fresh = ConstantStep(trainer.optimizer)
+    fresh.load_state_dict(upd.state_dict())
+    assert fresh.counts == upd.counts
+    with pytest.raises(ValueError, match="counts must have the keys"):
+        fresh.load_state_dict({"counts": {"applied": 1}})
+    with pytest.raises(NotImplementedError, match="learns from steps"):
+        fresh.perturb()
+
+
+def test_the_trainer_refuses_what_is_no_learner():
+    with pytest.raises(ValueError, match="must be a torchship.rl.Learner"):
+        make_trainer([mission()], learner=lambda opt, mpc: object())
 
 
 def test_learning_stops_when_the_prediction_reaches_the_target():

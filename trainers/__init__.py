@@ -1,6 +1,6 @@
 """Trainers built on torchship (Q-learning over missions); torchship never imports this.
 
-- :mod:`trainers.trainer`: :class:`QLearningTrainer` (the loop, the observed model, callbacks);
+- :mod:`trainers.trainer`: :class:`Trainer` (the loop, the observed model, callbacks);
 - :mod:`trainers.records`: :class:`StepRecord`, :class:`MissionRecord` (what a run records);
 - :mod:`trainers.config`: the configuration (defaults = the paper's experiment, validation,
   TOML/YAML files) and the objects it builds;
@@ -18,6 +18,7 @@ _WHERE = {
     "ConfigError": "trainers.config", "default_config": "trainers.config", "load_config": "trainers.config",
     "validate_config": "trainers.config", "plot_run": "trainers.run", "run_experiment": "trainers.run",
     "MissionRecord": "trainers.records", "StepRecord": "trainers.records", "QLearningTrainer": "trainers.trainer",
+    "Trainer": "trainers.trainer",
 }
 
 
@@ -28,6 +29,6 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
-    "ConfigError", "MissionRecord", "QLearningTrainer", "StepRecord", "default_config", "load_config",
+    "ConfigError", "MissionRecord", "QLearningTrainer", "StepRecord", "Trainer", "default_config", "load_config",
     "plot_run", "run_experiment", "validate_config",
 ]

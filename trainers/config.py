@@ -81,11 +81,11 @@ from pydantic_core import PydanticCustomError
 from torchship.environment import Mission
 from torchship.mpc import MPCParameters, ScenarioTreeMPC, SQPSettings
 from torchship.rl import (
-    DPGUpdate, GaussianExploration, LstdQLearningUpdate, NoExploration, OrnsteinUhlenbeckExploration,
+    DPGUpdate, GaussianExploration, Learner, LstdQLearningUpdate, NoExploration, OrnsteinUhlenbeckExploration,
     PathwiseUpdate, QLearningUpdate, SPSAUpdate, StateCritic,
 )
 from torchship.rl.pathwise import CRITIC_FEATURES
-from trainers.trainer import DPG_FEATURES, QLearningTrainer
+from trainers.trainer import DPG_FEATURES, Trainer
 
 __all__ = [
     "Config", "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
@@ -412,7 +412,7 @@ class PathwiseConfig(_Section):
 
 
 class TrainerConfig(_Section):
-    """:class:`~trainers.trainer.QLearningTrainer`'s options.  ``method``: ``q`` is the paper's
+    """:class:`~trainers.trainer.Trainer`'s options.  ``method``: ``q`` is the paper's
     update (:class:`~torchship.rl.QLearningUpdate`), ``lstdq`` the second-order one over a replay
     buffer (:class:`~torchship.rl.LstdQLearningUpdate`, options in ``lstd``; its step is
     ``optimizer.lr`` times the Gauss-Newton direction, so the rates are step fractions, ~0.01-1),
@@ -684,7 +684,7 @@ class ScheduleFactor:
 
 def build_scheduler(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LambdaLR:
     """``optimizer.schedule`` as one ``LambdaLR`` with a factor per parameter group (its
-    ``group["part"]``'s schedule); :class:`~trainers.trainer.QLearningTrainer` steps it per
+    ``group["part"]``'s schedule); :class:`~trainers.trainer.Trainer` steps it per
     ``optimizer.schedule.every``."""
     sched = cfg["optimizer"]["schedule"]
     factors = []
@@ -705,7 +705,7 @@ def spsa_seed(seed: int) -> int:
 
 
 def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
-                 mpc: ScenarioTreeMPC) -> QLearningUpdate | LstdQLearningUpdate | DPGUpdate | SPSAUpdate:
+                 mpc: ScenarioTreeMPC) -> Learner:
     """The learner of ``trainer.method``: ``q`` (:class:`~torchship.rl.QLearningUpdate`),
     ``lstdq`` (:class:`~torchship.rl.LstdQLearningUpdate` with ``trainer.lstd``), ``dpg``
     (:class:`~torchship.rl.DPGUpdate` with ``trainer.dpg``) or ``spsa``
@@ -760,13 +760,13 @@ def build_exploration(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC, dt: float):
     return GaussianExploration(lo, hi, e["sigma"], **kw)
 
 
-def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tuple[QLearningTrainer, list[Mission]]:
+def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tuple[Trainer, list[Mission]]:
     """The trainer on the configured training missions, and the evaluation missions."""
     train, evals = build_missions(cfg)
     mpc = build_mpc(cfg, train[0])
     t = cfg["trainer"]
     optimizer = build_optimizer(cfg, mpc)
-    trainer = QLearningTrainer(
+    trainer = Trainer(
         mpc, train, optimizer, build_exploration(cfg, mpc, train[0].dt),
         update=build_update(cfg, optimizer, mpc), lr_scheduler=build_scheduler(cfg, optimizer),
         schedule_every=cfg["optimizer"]["schedule"]["every"],

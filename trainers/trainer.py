@@ -1,8 +1,8 @@
-r"""Q-learning over missions with the scenario-tree RMPC as function approximator (paper
+r"""Learning over missions with the scenario-tree RMPC as function approximator (paper
 Sections "Reinforcement Learning" and "Simulation", eq. Qlearning).
 
-One learning step at state :math:`s_k` (MPC solves in brackets; :meth:`QLearningTrainer._rollout`
-is this loop, :meth:`QLearningTrainer._learning_step` steps 4-5):
+One learning step at state :math:`s_k` (MPC solves in brackets; :meth:`Trainer._rollout`
+is this loop, :meth:`Trainer._learning_step` steps 4-5):
 
 1. [V] :math:`V_\theta(s_k)` gives :math:`\pi_\theta(s_k)`; the applied action is
    :math:`a_k = \mathrm{clip}(\pi_\theta(s_k) + \text{noise})`;
@@ -42,7 +42,10 @@ the paper's RMPC, which meets the unknown current by tightening alone.  On is wh
 with it the five-seed campaign has no collision (docs/results.md); off, the ship drifted into
 obstacles in 4 of 5 seeds (docs/design.md).
 
-**The learner** (``update``): :class:`torchship.rl.QLearningUpdate` is the above,
+**The learner** (``update``, a :class:`torchship.rl.Learner`) says what its step needs, and the
+loop provides it without asking which method it runs: the Q solve of step 2
+(``needs_q_solve``), a fresh V(s+) after an applied update (``resolve_after_update``), or whole
+paired rollouts instead of steps (``paired_rollouts``).  :class:`torchship.rl.QLearningUpdate` is the above,
 :class:`torchship.rl.LstdQLearningUpdate` its second-order replacement (same steps).  The
 deterministic policy gradient with a compatible critic (:class:`torchship.rl.DPGUpdate`) drops
 step 2 (no Q solve, so a learning step costs **one** solve): the acting V solve of step 1
@@ -88,24 +91,21 @@ from torchship.mpc import (
     CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
 )
 from torchship.environment.cost import stage_cost
-from torchship.rl import (
-    DPGUpdate, Exploration, LstdQLearningUpdate, NoExploration, PathwiseUpdate, QLearningUpdate, SPSAUpdate,
-    UpdateResult,
-)
+from torchship.rl import Exploration, Learner, NoExploration, QLearningUpdate, Transition, UpdateResult
 from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
 
 __all__ = [
-    "QLearningTrainer", "ObservedModel", "StepRecord", "MissionRecord", "Callback", "clone_mpc",
+    "Trainer", "QLearningTrainer", "ObservedModel", "StepRecord", "MissionRecord", "Callback", "clone_mpc",
     "sync_terminal_controller", "reset_solver_state", "theta_snapshot", "DPG_FEATURES", "dpg_features",
 ]
 
 DTYPE = torch.float64
 
-#: the models of the current the MPCs can predict with (``QLearningTrainer(observer=...)``)
+#: the models of the current the MPCs can predict with (``Trainer(observer=...)``)
 OBSERVERS = {"current": CurrentObserver, "additive": PredictionErrorObserver}
 
-#: when ``QLearningTrainer(lr_scheduler=...)`` steps: after each training mission or each applied update
+#: when ``Trainer(lr_scheduler=...)`` steps: after each training mission or each applied update
 SCHEDULE_UNITS = ("missions", "updates")
 
 #: the DPG baseline's state features phi(s) (:func:`dpg_features`)
@@ -124,9 +124,9 @@ def dpg_features(names: Sequence[str], state: Tensor, value: Tensor, target: Ten
 class Callback(Protocol):
     """Optional hooks; any subset of these methods may be defined."""
 
-    def on_mission_start(self, trainer: QLearningTrainer, index: int, mission: Mission) -> None: ...
-    def on_step(self, trainer: QLearningTrainer, record: StepRecord) -> None: ...
-    def on_mission_end(self, trainer: QLearningTrainer, record: MissionRecord) -> None: ...
+    def on_mission_start(self, trainer: Trainer, index: int, mission: Mission) -> None: ...
+    def on_step(self, trainer: Trainer, record: StepRecord) -> None: ...
+    def on_mission_end(self, trainer: Trainer, record: MissionRecord) -> None: ...
 
 
 # ---------------------------------------------------------------------- MPC helpers
@@ -290,8 +290,8 @@ class _Window:
 
 
 # ---------------------------------------------------------------------- the trainer
-class QLearningTrainer:
-    """Q-learning of the MPC's theta over a list of missions (see the module docstring).
+class Trainer:
+    """Learning of the MPC's theta over a list of missions by any learner (see the module docstring).
 
     Args:
         mpc: the learning MPC (its ``theta`` is what the optimiser updates).
@@ -304,12 +304,13 @@ class QLearningTrainer:
             policy unchanged (it scales Q* and V*), so it only says which Q_theta the MPC's
             cost scale can fit; J is always reported in L's own units.
         max_grad_norm: gradient-norm clipping (> 0), or None.
-        update: the learner over ``optimizer``: a TD learner (:class:`~torchship.rl.QLearningUpdate`,
-            :class:`~torchship.rl.LstdQLearningUpdate`: Q and V solves per step) or
-            :class:`~torchship.rl.DPGUpdate` (one V solve per step) or
-            :class:`~torchship.rl.SPSAUpdate` (two rollouts per mission, learning off); None builds a
-            ``QLearningUpdate`` from ``gamma`` and ``max_grad_norm``, which are then the
-            learner's own business.
+        update: the learner over ``optimizer``, a :class:`~torchship.rl.Learner`: a TD learner
+            (:class:`~torchship.rl.QLearningUpdate`, :class:`~torchship.rl.LstdQLearningUpdate`:
+            Q and V solves per step) or :class:`~torchship.rl.DPGUpdate` (one V solve per step)
+            or :class:`~torchship.rl.SPSAUpdate` (two rollouts per mission, learning off); what a
+            step needs is the learner's class attributes (``needs_q_solve``,
+            ``resolve_after_update``, ``paired_rollouts``).  None builds a ``QLearningUpdate``
+            from ``gamma`` and ``max_grad_norm``, which are then the learner's own business.
         lr_scheduler: a ``torch.optim.lr_scheduler`` scheduler of ``optimizer``, stepped after
             each training mission or each applied update (``schedule_every``), or None.
         schedule_every: ``"missions"`` or ``"updates"``.
@@ -334,9 +335,7 @@ class QLearningTrainer:
 
     Attributes:
         records: completed training missions (:class:`MissionRecord`), in order.
-        update: the learner, :class:`~torchship.rl.QLearningUpdate`,
-            :class:`~torchship.rl.LstdQLearningUpdate` or :class:`~torchship.rl.DPGUpdate` (its
-            ``counts`` are the update and skip counts).
+        update: the learner (its ``counts`` are the update and skip counts).
     """
 
     def __init__(
@@ -349,7 +348,7 @@ class QLearningTrainer:
         gamma: float = 1.0,
         cost_scale: float = 1.0,
         max_grad_norm: float | None = None,
-        update: QLearningUpdate | LstdQLearningUpdate | DPGUpdate | SPSAUpdate | PathwiseUpdate | None = None,
+        update: Learner | None = None,
         lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
         schedule_every: str = "missions",
         terminal_weight_scale: float = 10.0,
@@ -388,6 +387,8 @@ class QLearningTrainer:
         self.exploration = exploration if exploration is not None else NoExploration(lo, hi)
         if update is None:
             update = QLearningUpdate(optimizer, project=mpc.theta.project_, gamma=gamma, max_grad_norm=max_grad_norm)
+        if not isinstance(update, Learner):
+            raise ValueError(f"update must be a torchship.rl.Learner, got {type(update).__name__}")
         if update.optimizer is not optimizer:
             raise ValueError("update must step the trainer's optimizer")
         if lr_scheduler is not None and lr_scheduler.optimizer is not optimizer:
@@ -396,11 +397,6 @@ class QLearningTrainer:
             raise ValueError(f"schedule_every must be one of {list(SCHEDULE_UNITS)}, got {schedule_every!r}")
         self.update = update
         self.lr_scheduler, self.schedule_every = lr_scheduler, schedule_every
-        # a TD learner's step needs Q(s_k, a_k); DPG's only the acting V solve and its sensitivity;
-        # SPSA learns from whole rollouts, learning off
-        self.solves_q = not isinstance(update, (DPGUpdate, PathwiseUpdate))
-        self.paired = isinstance(update, SPSAUpdate)
-        self.pathwise = isinstance(update, PathwiseUpdate)
         if not (isinstance(pathwise_window, int) and not isinstance(pathwise_window, bool) and pathwise_window >= 0):
             raise ValueError(f"pathwise_window must be an integer >= 0 (0: the whole learning phase), "
                              f"got {pathwise_window!r}")
@@ -425,6 +421,21 @@ class QLearningTrainer:
 
     # ------------------------------------------------------------------ public API
     @property
+    def solves_q(self) -> bool:
+        """A learning step solves Q(s_k, a_k) (the learner's ``needs_q_solve``)."""
+        return self.update.needs_q_solve
+
+    @property
+    def paired(self) -> bool:
+        """A training mission is a pair of rollouts (the learner's ``paired_rollouts``)."""
+        return self.update.paired_rollouts
+
+    @property
+    def pathwise(self) -> bool:
+        """The learner learns from windows of the closed loop (its ``windowed``)."""
+        return self.update.windowed
+
+    @property
     def next_mission(self) -> int:
         """Index of the next training mission to run."""
         return len(self.records)
@@ -445,7 +456,7 @@ class QLearningTrainer:
         if self.done:
             raise RuntimeError("all training missions have been run")
         index = self.next_mission
-        if self.paired:
+        if self.update.paired_rollouts:
             rec = self._paired_mission(index)
         else:
             rec = self._rollout(self.mpc, self.terminal, self.missions[index], index, "train", learn=True,
@@ -566,42 +577,42 @@ class QLearningTrainer:
         sync_terminal_controller(term, mpc, self.terminal_weight_scale, self.terminal_position_weights)
         return model.value(term, state, "terminal", warm_start=v)
 
-    def _learning_step(self, mpc: ScenarioTreeMPC, model: ObservedModel, q: Solution, cost: float,
+    def _learning_step(self, mpc: ScenarioTreeMPC, model: ObservedModel, mission: Mission, v: Solution,
+                       q: Solution | None, pi: Tensor, action: Tensor, cost: float, state: Tensor,
                        next_state: Tensor, terminated: bool, truncated: bool) -> tuple[Solution | None, UpdateResult]:
-        """eq. Qlearning at s_k: V(s_{k+1}), delta = kappa L + gamma V(s_{k+1}) - Q(s_k, a_k) and
-        one guarded optimiser step.  Returns the solve that acts at s_{k+1} (None at the end of
-        the mission) and what the update did."""
-        v_next = None if terminated else model.value(mpc, next_state, "learn")  # on the target set V = 0
-        ok = q.ok and (v_next is None or v_next.ok)
-        res = self.update(self.cost_scale * cost, q.value, 0.0 if v_next is None else v_next.value,
-                          ok=ok, terminal=terminated)
-        if v_next is not None and not self.reuse_value_solve and not truncated:
-            v_next = model.value(mpc, next_state, "learn")  # the updated theta's own policy
-        return v_next, res
+        """The learner's step at s_k: V(s_{k+1}), the transition and the learner's update.
 
-    def _dpg_step(self, mpc: ScenarioTreeMPC, model: ObservedModel, mission: Mission, v: Solution, pi: Tensor,
-                  action: Tensor, cost: float, state: Tensor, next_state: Tensor, terminated: bool,
-                  truncated: bool) -> tuple[Solution | None, UpdateResult]:
-        """DPG at s_k: V(s_{k+1}), the transition (d pi / d theta from the acting solve ``v``,
-        a_k - pi(s_k), phi(s_k), kappa L, phi(s_{k+1})) into the learner's batch, and its update
-        when one is due.  The learning phase ends with this transition when the mission ends or
-        V(s_{k+1}) predicts the target (the rollout then hands over).  Returns the solve that
-        acts at s_{k+1} (None at the end of the mission; re-solved after an update) and what the
-        learner did."""
+        For Q-learning delta = kappa L + gamma V(s_{k+1}) - Q(s_k, a_k) and one guarded step; for
+        DPG d pi / d theta from the acting solve ``v``, a_k - pi(s_k), phi(s_k), kappa L and
+        phi(s_{k+1}) into its batch.  The learning phase ends with this transition when the
+        mission ends or V(s_{k+1}) predicts the target (the rollout then hands over).  Returns
+        the solve that acts at s_{k+1} (None at the end of the mission) and what the learner did.
+        """
         v_next = None if terminated else model.value(mpc, next_state, "learn")  # on the target set V = 0
-        ok = v.ok and (v_next is None or v_next.ok)
+        solved = v if q is None else q  # the solve the learner differentiates
+        ok = solved.ok and (v_next is None or v_next.ok)
         ends = terminated or truncated or (v_next is not None and v_next.ok and self._predicts_target(v_next, mission))
-        jac = self.update.jacobian(v.action) if ok else None
         phi = dpg_features(self.dpg_features, state, v.value, mission.target)
         phi_next = (torch.zeros_like(phi) if v_next is None
                     else dpg_features(self.dpg_features, next_state, v_next.value, mission.target))
-        res = self.update(jac, action - pi, phi, self.cost_scale * cost, phi_next, ok=ok, terminal=terminated,
-                          end_episode=ends)
-        if res.applied and not ends:
-            # the next transition is the new batch's: its policy and d pi / d theta must be the
-            # updated theta's (autograd refuses a graph whose theta changed in place anyway)
+        res = self.update.learn(Transition(
+            cost=self.cost_scale * cost, q=None if q is None else q.value,
+            v_next=0.0 if v_next is None else v_next.value, policy=v.action, exploration=action - pi,
+            features=phi, next_features=phi_next, ok=ok, terminal=terminated, end_episode=ends))
+        if v_next is not None and not truncated and self._resolve_next(res, ends):
             v_next = model.value(mpc, next_state, "learn")
         return v_next, res
+
+    def _resolve_next(self, result: UpdateResult, ends: bool) -> bool:
+        """Whether V(s_{k+1}) is solved again after the learner's step.
+
+        A learner that differentiates the acting policy needs the updated theta's own solve (and
+        its graph: autograd refuses one whose theta changed in place) after an applied update
+        within the learning phase; otherwise ``reuse_value_solve`` decides.
+        """
+        if self.update.resolve_after_update:
+            return result.applied and not ends
+        return not self.reuse_value_solve
 
     def _critic_step(self, mission: Mission, s: Tensor, cost: float, s_next: Tensor, terminated: bool,
                      truncated: bool, update: UpdateResult | None) -> UpdateResult:
@@ -641,7 +652,7 @@ class QLearningTrainer:
 
     def _close_window(self, window: _Window, end_state: Tensor, mission: Mission, *, terminal: bool) -> UpdateResult:
         """The pathwise learner's step on the window (its graph then released)."""
-        result = self.update(window.cost, end_state, mission.target, terminal=terminal, ok=window.ok)
+        result = self.update.learn_window(window.cost, end_state, mission.target, terminal=terminal, ok=window.ok)
         window.reset()
         return result
 
@@ -684,25 +695,23 @@ class QLearningTrainer:
             # 1. pi_theta(s_k) from V(s_k); a_k with exploration noise when learning
             pi, source, plan, plan_age = self._act(v, plan, plan_age)
             a = exploration(pi) if (phase == "learn" and exploration is not None) else pi
-            # 2. Q_theta(s_k, a_k), with V(s_k)'s model of the current (TD methods only)
-            q = model.q_value(mpc, s, a) if phase == "learn" and self.solves_q else None
+            # 2. Q_theta(s_k, a_k), with V(s_k)'s model of the current (learners that need it)
+            q = model.q_value(mpc, s, a) if phase == "learn" and self.update.needs_q_solve else None
             # 3. the plant: L(s_k, a_k) and s_{k+1}; the observer sees the transition
             _, _, terminated, truncated, info = env.step(a)
             s_next = env.state
             model.observe(s, a, s_next)
             cost = info["cost"]
-            # 4-5. V(s_{k+1}), the TD error and the update (Q-learning), the transition into the
-            # batch (DPG) or the window (pathwise); else just V(s_{k+1}) for the next action
+            # 4-5. V(s_{k+1}) and the learner's step (the TD error and the update, the transition into
+            # a batch, or into the window of a windowed learner); else just V(s_{k+1}) for the next action
             if window is not None:  # the critic sees every transition, the terminal phase's too
                 update = self._critic_step(mission, s, cost["total"], s_next, terminated, truncated, update)
-            if phase == "learn" and self.solves_q:
-                v_next, update = self._learning_step(mpc, model, q, cost["total"], s_next, terminated, truncated)
-            elif phase == "learn" and window is not None:
+            if phase == "learn" and window is not None:
                 v_next, update = self._pathwise_step(mpc, model, mission, env, window, v, source, pi, a, s, s_next,
                                                      info, terminated, truncated, update)
             elif phase == "learn":
-                v_next, update = self._dpg_step(mpc, model, mission, v, pi, a, cost["total"], s, s_next,
-                                                terminated, truncated)
+                v_next, update = self._learning_step(mpc, model, mission, v, q, pi, a, cost["total"], s, s_next,
+                                                     terminated, truncated)
             else:
                 v_next = None if (terminated or truncated) else model.value(ctrl, s_next, phase)
             self._after_update(update)
@@ -739,7 +748,7 @@ class QLearningTrainer:
                                       exploration=None, record_predictions=self.record_predictions,
                                       callbacks=self.callbacks, theta_of=self.mpc))
         before = dict(self.update.counts)
-        self._after_update(self.update(recs[0].cost, recs[1].cost))
+        self._after_update(self.update.learn_pair(recs[0].cost, recs[1].cost))
         rec = recs[0]
         rec.updates = {k: self.update.counts[k] - before[k] for k in self.update.counts}
         rec.theta_end = theta_snapshot(self.mpc.theta)
@@ -753,3 +762,7 @@ class QLearningTrainer:
         """The nominal scenario's terminal position lies within the target radius."""
         p = sol.states[0, -1, :2].detach()
         return float(torch.linalg.vector_norm(p - mission.target)) < mission.target_radius
+
+
+#: the former name of :class:`Trainer`
+QLearningTrainer = Trainer

@@ -81,12 +81,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.rl.update import (
-    UpdateResult,
-    check_learner,
-    clip_per_group,
-    guarded_step,
-)
+from torchship.rl.base import Learner, Transition, UpdateResult, check_max_norm
 
 __all__ = ["DPGUpdate", "policy_jacobian", "lstd_critic", "DPG_SAMPLE_SKIPS", "DPG_UPDATE_SKIPS"]
 
@@ -168,7 +163,7 @@ def lstd_critic(psi: Tensor, phi: Tensor, phi_next: Tensor, cost: Tensor, gamma:
     return x[:n_theta], x[n_theta:]
 
 
-class DPGUpdate:
+class DPGUpdate(Learner):
     r"""Batch DPG: collect transitions at one theta, fit the compatible critic, step theta.
 
     Parameters
@@ -205,6 +200,10 @@ class DPGUpdate:
         ``applied``, ``samples`` and the skip reasons (module docstring).
     """
 
+    needs_q_solve = False
+    resolve_after_update = True  # the next transition's d pi / d theta must be the new theta's
+    count_keys = ("applied", "samples", *DPG_SAMPLE_SKIPS, *DPG_UPDATE_SKIPS)
+
     def __init__(
         self,
         optimizer: torch.optim.Optimizer,
@@ -218,7 +217,7 @@ class DPGUpdate:
         min_samples: int = 1,
         max_grad_norm: float | None = None,
     ) -> None:
-        check_learner(optimizer, gamma)
+        super().__init__(optimizer, project=project, gamma=gamma)
         if not (math.isfinite(ridge) and ridge >= 0):
             raise ValueError(f"ridge must be a number >= 0, got {ridge}")
         if not (math.isfinite(trace_decay) and 0.0 <= trace_decay <= 1.0):
@@ -229,17 +228,12 @@ class DPGUpdate:
         if batch_steps is not None and (isinstance(batch_steps, bool) or not isinstance(batch_steps, int)
                                         or batch_steps < 1):
             raise ValueError(f"batch_steps must be an integer >= 1 or None, got {batch_steps!r}")
-        if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
-            raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
-        self.optimizer, self.project = optimizer, project
-        self.gamma, self.ridge, self.trace_decay = float(gamma), float(ridge), float(trace_decay)
+        self.max_grad_norm = check_max_norm("max_grad_norm", max_grad_norm)
+        self.ridge, self.trace_decay = float(ridge), float(trace_decay)
         # the eligibility trace z of the episode's transitions so far (None at its start);
         # it runs across batches, and a transition left out restarts it
         self._trace: Tensor | None = None
         self.batch_episodes, self.batch_steps, self.min_samples = batch_episodes, batch_steps, min_samples
-        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
-        self.counts: dict[str, int] = {"applied": 0, "samples": 0,
-                                       **{r: 0 for r in DPG_SAMPLE_SKIPS + DPG_UPDATE_SKIPS}}
         self.w: Tensor | None = None
         self.v: Tensor | None = None
         self.estimate: Tensor | None = None
@@ -260,6 +254,13 @@ class DPGUpdate:
         return policy_jacobian(action, self.params)
 
     # ------------------------------------------------------------------ one transition
+    def learn(self, transition: Transition) -> UpdateResult:
+        """One transition from a loop: d pi / d theta of its policy (when its solves converged) into the batch."""
+        t = transition
+        jacobian = self.jacobian(t.policy) if t.ok else None
+        return self(jacobian, t.exploration, t.features, t.cost, t.next_features, ok=t.ok, terminal=t.terminal,
+                    end_episode=t.end_episode)
+
     def __call__(
         self,
         jacobian: Tensor | None,
@@ -380,17 +381,10 @@ class DPGUpdate:
         params = self.params
         parts = torch.split(estimate, [p.numel() for p in params])
         grads = [g.reshape(p.shape).to(p.dtype) for p, g in zip(params, parts)]
-        clipped = False
-        if self.max_grad_norm is not None:
-            grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
-        if not guarded_step(self.optimizer, params, grads, self.project):
-            return self._skip_update("nonfinite_theta", norm)
-        self.counts["applied"] += 1
-        return UpdateResult(math.nan, True, None, norm, clipped)
+        return self._apply(params, grads, math.nan, norm, self.max_grad_norm)
 
     def _skip_update(self, reason: str, norm: float = math.nan) -> UpdateResult:
-        self.counts[reason] += 1
-        return UpdateResult(math.nan, False, reason, norm, False)
+        return self._skip(reason, math.nan, norm)
 
     def _clear(self) -> None:
         self._z: list[Tensor] = []
@@ -402,20 +396,15 @@ class DPGUpdate:
         self._episodes = 0
 
     # ------------------------------------------------------------------ checkpointing
-    def state_dict(self) -> dict[str, Any]:
-        """The counters, the last critic and the batch collected so far (the optimiser
-        checkpoints itself): a resume between episodes continues bit-identically."""
+    def _extra_state(self) -> dict[str, Any]:
+        """The last critic and the batch collected so far: a resume between episodes
+        continues bit-identically."""
         return {
-            "counts": dict(self.counts),
             **{k: _clone(getattr(self, k)) for k in ("w", "v", "estimate")}, "trace": _clone(self._trace),
             "batch": {**{k: _clone(getattr(self, f"_{k}")) for k in _BATCH}, "episodes": self._episodes},
         }
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        counts = dict(state["counts"])
-        if set(counts) != set(self.counts):
-            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
-        self.counts = {k: int(v) for k, v in counts.items()}
+    def _load_extra_state(self, state: Mapping[str, Any]) -> None:
         for k in ("w", "v", "estimate"):
             setattr(self, k, _clone(state[k]))
         for k in _BATCH:

@@ -83,13 +83,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.rl.td import td_error
-from torchship.rl.update import SKIP_REASONS, UpdateResult, check_learner, clip_per_group, guarded_step
+from torchship.rl.base import UpdateResult, check_max_norm
+from torchship.rl.update import TDLearner
 
 __all__ = ["LstdQLearningUpdate"]
 
 
-class LstdQLearningUpdate:
+class LstdQLearningUpdate(TDLearner):
     """Replay buffer of (grad Q, delta) and a damped Gauss-Newton step every ``update_every``
     transitions; a drop-in replacement for :class:`~torchship.rl.QLearningUpdate`.
 
@@ -114,7 +114,15 @@ class LstdQLearningUpdate:
         Scale each parameter group's block of the direction d to at most this 2-norm (> 0).
     seed : int
         Seed of the generator that samples the batches.
+
+    Called as :class:`~torchship.rl.QLearningUpdate` is, ``learner(cost, q, v_next, ok=...,
+    terminal=...)``; its :class:`~torchship.rl.UpdateResult`: ``applied``, a step was taken at
+    this call; ``skipped``, why the transition was not stored (or, ``nonfinite_theta``, why the
+    step was rolled back); ``grad_norm``, ``|delta| |grad Q|`` of this transition; ``clipped``,
+    ``max_step_norm`` acted.
     """
+
+    count_keys = (*TDLearner.count_keys, "stored")
 
     def __init__(
         self,
@@ -129,71 +137,29 @@ class LstdQLearningUpdate:
         max_step_norm: float | None = None,
         seed: int = 0,
     ) -> None:
-        check_learner(optimizer, gamma)
+        super().__init__(optimizer, project=project, gamma=gamma)
         for name, v in (("buffer_size", buffer_size), ("batch_size", batch_size), ("update_every", update_every)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         if not (math.isfinite(ridge) and ridge > 0):
             raise ValueError(f"ridge must be > 0, got {ridge}")
-        if max_step_norm is not None and not (math.isfinite(max_step_norm) and max_step_norm > 0):
-            raise ValueError(f"max_step_norm must be > 0 (or None), got {max_step_norm}")
-        self.optimizer, self.project = optimizer, project
-        self.gamma = float(gamma)
+        self.max_step_norm = check_max_norm("max_step_norm", max_step_norm)
         self.buffer_size, self.batch_size, self.update_every = buffer_size, batch_size, update_every
         self.ridge = float(ridge)
-        self.max_step_norm = None if max_step_norm is None else float(max_step_norm)
         self.generator = torch.Generator().manual_seed(int(seed))
-        self.counts: dict[str, int] = {"applied": 0, **{r: 0 for r in SKIP_REASONS}, "stored": 0}
         self.since_update = 0
         self.last_ridge = math.nan  # the lambda the last step's factorisation needed
         self._grads: list[Tensor] = []  # grad_theta Q_i, flat [n]
         self._deltas: list[float] = []
-
-    @property
-    def params(self) -> list[Tensor]:
-        return [p for g in self.optimizer.param_groups for p in g["params"]]
 
     def __len__(self) -> int:
         """Transitions in the buffer."""
         return len(self._deltas)
 
     # ------------------------------------------------------------------ one transition
-    def __call__(
-        self,
-        cost: Tensor | float,
-        q: Tensor,
-        v_next: Tensor | float,
-        *,
-        ok: bool = True,
-        terminal: bool = False,
-    ) -> UpdateResult:
-        """Store the transition's (grad Q, delta); every ``update_every``-th one, one step.
-
-        Parameters
-        ----------
-        cost, q, v_next :
-            L(s, a), Q_theta(s, a) (with autograd to theta) and V_theta(s+).
-        ok : bool
-            Every solve behind ``q`` and ``v_next`` converged.
-        terminal : bool
-            s+ ends the episode (V(s+) = 0).
-
-        Returns
-        -------
-        UpdateResult
-            ``applied``: a step was taken at this call; ``skipped``: why the transition was not
-            stored (or, ``nonfinite_theta``, why the step was rolled back); ``grad_norm``:
-            ``|delta| |grad Q|`` of this transition; ``clipped``: ``max_step_norm`` acted.
-        """
-        with torch.no_grad():
-            delta = float(td_error(cost, v_next, q.detach(), self.gamma, terminal))
-        if not ok:
-            return self._skip("solve_failed", delta)
-        if not math.isfinite(delta):
-            return self._skip("nonfinite_delta", delta)
-        params = self._learned()
-        if not q.requires_grad or not params:
-            return self._skip("no_gradient", delta)
+    def _from_td(self, cost: Tensor | float, q: Tensor, v_next: Tensor | float, terminal: bool, delta: float,
+                 params: list[Tensor]) -> UpdateResult:
+        """Store the transition's (grad Q, delta); every ``update_every``-th one, one step."""
         grads = torch.autograd.grad(q.reshape(()), params, allow_unused=True)
         if all(g is None for g in grads):
             return self._skip("no_gradient", delta)
@@ -210,9 +176,6 @@ class LstdQLearningUpdate:
             return UpdateResult(delta, False, None, norm, False)
         self.since_update = 0
         return self._step(params, delta, norm)
-
-    def _learned(self) -> list[Tensor]:
-        return [p for p in self.params if p.requires_grad]
 
     def _store(self, grad_q: Tensor, delta: float) -> None:
         self._grads.append(grad_q)
@@ -261,14 +224,8 @@ class LstdQLearningUpdate:
         d = self.direction(g, H)
         if not bool(torch.isfinite(d).all()):
             return self._skip("nonfinite_grad", delta, norm)
-        blocks = self._split(params, d)
-        clipped = False
-        if self.max_step_norm is not None:  # a trust region per part (parameter group)
-            blocks, clipped = clip_per_group(self.optimizer, params, blocks, self.max_step_norm)
-        if not guarded_step(self.optimizer, params, blocks, self.project):
-            return self._skip("nonfinite_theta", delta, norm)
-        self.counts["applied"] += 1
-        return UpdateResult(delta, True, None, norm, clipped)
+        # max_step_norm: a trust region per part (parameter group)
+        return self._apply(params, self._split(params, d), delta, norm, self.max_step_norm)
 
     @staticmethod
     def _split(params: list[Tensor], flat: Tensor) -> list[Tensor]:
@@ -279,18 +236,12 @@ class LstdQLearningUpdate:
             i += p.numel()
         return out
 
-    def _skip(self, reason: str, delta: float, norm: float = math.nan) -> UpdateResult:
-        self.counts[reason] += 1
-        return UpdateResult(delta, False, reason, norm, False)
-
     # ------------------------------------------------------------------ checkpointing
-    def state_dict(self) -> dict[str, Any]:
-        """Counters, the buffer, the sampling generator and the transitions since the last
-        step (the optimiser checkpoints itself): a resumed learner samples and steps as an
-        uninterrupted one."""
+    def _extra_state(self) -> dict[str, Any]:
+        """The buffer, the sampling generator and the transitions since the last step: a
+        resumed learner samples and steps as an uninterrupted one."""
         n = self._grads[0].numel() if self._grads else 0
         return {
-            "counts": dict(self.counts),
             "since_update": self.since_update,
             "grads": torch.stack(self._grads) if self._grads else torch.zeros(0, n, dtype=torch.float64),
             "deltas": torch.tensor(self._deltas, dtype=torch.float64),
@@ -298,16 +249,11 @@ class LstdQLearningUpdate:
             "last_ridge": self.last_ridge,
         }
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore :meth:`state_dict` (raises ValueError on keys or sizes that do not fit)."""
-        counts = dict(state["counts"])
-        if set(counts) != set(self.counts):
-            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
+    def _load_extra_state(self, state: Mapping[str, Any]) -> None:
         grads, deltas = state["grads"], state["deltas"]
         if grads.ndim != 2 or grads.shape[0] != deltas.numel() or deltas.numel() > self.buffer_size:
             raise ValueError(f"the buffer must hold <= {self.buffer_size} (grad Q, delta) pairs, "
                              f"got grads {tuple(grads.shape)} and deltas {tuple(deltas.shape)}")
-        self.counts = {k: int(v) for k, v in counts.items()}
         self.since_update = int(state["since_update"])
         self._grads = [g.clone() for g in grads]
         self._deltas = [float(x) for x in deltas]

@@ -67,7 +67,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.rl.update import UpdateResult, check_learner, clip_per_group, guarded_step
+from torchship.rl.base import Learner, UpdateResult, check_max_norm, total_norm
 
 __all__ = ["PathwiseUpdate", "StateCritic", "CRITIC_FEATURES", "PATHWISE_SKIP_REASONS"]
 
@@ -204,14 +204,14 @@ class StateCritic:
         self._starts = bool(state["starts"])
 
 
-class PathwiseUpdate:
+class PathwiseUpdate(Learner):
     """theta <- optimiser step on dJ_K/dtheta of a window's differentiable closed loop.
 
     Use: run the closed loop with the MPC's action and the plant's next state carrying autograd
     (``Solution.action`` of a solve from a state with a graph; the plant step's own derivative,
     e.g. :meth:`torchship.environment.ShipEnv.transition`), add each transition to
     :attr:`critic`, sum the window's stage costs L(s_k, a_k) as tensors, then
-    ``update(window_cost, s_K, end=...)``.
+    ``update(window_cost, s_K, target, terminal=...)`` (:meth:`learn_window`, the windowed learners' call).
 
     Args:
         optimizer: any ``torch.optim.Optimizer`` over (a part of) theta.
@@ -224,12 +224,15 @@ class PathwiseUpdate:
         max_grad_norm: clip each parameter group's gradient 2-norm to this (> 0), or None.
     """
 
+    needs_q_solve = False
+    windowed = True
+    count_keys = ("applied", *PATHWISE_SKIP_REASONS)
+
     def __init__(self, optimizer: torch.optim.Optimizer, parameters: Mapping[str, Tensor],
                  coordinates: Mapping[str, Tensor | float], *, critic: StateCritic | None = None,
                  project: Callable[[], None] | None = None, max_grad_norm: float | None = None) -> None:
-        check_learner(optimizer, 1.0)
-        if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
-            raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
+        super().__init__(optimizer, project=project)
+        self.max_grad_norm = check_max_norm("max_grad_norm", max_grad_norm)
         learned = {id(p) for g in optimizer.param_groups for p in g["params"] if p.requires_grad}
         self.scales: dict[str, Tensor] = {}
         for name, scale in coordinates.items():
@@ -252,18 +255,11 @@ class PathwiseUpdate:
                 self.scales[name] = c
         if not self.scales:
             raise ValueError("coordinates: at least one scale must be > 0")
-        self.optimizer, self.project = optimizer, project
         self.parameters = {name: parameters[name] for name in self.scales}
         self.critic = critic if critic is not None else StateCritic()
-        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
-        self.counts: dict[str, int] = {"applied": 0, **{r: 0 for r in PATHWISE_SKIP_REASONS}}
         #: the last window's J_K and its gradient by name (before tying, scaling and clipping)
         self.last_value: float = math.nan
         self.last_gradient: dict[str, Tensor] = {}
-
-    @property
-    def params(self) -> list[Tensor]:
-        return [p for g in self.optimizer.param_groups for p in g["params"]]
 
     @property
     def learned(self) -> list[Tensor]:
@@ -273,6 +269,11 @@ class PathwiseUpdate:
     def tail(self, state: Tensor, target: Tensor, *, terminal: bool) -> Tensor:
         """The critic's V_w(s_K) (0 when s_K reached the target)."""
         return torch.zeros((), dtype=DTYPE) if terminal else self.critic(state, target)
+
+    def learn_window(self, window_cost: Tensor, end_state: Tensor, target: Tensor, *, terminal: bool,
+                     ok: bool = True) -> UpdateResult:
+        """One step on a closed window (the same as calling the learner)."""
+        return self(window_cost, end_state, target, terminal=terminal, ok=ok)
 
     def __call__(self, window_cost: Tensor, end_state: Tensor, target: Tensor, *, terminal: bool,
                  ok: bool = True) -> UpdateResult:
@@ -299,16 +300,10 @@ class PathwiseUpdate:
             by_id[id(p)] = self._tied(g, self.scales[name])
         params = [p for p in self.params if p.requires_grad]
         grads = [by_id.get(id(p), torch.zeros_like(p)) for p in params]
-        norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+        norm = total_norm(grads)
         if not math.isfinite(norm):
             return self._skip("nonfinite_grad", value, norm)
-        clipped = False
-        if self.max_grad_norm is not None:
-            grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
-        if not guarded_step(self.optimizer, params, grads, self.project):
-            return self._skip("nonfinite_theta", value, norm)
-        self.counts["applied"] += 1
-        return UpdateResult(value, True, None, norm, clipped)
+        return self._apply(params, grads, value, norm, self.max_grad_norm)
 
     @staticmethod
     def _tied(grad: Tensor, scale: Tensor) -> Tensor:
@@ -318,18 +313,10 @@ class PathwiseUpdate:
         summed = grad.sum(dim=dims, keepdim=True) if dims else grad
         return (summed * scale.reshape(shape)).expand_as(grad).clone()
 
-    def _skip(self, reason: str, value: float, norm: float = math.nan) -> UpdateResult:
-        self.counts[reason] += 1
-        return UpdateResult(value, False, reason, norm, False)
-
     # ------------------------------------------------------------------ checkpointing
-    def state_dict(self) -> dict[str, Any]:
-        """The counters and the critic (its weights and transitions; the optimiser checkpoints itself)."""
-        return {"counts": dict(self.counts), "critic": self.critic.state_dict()}
+    def _extra_state(self) -> dict[str, Any]:
+        """The critic (its weights and transitions)."""
+        return {"critic": self.critic.state_dict()}
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        counts = dict(state["counts"])
-        if set(counts) != set(self.counts):
-            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
-        self.counts = {k: int(v) for k, v in counts.items()}
+    def _load_extra_state(self, state: Mapping[str, Any]) -> None:
         self.critic.load_state_dict(state["critic"])

@@ -43,7 +43,7 @@ a coordinate tied over n entries counts :math:`\sqrt n` times its estimate.
 
 The step :math:`\theta \leftarrow \mathrm{proj}(\theta - \alpha \widehat{\nabla J})` is the torch
 optimiser's (``p.grad`` is the estimate), guarded as every learner's
-(:func:`~torchship.rl.update.guarded_step`): a non-finite J skips it (``nonfinite_cost``), as
+(:func:`~torchship.rl.base.guarded_step`): a non-finite J skips it (``nonfinite_cost``), as
 does a non-finite estimate (``nonfinite_estimate``: J+ - J- overflowing a tiny spread), and a
 non-finite result is rolled back (``nonfinite_theta``).
 """
@@ -57,7 +57,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.rl.update import UpdateResult, check_learner, clip_per_group, guarded_step
+from torchship.rl.base import Learner, UpdateResult, check_max_norm, total_norm
 
 __all__ = ["SPSAUpdate", "SPSA_SKIP_REASONS"]
 
@@ -77,7 +77,7 @@ def _coordinate_spread(spread: Tensor, shape: torch.Size) -> Tensor:
     return torch.where(hi >= -lo, hi, lo).reshape(shape)
 
 
-class SPSAUpdate:
+class SPSAUpdate(Learner):
     """theta <- optimiser step on the SPSA estimate of dJ/dtheta from a pair of rollouts.
 
     Use: ``plus, minus = update.perturb()`` gives the perturbed values of the perturbed
@@ -97,14 +97,17 @@ class SPSAUpdate:
             pairs taken so far (Spall recommends 0.101; 0: constant c).
     """
 
+    paired_rollouts = True
+    needs_q_solve = False
+    count_keys = ("applied", *SPSA_SKIP_REASONS)
+
     def __init__(self, optimizer: torch.optim.Optimizer, parameters: Mapping[str, Tensor],
                  sizes: Mapping[str, Tensor | float], *, project: Callable[[], None] | None = None,
                  seed: int = 0, max_grad_norm: float | None = None, decay: float = 0.0) -> None:
-        check_learner(optimizer, 1.0)
+        super().__init__(optimizer, project=project)
         if not (math.isfinite(decay) and decay >= 0):
             raise ValueError(f"decay must be finite and >= 0, got {decay}")
-        if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
-            raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
+        self.max_grad_norm = check_max_norm("max_grad_norm", max_grad_norm)
         learned = {id(p) for g in optimizer.param_groups for p in g["params"] if p.requires_grad}
         self.sizes: dict[str, Tensor] = {}
         for name, size in sizes.items():
@@ -127,17 +130,10 @@ class SPSAUpdate:
                 self.sizes[name] = c
         if not self.sizes:
             raise ValueError("sizes: at least one perturbation size must be > 0")
-        self.optimizer, self.project = optimizer, project
         self.parameters = {name: parameters[name] for name in self.sizes}
-        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
         self.decay = float(decay)
         self.generator = torch.Generator().manual_seed(int(seed))
-        self.counts: dict[str, int] = {"applied": 0, **{r: 0 for r in SPSA_SKIP_REASONS}}
         self._spread: dict[str, Tensor] | None = None  # theta+ - theta- of the pending pair
-
-    @property
-    def params(self) -> list[Tensor]:
-        return [p for g in self.optimizer.param_groups for p in g["params"]]
 
     @property
     def gain(self) -> float:
@@ -165,6 +161,10 @@ class SPSAUpdate:
         self._spread = {n: _coordinate_spread(plus[n] - minus[n], self.sizes[n].shape) for n in self.parameters}
         return plus, minus
 
+    def learn_pair(self, j_plus: float, j_minus: float) -> UpdateResult:
+        """One step from J(theta+) and J(theta-) (the same as calling the learner)."""
+        return self(j_plus, j_minus)
+
     def __call__(self, j_plus: float, j_minus: float) -> UpdateResult:
         """One step from J(theta+) and J(theta-) of the pair :meth:`perturb` drew last."""
         if self._spread is None:
@@ -182,31 +182,16 @@ class SPSAUpdate:
         by_id = {id(p): estimate[n].expand_as(p) for n, p in self.parameters.items()}
         params = [p for p in self.params if p.requires_grad]
         grads = [by_id.get(id(p), torch.zeros_like(p)).clone() for p in params]
-        norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+        norm = total_norm(grads)
         if not math.isfinite(norm):
             return self._skip("nonfinite_estimate", diff, norm)
-        clipped = False
-        if self.max_grad_norm is not None:
-            grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
-        if not guarded_step(self.optimizer, params, grads, self.project):
-            return self._skip("nonfinite_theta", diff, norm)
-        self.counts["applied"] += 1
-        return UpdateResult(diff, True, None, norm, clipped)
-
-    def _skip(self, reason: str, diff: float, norm: float = math.nan) -> UpdateResult:
-        self.counts[reason] += 1
-        return UpdateResult(diff, False, reason, norm, False)
+        return self._apply(params, grads, diff, norm, self.max_grad_norm)
 
     # ------------------------------------------------------------------ checkpointing
-    def state_dict(self) -> dict[str, Any]:
-        """The counters and the signs' generator (the optimiser checkpoints itself); taken
-        between pairs, so no pending perturbation."""
-        return {"counts": dict(self.counts), "generator": self.generator.get_state()}
+    def _extra_state(self) -> dict[str, Any]:
+        """The signs' generator; taken between pairs, so no pending perturbation."""
+        return {"generator": self.generator.get_state()}
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        counts = dict(state["counts"])
-        if set(counts) != set(self.counts):
-            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
-        self.counts = {k: int(v) for k, v in counts.items()}
+    def _load_extra_state(self, state: Mapping[str, Any]) -> None:
         self.generator.set_state(state["generator"])
         self._spread = None

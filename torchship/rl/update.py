@@ -30,78 +30,75 @@ would let the largest decide every other part's step.
 
 from __future__ import annotations
 
-import copy
 import math
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
-from typing import Any
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
 
+from torchship.rl.base import (
+    Learner,
+    Transition,
+    UpdateResult,
+    check_learner,
+    check_max_norm,
+    clip_per_group,
+    guarded_step,
+    total_norm,
+)
 from torchship.rl.td import td_error, td_loss
 
-__all__ = ["QLearningUpdate", "UpdateResult", "SKIP_REASONS", "clip_per_group", "guarded_step"]
+__all__ = ["QLearningUpdate", "TDLearner", "UpdateResult", "SKIP_REASONS", "clip_per_group", "guarded_step", "check_learner"]
 
 SKIP_REASONS = ("solve_failed", "nonfinite_delta", "nonfinite_grad", "no_gradient", "nonfinite_theta")
 
 
-def clip_per_group(optimizer: torch.optim.Optimizer, params: list[Tensor], grads: list[Tensor],
-                   max_norm: float) -> tuple[list[Tensor], bool]:
-    """Each of the optimiser's parameter groups' gradient scaled to a 2-norm of at most
-    ``max_norm``; returns the gradients and whether any group was scaled."""
-    group_of = {id(p): i for i, g in enumerate(optimizer.param_groups) for p in g["params"]}
-    sq: dict[int, float] = {}
-    for p, g in zip(params, grads):
-        sq[group_of[id(p)]] = sq.get(group_of[id(p)], 0.0) + float((g * g).sum())
-    scale = {i: min(1.0, max_norm / math.sqrt(v)) if v > 0 else 1.0 for i, v in sq.items()}
-    return [g * scale[group_of[id(p)]] for p, g in zip(params, grads)], any(c < 1.0 for c in scale.values())
+class TDLearner(Learner):
+    """A learner from TD errors: called ``learner(cost, q, v_next, ok=..., terminal=...)`` per transition.
 
+    The guards every TD learner shares run in :meth:`__call__`; a transition that passes them
+    goes to the subclass's :meth:`_from_td`.
+    """
 
-def check_learner(optimizer: torch.optim.Optimizer, gamma: float) -> None:
-    """The arguments every learner shares: a torch optimiser and the discount in (0, 1]."""
-    if not isinstance(optimizer, torch.optim.Optimizer):
-        raise ValueError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
-    if not 0.0 < float(gamma) <= 1.0:
-        raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+    count_keys = ("applied", *SKIP_REASONS)
 
+    def learn(self, transition: Transition) -> UpdateResult:
+        """One transition from a loop (its cost, Q and V(s+))."""
+        t = transition
+        return self(t.cost, t.q, t.v_next, ok=t.ok, terminal=t.terminal)
 
-def guarded_step(optimizer: torch.optim.Optimizer, params: list[Tensor], grads: list[Tensor],
-                 project: Callable[[], None] | None) -> bool:
-    """One optimiser step with ``p.grad = g``, then ``project()``.  A step that leaves any of
-    the optimiser's parameters NaN/inf is rolled back (the parameters and the optimiser's
-    state as they were) and False returned."""
-    saved_params = [p.detach().clone() for p in params]
-    saved_opt = copy.deepcopy(optimizer.state_dict())
-    optimizer.zero_grad(set_to_none=True)
-    for p, g in zip(params, grads):
-        p.grad = g
-    optimizer.step()
-    optimizer.zero_grad(set_to_none=True)
-    if project is not None:
-        project()
-    if not all(bool(torch.isfinite(p).all()) for g in optimizer.param_groups for p in g["params"]):
+    def __call__(
+        self,
+        cost: Tensor | float,
+        q: Tensor,
+        v_next: Tensor | float,
+        *,
+        ok: bool = True,
+        terminal: bool = False,
+    ) -> UpdateResult:
+        """One transition from its L(s, a), Q_theta(s, a) (with autograd to theta) and V_theta(s+).
+
+        ``ok``: every solve behind ``q`` and ``v_next`` converged.  ``terminal``: s+ ends the
+        episode (V(s+) = 0).
+        """
         with torch.no_grad():
-            for p, s in zip(params, saved_params):
-                p.copy_(s)
-        optimizer.load_state_dict(saved_opt)
-        return False
-    return True
+            delta = float(td_error(cost, v_next, q.detach(), self.gamma, terminal))
+        if not ok:
+            return self._skip("solve_failed", delta)
+        if not math.isfinite(delta):
+            return self._skip("nonfinite_delta", delta)
+        params = [p for p in self.params if p.requires_grad]
+        if not q.requires_grad or not params:
+            return self._skip("no_gradient", delta)
+        return self._from_td(cost, q, v_next, terminal, delta, params)
+
+    def _from_td(self, cost: Tensor | float, q: Tensor, v_next: Tensor | float, terminal: bool, delta: float,
+                 params: list[Tensor]) -> UpdateResult:
+        """What the learner does with a guarded transition (TD error ``delta``, learned ``params``)."""
+        raise NotImplementedError
 
 
-@dataclass(frozen=True)
-class UpdateResult:
-    """What one call did. ``delta`` is NaN when it could not be formed; ``grad_norm`` is the
-    norm before clipping (NaN when no gradient was taken)."""
-
-    delta: float
-    applied: bool
-    skipped: str | None
-    grad_norm: float
-    clipped: bool
-
-
-class QLearningUpdate:
+class QLearningUpdate(TDLearner):
     """theta <- optimiser step on 0.5 delta^2, then ``project()``; unsafe steps are skipped.
 
     Args:
@@ -119,68 +116,18 @@ class QLearningUpdate:
         gamma: float = 1.0,
         max_grad_norm: float | None = None,
     ) -> None:
-        check_learner(optimizer, gamma)
-        if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
-            raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
-        self.optimizer, self.project = optimizer, project
-        self.gamma = float(gamma)
-        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
-        self.counts: dict[str, int] = {"applied": 0, **{r: 0 for r in SKIP_REASONS}}
+        super().__init__(optimizer, project=project, gamma=gamma)
+        self.max_grad_norm = check_max_norm("max_grad_norm", max_grad_norm)
 
-    @property
-    def params(self) -> list[Tensor]:
-        return [p for g in self.optimizer.param_groups for p in g["params"]]
-
-    def __call__(
-        self,
-        cost: Tensor | float,
-        q: Tensor,
-        v_next: Tensor | float,
-        *,
-        ok: bool = True,
-        terminal: bool = False,
-    ) -> UpdateResult:
-        """One step from the transition's L(s, a), Q_theta(s, a) and V_theta(s+).
-
-        ``ok``: every solve behind ``q`` and ``v_next`` converged.  ``terminal``: s+ ends the
-        episode (V(s+) = 0).
-        """
-        with torch.no_grad():
-            delta_value = float(td_error(cost, v_next, q.detach(), self.gamma, terminal))
-        if not ok:
-            return self._skip("solve_failed", delta_value)
-        if not math.isfinite(delta_value):
-            return self._skip("nonfinite_delta", delta_value)
-        params = [p for p in self.params if p.requires_grad]
-        if not q.requires_grad or not params:
-            return self._skip("no_gradient", delta_value)
+    def _from_td(self, cost: Tensor | float, q: Tensor, v_next: Tensor | float, terminal: bool, delta: float,
+                 params: list[Tensor]) -> UpdateResult:
+        """The gradient of 0.5 delta^2, its norm, the shared step."""
         loss = td_loss(td_error(cost, v_next, q, self.gamma, terminal))
         grads = torch.autograd.grad(loss, params, allow_unused=True)
         if all(g is None for g in grads):
-            return self._skip("no_gradient", delta_value)
+            return self._skip("no_gradient", delta)
         grads = [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads)]
-        norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+        norm = total_norm(grads)
         if not math.isfinite(norm):
-            return self._skip("nonfinite_grad", delta_value, norm)
-        clipped = False
-        if self.max_grad_norm is not None:
-            grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
-        if not guarded_step(self.optimizer, params, grads, self.project):
-            return self._skip("nonfinite_theta", delta_value, norm)
-        self.counts["applied"] += 1
-        return UpdateResult(delta_value, True, None, norm, clipped)
-
-    def _skip(self, reason: str, delta: float, norm: float = math.nan) -> UpdateResult:
-        self.counts[reason] += 1
-        return UpdateResult(delta, False, reason, norm, False)
-
-    # ------------------------------------------------------------------ checkpointing
-    def state_dict(self) -> dict[str, Any]:
-        """The counters (the optimiser checkpoints itself)."""
-        return {"counts": dict(self.counts)}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        counts = dict(state["counts"])
-        if set(counts) != set(self.counts):
-            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
-        self.counts = {k: int(v) for k, v in counts.items()}
+            return self._skip("nonfinite_grad", delta, norm)
+        return self._apply(params, grads, delta, norm, self.max_grad_norm)
