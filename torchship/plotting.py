@@ -49,6 +49,8 @@ from matplotlib.patches import Circle, Ellipse as EllipsePatch, Patch, Rectangle
 from torch import Tensor
 
 from torchship.environment import CurrentField, Mission
+from torchship.environment.obstacles import tightened_radii as _tightened_radii
+from torchship.environment.obstacles import tightening_scale
 
 __all__ = [
     "new_figure",
@@ -161,7 +163,7 @@ def tightened_radii(mission: Mission, theta_h: ArrayLike | float) -> np.ndarray:
         th = th[0]
     th = np.broadcast_to(th, (n_o,))
     inflated = np.array([o.inflated_radii.tolist() for o in mission.obstacles], dtype=float).reshape(n_o, 2)
-    return inflated * np.sqrt(np.maximum(1.0 + th, 0.0))[:, None]
+    return _tightened_radii(inflated, th)
 
 
 def sideslip_deg(states: ArrayLike, min_speed: float = 0.1) -> np.ndarray:
@@ -461,7 +463,7 @@ def _zoom_window(mission: Mission, named: Mapping[str, np.ndarray], theta_h: Map
     east_at = [np.interp(cx, *(lambda e, n: (n[np.argsort(n)], e[np.argsort(n)]))(*to_plot_coords(st)))
                for st in named.values()]
     side = -1.0 if float(np.mean(east_at)) < cy else 1.0
-    outer = iy * math.sqrt(1.0 + float(th[:, j].max()))
+    outer = iy * float(tightening_scale(th[:, j].max()))
     e_lo, e_hi = sorted((cy + side * (iy - 0.3), cy + side * (outer + 1.5)))
     half = 1.4 * (e_hi - e_lo)
     return j, (e_lo, e_hi, cx - half, cx + half)

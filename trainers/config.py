@@ -79,7 +79,9 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 from pydantic_core import PydanticCustomError
 
 from torchship.environment import Mission
+from torchship.environment.obstacles import tightening_scale
 from torchship.mpc import MPCParameters, ScenarioTreeMPC, SQPSettings
+from torchship.mpc.parameters import Bound
 from torchship.rl import (
     DPGUpdate, GaussianExploration, Learner, LstdQLearningUpdate, NoExploration, OrnsteinUhlenbeckExploration,
     PathwiseUpdate, QLearningUpdate, SPSAUpdate, StateCritic,
@@ -95,6 +97,7 @@ __all__ = [
 
 NUM_SCENARIOS = 3  # the paper's tree: nominal, f2 dead, f3 dead
 NUM_OBSTACLES = 2
+_BOUNDS = MPCParameters.BOUNDS  # theta's ranges: one table, read by the schema too
 _FAILURE_DIVISOR = 10.0  # the failure scenarios' cost weights are the nominal ones / 10
 
 
@@ -149,9 +152,8 @@ def _invalid(want: str, value: Any, sub: str = "") -> PydanticCustomError:
     return PydanticCustomError("torchship", "must be {want}", {"want": want, "sub": sub, "value": _show(value)})
 
 
-def Weights(n: int, low: float, strict: bool = False, per_scenario: bool = True) -> Any:
-    """A number, n numbers, or (``per_scenario``) NUM_SCENARIOS rows of n numbers, each >= low (> low)."""
-    bound = f"{'>' if strict else '>='} {low:g}"
+def Weights(n: int, bound: Bound = Bound(0.0), per_scenario: bool = True) -> Any:
+    """A number, n numbers, or (``per_scenario``) NUM_SCENARIOS rows of n numbers, each in ``bound``."""
     rows = f" or {NUM_SCENARIOS} lists of {n} numbers (one per scenario)" if per_scenario else ""
     want = f"a number or a list of {n} numbers{rows}, each {bound}"
     shapes = ((), (n,), (NUM_SCENARIOS, n)) if per_scenario else ((), (n,))
@@ -161,8 +163,7 @@ def Weights(n: int, low: float, strict: bool = False, per_scenario: bool = True)
             a = np.asarray(v, dtype=float)
         except (TypeError, ValueError):
             raise _invalid(want, v) from None
-        if (isinstance(v, bool) or a.shape not in shapes or not np.isfinite(a).all()
-                or ((a <= low).any() if strict else (a < low).any())):
+        if isinstance(v, bool) or a.shape not in shapes or not bound.holds(torch.from_numpy(a)):
             raise _invalid(want, v)
         return a.tolist()
 
@@ -282,14 +283,15 @@ class MPCConfig(_Section):
 class ThetaConfig(_Section):
     """The MPC's parameters theta (initial values) and which parts are learned."""
 
-    theta_h: Weights(NUM_OBSTACLES, 0.0) = 3.0
-    state_weights: Weights(6, 0.0) = _per_scenario([1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4])
-    input_weights: Weights(3, 0.0, strict=True) = [[1e-2, 1e-2, 1e-2]] * NUM_SCENARIOS  # not / 10: see above
-    terminal_weights: Weights(6, 0.0) = _per_scenario([1e-2, 1e-2, 0.0, 1e-2, 1e-2, 1e-2])
-    terminal_distance_weights: Weights(NUM_SCENARIOS, 0.0, per_scenario=False) = [10.0, 1.0, 1.0]
+    theta_h: Weights(NUM_OBSTACLES, _BOUNDS["theta_h"]) = 3.0
+    state_weights: Weights(6, _BOUNDS["state_weights"]) = _per_scenario([1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4])
+    input_weights: Weights(3, _BOUNDS["input_weights"]) = [[1e-2, 1e-2, 1e-2]] * NUM_SCENARIOS  # not / 10: see above
+    terminal_weights: Weights(6, _BOUNDS["terminal_weights"]) = _per_scenario([1e-2, 1e-2, 0.0, 1e-2, 1e-2, 1e-2])
+    terminal_distance_weights: Weights(NUM_SCENARIOS, _BOUNDS["terminal_distance_weights"],
+                                       per_scenario=False) = [10.0, 1.0, 1.0]
     terminal_smoothing: Real(gt=0.0) = 1.0
-    omega: Weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False) = 100.0
-    omega_f: Weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False) = 100.0
+    omega: Weights(NUM_OBSTACLES, _BOUNDS["omega"], per_scenario=False) = 100.0
+    omega_f: Weights(NUM_OBSTACLES, _BOUNDS["omega_f"], per_scenario=False) = 100.0
     learn: Annotated[Any, AfterValidator(_learn)] = ["theta_h", "terminal"]
 
 
@@ -321,9 +323,9 @@ class ExplorationConfig(_Section):
     """Noise on the policy's thrust in the learning phase."""
 
     kind: Choice("gaussian", "ou", "none") = "gaussian"
-    sigma: Weights(3, 0.0, per_scenario=False) = [0.1, 0.3, 0.3]
+    sigma: Weights(3, per_scenario=False) = [0.1, 0.3, 0.3]
     decay: Real(gt=0.0, le=1.0) = 0.9995
-    sigma_min: Weights(3, 0.0, per_scenario=False) = 0.0
+    sigma_min: Weights(3, per_scenario=False) = 0.0
     time_constant: Real(gt=0.0) = 2.0
 
 
@@ -431,7 +433,7 @@ class TrainerConfig(_Section):
     gamma: Real(gt=0.0, le=1.0) = 1.0
     cost_scale: Real(gt=0.0) = 0.2
     terminal_weight_scale: Real(ge=1.0) = 10.0
-    terminal_position_weights: Weights(NUM_SCENARIOS, 0.0, per_scenario=False) = [3.0, 0.3, 0.3]
+    terminal_position_weights: Weights(NUM_SCENARIOS, per_scenario=False) = [3.0, 0.3, 0.3]
     observer: Choice("current", "additive", "none") = "current"
     observer_gain: Real(gt=0.0, le=1.0, hint="null no longer turns the observer off: trainer.observer: none does") = 0.3
     observe_in_learning: Boolean = True
@@ -784,14 +786,15 @@ def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tupl
 def tightening_clearance(mission: Mission, theta_h: Any) -> list[dict[str, float]]:
     """Extra clearance the tightening h + theta^h <= 0 keeps on each obstacle's axes (m).
 
-    h + theta <= 0 is the inflated ellipse (radii r + r_o) scaled by sqrt(1 + theta), so on the
-    axes the ship's circle stays (r + r_o)(sqrt(1 + theta) - 1) off the obstacle.  Uses the
-    nominal scenario's theta^h (row 0 when per scenario).
+    h + theta <= 0 is the inflated ellipse (radii r + r_o) scaled by sqrt(1 + theta)
+    (:func:`~torchship.environment.obstacles.tightening_scale`), so on the axes the ship's circle
+    stays (r + r_o)(sqrt(1 + theta) - 1) off the obstacle.  Uses the nominal scenario's theta^h
+    (row 0 when per scenario).
     """
     th = np.broadcast_to(np.asarray(theta_h, dtype=float), (NUM_SCENARIOS, len(mission.obstacles)))[0]
     out = []
     for t, obs in zip(th, mission.obstacles):
-        grow = math.sqrt(1.0 + t) - 1.0
+        grow = float(tightening_scale(t)) - 1.0
         rx, ry = obs.inflated_radii.tolist()
         out.append({"theta_h": float(t), "north_axis": rx * grow, "east_axis": ry * grow})
     return out

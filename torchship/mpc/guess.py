@@ -17,6 +17,8 @@ from typing import Callable
 
 import numpy as np
 
+from torchship.environment.obstacles import tightening_scale
+
 __all__ = ["heading_reference", "heading_rollout"]
 
 Array = np.ndarray
@@ -35,7 +37,7 @@ def heading_reference(
     """
     best, direction = np.inf, target - p
     for c, R, th in zip(centres, radii, theta_h):
-        r = margin * np.sqrt(1.0 + max(float(th), 0.0))
+        r = margin * float(tightening_scale(th))
         q, t = (p - c) / R, (target - c) / R
         nq = float(np.linalg.norm(q))
         if nq <= r:

@@ -25,6 +25,7 @@ paper's.  A neural V^f(x) (an MLP, an input-convex network) is one line:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 import numpy as np
@@ -34,9 +35,33 @@ from torch import Tensor, nn
 
 from torchship.mpc._ops import ops_of
 
-__all__ = ["MPCParameters", "TerminalCost", "QuadraticTerminalCost", "NeuralTerminalCost", "quadratic_terminal"]
+__all__ = ["Bound", "MPCParameters", "TerminalCost", "QuadraticTerminalCost", "NeuralTerminalCost",
+           "quadratic_terminal"]
 
 DTYPE = torch.float64
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The range of one part of theta: ``lower <= x`` (``lower < x`` when ``strict``) and ``x <= upper``."""
+
+    lower: float = 0.0
+    strict: bool = False
+    upper: float | None = None
+
+    def __str__(self) -> str:
+        if self.upper is not None:
+            return f"in {'(' if self.strict else '['}{self.lower:g}, {self.upper:g}]"
+        return f"{'>' if self.strict else '>='} {self.lower:g}"
+
+    def holds(self, t: Tensor) -> bool:
+        """Every entry of ``t`` is finite and in range."""
+        ok = bool(torch.isfinite(t).all()) and not bool(((t <= self.lower) if self.strict else (t < self.lower)).any())
+        return ok and (self.upper is None or not bool((t > self.upper).any()))
+
+    def clamp_(self, t: Tensor, margin: float) -> None:
+        """Project ``t`` in place onto the range; a strict lower bound is kept ``margin`` inside."""
+        t.clamp_(min=self.lower + margin if self.strict else self.lower, max=self.upper)
 
 
 class TerminalCost(nn.Module):
@@ -91,7 +116,7 @@ class QuadraticTerminalCost(TerminalCost):
         self.weights = nn.Parameter(torch.as_tensor(weights, dtype=DTYPE).clone())
         M = self.weights.shape[0]
         c = torch.zeros(M, dtype=DTYPE) if distance_weights is None else distance_weights
-        self.distance_weights = nn.Parameter(_nonneg(c, (M,), "distance_weights"))
+        self.distance_weights = nn.Parameter(_checked(c, (M,), "distance_weights"))
         if not (isinstance(smoothing, (int, float)) and smoothing > 0):
             raise ValueError(f"smoothing must be > 0 (m), got {smoothing!r}")
         self.smoothing = float(smoothing)
@@ -219,14 +244,16 @@ class NeuralTerminalCost(TerminalCost):
         return out.reshape(x.shape[:-1])
 
 
-def _nonneg(value: Sequence[float] | Tensor, shape: tuple[int, ...], name: str) -> Tensor:
+def _checked(value: Sequence[float] | Tensor | float, shape: tuple[int, ...], name: str,
+             bound: Bound = Bound()) -> Tensor:
+    """``value`` broadcast to ``shape`` as a new float64 tensor, or a ValueError naming ``name`` and its range."""
     t = torch.as_tensor(value, dtype=DTYPE)
     try:
         t = t.expand(shape).clone()
     except RuntimeError:
         raise ValueError(f"{name} must broadcast to shape {shape}, got {tuple(t.shape)}") from None
-    if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
-        raise ValueError(f"{name} must be finite and >= 0, got {t.tolist()}")
+    if not bound.holds(t):
+        raise ValueError(f"{name} must be finite and {bound}, got {t.tolist()}")
     return t
 
 
@@ -249,12 +276,30 @@ class MPCParameters(nn.Module):
             ``input_weights``, ``terminal``, ``omega``, ``omega_f``, ``gamma``.
         min_weight: lower bound that :meth:`project_` keeps strictly positive weights at.
 
+    Every range is :attr:`BOUNDS`'s, which the constructor, :meth:`project_`, :meth:`check` and
+    the experiment's configuration schema all read.
+
     The default weights balance a 1e-3 m^-2 position weight against 1e-2 N^-2 on the thrusts:
     with inputs nearly free (1e-3 against 1e-2 on positions) the optimum is bang-bang on an
     open-loop unstable ship and warm-started SQP needed 20-100 iterations instead of ~5.
     """
 
     PARTS = ("theta_h", "state_weights", "input_weights", "terminal", "omega", "omega_f", "gamma")
+
+    #: each part's range, by constructor argument; strictly positive parts keep the
+    #: subproblems strictly convex (input weights) and the slacks priced (omega, omega_f)
+    BOUNDS: dict[str, Bound] = {
+        "theta_h": Bound(0.0),
+        "state_weights": Bound(0.0),
+        "input_weights": Bound(0.0, strict=True),
+        "terminal_weights": Bound(0.0),
+        "terminal_distance_weights": Bound(0.0),
+        "omega": Bound(0.0, strict=True),
+        "omega_f": Bound(0.0, strict=True),
+        "gamma": Bound(0.0, strict=True, upper=1.0),
+    }
+    #: where a quadratic terminal cost keeps the two terminal parts
+    _TERMINAL = {"terminal_weights": "weights", "terminal_distance_weights": "distance_weights"}
 
     def __init__(
         self,
@@ -279,24 +324,22 @@ class MPCParameters(nn.Module):
         x_ref_t = torch.as_tensor(x_ref, dtype=DTYPE)
         if x_ref_t.shape != (6,) or not bool(torch.isfinite(x_ref_t).all()):
             raise ValueError(f"x_ref must be a finite [6] state, got {x_ref_t.tolist()}")
-        if not 0.0 < float(gamma) <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
         if not min_weight > 0:
             raise ValueError(f"min_weight must be > 0, got {min_weight}")
         self.num_scenarios, self.num_obstacles, self.min_weight = M, No, float(min_weight)
         self.register_buffer("x_ref", x_ref_t.clone())
-        self.theta_h = nn.Parameter(_nonneg(theta_h, (M, No), "theta_h"))
-        self.state_weights = nn.Parameter(_nonneg(state_weights, (M, 6), "state_weights"))
-        self.input_weights = nn.Parameter(_nonneg(input_weights, (M, 3), "input_weights"))
-        if bool((self.input_weights <= 0).any()):
-            raise ValueError("input_weights must be > 0 (they keep each subproblem strictly convex)")
-        self.omega = nn.Parameter(_nonneg(omega, (No,), "omega"))
-        self.omega_f = nn.Parameter(_nonneg(omega_f, (No,), "omega_f"))
-        self.gamma = nn.Parameter(torch.tensor(float(gamma), dtype=DTYPE))
+        B = self.BOUNDS
+        self.theta_h = nn.Parameter(_checked(theta_h, (M, No), "theta_h", B["theta_h"]))
+        self.state_weights = nn.Parameter(_checked(state_weights, (M, 6), "state_weights", B["state_weights"]))
+        self.input_weights = nn.Parameter(_checked(input_weights, (M, 3), "input_weights", B["input_weights"]))
+        self.omega = nn.Parameter(_checked(omega, (No,), "omega", B["omega"]))
+        self.omega_f = nn.Parameter(_checked(omega_f, (No,), "omega_f", B["omega_f"]))
+        self.gamma = nn.Parameter(_checked(float(gamma), (), "gamma", B["gamma"]))
         if terminal_cost is None:
             terminal_cost = QuadraticTerminalCost(
-                _nonneg(terminal_weights, (M, 6), "terminal_weights"), x_ref_t,
-                _nonneg(terminal_distance_weights, (M,), "terminal_distance_weights"), terminal_smoothing,
+                _checked(terminal_weights, (M, 6), "terminal_weights", B["terminal_weights"]), x_ref_t,
+                _checked(terminal_distance_weights, (M,), "terminal_distance_weights", B["terminal_distance_weights"]),
+                terminal_smoothing,
             )
         if not isinstance(terminal_cost, TerminalCost):
             raise TypeError("terminal_cost must be a TerminalCost (wrap a plain module in NeuralTerminalCost)")
@@ -323,44 +366,28 @@ class MPCParameters(nn.Module):
             else:
                 getattr(self, name).requires_grad_(flag)
 
+    def bounded(self) -> dict[str, Tensor]:
+        """The bounded tensors by their :attr:`BOUNDS` name (a quadratic terminal cost's two
+        included; a neural one has no bounds)."""
+        out = {name: getattr(self, name) for name in self.BOUNDS if name not in self._TERMINAL}
+        if isinstance(self.terminal_cost, QuadraticTerminalCost):
+            out.update({name: getattr(self.terminal_cost, attr) for name, attr in self._TERMINAL.items()})
+        return out
+
     @torch.no_grad()
     def project_(self) -> None:
-        """Project onto the feasible set: theta_h >= 0, weights >= 0 (> 0 where needed),
-        gamma in (0, 1], quadratic terminal weights >= 0.  Call after each optimiser step."""
-        self.theta_h.clamp_(min=0.0)
-        self.state_weights.clamp_(min=0.0)
-        self.input_weights.clamp_(min=self.min_weight)
-        self.omega.clamp_(min=self.min_weight)
-        self.omega_f.clamp_(min=self.min_weight)
-        self.gamma.clamp_(min=self.min_weight, max=1.0)
-        if isinstance(self.terminal_cost, QuadraticTerminalCost):
-            self.terminal_cost.weights.clamp_(min=0.0)
-            self.terminal_cost.distance_weights.clamp_(min=0.0)
+        """Project onto :attr:`BOUNDS` (a strict lower bound kept ``min_weight`` inside).
+
+        Call after each optimiser step.
+        """
+        for name, t in self.bounded().items():
+            self.BOUNDS[name].clamp_(t, self.min_weight)
 
     def check(self) -> None:
-        """Raise a ValueError naming the field if theta is not finite or out of range."""
-        checks = {
-            "theta_h": (self.theta_h, 0.0),
-            "state_weights": (self.state_weights, 0.0),
-            "input_weights": (self.input_weights, None),
-            "omega": (self.omega, None),
-            "omega_f": (self.omega_f, None),
-        }
-        for name, (t, lo) in checks.items():
-            if not bool(torch.isfinite(t).all()):
-                raise ValueError(f"{name} contains NaN or inf: {t.tolist()}")
-            if lo is None and bool((t <= 0).any()):
-                raise ValueError(f"{name} must be > 0, got {t.tolist()}")
-            if lo is not None and bool((t < lo).any()):
-                raise ValueError(f"{name} must be >= {lo}, got {t.tolist()}")
-        gamma = float(self.gamma.detach())
-        if not 0.0 < gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        """Raise a ValueError naming the field if theta is not finite or out of :attr:`BOUNDS`."""
+        for name, t in self.bounded().items():
+            if not self.BOUNDS[name].holds(t.detach()):
+                raise ValueError(f"{name} must be finite and {self.BOUNDS[name]}, got {t.detach().tolist()}")
         for name, p in self.terminal_cost.named_parameters():
             if not bool(torch.isfinite(p).all()):
                 raise ValueError(f"terminal_cost.{name} contains NaN or inf")
-        if isinstance(self.terminal_cost, QuadraticTerminalCost):
-            for name in ("weights", "distance_weights"):
-                t = getattr(self.terminal_cost, name)
-                if bool((t < 0).any()):
-                    raise ValueError(f"terminal_cost.{name} must be >= 0, got {t.tolist()}")
