@@ -1,12 +1,11 @@
 """Time the Cybership II simulator and its Jacobians (what the MPC linearises per SQP iteration).
 
 For batch 1 and batch 60 (3 scenarios x 20 stages) it measures ``dynamics``, ``step`` (RK4,
-dt = 0.5 s), the analytic ``step_jacobian`` and its torch.func peers ``vmap(jacrev(step))`` and
-``vmap(jacfwd(step))`` in the same process, and the max abs difference of the analytic Jacobian
-against ``vmap(jacrev)``.  Then the SQP's numpy path: ``step_np`` and ``step_derivatives_np``
-(Jacobian only, and with the multiplier-weighted Hessian), compiled row kernels, against the
-vectorised numpy code they replaced (``_step_np_reference``, ``_step_derivatives_np_reference``),
-with their max abs differences.  Prints one JSON object (ms: median, p10, p90).
+dt = 0.5 s) and its torch.func Jacobians ``vmap(jacrev(step))`` (``step_jacobian``) and
+``vmap(jacfwd(step))`` in the same process.  Then the SQP's numpy path: ``step_np`` and
+``step_derivatives_np`` (Jacobian only, and with the multiplier-weighted Hessian), compiled row
+kernels, with their max abs differences against torch.func's derivatives of ``step``.  Prints
+one JSON object (ms: median, p10, p90).
 
     python scripts/bench_sim.py [--repeats 200] [--threads N] [--json FILE]
 """
@@ -59,42 +58,38 @@ def bench(ship: CyberShip2, n: int, repeats: int) -> dict:
     step = lambda s_, a_: ship.step(s_, a_, DT)  # noqa: E731
     jacrev = torch.func.vmap(torch.func.jacrev(step, argnums=(0, 1)))
     jacfwd = torch.func.vmap(torch.func.jacfwd(step, argnums=(0, 1)))
-    _, A, B = ship.step_jacobian(s, a, DT)
-    A_ref, B_ref = jacrev(s, a)
     return {
         "ms": {
             "dynamics": time_ms(lambda: ship.dynamics(s, a), repeats),
             "step": time_ms(lambda: step(s, a), repeats),
-            "step_jacobian_analytic": time_ms(lambda: ship.step_jacobian(s, a, DT), repeats),
             "vmap_jacrev_step": time_ms(lambda: jacrev(s, a), repeats),
             "vmap_jacfwd_step": time_ms(lambda: jacfwd(s, a), repeats),
         },
-        "max_abs_diff_analytic_vs_jacrev": {
-            "dstate": float((A - A_ref).abs().max()),
-            "dthrust": float((B - B_ref).abs().max()),
-        },
-        "numpy_path": bench_numpy(ship, s.numpy(), a.numpy(), repeats),
+        "numpy_path": bench_numpy(ship, s, a, repeats),
     }
 
 
-def bench_numpy(ship: CyberShip2, s: np.ndarray, a: np.ndarray, repeats: int) -> dict:
-    """The SQP's numpy calls: compiled kernels against the vectorised reference."""
-    w = np.random.default_rng(1).standard_normal(s.shape)
-    got, ref = ship.step_derivatives_np(s, a, DT, w), ship._step_derivatives_np_reference(s, a, DT, w)
+def bench_numpy(ship: CyberShip2, s: torch.Tensor, a: torch.Tensor, repeats: int) -> dict:
+    """The SQP's numpy calls (compiled kernels), and their differences from torch.func's derivatives."""
+    w = torch.from_numpy(np.random.default_rng(1).standard_normal(tuple(s.shape)))
+
+    def weighted(z, wk):
+        return (wk * ship.step(z[:6], z[6:], DT)).sum()
+
+    A, B = torch.func.vmap(torch.func.jacrev(lambda s_, a_: ship.step(s_, a_, DT), argnums=(0, 1)))(s, a)
+    H = torch.func.vmap(torch.func.hessian(weighted))(torch.cat((s, a), dim=1), w)
+    ref = (ship.step(s, a, DT), A, B, H)
+    sn, an, wn = s.numpy(), a.numpy(), w.numpy()
+    got = ship.step_derivatives_np(sn, an, DT, wn)
     return {
         "ms": {
-            "step_np": time_ms(lambda: ship.step_np(s, a, DT), repeats),
-            "step_np_reference": time_ms(lambda: ship._step_np_reference(s, a, DT), repeats),
-            "step_derivatives_np_jacobian": time_ms(lambda: ship.step_derivatives_np(s, a, DT), repeats),
-            "step_derivatives_np_jacobian_reference": time_ms(
-                lambda: ship._step_derivatives_np_reference(s, a, DT), repeats),
-            "step_derivatives_np_hessian": time_ms(lambda: ship.step_derivatives_np(s, a, DT, w), repeats),
-            "step_derivatives_np_hessian_reference": time_ms(
-                lambda: ship._step_derivatives_np_reference(s, a, DT, w), repeats),
+            "step_np": time_ms(lambda: ship.step_np(sn, an, DT), repeats),
+            "step_derivatives_np_jacobian": time_ms(lambda: ship.step_derivatives_np(sn, an, DT), repeats),
+            "step_derivatives_np_hessian": time_ms(lambda: ship.step_derivatives_np(sn, an, DT, wn), repeats),
         },
-        "max_abs_diff_kernel_vs_reference": {
-            "step": float(np.abs(ship.step_np(s, a, DT) - ship._step_np_reference(s, a, DT)).max()),
-            **{name: float(np.abs(g - r).max()) for name, g, r in zip(("next", "A", "B", "H"), got, ref)},
+        "max_abs_diff_kernel_vs_torch_func": {
+            "step": float(np.abs(ship.step_np(sn, an, DT) - ref[0].numpy()).max()),
+            **{name: float(np.abs(g - r.numpy()).max()) for name, g, r in zip(("next", "A", "B", "H"), got, ref)},
         },
     }
 

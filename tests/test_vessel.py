@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchship.vessel import CurrentField, CyberShip2, CyberShip2Params
+from torchship.vessel import CyberShip2, CyberShip2Params, VelocityField
 
 DT = torch.float64
 FD_H = 1e-6
@@ -209,8 +209,8 @@ CURRENTS = {"none": None, "uniform": UNIFORM, "field": FIELD}
 
 
 # =========================================================================== physics
-def test_field_is_a_current_field_and_its_jacobian_is_exact():
-    assert isinstance(FIELD, CurrentField)
+def test_field_is_a_velocity_field_and_its_jacobian_is_exact():
+    assert isinstance(FIELD, VelocityField)
     p = random_states(5, seed=11)[:, :2]
     vel, jac = FIELD.velocity_and_jacobian(p)
     assert vel.shape == (5, 2) and jac.shape == (5, 2, 2)
@@ -389,7 +389,7 @@ def test_straight_line_is_stable_at_rest_and_unstable_at_speed(ship):
     nonconvex plans; the test pins it so that a changed coefficient cannot hide."""
     P = CyberShip2Params()
     for u0 in (0.0, 0.3, 1.0, 1.3):
-        _, jac, _ = ship.dynamics_jacobian(t64(0.0, 0.0, 0.0, u0, 0.0, 0.0), t64(0.0, 0.0, 0.0))
+        jac = torch.func.jacrev(ship.dynamics)(t64(0.0, 0.0, 0.0, u0, 0.0, 0.0), t64(0.0, 0.0, 0.0))
         np.testing.assert_allclose(jac[4:, 4:].numpy(), _sway_yaw_linearisation(P, u0), rtol=1e-12, atol=1e-12)
     # det K(u) = a u^2 + b u + c: the critical surge speed from the hand-written coefficients
     k12 = (P.X_udot - P.m, P.Y_r)
@@ -469,8 +469,6 @@ def test_unknown_failed_raises(ship, bad):
         ship.step(s, a, 0.5, failed=bad)
     with pytest.raises(ValueError, match="failed"):
         ship.step_jacobian(s, a, 0.5, failed=bad)
-    with pytest.raises(ValueError, match="failed"):
-        ship.dynamics_jacobian(s, a, failed=bad)
 
 
 @pytest.mark.parametrize("current", ["none", "uniform"])
@@ -568,41 +566,13 @@ def test_autograd_and_torch_func_jacobians_match_fd(ship, kind, current):
 
 
 @pytest.mark.parametrize("failed", [None, 1, 2, 3])
-def test_analytic_dynamics_jacobian(ship, failed):
-    s, a = random_states(10, seed=15), random_thrust(10, seed=16)
-    wind = t64(0.2, -0.3, 0.1)
-    f, A, B = ship.dynamics_jacobian(s, a, tau_wind=wind, failed=failed)
-    g = lambda s_, a_: ship.dynamics(s_, a_, tau_wind=wind, failed=failed)  # noqa: E731
-    assert torch.allclose(f, g(s, a), rtol=0, atol=1e-14)
-    As, Bs = torch.func.vmap(torch.func.jacrev(g, argnums=(0, 1)))(s, a)
-    assert rel_err(A, As) <= EXACT_TOL and rel_err(B, Bs) <= EXACT_TOL
-    fd_s, fd_a = _fd_both(g, s, a)
-    assert rel_err(A, fd_s) <= FD_TOL and rel_err(B, fd_a) <= FD_TOL
-
-
-def test_analytic_dynamics_jacobian_at_rest_uses_autograds_abs_convention(ship):
-    """The MPC's first linearisation is often at rest: u = v = r = 0 (|.| kinks, d|z|/dz := 0)."""
-    s = torch.zeros(4, 6, dtype=DT)
-    s[:, :3] = random_states(4, seed=17)[:, :3]
-    s[1, 3] = 0.7  # surge only
-    s[2, 4] = -0.2  # sway only
-    s[3, 5] = 0.3  # yaw only
-    a = random_thrust(4, seed=18)
-    _, A, B = ship.dynamics_jacobian(s, a)
-    As, Bs = torch.func.vmap(torch.func.jacrev(ship.dynamics, argnums=(0, 1)))(s, a)
-    assert rel_err(A, As) <= EXACT_TOL and rel_err(B, Bs) <= EXACT_TOL
-
-
-@pytest.mark.parametrize("failed", [None, 1, 2, 3])
 @pytest.mark.parametrize("substeps", [1, 3])
-def test_analytic_step_jacobian(ship, substeps, failed):
+def test_step_jacobian_matches_fd(ship, substeps, failed):
     s, a = random_states(8, seed=19), random_thrust(8, seed=20)
     dt = 0.5
     nxt, A, B = ship.step_jacobian(s, a, dt, failed=failed, substeps=substeps)
     g = lambda s_, a_: ship.step(s_, a_, dt, failed=failed, substeps=substeps)  # noqa: E731
     assert torch.allclose(nxt, g(s, a), rtol=0, atol=1e-14)
-    As, Bs = torch.func.vmap(torch.func.jacrev(g, argnums=(0, 1)))(s, a)
-    assert rel_err(A, As) <= EXACT_TOL and rel_err(B, Bs) <= EXACT_TOL
     fd_s, fd_a = _fd_both(g, s, a)
     assert rel_err(A, fd_s) <= FD_TOL and rel_err(B, fd_a) <= FD_TOL
 
@@ -635,42 +605,59 @@ def _states_incl_rest(n: int, seed: int) -> torch.Tensor:
     return s
 
 
-@pytest.mark.parametrize("substeps", [1, 3])
-def test_smoothed_model_analytic_jacobians_are_exact_even_at_rest(substeps):
-    s, a = _states_incl_rest(6, seed=29), random_thrust(6, seed=30)
-    _, A, B = SMOOTH.dynamics_jacobian(s, a)
-    As, Bs = torch.func.vmap(torch.func.jacrev(SMOOTH.dynamics, argnums=(0, 1)))(s, a)
-    assert rel_err(A, As) <= EXACT_TOL and rel_err(B, Bs) <= EXACT_TOL
-    fd_s, fd_a = _fd_both(SMOOTH.dynamics, s, a)
-    assert rel_err(A, fd_s) <= FD_TOL and rel_err(B, fd_a) <= FD_TOL
-    g = lambda s_, a_: SMOOTH.step(s_, a_, 0.5, substeps=substeps)  # noqa: E731
-    _, A, B = SMOOTH.step_jacobian(s, a, 0.5, substeps=substeps)
-    As, Bs = torch.func.vmap(torch.func.jacrev(g, argnums=(0, 1)))(s, a)
-    assert rel_err(A, As) <= EXACT_TOL and rel_err(B, Bs) <= EXACT_TOL
-    fd_s, fd_a = _fd_both(g, s, a)
-    assert rel_err(A, fd_s) <= FD_TOL and rel_err(B, fd_a) <= FD_TOL
+def _kernel_derivatives(ship, s: torch.Tensor, a: torch.Tensor, w: torch.Tensor | None = None):
+    """The compiled kernels' (s_next, A, B, H) as tensors."""
+    out = ship.step_derivatives_np(s.numpy(), a.numpy(), 0.5, None if w is None else w.numpy())
+    return tuple(None if t is None else torch.from_numpy(t) for t in out)
+
+
+def _torch_func_derivatives(ship, s: torch.Tensor, a: torch.Tensor, w: torch.Tensor):
+    """The oracle: (s_next, A, B, H) of the torch model's step by torch.func."""
+    step = lambda s_, a_: ship.step(s_, a_, 0.5)  # noqa: E731
+
+    def weighted(z, wk):
+        return (wk * ship.step(z[:6], z[6:], 0.5)).sum()
+
+    A, B = torch.func.vmap(torch.func.jacrev(step, argnums=(0, 1)))(s, a)
+    H = torch.func.vmap(torch.func.hessian(weighted))(torch.cat((s, a), dim=1), w)
+    return step(s, a), A, B, H
 
 
 @pytest.mark.parametrize("eps", [0.0, 0.01])
-def test_dynamics_hessian_matches_autograd_and_fd_of_the_jacobian(eps):
-    """H = d2 (w^T f) / d(s, a)^2: vs torch.func.hessian and vs central FD of w^T [A, B]."""
+def test_kernel_derivatives_equal_torch_func_even_at_rest(eps):
+    """The SQP's compiled RK4 step, Jacobian and multiplier-weighted Hessian equal torch.func's
+    derivatives of the torch model: away from the kinks, at rest (u = v = r = 0: d|z|/dz := 0,
+    as autograd does), on a straight course, inside the smoothing band, at large multipliers."""
+    ship = CyberShip2(abs_smoothing=eps)
+    s, a = _states_incl_rest(12, seed=29), random_thrust(12, seed=30)
+    s[3, 3:] = 0.0
+    w = 1e3 * torch.randn(12, 6, dtype=DT, generator=torch.Generator().manual_seed(43))
+    got, ref = _kernel_derivatives(ship, s, a, w), _torch_func_derivatives(ship, s, a, w)
+    for name, g, r in zip(("next", "A", "B", "H"), got, ref):
+        assert g.shape == r.shape, name
+        assert rel_err(g, r) <= EXACT_TOL, name
+    # symmetric, and the position (x, y) never meets curvature: the model does not depend on it
+    assert torch.equal(got[3], got[3].transpose(-1, -2)) and bool((got[3][:, :2] == 0).all())
+    nxt0, A0, B0, H0 = _kernel_derivatives(ship, s, a)  # Jacobian only
+    assert H0 is None and torch.equal(A0, got[1]) and torch.equal(B0, got[2]) and torch.equal(nxt0, got[0])
+    assert rel_err(torch.from_numpy(ship.step_np(s.numpy(), a.numpy(), 0.5)), ref[0]) <= EXACT_TOL
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.01])
+def test_kernel_derivatives_match_fd(eps):
+    """Independent of autograd: A, B against central differences of the kernel's own step, and
+    H against central differences of w^T [A, B]."""
     ship = CyberShip2(abs_smoothing=eps)
     s = _states_incl_rest(6, seed=31) if eps > 0 else random_states(6, seed=31)
     a, w = random_thrust(6, seed=32), random_states(6, seed=33)
-    H = ship.dynamics_hessian(s, w)
-    assert H.shape == (6, 9, 9)
-    assert torch.equal(H, H.transpose(-1, -2)) and bool((H[:, 6:] == 0).all())
-
-    def lagrangian(z, w_):
-        return (w_ * ship.dynamics(z[:6], z[6:])).sum()
-
+    _, A, B, H = _kernel_derivatives(ship, s, a, w)
+    step = lambda z: torch.from_numpy(ship.step_np(z[..., :6].numpy(), z[..., 6:].numpy(), 0.5))  # noqa: E731
     z = torch.cat((s, a), dim=-1)
-    H_ad = torch.func.vmap(torch.func.hessian(lagrangian))(z, w)
-    assert rel_err(H, H_ad) <= EXACT_TOL
+    assert rel_err(torch.cat((A, B), dim=-1), fd_jacobian(step, z)) <= FD_TOL
 
     def weighted_jacobian(z_):
-        _, A, B = ship.dynamics_jacobian(z_[..., :6], z_[..., 6:])
-        return (w.unsqueeze(-1) * torch.cat((A, B), dim=-1)).sum(-2)
+        _, A_, B_, _ = _kernel_derivatives(ship, z_[..., :6].contiguous(), z_[..., 6:].contiguous())
+        return (w.unsqueeze(-1) * torch.cat((A_, B_), dim=-1)).sum(-2)
 
     assert rel_err(H, fd_jacobian(weighted_jacobian, z)) <= FD_TOL
 
@@ -684,7 +671,6 @@ BAD_INPUTS = {
     "state[5]": (lambda sh: sh.dynamics(torch.zeros(5, dtype=DT), A3), "state"),
     "state[5] step": (lambda sh: sh.step(torch.zeros(5, dtype=DT), A3, 0.5), "state"),
     "state[5] step_jacobian": (lambda sh: sh.step_jacobian(torch.zeros(5, dtype=DT), A3, 0.5), "state"),
-    "state[5] dynamics_jacobian": (lambda sh: sh.dynamics_jacobian(torch.zeros(5, dtype=DT), A3), "state"),
     "state[]": (lambda sh: sh.dynamics(torch.tensor(1.0, dtype=DT), A3), "state"),
     "thrust[2]": (lambda sh: sh.dynamics(S6, torch.zeros(2, dtype=DT)), "thrust"),
     "thrust[2] step": (lambda sh: sh.step(S6, torch.zeros(2, dtype=DT), 0.5), "thrust"),
@@ -745,12 +731,11 @@ def test_batched_shapes_broadcast_with_single_thrust(ship, batch):
     a = A3
     f = ship.dynamics(s, a)
     nxt = ship.step(s, a, 0.5, substeps=2)
-    fj, A, B = ship.dynamics_jacobian(s, a)
     nj, As, Bs = ship.step_jacobian(s, a, 0.5, substeps=2)
     nc, Ac, Bc = ship.step_jacobian(s, a, 0.5, current=UNIFORM)
-    assert f.shape == nxt.shape == fj.shape == nj.shape == nc.shape == (*batch, 6)
-    assert A.shape == As.shape == Ac.shape == (*batch, 6, 6)
-    assert B.shape == Bs.shape == Bc.shape == (*batch, 6, 3)
+    assert f.shape == nxt.shape == nj.shape == nc.shape == (*batch, 6)
+    assert As.shape == Ac.shape == (*batch, 6, 6)
+    assert Bs.shape == Bc.shape == (*batch, 6, 3)
     assert ship.allocate(a.expand(*batch, 3)).shape == (*batch, 3)
     assert ship.kinetic_energy(s).shape == batch
     assert ship.dynamics(s, a, current=FIELD).shape == (*batch, 6)
@@ -774,14 +759,13 @@ def test_batched_thrust_per_state(ship):
 
 
 @pytest.mark.parametrize(
-    "fn", ["dynamics", "step", "dynamics_jacobian", "step_jacobian", "step_jacobian_current"]
+    "fn", ["dynamics", "step", "step_jacobian", "step_jacobian_current"]
 )
 def test_single_state_broadcasts_with_batched_thrust(ship, fn):
     a = random_thrust(4, seed=26)
     call = {
         "dynamics": lambda a_: ship.dynamics(S6, a_),
         "step": lambda a_: ship.step(S6, a_, 0.5),
-        "dynamics_jacobian": lambda a_: torch.cat(ship.dynamics_jacobian(S6, a_)[1:], dim=-1),
         "step_jacobian": lambda a_: torch.cat(ship.step_jacobian(S6, a_, 0.5)[1:], dim=-1),
         "step_jacobian_current": lambda a_: torch.cat(
             ship.step_jacobian(S6, a_, 0.5, current=UNIFORM)[1:], dim=-1
@@ -810,7 +794,7 @@ def test_single_state_broadcasts_with_batched_current(ship, fn):
         assert torch.allclose(out[i], call(i), rtol=0, atol=1e-14)
 
 
-@pytest.mark.parametrize("fn", ["dynamics", "step", "dynamics_jacobian", "step_jacobian"])
+@pytest.mark.parametrize("fn", ["dynamics", "step", "step_jacobian"])
 def test_float32_input_is_computed_in_float64(ship, fn):
     """float32 input is cast first (not computed partly in float32, nor a dtype error)."""
     s, a = random_states(3, seed=27), random_thrust(3, seed=28)
@@ -818,7 +802,6 @@ def test_float32_input_is_computed_in_float64(ship, fn):
     call = {
         "dynamics": lambda s_, a_: ship.dynamics(s_, a_),
         "step": lambda s_, a_: ship.step(s_, a_, 0.5),
-        "dynamics_jacobian": lambda s_, a_: ship.dynamics_jacobian(s_, a_)[1],
         "step_jacobian": lambda s_, a_: ship.step_jacobian(s_, a_, 0.5)[1],
     }[fn]
     got, ref = call(s32, a32), call(s32.double(), a32.double())
@@ -828,61 +811,23 @@ def test_float32_input_is_computed_in_float64(ship, fn):
 
 # =========================================================================== numpy hot path
 @pytest.mark.parametrize("eps", [0.0, 0.01])
-def test_numpy_path_equals_torch_path(eps):
-    """The SQP's numpy derivative pass and rollout run the same code as the torch API."""
-    ship = CyberShip2(abs_smoothing=eps)
-    s, a = random_states(40, seed=31), random_thrust(40, seed=32)
-    w = torch.randn(40, 6, dtype=DT, generator=torch.Generator().manual_seed(33))
-    nxt, A, B, H = ship.step_derivatives(s, a, 0.5, w)
-    nxt2, A2, B2, H2 = ship.step_derivatives_np(s.numpy(), a.numpy(), 0.5, w.numpy())
-    for t, t2 in ((nxt, nxt2), (A, A2), (B, B2), (H, H2)):
-        assert np.abs(t.numpy() - t2).max() <= 1e-13 * max(1.0, float(t.abs().max()))
-    _, A3, B3, H3 = ship.step_derivatives_np(s.numpy(), a.numpy(), 0.5)
-    assert H3 is None and np.abs(A3 - A.numpy()).max() < 1e-13
-    assert np.abs(ship.step_np(s.numpy(), a.numpy(), 0.5) - ship.step(s, a, 0.5).numpy()).max() < 1e-13
-
-
-@pytest.mark.parametrize("eps", [0.0, 0.01])
-def test_compiled_kernels_equal_vectorised_reference(eps):
-    """The compiled row kernels of step_np / step_derivatives_np equal the vectorised numpy
-    code they replace, to rounding -- also at rest (u = v = r = 0: the |.| kinks), at large
-    multipliers, and for non-contiguous and broadcast inputs."""
+def test_kernels_take_strided_broadcast_and_batched_inputs(eps):
+    """The kernels' rows from non-contiguous, broadcast, single and 3-d batch inputs equal the
+    contiguous rows' (and so torch.func's, above)."""
     ship = CyberShip2(abs_smoothing=eps)
     s, a = random_states(60, seed=51).numpy(), random_thrust(60, seed=52).numpy()
     s[:6, 3:] = 0.0
-    s[6:9, 5] = 0.0
     w = 1e3 * np.random.default_rng(53).standard_normal((60, 6))
-    got = ship.step_derivatives_np(s, a, 0.5, w)
-    ref = ship._step_derivatives_np_reference(s, a, 0.5, w)
-    for g, r in zip(got, ref):
-        assert g.shape == r.shape
-        assert np.abs(g - r).max() <= 1e-12 * max(1.0, float(np.abs(r).max()))
-    got0 = ship.step_derivatives_np(s, a, 0.5)
-    assert got0[3] is None
-    for g, r in zip(got0[:3], ref[:3]):
-        assert np.abs(g - r).max() <= 1e-12 * max(1.0, float(np.abs(r).max()))
-    assert np.abs(ship.step_np(s, a, 0.5) - ship._step_np_reference(s, a, 0.5)).max() <= 1e-12
-    # a strided view, a broadcast thrust, a single row, a 3-d batch
+    ref = ship.step_derivatives_np(s, a, 0.5, w)
     sv, a1 = s[::2], a[0]
-    assert np.abs(ship.step_np(sv, a1, 0.5) - ship._step_np_reference(sv, a1, 0.5)).max() <= 1e-12
+    assert np.array_equal(ship.step_np(sv, a1, 0.5), ship.step_np(np.ascontiguousarray(sv), np.tile(a1, (30, 1)), 0.5))
     g3 = ship.step_derivatives_np(s.reshape(3, 20, 6), a.reshape(3, 20, 3), 0.5, w.reshape(3, 20, 6))
     assert g3[1].shape == (3, 20, 6, 6) and g3[3].shape == (3, 20, 9, 9)
-    assert np.abs(g3[3].reshape(60, 9, 9) - ref[3]).max() <= 1e-12 * float(np.abs(ref[3]).max())
+    for g, r in zip(g3, ref):
+        assert np.array_equal(g.reshape(r.shape), r)
     assert ship.step_np(s[0], a[0], 0.5).shape == (6,)
-
-
-@pytest.mark.parametrize("eps", [0.0, 0.01])
-def test_step_hessian_equals_torch_func(eps):
-    """The analytic second-order RK4 pass (the SQP's curvature) equals vmap(hessian(w^T step))."""
-    ship = CyberShip2(abs_smoothing=eps)
-    s, a = random_states(12, seed=41), random_thrust(12, seed=42)
-    w = torch.randn(12, 6, dtype=DT, generator=torch.Generator().manual_seed(43))
-
-    def weighted(z, wk):
-        return (wk * ship.step(z[:6], z[6:], 0.5)).sum()
-
-    ref = torch.func.vmap(torch.func.hessian(weighted))(torch.cat((s, a), dim=1), w)
-    assert (ship.step_hessian(s, a, 0.5, w) - ref).abs().max() < 1e-12 * max(1.0, float(ref.abs().max()))
+    one = ship.step_derivatives_np(s[7], a[7], 0.5, w[7])
+    assert all(np.array_equal(g, r[7]) for g, r in zip(one, ref))
 
 
 @pytest.mark.parametrize("eps", [0.0, 0.01])

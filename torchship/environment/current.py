@@ -18,7 +18,7 @@ with :math:`p = [x, y]` (north, east); :math:`V_c, \beta_c` are the magnitude an
     \quad(\text{the Hessian of } \phi, \text{ hence symmetric}).
 
 The plant (``CyberShip2.dynamics``) needs the Jacobian for the time derivative of the current
-seen from the moving ship; :class:`CurrentField` implements the vessel's ``CurrentField``
+seen from the moving ship; :class:`CurrentField` implements the vessel's ``VelocityField``
 protocol ``velocity_and_jacobian``.  One RBF's speed :math:`|q| r g / \rho^2` (at distance r
 from its centre) peaks at :math:`r = \rho` with :math:`|q| e^{-1/2} / \rho`; :meth:`random`
 draws that peak speed, so the strength of a map does not depend on its length scales.

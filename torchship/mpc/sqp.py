@@ -12,7 +12,7 @@ Each iteration, at the guess z̄ = (x̄, ū) of every scenario's trajectory:
 3. solve the QP (:class:`~torchship.mpc.subproblem.QPSubproblem`) with a proximal
    term rho |z - z̄|^2 (vanishes at a fixed point, so it does not move the optimum); the QP's
    Hessian is the exact Hessian of the Lagrangian (SQP; the dynamics' curvature from
-   :meth:`~torchship.vessel.CyberShip2.step_hessian` with the current multipliers);
+   :meth:`~torchship.vessel.CyberShip2.step_derivatives_np` with the current multipliers);
 4. globalise by a proximal trust region on the augmented-Lagrangian merit function
    :math:`\phi = \Phi + \lambda^\top c + \tfrac{\mu}{2}\|c\|^2`, :math:`c = x_{+} - f(x, u)`
    (slacks eliminated at their optimal value): a step that increases it is rejected and rho

@@ -2,11 +2,11 @@ r"""Compiled (numba) row kernels of the no-current Cybership II model: RK4 step,
 the multiplier-weighted second-order pass.
 
 The SQP linearises one RK4 step at every (scenario, stage) row -- 60 rows of 6 states -- once
-or twice per iteration.  On arrays that small the vectorised numpy code of
-:class:`~torchship.vessel.model.CyberShip2` spends its time in ~150 array operations of a few
-microseconds each, not in arithmetic; these kernels run the same formulas as scalar loops over
-the rows.  They are the numpy path of ``CyberShip2.step_np`` / ``step_derivatives_np``; the
-vectorised code stays the reference (and the torch path), and tests hold the two equal.
+or twice per iteration.  On arrays that small vectorised array code spends its time in ~150
+operations of a few microseconds each, not in arithmetic, so these kernels are scalar loops
+over the rows.  They are the one numeric path of ``CyberShip2.step_np``,
+``step_derivatives_np`` and ``plant_step_np``; the tests hold them equal to ``torch.func``
+derivatives of the torch model (``CyberShip2.step``).
 
 Per row, with :math:`f` the continuous dynamics (no current, nu_r = nu) and :math:`A = df/ds`:
 
