@@ -127,22 +127,25 @@ def test_h_sign_inside_outside_boundary() -> None:
     assert torch.allclose(e.h(boundary), torch.zeros(37, dtype=DT), atol=1e-14)
 
 
-def test_h_and_grad_match_autograd_and_batching() -> None:
+def test_h_gradient_is_the_closed_form_and_batches() -> None:
     e = Ellipse([1.0, 4.0], [2.0, 0.7], vessel_radius=0.65)
     p = (torch.randn(5, 4, 2, dtype=DT, generator=torch.Generator().manual_seed(0)) * 3).requires_grad_()
     h = e.h(p)
     (grad,) = torch.autograd.grad(h.sum(), p)
-    h2, g2 = e.h_and_grad(p)
-    assert h.shape == (5, 4) and g2.shape == (5, 4, 2)
-    assert torch.equal(h2, h)
-    assert torch.allclose(g2, grad, rtol=1e-14, atol=1e-14)
+    a = e.inflated_radii
+    assert h.shape == (5, 4) and grad.shape == (5, 4, 2)
+    assert torch.allclose(grad, -2.0 * (p.detach() - e.center) / (a * a), rtol=1e-14, atol=1e-14)  # module docstring
+    assert torch.equal(h[2, 3], e.h(p[2, 3]))
 
 
 def test_linearised_h_is_an_inner_approximation() -> None:
     e = Ellipse([0.0, 0.0], [2.0, 1.0], vessel_radius=0.3)
     g = torch.Generator().manual_seed(1)
     pbar, p = torch.randn(200, 2, dtype=DT, generator=g) * 3, torch.randn(200, 2, dtype=DT, generator=g) * 3
-    hbar, grad = e.h_and_grad(pbar)
+    pbar.requires_grad_()
+    hbar = e.h(pbar)
+    (grad,) = torch.autograd.grad(hbar.sum(), pbar)
+    hbar, pbar = hbar.detach(), pbar.detach()
     lin = hbar + (grad * (p - pbar)).sum(-1)
     assert bool((lin >= e.h(p) - 1e-12).all())  # concave: the tangent plane lies above
 

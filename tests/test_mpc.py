@@ -483,7 +483,10 @@ def test_compiled_sqp_pieces_equal_the_definitions(any_mpc):
     assert pb.cost(X.numpy(), U.numpy(), S.numpy()) == pytest.approx(ref, rel=1e-13)
     h, dh = pb.obstacles(X[:, :2].numpy())
     for j, ob in enumerate(mpc.obstacles):  # the environment's own ellipses
-        h_ref, dh_ref = ob.h_and_grad(X[:, :2])
+        P = X[:, :2].clone().requires_grad_()
+        h_ref = ob.h(P)
+        (dh_ref,) = torch.autograd.grad(h_ref.sum(), P)
+        h_ref = h_ref.detach()
         assert abs(h[:, j] - h_ref.numpy()).max() < 1e-13 and abs(dh[:, j] - dh_ref.numpy()).max() < 1e-13
     XN = X[pb.sub.terminal]
     # against autograd's gradient and Hessian of the module's forward (rows are separable:
@@ -664,7 +667,7 @@ def test_the_terminal_costs_closed_form_model_and_factor():
     """QuadraticTerminalCost's compiled closed form against torch autograd (value, gradient,
     Hessian) with a distance term, and its factor: Lt^T Lt = scale H (PSD), also where a
     weight is 0 and where the state is at the reference."""
-    from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal_factor
+    from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal_factor, quadratic_terminal_np
 
     rng = np.random.default_rng(3)
     w = rng.uniform(0.0, 2.0, (3, 6))
@@ -679,7 +682,7 @@ def test_the_terminal_costs_closed_form_model_and_factor():
         Ht = torch.stack([torch.autograd.functional.hessian(lambda z, k=k: vf(z.expand(3, 6))[k], xt[k].detach())
                           for k in range(3)])
         np.testing.assert_allclose(V, Vt.detach().numpy(), rtol=1e-13)
-        np.testing.assert_allclose(vf.value_np(x), V, rtol=1e-15)
+        np.testing.assert_allclose(quadratic_terminal_np(x, *vf.numpy_arrays()), V, rtol=1e-15)  # the merit's
         np.testing.assert_allclose(g, gt.numpy(), rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(H, Ht.numpy(), rtol=1e-12, atol=1e-14)
         Lt = quadratic_terminal_factor(H, 0.7)

@@ -15,7 +15,10 @@ def test_nlp_data_matches_the_model_and_the_obstacles():
     P = np.random.default_rng(0).uniform(-5.0, 45.0, (50, 2))
     h, dh = nlp.obstacles(P)
     for j, ob in enumerate(mission.obstacles):
-        h_ref, g_ref = ob.h_and_grad(torch.as_tensor(P))
+        Pt = torch.as_tensor(P).clone().requires_grad_()
+        h_ref = ob.h(Pt)
+        (g_ref,) = torch.autograd.grad(h_ref.sum(), Pt)
+        h_ref = h_ref.detach()
         assert np.allclose(h[:, j], h_ref.numpy(), rtol=0, atol=1e-13)
         assert np.allclose(dh[:, j], g_ref.numpy(), rtol=0, atol=1e-13)
     x = np.random.default_rng(1).normal(size=(7, 6))

@@ -40,7 +40,7 @@ from torch import Tensor
 
 from torchship.environment._checks import DTYPE, as_float, as_tensor, as_vector, check_keys
 
-__all__ = ["Ellipse", "obstacles_h", "obstacles_h_and_grad", "obstacles_distance", "tightened_radii",
+__all__ = ["Ellipse", "obstacles_h", "obstacles_distance", "tightened_radii",
            "tightening_scale"]
 
 # Newton on the secular function: the root is bracketed, so these bounds only guard against
@@ -107,18 +107,6 @@ class Ellipse:
         p = as_tensor(position, "position", 2)
         z = (p - self.center) / self.inflated_radii
         return 1.0 - (z * z).sum(-1)
-
-    def h_and_grad(self, position: Tensor) -> tuple[Tensor, Tensor]:
-        """(h [...], dh/dp [..., 2]) in closed form, for linearising eq. obs.
-
-        h is concave, so h(pbar) + grad^T (p - pbar) <= 0 is an inner convex approximation of
-        h(p) <= 0: feasible for the linearisation implies feasible for the obstacle.
-        """
-        p = as_tensor(position, "position", 2)
-        a = self.inflated_radii
-        d = p - self.center
-        z = d / a
-        return 1.0 - (z * z).sum(-1), -2.0 * d / (a * a)
 
     # ------------------------------------------------------------------ Euclidean clearance
     def closest_point(self, position: Tensor) -> Tensor:
@@ -264,15 +252,6 @@ def obstacles_h(obstacles: Sequence[Ellipse], position: Tensor) -> Tensor:
     if not obstacles:
         return p.new_zeros(p.shape[:-1] + (0,))
     return torch.stack([o.h(p) for o in obstacles], dim=-1)
-
-
-def obstacles_h_and_grad(obstacles: Sequence[Ellipse], position: Tensor) -> tuple[Tensor, Tensor]:
-    """(h [..., N_o], dh/dp [..., N_o, 2]) for all obstacles."""
-    p = as_tensor(position, "position", 2)
-    if not obstacles:
-        return p.new_zeros(p.shape[:-1] + (0,)), p.new_zeros(p.shape[:-1] + (0, 2))
-    hs, gs = zip(*(o.h_and_grad(p) for o in obstacles))
-    return torch.stack(hs, dim=-1), torch.stack(gs, dim=-2)
 
 
 def obstacles_distance(obstacles: Sequence[Ellipse], position: Tensor) -> Tensor:

@@ -153,7 +153,8 @@ class ScenarioTreeMPC(nn.Module):
     Args:
         vessel: the prediction model (:class:`~torchship.vessel.CyberShip2`).
         tree: the scenario tree (branch models, robust horizon, horizon).
-        obstacles: elliptic obstacles (``torchship.environment.Ellipse``: ``h_and_grad``).
+        obstacles: elliptic obstacles (:class:`torchship.environment.Ellipse`; the NLP takes their
+            centres and inflated radii, eq. obs).
         x_ref: reference state X_ref [6].
         dt: sampling time of the prediction model (s).
         theta: the parameters; defaults to :class:`~torchship.mpc.parameters.MPCParameters`.

@@ -136,10 +136,6 @@ class QuadraticTerminalCost(TerminalCost):
         return (self.weights.detach().numpy(), self.distance_weights.detach().numpy(), self.x_ref.numpy(),
                 self.smoothing)
 
-    def value_np(self, x: np.ndarray) -> np.ndarray:
-        """V [M] at x [M, 6] (numpy; the SQP's merit function needs only this)."""
-        return quadratic_terminal_np(x, *self.numpy_arrays())
-
     def model_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(V [M], dV/dx [M, 6], d2V/dx2 [M, 6, 6]) in closed form (numpy): the SQP's model."""
         return quadratic_terminal_model_np(x, *self.numpy_arrays())
