@@ -714,6 +714,22 @@ def test_the_defaults_are_the_schema_models():
     assert validate_config({"mission": {"time_limit": 100}})["mission"]["time_limit"] == 100.0
 
 
+def test_the_experiments_mpc_and_the_librarys_are_named_for_what_they_are():
+    from trainers.config import experiment_mpc
+
+    mission = ts.Mission.paper(0)
+    exp, lib = experiment_mpc(mission), ts.ScenarioTreeMPC.paper(mission)
+    built = build_mpc(validate_config(), mission)
+    # the experiment's MPC is the configuration's defaults, bit for bit ...
+    assert all(torch.equal(a, b) for a, b in zip(exp.theta.state_dict().values(), built.theta.state_dict().values()))
+    assert (exp.settings, exp.restart_progress) == (built.settings, built.restart_progress)
+    # ... on the library's problem, with another theta and tolerance
+    assert (exp.tree.horizon, exp.dt, exp.tree.num_scenarios) == (lib.tree.horizon, lib.dt, lib.tree.num_scenarios)
+    assert float(exp.theta.theta_h.max()) == 3.0 and float(lib.theta.theta_h.max()) == 0.2
+    assert float(exp.theta.omega.max()) == 100.0 and float(lib.theta.omega.max()) == 1000.0
+    assert exp.settings.kkt_tol == 1e-5 and lib.settings.kkt_tol == 1e-6
+
+
 # ---------------------------------------------------------------------- the front door
 def test_help_is_plain_text_and_explains_every_option(capsys):
     with pytest.raises(SystemExit) as exit_:

@@ -18,7 +18,7 @@ _WHERE = {
     "ConfigError": "trainers.config", "default_config": "trainers.config", "load_config": "trainers.config",
     "validate_config": "trainers.config", "plot_run": "trainers.run", "run_experiment": "trainers.run",
     "MissionRecord": "trainers.records", "StepRecord": "trainers.records", "QLearningTrainer": "trainers.trainer",
-    "Trainer": "trainers.trainer",
+    "Trainer": "trainers.trainer", "experiment_mpc": "trainers.config",
 }
 
 
@@ -29,6 +29,6 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
-    "ConfigError", "MissionRecord", "QLearningTrainer", "StepRecord", "Trainer", "default_config", "load_config",
+    "ConfigError", "MissionRecord", "QLearningTrainer", "StepRecord", "Trainer", "default_config", "experiment_mpc", "load_config",
     "plot_run", "run_experiment", "validate_config",
 ]

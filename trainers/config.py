@@ -634,6 +634,8 @@ def build_missions(cfg: Mapping[str, Any]) -> tuple[list[Mission], list[Mission]
 
 
 def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
+    """The learning MPC of a configuration on ``mission``: ``ScenarioTreeMPC.paper``'s problem
+    with the configuration's theta, horizon and solver settings."""
     m, th = cfg["mpc"], cfg["theta"]
     plain = ("learn", "terminal_smoothing")  # not tensors
     theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th.items() if k not in plain}
@@ -643,6 +645,19 @@ def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
     return ScenarioTreeMPC.paper(mission, horizon=m["horizon"], solver=m["solver"], qp_tol=m["qp_tol"], sqp=sqp,
                                  restart_progress=m["restart_progress"], theta_kwargs=theta_kwargs,
                                  fallback=None if m["fallback"] == "none" else m["fallback"])
+
+
+def experiment_mpc(mission: Mission) -> ScenarioTreeMPC:
+    """The MPC ``torchship-train`` starts learning from, by default, on ``mission``.
+
+    The paper's problem (:meth:`ScenarioTreeMPC.paper <torchship.mpc.ScenarioTreeMPC.paper>`:
+    N = 20, dt = 0.5, M = 3) with the experiment's theta and settings: the conservative start
+    theta^h = 3, omega 100, the terminal distance term c = [10, 1, 1], kkt_tol 1e-5, the cold
+    restart on no progress.  ``ScenarioTreeMPC.paper(mission)`` alone keeps the library's
+    defaults (:class:`~torchship.mpc.MPCParameters`: theta^h 0.2, omega 1000, a quadratic
+    terminal cost; :class:`~torchship.mpc.SQPSettings`: kkt_tol 1e-6).
+    """
+    return build_mpc(default_config(), mission)
 
 
 def build_optimizer(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC) -> torch.optim.Optimizer:

@@ -253,8 +253,15 @@ class ScenarioTreeMPC(nn.Module):
     # ------------------------------------------------------------------ constructors
     @classmethod
     def paper(cls, mission: Any, **kwargs: Any) -> ScenarioTreeMPC:
-        """The paper's set-up: N = 20, dt = 0.5, N_r = 1, M = 3 (nominal, f2 dead, f3 dead),
-        the mission's obstacles, X_ref = [target, 0, 0, 0, 0]."""
+        """The paper's problem with the library's default theta and solver settings.
+
+        N = 20, dt = 0.5, N_r = 1, M = 3 (nominal, f2 dead, f3 dead), the mission's obstacles,
+        X_ref = [target, 0, 0, 0, 0]; theta is :class:`MPCParameters`'s defaults (theta^h 0.2,
+        omega 1000, a quadratic terminal cost) unless ``theta`` or ``theta_kwargs`` say
+        otherwise, the SQP :class:`SQPSettings`'s (kkt_tol 1e-6).  The MPC the experiment
+        (``torchship-train``) learns with is this problem with its configuration's theta and
+        settings: ``trainers.config.experiment_mpc(mission)``.
+        """
         theta_kwargs = kwargs.pop("theta_kwargs", {})
         vessel = kwargs.pop("vessel", None) or CyberShip2(abs_smoothing=0.01)
         tree = ScenarioTree(3, robust_horizon=1, horizon=kwargs.pop("horizon", 20))
