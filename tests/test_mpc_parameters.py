@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import torchship as ts
-from torchship.environment.obstacles import tightened_radii, tightening_scale
+from torchship.mpc.parameters import tightened_radii, tightening_scale
 from trainers.config import ConfigError, validate_config
 
 X_REF = torch.zeros(6, dtype=torch.float64)

@@ -45,12 +45,13 @@ from matplotlib.colors import LinearSegmentedColormap
 from matplotlib.figure import Figure
 from matplotlib.legend_handler import HandlerTuple
 from matplotlib.lines import Line2D
-from matplotlib.patches import Circle, Ellipse as EllipsePatch, Patch, Rectangle
+from matplotlib.patches import Circle, Patch, Rectangle
+from matplotlib.patches import Ellipse as EllipsePatch
 from torch import Tensor
 
 from torchship.environment import CurrentField, Mission
-from torchship.environment.obstacles import tightened_radii as _tightened_radii
-from torchship.environment.obstacles import tightening_scale
+from torchship.mpc.parameters import tightened_radii as _tightened_radii
+from torchship.mpc.parameters import tightening_scale
 
 __all__ = [
     "new_figure",

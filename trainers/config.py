@@ -79,12 +79,19 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 from pydantic_core import PydanticCustomError
 
 from torchship.environment import Mission
-from torchship.environment.obstacles import tightening_scale
 from torchship.mpc import MPCParameters, ScenarioTreeMPC, SQPSettings
-from torchship.mpc.parameters import Bound
+from torchship.mpc.parameters import Bound, tightening_scale
 from torchship.rl import (
-    DPGUpdate, GaussianExploration, Learner, LstdQLearningUpdate, NoExploration, OrnsteinUhlenbeckExploration,
-    PathwiseUpdate, QLearningUpdate, SPSAUpdate, StateCritic,
+    DPGUpdate,
+    GaussianExploration,
+    Learner,
+    LstdQLearningUpdate,
+    NoExploration,
+    OrnsteinUhlenbeckExploration,
+    PathwiseUpdate,
+    QLearningUpdate,
+    SPSAUpdate,
+    StateCritic,
 )
 from torchship.rl.pathwise import CRITIC_FEATURES
 from trainers.trainer import DPG_FEATURES, Trainer
@@ -802,7 +809,7 @@ def tightening_clearance(mission: Mission, theta_h: Any) -> list[dict[str, float
     """Extra clearance the tightening h + theta^h <= 0 keeps on each obstacle's axes (m).
 
     h + theta <= 0 is the inflated ellipse (radii r + r_o) scaled by sqrt(1 + theta)
-    (:func:`~torchship.environment.obstacles.tightening_scale`), so on the axes the ship's circle
+    (:func:`~torchship.mpc.parameters.tightening_scale`), so on the axes the ship's circle
     stays (r + r_o)(sqrt(1 + theta) - 1) off the obstacle.  Uses the nominal scenario's theta^h
     (row 0 when per scenario).
     """

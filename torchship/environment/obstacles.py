@@ -40,8 +40,7 @@ from torch import Tensor
 
 from torchship.environment._checks import DTYPE, as_float, as_tensor, as_vector, check_keys
 
-__all__ = ["Ellipse", "obstacles_h", "obstacles_distance", "tightened_radii",
-           "tightening_scale"]
+__all__ = ["Ellipse", "obstacles_h", "obstacles_distance"]
 
 # Newton on the secular function: the root is bracketed, so these bounds only guard against
 # pathological input; ~5-8 iterations reach machine precision for ordinary points.
@@ -100,7 +99,7 @@ class Ellipse:
 
     # ------------------------------------------------------------------ eq. obs
     def h(self, position: Tensor) -> Tensor:
-        """h(p) [...] for p [..., 2] (eq. obs): > 0 inside the inflated ellipse, <= 0 safe.
+        """The obstacle function h [...] at positions p [..., 2] (eq. obs): > 0 inside the inflated ellipse, <= 0 safe.
 
         Plain torch ops, so autograd (and torch.func) differentiate it.
         """
@@ -232,20 +231,6 @@ def _secular_root(a, b, r0, lo, hi):
 
 
 # ---------------------------------------------------------------------- several obstacles
-def tightening_scale(theta_h: Any) -> np.ndarray:
-    """sqrt(1 + theta^h): the tightened ellipse h(p) + theta^h = 0 is the inflated one scaled by it.
-
-    h = 1 - |z|^2 with z the position in the inflated ellipse's axes, so the tightened boundary
-    is |z|^2 = 1 + theta^h.  Negative entries count as 0 (theta^h >= 0 is theta's bound).
-    """
-    return np.sqrt(1.0 + np.maximum(np.asarray(theta_h, dtype=float), 0.0))
-
-
-def tightened_radii(radii: Any, theta_h: Any) -> np.ndarray:
-    """Semi-axes [..., 2] of the tightened ellipses from the inflated ``radii`` [..., 2] and ``theta_h`` [...]."""
-    return np.asarray(radii, dtype=float) * tightening_scale(theta_h)[..., None]
-
-
 def obstacles_h(obstacles: Sequence[Ellipse], position: Tensor) -> Tensor:
     """h_j(p) stacked over obstacles: [..., N_o] (N_o may be 0)."""
     p = as_tensor(position, "position", 2)

@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from torchship.environment.obstacles import tightening_scale
+from torchship.mpc.parameters import tightening_scale
 
 __all__ = ["heading_reference", "heading_rollout"]
 

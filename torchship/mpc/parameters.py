@@ -36,7 +36,7 @@ from torch import Tensor, nn
 from torchship.mpc._ops import ops_of
 
 __all__ = ["Bound", "MPCParameters", "TerminalCost", "QuadraticTerminalCost", "NeuralTerminalCost",
-           "quadratic_terminal"]
+           "quadratic_terminal", "tightened_radii", "tightening_scale"]
 
 DTYPE = torch.float64
 
@@ -62,6 +62,20 @@ class Bound:
     def clamp_(self, t: Tensor, margin: float) -> None:
         """Project ``t`` in place onto the range; a strict lower bound is kept ``margin`` inside."""
         t.clamp_(min=self.lower + margin if self.strict else self.lower, max=self.upper)
+
+
+def tightening_scale(theta_h: Any) -> np.ndarray:
+    """sqrt(1 + theta^h): the tightened ellipse h(p) + theta^h = 0 is the inflated one scaled by it.
+
+    h = 1 - |z|^2 with z the position in the inflated ellipse's axes, so the tightened boundary
+    is |z|^2 = 1 + theta^h.  Negative entries count as 0 (theta^h >= 0 is theta's bound).
+    """
+    return np.sqrt(1.0 + np.maximum(np.asarray(theta_h, dtype=float), 0.0))
+
+
+def tightened_radii(radii: Any, theta_h: Any) -> np.ndarray:
+    """Semi-axes [..., 2] of the tightened ellipses from the inflated ``radii`` [..., 2] and ``theta_h`` [...]."""
+    return np.asarray(radii, dtype=float) * tightening_scale(theta_h)[..., None]
 
 
 class TerminalCost(nn.Module):
