@@ -36,6 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import torchship as ts  # noqa: E402
 from torchship.mpc.ipopt import IpoptNLP, theta_vector, torch_grad_vector, verify_model  # noqa: E402
+
 from _report import emit_json  # noqa: E402
 
 SAME_OPTIMUM = 1e-6  # |V - V_ipopt| / |V| above this: a different local optimum (or a failure)

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from torchship.vessel import CyberShip2
+
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 DT = 0.5  # the paper's sampling time

@@ -35,6 +35,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import torchship as ts  # noqa: E402
 from torchship.mpc.backends.riccati import RiccatiSubproblem  # noqa: E402
 from torchship.mpc.subproblem import QPSubproblem  # noqa: E402
+
 from test_riccati_qp import canonical_kkt, objective  # noqa: E402
 
 

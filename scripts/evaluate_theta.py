@@ -23,6 +23,7 @@ import torch
 
 from trainers.config import build_trainer, deep_merge, read_config_file, validate_config
 from trainers.run import evaluate
+
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 
@@ -31,18 +32,13 @@ def evaluate_missions(cfg: Mapping[str, Any], thetas: Mapping[str, Mapping[str, 
     """Each theta on the configuration's evaluation missions, learning off (the evaluation
     ``torchship-train`` ends with, in ``evaluation.workers`` processes).
 
-    Parameters
-    ----------
-    cfg
-        A validated configuration: its seed and ``evaluation.missions`` give the missions.
-    thetas
-        Name -> theta state dict; default ``{"initial": the configuration's theta}``.
-    indices
-        Which of the evaluation missions to run (default all), e.g. those not yet cached.
+    Args:
+        cfg: A validated configuration: its seed and ``evaluation.missions`` give the missions.
+        thetas: Name -> theta state dict; default ``{"initial": the configuration's theta}``.
+        indices: Which of the evaluation missions to run (default all), e.g. those not yet cached.
 
-    Returns
-    -------
-    Name -> one summary row per mission run (``MissionRecord.summary``: cost, steps, seed, ...).
+    Returns:
+        Name -> one summary row per mission run (``MissionRecord.summary``: cost, steps, seed, ...).
     """
     trainer, evals = build_trainer(cfg)
     if thetas is None:

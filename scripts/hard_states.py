@@ -41,6 +41,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import torchship as ts  # noqa: E402
 from torchship.mpc.ipopt import IpoptNLP, theta_vector  # noqa: E402
+
 from _report import emit_json  # noqa: E402
 
 # Predicted states farther apart than this (max-norm: m, rad, m/s, rad/s): another KKT point.

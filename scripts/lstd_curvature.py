@@ -27,6 +27,7 @@ import yaml
 from trainers.config import build_missions, build_mpc, validate_config
 from trainers.run import RunFolder
 from trainers.trainer import OBSERVERS
+
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 DT = torch.float64

@@ -52,9 +52,16 @@ from typing import Any
 import numpy as np
 
 from trainers.config import (
-    ConfigError, build_missions, build_mpc, deep_merge, mission_seeds, read_config_file, validate_config,
+    ConfigError,
+    build_missions,
+    build_mpc,
+    deep_merge,
+    mission_seeds,
+    read_config_file,
+    validate_config,
 )
 from trainers.report import gap_closed, improvement_ci, relative_improvement
+
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 __all__ = ["Point", "AXES", "gap_closed", "coordinate_search", "grid_search", "SearchResult", "Cache",
@@ -261,20 +268,14 @@ def coordinate_search(axes: Sequence[Sequence[float]], start: Sequence[float],
     """Coordinate search over a grid: from ``start``, each axis in turn to its best value with
     the others fixed, until a round changes nothing (or ``max_rounds``).
 
-    Parameters
-    ----------
-    axes
-        The grid's values per coordinate (``start``'s values are added if missing).
-    start
-        The first point (the configuration's theta).
-    objective
-        Points -> their J (called once per axis line with the points not yet evaluated).
-    max_rounds
-        At most this many rounds over the axes.
+    Args:
+        axes: The grid's values per coordinate (``start``'s values are added if missing).
+        start: The first point (the configuration's theta).
+        objective: Points -> their J (called once per axis line with the points not yet evaluated).
+        max_rounds: At most this many rounds over the axes.
 
-    Returns
-    -------
-    A coordinate-wise minimum of J over the grid; ties keep the current point.
+    Returns:
+        A coordinate-wise minimum of J over the grid; ties keep the current point.
     """
     grid = [sorted(set(map(float, a)) | {float(s)}) for a, s in zip(axes, start)]
     values: dict[Point, float] = {}

@@ -31,6 +31,7 @@ from torchship.mpc import MPCSolveWarning
 from trainers.config import build_missions, build_mpc, deep_merge, read_config_file, validate_config
 from trainers.run import RunFolder
 from trainers.trainer import OBSERVERS
+
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 

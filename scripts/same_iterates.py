@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 import torchship as ts
+
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 

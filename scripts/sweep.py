@@ -49,6 +49,7 @@ import numpy as np
 
 from trainers.config import ConfigError, deep_merge, parse_override, read_config_file, validate_config
 from trainers.report import gap_closed, pooled_improvement_ci
+
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,16 +80,11 @@ def plan_runs(configs: Sequence[str], methods: Mapping[str, Sequence[str]], seed
     """Every (configuration, method, seed), its configuration validated (an invalid one stops
     the sweep before any run starts).
 
-    Parameters
-    ----------
-    configs
-        ``"default"`` or configuration files.
-    methods
-        Method name -> its ``KEY=VALUE`` overrides.
-    seeds
-        The runs' seeds.
-    common
-        ``KEY=VALUE`` overrides of every run (after the method's).
+    Args:
+        configs: ``"default"`` or configuration files.
+        methods: Method name -> its ``KEY=VALUE`` overrides.
+        seeds: The runs' seeds.
+        common: ``KEY=VALUE`` overrides of every run (after the method's).
     """
     names = [config_name(c) for c in configs]
     if len(set(names)) != len(names):

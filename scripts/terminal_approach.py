@@ -32,6 +32,7 @@ import torchship as ts
 from torchship.mpc import MPCSolveWarning
 from trainers.config import build_mpc, default_config, load_config, mission_seeds
 from trainers.trainer import OBSERVERS, clone_mpc, sync_terminal_controller
+
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 STARTS = [  # x, y, psi, u, v, r: ahead of, beside and past the target (40, 10)

@@ -7,12 +7,11 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from test_mpc import NEAR_OBSTACLE, START, _converged_value, _flat_params, central_difference, make_mpc
 
 import torchship as ts
 from torchship.mpc import MPCSolveWarning, SQPSettings
 from torchship.mpc.ipopt import IpoptNLP, theta_vector, verify_model
-
-from test_mpc import NEAR_OBSTACLE, START, _converged_value, _flat_params, central_difference, make_mpc
 
 DT = torch.float64
 

@@ -14,6 +14,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 import oracle  # noqa: E402
+
 from trainers.config import mission_seeds, validate_config  # noqa: E402
 from trainers.report import gap_closed, improvement_ci, pooled_improvement_ci  # noqa: E402
 

@@ -59,6 +59,7 @@ def test_ci_runs_the_readme_test_command():
     assert command == "python -m pytest -q"
     assert command in ci
     assert "pip install -q torch==2.13.0" in ci and 'pip install -q -e ".[test]"' in ci
+    assert ci.index("ruff check .") < ci.index(command)  # the linter (pyproject's [tool.ruff]) first
 
 
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)

@@ -15,7 +15,7 @@ import torch
 
 import torchship as ts
 from torchship.mpc.backends.riccati import RiccatiSubproblem
-from torchship.mpc.subproblem import QPSubproblem, QPResult
+from torchship.mpc.subproblem import QPResult, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 
 A_MIN, A_MAX = np.array([-2.0, 0.0, 0.0]), np.array([2.0, 8.0, 8.0])

@@ -14,6 +14,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 import sweep  # noqa: E402
+
 from trainers.config import ConfigError, parse_override  # noqa: E402
 
 TINY = {"missions": 1, "mission": {"time_limit": 5.0}, "mpc": {"horizon": 8}, "evaluation": {"missions": 2}}

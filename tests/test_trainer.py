@@ -16,7 +16,13 @@ from torchship.mpc import SQPSettings
 from torchship.rl import GaussianExploration, Learner
 from trainers import cli
 from trainers.config import (
-    ConfigError, build_missions, build_mpc, build_optimizer, build_trainer, load_config, mission_seeds,
+    ConfigError,
+    build_missions,
+    build_mpc,
+    build_optimizer,
+    build_trainer,
+    load_config,
+    mission_seeds,
     validate_config,
 )
 from trainers.run import RunFolder, evaluate, run_experiment

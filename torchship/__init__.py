@@ -1,6 +1,9 @@
-"""torchship: Q-learning with a differentiable scenario-tree robust MPC for Cybership II.
+"""torchship: reinforcement learning with a differentiable scenario-tree robust MPC for Cybership II.
 
-Layers, imported one way: ``vessel -> environment -> mpc -> rl``.
+Layers, each importing only those before it: ``vessel``; ``environment`` (the plant, on the
+vessel); ``mpc`` (on the vessel; it takes obstacles by their centres and radii and never imports
+the environment); ``rl`` (pure torch, on neither: a learner sees tensors, not an MPC); and
+``plotting`` (on the environment and theta).  ``trainers`` uses them all; none imports it.
 """
 
 from torchship.environment import CurrentField, Ellipse, GaussMarkovWind, Mission, ShipEnv, StageCost, stage_cost
@@ -13,8 +16,8 @@ from torchship.mpc import (
     QuadraticTerminalCost,
     ScenarioTree,
     ScenarioTreeMPC,
-    SQPSettings,
     Solution,
+    SQPSettings,
     TerminalCost,
 )
 from torchship.vessel import CyberShip2, CyberShip2Params

@@ -15,7 +15,6 @@ from typing import Sequence
 
 from trainers import interrupt
 
-
 DESCRIPTION = """\
 Q-learning of a scenario-tree robust MPC on the Cybership II model ship: the paper's
 experiment.  By default it learns theta^h (the tightening of the obstacle constraints,

@@ -61,28 +61,22 @@ def pooled_improvement_ci(initial: Sequence[Sequence[float]], learned: Sequence[
     """Paired percentile-bootstrap interval of the mean over seeds of each seed's improvement
     1 - mean J(learned) / mean J(initial).
 
-    Parameters
-    ----------
-    initial, learned
-        Per seed, J of each evaluation mission under the initial and the learned theta (the
-        same missions in the same order: a mission's two costs stay together in every draw).
-    level
-        Coverage of the interval.
-    seed
-        Seed of the resampling (the same inputs give the same interval).
-    resample
-        ``"missions"``: each seed's missions are resampled on their own, the seeds kept (the
-        uncertainty of evaluating these learned thetas on finitely many missions);
-        ``"seeds"``: the seeds are drawn with replacement, then the missions of each drawn
-        seed (adds the spread between training runs; needs the same number of missions per
-        seed).
-    samples
-        Bootstrap replicates.
+    Args:
+        initial: Per seed, J of each evaluation mission under the initial theta.
+        learned: The same under the learned theta (the same missions in the same order: a
+            mission's two costs stay together in every draw).
+        level: Coverage of the interval.
+        seed: Seed of the resampling (the same inputs give the same interval).
+        resample: ``"missions"``: each seed's missions are resampled on their own, the seeds kept (the
+            uncertainty of evaluating these learned thetas on finitely many missions);
+            ``"seeds"``: the seeds are drawn with replacement, then the missions of each drawn
+            seed (adds the spread between training runs; needs the same number of missions per
+            seed).
+        samples: Bootstrap replicates.
 
-    Returns
-    -------
-    (low, high), or None when there is nothing to resample: fewer than 2 missions in a seed
-    (``"missions"``), fewer than 2 seeds (``"seeds"``).
+    Returns:
+        (low, high), or None when there is nothing to resample: fewer than 2 missions in a seed
+        (``"missions"``), fewer than 2 seeds (``"seeds"``).
     """
     ji = [np.asarray(x, dtype=float) for x in initial]
     jl = [np.asarray(x, dtype=float) for x in learned]

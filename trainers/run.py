@@ -41,6 +41,7 @@ import torch
 
 from torchship import plotting
 from torchship.environment import Mission
+from trainers import interrupt
 from trainers.config import (
     ConfigError,
     build_mpc,
@@ -50,7 +51,6 @@ from trainers.config import (
     tightening_clearance,
     validate_config,
 )
-from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
 from trainers.trainer import QLearningTrainer
 

@@ -88,7 +88,12 @@ from torch import Tensor
 
 from torchship.environment import Mission, ShipEnv
 from torchship.mpc import (
-    CurrentObserver, MPCSolveWarning, PredictionErrorObserver, QuadraticTerminalCost, ScenarioTreeMPC, Solution,
+    CurrentObserver,
+    MPCSolveWarning,
+    PredictionErrorObserver,
+    QuadraticTerminalCost,
+    ScenarioTreeMPC,
+    Solution,
 )
 from torchship.environment.cost import stage_cost
 from torchship.rl import Exploration, Learner, NoExploration, QLearningUpdate, Transition, UpdateResult
@@ -213,11 +218,12 @@ class ObservedModel:
         return self.observer.model_state(state), self.observer.disturbance
 
     def value(self, mpc: ScenarioTreeMPC, state: Tensor, phase: str, warm_start: Any = "auto") -> Solution:
-        """V(s) of ``mpc`` with the model of ``phase`` (counted as a terminal solve in the
-        terminal phase).  ``"auto"`` is the MPC's own warm start: its previous converged
-        solve, shifted; cold after a failed one.  (Passing the last converged Solution instead
-        was measured worse: without multipliers the first SQP steps overshoot and failures
-        cascade.)"""
+        """V(s) of ``mpc`` with the model of ``phase`` (a terminal solve in the terminal phase).
+
+        ``"auto"`` is the MPC's own warm start: its previous converged solve, shifted; cold
+        after a failed one.  (Passing the last converged Solution instead was measured worse:
+        without multipliers the first SQP steps overshoot and failures cascade.)
+        """
         ms, md = self.model(state, phase)
         acting = phase in ("eval", "terminal")  # acting only: no graph to theta, no KKT sensitivity
         with torch.no_grad() if acting else contextlib.nullcontext():

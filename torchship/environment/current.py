@@ -171,6 +171,10 @@ class CurrentField:
 
         Args:
             generator_or_seed: a torch.Generator (advanced in place) or a seed >= 0.
+            region: ((x_min, x_max), (y_min, y_max)) of the centres (m).
+            n: N_c, the number of RBFs.
+            speed: (low, high) of the peak speeds (m/s).
+            width: (low, high) of the widths rho (m).
         """
         gen = as_generator(generator_or_seed)
         n = as_int(n, "n", low=0)

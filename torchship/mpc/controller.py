@@ -51,9 +51,9 @@ from torch import Tensor, nn
 from torchship.mpc.guess import heading_rollout
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
-from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
 from torchship.mpc.sensitivity import attach_sensitivity
-from torchship.mpc.subproblem import SOLVERS, QPSubproblem, QPResult
+from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
+from torchship.mpc.subproblem import SOLVERS, QPResult, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 from torchship.vessel import CyberShip2
 

@@ -42,14 +42,14 @@ import numpy as np
 import torch
 from numba import njit
 
+from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import (
     QuadraticTerminalCost,
     quadratic_terminal_factor,
     quadratic_terminal_model_np,
     quadratic_terminal_np,
 )
-from torchship.mpc.nlp import ScenarioTreeNLP
-from torchship.mpc.subproblem import QPSubproblem, QPResult
+from torchship.mpc.subproblem import QPResult, QPSubproblem
 
 __all__ = ["SQPResult", "SQPSettings", "Iterate", "run_sqp"]
 

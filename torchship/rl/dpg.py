@@ -103,16 +103,11 @@ def policy_jacobian(action: Tensor, params: Sequence[Tensor]) -> Tensor | None:
     which the first pass factorises, so the whole Jacobian costs about one vector-Jacobian
     product more than a single one (measured: 7 ms for 3 rows against 120-160 ms per V solve).
 
-    Parameters
-    ----------
-    action : Tensor
-        pi_theta(s) [n_a], e.g. ``mpc.value(s).action``.
-    params : sequence of Tensor
-        the parameters to differentiate with respect to.
+    Args:
+        action: pi_theta(s) [n_a], e.g. ``mpc.value(s).action``.
+        params: the parameters to differentiate with respect to.
 
-    Returns
-    -------
-    Tensor or None
+    Returns:
         The Jacobian, float64 [n_a, sum of the parameters' numel]; rows of a component without
         a gradient path are zero.
     """
@@ -131,26 +126,16 @@ def lstd_critic(psi: Tensor, phi: Tensor, phi_next: Tensor, cost: Tensor, gamma:
                 ridge: float, traces: Tensor | None = None) -> tuple[Tensor, Tensor]:
     r"""The compatible critic's (w, v) by LSTD(lambda)-Q of the target policy (module docstring).
 
-    Parameters
-    ----------
-    psi : Tensor
-        compatible features psi_i = grad pi(s_i) (a_i - pi(s_i)) [n, n_theta].
-    phi : Tensor
-        state features phi(s_i) [n, n_phi].
-    phi_next : Tensor
-        phi(s_{i+1}) [n, n_phi], zero rows where s_{i+1} ends the episode.
-    cost : Tensor
-        the transitions' costs c_i [n].
-    gamma : float
-        the discount in (0, 1].
-    ridge : float
-        rho >= 0 added to the diagonal of the (1/n-normalised) LSTD matrix.
-    traces : Tensor or None
-        the eligibility traces z_i [n, n_theta + n_phi]; None is z = f (lambda = 0).
+    Args:
+        psi: compatible features psi_i = grad pi(s_i) (a_i - pi(s_i)) [n, n_theta].
+        phi: state features phi(s_i) [n, n_phi].
+        phi_next: phi(s_{i+1}) [n, n_phi], zero rows where s_{i+1} ends the episode.
+        cost: the transitions' costs c_i [n].
+        gamma: the discount in (0, 1].
+        ridge: rho >= 0 added to the diagonal of the (1/n-normalised) LSTD matrix.
+        traces: the eligibility traces z_i [n, n_theta + n_phi]; None is z = f (lambda = 0).
 
-    Returns
-    -------
-    tuple of Tensor
+    Returns:
         w [n_theta] and v [n_phi].
     """
     n, n_theta = psi.shape
@@ -166,38 +151,24 @@ def lstd_critic(psi: Tensor, phi: Tensor, phi_next: Tensor, cost: Tensor, gamma:
 class DPGUpdate(Learner):
     r"""Batch DPG: collect transitions at one theta, fit the compatible critic, step theta.
 
-    Parameters
-    ----------
-    optimizer : torch.optim.Optimizer
-        over (a part of) theta; its parameters with ``requires_grad`` are theta here, flattened
-        in the optimiser's order (that of :func:`policy_jacobian`'s columns).
-    project : callable or None
-        called after each applied step (e.g. ``mpc.theta.project_``).
-    gamma : float
-        the MDP discount in (0, 1].
-    ridge : float
-        rho >= 0 of the LSTD solve (see :func:`lstd_critic`).
-    trace_decay : float
-        lambda in [0, 1] of LSTD(lambda) (module docstring); 0 is LSTD-Q.
-    batch_episodes : int
-        an update is due at the end of every ``batch_episodes``-th episode (>= 1) ...
-    batch_steps : int or None
-        ... or as soon as the batch holds ``batch_steps`` transitions (>= 1; None: episodes only).
-    min_samples : int
-        an update with fewer kept transitions (>= 1) is skipped (``too_few_samples``) and its
-        batch discarded.
-    max_grad_norm : float or None
-        clip each parameter group's estimate to this 2-norm (> 0), as
-        :class:`~torchship.rl.QLearningUpdate` does.
+    Args:
+        optimizer: over (a part of) theta; its parameters with ``requires_grad`` are theta here, flattened
+            in the optimiser's order (that of :func:`policy_jacobian`'s columns).
+        project: called after each applied step (e.g. ``mpc.theta.project_``).
+        gamma: the MDP discount in (0, 1].
+        ridge: rho >= 0 of the LSTD solve (see :func:`lstd_critic`).
+        trace_decay: lambda in [0, 1] of LSTD(lambda) (module docstring); 0 is LSTD-Q.
+        batch_episodes: an update is due at the end of every ``batch_episodes``-th episode (>= 1) ...
+        batch_steps: ... or as soon as the batch holds ``batch_steps`` transitions (>= 1; None: episodes only).
+        min_samples: an update with fewer kept transitions (>= 1) is skipped (``too_few_samples``) and its
+            batch discarded.
+        max_grad_norm: clip each parameter group's estimate to this 2-norm (> 0), as
+            :class:`~torchship.rl.QLearningUpdate` does.
 
-    Attributes
-    ----------
-    w, v : Tensor or None
-        the last fitted critic (None before the first fit).
-    estimate : Tensor or None
-        the last gradient estimate [n_theta] (before clipping).
-    counts : dict
-        ``applied``, ``samples`` and the skip reasons (module docstring).
+    Attributes:
+        w, v: the last fitted critic (None before the first fit).
+        estimate: the last gradient estimate [n_theta] (before clipping).
+        counts: ``applied``, ``samples`` and the skip reasons (module docstring).
     """
 
     needs_q_solve = False
@@ -275,28 +246,17 @@ class DPGUpdate(Learner):
     ) -> UpdateResult:
         r"""Add one transition s --a--> s+ to the batch; update theta when one is due.
 
-        Parameters
-        ----------
-        jacobian : Tensor or None
-            d pi / d theta at s [n_a, n_theta] (None: no autograd graph).
-        exploration : Tensor
-            a - pi(s) [n_a] (the applied action's deviation from the policy, after clipping).
-        features : Tensor
-            phi(s) [n_phi].
-        cost : float
-            the transition's cost c (minimised).
-        next_features : Tensor
-            phi(s+) [n_phi] (ignored when ``terminal``).
-        ok : bool
-            every solve behind pi(s), its Jacobian and the features converged.
-        terminal : bool
-            s+ ends the episode (its value is 0); a truncation is not terminal.
-        end_episode : bool
-            this is the episode's last transition (terminal, truncated, or learning stops).
+        Args:
+            jacobian: d pi / d theta at s [n_a, n_theta] (None: no autograd graph).
+            exploration: a - pi(s) [n_a] (the applied action's deviation from the policy, after clipping).
+            features: phi(s) [n_phi].
+            cost: the transition's cost c (minimised).
+            next_features: phi(s+) [n_phi] (ignored when ``terminal``).
+            ok: every solve behind pi(s), its Jacobian and the features converged.
+            terminal: s+ ends the episode (its value is 0); a truncation is not terminal.
+            end_episode: this is the episode's last transition (terminal, truncated, or learning stops).
 
-        Returns
-        -------
-        UpdateResult
+        Returns:
             ``delta``: the critic's TD error of this transition with the critic fitted last
             (NaN before the first fit or for a transition left out); ``applied``: theta was
             updated at this call; ``skipped``: why the transition was left out, else why a due

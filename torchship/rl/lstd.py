@@ -93,27 +93,17 @@ class LstdQLearningUpdate(TDLearner):
     """Replay buffer of (grad Q, delta) and a damped Gauss-Newton step every ``update_every``
     transitions; a drop-in replacement for :class:`~torchship.rl.QLearningUpdate`.
 
-    Parameters
-    ----------
-    optimizer : torch.optim.Optimizer
-        Over (a part of) theta; ``SGD(lr=alpha)`` applies exactly theta - alpha d.
-    project : callable or None
-        Called after each applied step (e.g. ``mpc.theta.project_``).
-    gamma : float
-        The MDP discount in (0, 1].
-    buffer_size : int
-        Capacity C of the replay buffer (>= 1); the oldest transition leaves first.
-    batch_size : int
-        Transitions per update B (>= 1), sampled without replacement; all of the buffer while
-        it holds fewer.
-    update_every : int
-        A step after every U-th stored transition (>= 1).
-    ridge : float
-        lambda > 0 of the damping lambda I (in (units of Q / units of theta)^2).
-    max_step_norm : float or None
-        Scale each parameter group's block of the direction d to at most this 2-norm (> 0).
-    seed : int
-        Seed of the generator that samples the batches.
+    Args:
+        optimizer: Over (a part of) theta; ``SGD(lr=alpha)`` applies exactly theta - alpha d.
+        project: Called after each applied step (e.g. ``mpc.theta.project_``).
+        gamma: The MDP discount in (0, 1].
+        buffer_size: Capacity C of the replay buffer (>= 1); the oldest transition leaves first.
+        batch_size: Transitions per update B (>= 1), sampled without replacement; all of the buffer while
+            it holds fewer.
+        update_every: A step after every U-th stored transition (>= 1).
+        ridge: lambda > 0 of the damping lambda I (in (units of Q / units of theta)^2).
+        max_step_norm: Scale each parameter group's block of the direction d to at most this 2-norm (> 0).
+        seed: Seed of the generator that samples the batches.
 
     Called as :class:`~torchship.rl.QLearningUpdate` is, ``learner(cost, q, v_next, ok=...,
     terminal=...)``; its :class:`~torchship.rl.UpdateResult`: ``applied``, a step was taken at

@@ -95,7 +95,7 @@ import time
 import numpy as np
 from numba import njit
 
-from torchship.mpc.subproblem import QPSubproblem, QPResult
+from torchship.mpc.subproblem import QPResult, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 
 __all__ = ["RiccatiSubproblem", "STATUS"]
