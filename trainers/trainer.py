@@ -33,9 +33,8 @@ weak by design, its time-to-go is in the terminal cost's distance term; see
 and, by default, a prediction model with the estimated current (``observer = "current"``:
 :class:`torchship.mpc.CurrentObserver`, running all mission; ``"additive"`` is the offset-free
 x+ = f(x, u) + d_hat of :class:`torchship.mpc.PredictionErrorObserver`) -- brings the ship in,
-one solve per step and no exploration.  (Without a model of the current it holds the ship 1-3 m
-off the target, outside its radius, in some missions until the time limit; 2-4 m with d_hat
-in a 0.25-0.3 m/s current: measured, see :mod:`torchship.mpc.observer`.)
+one solve per step and no exploration (why a model of the current: docs/design.md, "The
+training loop").
 ``observe_in_learning`` (default on) gives the learning MPC -- its acting V, the V and Q of
 the TD error, and the evaluation -- the observer's model as well; off, the learning phase is
 the paper's RMPC, which meets the unknown current by tightening alone.  On is what works here:
@@ -220,9 +219,8 @@ class ObservedModel:
     def value(self, mpc: ScenarioTreeMPC, state: Tensor, phase: str, warm_start: Any = "auto") -> Solution:
         """V(s) of ``mpc`` with the model of ``phase`` (a terminal solve in the terminal phase).
 
-        ``"auto"`` is the MPC's own warm start: its previous converged solve, shifted; cold
-        after a failed one.  (Passing the last converged Solution instead was measured worse:
-        without multipliers the first SQP steps overshoot and failures cascade.)
+        ``"auto"`` is the MPC's own warm start: its previous converged solve, shifted, with its
+        multipliers; cold after a failed one (docs/design.md, "The training loop").
         """
         ms, md = self.model(state, phase)
         acting = phase in ("eval", "terminal")  # acting only: no graph to theta, no KKT sensitivity
@@ -559,9 +557,8 @@ class Trainer:
         inputs [N, 3]).  After a failed solve the plan's next input is applied (the plan
         shifted by the steps since it was made, the usual MPC fallback) while it lasts, else
         the failed iterate's first input if finite, else mid-range thrust (sources "solve",
-        "plan", "iterate", "mid-range").  (A failed SQP iterate is no plan: measured in an
-        evaluation mission, nine failed solves in front of obstacle 1, KKT residuals 1e-2..1,
-        coasted the ship with zero main thrust into it.)
+        "plan", "iterate", "mid-range").  A failed SQP iterate is no plan (docs/design.md,
+        "The training loop").
         """
         lo, hi = self.mpc.vessel.a_min, self.mpc.vessel.a_max
         if sol.ok:

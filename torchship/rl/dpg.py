@@ -101,7 +101,7 @@ def policy_jacobian(action: Tensor, params: Sequence[Tensor]) -> Tensor | None:
     One backward pass per action component (``retain_graph`` keeps the graph for the next):
     through the MPC's sensitivity each pass is one triangular solve with the KKT matrix's LU,
     which the first pass factorises, so the whole Jacobian costs about one vector-Jacobian
-    product more than a single one (measured: 7 ms for 3 rows against 120-160 ms per V solve).
+    product more than a single one (docs/design.md, "Policy gradient").
 
     Args:
         action: pi_theta(s) [n_a], e.g. ``mpc.value(s).action``.

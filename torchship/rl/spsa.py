@@ -16,9 +16,7 @@ of independent signs:
 where :math:`u_i` is a perturbed coordinate and :math:`u^+_i - u^-_i = 2 c_i \Delta_i` unless
 the projection onto theta's feasible set clipped it.  Both rollouts see the same current, wind
 and start (the mission's seed: *common random numbers*), so the difference is the thetas', not
-the missions' -- measured on the evaluation missions, the paired differences between two
-tightenings keep their sign in nearly every mission while the missions' own J varies by tens
-of percent.  Its expectation is the gradient of J smoothed over the perturbation
+the missions' (docs/design.md, "The training loop").  Its expectation is the gradient of J smoothed over the perturbation
 (:math:`\mathbb E[\widehat{\nabla J}] = \nabla J + O(c^2)`), and the other coordinates' terms
 average out over the draws of :math:`\Delta`; J needs no derivative (a collision, the arrival
 time and the terminal controller's hand-over are all in it), and two rollouts suffice whatever
