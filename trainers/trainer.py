@@ -86,6 +86,7 @@ import torch
 from torch import Tensor
 
 from torchship.environment import Mission, ShipEnv
+from torchship.environment.cost import stage_cost
 from torchship.mpc import (
     CurrentObserver,
     MPCSolveWarning,
@@ -94,7 +95,6 @@ from torchship.mpc import (
     ScenarioTreeMPC,
     Solution,
 )
-from torchship.environment.cost import stage_cost
 from torchship.rl import Exploration, Learner, NoExploration, QLearningUpdate, Transition, UpdateResult
 from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
