@@ -65,6 +65,7 @@ def record(steps: int) -> list[dict]:
 
     mission = ts.Mission.paper(0)
     mpc = ts.ScenarioTreeMPC.paper(mission, solver="piqp")  # the PIQP-run SQP records its QPs
+    accepts_guess = QPSubproblem.accepts_guess  # the property (restored below)
     QPSubproblem.solve, QPSubproblem.accepts_guess = rec, True  # the SQP hands its guess over
     try:
         env = ts.ShipEnv(mission)
@@ -83,8 +84,7 @@ def record(steps: int) -> list[dict]:
         for s in hard_states(mission):
             cold.value(s, warm_start=None)
     finally:
-        QPSubproblem.solve = original
-        del QPSubproblem.accepts_guess
+        QPSubproblem.solve, QPSubproblem.accepts_guess = original, accepts_guess
     return recorded
 
 

@@ -14,7 +14,8 @@ import scipy.sparse as sp
 import torch
 
 import torchship as ts
-from torchship.mpc.backends.riccati import RiccatiSubproblem
+from torchship.mpc.backends.piqp import PIQPBackend
+from torchship.mpc.backends.riccati import RiccatiBackend, RiccatiSubproblem
 from torchship.mpc.subproblem import QPResult, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 
@@ -173,9 +174,9 @@ def test_a_jammed_warm_start_restarts_cold():
         z_lo=np.where(sol.z_lo > 1e-6, 0.0, 10.0), z_hi=np.where(sol.z_hi > 1e-6, 0.0, 10.0),
     )
     guess = (sol.X + 0.3, sol.U, bad)
-    ric.jam_window = 0
+    ric.backend.jam_window = 0
     blocked = ric.solve(values, guess=guess)
-    ric.jam_window = 4
+    ric.backend.jam_window = 4
     restarted = ric.solve(values, guess=guess)
     assert blocked.status == restarted.status == "solved"
     assert "restart" not in blocked.info and restarted.info["restart"] == "jammed"
@@ -195,12 +196,12 @@ def test_a_guess_near_the_nlps_solution_starts_nearer_complementarity():
     assert sol.status == "solved"
     fixed = ric.solve(values, guess=(sol.X, sol.U, sol))
     near = ric.solve(values, guess=(sol.X, sol.U, sol, 1e-6))
-    assert ric._push((sol.X, sol.U, sol, 1e-6)) == pytest.approx(1e-7) and ric._push((sol.X, sol.U, sol)) == ric.push
+    assert ric.backend._push((sol.X, sol.U, sol, 1e-6)) == pytest.approx(1e-7) and ric.backend._push((sol.X, sol.U, sol)) == ric.backend.push
     assert fixed.status == near.status == "solved"
     assert near.iterations < fixed.iterations
     np.testing.assert_allclose(near.X, sol.X, atol=1e-8)
-    ric.push_scale = None
-    assert ric._push((sol.X, sol.U, sol, 1e-6)) == ric.push
+    ric.backend.push_scale = None
+    assert ric.backend._push((sol.X, sol.U, sol, 1e-6)) == ric.backend.push
 
 
 def test_jam_settings_are_checked():
@@ -227,10 +228,10 @@ def sqp_qps():
     mission = ts.Mission.paper(0)
     mpc = ts.ScenarioTreeMPC.paper(mission, horizon=5, solver="riccati", sqp=ts.SQPSettings(max_iter=6))
     recorded = []
-    original = RiccatiSubproblem.solve
+    original = RiccatiBackend.solve
 
     def record(self, values, hessian=None, pos_diag=None, tol=None, guess=None):
-        recorded.append((dict(values), hessian, pos_diag, self._fix_rows is not None, guess))
+        recorded.append((dict(values), hessian, pos_diag, self.sub._fix_rows is not None, guess))
         return original(self, values, hessian, pos_diag, tol, guess)
 
     ob = mission.obstacles[0]
@@ -238,7 +239,7 @@ def sqp_qps():
     d = c / np.linalg.norm(c)
     p = c - d * (r + 1.5)
     s = torch.tensor([p[0], p[1], float(np.arctan2(d[1], d[0])), 0.8, 0.0, 0.0], dtype=torch.float64)
-    RiccatiSubproblem.solve = record
+    RiccatiBackend.solve = record
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -246,7 +247,7 @@ def sqp_qps():
             mpc.q_value(s, v.action.detach())
             mpc.value(mission.start, warm_start=None)
     finally:
-        RiccatiSubproblem.solve = original
+        RiccatiBackend.solve = original
     return mpc, recorded
 
 
@@ -323,4 +324,6 @@ def test_sqp_with_riccati_matches_piqp():
         assert abs(va - vb) <= 1e-8 * max(1.0, abs(va))
         np.testing.assert_allclose(b.action.detach().numpy(), a.action.detach().numpy(), atol=1e-6)
         s = s + 0.1
-    assert all(isinstance(sub, RiccatiSubproblem) for sub in ric._subproblems.values())
+    # the controller's subproblems are the registered backend's, from make_backend
+    assert all(isinstance(sub.backend, RiccatiBackend) and isinstance(sub.backend.fallback, PIQPBackend)
+               for sub in ric._subproblems.values())

@@ -58,7 +58,6 @@ from torchship.mpc.tree import ScenarioTree
 from torchship.vessel import CyberShip2
 
 #: the QP backends ScenarioTreeMPC accepts: the cvxpy-compiled ones and the Riccati interior point
-QP_SOLVERS = SOLVERS + ("riccati",)
 
 __all__ = ["ScenarioTreeMPC", "Solution", "MPCSolveError", "MPCSolveWarning"]
 
@@ -139,10 +138,6 @@ _COMPILED: dict[tuple, QPSubproblem] = {}  # the process's compiled subproblems,
 
 def _compile_subproblem(tree: ScenarioTree, num_obstacles: int, a_min: np.ndarray, a_max: np.ndarray, fix: bool,
                         dead: np.ndarray, solver: str, tol: float) -> QPSubproblem:
-    if solver == "riccati":
-        from torchship.mpc.backends.riccati import RiccatiSubproblem  # numba: imported on use
-
-        return RiccatiSubproblem(tree, num_obstacles, a_min, a_max, fix_first_input=fix, dead_inputs=dead, tol=tol)
     return QPSubproblem(tree, num_obstacles, a_min, a_max, fix_first_input=fix, dead_inputs=dead, solver=solver,
                         tol=tol)
 
@@ -223,8 +218,8 @@ class ScenarioTreeMPC(nn.Module):
         self.num_threads = num_threads
         if solver is None:  # the structured interior point where it applies (robust horizon <= 1)
             solver = "riccati" if tree.robust_horizon <= 1 else "piqp"
-        if solver not in QP_SOLVERS:
-            raise ValueError(f"solver must be None or one of {QP_SOLVERS}, got {solver!r}")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be None or one of {SOLVERS}, got {solver!r}")
         if not (isinstance(dt, (int, float)) and dt > 0):
             raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
         self.vessel, self.tree, self.dt = vessel, tree, float(dt)

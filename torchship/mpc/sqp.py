@@ -704,9 +704,8 @@ def run_sqp(
             values = problem.qp_values(X, U, lin, x0, a, rho_c if convex else rho, hess, pos_diag, relax)
             # a backend that can start from the linearisation point and its multipliers gets them
             # (with the NLP's residual there: near a solution the QP's start is near its end)
-            guess = {"guess": (X, U, duals, residual if duals is not None else None)} \
-                if getattr(sub, "accepts_guess", False) else {}
-            qp = sub.solve(values, hess, pos_diag, qp_tol, **guess)
+            guess = (X, U, duals, residual if duals is not None else None) if sub.accepts_guess else None
+            qp = sub.solve(values, hess, pos_diag, qp_tol, guess=guess)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
             if qp.status == "solved":

@@ -42,7 +42,9 @@ from __future__ import annotations
 
 import copy as _copy
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import cvxpy as cp
 import numpy as np
@@ -54,7 +56,7 @@ from torchship.mpc.tree import ScenarioTree
 
 __all__ = ["CanonicalData", "QPSubproblem", "QPResult", "SOLVERS"]
 
-SOLVERS = tuple(BACKENDS)  # ("piqp", "clarabel")
+SOLVERS = tuple(BACKENDS)  # ("piqp", "clarabel", "riccati")
 
 
 @dataclass
@@ -90,9 +92,12 @@ class QPSubproblem:
             failed thruster after the branching): fixed to 0 by an equality instead of sitting
             on the bound 0 with a zero multiplier -- a degenerate, weakly active bound on which
             the interior-point solver stalls at sqrt(tol).
-        solver: ``"piqp"`` (sparse proximal interior point, default) or ``"clarabel"``.
+        solver: a backend of :data:`~torchship.mpc.backends.BACKENDS`: ``"piqp"`` (sparse
+            proximal interior point, default), ``"clarabel"`` or ``"riccati"`` (the structured
+            interior point, :mod:`torchship.mpc.backends.riccati`).
         tol: solver tolerance (absolute and relative).
         max_iter: solver iteration limit.
+        backend_options: keyword options of the backend (e.g. the Riccati backend's ``push``).
     """
 
     def __init__(
@@ -106,6 +111,7 @@ class QPSubproblem:
         solver: str = "piqp",
         tol: float = 1e-9,
         max_iter: int = 200,
+        backend_options: Mapping[str, Any] | None = None,
     ) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
@@ -136,6 +142,7 @@ class QPSubproblem:
             free_bounds[0] = True
         lb[free_bounds], ub[free_bounds] = -np.inf, np.inf
         self.dead = dead  #: [num_nodes, 3] inputs held at 0 (no scenario of the node uses them)
+        self.a_min, self.a_max, self.fix_first_input = a_min, a_max, bool(fix_first_input)
         X = cp.Variable((nx, 6), name="X")
         U = cp.Variable((nn, 3), name="U", bounds=[lb, ub])
         S = cp.Variable((nx, No), name="S", nonneg=True) if No else None
@@ -209,7 +216,8 @@ class QPSubproblem:
         #: the direct map to the canonical QP data, which the generic backends read
         self.canonical = CanonicalData(self)
         self.backend_name = solver
-        self.backend = make_backend(solver, self, self.max_iter)
+        self.backend_options = dict(backend_options or {})
+        self.backend = make_backend(solver, self, self.max_iter, **self.backend_options)
 
     def _build_data_maps(self) -> None:
         """Positions of every solver-data entry in cvxpy's flat problem-data vector.
@@ -326,7 +334,7 @@ class QPSubproblem:
         construction) is shared, so a copy costs ~0.1 ms against ~0.2 s of compiling."""
         new = _copy.copy(self)
         new.canonical = self.canonical.copy()
-        new.backend = make_backend(self.backend_name, new, self.max_iter)
+        new.backend = make_backend(self.backend_name, new, self.max_iter, **self.backend_options)
         return new
 
     def _fill_defaults(self) -> None:
@@ -357,6 +365,7 @@ class QPSubproblem:
         hessian: np.ndarray | None = None,
         pos_diag: np.ndarray | None = None,
         tol: float | None = None,
+        guess: tuple | None = None,
     ) -> QPResult:
         """Solve with parameter ``values`` (name -> array of the parameter's shape).
 
@@ -366,9 +375,19 @@ class QPSubproblem:
         ``hessian`` [M*N, 9, 9]: curvature blocks on (x_{k,i}, u_{k,i}) and ``pos_diag``
         [M*(N+1), 2]: a diagonal on every state row's (x, y), both added to the cost as
         0.5 z^T H z (the linear terms that centre them are the caller's, in ``qx``/``qu``).
+
+        ``guess``: a starting point for a backend that :attr:`accepts_guess` (the SQP's
+        linearisation point and multipliers, see the Riccati backend); ignored otherwise.
         """
         tol = self.tol if tol is None else max(float(tol), self.tol)
+        if guess is not None and self.backend.accepts_guess:
+            return self.backend.solve(values, hessian, pos_diag, tol, guess=guess)
         return self.backend.solve(values, hessian, pos_diag, tol)
+
+    @property
+    def accepts_guess(self) -> bool:
+        """The backend starts from a guess passed to :meth:`solve`."""
+        return self.backend.accepts_guess
 
     def result(self, sol, solve_time: float) -> QPResult:
         """The :class:`QPResult` of a canonical solution (a ``backends.CanonicalSolution``)."""

@@ -23,7 +23,8 @@ in cvxpy's variable and constraint order from the subproblem's direct data map
 (:class:`~torchship.mpc.subproblem.CanonicalData`), which writes it into fixed arrays (P upper
 triangular CSC with the union pattern of cvxpy's P and the curvature blocks).  The structure-
 exploiting interior point (:mod:`torchship.mpc.backends.riccati`) takes ``values``/``hessian``/
-``pos_diag`` as they come, as a :class:`QPSubproblem` of its own (``solver="riccati"``).
+``pos_diag`` as they come (``solver="riccati"``), starts from the SQP's guess
+(``accepts_guess``) and hands a QP it fails on to a second backend, PIQP.
 """
 
 from __future__ import annotations
@@ -36,14 +37,15 @@ __all__ = ["BACKENDS", "CanonicalBackend", "CanonicalSolution", "QPBackend", "ma
 BACKENDS = {
     "piqp": "torchship.mpc.backends.piqp:PIQPBackend",
     "clarabel": "torchship.mpc.backends.clarabel:ClarabelBackend",
+    "riccati": "torchship.mpc.backends.riccati:RiccatiBackend",
 }
 
 
-def make_backend(name: str, sub, max_iter: int) -> QPBackend:
-    """The backend ``name`` for the subproblem ``sub`` (a :class:`QPSubproblem`)."""
+def make_backend(name: str, sub, max_iter: int, **options) -> QPBackend:
+    """The backend ``name`` for the subproblem ``sub`` (a :class:`QPSubproblem`), with its ``options``."""
     import importlib
 
     if name not in BACKENDS:
         raise ValueError(f"solver must be one of {tuple(BACKENDS)}, got {name!r}")
     module, cls = BACKENDS[name].split(":")
-    return getattr(importlib.import_module(module), cls)(sub, max_iter)
+    return getattr(importlib.import_module(module), cls)(sub, max_iter, **options)

@@ -31,6 +31,8 @@ class QPBackend(abc.ABC):
     """
 
     name: str = "?"
+    #: ``solve`` takes ``guess=`` too: the SQP's linearisation point and multipliers (a warm start)
+    accepts_guess: bool = False
 
     def __init__(self, sub, max_iter: int) -> None:
         self.sub, self.max_iter = sub, int(max_iter)

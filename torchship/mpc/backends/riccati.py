@@ -91,14 +91,17 @@ the interior point's mean complementarity <= tol.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 from numba import njit
 
+from torchship.mpc.backends import make_backend
+from torchship.mpc.backends.base import QPBackend
 from torchship.mpc.subproblem import QPResult, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 
-__all__ = ["RiccatiSubproblem", "STATUS"]
+__all__ = ["RiccatiBackend", "RiccatiSubproblem", "STATUS", "check_tree"]
 
 #: kernel status codes
 STATUS = ("solved", "max_iter", "saddle", "inertia_failure", "numerical_error", "jammed")
@@ -1017,16 +1020,30 @@ def _ipm(A, B, c, W, qx, Wu, qu, LtL, x0, G, g, om, Hs, pd, node, lb, ub, fixed,
     return status, it, delta_max, nfact, neg_iters, final_neg, stat, prim, comp
 
 
-# ---------------------------------------------------------------------------- the class
-class RiccatiSubproblem(QPSubproblem):
-    """:class:`QPSubproblem`'s QP solved by the Riccati interior point of this module.
+# ---------------------------------------------------------------------------- the backend
+def check_tree(tree: ScenarioTree) -> np.ndarray:
+    """The tree's node index [M, N] if this backend supports it (inputs shared at stage 0 only)."""
+    node = np.asarray(tree.node_index)
+    M, N = node.shape
+    chains = bool((node[:, 0] == node[0, 0]).all()) and len(np.unique(node[:, 1:])) == M * (N - 1)
+    if not chains or node[0, 0] != 0:
+        raise ValueError(
+            f"the Riccati backend supports robust horizons N_r <= 1 (inputs shared at stage 0 "
+            f"only), got a tree with robust_horizon={tree.robust_horizon}"
+        )
+    return node
 
-    Same constructor arguments (without ``solver``), layouts, ``solve``/``reset`` and result
-    convention.  The base class's cvxpy structure is still built: it defines the layout, serves
-    the PIQP fallback and keeps the canonical data for checks; a solve that succeeds here
-    never touches it.
 
-    Args (beyond :class:`QPSubproblem`'s):
+class RiccatiBackend(QPBackend):
+    """The subproblem's QP solved by the Riccati interior point of this module.
+
+    It takes the structured linearisation as it comes (no canonical data), starts from the
+    SQP's guess (``accepts_guess``) and composes with a second backend: a QP it fails on is
+    solved by PIQP on the subproblem's canonical data (``fallback``).
+
+    Args:
+        sub: the subproblem (its layout, bounds, tree and tolerance).
+        max_iter: the PIQP fallback's iteration limit.
         convexify: correct wrong inertia too (IPOPT's rule, delta I until every H_uu is
             positive definite) and report a converged point whose reduced Hessian is not
             positive definite as ``"saddle"``.  Off (the default), negative curvature is kept
@@ -1059,16 +1076,14 @@ class RiccatiSubproblem(QPSubproblem):
         ValueError: for trees that share inputs beyond stage 0 (robust horizon >= 2).
     """
 
+    name = "riccati"
+    accepts_guess = True  # the SQP passes its linearisation point and multipliers to ``solve``
+
     def __init__(
         self,
-        tree: ScenarioTree,
-        num_obstacles: int,
-        a_min: np.ndarray,
-        a_max: np.ndarray,
-        fix_first_input: bool = False,
-        dead_inputs: np.ndarray | None = None,
-        tol: float = 1e-9,
-        max_iter: int = 200,
+        sub: QPSubproblem,
+        max_iter: int,
+        *,
         convexify: bool = False,
         prox: float = 0.0,
         push: float = 1e-2,
@@ -1078,48 +1093,43 @@ class RiccatiSubproblem(QPSubproblem):
         jam_window: int = 8,
         jam_step: float = 0.01,
     ) -> None:
+        super().__init__(sub, max_iter)
         if not prox >= 0.0:
             raise ValueError(f"prox must be >= 0, got {prox!r}")
         if not 0.0 < push < 1.0:
             raise ValueError(f"push must be in (0, 1), got {push!r}")
         if isinstance(riccati_max_iter, bool) or not isinstance(riccati_max_iter, int) or riccati_max_iter < 1:
             raise ValueError(f"riccati_max_iter must be an integer >= 1, got {riccati_max_iter!r}")
-        node = np.asarray(tree.node_index)
-        M, N = node.shape
-        chains = bool((node[:, 0] == node[0, 0]).all()) and len(np.unique(node[:, 1:])) == M * (N - 1)
-        if not chains or node[0, 0] != 0:
-            raise ValueError(
-                f"the Riccati backend supports robust horizons N_r <= 1 (inputs shared at stage 0 "
-                f"only), got a tree with robust_horizon={tree.robust_horizon}"
-            )
-        super().__init__(tree, num_obstacles, a_min, a_max, fix_first_input=fix_first_input,
-                         dead_inputs=dead_inputs, solver="piqp", tol=tol, max_iter=max_iter)
-        self.solver = "riccati"
+        node = check_tree(sub.tree)
         self.convexify = bool(convexify)
         if isinstance(jam_window, bool) or not isinstance(jam_window, int) or jam_window < 0:
             raise ValueError(f"jam_window must be an integer >= 0, got {jam_window!r}")
         if not 0.0 < jam_step < 1.0:
             raise ValueError(f"jam_step must be in (0, 1), got {jam_step!r}")
-        self.fallback, self.riccati_max_iter = bool(fallback), int(riccati_max_iter)
+        self.riccati_max_iter = int(riccati_max_iter)
         self.jam_window, self.jam_step = int(jam_window), float(jam_step)
         self.prox, self.push = float(prox), float(push)
         if push_scale is not None and not push_scale > 0.0:
             raise ValueError(f"push_scale must be None or > 0, got {push_scale!r}")
         self.push_scale = None if push_scale is None else float(push_scale)
+        #: the backend that solves what this one fails on (None: report the failure)
+        self.fallback: QPBackend | None = make_backend("piqp", sub, max_iter) if fallback else None
+        self.M, self.No, self.nx, self.nd, self.nn, self.tol = sub.M, sub.No, sub.nx, sub.nd, sub.nn, sub.tol
         nn = self.nn
         self._node = np.ascontiguousarray(node, dtype=np.int64)
-        dead = np.zeros((nn, 3), dtype=bool) if dead_inputs is None else np.asarray(dead_inputs, dtype=bool)
-        self._fixed = dead.copy()
-        if fix_first_input:
+        self._fixed = sub.dead.copy()
+        if sub.fix_first_input:
             self._fixed[0] = True
-        lb = np.array(np.broadcast_to(a_min, (nn, 3)), dtype=float)
-        ub = np.array(np.broadcast_to(a_max, (nn, 3)), dtype=float)
+        lb = np.array(np.broadcast_to(sub.a_min, (nn, 3)), dtype=float)
+        ub = np.array(np.broadcast_to(sub.a_max, (nn, 3)), dtype=float)
         lb[self._fixed], ub[self._fixed] = -np.inf, np.inf
         self._lb_u, self._ub_u = lb, ub
-        self._fix_first = bool(fix_first_input)
+        self._fix_first = sub.fix_first_input
 
-    #: the SQP passes its linearisation point and multipliers to ``solve`` (``guess``)
-    accepts_guess = True
+    def reset(self) -> None:
+        """The interior point keeps nothing between solves; its fallback may."""
+        if self.fallback is not None:
+            self.fallback.reset()
 
     def solve(
         self,
@@ -1129,7 +1139,7 @@ class RiccatiSubproblem(QPSubproblem):
         tol: float | None = None,
         guess: tuple | None = None,
     ) -> QPResult:
-        """Solve the QP with parameter ``values`` (see :meth:`QPSubproblem.solve`).
+        """Solve the QP with parameter ``values`` (see :meth:`QPSubproblem.solve`, which passes ``tol``).
 
         ``guess`` (X [M*(N+1), 6], U [num_nodes, 3], duals: QPResult or None[, the NLP's
         KKT residual there or None]): a starting point, the SQP's linearisation point and
@@ -1156,9 +1166,9 @@ class RiccatiSubproblem(QPSubproblem):
             res.info.update(restart=first.status, warm_iterations=first.iterations)
             res.iterations += first.iterations
             res.solve_time += first.solve_time
-        if res.status == "solved" or not self.fallback:
+        if res.status == "solved" or self.fallback is None:
             return res
-        ref = super().solve(values, hessian, pos_diag, tol)  # the base class's backend is PIQP
+        ref = self.fallback.solve(values, hessian, pos_diag, tol)
 
         ref.info.update(fallback=res.status, riccati_iterations=res.iterations, riccati_time=res.solve_time)
         ref.solve_time += res.solve_time
@@ -1243,3 +1253,23 @@ class RiccatiSubproblem(QPSubproblem):
                   "final_negative_pivots": int(final_neg), "stationarity": float(stat),
                   "primal": float(prim), "complementarity": float(comp), "trace": trace[: iters + 1]},
         )
+
+
+class RiccatiSubproblem(QPSubproblem):
+    """``QPSubproblem(..., solver="riccati")`` with :class:`RiccatiBackend`'s options as keywords."""
+
+    def __init__(
+        self,
+        tree: ScenarioTree,
+        num_obstacles: int,
+        a_min: np.ndarray,
+        a_max: np.ndarray,
+        fix_first_input: bool = False,
+        dead_inputs: np.ndarray | None = None,
+        tol: float = 1e-9,
+        max_iter: int = 200,
+        **options: Any,
+    ) -> None:
+        check_tree(tree)  # before the cvxpy structure is compiled
+        super().__init__(tree, num_obstacles, a_min, a_max, fix_first_input=fix_first_input, dead_inputs=dead_inputs,
+                         solver="riccati", tol=tol, max_iter=max_iter, backend_options=options)
