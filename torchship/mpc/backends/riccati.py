@@ -90,6 +90,7 @@ the interior point's mean complementarity <= tol.
 
 from __future__ import annotations
 
+import inspect
 import time
 from typing import Any
 
@@ -1256,20 +1257,17 @@ class RiccatiBackend(QPBackend):
 
 
 class RiccatiSubproblem(QPSubproblem):
-    """``QPSubproblem(..., solver="riccati")`` with :class:`RiccatiBackend`'s options as keywords."""
+    """``QPSubproblem(..., solver="riccati")`` with :class:`RiccatiBackend`'s options as keywords.
 
-    def __init__(
-        self,
-        tree: ScenarioTree,
-        num_obstacles: int,
-        a_min: np.ndarray,
-        a_max: np.ndarray,
-        fix_first_input: bool = False,
-        dead_inputs: np.ndarray | None = None,
-        tol: float = 1e-9,
-        max_iter: int = 200,
-        **options: Any,
-    ) -> None:
+    ``RiccatiSubproblem(tree, num_obstacles, a_min, a_max, tol=..., push=...)``: the
+    subproblem's arguments, then the backend's (``convexify``, ``push``, ``fallback`` ...).
+    """
+
+    def __init__(self, tree: ScenarioTree, *args: Any, **kwargs: Any) -> None:
         check_tree(tree)  # before the cvxpy structure is compiled
-        super().__init__(tree, num_obstacles, a_min, a_max, fix_first_input=fix_first_input, dead_inputs=dead_inputs,
-                         solver="riccati", tol=tol, max_iter=max_iter, backend_options=options)
+        options = {k: kwargs.pop(k) for k in list(kwargs) if k in _OPTIONS}
+        super().__init__(tree, *args, solver="riccati", backend_options=options, **kwargs)
+
+
+#: the keyword options of :class:`RiccatiBackend`
+_OPTIONS = tuple(inspect.signature(RiccatiBackend).parameters)[2:]
