@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["Learner", "Transition", "UpdateResult", "check_learner", "check_max_norm", "clip_per_group",
-           "guarded_step", "total_norm"]
+           "coordinate_scales", "guarded_step", "total_norm"]
 
 
 @dataclass(frozen=True)
@@ -92,6 +92,39 @@ def check_max_norm(name: str, value: float | None) -> float | None:
     if value is not None and not (math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be > 0 (or None), got {value}")
     return None if value is None else float(value)
+
+
+def coordinate_scales(label: str, optimizer: torch.optim.Optimizer, parameters: Mapping[str, Tensor],
+                      scales: Mapping[str, Tensor | float], what: str) -> dict[str, Tensor]:
+    """Per named parameter, a scale whose shape is its coordinates' (SPSA's sizes, the pathwise coordinates).
+
+    Each name must be a learned parameter of ``optimizer``; each scale finite, >= 0 and
+    broadcastable to the parameter (not larger); the scales with an entry > 0 are returned,
+    at least one.  Errors name ``label[name]`` (e.g. ``sizes['theta_h']``).
+    """
+    learned = {id(p) for g in optimizer.param_groups for p in g["params"] if p.requires_grad}
+    out: dict[str, Tensor] = {}
+    for name, scale in scales.items():
+        key = f"{label}[{name!r}]"
+        if name not in parameters:
+            raise ValueError(f"{key}: no parameter of that name; choose from {sorted(parameters)}")
+        p = parameters[name]
+        if id(p) not in learned:
+            raise ValueError(f"{key}: {name} is not learned (not among the optimiser's parameters)")
+        c = torch.as_tensor(scale, dtype=p.dtype)
+        if not bool(torch.isfinite(c).all()) or bool((c < 0).any()):
+            raise ValueError(f"{key} must be finite and >= 0, got {c.tolist()}")
+        try:
+            shape = torch.broadcast_shapes(c.shape, p.shape)
+        except RuntimeError:
+            raise ValueError(f"{key}: shape {list(c.shape)} is not broadcastable to {name}'s {list(p.shape)}") from None
+        if shape != p.shape:
+            raise ValueError(f"{key}: shape {list(c.shape)} is larger than {name}'s {list(p.shape)}")
+        if bool((c > 0).any()):
+            out[name] = c
+    if not out:
+        raise ValueError(f"{label}: at least one {what} must be > 0")
+    return out
 
 
 def total_norm(grads: list[Tensor]) -> float:

@@ -67,7 +67,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.rl.base import Learner, UpdateResult, check_max_norm, total_norm
+from torchship.rl.base import Learner, UpdateResult, check_max_norm, coordinate_scales, total_norm
 
 __all__ = ["PathwiseUpdate", "StateCritic", "CRITIC_FEATURES", "PATHWISE_SKIP_REASONS"]
 
@@ -233,28 +233,7 @@ class PathwiseUpdate(Learner):
                  project: Callable[[], None] | None = None, max_grad_norm: float | None = None) -> None:
         super().__init__(optimizer, project=project)
         self.max_grad_norm = check_max_norm("max_grad_norm", max_grad_norm)
-        learned = {id(p) for g in optimizer.param_groups for p in g["params"] if p.requires_grad}
-        self.scales: dict[str, Tensor] = {}
-        for name, scale in coordinates.items():
-            if name not in parameters:
-                raise ValueError(f"coordinates[{name!r}]: no parameter of that name; choose from {sorted(parameters)}")
-            p = parameters[name]
-            if id(p) not in learned:
-                raise ValueError(f"coordinates[{name!r}]: {name} is not learned (not among the optimiser's parameters)")
-            c = torch.as_tensor(scale, dtype=p.dtype)
-            if not bool(torch.isfinite(c).all()) or bool((c < 0).any()):
-                raise ValueError(f"coordinates[{name!r}] must be finite and >= 0, got {c.tolist()}")
-            try:
-                shape = torch.broadcast_shapes(c.shape, p.shape)
-            except RuntimeError:
-                shape = None
-            if shape != p.shape:
-                raise ValueError(f"coordinates[{name!r}]: shape {list(c.shape)} does not broadcast to {name}'s "
-                                 f"{list(p.shape)}")
-            if bool((c > 0).any()):
-                self.scales[name] = c
-        if not self.scales:
-            raise ValueError("coordinates: at least one scale must be > 0")
+        self.scales = coordinate_scales("coordinates", optimizer, parameters, coordinates, "scale")
         self.parameters = {name: parameters[name] for name in self.scales}
         self.critic = critic if critic is not None else StateCritic()
         #: the last window's J_K and its gradient by name (before tying, scaling and clipping)

@@ -55,7 +55,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.rl.base import Learner, UpdateResult, check_max_norm, total_norm
+from torchship.rl.base import Learner, UpdateResult, check_max_norm, coordinate_scales, total_norm
 
 __all__ = ["SPSAUpdate", "SPSA_SKIP_REASONS"]
 
@@ -106,28 +106,7 @@ class SPSAUpdate(Learner):
         if not (math.isfinite(decay) and decay >= 0):
             raise ValueError(f"decay must be finite and >= 0, got {decay}")
         self.max_grad_norm = check_max_norm("max_grad_norm", max_grad_norm)
-        learned = {id(p) for g in optimizer.param_groups for p in g["params"] if p.requires_grad}
-        self.sizes: dict[str, Tensor] = {}
-        for name, size in sizes.items():
-            if name not in parameters:
-                raise ValueError(f"sizes[{name!r}]: no parameter of that name; choose from {sorted(parameters)}")
-            p = parameters[name]
-            if id(p) not in learned:
-                raise ValueError(f"sizes[{name!r}]: {name} is not learned (not among the optimiser's parameters)")
-            c = torch.as_tensor(size, dtype=p.dtype)
-            if not bool(torch.isfinite(c).all()) or bool((c < 0).any()):
-                raise ValueError(f"sizes[{name!r}] must be finite and >= 0, got {c.tolist()}")
-            try:
-                torch.broadcast_shapes(c.shape, p.shape)
-            except RuntimeError:
-                raise ValueError(f"sizes[{name!r}]: shape {list(c.shape)} is not broadcastable to {name}'s "
-                                 f"{list(p.shape)}") from None
-            if torch.broadcast_shapes(c.shape, p.shape) != p.shape:
-                raise ValueError(f"sizes[{name!r}]: shape {list(c.shape)} is larger than {name}'s {list(p.shape)}")
-            if bool((c > 0).any()):
-                self.sizes[name] = c
-        if not self.sizes:
-            raise ValueError("sizes: at least one perturbation size must be > 0")
+        self.sizes = coordinate_scales("sizes", optimizer, parameters, sizes, "perturbation size")
         self.parameters = {name: parameters[name] for name in self.sizes}
         self.decay = float(decay)
         self.generator = torch.Generator().manual_seed(int(seed))
