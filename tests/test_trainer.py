@@ -731,8 +731,8 @@ def test_the_experiments_mpc_and_the_librarys_are_named_for_what_they_are():
     assert (exp.settings, exp.restart_progress) == (built.settings, built.restart_progress)
     # ... on the library's problem, with another theta and tolerance
     assert (exp.tree.horizon, exp.dt, exp.tree.num_scenarios) == (lib.tree.horizon, lib.dt, lib.tree.num_scenarios)
-    assert float(exp.theta.theta_h.max()) == 3.0 and float(lib.theta.theta_h.max()) == 0.2
-    assert float(exp.theta.omega.max()) == 100.0 and float(lib.theta.omega.max()) == 1000.0
+    assert float(exp.theta.theta_h.detach().max()) == 3.0 and float(lib.theta.theta_h.detach().max()) == 0.2
+    assert float(exp.theta.omega.detach().max()) == 100.0 and float(lib.theta.omega.detach().max()) == 1000.0
     assert exp.settings.kkt_tol == 1e-5 and lib.settings.kkt_tol == 1e-6
 
 
