@@ -35,6 +35,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import torchship as ts  # noqa: E402
 from torchship.mpc.backends.riccati import RiccatiSubproblem  # noqa: E402
 from torchship.mpc.subproblem import QPSubproblem  # noqa: E402
+
 from test_riccati_qp import canonical_kkt, objective  # noqa: E402
 
 
@@ -64,6 +65,7 @@ def record(steps: int) -> list[dict]:
 
     mission = ts.Mission.paper(0)
     mpc = ts.ScenarioTreeMPC.paper(mission, solver="piqp")  # the PIQP-run SQP records its QPs
+    accepts_guess = QPSubproblem.accepts_guess  # the property (restored below)
     QPSubproblem.solve, QPSubproblem.accepts_guess = rec, True  # the SQP hands its guess over
     try:
         env = ts.ShipEnv(mission)
@@ -82,8 +84,7 @@ def record(steps: int) -> list[dict]:
         for s in hard_states(mission):
             cold.value(s, warm_start=None)
     finally:
-        QPSubproblem.solve = original
-        del QPSubproblem.accepts_guess
+        QPSubproblem.solve, QPSubproblem.accepts_guess = original, accepts_guess
     return recorded
 
 

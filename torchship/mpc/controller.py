@@ -51,14 +51,13 @@ from torch import Tensor, nn
 from torchship.mpc.guess import heading_rollout
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
-from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
 from torchship.mpc.sensitivity import attach_sensitivity
-from torchship.mpc.subproblem import SOLVERS, QPSubproblem, QPResult
+from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
+from torchship.mpc.subproblem import SOLVERS, QPResult, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 from torchship.vessel import CyberShip2
 
 #: the QP backends ScenarioTreeMPC accepts: the cvxpy-compiled ones and the Riccati interior point
-QP_SOLVERS = SOLVERS + ("riccati",)
 
 __all__ = ["ScenarioTreeMPC", "Solution", "MPCSolveError", "MPCSolveWarning"]
 
@@ -139,10 +138,6 @@ _COMPILED: dict[tuple, QPSubproblem] = {}  # the process's compiled subproblems,
 
 def _compile_subproblem(tree: ScenarioTree, num_obstacles: int, a_min: np.ndarray, a_max: np.ndarray, fix: bool,
                         dead: np.ndarray, solver: str, tol: float) -> QPSubproblem:
-    if solver == "riccati":
-        from torchship.mpc.backends.riccati import RiccatiSubproblem  # numba: imported on use
-
-        return RiccatiSubproblem(tree, num_obstacles, a_min, a_max, fix_first_input=fix, dead_inputs=dead, tol=tol)
     return QPSubproblem(tree, num_obstacles, a_min, a_max, fix_first_input=fix, dead_inputs=dead, solver=solver,
                         tol=tol)
 
@@ -153,7 +148,8 @@ class ScenarioTreeMPC(nn.Module):
     Args:
         vessel: the prediction model (:class:`~torchship.vessel.CyberShip2`).
         tree: the scenario tree (branch models, robust horizon, horizon).
-        obstacles: elliptic obstacles (``torchship.environment.Ellipse``: ``h_and_grad``).
+        obstacles: elliptic obstacles (:class:`torchship.environment.Ellipse`; the NLP takes their
+            centres and inflated radii, eq. obs).
         x_ref: reference state X_ref [6].
         dt: sampling time of the prediction model (s).
         theta: the parameters; defaults to :class:`~torchship.mpc.parameters.MPCParameters`.
@@ -222,8 +218,8 @@ class ScenarioTreeMPC(nn.Module):
         self.num_threads = num_threads
         if solver is None:  # the structured interior point where it applies (robust horizon <= 1)
             solver = "riccati" if tree.robust_horizon <= 1 else "piqp"
-        if solver not in QP_SOLVERS:
-            raise ValueError(f"solver must be None or one of {QP_SOLVERS}, got {solver!r}")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be None or one of {SOLVERS}, got {solver!r}")
         if not (isinstance(dt, (int, float)) and dt > 0):
             raise ValueError(f"dt must be > 0 seconds, got {dt!r}")
         self.vessel, self.tree, self.dt = vessel, tree, float(dt)
@@ -252,8 +248,15 @@ class ScenarioTreeMPC(nn.Module):
     # ------------------------------------------------------------------ constructors
     @classmethod
     def paper(cls, mission: Any, **kwargs: Any) -> ScenarioTreeMPC:
-        """The paper's set-up: N = 20, dt = 0.5, N_r = 1, M = 3 (nominal, f2 dead, f3 dead),
-        the mission's obstacles, X_ref = [target, 0, 0, 0, 0]."""
+        """The paper's problem with the library's default theta and solver settings.
+
+        N = 20, dt = 0.5, N_r = 1, M = 3 (nominal, f2 dead, f3 dead), the mission's obstacles,
+        X_ref = [target, 0, 0, 0, 0]; theta is :class:`MPCParameters`'s defaults (theta^h 0.2,
+        omega 1000, a quadratic terminal cost) unless ``theta`` or ``theta_kwargs`` say
+        otherwise, the SQP :class:`SQPSettings`'s (kkt_tol 1e-6).  The MPC the experiment
+        (``torchship-train``) learns with is this problem with its configuration's theta and
+        settings: ``trainers.config.experiment_mpc(mission)``.
+        """
         theta_kwargs = kwargs.pop("theta_kwargs", {})
         vessel = kwargs.pop("vessel", None) or CyberShip2(abs_smoothing=0.01)
         tree = ScenarioTree(3, robust_horizon=1, horizon=kwargs.pop("horizon", 20))

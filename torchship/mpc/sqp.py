@@ -12,7 +12,7 @@ Each iteration, at the guess z̄ = (x̄, ū) of every scenario's trajectory:
 3. solve the QP (:class:`~torchship.mpc.subproblem.QPSubproblem`) with a proximal
    term rho |z - z̄|^2 (vanishes at a fixed point, so it does not move the optimum); the QP's
    Hessian is the exact Hessian of the Lagrangian (SQP; the dynamics' curvature from
-   :meth:`~torchship.vessel.CyberShip2.step_hessian` with the current multipliers);
+   :meth:`~torchship.vessel.CyberShip2.step_derivatives_np` with the current multipliers);
 4. globalise by a proximal trust region on the augmented-Lagrangian merit function
    :math:`\phi = \Phi + \lambda^\top c + \tfrac{\mu}{2}\|c\|^2`, :math:`c = x_{+} - f(x, u)`
    (slacks eliminated at their optimal value): a step that increases it is rejected and rho
@@ -42,14 +42,14 @@ import numpy as np
 import torch
 from numba import njit
 
+from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import (
     QuadraticTerminalCost,
     quadratic_terminal_factor,
     quadratic_terminal_model_np,
     quadratic_terminal_np,
 )
-from torchship.mpc.nlp import ScenarioTreeNLP
-from torchship.mpc.subproblem import QPSubproblem, QPResult
+from torchship.mpc.subproblem import QPResult, QPSubproblem
 
 __all__ = ["SQPResult", "SQPSettings", "Iterate", "run_sqp"]
 
@@ -704,9 +704,8 @@ def run_sqp(
             values = problem.qp_values(X, U, lin, x0, a, rho_c if convex else rho, hess, pos_diag, relax)
             # a backend that can start from the linearisation point and its multipliers gets them
             # (with the NLP's residual there: near a solution the QP's start is near its end)
-            guess = {"guess": (X, U, duals, residual if duals is not None else None)} \
-                if getattr(sub, "accepts_guess", False) else {}
-            qp = sub.solve(values, hess, pos_diag, qp_tol, **guess)
+            guess = (X, U, duals, residual if duals is not None else None) if sub.accepts_guess else None
+            qp = sub.solve(values, hess, pos_diag, qp_tol, guess=guess)
             timings["qp"] += time.perf_counter() - t0
             qp_solves += 1
             if qp.status == "solved":

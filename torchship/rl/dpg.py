@@ -81,12 +81,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.rl.update import (
-    UpdateResult,
-    check_learner,
-    clip_per_group,
-    guarded_step,
-)
+from torchship.rl.base import Learner, Transition, UpdateResult, check_max_norm
 
 __all__ = ["DPGUpdate", "policy_jacobian", "lstd_critic", "DPG_SAMPLE_SKIPS", "DPG_UPDATE_SKIPS"]
 
@@ -106,18 +101,13 @@ def policy_jacobian(action: Tensor, params: Sequence[Tensor]) -> Tensor | None:
     One backward pass per action component (``retain_graph`` keeps the graph for the next):
     through the MPC's sensitivity each pass is one triangular solve with the KKT matrix's LU,
     which the first pass factorises, so the whole Jacobian costs about one vector-Jacobian
-    product more than a single one (measured: 7 ms for 3 rows against 120-160 ms per V solve).
+    product more than a single one (docs/design.md, "Policy gradient").
 
-    Parameters
-    ----------
-    action : Tensor
-        pi_theta(s) [n_a], e.g. ``mpc.value(s).action``.
-    params : sequence of Tensor
-        the parameters to differentiate with respect to.
+    Args:
+        action: pi_theta(s) [n_a], e.g. ``mpc.value(s).action``.
+        params: the parameters to differentiate with respect to.
 
-    Returns
-    -------
-    Tensor or None
+    Returns:
         The Jacobian, float64 [n_a, sum of the parameters' numel]; rows of a component without
         a gradient path are zero.
     """
@@ -136,26 +126,16 @@ def lstd_critic(psi: Tensor, phi: Tensor, phi_next: Tensor, cost: Tensor, gamma:
                 ridge: float, traces: Tensor | None = None) -> tuple[Tensor, Tensor]:
     r"""The compatible critic's (w, v) by LSTD(lambda)-Q of the target policy (module docstring).
 
-    Parameters
-    ----------
-    psi : Tensor
-        compatible features psi_i = grad pi(s_i) (a_i - pi(s_i)) [n, n_theta].
-    phi : Tensor
-        state features phi(s_i) [n, n_phi].
-    phi_next : Tensor
-        phi(s_{i+1}) [n, n_phi], zero rows where s_{i+1} ends the episode.
-    cost : Tensor
-        the transitions' costs c_i [n].
-    gamma : float
-        the discount in (0, 1].
-    ridge : float
-        rho >= 0 added to the diagonal of the (1/n-normalised) LSTD matrix.
-    traces : Tensor or None
-        the eligibility traces z_i [n, n_theta + n_phi]; None is z = f (lambda = 0).
+    Args:
+        psi: compatible features psi_i = grad pi(s_i) (a_i - pi(s_i)) [n, n_theta].
+        phi: state features phi(s_i) [n, n_phi].
+        phi_next: phi(s_{i+1}) [n, n_phi], zero rows where s_{i+1} ends the episode.
+        cost: the transitions' costs c_i [n].
+        gamma: the discount in (0, 1].
+        ridge: rho >= 0 added to the diagonal of the (1/n-normalised) LSTD matrix.
+        traces: the eligibility traces z_i [n, n_theta + n_phi]; None is z = f (lambda = 0).
 
-    Returns
-    -------
-    tuple of Tensor
+    Returns:
         w [n_theta] and v [n_phi].
     """
     n, n_theta = psi.shape
@@ -168,42 +148,32 @@ def lstd_critic(psi: Tensor, phi: Tensor, phi_next: Tensor, cost: Tensor, gamma:
     return x[:n_theta], x[n_theta:]
 
 
-class DPGUpdate:
+class DPGUpdate(Learner):
     r"""Batch DPG: collect transitions at one theta, fit the compatible critic, step theta.
 
-    Parameters
-    ----------
-    optimizer : torch.optim.Optimizer
-        over (a part of) theta; its parameters with ``requires_grad`` are theta here, flattened
-        in the optimiser's order (that of :func:`policy_jacobian`'s columns).
-    project : callable or None
-        called after each applied step (e.g. ``mpc.theta.project_``).
-    gamma : float
-        the MDP discount in (0, 1].
-    ridge : float
-        rho >= 0 of the LSTD solve (see :func:`lstd_critic`).
-    trace_decay : float
-        lambda in [0, 1] of LSTD(lambda) (module docstring); 0 is LSTD-Q.
-    batch_episodes : int
-        an update is due at the end of every ``batch_episodes``-th episode (>= 1) ...
-    batch_steps : int or None
-        ... or as soon as the batch holds ``batch_steps`` transitions (>= 1; None: episodes only).
-    min_samples : int
-        an update with fewer kept transitions (>= 1) is skipped (``too_few_samples``) and its
-        batch discarded.
-    max_grad_norm : float or None
-        clip each parameter group's estimate to this 2-norm (> 0), as
-        :class:`~torchship.rl.QLearningUpdate` does.
+    Args:
+        optimizer: over (a part of) theta; its parameters with ``requires_grad`` are theta here, flattened
+            in the optimiser's order (that of :func:`policy_jacobian`'s columns).
+        project: called after each applied step (e.g. ``mpc.theta.project_``).
+        gamma: the MDP discount in (0, 1].
+        ridge: rho >= 0 of the LSTD solve (see :func:`lstd_critic`).
+        trace_decay: lambda in [0, 1] of LSTD(lambda) (module docstring); 0 is LSTD-Q.
+        batch_episodes: an update is due at the end of every ``batch_episodes``-th episode (>= 1) ...
+        batch_steps: ... or as soon as the batch holds ``batch_steps`` transitions (>= 1; None: episodes only).
+        min_samples: an update with fewer kept transitions (>= 1) is skipped (``too_few_samples``) and its
+            batch discarded.
+        max_grad_norm: clip each parameter group's estimate to this 2-norm (> 0), as
+            :class:`~torchship.rl.QLearningUpdate` does.
 
-    Attributes
-    ----------
-    w, v : Tensor or None
-        the last fitted critic (None before the first fit).
-    estimate : Tensor or None
-        the last gradient estimate [n_theta] (before clipping).
-    counts : dict
-        ``applied``, ``samples`` and the skip reasons (module docstring).
+    Attributes:
+        w, v: the last fitted critic (None before the first fit).
+        estimate: the last gradient estimate [n_theta] (before clipping).
+        counts: ``applied``, ``samples`` and the skip reasons (module docstring).
     """
+
+    needs_q_solve = False
+    resolve_after_update = True  # the next transition's d pi / d theta must be the new theta's
+    count_keys = ("applied", "samples", *DPG_SAMPLE_SKIPS, *DPG_UPDATE_SKIPS)
 
     def __init__(
         self,
@@ -218,7 +188,7 @@ class DPGUpdate:
         min_samples: int = 1,
         max_grad_norm: float | None = None,
     ) -> None:
-        check_learner(optimizer, gamma)
+        super().__init__(optimizer, project=project, gamma=gamma)
         if not (math.isfinite(ridge) and ridge >= 0):
             raise ValueError(f"ridge must be a number >= 0, got {ridge}")
         if not (math.isfinite(trace_decay) and 0.0 <= trace_decay <= 1.0):
@@ -229,17 +199,12 @@ class DPGUpdate:
         if batch_steps is not None and (isinstance(batch_steps, bool) or not isinstance(batch_steps, int)
                                         or batch_steps < 1):
             raise ValueError(f"batch_steps must be an integer >= 1 or None, got {batch_steps!r}")
-        if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
-            raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
-        self.optimizer, self.project = optimizer, project
-        self.gamma, self.ridge, self.trace_decay = float(gamma), float(ridge), float(trace_decay)
+        self.max_grad_norm = check_max_norm("max_grad_norm", max_grad_norm)
+        self.ridge, self.trace_decay = float(ridge), float(trace_decay)
         # the eligibility trace z of the episode's transitions so far (None at its start);
         # it runs across batches, and a transition left out restarts it
         self._trace: Tensor | None = None
         self.batch_episodes, self.batch_steps, self.min_samples = batch_episodes, batch_steps, min_samples
-        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
-        self.counts: dict[str, int] = {"applied": 0, "samples": 0,
-                                       **{r: 0 for r in DPG_SAMPLE_SKIPS + DPG_UPDATE_SKIPS}}
         self.w: Tensor | None = None
         self.v: Tensor | None = None
         self.estimate: Tensor | None = None
@@ -260,6 +225,13 @@ class DPGUpdate:
         return policy_jacobian(action, self.params)
 
     # ------------------------------------------------------------------ one transition
+    def learn(self, transition: Transition) -> UpdateResult:
+        """One transition from a loop: d pi / d theta of its policy (when its solves converged) into the batch."""
+        t = transition
+        jacobian = self.jacobian(t.policy) if t.ok else None
+        return self(jacobian, t.exploration, t.features, t.cost, t.next_features, ok=t.ok, terminal=t.terminal,
+                    end_episode=t.end_episode)
+
     def __call__(
         self,
         jacobian: Tensor | None,
@@ -274,28 +246,17 @@ class DPGUpdate:
     ) -> UpdateResult:
         r"""Add one transition s --a--> s+ to the batch; update theta when one is due.
 
-        Parameters
-        ----------
-        jacobian : Tensor or None
-            d pi / d theta at s [n_a, n_theta] (None: no autograd graph).
-        exploration : Tensor
-            a - pi(s) [n_a] (the applied action's deviation from the policy, after clipping).
-        features : Tensor
-            phi(s) [n_phi].
-        cost : float
-            the transition's cost c (minimised).
-        next_features : Tensor
-            phi(s+) [n_phi] (ignored when ``terminal``).
-        ok : bool
-            every solve behind pi(s), its Jacobian and the features converged.
-        terminal : bool
-            s+ ends the episode (its value is 0); a truncation is not terminal.
-        end_episode : bool
-            this is the episode's last transition (terminal, truncated, or learning stops).
+        Args:
+            jacobian: d pi / d theta at s [n_a, n_theta] (None: no autograd graph).
+            exploration: a - pi(s) [n_a] (the applied action's deviation from the policy, after clipping).
+            features: phi(s) [n_phi].
+            cost: the transition's cost c (minimised).
+            next_features: phi(s+) [n_phi] (ignored when ``terminal``).
+            ok: every solve behind pi(s), its Jacobian and the features converged.
+            terminal: s+ ends the episode (its value is 0); a truncation is not terminal.
+            end_episode: this is the episode's last transition (terminal, truncated, or learning stops).
 
-        Returns
-        -------
-        UpdateResult
+        Returns:
             ``delta``: the critic's TD error of this transition with the critic fitted last
             (NaN before the first fit or for a transition left out); ``applied``: theta was
             updated at this call; ``skipped``: why the transition was left out, else why a due
@@ -380,17 +341,10 @@ class DPGUpdate:
         params = self.params
         parts = torch.split(estimate, [p.numel() for p in params])
         grads = [g.reshape(p.shape).to(p.dtype) for p, g in zip(params, parts)]
-        clipped = False
-        if self.max_grad_norm is not None:
-            grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
-        if not guarded_step(self.optimizer, params, grads, self.project):
-            return self._skip_update("nonfinite_theta", norm)
-        self.counts["applied"] += 1
-        return UpdateResult(math.nan, True, None, norm, clipped)
+        return self._apply(params, grads, math.nan, norm, self.max_grad_norm)
 
     def _skip_update(self, reason: str, norm: float = math.nan) -> UpdateResult:
-        self.counts[reason] += 1
-        return UpdateResult(math.nan, False, reason, norm, False)
+        return self._skip(reason, math.nan, norm)
 
     def _clear(self) -> None:
         self._z: list[Tensor] = []
@@ -402,20 +356,15 @@ class DPGUpdate:
         self._episodes = 0
 
     # ------------------------------------------------------------------ checkpointing
-    def state_dict(self) -> dict[str, Any]:
-        """The counters, the last critic and the batch collected so far (the optimiser
-        checkpoints itself): a resume between episodes continues bit-identically."""
+    def _extra_state(self) -> dict[str, Any]:
+        """The last critic and the batch collected so far: a resume between episodes
+        continues bit-identically."""
         return {
-            "counts": dict(self.counts),
             **{k: _clone(getattr(self, k)) for k in ("w", "v", "estimate")}, "trace": _clone(self._trace),
             "batch": {**{k: _clone(getattr(self, f"_{k}")) for k in _BATCH}, "episodes": self._episodes},
         }
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        counts = dict(state["counts"])
-        if set(counts) != set(self.counts):
-            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
-        self.counts = {k: int(v) for k, v in counts.items()}
+    def _load_extra_state(self, state: Mapping[str, Any]) -> None:
         for k in ("w", "v", "estimate"):
             setattr(self, k, _clone(state[k]))
         for k in _BATCH:

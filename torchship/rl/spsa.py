@@ -16,9 +16,7 @@ of independent signs:
 where :math:`u_i` is a perturbed coordinate and :math:`u^+_i - u^-_i = 2 c_i \Delta_i` unless
 the projection onto theta's feasible set clipped it.  Both rollouts see the same current, wind
 and start (the mission's seed: *common random numbers*), so the difference is the thetas', not
-the missions' -- measured on the evaluation missions, the paired differences between two
-tightenings keep their sign in nearly every mission while the missions' own J varies by tens
-of percent.  Its expectation is the gradient of J smoothed over the perturbation
+the missions' (docs/design.md, "The training loop").  Its expectation is the gradient of J smoothed over the perturbation
 (:math:`\mathbb E[\widehat{\nabla J}] = \nabla J + O(c^2)`), and the other coordinates' terms
 average out over the draws of :math:`\Delta`; J needs no derivative (a collision, the arrival
 time and the terminal controller's hand-over are all in it), and two rollouts suffice whatever
@@ -43,7 +41,7 @@ a coordinate tied over n entries counts :math:`\sqrt n` times its estimate.
 
 The step :math:`\theta \leftarrow \mathrm{proj}(\theta - \alpha \widehat{\nabla J})` is the torch
 optimiser's (``p.grad`` is the estimate), guarded as every learner's
-(:func:`~torchship.rl.update.guarded_step`): a non-finite J skips it (``nonfinite_cost``), as
+(:func:`~torchship.rl.base.guarded_step`): a non-finite J skips it (``nonfinite_cost``), as
 does a non-finite estimate (``nonfinite_estimate``: J+ - J- overflowing a tiny spread), and a
 non-finite result is rolled back (``nonfinite_theta``).
 """
@@ -57,7 +55,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchship.rl.update import UpdateResult, check_learner, clip_per_group, guarded_step
+from torchship.rl.base import Learner, UpdateResult, check_max_norm, coordinate_scales, total_norm
 
 __all__ = ["SPSAUpdate", "SPSA_SKIP_REASONS"]
 
@@ -77,7 +75,7 @@ def _coordinate_spread(spread: Tensor, shape: torch.Size) -> Tensor:
     return torch.where(hi >= -lo, hi, lo).reshape(shape)
 
 
-class SPSAUpdate:
+class SPSAUpdate(Learner):
     """theta <- optimiser step on the SPSA estimate of dJ/dtheta from a pair of rollouts.
 
     Use: ``plus, minus = update.perturb()`` gives the perturbed values of the perturbed
@@ -97,47 +95,22 @@ class SPSAUpdate:
             pairs taken so far (Spall recommends 0.101; 0: constant c).
     """
 
+    paired_rollouts = True
+    needs_q_solve = False
+    count_keys = ("applied", *SPSA_SKIP_REASONS)
+
     def __init__(self, optimizer: torch.optim.Optimizer, parameters: Mapping[str, Tensor],
                  sizes: Mapping[str, Tensor | float], *, project: Callable[[], None] | None = None,
                  seed: int = 0, max_grad_norm: float | None = None, decay: float = 0.0) -> None:
-        check_learner(optimizer, 1.0)
+        super().__init__(optimizer, project=project)
         if not (math.isfinite(decay) and decay >= 0):
             raise ValueError(f"decay must be finite and >= 0, got {decay}")
-        if max_grad_norm is not None and not (math.isfinite(max_grad_norm) and max_grad_norm > 0):
-            raise ValueError(f"max_grad_norm must be > 0 (or None), got {max_grad_norm}")
-        learned = {id(p) for g in optimizer.param_groups for p in g["params"] if p.requires_grad}
-        self.sizes: dict[str, Tensor] = {}
-        for name, size in sizes.items():
-            if name not in parameters:
-                raise ValueError(f"sizes[{name!r}]: no parameter of that name; choose from {sorted(parameters)}")
-            p = parameters[name]
-            if id(p) not in learned:
-                raise ValueError(f"sizes[{name!r}]: {name} is not learned (not among the optimiser's parameters)")
-            c = torch.as_tensor(size, dtype=p.dtype)
-            if not bool(torch.isfinite(c).all()) or bool((c < 0).any()):
-                raise ValueError(f"sizes[{name!r}] must be finite and >= 0, got {c.tolist()}")
-            try:
-                torch.broadcast_shapes(c.shape, p.shape)
-            except RuntimeError:
-                raise ValueError(f"sizes[{name!r}]: shape {list(c.shape)} is not broadcastable to {name}'s "
-                                 f"{list(p.shape)}") from None
-            if torch.broadcast_shapes(c.shape, p.shape) != p.shape:
-                raise ValueError(f"sizes[{name!r}]: shape {list(c.shape)} is larger than {name}'s {list(p.shape)}")
-            if bool((c > 0).any()):
-                self.sizes[name] = c
-        if not self.sizes:
-            raise ValueError("sizes: at least one perturbation size must be > 0")
-        self.optimizer, self.project = optimizer, project
+        self.max_grad_norm = check_max_norm("max_grad_norm", max_grad_norm)
+        self.sizes = coordinate_scales("sizes", optimizer, parameters, sizes, "perturbation size")
         self.parameters = {name: parameters[name] for name in self.sizes}
-        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
         self.decay = float(decay)
         self.generator = torch.Generator().manual_seed(int(seed))
-        self.counts: dict[str, int] = {"applied": 0, **{r: 0 for r in SPSA_SKIP_REASONS}}
         self._spread: dict[str, Tensor] | None = None  # theta+ - theta- of the pending pair
-
-    @property
-    def params(self) -> list[Tensor]:
-        return [p for g in self.optimizer.param_groups for p in g["params"]]
 
     @property
     def gain(self) -> float:
@@ -165,6 +138,10 @@ class SPSAUpdate:
         self._spread = {n: _coordinate_spread(plus[n] - minus[n], self.sizes[n].shape) for n in self.parameters}
         return plus, minus
 
+    def learn_pair(self, j_plus: float, j_minus: float) -> UpdateResult:
+        """One step from J(theta+) and J(theta-) (the same as calling the learner)."""
+        return self(j_plus, j_minus)
+
     def __call__(self, j_plus: float, j_minus: float) -> UpdateResult:
         """One step from J(theta+) and J(theta-) of the pair :meth:`perturb` drew last."""
         if self._spread is None:
@@ -182,31 +159,16 @@ class SPSAUpdate:
         by_id = {id(p): estimate[n].expand_as(p) for n, p in self.parameters.items()}
         params = [p for p in self.params if p.requires_grad]
         grads = [by_id.get(id(p), torch.zeros_like(p)).clone() for p in params]
-        norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+        norm = total_norm(grads)
         if not math.isfinite(norm):
             return self._skip("nonfinite_estimate", diff, norm)
-        clipped = False
-        if self.max_grad_norm is not None:
-            grads, clipped = clip_per_group(self.optimizer, params, grads, self.max_grad_norm)
-        if not guarded_step(self.optimizer, params, grads, self.project):
-            return self._skip("nonfinite_theta", diff, norm)
-        self.counts["applied"] += 1
-        return UpdateResult(diff, True, None, norm, clipped)
-
-    def _skip(self, reason: str, diff: float, norm: float = math.nan) -> UpdateResult:
-        self.counts[reason] += 1
-        return UpdateResult(diff, False, reason, norm, False)
+        return self._apply(params, grads, diff, norm, self.max_grad_norm)
 
     # ------------------------------------------------------------------ checkpointing
-    def state_dict(self) -> dict[str, Any]:
-        """The counters and the signs' generator (the optimiser checkpoints itself); taken
-        between pairs, so no pending perturbation."""
-        return {"counts": dict(self.counts), "generator": self.generator.get_state()}
+    def _extra_state(self) -> dict[str, Any]:
+        """The signs' generator; taken between pairs, so no pending perturbation."""
+        return {"generator": self.generator.get_state()}
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        counts = dict(state["counts"])
-        if set(counts) != set(self.counts):
-            raise ValueError(f"counts must have the keys {sorted(self.counts)}, got {sorted(counts)}")
-        self.counts = {k: int(v) for k, v in counts.items()}
+    def _load_extra_state(self, state: Mapping[str, Any]) -> None:
         self.generator.set_state(state["generator"])
         self._spread = None
