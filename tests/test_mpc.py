@@ -241,6 +241,10 @@ def test_failure_is_a_status_and_a_warning_never_a_gradient():
 def test_bad_input(mpc):
     with pytest.raises(ValueError, match="state"):
         mpc.value(torch.zeros(5, dtype=DT))
+    with pytest.raises(ValueError, match="empty batch"):
+        mpc.value(torch.empty(0, 6, dtype=DT))
+    with pytest.raises(ValueError, match="empty batch"):
+        mpc.q_value(torch.empty(0, 6, dtype=DT), torch.empty(0, 3, dtype=DT))
     with pytest.raises(ValueError, match="state"):
         mpc.value(torch.tensor([0, 0, float("nan"), 0, 0, 0], dtype=DT))
     with pytest.raises(ValueError, match="action"):
@@ -324,8 +328,11 @@ def test_disturbance_enters_every_branch_model_additively(mpc):
 
 
 def test_disturbance_bad_input(mpc):
-    with pytest.raises(ValueError, match="disturbance must have shape"):
+    # one state takes one shape of disturbance; a batch of 2 also takes [2, 6]
+    with pytest.raises(ValueError, match=r"disturbance must have shape \[6\], got \[5\]$"):
         mpc.value(START, disturbance=torch.zeros(5, dtype=DT))
+    with pytest.raises(ValueError, match=r"disturbance must have shape \[6\] or \[2, 6\], got \[3, 6\]$"):
+        mpc.value(torch.stack([START, START]), disturbance=torch.zeros(3, 6, dtype=DT))
     with pytest.raises(ValueError, match="disturbance contains NaN"):
         mpc.value(START, disturbance=torch.full((6,), float("nan"), dtype=DT))
 

@@ -318,7 +318,8 @@ class ScenarioTreeMPC(nn.Module):
             return None
         d = torch.as_tensor(disturbance, dtype=DTYPE).detach()
         if d.shape not in ((6,), (*batch, 6)):
-            raise ValueError(f"disturbance must have shape [6] or {[*batch, 6]}, got {list(d.shape)}")
+            shapes = "[6]" if not batch else f"[6] or {[*batch, 6]}"  # one shape for one state
+            raise ValueError(f"disturbance must have shape {shapes}, got {list(d.shape)}")
         if not bool(torch.isfinite(d).all()):
             raise ValueError("disturbance contains NaN or inf")
         return d.expand(*batch, 6).numpy().copy()
@@ -350,6 +351,8 @@ class ScenarioTreeMPC(nn.Module):
 
     def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStart, disturbance: Tensor | None) -> Solution:
         s = self._check_state(state)
+        if s.ndim == 2 and s.shape[0] == 0:  # a Solution of no solves has no shape to stack
+            raise ValueError("state is an empty batch [0, 6]: give at least one state")
         d = self._check_disturbance(disturbance, s.shape[:-1])
         self.theta.check()
         if s.ndim == 1:
