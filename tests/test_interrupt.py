@@ -203,7 +203,17 @@ def test_a_signal_in_a_deferred_section_is_raised_when_it_ends():
         assert done == ["written"]
 
 
-def test_deferred_also_without_the_handler():
+@pytest.fixture
+def python_sigint_handler():
+    """Python's own SIGINT handler, as in an interactive session.  A process started in the
+    background by a non-interactive shell inherits SIGINT ignored, and Python then installs
+    no handler of its own (``getsignal`` is ``SIG_IGN``)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_deferred_also_without_the_handler(python_sigint_handler):
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     with pytest.raises(KeyboardInterrupt):
         with interrupt.deferred():

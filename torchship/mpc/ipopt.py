@@ -36,6 +36,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
+from torchship.mpc._quiet import captured
 from torchship.mpc.guess import heading_rollout
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import QuadraticTerminalCost, quadratic_terminal
@@ -329,18 +330,16 @@ class IpoptNLP:
         t0, c0 = time.perf_counter(), time.process_time()  # the guess (rollout or shift) included, as in the MPC
         common = dict(p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
         if guess is not None and guess[1] is not None:
-            solver = self.solver_warm
-            out = solver(x0=guess[0], lam_g0=guess[1], lam_x0=guess[2], **common)
+            solver, start = self.solver_warm, dict(x0=guess[0], lam_g0=guess[1], lam_x0=guess[2])
         elif guess is not None:
-            solver = self.solver_cold
-            out = solver(x0=guess[0], **common)
+            solver, start = self.solver_cold, dict(x0=guess[0])
         elif warm is None:
-            solver = self.solver_cold
-            out = solver(x0=self.cold_guess(s, a, theta, d), **common)
+            solver, start = self.solver_cold, dict(x0=self.cold_guess(s, a, theta, d))
         else:
-            solver = self.solver_warm
             x0, lam_g0, lam_x0 = self.shifted(warm, s, a, theta)
-            out = solver(x0=x0, lam_g0=lam_g0, lam_x0=lam_x0, **common)
+            solver, start = self.solver_warm, dict(x0=x0, lam_g0=lam_g0, lam_x0=lam_x0)
+        with captured("ipopt"):  # CasADi's NaN warnings: the return status says it
+            out = solver(**start, **common)
         stats = solver.stats()
         seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         return IpoptSolution(

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import piqp
 
+from torchship.mpc._quiet import captured
 from torchship.mpc.backends.base import CanonicalBackend, CanonicalSolution
 
 
@@ -27,6 +28,10 @@ class PIQPBackend(CanonicalBackend):
         self._solver = None
 
     def solve_canonical(self, tol: float) -> CanonicalSolution:
+        with captured("piqp"):  # its data warnings print whatever `verbose` says; the status says enough
+            return self._solve_canonical(tol)
+
+    def _solve_canonical(self, tol: float) -> CanonicalSolution:
         d = self.sub.canonical
         solver = self._solver
         if solver is None:
