@@ -28,13 +28,21 @@ _FDS = (1, 2)
 _sink: tuple[int, int] | None = None  # (pid, fd of this process's scratch file)
 
 
+def _c_library() -> ctypes.CDLL | None:
+    try:
+        return ctypes.CDLL(None)
+    except (OSError, TypeError):  # no C library to ask (Windows)
+        return None
+
+
+_LIBC = _c_library()
+
+
 def _libc_fflush() -> None:
     """Flush C's stdio buffers: text a solver printed must land in the scratch file, not
     reach the console after the file descriptors are restored."""
-    try:
-        ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError, TypeError):  # no C library to ask (Windows): nothing buffered to flush
-        pass
+    if _LIBC is not None:
+        _LIBC.fflush(None)
 
 
 def _scratch() -> int:
