@@ -52,8 +52,20 @@ def _explained(fig) -> set[str]:
     for leg in [*fig.legends, *(ax.get_legend() for ax in fig.axes)]:
         if leg is not None:
             texts |= {t.get_text() for t in leg.get_texts()}
-    texts |= {ax.get_ylabel() for ax in fig.axes if getattr(ax, "_colorbar", None) is not None}
+    every = [*fig.axes, *(c for ax in fig.axes for c in ax.child_axes)]  # a colour bar may sit beside its map
+    texts |= {ax.get_ylabel() for ax in every if getattr(ax, "_colorbar", None) is not None}
     return texts
+
+
+def _empty_width(fig) -> float:
+    """Inches of the figure's width that no axes (with its labels), colour bar or legend covers."""
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    boxes = [ax.get_tightbbox(r) for ax in fig.axes] + [leg.get_window_extent(r) for leg in fig.legends]
+    covered = np.zeros(int(fig.bbox.width) + 1, dtype=bool)
+    for b in boxes:
+        covered[max(int(b.x0), 0):max(int(math.ceil(b.x1)), 0)] = True
+    return float((~covered).sum()) / fig.dpi
 
 
 def _unexplained(fig) -> list[str]:
@@ -97,6 +109,32 @@ def test_sideslip_is_masked_where_the_ship_is_nearly_at_rest():
     assert np.array_equal(np.isnan(line.get_ydata()), np.isnan(beta))
 
 
+def test_sideslip_across_180_deg_is_no_vertical_stroke():
+    s = np.zeros((6, 6))
+    s[:, 3] = -0.6  # backwards, the sway changing sign: beta runs 170 -> 180 -> -170
+    s[:, 4] = [0.2, 0.1, 0.02, -0.02, -0.1, -0.2]
+    beta = plotting.sideslip_deg(s)
+    fig = plotting.plot_velocities({"m": s}, 0.5)
+    (line,) = fig.axes[3].get_lines()
+    y, x = np.asarray(line.get_ydata(), dtype=float), np.asarray(line.get_xdata(), dtype=float)
+    drawn = ~np.isnan(y)
+    assert np.array_equal(y[drawn], beta)  # every angle is drawn, as it is
+    assert np.array_equal(x[drawn], np.arange(6) * 0.5)
+    segments = np.split(y, np.flatnonzero(~drawn))
+    assert all((np.abs(np.diff(seg[~np.isnan(seg)])) < 180.0).all() for seg in segments)
+    assert np.isnan(y).sum() == 1  # one break, at the wrap between 2 and 3
+    assert x[np.isnan(y)][0] == pytest.approx(1.25)
+
+
+def test_velocities_note_sits_above_the_sideslip_panel_not_on_its_curves():
+    s = np.zeros((5, 6))
+    s[:, 3], s[:, 4] = 0.5, [0.0, 0.6, 0.6, 0.6, 0.0]
+    fig = plotting.plot_velocities({"m": s}, 0.5)
+    ax = fig.axes[3]
+    assert len(ax.texts) == 0  # nothing written inside the data area
+    assert "not drawn where the speed is below" in ax.get_title(loc="left")
+
+
 def test_mission_colours_darken_monotonically():
     def luminance(c):
         return 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
@@ -135,6 +173,30 @@ def test_learning_mission_draws_the_tightened_obstacles_and_explains_everything(
     assert _unexplained(fig) == []
     assert ax.images and ax.collections  # the current: speed map and arrows
     assert any("current" in t for t in _explained(fig))
+    # the failure scenarios' dashed prediction has its own legend entry
+    leg = ax.get_legend()
+    dashed = {text.get_text(): (h.get_color(), h.get_linestyle()) for h, text in zip(leg.legend_handles, leg.get_texts())
+              if isinstance(h, plotting.Line2D)}
+    assert dashed["failure predictions where learning stopped"] == ("tab:red", "--")
+    assert dashed["nominal prediction where learning stopped"] == ("tab:green", "--")
+
+
+def test_maps_leave_no_empty_margins(mission):
+    missions, arrays, _ = _run(mission)
+    a, stop = arrays[0], missions[0]["learning_stop_step"]
+    fig_a = plotting.plot_learning_mission(mission, a["states"], a["predictions"], stop, a["stop_prediction"],
+                                           theta_h=a["theta_h"][stop - 1], theta_h_initial=1.0)
+    states = {f"mission {i + 1}": x["states"] for i, x in enumerate(arrays)}
+    fig_b = plotting.plot_paths(mission, states, theta_h={k: m["theta_end"]["theta_h"]
+                                                          for k, m in zip(states, missions)})
+    for fig in (fig_a, fig_b):
+        assert _empty_width(fig) < 0.5
+    r = fig_a.canvas.get_renderer()
+    (ax,) = fig_a.axes
+    (bar,) = ax.child_axes  # the colour bar right beside the map
+    assert bar.get_window_extent(r).x0 - ax.get_window_extent(r).x1 < 0.3 * fig_a.dpi
+    ax, axz = fig_b.axes  # the zoom right beside the map: the gap is the zoom's axis labels
+    assert axz.get_tightbbox(r).x0 - ax.get_window_extent(r).x1 < 0.6 * fig_b.dpi
 
 
 def test_every_figure_explains_every_drawn_item(mission):

@@ -108,6 +108,34 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 150) -> Path:
     return path
 
 
+def _covered_width(fig: Figure) -> float:
+    """Inches of the figure's width under some axes (labels included), legend or colour bar:
+    the rest is empty margin."""
+    fig.canvas.draw()  # the constrained layout places everything
+    renderer = fig.canvas.get_renderer()
+    boxes = [ax.get_tightbbox(renderer) for ax in fig.axes] + [leg.get_window_extent(renderer) for leg in fig.legends]
+    spans = sorted((b.x0, b.x1) for b in boxes if b is not None and b.width > 0)
+    covered, end = 0.0, -np.inf
+    for x0, x1 in spans:
+        x0 = max(x0, end)
+        if x1 > x0:
+            covered += x1 - x0
+            end = x1
+    return covered / fig.dpi
+
+
+def _trim_width(fig: Figure, pad: float = 0.25, rounds: int = 3) -> None:
+    """Narrow a figure of equal-aspect maps to what they fill.  A map's width follows from its
+    height (metres are square), so a wider figure only adds empty bands beside the map and
+    between it and its colour bar; each round takes the empty width off."""
+    for _ in range(rounds):
+        width, height = fig.get_size_inches()
+        spare = width - _covered_width(fig) - pad
+        if spare < 0.05:
+            return
+        fig.set_size_inches(width - spare, height)
+
+
 def _finish(fig: Figure, path: str | Path | None) -> Figure:
     if path is not None:
         save_figure(fig, path)
@@ -232,6 +260,17 @@ def draw_tightened(ax: Axes, mission: Mission, theta_h: ArrayLike | float, label
         ax.add_patch(p)
 
 
+def _break_at_wraps(t: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t, angle) with a NaN point between two samples more than 180 deg apart: an angle in
+    (-180, 180] that crosses +-180 jumps by ~360 deg, which a line would draw as a vertical
+    stroke across the panel; the jump is the wrap, not a motion."""
+    finite = np.flatnonzero(np.isfinite(angle_deg))
+    jumps = finite[1:][np.abs(np.diff(angle_deg[finite])) > 180.0]
+    if not jumps.size:
+        return t, angle_deg
+    return np.insert(t, jumps, 0.5 * (t[jumps - 1] + t[jumps])), np.insert(angle_deg, jumps, np.nan)
+
+
 def _round_up(v: float) -> float:
     """The smallest of 1, 2, 2.5, 5 x 10^k that is >= v > 0."""
     exp = 10.0 ** math.floor(math.log10(v))
@@ -266,7 +305,10 @@ def draw_current(ax: Axes, current: CurrentField, extent: tuple[float, float, fl
     q.set_gid(label)
     _proxy(ax, label, color=_ARROW_COLOR, marker=r"$\rightarrow$", markersize=12, linestyle="none")
     if colorbar:
-        ax.figure.colorbar(im, ax=ax, shrink=0.6, label="current speed [m/s]")
+        # beside the map itself: a colour bar of the layout would sit beside the map's slot,
+        # which an equal-aspect map fills in height only, leaving an empty band between them
+        cax = ax.inset_axes((1.04, 0.2, 0.045, 0.6))
+        ax.figure.colorbar(im, cax=cax, label="current speed [m/s]")
 
 
 def draw_start_target(ax: Axes, mission: Mission) -> None:
@@ -433,11 +475,12 @@ def plot_learning_mission(
         _proxy(ax, names[1], color=_FAILURE_COLOR, linewidth=0.8)
     if stop_prediction is not None and stop_step is not None:
         sp = _np(stop_prediction)
-        name = "prediction where learning stopped"
+        names = ("nominal prediction where learning stopped", "failure predictions where learning stopped")
         for j in range(sp.shape[0] - 1, -1, -1):
             east, north = to_plot_coords(sp[j])
+            name = names[0] if j == 0 else names[1]
             (line,) = ax.plot(east, north, color=_NOMINAL_COLOR if j == 0 else _FAILURE_COLOR, linestyle="--",
-                              linewidth=1.8, zorder=6, label=name if j == 0 else None)
+                              linewidth=1.8, zorder=6, label=name if j <= 1 else None)
             line.set_gid(name)
         east, north = to_plot_coords(states[stop_step])
         name = f"learning stops (t = {stop_step * mission.dt:g} s)"
@@ -445,6 +488,7 @@ def plot_learning_mission(
         m.set_gid(name)
     _map_axes(ax, extent, title if title is not None else f"mission 1 (seed {mission.seed}): path and RMPC predictions")
     _legend_below(ax, ncol=1 if theta_h is not None else 2)
+    _trim_width(fig)
     return _finish(fig, path)
 
 
@@ -479,12 +523,15 @@ def plot_paths(mission: Mission, paths: Mapping[str, ArrayLike], path: str | Pat
     The current differs per mission and is not drawn."""
     named = {k: _np(v) for k, v in paths.items()}
     zoom = theta_h is not None and sum(k in theta_h for k in named) >= 2  # a zoom compares missions
+    extent = _extent(mission, named)
     if zoom:
-        fig, (ax, axz) = new_figure(7.6, 8.0, ncols=2, width_ratios=(1.0, 0.55))
+        j, window = _zoom_window(mission, named, theta_h)
+        # each panel as wide as its map at the common height: no empty band between them
+        ratios = tuple((e1 - e0) / (n1 - n0) for e0, e1, n0, n1 in (extent, window))
+        fig, (ax, axz) = new_figure(7.6, 8.0, ncols=2, width_ratios=ratios)
     else:
         fig, ax = new_figure(5.6, 8.0)
     colors = list(colors) if colors is not None else mission_colors(len(named))
-    extent = _extent(mission, named)
     tight = "tightened obstacles: nominal $\\theta^h$ (obstacle 1 / 2)\nat each mission's end, in its colour"
     texts = {}
     for target in ([ax, axz] if zoom else [ax]):
@@ -506,7 +553,6 @@ def plot_paths(mission: Mission, paths: Mapping[str, ArrayLike], path: str | Pat
         handles.append(Patch(fill=False, edgecolor="0.3", linewidth=1.0))
         labels.append(tight)
     if zoom:
-        j, window = _zoom_window(mission, named, theta_h)
         name = f"zoomed: obstacle {j + 1}'s flank (right)"
         e0, e1, n0, n1 = window
         rect = Rectangle((e0, n0), e1 - e0, n1 - n0, fill=False, edgecolor="black", linewidth=0.8, zorder=6, gid=name)
@@ -516,8 +562,10 @@ def plot_paths(mission: Mission, paths: Mapping[str, ArrayLike], path: str | Pat
         _map_axes(axz, window, f"obstacle {j + 1}, zoomed")
         for t in list(axz.texts):  # obstacle numbers off-window
             t.remove()
-    ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5 if not zoom else 0.95, -0.08), ncol=1,
-              fontsize=8, frameon=False)
+    # the figure's, not the map's: a map's legend widens the map's slot and opens a gap
+    # between the map and the zoom
+    fig.legend(handles, labels, loc="outside lower center", ncol=1, fontsize=8, frameon=False)
+    _trim_width(fig)
     return _finish(fig, path)
 
 
@@ -544,7 +592,7 @@ def plot_velocities(series: Mapping[str, ArrayLike], dt: float, path: str | Path
         for ax, (_, col) in zip(axes[:3], names):
             (line,) = ax.plot(t, s[:, col], color=color, linewidth=1.2, label=label if col == 3 else None)
             line.set_gid(label)
-        (line,) = axes[3].plot(t, sideslip_deg(s, min_speed), color=color, linewidth=1.2)
+        (line,) = axes[3].plot(*_break_at_wraps(t, sideslip_deg(s, min_speed)), color=color, linewidth=1.2)
         line.set_gid(label)
         stop = (stop_steps or {}).get(label)
         if stop is not None:
@@ -560,7 +608,8 @@ def plot_velocities(series: Mapping[str, ArrayLike], dt: float, path: str | Path
     fast = np.concatenate(fast) if fast else np.zeros(0)
     if fast.size:
         note += f";\n|$\\beta$| > 45 deg only at {fast.min():.1f}-{fast.max():.1f} m/s: the ship moves sideways, not noise"
-    axes[3].text(0.01, 0.04, note, transform=axes[3].transAxes, fontsize=7, color="0.3")
+    # above the panel, not in it: inside, some mission's curve runs under any corner
+    axes[3].set_title(note, loc="left", fontsize=7, color="0.3")
     for ax in axes:
         ax.grid(True, linewidth=0.3, alpha=0.5)
     axes[0].set_title("velocities and sideslip angle $\\beta$ = atan2(v, u)")
