@@ -682,6 +682,62 @@ def test_help_is_plain_text_and_explains_every_option(capsys):
     assert "torchship-train --resume" in text and "130" in text
 
 
+def test_help_takes_its_numbers_from_the_defaults(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse rewraps nothing here, but be safe
+    cfg = validate_config()
+    assert f"over {cfg['missions']} training missions" in text
+    assert f"on {cfg['evaluation']['missions']} further missions" in text
+    assert f"(default {cfg['missions']};" in text and "configs/quick.yaml" in text and "--set" in text
+
+
+def test_print_config_explains_every_key(capsys):
+    from trainers.config import field_descriptions
+
+    notes = field_descriptions()
+    assert all(notes.values()), [k for k, v in notes.items() if not v]  # every field says what it is
+    assert cli.main(["--print-config"]) == 0
+    printed = capsys.readouterr().out
+    assert validate_config(yaml.safe_load(printed)) == validate_config()  # the comments change nothing
+    commented, path = set(), []
+    for line in printed.splitlines():
+        key = line.split(":")[0]
+        if line.startswith("#") or not key.strip() or " " in key.strip():
+            continue
+        depth = (len(key) - len(key.lstrip())) // 2
+        path = [*path[:depth], key.strip()]
+        dotted = ".".join(path)
+        if dotted in notes:
+            assert line.endswith(f"  # {notes[dotted]}"), line
+            commented.add(dotted)
+    assert commented == set(notes)  # one comment per key of the schema, none missing
+
+
+def test_set_overrides_values_by_dotted_key(tmp_path, capsys):
+    (tmp_path / "c.yaml").write_text("missions: 3\nmpc: {horizon: 10}\n")
+    assert cli.main(["--config", str(tmp_path / "c.yaml"), "--set", "mpc.horizon=6", "--set",
+                     "exploration.sigma=[0.1, 0.2, 0.2]", "--set", "mpc.fallback=none", "--print-config"]) == 0
+    cfg = yaml.safe_load(capsys.readouterr().out)
+    assert cfg["missions"] == 3 and cfg["mpc"]["horizon"] == 6 and cfg["exploration"]["sigma"] == [0.1, 0.2, 0.2]
+    assert cfg["mpc"]["fallback"] == "none"
+    for bad, named in (("mpc.horizn=6", "mpc.horizn: unknown field"), ("mpc.horizon=two", "mpc.horizon: must be"),
+                       ("mpc.horizon", "'mpc.horizon': an override is key=value")):
+        assert cli.main(["--set", bad, "--out", str(tmp_path / "r")]) == 2
+        assert named in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_resume_into_another_folder_is_an_error(tmp_path, capsys):
+    run, other = tmp_path / "run", tmp_path / "other"
+    assert cli.main(["--resume", str(run), "--out", str(other)]) == 2
+    err = capsys.readouterr().err
+    assert f"--resume continues the run in {run} itself; --out {other} cannot move it" in err
+    assert not other.exists()
+    assert cli.main(["--resume", str(run), "--set", "mpc.horizon=6"]) == 2
+    assert "--config, --set and --seed cannot change it" in capsys.readouterr().err
+
+
 def test_the_result_is_a_short_human_readable_report(reference_run):
     from trainers.report import format_duration, improvement_ci, mean_ci, result_text
 

@@ -1,7 +1,7 @@
 """Command-line entry points: ``torchship-train`` (also ``python -m trainers``) and ``torchship-plot``.
 
-``torchship-train --help`` describes the experiment and every option (:data:`DESCRIPTION`,
-:data:`EPILOG`); the run folder it writes is described in :mod:`trainers.run`.
+``torchship-train --help`` describes the experiment and every option (:func:`description`,
+from the default configuration, and :data:`EPILOG`); the run folder it writes is described in :mod:`trainers.run`.
 """
 
 from __future__ import annotations
@@ -11,50 +11,65 @@ import gc
 import os
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 from trainers import interrupt
 
 
-DESCRIPTION = """\
+def description(cfg: Mapping[str, Any]) -> str:
+    """``--help``'s description of the experiment, its numbers from the configuration ``cfg``."""
+    n, k = cfg["missions"], cfg["evaluation"]["missions"]
+    return f"""\
 Q-learning of a scenario-tree robust MPC on the Cybership II model ship: the paper's
 experiment.  By default it learns theta^h (the tightening of the obstacle constraints,
-starting conservative) and the terminal cost's weights over 7 training missions (same start,
+starting conservative) and the terminal cost's weights over {n} training missions (same start,
 target and obstacles; a new random current and wind each), then runs the initial and the
-learned theta on 8 further missions with learning off, and writes everything into a run
+learned theta on {k} further missions with learning off, and writes everything into a run
 folder (configuration, metrics, checkpoints, TensorBoard logs, figures, summary.json).
-The embedded defaults are the paper's setup: --print-config shows every value."""
+The embedded defaults are the paper's setup: --print-config shows every value with what it
+means, --config FILE or --set KEY=VALUE changes them."""
+
 
 EPILOG = """\
 examples:
   torchship-train --out runs/paper                 the paper's experiment (minutes on 2 cores)
   torchship-train --config configs/quick.yaml --out runs/quick    a smoke run of about a minute
-  torchship-train --print-config > my.yaml         every default, editable, for --config
+  torchship-train --print-config > my.yaml         every default with its meaning, editable, for --config
   torchship-train --config my.yaml --seed 3 --missions 2 --out runs/try
+  torchship-train --set mpc.horizon=12 --set theta.theta_h=1.0 --out runs/h12
   torchship-train --resume runs/paper              continue after Ctrl-C (from the last mission)
   torchship-plot runs/paper                        redraw the figures
 
 Ctrl-C stops at once; the run folder keeps every completed mission and --resume continues.
 Exit codes: 0 done, 2 bad input, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM)."""
 
+DEFAULT_OUT = Path("runs/paper")
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="torchship-train", description=DESCRIPTION, epilog=EPILOG,
+    from trainers.config import validate_config
+
+    defaults = validate_config()
+    p = argparse.ArgumentParser(prog="torchship-train", description=description(defaults), epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, metavar="FILE",
                    help="configuration file (.yaml, .yml or .toml); its values replace the defaults, "
                         "everything it leaves out keeps its default")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="one value over the defaults and --config, by its dotted key, the value read as YAML "
+                        "(e.g. --set mpc.horizon=12 --set exploration.sigma=[0.1,0.2,0.2]); repeatable")
     p.add_argument("--print-config", action="store_true",
-                   help="print the full configuration (the defaults with --config, --seed, --missions applied) "
-                        "as YAML and exit")
+                   help="print the full configuration (the defaults with --config, --set, --seed, --missions "
+                        "applied) as YAML, each key with a comment on what it means, and exit")
     p.add_argument("--seed", type=int, metavar="N",
-                   help="seed of the missions' currents and winds and of the exploration noise (default 0)")
+                   help=f"seed of the missions' currents and winds and of the exploration noise "
+                        f"(default {defaults['seed']})")
     p.add_argument("--missions", type=int, metavar="N",
-                   help="number of training missions (default 7; with --resume it may grow)")
-    p.add_argument("--out", type=Path, default=Path("runs/paper"), metavar="DIR",
-                   help="run folder to create (default: runs/paper); an existing run is never overwritten")
+                   help=f"number of training missions (default {defaults['missions']}; with --resume it may grow)")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help=f"run folder to create (default: {DEFAULT_OUT}); an existing run is never overwritten")
     p.add_argument("--resume", type=Path, metavar="DIR",
-                   help="continue the run in DIR after its last completed mission (or evaluate only, if "
+                   help="continue the run in DIR (in DIR itself: --out cannot move it) after its last completed mission (or evaluate only, if "
                         "training is done); a finished run is left as it is")
     p.add_argument("--redo-evaluation", action="store_true",
                    help="with --resume on a finished run: evaluate again and rewrite its summary and figures")
@@ -94,23 +109,30 @@ def _train(args: argparse.Namespace) -> int:
     if args.redo_evaluation and args.resume is None:
         print("torchship-train: error: --redo-evaluation needs --resume DIR", file=sys.stderr)
         return 2
-    from trainers.config import ConfigError, deep_merge, dump_config, load_config, validate_config
+    from trainers.config import ConfigError, deep_merge, dump_config, load_config, parse_override, validate_config
 
     try:
         overrides = {k: v for k, v in (("seed", args.seed), ("missions", args.missions)) if v is not None}
         if args.resume is not None:
             from trainers.run import resume_config
 
-            if args.config is not None or args.seed is not None:
-                raise ConfigError("--resume takes the run's own configuration: --config and --seed cannot change it")
+            if args.config is not None or args.seed is not None or args.overrides:
+                raise ConfigError("--resume takes the run's own configuration: --config, --set and --seed cannot "
+                                  "change it")
+            if args.out is not None and args.out.resolve() != args.resume.resolve():
+                # a resumed run appends to its own metrics and checkpoints: elsewhere it would be half a run
+                raise ConfigError(f"--resume continues the run in {args.resume} itself; --out {args.out} cannot "
+                                  f"move it (copy the folder to {args.out} and --resume {args.out})")
             cfg = validate_config(deep_merge(resume_config(args.resume), overrides))
             out = args.resume
         else:
             base = load_config(args.config) if args.config is not None else validate_config()
+            for text in args.overrides:
+                base = deep_merge(base, parse_override(text))
             cfg = validate_config(deep_merge(base, overrides))
-            out = args.out
+            out = args.out if args.out is not None else DEFAULT_OUT
         if args.print_config:
-            sys.stdout.write(dump_config(cfg))
+            sys.stdout.write(dump_config(cfg, comments=True))
             return 0
         from trainers.run import run_experiment
 

@@ -91,6 +91,7 @@ __all__ = [
     "Config", "ConfigError", "default_config", "validate_config", "load_config", "dump_config", "mission_seeds",
     "build_missions", "build_mpc", "build_optimizer", "build_scheduler", "build_update", "build_exploration",
     "build_trainer", "tightening_clearance", "read_config_file", "deep_merge", "parse_override",
+    "field_descriptions",
 ]
 
 NUM_SCENARIOS = 3  # the paper's tree: nominal, f2 dead, f3 dead
@@ -253,44 +254,67 @@ def _schedule(v: Any) -> dict[str, Any]:
 # ---------------------------------------------------------------------- the schema
 class _Section(BaseModel):
     # strict: no "1" -> 1, no 1 -> True; extra fields are errors; defaults pass the same checks
-    model_config = ConfigDict(extra="forbid", strict=True, validate_default=True)
+    # each field's docstring is its description (--print-config's comments)
+    model_config = ConfigDict(extra="forbid", strict=True, validate_default=True, use_attribute_docstrings=True)
 
 
 class MissionConfig(_Section):
     """``Mission.paper(seed, **mission)``: the plant's mission."""
 
     time_limit: Real(ge=0.5) = 240.0
+    """seconds a mission may last; a ship that has not arrived by then stops there"""
     substeps: Integer(1) = 10
+    """RK4 substeps of the plant per control step"""
     target_radius: Real(gt=0.0) = 1.0
+    """metres from the target that count as arrived"""
     time_penalty: Real(ge=0.0) = 20.0
+    """L's cost per step: the price of time"""
     danger_distance: Real(ge=0.0) = 0.3
+    """d of L's obstacle term c^T max(0, h + d): the danger zone around each inflated obstacle"""
 
 
 class MPCConfig(_Section):
     """The scenario-tree RMPC's horizon and solver."""
 
     horizon: Integer(2) = 20
+    """N, the prediction horizon in steps of dt = 0.5 s"""
     solver: Choice("riccati", "piqp", "clarabel") = "riccati"
+    """the SQP's QP solver: riccati (structured interior point on the tree's stages), piqp or clarabel"""
     qp_tol: Real(gt=0.0, le=1e-3) = 1e-9
+    """tolerance of each QP subproblem"""
     kkt_tol: Real(gt=0.0, le=0.1) = 1e-5
+    """the scaled KKT residual at which the SQP has converged"""
     max_iter: Integer(1) = 50
+    """SQP iterations per solve at most"""
     stall_iter: Integer(1) = 30
+    """SQP iterations without a tenfold fall of the residual before the fallback takes over"""
     fallback: Choice("ipopt", "none") = "ipopt"
+    """solver of the NLP where the SQP fails: ipopt (through CasADi) or none"""
     restart_progress: OptionalReal(0.0, unit="(metres)") = 1.0
+    """metres of planned progress below which a warm V solve is also solved cold (null: never)"""
 
 
 class ThetaConfig(_Section):
     """The MPC's parameters theta (initial values) and which parts are learned."""
 
     theta_h: Weights(NUM_OBSTACLES, 0.0) = 3.0
+    """tightening h + theta^h <= 0 per scenario and obstacle (one number: all)"""
     state_weights: Weights(6, 0.0) = _per_scenario([1e-3, 1e-3, 0.0, 1e-4, 1e-4, 1e-4])
+    """stage cost weights of the state (x, y, psi, u, v, r), per scenario"""
     input_weights: Weights(3, 0.0, strict=True) = [[1e-2, 1e-2, 1e-2]] * NUM_SCENARIOS  # not / 10: see above
+    """stage cost weights of the three thrusts, per scenario"""
     terminal_weights: Weights(6, 0.0) = _per_scenario([1e-2, 1e-2, 0.0, 1e-2, 1e-2, 1e-2])
+    """quadratic terminal cost weights of the state, per scenario"""
     terminal_distance_weights: Weights(NUM_SCENARIOS, 0.0, per_scenario=False) = [10.0, 1.0, 1.0]
+    """terminal cost per metre left to the target, per scenario"""
     terminal_smoothing: Real(gt=0.0) = 1.0
+    """eps (m) of the terminal distance term c (sqrt(|p - p_ref|^2 + eps^2) - eps)"""
     omega: Weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False) = 100.0
+    """weight of the obstacle constraints' slacks over the horizon, per obstacle"""
     omega_f: Weights(NUM_OBSTACLES, 0.0, strict=True, per_scenario=False) = 100.0
+    """weight of the obstacle constraints' slacks at the horizon's end, per obstacle"""
     learn: Annotated[Any, AfterValidator(_learn)] = ["theta_h", "terminal"]
+    """the parts of theta that learn: theta_h, state_weights, input_weights, terminal, omega, omega_f, gamma"""
 
 
 def _betas(v: Any) -> list[float]:
@@ -308,45 +332,67 @@ class OptimizerConfig(_Section):
     """The optimiser over the learned parts (one parameter group per part)."""
 
     name: Choice("sgd", "adam", "rmsprop") = "sgd"
+    """the torch optimiser: sgd, adam or rmsprop"""
     lr: Annotated[Any, AfterValidator(_learning_rate)] = {"theta_h": 1e-4, "state_weights": 1e-5, "terminal": 1e-4}
-    momentum: Real(ge=0.0, le=1.0) = 0.0  # sgd and rmsprop
-    betas: Annotated[Any, AfterValidator(_betas)] = [0.9, 0.999]  # adam's decay rates of its two moments
+    """learning rate: one number, or one per learned part"""
+    momentum: Real(ge=0.0, le=1.0) = 0.0
+    """momentum of sgd and rmsprop"""
+    betas: Annotated[Any, AfterValidator(_betas)] = [0.9, 0.999]
+    """adam's decay rates of its two moments"""
     max_grad_norm: OptionalReal(0.0) = 50.0
+    """each part's gradient is clipped to this norm (null: no clipping)"""
     # lr of each part after k missions (or applied updates): lr * factor(k), with factor 1
     # (constant), gamma^k (exponential) or gamma^(k // step_size) (step)
     schedule: Annotated[Any, AfterValidator(_schedule)] = dict(_SCHEDULE_DEFAULT)
+    """each part's learning rate over missions or updates: constant, exponential or step"""
 
 
 class ExplorationConfig(_Section):
     """Noise on the policy's thrust in the learning phase."""
 
     kind: Choice("gaussian", "ou", "none") = "gaussian"
+    """noise on the thrust while learning: gaussian, ou (Ornstein-Uhlenbeck) or none"""
     sigma: Weights(3, 0.0, per_scenario=False) = [0.1, 0.3, 0.3]
+    """the noise's standard deviation per thruster"""
     decay: Real(gt=0.0, le=1.0) = 0.9995
+    """factor on sigma per step"""
     sigma_min: Weights(3, 0.0, per_scenario=False) = 0.0
+    """sigma decays no lower than this"""
     time_constant: Real(gt=0.0) = 2.0
+    """seconds of the ou noise's correlation"""
 
 
 class LstdConfig(_Section):
     """:class:`~torchship.rl.LstdQLearningUpdate`'s options (``trainer.method: lstdq``)."""
 
     buffer_size: Integer(1) = 1000
+    """transitions the replay buffer keeps"""
     batch_size: Integer(1) = 100
+    """transitions drawn for each Gauss-Newton step"""
     update_every: Integer(1) = 10
+    """transitions between two steps"""
     ridge: Real(gt=0.0) = 1e-2
+    """added to the Gauss-Newton matrix's diagonal"""
     max_step_norm: OptionalReal(0.0) = 1.0
+    """the step's norm at most (null: no limit)"""
 
 
 class DPGConfig(_Section):
     """``trainer.method: dpg``: when theta steps, the critic's ridge and the baseline's features
     (:class:`~torchship.rl.DPGUpdate`)."""
 
-    batch_missions: Integer(1) = 2  # an update at the end of every n-th mission's learning phase ...
-    batch_steps: Integer(0) = 0  # ... or every n learning transitions (0: missions only)
-    min_samples: Integer(1) = 10  # a batch with fewer kept transitions is dropped
+    batch_missions: Integer(1) = 2
+    """an update at the end of every n-th mission's learning phase ..."""
+    batch_steps: Integer(0) = 0
+    """... or every n learning transitions (0: missions only)"""
+    min_samples: Integer(1) = 10
+    """a batch with fewer kept transitions is dropped"""
     ridge: Real(ge=0.0) = 1e-2
-    trace_decay: Real(ge=0.0, le=1.0) = 1.0  # lambda of LSTD(lambda); 1: the observed cost-to-go
+    """ridge of the critic's and the baseline's LSTD fits"""
+    trace_decay: Real(ge=0.0, le=1.0) = 1.0
+    """lambda of LSTD(lambda); 1: the observed cost-to-go"""
     features: Annotated[Any, AfterValidator(_dpg_features)] = ["value"]
+    """the baseline's state features phi(s): constant, distance, value"""
 
 
 def _perturbation(v: Any) -> dict[str, Any]:
@@ -385,7 +431,9 @@ class SPSAConfig(_Section):
 
     perturbation: Annotated[Any, AfterValidator(_perturbation)] = {
         "theta_h": 1.0, "terminal_cost.distance_weights": [5.0, 0.0, 0.0]}
-    decay: Real(ge=0.0) = 0.3  # the k-th pair's size is perturbation / (k + 1)^decay
+    """size c per perturbed parameter of theta (a number, or a list shaped as its coordinates)"""
+    decay: Real(ge=0.0) = 0.3
+    """the k-th pair's size is perturbation / (k + 1)^decay"""
 
 
 def _critic_features(v: Any) -> list[str]:
@@ -404,11 +452,17 @@ class PathwiseConfig(_Section):
 
     coordinates: Annotated[Any, AfterValidator(_perturbation)] = {
         "theta_h": 1.0, "terminal_cost.distance_weights": [1.0, 0.0, 0.0]}
+    """what learns: a scale per parameter of theta (a number ties every entry, 0 leaves one out)"""
     window: Integer(0) = 0
+    """steps per window of the pathwise gradient (0: the whole learning phase)"""
     features: Annotated[Any, AfterValidator(_critic_features)] = ["distance"]
+    """the critic's state features for the tail's value"""
     trace_decay: Real(ge=0.0, le=1.0) = 0.9
+    """lambda of the critic's LSTD(lambda)"""
     ridge: Real(ge=0.0) = 1e-3
+    """ridge of the critic's LSTD fit"""
     buffer_size: Integer(1) = 5000
+    """transitions the critic's fit keeps"""
 
 
 class TrainerConfig(_Section):
@@ -424,40 +478,65 @@ class TrainerConfig(_Section):
     (:class:`~torchship.rl.PathwiseUpdate`, options in ``pathwise``; no Q solve)."""
 
     method: Choice("q", "lstdq", "dpg", "spsa", "pathwise") = "q"
+    """learning method: q (the paper's Q-learning), lstdq, dpg, spsa or pathwise"""
     lstd: LstdConfig = LstdConfig()
+    """options of method lstdq"""
     dpg: DPGConfig = DPGConfig()
+    """options of method dpg"""
     spsa: SPSAConfig = SPSAConfig()
+    """options of method spsa"""
     pathwise: PathwiseConfig = PathwiseConfig()
+    """options of method pathwise"""
     gamma: Real(gt=0.0, le=1.0) = 1.0
+    """discount factor of the TD error"""
     cost_scale: Real(gt=0.0) = 0.2
+    """kappa: L's unit (W per step) in the MPC's cost units"""
     terminal_weight_scale: Real(ge=1.0) = 10.0
+    """factor (>= 1) on the terminal controller's quadratic terminal weights"""
     terminal_position_weights: Weights(NUM_SCENARIOS, 0.0, per_scenario=False) = [3.0, 0.3, 0.3]
+    """the terminal controller's stage weights on the position (x, y), per scenario"""
     observer: Choice("current", "additive", "none") = "current"
+    """the MPCs' model of the current: current (estimated uniform current), additive (offset-free) or none"""
     observer_gain: Real(gt=0.0, le=1.0, hint="null no longer turns the observer off: trainer.observer: none does") = 0.3
+    """the observer's filter gain per step"""
     observe_in_learning: Boolean = True
+    """the learning MPC predicts with the observer's estimate too (else only the terminal controller)"""
     reuse_value_solve: Boolean = True
+    """step k+1's V solve serves as its action too: two solves per step, the action one update behind"""
     record_predictions: Boolean = True
+    """keep each step's predicted paths (figure a)"""
 
 
 class EvaluationConfig(_Section):
     """The evaluation of the initial and the learned theta (learning off)."""
 
     missions: Integer(0) = 16
+    """evaluation missions, each run with the initial and the learned theta, learning off"""
     workers: Integer(1) = 2
+    """processes the evaluation runs in"""
 
 
 class Config(_Section):
     """The whole configuration; every field has its default (the paper's experiment)."""
 
     seed: Integer(0, 2**32 - 1) = 0
+    """seed of the missions' currents and winds and of the exploration noise"""
     missions: Integer(1) = 7
+    """training missions"""
     mission: MissionConfig = MissionConfig()
+    """the plant's missions (Mission.paper)"""
     mpc: MPCConfig = MPCConfig()
+    """the scenario-tree RMPC's horizon and solver"""
     theta: ThetaConfig = ThetaConfig()
+    """the MPC's parameters theta (initial values) and which parts learn"""
     optimizer: OptimizerConfig = OptimizerConfig()
+    """the optimiser of the learned parts"""
     exploration: ExplorationConfig = ExplorationConfig()
+    """noise on the policy's thrust while learning"""
     trainer: TrainerConfig = TrainerConfig()
+    """the learning loop"""
     evaluation: EvaluationConfig = EvaluationConfig()
+    """the evaluation of the initial and the learned theta"""
 
     @model_validator(mode="after")
     def _consistent(self) -> "Config":
@@ -597,15 +676,43 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     return raw
 
 
-def dump_config(cfg: Mapping[str, Any]) -> str:
-    """YAML text of a configuration (valid input for ``--config``)."""
+def dump_config(cfg: Mapping[str, Any], comments: bool = False) -> str:
+    """YAML text of a configuration (valid input for ``--config``); with ``comments`` each key
+    of the schema ends in ``# its description`` (:func:`field_descriptions`)."""
     class Dumper(yaml.SafeDumper):
         pass
 
-    # tables in block style, lists (vectors, weight rows) inline
+    # tables in block style, lists (vectors, weight rows) inline: one key per line
     Dumper.add_representer(list, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True))
     header = "# torchship-train configuration (YAML; TOML with the same tables works too)\n"
-    return header + yaml.dump(dict(cfg), Dumper=Dumper, sort_keys=False, default_flow_style=False, width=1000)
+    text = yaml.dump(dict(cfg), Dumper=Dumper, sort_keys=False, default_flow_style=False, width=1000)
+    return header + (_commented(text, field_descriptions()) if comments else text)
+
+
+def field_descriptions(model: type[BaseModel] = None, prefix: str = "") -> dict[str, str]:
+    """Every field's dotted path (``mpc.horizon``) and its description (its docstring in the schema)."""
+    out: dict[str, str] = {}
+    for name, field in (model or Config).model_fields.items():
+        path = f"{prefix}{name}"
+        out[path] = field.description or ""
+        if isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel):
+            out.update(field_descriptions(field.annotation, f"{path}."))
+    return out
+
+
+def _commented(text: str, descriptions: Mapping[str, str]) -> str:
+    """``key: value  # description`` on each line of block-style YAML whose key path is a field."""
+    lines, path = [], []
+    for line in text.splitlines():
+        m = re.match(r"^( *)([A-Za-z_]\w*):", line)
+        if m:
+            depth = len(m.group(1)) // 2
+            path = [*path[:depth], m.group(2)]
+            note = descriptions.get(".".join(path))
+            if note:
+                line = f"{line}  # {note}"
+        lines.append(line)
+    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------------- building
