@@ -177,6 +177,32 @@ def test_ctrl_c_in_the_evaluation_ends_the_workers_and_resume_evaluates(tmp_path
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process table in /proc")
+def test_the_workers_of_a_killed_run_exit_with_it(tmp_path):
+    """SIGKILL of the main process in training (as an out-of-memory kill does): no handler
+    runs, so its evaluation workers must notice themselves, and exit."""
+    out = tmp_path / "run"
+    # 2 training missions and 2 x 8 evaluation missions: the initial theta's are in flight
+    # beside the training, long before it ends
+    run = Run("--config", _config(tmp_path, missions=2, workers=2, time_limit=40.0, eval_missions=8), "--out", str(out))
+    run.wait_for("mission 1/2")
+    t0 = time.monotonic()
+    while not (workers := run.workers()) and time.monotonic() - t0 < 60:
+        time.sleep(0.1)
+    assert workers, run.err[-3000:]
+    assert "evaluation (" not in run.err  # still training
+    run.proc.kill()
+    run.proc.wait(timeout=30)  # not its pipes: a surviving worker holds them open
+    t0 = time.monotonic()
+    while any(_alive(pid) for pid in workers) and time.monotonic() - t0 < 5.0:
+        time.sleep(0.05)
+    left = [pid for pid in workers if _alive(pid)]
+    for pid in left:  # not to leave them computing after a failure
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"workers {left} of the killed run still alive 5 s later"
+
+
+@pytest.mark.slow
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 @pytest.mark.parametrize("sig,code,name", [(signal.SIGINT, 130, "Ctrl-C"), (signal.SIGTERM, 143, "SIGTERM")])
 def test_a_run_started_with_sigint_ignored_still_stops(tmp_path, sig, code, name):

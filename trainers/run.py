@@ -31,6 +31,7 @@ import json
 import math
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -676,7 +677,7 @@ class EvaluationPool:
         self._steps = ctx.Queue()  # the workers' step counts, for the progress bar
         self._others = set(mp.active_children())
         self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_worker_init,
-                                         initargs=(self._steps,))
+                                         initargs=(self._steps, os.getpid()))
         self._queued: list[tuple[str, int, dict[str, np.ndarray]]] = []
         self._running: dict[Any, tuple[str, int]] = {}
         self._out: dict[tuple[str, int], MissionRecord] = {}
@@ -813,15 +814,44 @@ class _StepCounter:
             self.n = 0
 
 
-def _worker_init(steps: Any) -> None:
+def _worker_init(steps: Any, host: int) -> None:
     """An evaluation worker ignores Ctrl-C (the terminal sends it to the whole process group):
     the main process decides and ends the workers (SIGTERM, default action: a forked worker
-    must not inherit the run's handler)."""
+    must not inherit the run's handler).  It also ends when the main process ends without
+    ending it (SIGKILL, an out-of-memory kill): :func:`_exit_with`."""
     global _STEPS
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))
     _STEPS = steps
+    _exit_with(host)
+
+
+def _exit_with(host: int, every: float = 0.5) -> None:
+    """End this process when ``host`` (its parent) ends.  A worker of a killed run is
+    reparented and would otherwise keep its memory until signalled: on Linux the kernel sends
+    it SIGKILL as the parent dies (``PR_SET_PDEATHSIG``); everywhere a daemon thread checks
+    the parent's pid every ``every`` seconds (the fallback, and for a parent that died before
+    the kernel was told)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl here: the watchdog alone
+            pass
+    if os.getppid() != host:
+        os._exit(1)  # the host is gone already
+
+    def watch() -> None:
+        while os.getppid() == host:
+            time.sleep(every)
+        os._exit(1)
+
+    import threading
+
+    threading.Thread(target=watch, name="torchship-parent-watch", daemon=True).start()
 
 
 def warm_up_solver(cfg: Mapping[str, Any], mission: Mission) -> None:
