@@ -149,7 +149,10 @@ def test_paired_improvement_matches_the_summary_and_brackets_the_median():
     assert r["improvement_mean"] == pytest.approx(1 - np.mean(jf) / np.mean(ji))  # summary's improvement_eval
     assert r["median"] == pytest.approx(np.median(1 - np.array(jf) / np.array(ji)))  # improvement_eval_median
     lo, hi = r["ci"]
-    assert lo <= r["median"] <= hi and lo < hi
+    assert lo <= r["improvement_mean"] <= hi and lo < hi  # the headline's interval
+    from trainers.report import improvement_ci
+
+    assert improvement_ci(ji, jf) == r["ci"]  # the console's, to the bit
     assert plotting.paired_improvement(ji, jf)["ci"] == r["ci"]  # a fixed seed
     same = plotting.paired_improvement([100.0, 200.0, 300.0], [90.0, 180.0, 270.0])
     assert same["ci"] == pytest.approx((0.1, 0.1)) and same["median"] == pytest.approx(0.1)

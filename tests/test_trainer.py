@@ -738,6 +738,41 @@ def test_resume_into_another_folder_is_an_error(tmp_path, capsys):
     assert "--config, --set and --seed cannot change it" in capsys.readouterr().err
 
 
+def test_the_console_and_figure_f_state_one_headline_with_one_interval():
+    from torchship import plotting
+    from trainers.report import mean_ci, result_text
+
+    ji, jf = [2600.0, 2700.0, 3100.0, 2500.0, 2900.0], [2550.0, 2720.0, 2500.0, 2500.0, 3300.0]
+    summary = {"mission_costs": [2700.0, 2600.0], "collisions": 0, "eval_cost_initial": ji, "eval_cost_final": jf,
+               "improvement_eval": 1 - np.mean(jf) / np.mean(ji), "improvement_eval_median": 0.0,
+               "eval_arrived_initial": [True] * 5, "eval_arrived_final": [True] * 5}
+    text = result_text(summary, "run")
+    fig = plotting.plot_performance([2700.0, 2600.0], evaluation={"initial": ji, "learned": jf})
+    figure_text = " ".join(t.get_text() for t in fig.axes[1].texts)
+    headline = next(line for line in text.splitlines() if line.strip().startswith("improvement"))
+    number = headline.split("improvement")[1].split(" of the mean J")[0].strip()  # "-0.9 % [-6.6, +4.4] %"
+    assert "[" in number and f"improvement of the mean J {number.split(' [')[0]}, bootstrap 95 % interval " \
+        f"[{number.split(' [')[1]}" in figure_text
+    assert "lower is better" in text and "> 0: the learned theta is cheaper" in headline
+    assert "lower J is better" in figure_text
+    assert "time limit" not in text  # all arrived
+    summary["eval_arrived_final"] = [True, False, True, True, True]
+    assert "learned theta 4/5 (the rest stopped at the time limit)" in result_text(summary, "run")
+    # two missions: the interval of a mean stays within the costs (a t-interval went below 0)
+    lo, hi = mean_ci([900.0, 5800.0])
+    assert 900.0 <= lo <= hi <= 5800.0
+
+
+def test_the_summary_says_how_to_read_it(reference_run):
+    summary = json.loads((reference_run / "summary.json").read_text())
+    assert "lower is better" in summary["how_to_read"]["J"]
+    assert "> 0" in summary["how_to_read"]["improvement_eval"]
+    from trainers.report import improvement_ci
+
+    ci = improvement_ci(summary["eval_cost_initial"], summary["eval_cost_final"])
+    assert summary["improvement_eval_ci95"] == (None if ci is None else list(ci))
+
+
 def test_the_result_is_a_short_human_readable_report(reference_run):
     from trainers.report import format_duration, improvement_ci, mean_ci, result_text
 

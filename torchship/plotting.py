@@ -206,16 +206,19 @@ def paired_improvement(initial: Sequence[float], final: Sequence[float], n_boot:
     """The evaluation's headline numbers, mission by mission (the same missions under both thetas).
 
     Returns ``improvement_mean`` = 1 - mean J_final / mean J_initial (the summary's
-    ``improvement_eval``), ``paired`` = 1 - J_final / J_initial per mission, ``median`` their
-    median (``improvement_eval_median``) and ``ci`` = the percentile bootstrap interval of that
-    median at ``level`` (missions resampled with replacement, ``n_boot`` times, a fixed seed).
+    ``improvement_eval``, the headline: J is a cost, > 0 means the final theta is cheaper),
+    ``ci`` = its percentile bootstrap interval at ``level`` (missions resampled in pairs with
+    replacement, ``n_boot`` times, a fixed seed: the summary's ``improvement_eval_ci95``),
+    ``paired`` = 1 - J_final / J_initial per mission and ``median`` their median
+    (``improvement_eval_median``).
     """
     ji, jf = np.asarray(initial, dtype=float), np.asarray(final, dtype=float)
     if ji.shape != jf.shape or ji.ndim != 1 or len(ji) == 0:
         raise ValueError(f"initial and final must be equally long 1-D sequences, got {ji.shape} and {jf.shape}")
     paired = 1.0 - jf / ji
     rng = np.random.default_rng(seed)
-    boot = np.median(paired[rng.integers(0, len(paired), size=(n_boot, len(paired)))], axis=1)
+    idx = rng.integers(0, len(paired), size=(n_boot, len(paired)))
+    boot = 1.0 - jf[idx].mean(axis=1) / ji[idx].mean(axis=1)
     alpha = 0.5 * (1.0 - level)
     return {"improvement_mean": float(1.0 - jf.mean() / ji.mean()), "paired": paired,
             "median": float(np.median(paired)),
@@ -748,8 +751,8 @@ def plot_performance(costs: Sequence[float], path: str | Path | None = None,
     in W per step of ``dt``; with ``dt`` a second axis gives sum_k L dt in kJ).  With
     ``evaluation`` ({"initial ...": J per mission, "learned ...": J per mission}, the same
     missions) a second panel shows the paired difference 1 - J_learned / J_initial per mission
-    and, on the figure, the improvement of the mean J, the paired median and its bootstrap 95 %
-    interval (:func:`paired_improvement`)."""
+    and, on the figure, the improvement of the mean J with its bootstrap 95 % interval (the
+    console's headline) and the paired median (:func:`paired_improvement`)."""
     ncols = 2 if evaluation else 1
     fig, axes = new_figure(5.4 * ncols, 4.6, ncols=ncols)
     ax = axes[0] if ncols == 2 else axes
@@ -787,27 +790,32 @@ def plot_performance(costs: Sequence[float], path: str | Path | None = None,
             ax2.annotate(f"{di:+.1f}" if abs(di) >= 0.05 else "0.0", (xi, di), ha="center", va="bottom" if di >= 0 else "top", fontsize=7,
                          xytext=(0, 2 if di >= 0 else -2), textcoords="offset points")
         lo, hi = (100 * c for c in res["ci"])
-        med = 100 * res["median"]
-        if res["n"] >= 3:
-            band = f"paired median {med:+.1f} %, bootstrap {100 * res['level']:.0f} % interval [{lo:+.1f}, {hi:+.1f}] %"
-        else:  # resampling one or two missions says nothing
-            band = f"paired median {med:+.1f} % ({res['n']} mission{'s' if res['n'] > 1 else ''}: no interval)"
+        med, mean_imp = 100 * res["median"], 100 * res["improvement_mean"]
+        if res["n"] >= 2:  # the console's headline and interval, to the same digits
+            band = (f"improvement of the mean J {mean_imp:+.1f} %, bootstrap {100 * res['level']:.0f} % interval "
+                    f"[{lo:+.1f}, {hi:+.1f}] %")
+        else:  # resampling one mission says nothing
+            band = f"improvement of the mean J {mean_imp:+.1f} % (1 mission: no interval)"
+            lo = hi = mean_imp
+        median_name = f"paired median {med:+.1f} %"
         ax2.axhspan(lo, hi, color="0.5", alpha=0.2, zorder=0).set_gid(band)
-        ax2.axhline(med, color="0.2", linewidth=1.2).set_gid(band)
+        ax2.axhline(mean_imp, color="0.2", linewidth=1.2).set_gid(band)
+        ax2.axhline(med, color="0.2", linewidth=1.0, linestyle=":").set_gid(median_name)
         ax2.set_xticks(xs)
         ax2.set_xlabel("evaluation mission (learning and exploration off)")
         ax2.set_ylabel("1 - J_learned / J_initial  [%]   (> 0: learned cheaper)")
         ax2.set_title(f"learned vs initial theta on the same {res['n']} mission{'s' if res['n'] > 1 else ''}",
                       fontsize=10)
-        text = (f"mean J: {res['mean_initial']:.0f} (initial) -> {res['mean_final']:.0f} (learned), "
-                f"{100 * res['improvement_mean']:+.1f} %\n{band}")
+        text = (f"mean J: {res['mean_initial']:.0f} (initial) -> {res['mean_final']:.0f} (learned); "
+                f"lower J is better\n{band}\n{median_name}")
         ax2.text(0.02, 0.98, text, transform=ax2.transAxes, va="top", fontsize=7.5,
                  bbox=dict(facecolor="white", edgecolor="0.7", alpha=0.9))
         span = max(abs(d).max(), abs(lo), abs(hi), 1.0)
         ax2.set_ylim(-1.35 * span, 1.6 * span)
         handles = [Patch(color="tab:green", alpha=0.8), Patch(color="tab:red", alpha=0.8),
-                   (Patch(color="0.5", alpha=0.2), Line2D([], [], color="0.2", linewidth=1.2))]
-        labels = [better, worse, band]
+                   (Patch(color="0.5", alpha=0.2), Line2D([], [], color="0.2", linewidth=1.2)),
+                   Line2D([], [], color="0.2", linewidth=1.0, linestyle=":")]
+        labels = [better, worse, band, median_name]
         ax2.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=1, fontsize=8,
                    frameon=False)
         ax2.grid(True, axis="y", linewidth=0.3, alpha=0.6)

@@ -1,10 +1,12 @@
 """A run's result (the few lines ``torchship-train`` ends with) and the statistics of the
 evaluation, for one run and for several seeds.
 
-The evaluation's mean closed-loop cost J of each theta comes with a 95 % t-interval over the
-evaluation missions, the improvement 1 - mean J(learned) / mean J(initial) with a 95 %
+J is a mission's closed-loop cost: lower is better.  The evaluation's mean J of each theta
+comes with a 95 % percentile-bootstrap interval over the evaluation missions, the improvement
+1 - mean J(learned) / mean J(initial) (> 0: the learned theta is cheaper) with a 95 %
 percentile-bootstrap interval over the same missions resampled in pairs (each mission is run
-with both thetas, so the pairs carry the missions' difficulty out of the comparison).
+with both thetas, so the pairs carry the missions' difficulty out of the comparison).  Both are
+percentiles of means of the data, so neither leaves the data's range.
 
 Over several seeds (:func:`pooled_improvement_ci`) the statistic is the mean over the seeds of
 each seed's improvement, and its interval comes from one of two resamplings: the missions
@@ -24,21 +26,26 @@ from typing import Any
 
 import numpy as np
 
+from torchship.plotting import paired_improvement
+
 __all__ = ["mean_ci", "relative_improvement", "improvement_ci", "pooled_improvement_ci", "gap_closed",
-           "format_duration", "result_text"]
+           "format_duration", "improvement_text", "result_text"]
 
 BOOTSTRAP_SAMPLES = 10_000
 
 
-def mean_ci(xs: Sequence[float], level: float = 0.95) -> tuple[float, float] | None:
-    """Student-t interval for the mean of ``xs``; None for fewer than 2 values."""
+def mean_ci(xs: Sequence[float], level: float = 0.95, seed: int = 0,
+            samples: int = BOOTSTRAP_SAMPLES) -> tuple[float, float] | None:
+    """Percentile-bootstrap interval for the mean of ``xs`` (fixed ``seed``); None for fewer
+    than 2 values.  Each replicate is a mean of the values, so the interval stays within their
+    range: a t-interval over 2 missions' costs reached below zero."""
     x = np.asarray(xs, dtype=float)
     if x.size < 2:
         return None
-    from scipy import stats
-
-    half = stats.t.ppf(0.5 + level / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
-    return float(x.mean() - half), float(x.mean() + half)
+    rng = np.random.default_rng(seed)
+    boot = x[rng.integers(0, x.size, size=(samples, x.size))].mean(axis=1)
+    lo, hi = np.quantile(boot, [0.5 - level / 2, 0.5 + level / 2])
+    return float(lo), float(hi)
 
 
 def relative_improvement(initial: Sequence[float], learned: Sequence[float]) -> float:
@@ -49,10 +56,11 @@ def relative_improvement(initial: Sequence[float], learned: Sequence[float]) -> 
 def improvement_ci(initial: Sequence[float], learned: Sequence[float], level: float = 0.95,
                    seed: int = 0) -> tuple[float, float] | None:
     """Percentile-bootstrap interval of 1 - mean(learned) / mean(initial), missions resampled
-    in pairs (fixed ``seed``: the same run prints the same interval); None for < 2 pairs."""
+    in pairs (fixed ``seed``: the same run prints the same interval); None for < 2 pairs.
+    Figure f draws the same interval (:func:`torchship.plotting.paired_improvement`)."""
     if len(initial) < 2 or len(initial) != len(learned):
         return None
-    return pooled_improvement_ci([initial], [learned], level=level, seed=seed, resample="missions")
+    return paired_improvement(initial, learned, level=level, seed=seed, n_boot=BOOTSTRAP_SAMPLES)["ci"]
 
 
 def pooled_improvement_ci(initial: Sequence[Sequence[float]], learned: Sequence[Sequence[float]],
@@ -155,18 +163,17 @@ def result_text(summary: Mapping[str, Any], folder: str | Path, learned: Sequenc
                  f"-> {costs[-1]:.0f} (last)")
     if ev_i and ev_f:
         k = len(ev_i)
-        lines.append(f"  evaluation   mean J over {k} mission(s), learning off"
-                     + (", 95 % CI" if k >= 2 else "") + ":")
+        lines.append(f"  evaluation   mean J (closed-loop cost: lower is better) over {k} mission(s), learning off"
+                     + (", 95 % bootstrap interval" if k >= 2 else "") + ":")
         lines.append(f"                 initial theta {np.mean(ev_i):.0f}{_interval(mean_ci(ev_i), '{:.0f}')}")
         lines.append(f"                 learned theta {np.mean(ev_f):.0f}{_interval(mean_ci(ev_f), '{:.0f}')}")
-        ci = improvement_ci(ev_i, ev_f)
-        ci_text = "" if ci is None else f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}] %"
         median = summary.get("improvement_eval_median")
-        lines.append(f"  improvement  {100 * summary['improvement_eval']:.1f} %{ci_text} of the mean J"
-                     + ("" if median is None or k < 2 else f"; paired median {100 * median:.1f} %"))
+        lines.append(f"  improvement  {improvement_text(summary['improvement_eval'], _headline_ci(summary))} "
+                     "of the mean J (> 0: the learned theta is cheaper, < 0: dearer)"
+                     + ("" if median is None or k < 2 else f"; paired median {100 * median:+.1f} %"))
         arrived = (sum(summary.get("eval_arrived_initial", [])), sum(summary.get("eval_arrived_final", [])))
-        lines.append(f"  arrived      initial theta {arrived[0]}/{k}, learned theta {arrived[1]}/{k} "
-                     "(the rest hit the time limit)")
+        lines.append(f"  arrived      initial theta {arrived[0]}/{k}, learned theta {arrived[1]}/{k}"
+                     + (" (the rest stopped at the time limit)" if min(arrived) < k else ""))
     ec = summary.get("eval_collisions") or {}
     clear = summary.get("min_clearance")
     lines.append(f"  collisions   {summary['collisions']} in training, {ec.get('initial', 0)} / {ec.get('final', 0)} "
@@ -182,6 +189,19 @@ def result_text(summary: Mapping[str, Any], folder: str | Path, learned: Sequenc
                      f"evaluation {format_duration(wall.get('eval_s', 0.0))})")
     lines.append(f"  files        {folder}/summary.json, metrics/, figures/ (tensorboard --logdir {folder}/tb)")
     return "\n".join(lines)
+
+
+def improvement_text(improvement: float, ci: Sequence[float] | None) -> str:
+    """The headline as the console and figure f print it: ``"-3.5 % [-13.9, +2.2] %"``."""
+    return f"{100 * improvement:+.1f} %" + ("" if ci is None else f" [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}] %")
+
+
+def _headline_ci(summary: Mapping[str, Any]) -> tuple[float, float] | None:
+    """summary.json's interval of the improvement; computed for a summary written without it."""
+    if "improvement_eval_ci95" in summary:
+        ci = summary["improvement_eval_ci95"]
+        return None if ci is None else (ci[0], ci[1])
+    return improvement_ci(summary.get("eval_cost_initial") or [], summary.get("eval_cost_final") or [])
 
 
 def _range(rows: Any) -> str:

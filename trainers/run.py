@@ -53,6 +53,7 @@ from trainers.config import (
 )
 from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
+from trainers.report import improvement_ci
 from trainers.trainer import QLearningTrainer
 
 __all__ = ["RunFolder", "run_experiment", "make_summary", "plot_run", "PAPER_MISSIONS"]
@@ -358,6 +359,15 @@ def _rollouts(rec: MissionRecord) -> list[dict[str, Any]]:
     return [rec.summary()] + ([] if rec.paired is None else [rec.paired])
 
 
+#: summary.json's own key to its numbers
+HOW_TO_READ = {
+    "J": "a mission's closed-loop cost sum_k L(s_k, a_k) (time, energy, the obstacles' danger zones): lower is better",
+    "improvement_eval": "1 - mean J(learned theta) / mean J(initial theta) on the same evaluation missions: "
+                        "> 0 the learned theta is cheaper (better), < 0 dearer (worse)",
+    "improvement_eval_ci95": "its 95 % percentile-bootstrap interval, the missions resampled in pairs",
+}
+
+
 def make_summary(
     config: Mapping[str, Any],
     records: Sequence[MissionRecord],
@@ -415,6 +425,9 @@ def make_summary(
         "improvement_eval": (1.0 - float(np.mean(ev_f)) / float(np.mean(ev_i))) if ev_i and ev_f else None,
         "improvement_eval_median": (float(np.median(1.0 - np.asarray(ev_f) / np.asarray(ev_i)))
                                     if ev_i and len(ev_f) == len(ev_i) else None),
+        # the headline's interval, the one the console and figure f give
+        "improvement_eval_ci95": None if (ci := improvement_ci(ev_i, ev_f)) is None else list(ci),
+        "how_to_read": HOW_TO_READ,
         "eval_arrived_initial": [r.terminated for r in eval_initial],
         "eval_arrived_final": [r.terminated for r in eval_final],
         "solves": solves,
