@@ -773,6 +773,55 @@ def test_the_summary_says_how_to_read_it(reference_run):
     assert summary["improvement_eval_ci95"] == (None if ci is None else list(ci))
 
 
+def test_the_evaluation_bar_has_a_total_from_the_missions_steps_and_an_eta(capsys):
+    from trainers.run import EvaluationProgress
+
+    bar = EvaluationProgress(4, True, "evaluation", steps_per_mission=[40, 60], initial_steps=25)
+    assert bar.bar.total == 4 * 50 and bar.bar.n == 25
+    assert bar.bar.format_dict["initial"] == 25  # steps counted before the bar: not in its rate
+    bar.steps(5)
+    bar.mission_done(30)  # a short one: the estimate follows
+    assert bar.bar.total == round(30 + 3 * (40 + 60 + 30) / 3)
+    text = str(bar.bar)
+    assert f"30/{bar.bar.total}" in text and "<" in text and "missions 1/4" in text  # count of total, ETA
+    bar.close()
+    unknown = EvaluationProgress(2, True)  # no training missions to estimate from: a plain count
+    assert unknown.bar.total is None
+    unknown.close()
+
+
+def test_a_first_run_says_the_solver_compiles(tmp_path, monkeypatch):
+    import trainers.run as run
+
+    said = []
+    monkeypatch.setattr(run, "solver_kernels_cached", lambda: False)
+
+    def stop(cfg):
+        raise RuntimeError("stop before the run")
+
+    monkeypatch.setattr(run, "build_trainer", stop)
+    with pytest.raises(RuntimeError, match="stop before"):
+        run.run_experiment(validate_config({"missions": 1}), tmp_path / "r", log=said.append, figures=False)
+    assert said == ["compiling the solver's kernels (first run only) ..."]
+    monkeypatch.setattr(run, "solver_kernels_cached", lambda: True)
+    said.clear()
+    with pytest.raises(RuntimeError, match="stop before"):
+        run.run_experiment(validate_config({"missions": 1}), tmp_path / "r2", log=said.append, figures=False)
+    assert said == []
+
+
+def test_the_kernel_cache_check_looks_where_numba_caches(tmp_path, monkeypatch):
+    import numba
+
+    from trainers.run import solver_kernels_cached
+
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path))
+    assert not solver_kernels_cached()
+    (tmp_path / "work" / "torchship").mkdir(parents=True)
+    (tmp_path / "work" / "torchship" / "sqp._kernel-1.py311.nbi").write_bytes(b"")
+    assert solver_kernels_cached()
+
+
 def test_the_result_is_a_short_human_readable_report(reference_run):
     from trainers.report import format_duration, improvement_ci, mean_ci, result_text
 

@@ -221,16 +221,33 @@ _BAR = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} {unit} [{elapsed}<
 
 
 class EvaluationProgress:
-    """One tqdm bar for the whole evaluation: control steps (with their rate) and missions done
-    (of all thetas' missions), fed by the evaluation's workers or by the serial loop."""
+    """One tqdm bar for the whole evaluation: control steps of all thetas' missions, with a
+    total and so an ETA, and the missions done, fed by the evaluation's workers or by the
+    serial loop.
 
-    def __init__(self, missions: int, enabled: bool = True, label: str = "evaluation") -> None:
+    The total is an estimate: the steps of the missions finished plus, for each one still to
+    finish, the mean steps per mission of ``steps_per_mission`` (the training missions') and
+    the evaluation missions finished so far; it is corrected as each mission ends.
+    """
+
+    def __init__(self, missions: int, enabled: bool = True, label: str = "evaluation",
+                 steps_per_mission: Sequence[int] = (), initial_steps: int = 0) -> None:
         self.missions, self.done, self.bar = missions, 0, None
+        self._known = [int(s) for s in steps_per_mission]  # missions' step counts to estimate from
+        self._finished_steps = 0
         if enabled:
             from tqdm import tqdm
 
-            self.bar = tqdm(desc=label, unit="step", dynamic_ncols=True, leave=True)
+            # steps counted before the bar are its initial count, not part of its rate
+            self.bar = tqdm(desc=label, unit="step", dynamic_ncols=True, leave=True, initial=initial_steps,
+                            total=self._total())
             self._postfix()
+
+    def _total(self) -> int | None:
+        if not self._known:
+            return None  # nothing to estimate from: a count without ETA
+        per = sum(self._known) / len(self._known)
+        return int(round(self._finished_steps + (self.missions - self.done) * per))
 
     def _postfix(self) -> None:
         if self.bar is not None:
@@ -240,10 +257,17 @@ class EvaluationProgress:
         if self.bar is not None:
             self.bar.update(n)
 
-    def mission_done(self) -> None:
+    def mission_done(self, steps: int | None = None) -> None:
+        """One mission finished (with its ``steps``: they correct the total)."""
         self.done += 1
+        if steps is not None:
+            self._finished_steps += int(steps)
+            self._known.append(int(steps))
         self._postfix()
         if self.bar is not None:
+            total = self._total()
+            if total is not None:
+                self.bar.total = max(total, self.bar.n)
             self.bar.refresh()
 
     # as a trainer callback (the serial evaluation)
@@ -251,7 +275,7 @@ class EvaluationProgress:
         self.steps(1)
 
     def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
-        self.mission_done()
+        self.mission_done(rec.num_steps)
 
     def close(self) -> None:
         if self.bar is not None:
@@ -488,6 +512,18 @@ def _say(log: Callable[[str], None] | None, message: str) -> None:
         log(message)
 
 
+def solver_kernels_cached() -> bool:
+    """Whether numba's cache holds compiled solver kernels (index files ``*.nbi`` where numba
+    puts them: ``NUMBA_CACHE_DIR``, else the package's ``__pycache__`` folders).  Without them
+    the first solve compiles for several seconds, which the run announces."""
+    import numba
+
+    import torchship.mpc
+
+    root = Path(numba.config.CACHE_DIR) if numba.config.CACHE_DIR else Path(torchship.mpc.__file__).parent
+    return next(root.rglob("*.nbi"), None) is not None
+
+
 def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool = False,
                    progress: bool = True, figures: bool = True, redo_evaluation: bool = False,
                    log: Callable[[str], None] | None = None, worker_start: str = "spawn") -> dict[str, Any]:
@@ -552,6 +588,8 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     bar = None
     tb = None
     try:
+        if not solver_kernels_cached():
+            _say(log, "compiling the solver's kernels (first run only) ...")
         trainer, eval_missions = build_trainer(cfg)
         theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
         workers = cfg["evaluation"]["workers"]
@@ -590,10 +628,12 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
             pool.pump(pool.pending)  # every mission to the workers: they go on while the figures are drawn
             if figures:
                 drawn = plot_run(folder.root, only=TRAINING_FIGURES)
-            ev_initial, ev_final = pool.results(["initial", "final"], progress=progress)
+            ev_initial, ev_final = pool.results(["initial", "final"], progress=progress,
+                                                steps_per_mission=[r.num_steps for r in trainer.records])
         else:
             ev_initial, ev_final = evaluate(cfg, trainer, eval_missions, {"initial": theta_initial, "final": theta_final},
-                                            workers=workers, progress=progress)
+                                            workers=workers, progress=progress,
+                                            steps_per_mission=[r.num_steps for r in trainer.records])
         eval_time = time.perf_counter() - t_eval
         phase = "results"
         with interrupt.deferred():  # the evaluation's files and the summary: all or none
@@ -642,7 +682,7 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
 
 def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequence[Mission],
              thetas: Mapping[str, Mapping[str, torch.Tensor]], *, workers: int = 1,
-             progress: bool = True) -> list[list[MissionRecord]]:
+             progress: bool = True, steps_per_mission: Sequence[int] = ()) -> list[list[MissionRecord]]:
     """Each theta of ``thetas`` on every mission, learning off; returns one list per theta.
 
     Every evaluation mission is a function of (theta, mission) alone (fresh MPC copies, solver
@@ -651,7 +691,7 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
     """
     jobs = len(thetas) * len(missions)
     if workers <= 1 or jobs <= 1:
-        bar = EvaluationProgress(jobs, progress)
+        bar = EvaluationProgress(jobs, progress, steps_per_mission=steps_per_mission)
         try:
             return [trainer.evaluate(missions, theta, callbacks=[bar]) for theta in thetas.values()]
         finally:
@@ -660,7 +700,7 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
     try:
         for name, theta in thetas.items():
             pool.add(name, theta)
-        return pool.results(list(thetas), progress=progress)
+        return pool.results(list(thetas), progress=progress, steps_per_mission=steps_per_mission)
     finally:
         pool.close()
 
@@ -745,17 +785,19 @@ class EvaluationPool:
     def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
         self.pump(self.workers - 1)
 
-    def results(self, names: Sequence[str], progress: bool = True) -> list[list[MissionRecord]]:
-        """Every queued mission's record (waiting for them, all workers busy), per name."""
+    def results(self, names: Sequence[str], progress: bool = True,
+                steps_per_mission: Sequence[int] = ()) -> list[list[MissionRecord]]:
+        """Every queued mission's record (waiting for them, all workers busy), per name;
+        ``steps_per_mission``: the training missions' steps, for the progress bar's total."""
         from concurrent.futures import FIRST_COMPLETED, wait
 
+        self._drain()
         total = len(names) * len(self.missions)
         label = f"evaluation ({self.workers} processes)"
-        self._bar = bar = EvaluationProgress(total, progress, label)
+        self._bar = bar = EvaluationProgress(total, progress, label, steps_per_mission, initial_steps=self._early_steps)
         try:
-            bar.steps(self._early_steps)
-            for _ in range(len(self._out)):
-                bar.mission_done()
+            for rec in list(self._out.values()):
+                bar.mission_done(rec.num_steps)
             self.pump()
             while self._running:
                 done, _ = wait(list(self._running), timeout=0.2, return_when=FIRST_COMPLETED)
@@ -775,7 +817,7 @@ class EvaluationPool:
             rec.index = i
             self._out[name, i] = rec
             if self._bar is not None:
-                self._bar.mission_done()
+                self._bar.mission_done(rec.num_steps)
 
     def _drain(self) -> None:
         import queue
