@@ -58,7 +58,21 @@ def test_ci_runs_the_readme_test_command():
     command = test_line.split("&&")[-1].strip()
     assert command == "python -m pytest -q"
     assert command in ci
-    assert "pip install -q torch==2.13.0" in ci and 'pip install -q -e ".[test]"' in ci
+    assert 'pip install -q -e ".[test]"' in ci
+    # the same torch install as the README's: PyTorch's CPU build
+    torch_install = next(part.strip() for part in test_line.split("&&") if "torch==" in part)
+    assert "--extra-index-url https://download.pytorch.org/whl/cpu" in torch_install
+    assert torch_install.replace("pip install ", "pip install -q ", 1) in ci
+
+
+def test_custom_theta_example_builds_an_mpc_with_that_theta():
+    block = next(b for b in _python_blocks() if "ScenarioTreeMPC.paper(mission, theta=" in b)
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - our own README
+    mpc, theta = namespace["mpc"], namespace["theta"]
+    assert mpc.theta is theta and bool((theta.theta_h == 1.0).all()) and bool((theta.omega == 100.0).all())
+    learning = {name.split(".")[0] for name, p in theta.named_parameters() if p.requires_grad}
+    assert learning == {"theta_h", "terminal_cost"}
 
 
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
