@@ -524,6 +524,23 @@ def solver_kernels_cached() -> bool:
     return next(root.rglob("*.nbi"), None) is not None
 
 
+def _readable_checkpoint(folder: RunFolder, log: Callable[[str], None] | None) -> dict[str, Any] | None:
+    """The newest checkpoint that loads.  Checkpoints are written whole (a temporary file, then
+    a rename), but a copy of the folder or a full disk can cut one short: it is reported and
+    passed over, and the run resumes from the one before (its missions run again, to the same
+    bits, and the cut file is written anew)."""
+    import pickle
+    import zipfile
+
+    for path in sorted(folder.checkpoints.glob("mission_*.pt"), reverse=True):
+        try:
+            return folder.load_checkpoint(path)
+        except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
+            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+            _say(log, f"{path} is unreadable ({reason}): passed over")
+    return None
+
+
 def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool = False,
                    progress: bool = True, figures: bool = True, redo_evaluation: bool = False,
                    log: Callable[[str], None] | None = None, worker_start: str = "spawn") -> dict[str, Any]:
@@ -546,9 +563,8 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     n = cfg["missions"]
     state = None
     if resume:
-        ckpt = folder.latest_checkpoint()
-        if ckpt is not None:
-            state = folder.load_checkpoint(ckpt)
+        state = _readable_checkpoint(folder, log)
+        if state is not None:
             saved = validate_config(state["config"])
             if {**saved, "missions": 0} != {**cfg, "missions": 0}:
                 raise ConfigError(f"{out}: the configuration differs from the one the run was started with "

@@ -1,0 +1,77 @@
+"""Injected faults: QP solves that return NaN, a plant step that diverges, a checkpoint cut
+short.  The run keeps going or stops with a message saying what happened, theta never takes a
+NaN, nothing already written is lost, and ``--resume`` picks up."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from torchship.mpc.backends import riccati
+from torchship.vessel import CyberShip2
+from trainers.config import build_trainer, validate_config
+from trainers.run import RunFolder, run_experiment
+
+TINY = {"mission": {"time_limit": 6.0}, "mpc": {"horizon": 6}, "evaluation": {"missions": 0}}
+
+
+def _finite_thetas(records) -> bool:
+    return all(np.isfinite(np.asarray(s.theta_h)).all() for r in records for s in r.steps)
+
+
+def test_qp_solves_returning_nan_leave_theta_finite(monkeypatch):
+    real, calls = riccati.RiccatiSubproblem.solve, [0]
+
+    def every_13th_nan(self, *args, **kwargs):
+        calls[0] += 1
+        res = real(self, *args, **kwargs)
+        return dataclasses.replace(res, X=np.full_like(res.X, np.nan)) if calls[0] % 13 == 0 else res
+
+    monkeypatch.setattr(riccati.RiccatiSubproblem, "solve", every_13th_nan)
+    trainer, _ = build_trainer(validate_config({**TINY, "missions": 2}))
+    trainer.train()
+    assert calls[0] >= 26 and len(trainer.records) == 2  # the faults were hit, the run went on
+    assert _finite_thetas(trainer.records)
+    assert all(bool(torch.isfinite(p).all()) for p in trainer.mpc.theta.parameters())
+    assert trainer.update.counts["nonfinite_theta"] == 0
+
+
+def test_a_diverging_plant_stops_the_run_with_its_message_and_resume_picks_up(tmp_path, monkeypatch):
+    out, cfg = tmp_path / "run", validate_config({**TINY, "missions": 3})
+    real, calls = CyberShip2.plant_step_np, [0]
+    steps_per_mission = int(round(cfg["mission"]["time_limit"] / 0.5))
+
+    def nan_in_mission_2(self, *args, **kwargs):
+        calls[0] += 1
+        s = real(self, *args, **kwargs)
+        return np.full_like(s, np.nan) if calls[0] == steps_per_mission + 3 else s
+
+    monkeypatch.setattr(CyberShip2, "plant_step_np", nan_in_mission_2)
+    with pytest.raises(RuntimeError, match="the plant diverged"):
+        run_experiment(cfg, out, progress=False, figures=False)
+    folder = RunFolder(out)
+    assert [p.name for p in sorted(folder.checkpoints.glob("*"))] == ["mission_001.pt"]  # mission 1 kept
+    saved = folder.load_checkpoint(folder.latest_checkpoint())
+    assert all(bool(torch.isfinite(v).all()) for v in saved["theta"].values())
+
+    monkeypatch.setattr(CyberShip2, "plant_step_np", real)
+    said: list[str] = []
+    summary = run_experiment(cfg, out, resume=True, progress=False, figures=False, log=said.append)
+    assert said == [f"resuming {out}: training mission 2 of 3 (1 done), then the evaluation"]
+    assert summary["missions"] == 3 and all(np.isfinite(summary["mission_costs"]))
+
+    # the last checkpoint cut short: passed over with a message, mission 3 runs again to the same bits
+    last = folder.checkpoint_path(3)
+    last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    folder.summary.unlink()
+    said.clear()
+    again = run_experiment(cfg, out, resume=True, progress=False, figures=False, log=said.append)
+    assert said[0].startswith(f"{last} is unreadable (") and said[0].endswith("): passed over")
+    assert said[1] == f"resuming {out}: training mission 3 of 3 (2 done), then the evaluation"
+    assert again["mission_costs"] == summary["mission_costs"]
+    assert folder.load_checkpoint(last)["format"] == saved["format"]  # written anew, whole
+    assert json.loads(folder.summary.read_text())["missions"] == 3
