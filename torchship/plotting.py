@@ -811,7 +811,7 @@ def plot_performance(costs: Sequence[float], path: str | Path | None = None,
         ax2.text(0.02, 0.98, text, transform=ax2.transAxes, va="top", fontsize=7.5,
                  bbox=dict(facecolor="white", edgecolor="0.7", alpha=0.9))
         span = max(abs(d).max(), abs(lo), abs(hi), 1.0)
-        ax2.set_ylim(-1.35 * span, 1.6 * span)
+        ax2.set_ylim(-1.35 * span, 1.9 * span)  # room for the three lines of numbers above the bars
         handles = [Patch(color="tab:green", alpha=0.8), Patch(color="tab:red", alpha=0.8),
                    (Patch(color="0.5", alpha=0.2), Line2D([], [], color="0.2", linewidth=1.2)),
                    Line2D([], [], color="0.2", linewidth=1.0, linestyle=":")]
