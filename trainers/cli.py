@@ -1,7 +1,8 @@
 """Command-line entry points: ``torchship-train`` (also ``python -m trainers``) and ``torchship-plot``.
 
 ``torchship-train --help`` describes the experiment and every option (:func:`description`,
-from the default configuration, and :data:`EPILOG`); the run folder it writes is described in :mod:`trainers.run`.
+from the default configuration, and :data:`EPILOG`); the run folder it writes is described in
+:mod:`trainers.run`.
 """
 
 from __future__ import annotations
@@ -69,8 +70,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, metavar="DIR",
                    help=f"run folder to create (default: {DEFAULT_OUT}); an existing run is never overwritten")
     p.add_argument("--resume", type=Path, metavar="DIR",
-                   help="continue the run in DIR (in DIR itself: --out cannot move it) after its last completed mission (or evaluate only, if "
-                        "training is done); a finished run is left as it is")
+                   help="continue the run in DIR (in DIR itself: --out cannot move it) after its last completed "
+                        "mission (or evaluate only, if training is done); a finished run is left as it is")
     p.add_argument("--redo-evaluation", action="store_true",
                    help="with --resume on a finished run: evaluate again and rewrite its summary and figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -92,10 +93,10 @@ def console() -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """``torchship-train`` with ``argv``; returns the exit code (0, 2: bad input, 128 + signal:
     interrupted)."""
-    args = _parser().parse_args(argv)
     with interrupt.handling():
         try:
-            return _train(args)
+            # the parser reads the defaults (importing torch): a Ctrl-C meanwhile is handled too
+            return _train(_parser().parse_args(argv))
         except interrupt.RunInterrupted as err:
             print(f"torchship-train: {err}", file=sys.stderr)
             return err.exit_code
