@@ -3,8 +3,8 @@
 Two parts, each in this one process:
 
 * evaluation-style missions (learning and exploration off, the configuration's initial theta)
-  one after the other on the run's evaluation missions and more of their stream: the resident memory after each, its failed solves, its
-  wall time;
+  one after the other on the run's evaluation missions and more of their stream: the resident
+  memory after each, its failed solves, its wall time;
 * learning missions of ``torchship-train``'s run, resumed every ``--resume-every`` missions
   (each chunk a ``--resume`` of the run folder with more missions, as after Ctrl-C): the
   memory after each mission, the failed solves and wall time per chunk.

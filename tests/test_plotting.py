@@ -178,8 +178,8 @@ def test_learning_mission_draws_the_tightened_obstacles_and_explains_everything(
     assert any("current" in t for t in _explained(fig))
     # the failure scenarios' dashed prediction has its own legend entry
     leg = ax.get_legend()
-    dashed = {text.get_text(): (h.get_color(), h.get_linestyle()) for h, text in zip(leg.legend_handles, leg.get_texts())
-              if isinstance(h, plotting.Line2D)}
+    dashed = {text.get_text(): (h.get_color(), h.get_linestyle())
+              for h, text in zip(leg.legend_handles, leg.get_texts()) if isinstance(h, plotting.Line2D)}
     assert dashed["failure predictions where learning stopped"] == ("tab:red", "--")
     assert dashed["nominal prediction where learning stopped"] == ("tab:green", "--")
 
