@@ -14,8 +14,9 @@ missions with the largest later value (a leak grows it mission by mission).
 
     python scripts/soak.py [--config FILE] [--eval-missions 200] [--learn-missions 50]
                            [--resume-every 10] [--out runs/soak] [--json soak.json]
-    python scripts/soak.py --eval-missions 6 --learn-missions 4 --resume-every 2 \
-        --config configs/quick.yaml        # a short version, about a minute
+    python scripts/soak.py --config configs/quick.yaml --eval-missions 6 --learn-missions 4 --resume-every 2
+
+(the last: a short version, well under a minute here)
 """
 
 from __future__ import annotations
