@@ -728,6 +728,25 @@ def test_set_overrides_values_by_dotted_key(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+def test_a_failed_run_says_what_failed_and_how_to_go_on(tmp_path, capsys, monkeypatch):
+    import trainers.run as run
+
+    out = tmp_path / "r"
+
+    def diverging(cfg, folder, **kwargs):
+        Path(folder).mkdir()
+        raise RuntimeError("the plant diverged (non-finite state) from s = [...]\nmore detail")
+
+    monkeypatch.setattr(run, "run_experiment", diverging)
+    assert cli.main(["--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"torchship-train: the run failed: RuntimeError: the plant diverged (non-finite state) from "
+                   f"s = [...] (its traceback in {out / 'error.log'}); the run folder keeps every completed "
+                   f"mission: torchship-train --resume {out} continues"]
+    log = (out / "error.log").read_text()
+    assert log.startswith("Traceback") and "more detail" in log
+
+
 def test_resume_into_another_folder_is_an_error(tmp_path, capsys):
     run, other = tmp_path / "run", tmp_path / "other"
     assert cli.main(["--resume", str(run), "--out", str(other)]) == 2

@@ -42,7 +42,8 @@ examples:
   torchship-plot runs/paper                        redraw the figures
 
 Ctrl-C stops at once; the run folder keeps every completed mission and --resume continues.
-Exit codes: 0 done, 2 bad input, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM)."""
+Exit codes: 0 done, 1 the run failed (its error.log), 2 bad input, 130 interrupted (Ctrl-C),
+143 terminated (SIGTERM)."""
 
 DEFAULT_OUT = Path("runs/paper")
 
@@ -91,8 +92,8 @@ def console() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``torchship-train`` with ``argv``; returns the exit code (0, 2: bad input, 128 + signal:
-    interrupted)."""
+    """``torchship-train`` with ``argv``; returns the exit code (0, 1: the run failed, 2: bad
+    input, 128 + signal: interrupted)."""
     with interrupt.handling():
         try:
             # the parser reads the defaults (importing torch): a Ctrl-C meanwhile is handled too
@@ -140,9 +141,14 @@ def _train(args: argparse.Namespace) -> int:
         # this process is the run's own: its evaluation workers may be forked copies of it
         # (its solver compiled once for all); elsewhere, fresh interpreters
         start = "fork" if sys.platform.startswith("linux") else "spawn"
-        summary = run_experiment(cfg, out, resume=args.resume is not None, progress=not args.no_progress,
-                                 redo_evaluation=args.redo_evaluation, log=lambda m: print(m, file=sys.stderr),
-                                 worker_start=start)
+        try:
+            summary = run_experiment(cfg, out, resume=args.resume is not None, progress=not args.no_progress,
+                                     redo_evaluation=args.redo_evaluation, log=lambda m: print(m, file=sys.stderr),
+                                     worker_start=start)
+        except (ConfigError, interrupt.RunInterrupted):
+            raise
+        except Exception as err:  # noqa: BLE001 - any failure inside the run: see _failed
+            return _failed(err, Path(out))
     except ConfigError as err:
         print(f"torchship-train: error: {err}", file=sys.stderr)
         return 2
@@ -155,6 +161,25 @@ def _train(args: argparse.Namespace) -> int:
               f"(its summary.json)", file=sys.stderr)
         return err.exit_code if isinstance(err, interrupt.Interrupted) else 130
     return 0
+
+
+def _failed(err: Exception, out: Path) -> int:
+    """A run that failed (a plant that diverged, a solver that raised): one line on what and
+    how to go on, the traceback into the run folder's ``error.log`` (checkpoints are only ever
+    whole, so ``--resume`` continues after the last completed mission)."""
+    import traceback
+
+    text = "".join(traceback.format_exception(err))
+    where = "the traceback is above"
+    if out.is_dir():
+        (out / "error.log").write_text(text)
+        where = f"its traceback in {out / 'error.log'}"
+    else:
+        sys.stderr.write(text)
+    reason = str(err).splitlines()[0] if str(err) else ""
+    print(f"torchship-train: the run failed: {type(err).__name__}: {reason} ({where}); the run folder keeps every "
+          f"completed mission: torchship-train --resume {out} continues", file=sys.stderr)
+    return 1
 
 
 def plot_main(argv: Sequence[str] | None = None) -> int:
