@@ -324,13 +324,14 @@ def test_method_and_dpg_options_are_checked():
 
     from trainers.config import ConfigError, validate_config
 
-    with pytest.raises(ConfigError, match=r"trainer\.method: must be one of \['q', 'lstdq', 'dpg', 'spsa'\]"):
+    methods = r"trainer\.method: must be one of \['q', 'lstdq', 'dpg', 'spsa', 'pathwise'\]"
+    with pytest.raises(ConfigError, match=methods):
         validate_config({"trainer": {"method": "sarsa"}})
     with pytest.raises(ValueError, match="dpg_features"):
         make_trainer([mission()], dpg_features=["speed"])
     with pytest.raises(ConfigError, match=r"trainer\.dpg\.ridge: must be a number >= 0"):
         validate_config({"trainer": {"dpg": {"ridge": -1.0}}})
-    with pytest.raises(ConfigError, match=r"trainer\.method: must be one of \['q', 'lstdq', 'dpg', 'spsa'\]"):
+    with pytest.raises(ConfigError, match=methods):
         validate_config({"trainer": {"method": "pg"}})
 
 
