@@ -755,6 +755,165 @@ def test_help_is_plain_text_and_explains_every_option(capsys):
     assert "torchship-train --resume" in text and "130" in text
 
 
+def test_help_takes_its_numbers_from_the_defaults(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse rewraps nothing here, but be safe
+    cfg = validate_config()
+    assert f"over {cfg['missions']} training missions" in text
+    assert f"on {cfg['evaluation']['missions']} further missions" in text
+    assert f"(default {cfg['missions']};" in text and "configs/quick.yaml" in text and "--set" in text
+
+
+def test_print_config_explains_every_key(capsys):
+    from trainers.config import field_descriptions
+
+    notes = field_descriptions()
+    assert all(notes.values()), [k for k, v in notes.items() if not v]  # every field says what it is
+    assert cli.main(["--print-config"]) == 0
+    printed = capsys.readouterr().out
+    assert validate_config(yaml.safe_load(printed)) == validate_config()  # the comments change nothing
+    commented, path = set(), []
+    for line in printed.splitlines():
+        key = line.split(":")[0]
+        if line.startswith("#") or not key.strip() or " " in key.strip():
+            continue
+        depth = (len(key) - len(key.lstrip())) // 2
+        path = [*path[:depth], key.strip()]
+        dotted = ".".join(path)
+        if dotted in notes:
+            assert line.endswith(f"  # {notes[dotted]}"), line
+            commented.add(dotted)
+    assert commented == set(notes)  # one comment per key of the schema, none missing
+
+
+def test_set_overrides_values_by_dotted_key(tmp_path, capsys):
+    (tmp_path / "c.yaml").write_text("missions: 3\nmpc: {horizon: 10}\n")
+    assert cli.main(["--config", str(tmp_path / "c.yaml"), "--set", "mpc.horizon=6", "--set",
+                     "exploration.sigma=[0.1, 0.2, 0.2]", "--set", "mpc.fallback=none", "--print-config"]) == 0
+    cfg = yaml.safe_load(capsys.readouterr().out)
+    assert cfg["missions"] == 3 and cfg["mpc"]["horizon"] == 6 and cfg["exploration"]["sigma"] == [0.1, 0.2, 0.2]
+    assert cfg["mpc"]["fallback"] == "none"
+    for bad, named in (("mpc.horizn=6", "mpc.horizn: unknown field"), ("mpc.horizon=two", "mpc.horizon: must be"),
+                       ("mpc.horizon", "'mpc.horizon': an override is key=value")):
+        assert cli.main(["--set", bad, "--out", str(tmp_path / "r")]) == 2
+        assert named in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_failed_run_says_what_failed_and_how_to_go_on(tmp_path, capsys, monkeypatch):
+    import trainers.run as run
+
+    out = tmp_path / "r"
+
+    def diverging(cfg, folder, **kwargs):
+        Path(folder).mkdir()
+        raise RuntimeError("the plant diverged (non-finite state) from s = [...]\nmore detail")
+
+    monkeypatch.setattr(run, "run_experiment", diverging)
+    assert cli.main(["--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"torchship-train: the run failed: RuntimeError: the plant diverged (non-finite state) from "
+                   f"s = [...] (its traceback in {out / 'error.log'}); the run folder keeps every completed "
+                   f"mission: torchship-train --resume {out} continues"]
+    log = (out / "error.log").read_text()
+    assert log.startswith("Traceback") and "more detail" in log
+
+
+def test_resume_into_another_folder_is_an_error(tmp_path, capsys):
+    run, other = tmp_path / "run", tmp_path / "other"
+    assert cli.main(["--resume", str(run), "--out", str(other)]) == 2
+    err = capsys.readouterr().err
+    assert f"--resume continues the run in {run} itself; --out {other} cannot move it" in err
+    assert not other.exists()
+    assert cli.main(["--resume", str(run), "--set", "mpc.horizon=6"]) == 2
+    assert "--config, --set and --seed cannot change it" in capsys.readouterr().err
+
+
+def test_the_console_and_figure_f_state_one_headline_with_one_interval():
+    from torchship import plotting
+    from trainers.report import mean_ci, result_text
+
+    ji, jf = [2600.0, 2700.0, 3100.0, 2500.0, 2900.0], [2550.0, 2720.0, 2500.0, 2500.0, 3300.0]
+    summary = {"mission_costs": [2700.0, 2600.0], "collisions": 0, "eval_cost_initial": ji, "eval_cost_final": jf,
+               "improvement_eval": 1 - np.mean(jf) / np.mean(ji), "improvement_eval_median": 0.0,
+               "eval_arrived_initial": [True] * 5, "eval_arrived_final": [True] * 5}
+    text = result_text(summary, "run")
+    fig = plotting.plot_performance([2700.0, 2600.0], evaluation={"initial": ji, "learned": jf})
+    figure_text = " ".join(t.get_text() for t in fig.axes[1].texts)
+    headline = next(line for line in text.splitlines() if line.strip().startswith("improvement"))
+    number = headline.split("improvement")[1].split(" of the mean J")[0].strip()  # "-0.9 % [-6.6, +4.4] %"
+    assert "[" in number and f"improvement of the mean J {number.split(' [')[0]}, bootstrap 95 % interval " \
+        f"[{number.split(' [')[1]}" in figure_text
+    assert "lower is better" in text and "> 0: the learned theta is cheaper" in headline
+    assert "lower J is better" in figure_text
+    assert "time limit" not in text  # all arrived
+    summary["eval_arrived_final"] = [True, False, True, True, True]
+    assert "learned theta 4/5 (the rest stopped at the time limit)" in result_text(summary, "run")
+    # two missions: the interval of a mean stays within the costs (a t-interval went below 0)
+    lo, hi = mean_ci([900.0, 5800.0])
+    assert 900.0 <= lo <= hi <= 5800.0
+
+
+def test_the_summary_says_how_to_read_it(reference_run):
+    summary = json.loads((reference_run / "summary.json").read_text())
+    assert "lower is better" in summary["how_to_read"]["J"]
+    assert "> 0" in summary["how_to_read"]["improvement_eval"]
+    from trainers.report import improvement_ci
+
+    ci = improvement_ci(summary["eval_cost_initial"], summary["eval_cost_final"])
+    assert summary["improvement_eval_ci95"] == (None if ci is None else list(ci))
+
+
+def test_the_evaluation_bar_has_a_total_from_the_missions_steps_and_an_eta(capsys):
+    from trainers.run import EvaluationProgress
+
+    bar = EvaluationProgress(4, True, "evaluation", steps_per_mission=[40, 60], initial_steps=25)
+    assert bar.bar.total == 4 * 50 and bar.bar.n == 25
+    assert bar.bar.format_dict["initial"] == 25  # steps counted before the bar: not in its rate
+    bar.steps(5)
+    bar.mission_done(30)  # a short one: the estimate follows
+    assert bar.bar.total == round(30 + 3 * (40 + 60 + 30) / 3)
+    text = str(bar.bar)
+    assert f"30/{bar.bar.total}" in text and "<" in text and "missions 1/4" in text  # count of total, ETA
+    bar.close()
+    unknown = EvaluationProgress(2, True)  # no training missions to estimate from: a plain count
+    assert unknown.bar.total is None
+    unknown.close()
+
+
+def test_a_first_run_says_the_solver_compiles(tmp_path, monkeypatch):
+    import trainers.run as run
+
+    said = []
+    monkeypatch.setattr(run, "solver_kernels_cached", lambda: False)
+
+    def stop(cfg):
+        raise RuntimeError("stop before the run")
+
+    monkeypatch.setattr(run, "build_trainer", stop)
+    with pytest.raises(RuntimeError, match="stop before"):
+        run.run_experiment(validate_config({"missions": 1}), tmp_path / "r", log=said.append, figures=False)
+    assert said == ["compiling the solver's kernels (first run only) ..."]
+    monkeypatch.setattr(run, "solver_kernels_cached", lambda: True)
+    said.clear()
+    with pytest.raises(RuntimeError, match="stop before"):
+        run.run_experiment(validate_config({"missions": 1}), tmp_path / "r2", log=said.append, figures=False)
+    assert said == []
+
+
+def test_the_kernel_cache_check_looks_where_numba_caches(tmp_path, monkeypatch):
+    import numba
+
+    from trainers.run import solver_kernels_cached
+
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path))
+    assert not solver_kernels_cached()
+    (tmp_path / "work" / "torchship").mkdir(parents=True)
+    (tmp_path / "work" / "torchship" / "sqp._kernel-1.py311.nbi").write_bytes(b"")
+    assert solver_kernels_cached()
+
+
 def test_the_result_is_a_short_human_readable_report(reference_run):
     from trainers.report import format_duration, improvement_ci, mean_ci, result_text
 

@@ -111,6 +111,34 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 150) -> Path:
     return path
 
 
+def _covered_width(fig: Figure) -> float:
+    """Inches of the figure's width under some axes (labels included), legend or colour bar:
+    the rest is empty margin."""
+    fig.canvas.draw()  # the constrained layout places everything
+    renderer = fig.canvas.get_renderer()
+    boxes = [ax.get_tightbbox(renderer) for ax in fig.axes] + [leg.get_window_extent(renderer) for leg in fig.legends]
+    spans = sorted((b.x0, b.x1) for b in boxes if b is not None and b.width > 0)
+    covered, end = 0.0, -np.inf
+    for x0, x1 in spans:
+        x0 = max(x0, end)
+        if x1 > x0:
+            covered += x1 - x0
+            end = x1
+    return covered / fig.dpi
+
+
+def _trim_width(fig: Figure, pad: float = 0.25, rounds: int = 3) -> None:
+    """Narrow a figure of equal-aspect maps to what they fill.  A map's width follows from its
+    height (metres are square), so a wider figure only adds empty bands beside the map and
+    between it and its colour bar; each round takes the empty width off."""
+    for _ in range(rounds):
+        width, height = fig.get_size_inches()
+        spare = width - _covered_width(fig) - pad
+        if spare < 0.05:
+            return
+        fig.set_size_inches(width - spare, height)
+
+
 def _finish(fig: Figure, path: str | Path | None) -> Figure:
     if path is not None:
         save_figure(fig, path)
@@ -181,16 +209,19 @@ def paired_improvement(initial: Sequence[float], final: Sequence[float], n_boot:
     """The evaluation's headline numbers, mission by mission (the same missions under both thetas).
 
     Returns ``improvement_mean`` = 1 - mean J_final / mean J_initial (the summary's
-    ``improvement_eval``), ``paired`` = 1 - J_final / J_initial per mission, ``median`` their
-    median (``improvement_eval_median``) and ``ci`` = the percentile bootstrap interval of that
-    median at ``level`` (missions resampled with replacement, ``n_boot`` times, a fixed seed).
+    ``improvement_eval``, the headline: J is a cost, > 0 means the final theta is cheaper),
+    ``ci`` = its percentile bootstrap interval at ``level`` (missions resampled in pairs with
+    replacement, ``n_boot`` times, a fixed seed: the summary's ``improvement_eval_ci95``),
+    ``paired`` = 1 - J_final / J_initial per mission and ``median`` their median
+    (``improvement_eval_median``).
     """
     ji, jf = np.asarray(initial, dtype=float), np.asarray(final, dtype=float)
     if ji.shape != jf.shape or ji.ndim != 1 or len(ji) == 0:
         raise ValueError(f"initial and final must be equally long 1-D sequences, got {ji.shape} and {jf.shape}")
     paired = 1.0 - jf / ji
     rng = np.random.default_rng(seed)
-    boot = np.median(paired[rng.integers(0, len(paired), size=(n_boot, len(paired)))], axis=1)
+    idx = rng.integers(0, len(paired), size=(n_boot, len(paired)))
+    boot = 1.0 - jf[idx].mean(axis=1) / ji[idx].mean(axis=1)
     alpha = 0.5 * (1.0 - level)
     return {"improvement_mean": float(1.0 - jf.mean() / ji.mean()), "paired": paired,
             "median": float(np.median(paired)),
@@ -235,6 +266,17 @@ def draw_tightened(ax: Axes, mission: Mission, theta_h: ArrayLike | float, label
         ax.add_patch(p)
 
 
+def _break_at_wraps(t: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t, angle) with a NaN point between two samples more than 180 deg apart: an angle in
+    (-180, 180] that crosses +-180 jumps by ~360 deg, which a line would draw as a vertical
+    stroke across the panel; the jump is the wrap, not a motion."""
+    finite = np.flatnonzero(np.isfinite(angle_deg))
+    jumps = finite[1:][np.abs(np.diff(angle_deg[finite])) > 180.0]
+    if not jumps.size:
+        return t, angle_deg
+    return np.insert(t, jumps, 0.5 * (t[jumps - 1] + t[jumps])), np.insert(angle_deg, jumps, np.nan)
+
+
 def _round_up(v: float) -> float:
     """The smallest of 1, 2, 2.5, 5 x 10^k that is >= v > 0."""
     exp = 10.0 ** math.floor(math.log10(v))
@@ -269,7 +311,10 @@ def draw_current(ax: Axes, current: CurrentField, extent: tuple[float, float, fl
     q.set_gid(label)
     _proxy(ax, label, color=_ARROW_COLOR, marker=r"$\rightarrow$", markersize=12, linestyle="none")
     if colorbar:
-        ax.figure.colorbar(im, ax=ax, shrink=0.6, label="current speed [m/s]")
+        # beside the map itself: a colour bar of the layout would sit beside the map's slot,
+        # which an equal-aspect map fills in height only, leaving an empty band between them
+        cax = ax.inset_axes((1.04, 0.2, 0.045, 0.6))
+        ax.figure.colorbar(im, cax=cax, label="current speed [m/s]")
 
 
 def draw_start_target(ax: Axes, mission: Mission) -> None:
@@ -436,11 +481,12 @@ def plot_learning_mission(
         _proxy(ax, names[1], color=_FAILURE_COLOR, linewidth=0.8)
     if stop_prediction is not None and stop_step is not None:
         sp = _np(stop_prediction)
-        name = "prediction where learning stopped"
+        names = ("nominal prediction where learning stopped", "failure predictions where learning stopped")
         for j in range(sp.shape[0] - 1, -1, -1):
             east, north = to_plot_coords(sp[j])
+            name = names[0] if j == 0 else names[1]
             (line,) = ax.plot(east, north, color=_NOMINAL_COLOR if j == 0 else _FAILURE_COLOR, linestyle="--",
-                              linewidth=1.8, zorder=6, label=name if j == 0 else None)
+                              linewidth=1.8, zorder=6, label=name if j <= 1 else None)
             line.set_gid(name)
         east, north = to_plot_coords(states[stop_step])
         name = f"learning stops (t = {stop_step * mission.dt:g} s)"
@@ -448,6 +494,7 @@ def plot_learning_mission(
         m.set_gid(name)
     _map_axes(ax, extent, title if title is not None else f"mission 1 (seed {mission.seed}): path and RMPC predictions")
     _legend_below(ax, ncol=1 if theta_h is not None else 2)
+    _trim_width(fig)
     return _finish(fig, path)
 
 
@@ -482,12 +529,15 @@ def plot_paths(mission: Mission, paths: Mapping[str, ArrayLike], path: str | Pat
     The current differs per mission and is not drawn."""
     named = {k: _np(v) for k, v in paths.items()}
     zoom = theta_h is not None and sum(k in theta_h for k in named) >= 2  # a zoom compares missions
+    extent = _extent(mission, named)
     if zoom:
-        fig, (ax, axz) = new_figure(7.6, 8.0, ncols=2, width_ratios=(1.0, 0.55))
+        j, window = _zoom_window(mission, named, theta_h)
+        # each panel as wide as its map at the common height: no empty band between them
+        ratios = tuple((e1 - e0) / (n1 - n0) for e0, e1, n0, n1 in (extent, window))
+        fig, (ax, axz) = new_figure(7.6, 8.0, ncols=2, width_ratios=ratios)
     else:
         fig, ax = new_figure(5.6, 8.0)
     colors = list(colors) if colors is not None else mission_colors(len(named))
-    extent = _extent(mission, named)
     tight = "tightened obstacles: nominal $\\theta^h$ (obstacle 1 / 2)\nat each mission's end, in its colour"
     texts = {}
     for target in ([ax, axz] if zoom else [ax]):
@@ -509,7 +559,6 @@ def plot_paths(mission: Mission, paths: Mapping[str, ArrayLike], path: str | Pat
         handles.append(Patch(fill=False, edgecolor="0.3", linewidth=1.0))
         labels.append(tight)
     if zoom:
-        j, window = _zoom_window(mission, named, theta_h)
         name = f"zoomed: obstacle {j + 1}'s flank (right)"
         e0, e1, n0, n1 = window
         rect = Rectangle((e0, n0), e1 - e0, n1 - n0, fill=False, edgecolor="black", linewidth=0.8, zorder=6, gid=name)
@@ -519,8 +568,10 @@ def plot_paths(mission: Mission, paths: Mapping[str, ArrayLike], path: str | Pat
         _map_axes(axz, window, f"obstacle {j + 1}, zoomed")
         for t in list(axz.texts):  # obstacle numbers off-window
             t.remove()
-    ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5 if not zoom else 0.95, -0.08), ncol=1,
-              fontsize=8, frameon=False)
+    # the figure's, not the map's: a map's legend widens the map's slot and opens a gap
+    # between the map and the zoom
+    fig.legend(handles, labels, loc="outside lower center", ncol=1, fontsize=8, frameon=False)
+    _trim_width(fig)
     return _finish(fig, path)
 
 
@@ -547,7 +598,7 @@ def plot_velocities(series: Mapping[str, ArrayLike], dt: float, path: str | Path
         for ax, (_, col) in zip(axes[:3], names):
             (line,) = ax.plot(t, s[:, col], color=color, linewidth=1.2, label=label if col == 3 else None)
             line.set_gid(label)
-        (line,) = axes[3].plot(t, sideslip_deg(s, min_speed), color=color, linewidth=1.2)
+        (line,) = axes[3].plot(*_break_at_wraps(t, sideslip_deg(s, min_speed)), color=color, linewidth=1.2)
         line.set_gid(label)
         stop = (stop_steps or {}).get(label)
         if stop is not None:
@@ -563,7 +614,8 @@ def plot_velocities(series: Mapping[str, ArrayLike], dt: float, path: str | Path
     fast = np.concatenate(fast) if fast else np.zeros(0)
     if fast.size:
         note += f";\n|$\\beta$| > 45 deg only at {fast.min():.1f}-{fast.max():.1f} m/s: the ship moves sideways, not noise"
-    axes[3].text(0.01, 0.04, note, transform=axes[3].transAxes, fontsize=7, color="0.3")
+    # above the panel, not in it: inside, some mission's curve runs under any corner
+    axes[3].set_title(note, loc="left", fontsize=7, color="0.3")
     for ax in axes:
         ax.grid(True, linewidth=0.3, alpha=0.5)
     axes[0].set_title("velocities and sideslip angle $\\beta$ = atan2(v, u)")
@@ -702,8 +754,8 @@ def plot_performance(costs: Sequence[float], path: str | Path | None = None,
     in W per step of ``dt``; with ``dt`` a second axis gives sum_k L dt in kJ).  With
     ``evaluation`` ({"initial ...": J per mission, "learned ...": J per mission}, the same
     missions) a second panel shows the paired difference 1 - J_learned / J_initial per mission
-    and, on the figure, the improvement of the mean J, the paired median and its bootstrap 95 %
-    interval (:func:`paired_improvement`)."""
+    and, on the figure, the improvement of the mean J with its bootstrap 95 % interval (the
+    console's headline) and the paired median (:func:`paired_improvement`)."""
     ncols = 2 if evaluation else 1
     fig, axes = new_figure(5.4 * ncols, 4.6, ncols=ncols)
     ax = axes[0] if ncols == 2 else axes
@@ -741,27 +793,32 @@ def plot_performance(costs: Sequence[float], path: str | Path | None = None,
             ax2.annotate(f"{di:+.1f}" if abs(di) >= 0.05 else "0.0", (xi, di), ha="center", va="bottom" if di >= 0 else "top", fontsize=7,
                          xytext=(0, 2 if di >= 0 else -2), textcoords="offset points")
         lo, hi = (100 * c for c in res["ci"])
-        med = 100 * res["median"]
-        if res["n"] >= 3:
-            band = f"paired median {med:+.1f} %, bootstrap {100 * res['level']:.0f} % interval [{lo:+.1f}, {hi:+.1f}] %"
-        else:  # resampling one or two missions says nothing
-            band = f"paired median {med:+.1f} % ({res['n']} mission{'s' if res['n'] > 1 else ''}: no interval)"
+        med, mean_imp = 100 * res["median"], 100 * res["improvement_mean"]
+        if res["n"] >= 2:  # the console's headline and interval, to the same digits
+            band = (f"improvement of the mean J {mean_imp:+.1f} %, bootstrap {100 * res['level']:.0f} % interval "
+                    f"[{lo:+.1f}, {hi:+.1f}] %")
+        else:  # resampling one mission says nothing
+            band = f"improvement of the mean J {mean_imp:+.1f} % (1 mission: no interval)"
+            lo = hi = mean_imp
+        median_name = f"paired median {med:+.1f} %"
         ax2.axhspan(lo, hi, color="0.5", alpha=0.2, zorder=0).set_gid(band)
-        ax2.axhline(med, color="0.2", linewidth=1.2).set_gid(band)
+        ax2.axhline(mean_imp, color="0.2", linewidth=1.2).set_gid(band)
+        ax2.axhline(med, color="0.2", linewidth=1.0, linestyle=":").set_gid(median_name)
         ax2.set_xticks(xs)
         ax2.set_xlabel("evaluation mission (learning and exploration off)")
         ax2.set_ylabel("1 - J_learned / J_initial  [%]   (> 0: learned cheaper)")
         ax2.set_title(f"learned vs initial theta on the same {res['n']} mission{'s' if res['n'] > 1 else ''}",
                       fontsize=10)
-        text = (f"mean J: {res['mean_initial']:.0f} (initial) -> {res['mean_final']:.0f} (learned), "
-                f"{100 * res['improvement_mean']:+.1f} %\n{band}")
+        text = (f"mean J: {res['mean_initial']:.0f} (initial) -> {res['mean_final']:.0f} (learned); "
+                f"lower J is better\n{band}\n{median_name}")
         ax2.text(0.02, 0.98, text, transform=ax2.transAxes, va="top", fontsize=7.5,
                  bbox=dict(facecolor="white", edgecolor="0.7", alpha=0.9))
         span = max(abs(d).max(), abs(lo), abs(hi), 1.0)
-        ax2.set_ylim(-1.35 * span, 1.6 * span)
+        ax2.set_ylim(-1.35 * span, 1.9 * span)  # room for the three lines of numbers above the bars
         handles = [Patch(color="tab:green", alpha=0.8), Patch(color="tab:red", alpha=0.8),
-                   (Patch(color="0.5", alpha=0.2), Line2D([], [], color="0.2", linewidth=1.2))]
-        labels = [better, worse, band]
+                   (Patch(color="0.5", alpha=0.2), Line2D([], [], color="0.2", linewidth=1.2)),
+                   Line2D([], [], color="0.2", linewidth=1.0, linestyle=":")]
+        labels = [better, worse, band, median_name]
         ax2.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=1, fontsize=8,
                    frameon=False)
         ax2.grid(True, axis="y", linewidth=0.3, alpha=0.6)

@@ -31,6 +31,7 @@ import json
 import math
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -52,6 +53,7 @@ from trainers.config import (
     validate_config,
 )
 from trainers.records import MissionRecord, StepRecord
+from trainers.report import improvement_ci
 from trainers.trainer import QLearningTrainer
 
 __all__ = ["RunFolder", "run_experiment", "make_summary", "plot_run", "PAPER_MISSIONS"]
@@ -219,16 +221,33 @@ _BAR = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} {unit} [{elapsed}<
 
 
 class EvaluationProgress:
-    """One tqdm bar for the whole evaluation: control steps (with their rate) and missions done
-    (of all thetas' missions), fed by the evaluation's workers or by the serial loop."""
+    """One tqdm bar for the whole evaluation: control steps of all thetas' missions, with a
+    total and so an ETA, and the missions done, fed by the evaluation's workers or by the
+    serial loop.
 
-    def __init__(self, missions: int, enabled: bool = True, label: str = "evaluation") -> None:
+    The total is an estimate: the steps of the missions finished plus, for each one still to
+    finish, the mean steps per mission of ``steps_per_mission`` (the training missions') and
+    the evaluation missions finished so far; it is corrected as each mission ends.
+    """
+
+    def __init__(self, missions: int, enabled: bool = True, label: str = "evaluation",
+                 steps_per_mission: Sequence[int] = (), initial_steps: int = 0) -> None:
         self.missions, self.done, self.bar = missions, 0, None
+        self._known = [int(s) for s in steps_per_mission]  # missions' step counts to estimate from
+        self._finished_steps = 0
         if enabled:
             from tqdm import tqdm
 
-            self.bar = tqdm(desc=label, unit="step", dynamic_ncols=True, leave=True)
+            # steps counted before the bar are its initial count, not part of its rate
+            self.bar = tqdm(desc=label, unit="step", dynamic_ncols=True, leave=True, initial=initial_steps,
+                            total=self._total())
             self._postfix()
+
+    def _total(self) -> int | None:
+        if not self._known:
+            return None  # nothing to estimate from: a count without ETA
+        per = sum(self._known) / len(self._known)
+        return int(round(self._finished_steps + (self.missions - self.done) * per))
 
     def _postfix(self) -> None:
         if self.bar is not None:
@@ -238,10 +257,17 @@ class EvaluationProgress:
         if self.bar is not None:
             self.bar.update(n)
 
-    def mission_done(self) -> None:
+    def mission_done(self, steps: int | None = None) -> None:
+        """One mission finished (with its ``steps``: they correct the total)."""
         self.done += 1
+        if steps is not None:
+            self._finished_steps += int(steps)
+            self._known.append(int(steps))
         self._postfix()
         if self.bar is not None:
+            total = self._total()
+            if total is not None:
+                self.bar.total = max(total, self.bar.n)
             self.bar.refresh()
 
     # as a trainer callback (the serial evaluation)
@@ -249,7 +275,7 @@ class EvaluationProgress:
         self.steps(1)
 
     def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
-        self.mission_done()
+        self.mission_done(rec.num_steps)
 
     def close(self) -> None:
         if self.bar is not None:
@@ -357,6 +383,15 @@ def _rollouts(rec: MissionRecord) -> list[dict[str, Any]]:
     return [rec.summary()] + ([] if rec.paired is None else [rec.paired])
 
 
+#: summary.json's own key to its numbers
+HOW_TO_READ = {
+    "J": "a mission's closed-loop cost sum_k L(s_k, a_k) (time, energy, the obstacles' danger zones): lower is better",
+    "improvement_eval": "1 - mean J(learned theta) / mean J(initial theta) on the same evaluation missions: "
+                        "> 0 the learned theta is cheaper (better), < 0 dearer (worse)",
+    "improvement_eval_ci95": "its 95 % percentile-bootstrap interval, the missions resampled in pairs",
+}
+
+
 def make_summary(
     config: Mapping[str, Any],
     records: Sequence[MissionRecord],
@@ -414,6 +449,9 @@ def make_summary(
         "improvement_eval": (1.0 - float(np.mean(ev_f)) / float(np.mean(ev_i))) if ev_i and ev_f else None,
         "improvement_eval_median": (float(np.median(1.0 - np.asarray(ev_f) / np.asarray(ev_i)))
                                     if ev_i and len(ev_f) == len(ev_i) else None),
+        # the headline's interval, the one the console and figure f give
+        "improvement_eval_ci95": None if (ci := improvement_ci(ev_i, ev_f)) is None else list(ci),
+        "how_to_read": HOW_TO_READ,
         "eval_arrived_initial": [r.terminated for r in eval_initial],
         "eval_arrived_final": [r.terminated for r in eval_final],
         "solves": solves,
@@ -474,6 +512,35 @@ def _say(log: Callable[[str], None] | None, message: str) -> None:
         log(message)
 
 
+def solver_kernels_cached() -> bool:
+    """Whether numba's cache holds compiled solver kernels (index files ``*.nbi`` where numba
+    puts them: ``NUMBA_CACHE_DIR``, else the package's ``__pycache__`` folders).  Without them
+    the first solve compiles for several seconds, which the run announces."""
+    import numba
+
+    import torchship.mpc
+
+    root = Path(numba.config.CACHE_DIR) if numba.config.CACHE_DIR else Path(torchship.mpc.__file__).parent
+    return next(root.rglob("*.nbi"), None) is not None
+
+
+def _readable_checkpoint(folder: RunFolder, log: Callable[[str], None] | None) -> dict[str, Any] | None:
+    """The newest checkpoint that loads.  Checkpoints are written whole (a temporary file, then
+    a rename), but a copy of the folder or a full disk can cut one short: it is reported and
+    passed over, and the run resumes from the one before (its missions run again, to the same
+    bits, and the cut file is written anew)."""
+    import pickle
+    import zipfile
+
+    for path in sorted(folder.checkpoints.glob("mission_*.pt"), reverse=True):
+        try:
+            return folder.load_checkpoint(path)
+        except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
+            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+            _say(log, f"{path} is unreadable ({reason}): passed over")
+    return None
+
+
 def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool = False,
                    progress: bool = True, figures: bool = True, redo_evaluation: bool = False,
                    log: Callable[[str], None] | None = None, worker_start: str = "spawn") -> dict[str, Any]:
@@ -496,9 +563,8 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     n = cfg["missions"]
     state = None
     if resume:
-        ckpt = folder.latest_checkpoint()
-        if ckpt is not None:
-            state = folder.load_checkpoint(ckpt)
+        state = _readable_checkpoint(folder, log)
+        if state is not None:
             saved = validate_config(state["config"])
             if {**saved, "missions": 0} != {**cfg, "missions": 0}:
                 raise ConfigError(f"{out}: the configuration differs from the one the run was started with "
@@ -538,6 +604,8 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     bar = None
     tb = None
     try:
+        if not solver_kernels_cached():
+            _say(log, "compiling the solver's kernels (first run only) ...")
         trainer, eval_missions = build_trainer(cfg)
         theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
         workers = cfg["evaluation"]["workers"]
@@ -576,10 +644,12 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
             pool.pump(pool.pending)  # every mission to the workers: they go on while the figures are drawn
             if figures:
                 drawn = plot_run(folder.root, only=TRAINING_FIGURES)
-            ev_initial, ev_final = pool.results(["initial", "final"], progress=progress)
+            ev_initial, ev_final = pool.results(["initial", "final"], progress=progress,
+                                                steps_per_mission=[r.num_steps for r in trainer.records])
         else:
             ev_initial, ev_final = evaluate(cfg, trainer, eval_missions, {"initial": theta_initial, "final": theta_final},
-                                            workers=workers, progress=progress)
+                                            workers=workers, progress=progress,
+                                            steps_per_mission=[r.num_steps for r in trainer.records])
         eval_time = time.perf_counter() - t_eval
         phase = "results"
         with interrupt.deferred():  # the evaluation's files and the summary: all or none
@@ -628,7 +698,7 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
 
 def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequence[Mission],
              thetas: Mapping[str, Mapping[str, torch.Tensor]], *, workers: int = 1,
-             progress: bool = True) -> list[list[MissionRecord]]:
+             progress: bool = True, steps_per_mission: Sequence[int] = ()) -> list[list[MissionRecord]]:
     """Each theta of ``thetas`` on every mission, learning off; returns one list per theta.
 
     Every evaluation mission is a function of (theta, mission) alone (fresh MPC copies, solver
@@ -637,7 +707,7 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
     """
     jobs = len(thetas) * len(missions)
     if workers <= 1 or jobs <= 1:
-        bar = EvaluationProgress(jobs, progress)
+        bar = EvaluationProgress(jobs, progress, steps_per_mission=steps_per_mission)
         try:
             return [trainer.evaluate(missions, theta, callbacks=[bar]) for theta in thetas.values()]
         finally:
@@ -646,7 +716,7 @@ def evaluate(cfg: Mapping[str, Any], trainer: QLearningTrainer, missions: Sequen
     try:
         for name, theta in thetas.items():
             pool.add(name, theta)
-        return pool.results(list(thetas), progress=progress)
+        return pool.results(list(thetas), progress=progress, steps_per_mission=steps_per_mission)
     finally:
         pool.close()
 
@@ -676,7 +746,7 @@ class EvaluationPool:
         self._steps = ctx.Queue()  # the workers' step counts, for the progress bar
         self._others = set(mp.active_children())
         self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_worker_init,
-                                         initargs=(self._steps,))
+                                         initargs=(self._steps, os.getpid()))
         self._queued: list[tuple[str, int, dict[str, np.ndarray]]] = []
         self._running: dict[Any, tuple[str, int]] = {}
         self._out: dict[tuple[str, int], MissionRecord] = {}
@@ -731,17 +801,19 @@ class EvaluationPool:
     def on_mission_end(self, trainer: QLearningTrainer, rec: MissionRecord) -> None:
         self.pump(self.workers - 1)
 
-    def results(self, names: Sequence[str], progress: bool = True) -> list[list[MissionRecord]]:
-        """Every queued mission's record (waiting for them, all workers busy), per name."""
+    def results(self, names: Sequence[str], progress: bool = True,
+                steps_per_mission: Sequence[int] = ()) -> list[list[MissionRecord]]:
+        """Every queued mission's record (waiting for them, all workers busy), per name;
+        ``steps_per_mission``: the training missions' steps, for the progress bar's total."""
         from concurrent.futures import FIRST_COMPLETED, wait
 
+        self._drain()
         total = len(names) * len(self.missions)
         label = f"evaluation ({self.workers} processes)"
-        self._bar = bar = EvaluationProgress(total, progress, label)
+        self._bar = bar = EvaluationProgress(total, progress, label, steps_per_mission, initial_steps=self._early_steps)
         try:
-            bar.steps(self._early_steps)
-            for _ in range(len(self._out)):
-                bar.mission_done()
+            for rec in list(self._out.values()):
+                bar.mission_done(rec.num_steps)
             self.pump()
             while self._running:
                 done, _ = wait(list(self._running), timeout=0.2, return_when=FIRST_COMPLETED)
@@ -761,7 +833,7 @@ class EvaluationPool:
             rec.index = i
             self._out[name, i] = rec
             if self._bar is not None:
-                self._bar.mission_done()
+                self._bar.mission_done(rec.num_steps)
 
     def _drain(self) -> None:
         import queue
@@ -813,15 +885,44 @@ class _StepCounter:
             self.n = 0
 
 
-def _worker_init(steps: Any) -> None:
+def _worker_init(steps: Any, host: int) -> None:
     """An evaluation worker ignores Ctrl-C (the terminal sends it to the whole process group):
     the main process decides and ends the workers (SIGTERM, default action: a forked worker
-    must not inherit the run's handler)."""
+    must not inherit the run's handler).  It also ends when the main process ends without
+    ending it (SIGKILL, an out-of-memory kill): :func:`_exit_with`."""
     global _STEPS
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))
     _STEPS = steps
+    _exit_with(host)
+
+
+def _exit_with(host: int, every: float = 0.5) -> None:
+    """End this process when ``host`` (its parent) ends.  A worker of a killed run is
+    reparented and would otherwise keep its memory until signalled: on Linux the kernel sends
+    it SIGKILL as the parent dies (``PR_SET_PDEATHSIG``); everywhere a daemon thread checks
+    the parent's pid every ``every`` seconds (the fallback, and for a parent that died before
+    the kernel was told)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl here: the watchdog alone
+            pass
+    if os.getppid() != host:
+        os._exit(1)  # the host is gone already
+
+    def watch() -> None:
+        while os.getppid() == host:
+            time.sleep(every)
+        os._exit(1)
+
+    import threading
+
+    threading.Thread(target=watch, name="torchship-parent-watch", daemon=True).start()
 
 
 def warm_up_solver(cfg: Mapping[str, Any], mission: Mission) -> None:
