@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchship.mpc.backends import riccati
+from torchship.environment import ShipEnv
+from torchship.mpc.subproblem import QPSubproblem
 from torchship.vessel import CyberShip2
 from trainers.config import build_trainer, validate_config
 from trainers.run import RunFolder, run_experiment
@@ -24,14 +25,14 @@ def _finite_thetas(records) -> bool:
 
 
 def test_qp_solves_returning_nan_leave_theta_finite(monkeypatch):
-    real, calls = riccati.RiccatiSubproblem.solve, [0]
+    real, calls = QPSubproblem.solve, [0]
 
     def every_13th_nan(self, *args, **kwargs):
         calls[0] += 1
         res = real(self, *args, **kwargs)
         return dataclasses.replace(res, X=np.full_like(res.X, np.nan)) if calls[0] % 13 == 0 else res
 
-    monkeypatch.setattr(riccati.RiccatiSubproblem, "solve", every_13th_nan)
+    monkeypatch.setattr(QPSubproblem, "solve", every_13th_nan)
     trainer, _ = build_trainer(validate_config({**TINY, "missions": 2}))
     trainer.train()
     assert calls[0] >= 26 and len(trainer.records) == 2  # the faults were hit, the run went on
@@ -42,14 +43,18 @@ def test_qp_solves_returning_nan_leave_theta_finite(monkeypatch):
 
 def test_a_diverging_plant_stops_the_run_with_its_message_and_resume_picks_up(tmp_path, monkeypatch):
     out, cfg = tmp_path / "run", validate_config({**TINY, "missions": 3})
-    real, calls = CyberShip2.plant_step_np, [0]
+    real, real_step, calls = CyberShip2.plant_step_np, ShipEnv.step, [0]
     steps_per_mission = int(round(cfg["mission"]["time_limit"] / 0.5))
 
-    def nan_in_mission_2(self, *args, **kwargs):
+    def step(self, action):  # the plant's own steps (its Jacobians integrate it too), counted
         calls[0] += 1
+        return real_step(self, action)
+
+    def nan_in_mission_2(self, *args, **kwargs):
         s = real(self, *args, **kwargs)
         return np.full_like(s, np.nan) if calls[0] == steps_per_mission + 3 else s
 
+    monkeypatch.setattr(ShipEnv, "step", step)
     monkeypatch.setattr(CyberShip2, "plant_step_np", nan_in_mission_2)
     with pytest.raises(RuntimeError, match="the plant diverged"):
         run_experiment(cfg, out, progress=False, figures=False)
@@ -58,7 +63,7 @@ def test_a_diverging_plant_stops_the_run_with_its_message_and_resume_picks_up(tm
     saved = folder.load_checkpoint(folder.latest_checkpoint())
     assert all(bool(torch.isfinite(v).all()) for v in saved["theta"].values())
 
-    monkeypatch.setattr(CyberShip2, "plant_step_np", real)
+    monkeypatch.undo()
     said: list[str] = []
     summary = run_experiment(cfg, out, resume=True, progress=False, figures=False, log=said.append)
     assert said == [f"resuming {out}: training mission 2 of 3 (1 done), then the evaluation"]

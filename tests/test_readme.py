@@ -35,20 +35,21 @@ def test_config_example_builds_the_experiments_mpc():
     assert len(namespace["missions"]) == cfg["missions"] and namespace["v"].ok
 
 
-def test_spsa_example_steps_theta_h():
+def test_pathwise_example_differentiates_the_closed_loop_step():
+    """The README's pieces of the pathwise learner, after its API example: the next state has
+    the plant's values and autograd to the state before (through the MPC's action and the
+    plant's Jacobians)."""
     import torch
 
-    import torchship as ts
-
-    block = next(b for b in _python_blocks() if "SPSAUpdate" in b)
-    mpc = ts.ScenarioTreeMPC.paper(ts.Mission.paper(0))
-    before = mpc.theta.theta_h.detach().clone()
-    namespace: dict = {"torch": torch, "mpc": mpc, "J": lambda point: float(point["theta_h"].sum())}
+    blocks = _python_blocks()
+    namespace: dict = {}
+    exec(compile(blocks[0], "README.md", "exec"), namespace)  # noqa: S102 - our own README
+    block = next(b for b in blocks if "transition_jacobians" in b)
     exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - our own README
-    assert namespace["result"].applied
-    # J grows with theta^h, so one Adam step of lr 0.3 lowers every entry by 0.3 (then theta^h >= 0)
-    torch.testing.assert_close(mpc.theta.theta_h.detach(), (before - 0.3).clamp(min=0.0))
-    assert bool((mpc.theta.theta_h < before).all())
+    s, s_next, env = namespace["s"], namespace["s_next"], namespace["env"]
+    assert torch.equal(s_next.detach(), env.state)
+    ds = torch.autograd.grad(s_next[0], s, retain_graph=True)[0]
+    assert bool(ds.isfinite().all()) and float(ds[0]) > 0.5  # x+ moves with x
 
 
 def test_ci_runs_the_readme_test_command():

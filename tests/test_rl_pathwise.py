@@ -191,3 +191,26 @@ def test_a_pathwise_run_moves_theta_down_and_resumes_bit_identically(tmp_path, m
     ckpt = RunFolder(tmp_path / "ref").load_checkpoint(RunFolder(tmp_path / "ref").checkpoint_path(1))
     assert len(ckpt["update"]["critic"]["rows"]) > 10
     resume_after_crash_matches(cfg, tmp_path / "ref", tmp_path / "crashed", monkeypatch, step=3)
+
+
+def test_a_non_finite_plant_jacobian_skips_its_window_and_the_run_goes_on(monkeypatch):
+    """NaN * 0 is NaN: a NaN Jacobian attached to the state would poison the next solve's state.
+    The chain is cut there instead, and the window's step is skipped for it."""
+    from torchship.environment import ShipEnv
+
+    real, calls = ShipEnv.transition_jacobians, [0]
+
+    def nan_once(self, *args, **kwargs):
+        calls[0] += 1
+        F_s, F_a = real(self, *args, **kwargs)
+        return (F_s * math.nan, F_a) if calls[0] == 3 else (F_s, F_a)
+
+    monkeypatch.setattr(ShipEnv, "transition_jacobians", nan_once)
+    trainer, _ = build_trainer(validate_config({
+        "missions": 1, "mission": {"time_limit": 8.0}, "mpc": {"horizon": 6},
+        "trainer": {"pathwise": {"window": 4}}, "evaluation": {"missions": 0},
+    }))
+    rec = trainer.run_mission()
+    assert trainer.update.counts["nonfinite_jacobian"] == 1 and trainer.update.counts["applied"] >= 2
+    assert rec.solve_failures == 0 and all(math.isfinite(s.cost) for s in rec.steps)
+    assert all(bool(torch.isfinite(p).all()) for p in trainer.mpc.theta.parameters())

@@ -839,6 +839,16 @@ def spsa_seed(seed: int) -> int:
     return int(np.random.SeedSequence(seed).spawn(5)[4].generate_state(1)[0])
 
 
+def _coordinates_error(err: ValueError, argument: str, field: str, cfg: Mapping[str, Any]) -> ConfigError:
+    """A learner's ValueError about ``argument['NAME']`` as the configuration's ``field.NAME``."""
+    text = re.sub(rf"^{argument}\['([^']+)'\]", rf"{field}.\1", str(err))
+    if not text.startswith(field):
+        text = f"{field}: {text}"
+    if "is not learned" in text:
+        text += f" (theta.learn = {cfg['theta']['learn']})"
+    return ConfigError(text)
+
+
 def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
                  mpc: ScenarioTreeMPC) -> Learner:
     """The learner of ``trainer.method``: ``q`` (:class:`~torchship.rl.QLearningUpdate`),
@@ -852,13 +862,7 @@ def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
                               project=mpc.theta.project_, seed=spsa_seed(cfg["seed"]),
                               max_grad_norm=cfg["optimizer"]["max_grad_norm"], decay=t["spsa"]["decay"])
         except ValueError as err:
-            # SPSAUpdate names sizes['NAME']; the configuration's field is trainer.spsa.perturbation.NAME
-            text = re.sub(r"^sizes\['([^']+)'\]", r"trainer.spsa.perturbation.\1", str(err))
-            if not text.startswith("trainer.spsa"):
-                text = f"trainer.spsa.perturbation: {text}"
-            if "is not learned" in text:
-                text += f" (theta.learn = {cfg['theta']['learn']})"
-            raise ConfigError(text) from None
+            raise _coordinates_error(err, "sizes", "trainer.spsa.perturbation", cfg) from None
     if t["method"] == "pathwise":
         w = t["pathwise"]
         critic = StateCritic(w["features"], trace_decay=w["trace_decay"], ridge=w["ridge"],
@@ -867,12 +871,7 @@ def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
             return PathwiseUpdate(optimizer, dict(mpc.theta.named_parameters()), w["coordinates"], critic=critic,
                                   project=mpc.theta.project_, max_grad_norm=cfg["optimizer"]["max_grad_norm"])
         except ValueError as err:
-            text = re.sub(r"^coordinates\['([^']+)'\]", r"trainer.pathwise.coordinates.\1", str(err))
-            if not text.startswith("trainer.pathwise"):
-                text = f"trainer.pathwise.coordinates: {text}"
-            if "is not learned" in text:
-                text += f" (theta.learn = {cfg['theta']['learn']})"
-            raise ConfigError(text) from None
+            raise _coordinates_error(err, "coordinates", "trainer.pathwise.coordinates", cfg) from None
     common = dict(project=mpc.theta.project_, gamma=t["gamma"])
     if t["method"] == "lstdq":
         return LstdQLearningUpdate(optimizer, seed=lstd_seed(cfg["seed"]), **common, **t["lstd"])

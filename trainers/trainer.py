@@ -276,8 +276,9 @@ def _step_record(mission: int, step: int, dt: float, phase: str, state: Tensor, 
 
 class _Window:
     """A pathwise learner's open window: the summed stage costs with their graph, the state
-    s_k with its graph (None at the window's start: ds/dtheta = 0 there), the steps, and
-    whether every acting solve converged."""
+    s_k with its graph (None at the window's start: ds/dtheta = 0 there), the steps, and the
+    first reason its gradient cannot be trusted (a failed acting solve, a non-finite plant
+    Jacobian), None while there is none."""
 
     def __init__(self) -> None:
         self.reset()
@@ -285,12 +286,16 @@ class _Window:
     def reset(self) -> None:
         self.cost: Tensor = torch.zeros((), dtype=DTYPE)
         self.state: Tensor | None = None
-        self.length, self.ok = 0, True
+        self.length, self.failure = 0, None
 
-    def add(self, cost: Tensor, ok: bool) -> None:
+    def add(self, cost: Tensor, failure: str | None) -> None:
         self.cost = self.cost + cost
         self.length += 1
-        self.ok = self.ok and ok
+        if failure is not None:
+            self.fail(failure)
+
+    def fail(self, reason: str) -> None:
+        self.failure = self.failure or reason
 
 
 # ---------------------------------------------------------------------- the trainer
@@ -640,9 +645,13 @@ class Trainer:
         s_g = s if window.state is None else window.state
         # the MPC's action with its graph (the applied one's values: a - pi is exploration)
         a_g = torch.minimum(torch.maximum(v.action, lo), hi) + (a - pi) if source == "solve" else a
-        window.add(stage_cost(s_g, a_g, mission, env.vessel).total, source == "solve")
+        window.add(stage_cost(s_g, a_g, mission, env.vessel).total, None if source == "solve" else "solve_failed")
         F_s, F_a = env.transition_jacobians(s, a, info["tau_wind"])
-        s_next_g = s_next + F_s @ (s_g - s_g.detach()) + F_a @ (a_g - a_g.detach())
+        if bool(torch.isfinite(F_s).all() and torch.isfinite(F_a).all()):
+            s_next_g = s_next + F_s @ (s_g - s_g.detach()) + F_a @ (a_g - a_g.detach())
+        else:  # NaN * 0 is NaN: a non-finite Jacobian would poison the state's values, so no chain
+            s_next_g = s_next
+            window.fail("nonfinite_jacobian")
         full = self.pathwise_window and window.length >= self.pathwise_window
         if terminated or truncated or full:
             closed = self._close_window(window, s_next_g, mission, terminal=terminated)
@@ -655,7 +664,8 @@ class Trainer:
 
     def _close_window(self, window: _Window, end_state: Tensor, mission: Mission, *, terminal: bool) -> UpdateResult:
         """The pathwise learner's step on the window (its graph then released)."""
-        result = self.update.learn_window(window.cost, end_state, mission.target, terminal=terminal, ok=window.ok)
+        result = self.update.learn_window(window.cost, end_state, mission.target, terminal=terminal,
+                                          ok=window.failure is None, failure=window.failure or "solve_failed")
         window.reset()
         return result
 

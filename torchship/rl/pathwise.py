@@ -72,7 +72,7 @@ from torchship.rl.base import Learner, UpdateResult, check_max_norm, coordinate_
 __all__ = ["PathwiseUpdate", "StateCritic", "CRITIC_FEATURES", "PATHWISE_SKIP_REASONS"]
 
 DTYPE = torch.float64
-PATHWISE_SKIP_REASONS = ("solve_failed", "no_gradient", "nonfinite_grad", "nonfinite_theta")
+PATHWISE_SKIP_REASONS = ("solve_failed", "nonfinite_jacobian", "no_gradient", "nonfinite_grad", "nonfinite_theta")
 _EPS = 1e-3  # m: the distance's smoothing, so its gradient exists at the target
 
 
@@ -250,23 +250,27 @@ class PathwiseUpdate(Learner):
         return torch.zeros((), dtype=DTYPE) if terminal else self.critic(state, target)
 
     def learn_window(self, window_cost: Tensor, end_state: Tensor, target: Tensor, *, terminal: bool,
-                     ok: bool = True) -> UpdateResult:
+                     ok: bool = True, failure: str = "solve_failed") -> UpdateResult:
         """One step on a closed window (the same as calling the learner)."""
-        return self(window_cost, end_state, target, terminal=terminal, ok=ok)
+        return self(window_cost, end_state, target, terminal=terminal, ok=ok, failure=failure)
 
     def __call__(self, window_cost: Tensor, end_state: Tensor, target: Tensor, *, terminal: bool,
-                 ok: bool = True) -> UpdateResult:
+                 ok: bool = True, failure: str = "solve_failed") -> UpdateResult:
         """One step on J_K = ``window_cost`` + V_w(``end_state``) (critic refitted first).
 
         ``terminal``: the window ends at the target (no tail).  ``ok``: every solve of the
-        window converged.  ``UpdateResult.delta`` is J_K's value.
+        window converged and every plant Jacobian was finite; else the step is skipped for
+        ``failure`` (``"solve_failed"`` or ``"nonfinite_jacobian"``).  ``UpdateResult.delta``
+        is J_K's value.
         """
+        if failure not in PATHWISE_SKIP_REASONS[:2]:
+            raise ValueError(f"failure must be one of {list(PATHWISE_SKIP_REASONS[:2])}, got {failure!r}")
         self.critic.fit()
         j = window_cost + self.tail(end_state, target, terminal=terminal)
         value = float(j.detach())
         self.last_value, self.last_gradient = value, {}
         if not ok:
-            return self._skip("solve_failed", value)
+            return self._skip(failure, value)
         if not j.requires_grad:
             return self._skip("no_gradient", value)
         raw = torch.autograd.grad(j, self.learned, allow_unused=True)
