@@ -620,7 +620,8 @@ class ScenarioTreeMPC(nn.Module):
             defects = 0.0
         if torch.is_grad_enabled():
             value = self._lagrangian(X, U, S, duals["obstacles"].reshape(M * (N + 1), No)) + defects
-            value = value + self._boundary_term(s, a, duals)
+            if converged and (s.requires_grad or (a is not None and a.requires_grad)):
+                value = value + self._boundary_term(s, a, duals)  # zero; its gradient is dV/ds, dQ/da
             if not converged:
                 value = value.detach()
         else:  # no gradient wanted: the same value without torch's per-operation cost
