@@ -312,3 +312,16 @@ def test_performance_gives_no_interval_for_one_mission():
     text = " ".join(t.get_text() for ax in fig.axes for t in ax.texts)
     assert "no interval" in text and "bootstrap" not in text
     assert fig.axes[1].get_title().endswith("1 mission")
+
+
+def test_td_errors_figure_has_a_box_per_mission_and_its_scale(tmp_path):
+    rng = np.random.default_rng(0)
+    deltas = {str(k): rng.normal(0.0, k, 40) for k in (1, 2, 3)}
+    costs = {k: np.full(40, 25.0) for k in deltas}
+    fig = plotting.plot_td_errors(deltas, costs, tmp_path / "td.png")
+    ax = fig.axes[0]
+    assert (tmp_path / "td.png").stat().st_size > 0
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["1", "2", "3"]
+    assert len(ax.collections) == 1 and ax.get_ylim()[1] >= 25.0  # the +-L band is drawn
+    with pytest.raises(ValueError, match="same"):
+        plotting.plot_td_errors(deltas, {"1": costs["1"]})

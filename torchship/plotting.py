@@ -54,6 +54,7 @@ from torchship.mpc.parameters import tightened_radii as _tightened_radii
 from torchship.mpc.parameters import tightening_scale
 
 __all__ = [
+    "plot_td_errors",
     "new_figure",
     "save_figure",
     "to_plot_coords",
@@ -744,6 +745,32 @@ def plot_theta_h(series: Mapping[str, ArrayLike], dt: float | None = None, path:
         labels.append(boundary)
     fig.suptitle("tightening $\\theta^h$ over the learning run (one y-scale for all panels)")
     fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), fontsize=8, frameon=False)
+    return _finish(fig, path)
+
+
+def plot_td_errors(deltas: Mapping[str, ArrayLike], costs: Mapping[str, ArrayLike], path: str | Path | None = None,
+                   unit: str = "L") -> Figure:
+    """The TD errors' distribution per training mission: a box per mission (whiskers at the 5th and
+    95th percentiles, the rest as points) with each mission's median stage cost +-L as the scale
+    a TD error is to be read against.  ``deltas`` and ``costs``: {mission label: the learning
+    steps' TD errors}, {label: their stage costs, in the TD error's unit} (``unit`` names it)."""
+    labels = list(deltas)
+    if not labels or set(labels) != set(costs):
+        raise ValueError("deltas and costs must name the same, at least one, missions")
+    fig, ax = new_figure(max(5.0, 0.8 * len(labels) + 2.0), 4.2)
+    data = [_np(deltas[k]).ravel() for k in labels]
+    ax.boxplot(data, whis=(5, 95), showfliers=True, flierprops={"markersize": 2, "alpha": 0.5})
+    scale = [float(np.median(_np(costs[k]))) if _np(costs[k]).size else np.nan for k in labels]
+    x = np.arange(1, len(labels) + 1)
+    ax.fill_between(x, -np.asarray(scale), np.asarray(scale), step="mid", color="tab:blue", alpha=0.12,
+                    label=f"+- the mission's median {unit}")
+    ax.axhline(0.0, color="0.4", linewidth=0.8)
+    ax.set_xticks(x, labels, rotation=30 if len(labels) > 8 else 0)
+    ax.set_xlabel("training mission")
+    ax.set_ylabel(f"TD error [{unit} units]")
+    ax.set_title("TD errors of the learning steps per mission (box: quartiles, whiskers: 5-95 %)")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
     return _finish(fig, path)
 
 
