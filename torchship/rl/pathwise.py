@@ -150,22 +150,22 @@ class StateCritic:
             del self._rows[0]
         self._starts = terminal or truncated
 
-    def end_episode(self) -> None:
-        """The next transition starts an episode (its trace restarts)."""
-        self._starts = True
-
     def __len__(self) -> int:
         return len(self._rows)
+
+    def _buffer(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """phi(s_i), phi(s+_i) (0 where s+ reached the target), L_i and episode starts of the buffer."""
+        data = torch.stack(self._rows)
+        s, target, cost, s_next = data[:, :6], data[:, 6:8], data[:, 8], data[:, 9:15]
+        phi = self.phi(s, target)
+        phi_next = torch.where(data[:, 15:16] > 0, torch.zeros_like(phi), self.phi(s_next, target))
+        return phi, phi_next, cost, data[:, 17] > 0
 
     def fit(self) -> Tensor:
         """LSTD(lambda) on the buffer; returns (and keeps) w.  An empty buffer leaves w."""
         if not self._rows:
             return self.weights
-        data = torch.stack(self._rows)
-        s, target, cost, s_next = data[:, :6], data[:, 6:8], data[:, 8], data[:, 9:15]
-        at_target, starts = data[:, 15] > 0, data[:, 17] > 0
-        phi = self.phi(s, target)
-        phi_next = torch.where(at_target[:, None], torch.zeros_like(phi), self.phi(s_next, target))
+        phi, phi_next, cost, starts = self._buffer()
         z = torch.empty_like(phi)
         for i in range(len(phi)):  # z_i = lambda z_{i-1} + phi_i, restarted at each episode's start
             z[i] = phi[i] if (i == 0 or starts[i]) else self.trace_decay * z[i - 1] + phi[i]
@@ -187,10 +187,8 @@ class StateCritic:
         """delta_i = L_i + V_w(s+_i) - V_w(s_i) over the buffer (V = 0 at the target)."""
         if not self._rows:
             return torch.zeros(0, dtype=DTYPE)
-        data = torch.stack(self._rows)
-        s, target, cost, s_next = data[:, :6], data[:, 6:8], data[:, 8], data[:, 9:15]
-        v_next = torch.where(data[:, 15] > 0, torch.zeros_like(cost), self(s_next, target))
-        return cost + v_next - self(s, target)
+        phi, phi_next, cost, _ = self._buffer()
+        return cost + (phi_next - phi) @ self.weights
 
     def state_dict(self) -> dict[str, Any]:
         return {"weights": self.weights.clone(), "rows": [r.clone() for r in self._rows], "starts": self._starts}
