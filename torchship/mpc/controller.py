@@ -465,8 +465,9 @@ class ScenarioTreeMPC(nn.Module):
             return failed
         t0 = time.perf_counter()
         # shared in the process, keyed by the NLP's structure and the terminal cost's reference
-        # and smoothing (baked into the CasADi expressions), so a changed target gets its own
-        nlp = IpoptNLP.shared(self.nlp, self.theta.terminal_cost, max_iter=500)
+        # and smoothing (baked into the CasADi expressions), so a changed target gets its own;
+        # the MX graph: a fallback runs rarely, and its solvers then hold ~9 MB each, not ~40
+        nlp = IpoptNLP.shared(self.nlp, self.theta.terminal_cost, max_iter=500, graph="mx")
         theta = theta_vector(self.theta)
         guesses = []
         # the SQP's last iterate is a start only near a KKT point: measured on the closed loops

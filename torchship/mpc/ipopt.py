@@ -11,14 +11,17 @@ s.t. :math:`x_{k,0} = s`, :math:`x_{k,i+1} = \mathrm{RK4}(x_{k,i}, u_{n(k,i)} \o
 smoothed-|z| model, multiple shooting, d the optional additive disturbance),
 :math:`h_j(p_{k,i}) + \theta^h_{k,j} \le \sigma_{k,i,j}`, :math:`\sigma \ge 0`,
 :math:`a_{min} \le u \le a_{max}` and, for Q(s, a), :math:`u_0 = a` (fixed variable bounds).
-Non-anticipativity by shared input nodes, as the MPC.  SX-expanded, exact Hessian, IPOPT with
-MUMPS.  (s, theta, d) are NLP parameters; the gradient of the optimal value w.r.t. theta is
+Non-anticipativity by shared input nodes, as the MPC.  Exact Hessian, IPOPT with MUMPS.  The
+graph is either SX with every stage's RK4 step written out (``graph="sx"``: the fastest
+iterations, the benchmarks' peer) or MX calling the one SX step function per stage
+(``graph="mx"``: the MPC's fallback, which runs rarely and whose solver objects then hold a
+fraction of the memory; ``scripts/bench_ipopt_graph.py`` measures both).  (s, theta, d) are NLP parameters; the gradient of the optimal value w.r.t. theta is
 :math:`\partial_\theta (f + \lambda_g^\top g)` at the solution (envelope theorem; the bounds do
 not depend on theta).
 
 The objective and the obstacle constraints are the NLP's one definition
 (:meth:`ScenarioTreeNLP.objective <torchship.mpc.nlp.ScenarioTreeNLP.objective>`,
-``obstacle_h``, :func:`~torchship.mpc.parameters.quadratic_terminal`) evaluated on SX, the
+``obstacle_h``, :func:`~torchship.mpc.parameters.quadratic_terminal`) evaluated on CasADi symbols, the
 vessel's forces the model's own code (``hydrodynamic_forces``, generic over torch and SX);
 :func:`verify_model` checks the CasADi RK4 step against ``CyberShip2.step``.
 :meth:`IpoptNLP.to_result` turns IPOPT's primal-dual point into the SQP's layout and sign
@@ -126,6 +129,7 @@ def torch_grad_vector(theta, grads: dict[str, torch.Tensor]) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- NLP
+GRAPHS = ("sx", "mx")  # IpoptNLP's two CasADi graphs of the same NLP
 _SHARED: dict[tuple, "IpoptNLP"] = {}  # IpoptNLP.shared's instances, by structure
 
 @dataclass
@@ -155,10 +159,17 @@ class IpoptNLP:
             (its reference and smoothing are fixed; its weights are part of theta).
         tol: IPOPT tol.  max_iter: IPOPT iteration limit.
         warm_mu: mu_init of the warm-started solver (primal-dual warm start).
+        graph: ``"sx"`` (each stage's RK4 step expanded into one SX expression) or ``"mx"`` (an
+            MX graph calling the SX step function per stage).  The same NLP, the same
+            iterates up to rounding; SX iterates faster, MX builds faster and its solver's
+            derivative functions take a fraction of the memory.
     """
 
     def __init__(self, nlp: ScenarioTreeNLP, terminal_cost: Any, tol: float = 1e-10, max_iter: int = 1000,
-                 warm_mu: float = 1e-6) -> None:
+                 warm_mu: float = 1e-6, graph: str = "sx") -> None:
+        if graph not in GRAPHS:
+            raise ValueError(f"graph must be one of {GRAPHS}, got {graph!r}")
+        self._sym = ca.SX.sym if graph == "sx" else ca.MX.sym
         if type(terminal_cost) is not QuadraticTerminalCost:
             raise TypeError("the IPOPT NLP models QuadraticTerminalCost only (quadratic + distance term), "
                             f"got {type(terminal_cost).__name__}")
@@ -196,7 +207,7 @@ class IpoptNLP:
             "ipopt.warm_start_slack_bound_push": 1e-9, "ipopt.warm_start_slack_bound_frac": 1e-9,
             "ipopt.warm_start_mult_bound_push": 1e-9,
         })
-        # each nlpsol generates its own derivative functions (~40 MB here): built on first use
+        # each nlpsol generates its own derivative functions: built on first use
         self._options = {"mpc_cold": base, "mpc_warm": warm}
         self._solvers: dict[str, Any] = {}
         self.lbg = np.concatenate((np.zeros(self.gE.size), np.full(self.gO.size, -np.inf)))
@@ -205,10 +216,11 @@ class IpoptNLP:
     # ------------------------------------------------------------------ construction
     def _build(self, x_ref_terminal: np.ndarray) -> None:
         M, N, No = self.M, self.N, self.No
-        w = ca.SX.sym("w", self.n_w)
-        s = ca.SX.sym("s", 6)
-        th = ca.SX.sym("theta", self.n_theta)
-        d_sym = ca.SX.sym("d", 6)
+        sym = self._sym
+        w = sym("w", self.n_w)
+        s = sym("s", 6)
+        th = sym("theta", self.n_theta)
+        d_sym = sym("d", 6)
         o = 0
         parts = {}
         for name, size in (("theta_h", M * No), ("W", M * 6), ("R", M * 3), ("P", M * 6),
@@ -395,8 +407,8 @@ class IpoptNLP:
     @classmethod
     def shared(cls, nlp: ScenarioTreeNLP, terminal_cost: Any, **options: Any) -> IpoptNLP:
         """One instance per process for every NLP of the same structure (model, tree,
-        obstacles, references, options): an IPOPT solver's derivative functions take ~60 MB,
-        and a training run has several MPCs of one NLP (learning, terminal, clones)."""
+        obstacles, references, options): an IPOPT solver's derivative functions take tens of
+        MB, and a training run has several MPCs of one NLP (learning, terminal, clones)."""
         key = (
             nlp.dt, nlp.tree.num_scenarios, nlp.tree.robust_horizon, nlp.tree.horizon,
             nlp.health.tobytes(), nlp.x_ref.tobytes(), nlp.centres.tobytes(), nlp.radii.tobytes(),
@@ -426,7 +438,7 @@ class IpoptNLP:
     def gradient(self, sol: IpoptSolution) -> np.ndarray:
         """d/dtheta [f + lam_g^T g] at the solution, in THETA_PARTS order."""
         if not hasattr(self, "_grad"):
-            nlp, lam_g = self._nlp, ca.SX.sym("lam_g", self.n_g)
+            nlp, lam_g = self._nlp, self._sym("lam_g", self.n_g)
             lagr = nlp["f"] + ca.dot(lam_g, nlp["g"])
             self._grad = ca.Function("dL_dtheta", [nlp["x"], nlp["p"], lam_g], [ca.jacobian(lagr, self._theta_sym)])
         return np.asarray(self._grad(sol.w, sol.p, sol.lam_g)).ravel()
@@ -463,7 +475,7 @@ class IpoptNLP:
         active (within ``tol``) constraints and bounds: < 0 at a saddle point, > 0 at a strict
         local minimum (strict complementarity assumed)."""
         if not hasattr(self, "_second"):
-            nlp, lam = self._nlp, ca.SX.sym("lam", self.n_g)
+            nlp, lam = self._nlp, self._sym("lam", self.n_g)
             H, _ = ca.hessian(nlp["f"] + ca.dot(lam, nlp["g"]), nlp["x"])
             self._second = ca.Function("H", [nlp["x"], nlp["p"], lam], [H, ca.jacobian(nlp["g"], nlp["x"]), nlp["g"]])
         H, J, g = (np.asarray(v) for v in self._second(w, p, lam_g))
