@@ -1,5 +1,5 @@
-"""Injected faults: QP solves that return NaN, a plant step that diverges, a checkpoint cut
-short.  The run keeps going or stops with a message saying what happened, theta never takes a
+"""Injected faults: QP solves that return NaN or raise, a plant step that diverges, a checkpoint
+cut short.  The run keeps going or stops with a message saying what happened, theta never takes a
 NaN, nothing already written is lost, and ``--resume`` picks up."""
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from torchship.environment import ShipEnv
+from torchship.mpc.backends.riccati import RiccatiBackend
 from torchship.mpc.subproblem import QPSubproblem
 from torchship.vessel import CyberShip2
 from trainers.config import build_trainer, validate_config
@@ -39,6 +40,45 @@ def test_qp_solves_returning_nan_leave_theta_finite(monkeypatch):
     assert _finite_thetas(trainer.records)
     assert all(bool(torch.isfinite(p).all()) for p in trainer.mpc.theta.parameters())
     assert trainer.update.counts["nonfinite_theta"] == 0
+
+
+def test_a_qp_solver_that_raises_is_a_failed_qp_and_the_run_goes_on(monkeypatch):
+    """A backend's internal error (numerical, as a LinAlgError or a ZeroDivisionError in its
+    kernels) on one QP solve in 60: that QP fails with status ``error:<its type>``, the SQP
+    handles it like any failed QP (a rejected step, the cold retry, the fallback), no solve
+    of the run is left failed by it, and theta stays finite."""
+    real, calls, raised = RiccatiBackend.solve, [0], [0]
+
+    def every_60th_raises(self, *args, **kwargs):
+        calls[0] += 1
+        if calls[0] % 60 == 0:
+            raised[0] += 1
+            raise np.linalg.LinAlgError("injected")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(RiccatiBackend, "solve", every_60th_raises)
+    trainer, _ = build_trainer(validate_config({**TINY, "missions": 2}))
+    trainer.train()
+    assert raised[0] >= 2 and len(trainer.records) == 2  # the faults were hit, the run went on
+    assert _finite_thetas(trainer.records)
+    assert all(bool(torch.isfinite(p).all()) for p in trainer.mpc.theta.parameters())
+    assert sum(r.solve_failures for r in trainer.records) == 0
+
+
+def test_a_solve_whose_qps_all_raise_reports_the_error_as_its_status(monkeypatch):
+    import torchship as ts
+
+    def boom(self, *args, **kwargs):
+        raise ZeroDivisionError("injected")
+
+    monkeypatch.setattr(RiccatiBackend, "solve", boom)
+    mpc = ts.ScenarioTreeMPC.paper(ts.Mission.paper(0), horizon=6, fallback=None)
+    theta_h = mpc.theta.theta_h
+    theta_h.requires_grad_(True)
+    with pytest.warns(ts.MPCSolveWarning):
+        sol = mpc.value(torch.zeros(6, dtype=torch.float64))
+    assert sol.status == "qp_failed:error:ZeroDivisionError"
+    assert not sol.value.requires_grad  # no gradient from a failed solve
 
 
 def test_a_diverging_plant_stops_the_run_with_its_message_and_resume_picks_up(tmp_path, monkeypatch):

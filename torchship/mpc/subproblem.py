@@ -380,9 +380,26 @@ class QPSubproblem:
         linearisation point and multipliers, see the Riccati backend); ignored otherwise.
         """
         tol = self.tol if tol is None else max(float(tol), self.tol)
-        if guess is not None and self.backend.accepts_guess:
-            return self.backend.solve(values, hessian, pos_diag, tol, guess=guess)
-        return self.backend.solve(values, hessian, pos_diag, tol)
+        t0 = time.perf_counter()
+        try:
+            if guess is not None and self.backend.accepts_guess:
+                return self.backend.solve(values, hessian, pos_diag, tol, guess=guess)
+            return self.backend.solve(values, hessian, pos_diag, tol)
+        except (ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError) as err:
+            # a solver's internal error is one failed QP, reported by its status like the
+            # solver's own failures: the SQP then retries, falls back or reports the solve failed
+            return self.failed(f"error:{type(err).__name__}", time.perf_counter() - t0)
+
+    def failed(self, status: str, solve_time: float = 0.0) -> QPResult:
+        """A QPResult with status ``status`` and NaN everywhere: a QP that has no solution."""
+        M, N, No, nn = self.M, self.N, self.No, self.nn
+        nan = lambda *shape: np.full(shape, np.nan)  # noqa: E731
+        return QPResult(
+            X=nan(M * (N + 1), 6), U=nan(nn, 3), S=nan(M * (N + 1), No), lam_dyn=nan(M * N, 6),
+            lam_x0=nan(M, 6), lam_a=nan(3) if self.fix_first_input else None, mu_obs=nan(M * (N + 1), No),
+            zeta=nan(M * (N + 1), No), z_lo=nan(nn, 3), z_hi=nan(nn, 3), status=status, iterations=0,
+            solve_time=solve_time,
+        )
 
     @property
     def accepts_guess(self) -> bool:
