@@ -25,43 +25,44 @@ def _finite_thetas(records) -> bool:
     return all(np.isfinite(np.asarray(s.theta_h)).all() for r in records for s in r.steps)
 
 
-def test_qp_solves_returning_nan_leave_theta_finite(monkeypatch):
-    real, calls = QPSubproblem.solve, [0]
+def _train_with_faults(monkeypatch, cls, every: int, fault):
+    """Two tiny training missions with ``cls.solve``'s every ``every``-th call replaced by
+    ``fault(real_solve, *args)``; the faults must be hit and theta stay finite throughout."""
+    real, calls = cls.solve, [0]
 
-    def every_13th_nan(self, *args, **kwargs):
+    def solve(self, *args, **kwargs):
         calls[0] += 1
-        res = real(self, *args, **kwargs)
-        return dataclasses.replace(res, X=np.full_like(res.X, np.nan)) if calls[0] % 13 == 0 else res
+        if calls[0] % every:
+            return real(self, *args, **kwargs)
+        return fault(lambda: real(self, *args, **kwargs))
 
-    monkeypatch.setattr(QPSubproblem, "solve", every_13th_nan)
+    monkeypatch.setattr(cls, "solve", solve)
     trainer, _ = build_trainer(validate_config({**TINY, "missions": 2}))
     trainer.train()
-    assert calls[0] >= 26 and len(trainer.records) == 2  # the faults were hit, the run went on
+    assert calls[0] >= 2 * every and len(trainer.records) == 2  # the faults were hit, the run went on
     assert _finite_thetas(trainer.records)
     assert all(bool(torch.isfinite(p).all()) for p in trainer.mpc.theta.parameters())
     assert trainer.update.counts["nonfinite_theta"] == 0
+    return trainer
+
+
+def test_qp_solves_returning_nan_leave_theta_finite(monkeypatch):
+    def nan_plan(solve):
+        res = solve()
+        return dataclasses.replace(res, X=np.full_like(res.X, np.nan))
+
+    _train_with_faults(monkeypatch, QPSubproblem, 13, nan_plan)
 
 
 def test_a_qp_solver_that_raises_is_a_failed_qp_and_the_run_goes_on(monkeypatch):
     """A backend's internal error (numerical, as a LinAlgError or a ZeroDivisionError in its
     kernels) on one QP solve in 60: that QP fails with status ``error:<its type>``, the SQP
-    handles it like any failed QP (a rejected step, the cold retry, the fallback), no solve
-    of the run is left failed by it, and theta stays finite."""
-    real, calls, raised = RiccatiBackend.solve, [0], [0]
+    handles it like any failed QP (a rejected step, the cold retry, the fallback), and no
+    solve of the run is left failed by it."""
+    def raises(solve):
+        raise np.linalg.LinAlgError("injected")
 
-    def every_60th_raises(self, *args, **kwargs):
-        calls[0] += 1
-        if calls[0] % 60 == 0:
-            raised[0] += 1
-            raise np.linalg.LinAlgError("injected")
-        return real(self, *args, **kwargs)
-
-    monkeypatch.setattr(RiccatiBackend, "solve", every_60th_raises)
-    trainer, _ = build_trainer(validate_config({**TINY, "missions": 2}))
-    trainer.train()
-    assert raised[0] >= 2 and len(trainer.records) == 2  # the faults were hit, the run went on
-    assert _finite_thetas(trainer.records)
-    assert all(bool(torch.isfinite(p).all()) for p in trainer.mpc.theta.parameters())
+    trainer = _train_with_faults(monkeypatch, RiccatiBackend, 60, raises)
     assert sum(r.solve_failures for r in trainer.records) == 0
 
 
