@@ -98,7 +98,8 @@ def ipopt_record(sol) -> dict:
 def build(args):
     mission = ts.Mission.paper(args.seed)
     if args.experiment:
-        from trainers.config import build_mpc, default_config  # the experiment's MPC
+        from trainers.build import build_mpc
+        from trainers.config import default_config  # the experiment's MPC
 
         policy = build_mpc(default_config(), mission)
         policy.restart_progress = None

@@ -21,7 +21,8 @@ from typing import Any
 
 import torch
 
-from trainers.config import build_trainer, deep_merge, read_config_file, validate_config
+from trainers.build import build_trainer
+from trainers.config import deep_merge, read_config_file, validate_config
 from trainers.run import evaluate
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs

@@ -24,7 +24,8 @@ import numpy as np
 import torch
 import yaml
 
-from trainers.config import build_missions, build_mpc, validate_config
+from trainers.build import build_missions, build_mpc
+from trainers.config import validate_config
 from trainers.run import RunFolder
 from trainers.trainer import OBSERVERS
 

@@ -51,15 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from trainers.config import (
-    ConfigError,
-    build_missions,
-    build_mpc,
-    deep_merge,
-    mission_seeds,
-    read_config_file,
-    validate_config,
-)
+from trainers.build import build_missions, build_mpc, mission_seeds
+from trainers.config import ConfigError, deep_merge, read_config_file, validate_config
 from trainers.report import gap_closed, improvement_ci, relative_improvement
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs

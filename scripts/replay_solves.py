@@ -28,7 +28,8 @@ import numpy as np
 import torch
 
 from torchship.mpc import MPCSolveWarning
-from trainers.config import build_missions, build_mpc, deep_merge, read_config_file, validate_config
+from trainers.build import build_missions, build_mpc
+from trainers.config import deep_merge, read_config_file, validate_config
 from trainers.run import RunFolder
 from trainers.trainer import OBSERVERS
 

@@ -38,7 +38,8 @@ def run(steps: int, experiment: bool, seed: int, replay: list[dict] | None = Non
     warnings.simplefilter("ignore", ts.MPCSolveWarning)
     mission = ts.Mission.paper(seed)
     if experiment:
-        from trainers.config import build_mpc, default_config  # the experiment's MPC
+        from trainers.build import build_mpc
+        from trainers.config import default_config  # the experiment's MPC
 
         policy = build_mpc(default_config(), mission)
         policy.restart_progress = None

@@ -29,7 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from torchship.environment import Mission
-from trainers.config import build_trainer, deep_merge, load_config, mission_seeds, validate_config
+from trainers.build import build_trainer, mission_seeds
+from trainers.config import deep_merge, load_config, validate_config
 from trainers.run import current_rss_mb, run_experiment
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs

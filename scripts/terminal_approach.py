@@ -30,7 +30,8 @@ import torch
 
 import torchship as ts
 from torchship.mpc import MPCSolveWarning
-from trainers.config import build_mpc, default_config, load_config, mission_seeds
+from trainers.build import build_mpc, mission_seeds
+from trainers.config import default_config, load_config
 from trainers.trainer import OBSERVERS, clone_mpc, sync_terminal_controller
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs

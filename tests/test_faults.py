@@ -15,7 +15,8 @@ from torchship.environment import ShipEnv
 from torchship.mpc.backends.riccati import RiccatiBackend
 from torchship.mpc.subproblem import QPSubproblem
 from torchship.vessel import CyberShip2
-from trainers.config import build_trainer, validate_config
+from trainers.build import build_trainer
+from trainers.config import validate_config
 from trainers.run import RunFolder, run_experiment
 
 TINY = {"mission": {"time_limit": 6.0}, "mpc": {"horizon": 6}, "evaluation": {"missions": 0}}

@@ -251,7 +251,8 @@ def test_deferred_also_without_the_handler(python_sigint_handler):
 def test_a_swallowed_interrupt_stops_the_trainer_after_the_solve():
     """An interrupt caught inside a solve (as a destructor or a C callback swallows one) is
     raised again by the trainer right after that solve."""
-    from trainers.config import build_trainer, validate_config
+    from trainers.build import build_trainer
+    from trainers.config import validate_config
 
     cfg = validate_config({"missions": 1, "mission": {"time_limit": 3.0}, "mpc": {"horizon": 6},
                            "evaluation": {"missions": 0}})

@@ -460,7 +460,8 @@ def test_sqp_recovers_where_the_trust_region_alone_stalled():
     The MPC is the trainer's as it was when the state was recorded: failure scenarios' thrust
     weights 1e-3.  (With today's 1e-2 this cold start ends 'qp_failed' after the relaxed step:
     a known hard state, see the README's notes on failed solves.)"""
-    from trainers.config import build_mpc, default_config
+    from trainers.build import build_mpc
+    from trainers.config import default_config
 
     cfg = default_config()
     cfg["theta"]["input_weights"] = [[1e-2] * 3, [1e-3] * 3, [1e-3] * 3]
@@ -702,7 +703,8 @@ def test_the_experiments_start_state_converges_by_sqp_with_the_merits_obstacle_t
     step ratio stays at ~0.64 along an active ellipse, rho never shrinks and the same solve
     crawls (measured: 47 iterations, or max_iter with a fixed push of the QP's warm start)."""
     from torchship.mpc import sqp
-    from trainers.config import build_missions, build_mpc, validate_config
+    from trainers.build import build_missions, build_mpc
+    from trainers.config import validate_config
 
     cfg = validate_config()
     mission = build_missions(cfg)[1][1]

@@ -15,7 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 import oracle  # noqa: E402
 
-from trainers.config import mission_seeds, validate_config  # noqa: E402
+from trainers.build import mission_seeds  # noqa: E402
+from trainers.config import validate_config  # noqa: E402
 from trainers.report import gap_closed, improvement_ci, pooled_improvement_ci  # noqa: E402
 
 AXES = [[0.25, 0.5, 1.0, 1.5, 2.0], [0.25, 0.5, 1.0, 1.5, 2.0], [5.0, 10.0, 20.0]]

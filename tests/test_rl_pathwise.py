@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from torchship.rl import PathwiseUpdate, StateCritic
-from trainers.config import build_trainer, validate_config
+from trainers.build import build_trainer
+from trainers.config import validate_config
 
 DT = torch.float64
 

@@ -230,7 +230,7 @@ def test_a_spsa_mission_is_two_rollouts_learning_off_and_one_step():
     exploration), theta takes the step -lr (J+ - J-) / (theta+ - theta-) on the perturbed
     coordinates (one theta^h for all obstacles and scenarios, and the nominal c), and the
     record says both rollouts' costs."""
-    from trainers.config import build_trainer
+    from trainers.build import build_trainer
 
     cfg = _spsa_config(missions=1)
     trainer, _ = build_trainer(cfg)
@@ -262,7 +262,8 @@ def test_a_spsa_mission_is_two_rollouts_learning_off_and_one_step():
 
 
 def test_spsa_options_are_checked():
-    from trainers.config import ConfigError, build_trainer, validate_config
+    from trainers.build import build_trainer
+    from trainers.config import ConfigError, validate_config
 
     for bad in (-1.0, "1", [True, False, 0.0], [[1.0, 2.0], [3.0]], float("nan")):
         with pytest.raises(ConfigError, match=r"trainer\.spsa\.perturbation\.theta_h: must be a number or a \(nested\) list"):

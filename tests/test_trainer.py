@@ -15,16 +15,8 @@ import torchship as ts
 from torchship.mpc import SQPSettings
 from torchship.rl import GaussianExploration, Learner
 from trainers import cli
-from trainers.config import (
-    ConfigError,
-    build_missions,
-    build_mpc,
-    build_optimizer,
-    build_trainer,
-    load_config,
-    mission_seeds,
-    validate_config,
-)
+from trainers.build import build_missions, build_mpc, build_optimizer, build_trainer, mission_seeds
+from trainers.config import ConfigError, load_config, validate_config
 from trainers.run import RunFolder, evaluate, run_experiment
 from trainers.trainer import OBSERVERS, QLearningTrainer, Trainer, clone_mpc, sync_terminal_controller
 
@@ -725,7 +717,7 @@ def test_the_defaults_are_the_schema_models():
 
 
 def test_the_experiments_mpc_and_the_librarys_are_named_for_what_they_are():
-    from trainers.config import experiment_mpc
+    from trainers.build import experiment_mpc
 
     mission = ts.Mission.paper(0)
     exp, lib = experiment_mpc(mission), ts.ScenarioTreeMPC.paper(mission)

@@ -3,7 +3,8 @@
 - :mod:`trainers.trainer`: :class:`Trainer` (the loop, the observed model, callbacks);
 - :mod:`trainers.records`: :class:`StepRecord`, :class:`MissionRecord` (what a run records);
 - :mod:`trainers.config`: the configuration (defaults = the paper's experiment, validation,
-  TOML/YAML files) and the objects it builds;
+  TOML/YAML files);
+- :mod:`trainers.build`: the objects a configuration describes (missions, MPC, learner, trainer);
 - :mod:`trainers.run`: a run folder (metrics, TensorBoard, checkpoints, figures, summary);
 - :mod:`trainers.cli`: ``torchship-train`` and ``torchship-plot``.
 """
@@ -18,7 +19,7 @@ _WHERE = {
     "ConfigError": "trainers.config", "default_config": "trainers.config", "load_config": "trainers.config",
     "validate_config": "trainers.config", "plot_run": "trainers.run", "run_experiment": "trainers.run",
     "MissionRecord": "trainers.records", "StepRecord": "trainers.records", "QLearningTrainer": "trainers.trainer",
-    "Trainer": "trainers.trainer", "experiment_mpc": "trainers.config",
+    "Trainer": "trainers.trainer", "experiment_mpc": "trainers.build",
 }
 
 

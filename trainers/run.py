@@ -43,15 +43,8 @@ import torch
 from torchship import plotting
 from torchship.environment import Mission
 from trainers import interrupt
-from trainers.config import (
-    ConfigError,
-    build_mpc,
-    build_trainer,
-    dump_config,
-    read_config_file,
-    tightening_clearance,
-    validate_config,
-)
+from trainers.build import build_mpc, build_trainer
+from trainers.config import ConfigError, dump_config, read_config_file, tightening_clearance, validate_config
 from trainers.records import MissionRecord, StepRecord
 from trainers.report import improvement_ci
 from trainers.trainer import QLearningTrainer
