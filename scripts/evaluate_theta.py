@@ -23,7 +23,7 @@ import torch
 
 from trainers.build import build_trainer
 from trainers.config import deep_merge, read_config_file, validate_config
-from trainers.run import evaluate
+from trainers.evaluation import evaluate
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 

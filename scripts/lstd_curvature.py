@@ -26,7 +26,7 @@ import yaml
 
 from trainers.build import build_missions, build_mpc
 from trainers.config import validate_config
-from trainers.run import RunFolder
+from trainers.run_folder import RunFolder
 from trainers.trainer import OBSERVERS
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs

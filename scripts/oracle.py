@@ -141,7 +141,7 @@ class Cache:
 
     def save(self) -> None:
         if self.path is not None:
-            from trainers.run import atomic_write_text
+            from trainers.run_folder import atomic_write_text
 
             atomic_write_text(self.path, json.dumps(self.data, indent=1) + "\n")
 

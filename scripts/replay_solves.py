@@ -30,7 +30,7 @@ import torch
 from torchship.mpc import MPCSolveWarning
 from trainers.build import build_missions, build_mpc
 from trainers.config import deep_merge, read_config_file, validate_config
-from trainers.run import RunFolder
+from trainers.run_folder import RunFolder
 from trainers.trainer import OBSERVERS
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs

@@ -30,8 +30,9 @@ from typing import Any
 
 from torchship.environment import Mission
 from trainers.build import build_trainer, mission_seeds
+from trainers.callbacks import current_rss_mb
 from trainers.config import deep_merge, load_config, validate_config
-from trainers.run import current_rss_mb, run_experiment
+from trainers.run import run_experiment
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 

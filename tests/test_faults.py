@@ -17,7 +17,8 @@ from torchship.mpc.subproblem import QPSubproblem
 from torchship.vessel import CyberShip2
 from trainers.build import build_trainer
 from trainers.config import validate_config
-from trainers.run import RunFolder, run_experiment
+from trainers.run import run_experiment
+from trainers.run_folder import RunFolder
 
 TINY = {"mission": {"time_limit": 6.0}, "mpc": {"horizon": 6}, "evaluation": {"missions": 0}}
 

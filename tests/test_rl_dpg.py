@@ -343,7 +343,8 @@ def test_a_dpg_run_moves_theta_and_resumes_bit_identically(tmp_path, monkeypatch
     from test_trainer import resume_after_crash_matches
 
     from trainers.config import validate_config
-    from trainers.run import RunFolder, run_experiment
+    from trainers.run import run_experiment
+    from trainers.run_folder import RunFolder
 
     cfg = validate_config({
         "missions": 2, "mission": {"time_limit": 12.0}, "mpc": {"horizon": 8},

@@ -223,7 +223,8 @@ def test_a_short_lstdq_run_moves_theta_and_resumes_bit_identically(tmp_path, mon
     trainer.method: lstdq: theta^h moves, and a run crashed after its first checkpoint resumes to
     the same summary, steps and theta as an uninterrupted one."""
     from trainers.config import validate_config
-    from trainers.run import RunFolder, run_experiment
+    from trainers.run import run_experiment
+    from trainers.run_folder import RunFolder
 
     cfg = validate_config({
         "missions": 2, "mission": {"time_limit": 4.0}, "mpc": {"horizon": 8},

@@ -178,7 +178,8 @@ def test_a_pathwise_run_moves_theta_down_and_resumes_bit_identically(tmp_path, m
     checkpoint)."""
     from test_trainer import resume_after_crash_matches
 
-    from trainers.run import RunFolder, run_experiment
+    from trainers.run import run_experiment
+    from trainers.run_folder import RunFolder
 
     cfg = validate_config({
         "missions": 2, "mission": {"time_limit": 12.0}, "mpc": {"horizon": 8},

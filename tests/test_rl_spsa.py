@@ -293,7 +293,8 @@ def test_a_spsa_run_resumes_bit_identically(tmp_path, monkeypatch):
     resume give the uninterrupted run's every number (the signs' generator is checkpointed)."""
     from test_trainer import resume_after_crash_matches
 
-    from trainers.run import RunFolder, run_experiment
+    from trainers.run import run_experiment
+    from trainers.run_folder import RunFolder
 
     cfg = _spsa_config()
     ref = run_experiment(cfg, tmp_path / "ref", progress=False, figures=False)
@@ -322,7 +323,7 @@ def test_the_progress_bar_shows_each_rollout_of_a_paired_mission(capsys):
     from types import SimpleNamespace
 
     import torchship as ts
-    from trainers.run import ProgressBar
+    from trainers.callbacks import ProgressBar
 
     mission = ts.Mission.paper(0)
     bar = ProgressBar(total=2)

@@ -17,7 +17,9 @@ from torchship.rl import GaussianExploration, Learner
 from trainers import cli
 from trainers.build import build_missions, build_mpc, build_optimizer, build_trainer, mission_seeds
 from trainers.config import ConfigError, load_config, validate_config
-from trainers.run import RunFolder, evaluate, run_experiment
+from trainers.evaluation import evaluate
+from trainers.run import run_experiment
+from trainers.run_folder import RunFolder
 from trainers.trainer import OBSERVERS, QLearningTrainer, Trainer, clone_mpc, sync_terminal_controller
 
 DT = torch.float64
@@ -50,23 +52,24 @@ class Crash(RuntimeError):
 def crash_in_mission_2(monkeypatch, step: int) -> None:
     """Make a run raise :class:`Crash` at ``step`` of its second mission: an interruption
     mid-mission, after mission 1's checkpoint."""
-    import trainers.run as run_mod
+    from trainers.callbacks import TensorBoardLogger
 
-    log_step = run_mod.TensorBoardLogger.on_step
+    log_step = TensorBoardLogger.on_step
 
     def crash(self, trainer, rec):
         log_step(self, trainer, rec)
         if trainer.next_mission == 1 and rec.step == step:
             raise Crash
 
-    monkeypatch.setattr(run_mod.TensorBoardLogger, "on_step", crash)
+    monkeypatch.setattr(TensorBoardLogger, "on_step", crash)
 
 
 def resume_after_crash_matches(cfg: dict, ref: Path, out: Path, monkeypatch, step: int = 3) -> dict:
     """Run ``cfg`` into ``out``, crash it at ``step`` of mission 2, resume it, and assert that
     its summary, steps and missions are the uninterrupted run's in ``ref`` (but for timings);
     returns the resumed summary."""
-    from trainers.run import RunFolder, run_experiment
+    from trainers.run import run_experiment
+    from trainers.run_folder import RunFolder
 
     crash_in_mission_2(monkeypatch, step)
     with pytest.raises(Crash):
@@ -610,7 +613,7 @@ def test_a_run_evaluating_beside_its_training_equals_the_serial_run(tmp_path, st
 
 
 def test_evaluation_pool_start_method_is_checked():
-    from trainers.run import EvaluationPool
+    from trainers.evaluation import EvaluationPool
 
     with pytest.raises(ValueError, match="start_method must be 'spawn' or 'fork'"):
         EvaluationPool(small_config(missions=1), [], 2, start_method="forkserver")
@@ -621,7 +624,7 @@ def test_evaluation_pool_queues_longest_first():
     the missions it has not finished before them."""
     from types import SimpleNamespace
 
-    from trainers.run import EvaluationPool
+    from trainers.evaluation import EvaluationPool
 
     pool = EvaluationPool(small_config(missions=1), [ts.Mission.paper(s) for s in range(3)], 2)
     try:
@@ -858,7 +861,7 @@ def test_the_summary_says_how_to_read_it(reference_run):
 
 
 def test_the_evaluation_bar_has_a_total_from_the_missions_steps_and_an_eta(capsys):
-    from trainers.run import EvaluationProgress
+    from trainers.callbacks import EvaluationProgress
 
     bar = EvaluationProgress(4, True, "evaluation", steps_per_mission=[40, 60], initial_steps=25)
     assert bar.bar.total == 4 * 50 and bar.bar.n == 25
@@ -925,7 +928,7 @@ def test_the_result_is_a_short_human_readable_report(reference_run):
 def test_the_training_bar_is_the_distance_to_the_target(capsys):
     from types import SimpleNamespace
 
-    from trainers.run import ProgressBar
+    from trainers.callbacks import ProgressBar
 
     m = ts.Mission.paper(0)
     bar = ProgressBar(7)

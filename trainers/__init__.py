@@ -5,7 +5,11 @@
 - :mod:`trainers.config`: the configuration (defaults = the paper's experiment, validation,
   TOML/YAML files);
 - :mod:`trainers.build`: the objects a configuration describes (missions, MPC, learner, trainer);
-- :mod:`trainers.run`: a run folder (metrics, TensorBoard, checkpoints, figures, summary);
+- :mod:`trainers.run`: one experiment (:func:`run_experiment`): train, evaluate, write, draw;
+- :mod:`trainers.run_folder`: the run folder's files and checkpoints, each written whole;
+- :mod:`trainers.callbacks`: progress bars, TensorBoard, the memory monitor;
+- :mod:`trainers.evaluation`: the evaluation missions, serially or in worker processes;
+- :mod:`trainers.report`: summary.json, the console's result and the evaluation's statistics;
 - :mod:`trainers.cli`: ``torchship-train`` and ``torchship-plot``.
 """
 

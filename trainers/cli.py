@@ -2,7 +2,7 @@
 
 ``torchship-train --help`` describes the experiment and every option (:func:`description`,
 from the default configuration, and :data:`EPILOG`); the run folder it writes is described in
-:mod:`trainers.run`.
+:mod:`trainers.run_folder`.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""A run's result (the few lines ``torchship-train`` ends with) and the statistics of the
-evaluation, for one run and for several seeds.
+"""A run's result: ``summary.json`` (:func:`make_summary`), the few lines ``torchship-train``
+ends with (:func:`result_text`), and the statistics of the evaluation, for one run and for
+several seeds.
 
 J is a mission's closed-loop cost: lower is better.  The evaluation's mean J of each theta
 comes with a 95 % percentile-bootstrap interval over the evaluation missions, the improvement
@@ -25,11 +26,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from torchship.environment import Mission
 from torchship.plotting import paired_improvement
+from trainers.config import tightening_clearance
+from trainers.records import MissionRecord
 
 __all__ = ["mean_ci", "relative_improvement", "improvement_ci", "pooled_improvement_ci", "gap_closed",
-           "format_duration", "improvement_text", "result_text"]
+           "format_duration", "improvement_text", "result_text", "make_summary", "HOW_TO_READ"]
 
 BOOTSTRAP_SAMPLES = 10_000
 
@@ -202,3 +207,113 @@ def _range(rows: Any) -> str:
     a = np.asarray(rows, dtype=float)
     lo, hi = float(a.min()), float(a.max())
     return f"{lo:.3f}" if math.isclose(lo, hi, abs_tol=5e-4) else f"{lo:.3f}..{hi:.3f}"
+
+
+# ---------------------------------------------------------------------- summary.json
+def _rollouts(rec: MissionRecord) -> list[dict[str, Any]]:
+    """A training mission's rollouts' summaries: its own and, for paired rollouts (SPSA), the
+    theta- rollout's."""
+    return [rec.summary()] + ([] if rec.paired is None else [rec.paired])
+
+
+#: summary.json's own key to its numbers
+HOW_TO_READ = {
+    "J": "a mission's closed-loop cost sum_k L(s_k, a_k) (time, energy, the obstacles' danger zones): lower is better",
+    "improvement_eval": "1 - mean J(learned theta) / mean J(initial theta) on the same evaluation missions: "
+                        "> 0 the learned theta is cheaper (better), < 0 dearer (worse)",
+    "improvement_eval_ci95": "its 95 % percentile-bootstrap interval, the missions resampled in pairs",
+}
+
+
+def make_summary(
+    config: Mapping[str, Any],
+    records: Sequence[MissionRecord],
+    eval_initial: Sequence[MissionRecord],
+    eval_final: Sequence[MissionRecord],
+    counts: Mapping[str, int],
+    wall_time: Mapping[str, float],
+    theta_initial: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """summary.json: the paper's numbers and a fair evaluation.
+
+    ``improvement_paper`` = 1 - J_last / J_first over the training missions (each mission has
+    its own current and wind, so it mixes learning with the missions' difficulty);
+    (for paired rollouts, SPSA: the first pair's and the last pair's mean J);
+    ``improvement_eval`` = 1 - mean J(learned theta) / mean J(initial theta) on the same K
+    evaluation missions (own seeds) with learning and exploration off;
+    ``improvement_eval_median`` = the median over those missions of 1 - J_learned / J_initial,
+    mission by mission: one mission that stalls or loops (2-5x the others' J) moves the mean
+    ratio by tens of percent, the paired median by little.  A training mission of paired
+    rollouts (SPSA) counts the solves, failed solves, collisions and clearance of both
+    rollouts; its ``mission_costs``, ``mission_steps`` and ``mission_arrived`` entries are the
+    theta+ rollout's, ``paired_costs``, ``paired_steps`` and ``paired_arrived`` the theta- one's.
+    """
+    costs = [r.cost for r in records]
+    pair_means = [r.cost if r.paired is None else 0.5 * (r.cost + r.paired["cost"]) for r in records]
+    rollouts = [_rollouts(r) for r in records]
+    steps = sum(x["steps"] for rs in rollouts for x in rs)
+    solves = {k: sum(x["solves"][k] for rs in rollouts for x in rs) for k in ("value", "q", "terminal")}
+    learn_steps = sum(1 for r in records for s in r.steps if s.phase == "learn")
+    term_steps = steps - learn_steps
+    learn_solves = sum(s.solves for r in records for s in r.steps if s.phase == "learn")
+    ev_i, ev_f = [r.cost for r in eval_initial], [r.cost for r in eval_final]
+    # theta^h before any update (the first step's record is after the first update)
+    theta0 = None if theta_initial is None else torch.as_tensor(theta_initial["theta_h"]).tolist()
+
+    def mean(xs: Sequence[float]) -> float | None:
+        return float(np.mean(xs)) if xs else None
+
+    def min_clear(rs: Sequence[MissionRecord]) -> float | None:
+        return float(min(r.min_clearance for r in rs)) if rs else None
+
+    out: dict[str, Any] = {
+        "missions": len(records),
+        "mission_seeds": [r.mission["seed"] for r in records],
+        "mission_costs": costs,
+        "mission_steps": [r.num_steps for r in records],
+        "mission_arrived": [r.terminated for r in records],
+        "learning_stop_steps": [r.learning_stop_step for r in records],
+        "improvement_paper": (1.0 - pair_means[-1] / pair_means[0]) if len(costs) >= 2 else None,
+        "eval_seeds": [r.mission["seed"] for r in eval_initial],
+        "eval_cost_initial": ev_i,
+        "eval_cost_final": ev_f,
+        "eval_cost_initial_mean": mean(ev_i),
+        "eval_cost_final_mean": mean(ev_f),
+        "improvement_eval": (1.0 - float(np.mean(ev_f)) / float(np.mean(ev_i))) if ev_i and ev_f else None,
+        "improvement_eval_median": (float(np.median(1.0 - np.asarray(ev_f) / np.asarray(ev_i)))
+                                    if ev_i and len(ev_f) == len(ev_i) else None),
+        # the headline's interval, the one the console and figure f give
+        "improvement_eval_ci95": None if (ci := improvement_ci(ev_i, ev_f)) is None else list(ci),
+        "how_to_read": HOW_TO_READ,
+        "eval_arrived_initial": [r.terminated for r in eval_initial],
+        "eval_arrived_final": [r.terminated for r in eval_final],
+        "solves": solves,
+        "solves_per_step": sum(solves.values()) / max(steps, 1),
+        "solves_per_learning_step": learn_solves / max(learn_steps, 1),
+        "solves_per_terminal_step": solves["terminal"] / max(term_steps, 1),
+        "solve_failures": sum(x["solve_failures"] for rs in rollouts for x in rs),
+        "eval_solves_per_step": (sum(sum(r.solves.values()) for r in [*eval_initial, *eval_final])
+                                 / max(sum(r.num_steps for r in [*eval_initial, *eval_final]), 1)),
+        "eval_solve_failures": sum(r.solve_failures for r in [*eval_initial, *eval_final]),
+        "updates": dict(counts),
+        "collisions": sum(x["collisions"] for rs in rollouts for x in rs),
+        "collisions_per_mission": [sum(x["collisions"] for x in rs) for rs in rollouts],
+        "eval_collisions": {"initial": sum(r.collisions for r in eval_initial),
+                            "final": sum(r.collisions for r in eval_final)},
+        "min_clearance": float(min(x["min_clearance"] for rs in rollouts for x in rs)) if records else None,
+        "min_clearance_per_mission": [min(x["min_clearance"] for x in rs) for rs in rollouts],
+        "eval_min_clearance": {"initial": min_clear(eval_initial), "final": min_clear(eval_final)},
+        "theta_h_initial": theta0,
+        "theta_h_final": records[-1].theta_end["theta_h"] if records else None,
+        "theta_final": records[-1].theta_end if records else None,
+        "wall_time": dict(wall_time),
+    }
+    if any(r.paired is not None for r in records):
+        for key, field in (("paired_costs", "cost"), ("paired_steps", "steps"), ("paired_arrived", "terminated")):
+            out[key] = [None if r.paired is None else r.paired[field] for r in records]
+    if records:
+        mission = Mission.from_dict(records[0].mission)
+        out["initial_tightening_clearance_m"] = tightening_clearance(mission, config["theta"]["theta_h"])
+        if out["theta_h_final"] is not None:
+            out["final_tightening_clearance_m"] = tightening_clearance(mission, out["theta_h_final"])
+    return out
