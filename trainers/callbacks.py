@@ -177,6 +177,11 @@ class TensorBoardLogger:
         w.add_scalar("mission/solves_per_step", sum(rec.solves.values()) / max(rec.num_steps, 1), n)
         w.flush()
 
+    def log_evaluation(self, name: str, records: Sequence[MissionRecord]) -> None:
+        """Each evaluation mission's J under ``eval/J_{name}``, by mission number."""
+        for r in records:
+            self.writer.add_scalar(f"eval/J_{name}", r.cost, r.number)
+
     def close(self) -> None:
         self.writer.close()
 

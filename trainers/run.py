@@ -30,6 +30,7 @@ from trainers.callbacks import (
 )
 from trainers.config import ConfigError, dump_config, validate_config
 from trainers.evaluation import EvaluationPool, evaluate, warm_up_solver
+from trainers.records import MissionRecord
 from trainers.report import make_summary
 from trainers.run_folder import Checkpointer, RunFolder, atomic_write_text, json_text, resume_config
 from trainers.trainer import Trainer
@@ -103,15 +104,8 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     n = cfg["missions"]
     state = None
     if resume:
-        state = folder.readable_checkpoint(log)
-        if state is not None:
-            saved = validate_config(state["config"])
-            if {**saved, "missions": 0} != {**cfg, "missions": 0}:
-                raise ConfigError(f"{out}: the configuration differs from the one the run was started with "
-                                  "(only 'missions' may change on --resume)")
-            if n < len(state["records"]):
-                raise ConfigError(f"missions = {n}: must be >= the {len(state['records'])} missions already run")
-        done = len(state["records"]) if state else 0
+        state = _resume_point(cfg, folder, log)
+        done = _missions_done(state)
         if done == n and folder.summary.exists() and not redo_evaluation:
             _say(log, f"{out}: the run is complete ({n} of {n} training missions, evaluated); nothing to do "
                       "(--redo-evaluation evaluates again, --missions N > {n} trains on)".replace("{n}", str(n)))
@@ -120,117 +114,190 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
                                          if done < n else f"all {n} training missions done: the evaluation only"))
     elif folder.config.exists():
         raise ConfigError(f"{out} already holds a run (config.yaml); use --resume {out} or another --out")
+    _open_folder(folder, cfg)
+    experiment = _Experiment(cfg, folder, state, progress=progress, log=log, worker_start=worker_start)
+    summary = experiment.run(figures, t_start)
+    if figures:
+        _draw_figures(folder, done_already=experiment.drawn, missions=n)
+    return summary
+
+
+def _resume_point(cfg: Mapping[str, Any], folder: RunFolder, log: Callable[[str], None] | None) -> dict[str, Any] | None:
+    """The checkpoint a resumed run continues from (None: from the start), checked against the
+    configuration given: the folder's own, but for more ``missions``."""
+    state = folder.readable_checkpoint(log)
+    if state is not None:
+        saved = validate_config(state["config"])
+        if {**saved, "missions": 0} != {**cfg, "missions": 0}:
+            raise ConfigError(f"{folder.root}: the configuration differs from the one the run was started with "
+                              "(only 'missions' may change on --resume)")
+        if cfg["missions"] < len(state["records"]):
+            raise ConfigError(f"missions = {cfg['missions']}: must be >= the {len(state['records'])} missions "
+                              "already run")
+    return state
+
+
+def _missions_done(state: Mapping[str, Any] | None) -> int:
+    return len(state["records"]) if state else 0
+
+
+def _open_folder(folder: RunFolder, cfg: Mapping[str, Any]) -> None:
+    """The folder with the run's configuration and without a summary: a summary means
+    "finished", which a run being extended or evaluated again is not."""
     folder.root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(folder.config, dump_config(cfg))
-    if folder.summary.exists():  # a summary means "finished": not while the run is extended
+    if folder.summary.exists():
         folder.summary.unlink()
 
-    trainer: Trainer | None = None
-    pool: EvaluationPool | None = None
-    drawn: list[Path] = []  # figures drawn during the evaluation
-    phase = "starting"
 
-    def what() -> str:
-        if trainer is None:
-            return "the start of the run"
-        if not trainer.done:
-            return f"training mission {trainer.next_mission + 1} of {n}"
-        return "the evaluation" if phase == "evaluation" else "writing the results"
+def _theta(trainer: Trainer) -> dict[str, Any]:
+    """A copy of the learning MPC's theta now (the trainer's own moves on)."""
+    return {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
 
-    # TensorBoard numbers every step of every rollout (a paired mission's theta- rollout too)
-    done_steps = sum(len(r["steps"]) + (r["paired"]["steps"] if r.get("paired") else 0)
-                     for r in state["records"]) if state else 0
-    elapsed = float(state["train_wall_time"]) if state else 0.0
-    bar = None
-    tb = None
-    try:
-        if not solver_kernels_cached():
-            _say(log, "compiling the solver's kernels (first run only) ...")
-        trainer, eval_missions = build_trainer(cfg)
-        theta_initial = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
-        workers = cfg["evaluation"]["workers"]
-        if workers > 1 and eval_missions:
-            if worker_start == "fork":
-                # forked workers inherit this process's compiled solver: compile it first, and
-                # fork before any thread of this run (progress bar, TensorBoard writer) starts
-                warm_up_solver(cfg, eval_missions[0])
-            # the initial theta's evaluation runs beside the training, on the other core(s)
-            pool = EvaluationPool(cfg, eval_missions, min(workers, 2 * len(eval_missions)), start_method=worker_start)
-            pool.add("initial", theta_initial)
-            pool.pump(pool.workers - 1)
-        bar = ProgressBar(n, enabled=progress)
-        tb = TensorBoardLogger(folder.tb, done_steps)
-        memory = MemoryMonitor(state.get("rss_mb_after_mission") if state else None)
-        ckpt_cb = Checkpointer(folder, cfg, elapsed, memory)
-        trainer.callbacks = [bar, tb, ckpt_cb] + ([pool] if pool is not None else [])
-        if state is not None:
-            trainer.load_state_dict(state)
-        phase = "training"
+
+def _signal_of(stop: KeyboardInterrupt) -> int:
+    """The signal behind an interruption (a plain KeyboardInterrupt: Ctrl-C), now handled."""
+    interrupt.clear()
+    return stop.signum if isinstance(stop, interrupt.Interrupted) else signal.SIGINT
+
+
+class _Experiment:
+    """One invocation of a run after its folder is set up: its objects, which phase it is in
+    (for an interruption's message), and the steps train, evaluate, write the results."""
+
+    def __init__(self, cfg: Mapping[str, Any], folder: RunFolder, state: Mapping[str, Any] | None, *,
+                 progress: bool, log: Callable[[str], None] | None, worker_start: str) -> None:
+        self.cfg, self.folder, self.state = cfg, folder, state
+        self.progress, self.log, self.worker_start = progress, log, worker_start
+        self.trainer: Trainer | None = None
+        self.pool: EvaluationPool | None = None
+        self.tb: TensorBoardLogger | None = None
+        self.drawn: list[Path] = []  # figures drawn while the evaluation runs
+        self.phase = "starting"
+
+    def run(self, figures: bool, t_start: float) -> dict[str, Any]:
+        """Train, evaluate, write the evaluation and the summary; returns the summary."""
         try:
-            trainer.train()
+            self._start()
+            self.phase = "training"
+            train_time = self._train()
+            self.phase = "evaluation"
+            t_eval = time.perf_counter()
+            ev_initial, ev_final = self._evaluate(figures)
+            eval_time = time.perf_counter() - t_eval
+            self.phase = "results"
+            return self._write_results(ev_initial, ev_final, {"train_s": train_time, "eval_s": eval_time,
+                                                              "this_invocation_s": time.perf_counter() - t_start})
+        except (KeyboardInterrupt, SystemError) as err:
+            stop = err if isinstance(err, KeyboardInterrupt) else interrupt.behind(err)
+            if stop is None:
+                raise
+            done = self.trainer.next_mission if self.trainer is not None else _missions_done(self.state)
+            raise interrupt.RunInterrupted(_signal_of(stop), self.folder.root, self._what(), done,
+                                           self.cfg["missions"]) from None
         finally:
-            bar.close()
-        train_time = ckpt_cb.elapsed()
-        if not trainer.records:
-            raise RuntimeError("no training mission was run")
-        folder.write_metrics(trainer.records)  # also when resuming a finished run
+            if self.pool is not None:
+                self.pool.close()
+            if self.tb is not None:
+                self.tb.close()
 
-        phase = "evaluation"
-        t_eval = time.perf_counter()
-        theta_final = {k: v.detach().clone() for k, v in trainer.mpc.theta.state_dict().items()}
-        if pool is not None:
-            pool.pump(0)  # collect the initial theta's finished missions: their times order the rest
-            pool.add("final", theta_final, longest_first_by="initial")
-            pool.pump(pool.pending)  # every mission to the workers: they go on while the figures are drawn
-            if figures:
-                drawn = plot_run(folder.root, only=TRAINING_FIGURES)
-            ev_initial, ev_final = pool.results(["initial", "final"], progress=progress,
-                                                steps_per_mission=[r.num_steps for r in trainer.records])
-        else:
-            ev_initial, ev_final = evaluate(cfg, trainer, eval_missions, {"initial": theta_initial, "final": theta_final},
-                                            workers=workers, progress=progress,
-                                            steps_per_mission=[r.num_steps for r in trainer.records])
-        eval_time = time.perf_counter() - t_eval
-        phase = "results"
-        with interrupt.deferred():  # the evaluation's files and the summary: all or none
-            for name, recs in (("initial", ev_initial), ("final", ev_final)):
-                for r in recs:
-                    tb.writer.add_scalar(f"eval/J_{name}", r.cost, r.number)
-                    folder.write_mission_arrays(r, prefix=f"eval_{name}")
-            atomic_write_text(folder.metrics / "evaluation.json", json_text({
-                "initial": [{**r.summary(), "mission": r.mission} for r in ev_initial],
-                "final": [{**r.summary(), "mission": r.mission} for r in ev_final],
-            }))
-            wall = {"train_s": train_time, "eval_s": eval_time,
-                    "this_invocation_s": time.perf_counter() - t_start,
-                    "train_per_mission_s": [r.wall_time for r in trainer.records]}
-            summary = make_summary(cfg, trainer.records, ev_initial, ev_final, trainer.update.counts, wall,
-                                   theta_initial)
+    def _what(self) -> str:
+        if self.trainer is None:
+            return "the start of the run"
+        if not self.trainer.done:
+            return f"training mission {self.trainer.next_mission + 1} of {self.cfg['missions']}"
+        return "the evaluation" if self.phase == "evaluation" else "writing the results"
+
+    def _start(self) -> None:
+        """The trainer with its callbacks (and the checkpoint's state when resuming), and the
+        initial theta's evaluation started beside it."""
+        cfg, state = self.cfg, self.state
+        if not solver_kernels_cached():
+            _say(self.log, "compiling the solver's kernels (first run only) ...")
+        self.trainer, self.eval_missions = build_trainer(cfg)
+        self.theta_initial = _theta(self.trainer)
+        self.pool = self._start_pool()
+        self.bar = ProgressBar(cfg["missions"], enabled=self.progress)
+        # TensorBoard numbers every step of every rollout (a paired mission's theta- rollout too)
+        steps_done = sum(len(r["steps"]) + (r["paired"]["steps"] if r.get("paired") else 0)
+                         for r in state["records"]) if state else 0
+        self.tb = TensorBoardLogger(self.folder.tb, steps_done)
+        self.memory = MemoryMonitor(state.get("rss_mb_after_mission") if state else None)
+        elapsed = float(state["train_wall_time"]) if state else 0.0
+        self.checkpointer = Checkpointer(self.folder, cfg, elapsed, self.memory)
+        self.trainer.callbacks = [self.bar, self.tb, self.checkpointer] + ([self.pool] if self.pool is not None else [])
+        if state is not None:
+            self.trainer.load_state_dict(state)
+
+    def _start_pool(self) -> EvaluationPool | None:
+        """The evaluation's worker pool with the initial theta's missions queued, one fewer in
+        flight than workers while the training holds a core; None for a serial evaluation."""
+        workers, missions = self.cfg["evaluation"]["workers"], self.eval_missions
+        if workers <= 1 or not missions:
+            return None
+        if self.worker_start == "fork":
+            # forked workers inherit this process's compiled solver: compile it first, and
+            # fork before any thread of this run (progress bar, TensorBoard writer) starts
+            warm_up_solver(self.cfg, missions[0])
+        pool = EvaluationPool(self.cfg, missions, min(workers, 2 * len(missions)), start_method=self.worker_start)
+        pool.add("initial", self.theta_initial)
+        pool.pump(pool.workers - 1)
+        return pool
+
+    def _train(self) -> float:
+        """The training missions still to run; returns the training's wall time (s) over all
+        invocations."""
+        try:
+            self.trainer.train()
+        finally:
+            self.bar.close()
+        if not self.trainer.records:
+            raise RuntimeError("no training mission was run")
+        self.folder.write_metrics(self.trainer.records)  # also when resuming a finished run
+        return self.checkpointer.elapsed()
+
+    def _evaluate(self, figures: bool) -> list[list[MissionRecord]]:
+        """The initial and the learned theta on the evaluation missions (in the pool, the
+        training figures drawn meanwhile, or one after the other)."""
+        trainer, theta_final = self.trainer, _theta(self.trainer)
+        steps = [r.num_steps for r in trainer.records]
+        if self.pool is None:
+            return evaluate(self.cfg, trainer, self.eval_missions, {"initial": self.theta_initial, "final": theta_final},
+                            workers=self.cfg["evaluation"]["workers"], progress=self.progress,
+                            steps_per_mission=steps)
+        pool = self.pool
+        pool.pump(0)  # collect the initial theta's finished missions: their times order the rest
+        pool.add("final", theta_final, longest_first_by="initial")
+        pool.pump(pool.pending)  # every mission to the workers: they go on while the figures are drawn
+        if figures:
+            self.drawn = plot_run(self.folder.root, only=TRAINING_FIGURES)
+        return pool.results(["initial", "final"], progress=self.progress, steps_per_mission=steps)
+
+    def _write_results(self, ev_initial: Sequence[MissionRecord], ev_final: Sequence[MissionRecord],
+                       wall: dict[str, Any]) -> dict[str, Any]:
+        """The evaluation's files and the summary, all or none; returns the summary."""
+        trainer = self.trainer
+        with interrupt.deferred():
+            self.tb.log_evaluation("initial", ev_initial)
+            self.tb.log_evaluation("final", ev_final)
+            self.folder.write_evaluation(ev_initial, ev_final)
+            wall["train_per_mission_s"] = [r.wall_time for r in trainer.records]
+            summary = make_summary(self.cfg, trainer.records, ev_initial, ev_final, trainer.update.counts, wall,
+                                   self.theta_initial)
             # machine measurements, like wall_time (not part of the reproducible results)
-            summary["resources"] = {"rss_mb_after_mission": memory.after_mission,
+            summary["resources"] = {"rss_mb_after_mission": self.memory.after_mission,
                                     "rss_mb_after_evaluation": current_rss_mb(),
                                     "peak_rss_mb_main_process": peak_rss_mb(),
-                                    "evaluation_workers": cfg["evaluation"]["workers"]}
-            atomic_write_text(folder.summary, json_text(summary))
-    except (KeyboardInterrupt, SystemError) as err:
-        stop = err if isinstance(err, KeyboardInterrupt) else interrupt.behind(err)
-        if stop is None:
-            raise
-        signum = stop.signum if isinstance(stop, interrupt.Interrupted) else signal.SIGINT
-        interrupt.clear()
-        done = trainer.next_mission if trainer is not None else (len(state["records"]) if state else 0)
-        raise interrupt.RunInterrupted(signum, folder.root, what(), done, n) from None
-    finally:
-        if pool is not None:
-            pool.close()
-        if tb is not None:
-            tb.close()
-    if figures:
-        try:
-            plot_run(folder.root, only=[f for f in plotting.FIGURE_NAMES if folder.figures / f not in drawn])
-        except KeyboardInterrupt as err:
-            signum = err.signum if isinstance(err, interrupt.Interrupted) else signal.SIGINT
-            interrupt.clear()
-            raise interrupt.RunInterrupted(signum, folder.root, "drawing the figures", n, n,
-                                           hint=f"the results are complete; torchship-plot {folder.root} draws the figures") from None
-    return summary
+                                    "evaluation_workers": self.cfg["evaluation"]["workers"]}
+            atomic_write_text(self.folder.summary, json_text(summary))
+        return summary
+
+
+def _draw_figures(folder: RunFolder, done_already: Sequence[Path], missions: int) -> None:
+    """The figures not drawn during the evaluation; a Ctrl-C here leaves complete results."""
+    try:
+        plot_run(folder.root, only=[f for f in plotting.FIGURE_NAMES if folder.figures / f not in done_already])
+    except KeyboardInterrupt as err:
+        raise interrupt.RunInterrupted(_signal_of(err), folder.root, "drawing the figures", missions, missions,
+                                       hint=f"the results are complete; torchship-plot {folder.root} draws the "
+                                            "figures") from None

@@ -162,6 +162,17 @@ class RunFolder:
         atomic_write_text(self.metrics / "missions.json",
                           json_text([{**s, "mission": r.mission} for s, r in zip(summaries, records)]))
 
+    def write_evaluation(self, initial: Sequence[MissionRecord], final: Sequence[MissionRecord]) -> None:
+        """The evaluation missions' arrays (``records/eval_{initial,final}_NNN.npz``) and
+        ``metrics/evaluation.json``."""
+        for name, recs in (("initial", initial), ("final", final)):
+            for r in recs:
+                self.write_mission_arrays(r, prefix=f"eval_{name}")
+        atomic_write_text(self.metrics / "evaluation.json", json_text({
+            "initial": [{**r.summary(), "mission": r.mission} for r in initial],
+            "final": [{**r.summary(), "mission": r.mission} for r in final],
+        }))
+
 
 def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
     buf = io.StringIO()
