@@ -22,13 +22,13 @@ from typing import Any
 import torch
 
 from trainers.build import build_trainer
-from trainers.config import deep_merge, read_config_file, validate_config
+from trainers.config import Config, deep_merge, read_config_file, validate_config
 from trainers.evaluation import evaluate
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
 
-def evaluate_missions(cfg: Mapping[str, Any], thetas: Mapping[str, Mapping[str, torch.Tensor]] | None = None,
+def evaluate_missions(cfg: Config, thetas: Mapping[str, Mapping[str, torch.Tensor]] | None = None,
                       indices: Sequence[int] | None = None) -> dict[str, list[dict[str, Any]]]:
     """Each theta on the configuration's evaluation missions, learning off (the evaluation
     ``torchship-train`` ends with, in ``evaluation.workers`` processes).
@@ -47,7 +47,7 @@ def evaluate_missions(cfg: Mapping[str, Any], thetas: Mapping[str, Mapping[str, 
     chosen = evals if indices is None else [evals[i] for i in indices]
     if not chosen:
         return {name: [] for name in thetas}
-    records = evaluate(cfg, trainer, chosen, thetas, workers=cfg["evaluation"]["workers"], progress=False)
+    records = evaluate(cfg, trainer, chosen, thetas, workers=cfg.evaluation.workers, progress=False)
     return {name: [r.summary() for r in recs] for name, recs in zip(thetas, records)}
 
 

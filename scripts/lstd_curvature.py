@@ -25,7 +25,7 @@ import torch
 import yaml
 
 from trainers.build import build_missions, build_mpc
-from trainers.config import validate_config
+from trainers.config import Config, validate_config
 from trainers.run_folder import RunFolder
 from trainers.trainer import OBSERVERS
 
@@ -69,12 +69,12 @@ def hessian_fd(mpc, s, a, d, base, g0: torch.Tensor, rel: float) -> torch.Tensor
     return 0.5 * (H + H.T)
 
 
-def observer_at(cfg, mpc, states, actions, k):
+def observer_at(cfg: Config, mpc, states, actions, k):
     """The run's observer after the transitions before step k (None without one)."""
-    t = cfg["trainer"]
-    if t["observer"] == "none" or not t["observe_in_learning"]:
+    t = cfg.trainer
+    if t.observer == "none" or not t.observe_in_learning:
         return None
-    obs = OBSERVERS[t["observer"]](mpc.vessel, mpc.dt, t["observer_gain"])
+    obs = OBSERVERS[t.observer](mpc.vessel, mpc.dt, t.observer_gain)
     for j in range(k):
         obs.update(states[j], actions[j], states[j + 1])
     return obs
@@ -91,13 +91,13 @@ def main() -> None:
     args = ap.parse_args()
     t0 = time.perf_counter()
     cfg = validate_config(yaml.safe_load((args.run / "config.yaml").read_text()))
-    cfg["mpc"]["kkt_tol"] = args.kkt_tol
+    cfg.mpc.kkt_tol = args.kkt_tol
     folder = RunFolder(args.run)
     train, _ = build_missions(cfg)
     mpc = build_mpc(cfg, train[0])
     # the learning steps of every recorded training mission, then an even spread of them
     candidates = []
-    for m in range(1, cfg["missions"] + 1):
+    for m in range(1, cfg.missions + 1):
         arr = folder.read_mission_arrays(m)
         n_learn = int((arr["phase"] == "learn").sum())
         candidates += [(m, k) for k in range(n_learn)]
@@ -118,7 +118,7 @@ def main() -> None:
         if not (q.ok and v.ok):
             rows.append({"mission": m, "step": k, "ok": False})
             continue
-        delta = cfg["trainer"]["cost_scale"] * float(arr["cost"][k]) + float(v.value.detach()) - float(q.value.detach())
+        delta = cfg.trainer.cost_scale * float(arr["cost"][k]) + float(v.value.detach()) - float(q.value.detach())
         H2 = hessian_fd(mpc, ms, actions[k], d, q, g, args.rel)
         term = delta * H2
         full = torch.outer(g, g) - term

@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from trainers.build import build_missions, build_mpc, mission_seeds
-from trainers.config import ConfigError, deep_merge, read_config_file, validate_config
+from trainers.config import Config, ConfigError, deep_merge, read_config_file, validate_config
 from trainers.report import gap_closed, improvement_ci, relative_improvement
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs
@@ -69,20 +69,20 @@ ROW_FIELDS = ("seed", "cost", "steps", "terminated", "collisions", "min_clearanc
 
 
 # ---------------------------------------------------------------------- theta <-> point
-def theta_point(cfg: Mapping[str, Any]) -> Point:
+def theta_point(cfg: Config) -> Point:
     """The configuration's theta as a point; its theta^h must be the same in every scenario
     (the search moves one value per obstacle)."""
-    th = np.broadcast_to(np.asarray(cfg["theta"]["theta_h"], dtype=float), (3, 2))
+    th = np.broadcast_to(np.asarray(cfg.theta.theta_h, dtype=float), (3, 2))
     if not (th == th[0]).all():
-        raise ConfigError(f"theta.theta_h = {cfg['theta']['theta_h']}: the oracle searches one theta^h per obstacle "
+        raise ConfigError(f"theta.theta_h = {cfg.theta.theta_h}: the oracle searches one theta^h per obstacle "
                           "shared by the scenarios; start from such a theta")
-    return float(th[0, 0]), float(th[0, 1]), float(cfg["theta"]["terminal_distance_weights"][0])
+    return float(th[0, 0]), float(th[0, 1]), float(cfg.theta.terminal_distance_weights[0])
 
 
-def point_overrides(point: Point, cfg: Mapping[str, Any]) -> dict[str, Any]:
+def point_overrides(point: Point, cfg: Config) -> dict[str, Any]:
     """The configuration entries that make ``cfg``'s theta the point (the failure scenarios'
     distance weights stay the configuration's)."""
-    c_rest = list(cfg["theta"]["terminal_distance_weights"][1:])
+    c_rest = list(cfg.theta.terminal_distance_weights[1:])
     return {"theta": {"theta_h": [point[0], point[1]], "terminal_distance_weights": [point[2], *c_rest]}}
 
 
@@ -91,12 +91,12 @@ LEARNING_ONLY = {"optimizer": None, "exploration": None, "theta": ("learn",),
                  "trainer": ("method", "lstd", "dpg", "spsa", "gamma", "cost_scale", "reuse_value_solve")}
 
 
-def evaluation_key(cfg: Mapping[str, Any]) -> str:
+def evaluation_key(cfg: Config) -> str:
     """What an evaluation mission's result depends on besides the mission's own seed: the whole
     configuration but the run's seed, its training missions, the evaluation's count and
     workers (the evaluation is bit-identical in any number of processes) and the settings only
     the learning reads (:data:`LEARNING_ONLY`: the learning method, its step sizes, ...)."""
-    rest = {k: v for k, v in cfg.items() if k not in ("seed", "missions", "evaluation")}
+    rest = {k: v for k, v in cfg.model_dump().items() if k not in ("seed", "missions", "evaluation")}
     for section, fields in LEARNING_ONLY.items():
         if fields is None:
             rest.pop(section, None)
@@ -157,10 +157,10 @@ def _code_version() -> str | None:
 
 # ---------------------------------------------------------------------- J(point) for a seed
 #: runs points on missions: (cfg, name -> point, mission indices) -> name -> rows
-Runner = Callable[[Mapping[str, Any], Mapping[str, Point], Sequence[int]], Mapping[str, Sequence[Mapping[str, Any]]]]
+Runner = Callable[[Config, Mapping[str, Point], Sequence[int]], Mapping[str, Sequence[Mapping[str, Any]]]]
 
 
-def run_points(cfg: Mapping[str, Any], points: Mapping[str, Point], indices: Sequence[int]
+def run_points(cfg: Config, points: Mapping[str, Point], indices: Sequence[int]
                ) -> dict[str, list[dict[str, Any]]]:
     """The points on the configuration's evaluation missions ``indices``, all in one
     evaluation (one pool of ``evaluation.workers`` processes for every (point, mission))."""
@@ -184,13 +184,13 @@ class SeedObjective:
     several points runs the missing ones together (``runner``, default :func:`run_points`).
     """
 
-    def __init__(self, cfg: Mapping[str, Any], cache: Cache, runner: Runner | None = None,
+    def __init__(self, cfg: Config | Mapping[str, Any], cache: Cache, runner: Runner | None = None,
                  allow_collisions: bool = False) -> None:
         self.cfg = validate_config(cfg)
         self.cache = cache
         self.runner = runner or run_points
         self.allow_collisions = allow_collisions
-        self.eval_seeds = mission_seeds(self.cfg["seed"], self.cfg["missions"], self.cfg["evaluation"]["missions"])[1]
+        self.eval_seeds = mission_seeds(self.cfg.seed, self.cfg.missions, self.cfg.evaluation.missions)[1]
         self.ran = 0  # mission evaluations run by this object (not read from the cache)
         self.cached = 0
 
@@ -222,7 +222,7 @@ class SeedObjective:
                 self.ran += len(rows)
             self.cache.save()
             # a long search says where it is (stderr: stdout is the JSON)
-            print(f"oracle: seed {self.cfg['seed']}: {len(named)} point(s) x {len(missing)} mission(s) in "
+            print(f"oracle: seed {self.cfg.seed}: {len(named)} point(s) x {len(missing)} mission(s) in "
                   f"{time.perf_counter() - t0:.0f} s: " + ", ".join(
                       f"{_theta_dict(p)} J {np.mean([r['cost'] for r in self.rows(p)]):.1f}" for p in named.values()),
                   file=sys.stderr, flush=True)
@@ -312,10 +312,10 @@ def points_search(points: Sequence[Sequence[float]], objective: Callable[[Sequen
 
 
 # ---------------------------------------------------------------------- one seed
-def search_seed(cfg: Mapping[str, Any], axes: Sequence[Sequence[float]], strategy: str, cache: Cache,
+def search_seed(cfg: Config, axes: Sequence[Sequence[float]], strategy: str, cache: Cache,
                 max_rounds: int = 10, runner: Runner | None = None, allow_collisions: bool = False,
                 points: Sequence[Sequence[float]] = ()) -> dict[str, Any]:
-    """The oracle on one seed (``cfg["seed"]``): the search from the configuration's theta and
+    """The oracle on one seed (``cfg.seed``): the search from the configuration's theta and
     its JSON-ready result (J_0 and J_star are the mean costs, also where a collision made the
     search's J infinite)."""
     t0 = time.perf_counter()
@@ -342,7 +342,7 @@ def search_seed(cfg: Mapping[str, Any], axes: Sequence[Sequence[float]], strateg
                 "min_clearance": min(r["min_clearance"] for r in rows)}
 
     return {
-        "seed": objective.cfg["seed"],
+        "seed": objective.cfg.seed,
         "missions": len(objective.eval_seeds),
         "eval_seeds": objective.eval_seeds,
         "strategy": strategy,

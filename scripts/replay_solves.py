@@ -29,7 +29,7 @@ import torch
 
 from torchship.mpc import MPCSolveWarning
 from trainers.build import build_missions, build_mpc
-from trainers.config import deep_merge, read_config_file, validate_config
+from trainers.config import Config, deep_merge, read_config_file, validate_config
 from trainers.run_folder import RunFolder
 from trainers.trainer import OBSERVERS
 
@@ -46,13 +46,13 @@ def recorded(run: RunFolder, mission: int, steps: int) -> tuple[torch.Tensor, to
     return torch.from_numpy(arr["states"][learn]), torch.from_numpy(arr["actions"][learn])
 
 
-def replay(cfg: dict, mission: int, S: torch.Tensor, A: torch.Tensor) -> dict:
+def replay(cfg: Config, mission: int, S: torch.Tensor, A: torch.Tensor) -> dict:
     train, _ = build_missions(cfg)
     mpc = build_mpc(cfg, train[mission - 1])
     statuses, iterations = Counter(), []
-    t = cfg["trainer"]
-    obs = (OBSERVERS[t["observer"]](mpc.vessel, mpc.dt, t["observer_gain"])
-           if t["observer"] != "none" and t["observe_in_learning"] else None)
+    t = cfg.trainer
+    obs = (OBSERVERS[t.observer](mpc.vessel, mpc.dt, t.observer_gain)
+           if t.observer != "none" and t.observe_in_learning else None)
 
     def model(s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         return (s, None) if obs is None else (obs.model_state(s), obs.disturbance)
@@ -96,9 +96,9 @@ def main() -> None:
     if args.config:
         raw = deep_merge(raw, read_config_file(args.config))
     cfg = validate_config(raw)
-    bad = [m for m in args.missions if not 1 <= m <= cfg["missions"]]
+    bad = [m for m in args.missions if not 1 <= m <= cfg.missions]
     if bad:
-        raise SystemExit(f"--missions {bad}: training missions are numbered 1..{cfg['missions']} in {args.run}")
+        raise SystemExit(f"--missions {bad}: training missions are numbered 1..{cfg.missions} in {args.run}")
     segments = [replay(cfg, m, *recorded(run, m, args.steps)) for m in args.missions]
     out = {
         "run": str(args.run), "config_override": None if args.config is None else str(args.config),

@@ -24,14 +24,14 @@ from __future__ import annotations
 import argparse
 import shutil
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from torchship.environment import Mission
 from trainers.build import build_trainer, mission_seeds
 from trainers.callbacks import current_rss_mb
-from trainers.config import deep_merge, load_config, validate_config
+from trainers.config import Config, deep_merge, load_config, validate_config
 from trainers.run import run_experiment
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs
@@ -46,21 +46,21 @@ def flatness(rss: Sequence[float | None], settle: int) -> dict[str, Any] | None:
     return {"after_settle_mb": base, "max_later_mb": top, "growth": top / base - 1.0}
 
 
-def soak_evaluation(cfg: Mapping[str, Any], missions: int) -> dict[str, Any]:
+def soak_evaluation(cfg: Config, missions: int) -> dict[str, Any]:
     """``missions`` evaluation-style missions in this process, one after the other."""
     trainer, _ = build_trainer(cfg)
     # the run's evaluation missions, continued in their own stream of seeds
-    seeds = mission_seeds(cfg["seed"], cfg["missions"], missions)[1]
+    seeds = mission_seeds(cfg.seed, cfg.missions, missions)[1]
     rows = []
     for seed in seeds:
         t0 = time.perf_counter()
-        (rec,) = trainer.evaluate([Mission.paper(seed, **cfg["mission"])])
+        (rec,) = trainer.evaluate([Mission.paper(seed, **cfg.mission.model_dump())])
         rows.append({"seed": seed, "J": rec.cost, "steps": rec.num_steps, "failed_solves": rec.solve_failures,
                      "wall_s": time.perf_counter() - t0, "rss_mb": current_rss_mb()})
     return {"missions": rows, "failed_solves": sum(r["failed_solves"] for r in rows)}
 
 
-def soak_learning(cfg: Mapping[str, Any], missions: int, every: int, out: Path) -> dict[str, Any]:
+def soak_learning(cfg: Config, missions: int, every: int, out: Path) -> dict[str, Any]:
     """A run of ``missions`` learning missions, resumed every ``every`` missions."""
     if out.exists():
         shutil.rmtree(out)

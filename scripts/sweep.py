@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from trainers.config import ConfigError, deep_merge, parse_override, read_config_file, validate_config
+from trainers.config import Config, ConfigError, deep_merge, parse_override, read_config_file, validate_config
 from trainers.report import gap_closed, pooled_improvement_ci
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs
@@ -65,7 +65,7 @@ class Run:
     config: str
     method: str
     seed: int
-    cfg: Mapping[str, Any] = field(hash=False, compare=False)
+    cfg: Config = field(hash=False, compare=False)
 
     def folder(self, out: Path) -> Path:
         return out / self.config / self.method / f"seed_{self.seed}"
@@ -109,7 +109,7 @@ def plan_runs(configs: Sequence[str], methods: Mapping[str, Sequence[str]], seed
     return runs
 
 
-def execute(cfg: Mapping[str, Any], folder: str) -> dict[str, Any]:
+def execute(cfg: Config | Mapping[str, Any], folder: str) -> dict[str, Any]:
     """One run (a Ray task, or a step of the serial loop): ``run_experiment`` into ``folder``,
     its messages into ``folder``.log; returns its wall time and the process's id."""
     import torch
@@ -161,7 +161,7 @@ def run_all(runs: Sequence[Run], out: Path, *, serial: bool = False, address: st
     else:
         ray.init(address=address, log_to_driver=False)
     task = ray.remote(num_cpus=1, max_retries=0)(execute)
-    refs = {task.remote(dict(r.cfg), str(r.folder(out))): r for r in todo}
+    refs = {task.remote(r.cfg.model_dump(), str(r.folder(out))): r for r in todo}
     done = 0
     try:
         pending = list(refs)

@@ -31,7 +31,7 @@ import torch
 import torchship as ts
 from torchship.mpc import MPCSolveWarning
 from trainers.build import build_mpc, mission_seeds
-from trainers.config import default_config, load_config
+from trainers.config import Config, default_config, load_config
 from trainers.trainer import OBSERVERS, clone_mpc, sync_terminal_controller
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs
@@ -50,7 +50,7 @@ VARIANTS = [  # name, terminal position weights, observer
 ]
 
 
-def approach(cfg: dict, mission: ts.Mission, start: list[float], terminal_positions: bool, observer: str | None,
+def approach(cfg: Config, mission: ts.Mission, start: list[float], terminal_positions: bool, observer: str | None,
              theta: dict | None = None, history: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """One approach from ``start``; ``history`` (states [k+1, 6], actions [k, 3]) is fed to the
     observer first."""
@@ -58,10 +58,10 @@ def approach(cfg: dict, mission: ts.Mission, start: list[float], terminal_positi
     if theta is not None:
         learning.theta.load_state_dict(theta)
     mpc = clone_mpc(learning)  # the trainer's terminal controller, made the trainer's way
-    positions = torch.tensor(cfg["trainer"]["terminal_position_weights"], dtype=torch.float64)
-    sync_terminal_controller(mpc, learning, cfg["trainer"]["terminal_weight_scale"],
+    positions = torch.tensor(cfg.trainer.terminal_position_weights, dtype=torch.float64)
+    sync_terminal_controller(mpc, learning, cfg.trainer.terminal_weight_scale,
                              positions.expand(learning.tree.num_scenarios) if terminal_positions else None)
-    obs = None if observer is None else OBSERVERS[observer](mpc.vessel, mpc.dt, cfg["trainer"]["observer_gain"])
+    obs = None if observer is None else OBSERVERS[observer](mpc.vessel, mpc.dt, cfg.trainer.observer_gain)
     if obs is not None and history is not None:
         states, actions = (torch.from_numpy(np.asarray(x, dtype=float)) for x in history)
         for k in range(len(actions)):
@@ -93,7 +93,7 @@ def run_cases(run: Path) -> tuple[dict, list[tuple]]:
     """(config, [(mission, hand-over state, theta, (states, actions) before it)]) of a run
     folder's evaluation missions."""
     cfg = load_config(run / "config.yaml")
-    _, seeds = mission_seeds(cfg["seed"], cfg["missions"], cfg["evaluation"]["missions"])
+    _, seeds = mission_seeds(cfg.seed, cfg.missions, cfg.evaluation.missions)
     last = sorted((run / "checkpoints").glob("mission_*.pt"))[-1]
     learned = torch.load(last, weights_only=False)["theta"]
     cases = []
@@ -105,7 +105,7 @@ def run_cases(run: Path) -> tuple[dict, list[tuple]]:
                     k = int(handed[0])
                     start = rec["states"][k].tolist()
                     history = (rec["states"][: k + 1], rec["actions"][:k])
-                    mission = ts.Mission.paper(int(sd), **{**cfg["mission"], "time_limit": 120.0})
+                    mission = ts.Mission.paper(int(sd), **{**cfg.mission.model_dump(), "time_limit": 120.0})
                     cases.append((mission, start, theta, history))
     return cfg, cases
 

@@ -4,13 +4,14 @@ from pathlib import Path
 
 import pytest
 
-from trainers.config import default_config, load_config
+from trainers.config import Config, default_config, load_config
 
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
 
 
-def _changed(cfg: dict, base: dict, prefix: str = "") -> set[str]:
+def _changed(cfg: Config | dict, base: Config | dict, prefix: str = "") -> set[str]:
     """The dotted paths where cfg differs from base."""
+    cfg, base = (c.model_dump() if isinstance(c, Config) else c for c in (cfg, base))
     out = set()
     for k, v in cfg.items():
         path = f"{prefix}{k}"
@@ -31,7 +32,7 @@ def test_every_named_configuration_is_valid(path):
 
 def test_the_three_starts_differ_from_the_default_in_their_fields_only():
     default = default_config()
-    assert default["theta"]["theta_h"] == 3.0 and default["trainer"]["observe_in_learning"]
+    assert default.theta.theta_h == 3.0 and default.trainer.observe_in_learning
     root = CONFIGS[0].parent
     assert _changed(load_config(root / "tuned.yaml"), default) == {"theta.theta_h"}
     assert _changed(load_config(root / "rmpc.yaml"), default) == {"theta.theta_h", "trainer.observe_in_learning"}
@@ -53,5 +54,5 @@ def test_the_q_learning_configurations_start_where_the_default_does(name):
     allowed = ("optimizer.", "exploration.", "trainer.method", "theta.learn", "theta.terminal_distance_weights")
     assert all(p.startswith(allowed) for p in changed), changed
     cfg = load_config(CONFIGS[0].parent / name)
-    assert cfg["trainer"]["method"] == "q" and cfg["optimizer"]["name"] == "sgd"
-    assert cfg["exploration"]["kind"] == "gaussian" and cfg["optimizer"]["schedule"]["kind"] == "constant"
+    assert cfg.trainer.method == "q" and cfg.optimizer.name == "sgd"
+    assert cfg.exploration.kind == "gaussian" and cfg.optimizer.schedule["kind"] == "constant"

@@ -87,7 +87,7 @@ def test_a_solve_whose_qps_all_raise_reports_the_error_as_its_status(monkeypatch
 def test_a_diverging_plant_stops_the_run_with_its_message_and_resume_picks_up(tmp_path, monkeypatch):
     out, cfg = tmp_path / "run", validate_config({**TINY, "missions": 3})
     real, real_step, calls = CyberShip2.plant_step_np, ShipEnv.step, [0]
-    steps_per_mission = int(round(cfg["mission"]["time_limit"] / 0.5))
+    steps_per_mission = int(round(cfg.mission.time_limit / 0.5))
 
     def step(self, action):  # the plant's own steps (its Jacobians integrate it too), counted
         calls[0] += 1

@@ -464,7 +464,7 @@ def test_sqp_recovers_where_the_trust_region_alone_stalled():
     from trainers.config import default_config
 
     cfg = default_config()
-    cfg["theta"]["input_weights"] = [[1e-2] * 3, [1e-3] * 3, [1e-3] * 3]
+    cfg.theta.input_weights = [[1e-2] * 3, [1e-3] * 3, [1e-3] * 3]
     mpc = build_mpc(cfg, ts.Mission.paper(0))
     s = torch.tensor([4.183624652703051, 0.9108537051197677, 0.4090187061574341,
                       1.0529320280841676, -0.18513963134377914, 0.23221856123115425], dtype=DT)

@@ -85,7 +85,7 @@ def _fake_runner(calls):
     """Per (point, mission): the synthetic J plus a mission's own offset (common to all points)."""
 
     def run(cfg, points, indices):
-        seeds = mission_seeds(cfg["seed"], cfg["missions"], cfg["evaluation"]["missions"])[1]
+        seeds = mission_seeds(cfg.seed, cfg.missions, cfg.evaluation.missions)[1]
         calls.append((dict(points), tuple(indices)))
         return {k: [{"seed": seeds[i], "cost": synthetic_J(p) + (seeds[i] % 97), "steps": 100, "terminated": True,
                      "collisions": 0, "min_clearance": 1.0, "solve_failures": 0, "wall_time": 0.0} for i in indices]
@@ -102,7 +102,7 @@ def test_the_cache_runs_each_point_and_mission_once_over_runs(tmp_path):
     ran = sum(len(points) * len(idx) for points, idx in calls)
     assert first["mission_evaluations"] == {"run": ran, "from_cache": 0}
     assert ran == 2 * first["points_evaluated"]
-    th0 = cfg["theta"]["theta_h"]
+    th0 = cfg.theta.theta_h
     assert first["theta_star"] == {"theta_h": [0.5, 1.5], "c": 20.0} and first["theta_0"] == {"theta_h": [th0, th0], "c": 10.0}
     assert first["J_0"] == pytest.approx(np.mean(first["J_0_per_mission"]))
     assert first["J_star"] <= first["J_0"] and first["improvement_star"] > 0
@@ -139,9 +139,9 @@ def test_a_point_with_a_collision_is_listed_not_chosen(tmp_path):
 
 def test_points_map_to_the_configuration():
     cfg = validate_config()
-    assert oracle.theta_point(cfg) == (cfg["theta"]["theta_h"], cfg["theta"]["theta_h"], 10.0)
+    assert oracle.theta_point(cfg) == (cfg.theta.theta_h, cfg.theta.theta_h, 10.0)
     moved = validate_config({"theta": oracle.point_overrides((0.5, 1.5, 20.0), cfg)["theta"]})
-    assert moved["theta"]["theta_h"] == [0.5, 1.5] and moved["theta"]["terminal_distance_weights"] == [20.0, 1.0, 1.0]
+    assert moved.theta.theta_h == [0.5, 1.5] and moved.theta.terminal_distance_weights == [20.0, 1.0, 1.0]
     assert oracle.evaluation_key(cfg) == oracle.evaluation_key(validate_config({"seed": 4, "evaluation": {"workers": 1}}))
     assert oracle.evaluation_key(cfg) != oracle.evaluation_key(moved)
     # the learning's settings are not the evaluation's: one cache serves every learning method

@@ -31,8 +31,8 @@ def test_config_example_builds_the_experiments_mpc():
     namespace: dict = {}
     exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - our own README
     cfg, mpc = validate_config(), namespace["mpc"]
-    assert mpc.theta.theta_h.detach().numpy().tolist() == [[cfg["theta"]["theta_h"]] * 2] * 3
-    assert len(namespace["missions"]) == cfg["missions"] and namespace["v"].ok
+    assert mpc.theta.theta_h.detach().numpy().tolist() == [[cfg.theta.theta_h] * 2] * 3
+    assert len(namespace["missions"]) == cfg.missions and namespace["v"].ok
 
 
 def test_pathwise_example_differentiates_the_closed_loop_step():

@@ -35,9 +35,9 @@ def test_the_plan_has_every_run_with_its_overrides(tmp_path):
     assert [(r.config, r.method, r.seed) for r in runs] == [
         (c, m, s) for c in ("default", "tiny") for m in ("plain", "lr3") for s in (0, 2)]
     by = {(r.config, r.method, r.seed): r.cfg for r in runs}
-    assert by["tiny", "lr3", 2]["optimizer"]["lr"]["theta_h"] == 1e-3 and by["tiny", "lr3", 2]["mpc"]["horizon"] == 8
-    assert by["default", "plain", 0]["optimizer"]["lr"]["theta_h"] == 0.3
-    assert all(c["evaluation"] == {"missions": 3, "workers": 1} for c in by.values())
+    assert by["tiny", "lr3", 2].optimizer.lr["theta_h"] == 1e-3 and by["tiny", "lr3", 2].mpc.horizon == 8
+    assert by["default", "plain", 0].optimizer.lr["theta_h"] == 0.3
+    assert all(c.evaluation.model_dump() == {"missions": 3, "workers": 1} for c in by.values())
     assert runs[0].folder(tmp_path) == tmp_path / "default" / "plain" / "seed_0"
     with pytest.raises(ConfigError, match="default/bad"):  # checked before anything runs
         sweep.plan_runs(["default"], {"bad": ["mpc.horizon=1"]}, [0])

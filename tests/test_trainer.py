@@ -16,7 +16,7 @@ from torchship.mpc import SQPSettings
 from torchship.rl import GaussianExploration, Learner
 from trainers import cli
 from trainers.build import build_missions, build_mpc, build_optimizer, build_trainer, mission_seeds
-from trainers.config import ConfigError, load_config, validate_config
+from trainers.config import Config, ConfigError, load_config, validate_config
 from trainers.evaluation import evaluate
 from trainers.run import run_experiment
 from trainers.run_folder import RunFolder
@@ -64,7 +64,7 @@ def crash_in_mission_2(monkeypatch, step: int) -> None:
     monkeypatch.setattr(TensorBoardLogger, "on_step", crash)
 
 
-def resume_after_crash_matches(cfg: dict, ref: Path, out: Path, monkeypatch, step: int = 3) -> dict:
+def resume_after_crash_matches(cfg: Config, ref: Path, out: Path, monkeypatch, step: int = 3) -> dict:
     """Run ``cfg`` into ``out``, crash it at ``step`` of mission 2, resume it, and assert that
     its summary, steps and missions are the uninterrupted run's in ``ref`` (but for timings);
     returns the resumed summary."""
@@ -295,7 +295,7 @@ SMALL = {
 }
 
 
-def small_config(**changes) -> dict:
+def small_config(**changes) -> Config:
     return validate_config({**SMALL, **changes})
 
 
@@ -530,7 +530,7 @@ def test_the_schedule_sets_each_parts_lr_per_mission_and_survives_a_checkpoint()
 
     cfg = small_config(optimizer={"lr": {"theta_h": 1e-3, "terminal": 1e-4}, "schedule": {
         "kind": "exponential", "gamma": 0.5, "parts": {"terminal": {"kind": "step", "gamma": 0.1, "step_size": 2}}}})
-    assert cfg["optimizer"]["schedule"]["parts"]["terminal"] == {"kind": "step", "gamma": 0.1, "step_size": 2}
+    assert cfg.optimizer.schedule["parts"]["terminal"] == {"kind": "step", "gamma": 0.1, "step_size": 2}
     trainer, _ = build_trainer(cfg)
     assert _lrs(trainer) == {"theta_h": 1e-3, "terminal": 1e-4}
     trainer.train(max_missions=1)
@@ -567,7 +567,7 @@ def test_trainer_method_builds_the_learner():
     assert isinstance(upd, LstdQLearningUpdate) and upd.optimizer is trainer.optimizer
     assert (upd.buffer_size, upd.batch_size, upd.update_every, upd.ridge, upd.max_step_norm) == (64, 8, 4, 0.5, None)
     assert torch.equal(upd.generator.get_state(), build_trainer(cfg)[0].update.generator.get_state())  # seeded
-    other = build_trainer(small_config(seed=1, trainer=cfg["trainer"]))[0].update.generator.get_state()
+    other = build_trainer(small_config(seed=1, trainer=cfg.trainer.model_dump()))[0].update.generator.get_state()
     assert not torch.equal(upd.generator.get_state(), other)
     opt = torch.optim.SGD([trainer.mpc.theta.theta_h], lr=0.1)
     with pytest.raises(ValueError, match="optimizer"):
@@ -675,7 +675,7 @@ def test_scientific_notation_reads_as_a_number_in_yaml_and_toml(tmp_path):
     (tmp_path / "c.toml").write_text("[optimizer.lr]\ntheta_h = 1e-4\nterminal = 2E-5\n[mission]\ntime_limit = 1e2\n")
     for name in ("c.yaml", "c.toml"):
         cfg = load_config(tmp_path / name)
-        assert cfg["optimizer"]["lr"] == {"theta_h": 1e-4, "terminal": 2e-5} and cfg["mission"]["time_limit"] == 100.0
+        assert cfg.optimizer.lr == {"theta_h": 1e-4, "terminal": 2e-5} and cfg.mission.time_limit == 100.0
     (tmp_path / "s.yaml").write_text("optimizer: {name: '1e-4'}\n")  # quoted: still a string
     with pytest.raises(ConfigError, match="optimizer.name: must be one of"):
         load_config(tmp_path / "s.yaml")
@@ -707,16 +707,15 @@ def test_a_missing_config_file_is_a_clear_error(tmp_path, capsys):
 
 
 def test_the_defaults_are_the_schema_models():
-    from trainers.config import Config
 
     cfg = validate_config()
-    assert cfg == Config().model_dump() and cfg["optimizer"]["lr"]["theta_h"] == 0.3
-    assert cfg["trainer"]["method"] == "pathwise" and cfg["optimizer"]["name"] == "adam"
-    assert cfg["theta"]["learn"] == ["theta_h", "terminal"] and cfg["evaluation"] == {"missions": 16, "workers": 2}
+    assert cfg == Config() and cfg.optimizer.lr["theta_h"] == 0.3
+    assert cfg.trainer.method == "pathwise" and cfg.optimizer.name == "adam"
+    assert cfg.theta.learn == ["theta_h", "terminal"] and cfg.evaluation.model_dump() == {"missions": 16, "workers": 2}
     # strict types: a quoted number, a 0/1 for a boolean are errors, an int for a real is fine
     with pytest.raises(ConfigError, match="mission.time_limit: must be a number >= 0.5, got '100'"):
         validate_config({"mission": {"time_limit": "100"}})
-    assert validate_config({"mission": {"time_limit": 100}})["mission"]["time_limit"] == 100.0
+    assert validate_config({"mission": {"time_limit": 100}}).mission.time_limit == 100.0
 
 
 def test_the_experiments_mpc_and_the_librarys_are_named_for_what_they_are():
@@ -755,9 +754,9 @@ def test_help_takes_its_numbers_from_the_defaults(capsys):
         cli.main(["--help"])
     text = " ".join(capsys.readouterr().out.split())  # argparse rewraps nothing here, but be safe
     cfg = validate_config()
-    assert f"over {cfg['missions']} training missions" in text
-    assert f"on {cfg['evaluation']['missions']} further missions" in text
-    assert f"(default {cfg['missions']};" in text and "configs/quick.yaml" in text and "--set" in text
+    assert f"over {cfg.missions} training missions" in text
+    assert f"on {cfg.evaluation.missions} further missions" in text
+    assert f"(default {cfg.missions};" in text and "configs/quick.yaml" in text and "--set" in text
 
 
 def test_print_config_explains_every_key(capsys):

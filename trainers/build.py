@@ -4,7 +4,8 @@ its schedule, the learner, the exploration and the trainer.
 :mod:`trainers.config` says what a configuration may hold and checks it; this module turns a
 checked one into the run's objects.  Every random stream (the missions' currents and winds,
 the exploration noise, the LSTD and SPSA learners' generators) is its own spawn of the
-configuration's ``seed``, so changing one part of a run leaves the others' draws alone.
+configuration's ``seed``, so changing one part of a run leaves the others' draws alone.  The
+builders take the checked :class:`~trainers.config.Config` (:func:`~trainers.config.validate_config`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from torchship.environment import Mission
 from torchship.mpc import ScenarioTreeMPC, SQPSettings
 from torchship.rl import (
     DPGUpdate,
+    Exploration,
     GaussianExploration,
     Learner,
     LstdQLearningUpdate,
@@ -31,7 +33,7 @@ from torchship.rl import (
     SPSAUpdate,
     StateCritic,
 )
-from trainers.config import NUM_SCENARIOS, ConfigError, default_config
+from trainers.config import NUM_SCENARIOS, Config, ConfigError, default_config
 from trainers.trainer import Trainer
 
 __all__ = [
@@ -55,25 +57,25 @@ def exploration_seed(seed: int) -> int:
     return int(np.random.SeedSequence(seed).spawn(3)[2].generate_state(1)[0])
 
 
-def build_missions(cfg: Mapping[str, Any]) -> tuple[list[Mission], list[Mission]]:
-    """(training missions, evaluation missions): ``Mission.paper(seed_i, **cfg["mission"])``."""
-    train, evals = mission_seeds(cfg["seed"], cfg["missions"], cfg["evaluation"]["missions"])
-    make = lambda s: Mission.paper(s, **cfg["mission"])  # noqa: E731
-    return [make(s) for s in train], [make(s) for s in evals]
+def build_missions(cfg: Config) -> tuple[list[Mission], list[Mission]]:
+    """(training missions, evaluation missions): ``Mission.paper(seed_i, **cfg.mission)``."""
+    train, evals = mission_seeds(cfg.seed, cfg.missions, cfg.evaluation.missions)
+    options = cfg.mission.model_dump()
+    return [Mission.paper(s, **options) for s in train], [Mission.paper(s, **options) for s in evals]
 
 
-def build_mpc(cfg: Mapping[str, Any], mission: Mission) -> ScenarioTreeMPC:
+def build_mpc(cfg: Config, mission: Mission) -> ScenarioTreeMPC:
     """The learning MPC of a configuration on ``mission``: ``ScenarioTreeMPC.paper``'s problem
     with the configuration's theta, horizon and solver settings."""
-    m, th = cfg["mpc"], cfg["theta"]
+    m, th = cfg.mpc, cfg.theta
     plain = ("learn", "terminal_smoothing")  # not tensors
-    theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th.items() if k not in plain}
-    theta_kwargs["terminal_smoothing"] = th["terminal_smoothing"]
-    theta_kwargs["learn"] = tuple(th["learn"])
-    sqp = SQPSettings(kkt_tol=m["kkt_tol"], max_iter=m["max_iter"], stall_iter=m["stall_iter"])
-    return ScenarioTreeMPC.paper(mission, horizon=m["horizon"], solver=m["solver"], qp_tol=m["qp_tol"], sqp=sqp,
-                                 restart_progress=m["restart_progress"], theta_kwargs=theta_kwargs,
-                                 fallback=None if m["fallback"] == "none" else m["fallback"])
+    theta_kwargs = {k: torch.tensor(v, dtype=torch.float64) for k, v in th if k not in plain}
+    theta_kwargs["terminal_smoothing"] = th.terminal_smoothing
+    theta_kwargs["learn"] = tuple(th.learn)
+    sqp = SQPSettings(kkt_tol=m.kkt_tol, max_iter=m.max_iter, stall_iter=m.stall_iter)
+    return ScenarioTreeMPC.paper(mission, horizon=m.horizon, solver=m.solver, qp_tol=m.qp_tol, sqp=sqp,
+                                 restart_progress=m.restart_progress, theta_kwargs=theta_kwargs,
+                                 fallback=None if m.fallback == "none" else m.fallback)
 
 
 def experiment_mpc(mission: Mission) -> ScenarioTreeMPC:
@@ -89,25 +91,25 @@ def experiment_mpc(mission: Mission) -> ScenarioTreeMPC:
     return build_mpc(default_config(), mission)
 
 
-def build_optimizer(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC) -> torch.optim.Optimizer:
+def build_optimizer(cfg: Config, mpc: ScenarioTreeMPC) -> torch.optim.Optimizer:
     """The optimiser over the learnable parts of theta, one parameter group per part (named
     ``group["part"]``), each with its own learning rate when ``optimizer.lr`` is a mapping."""
-    o = cfg["optimizer"]
+    o = cfg.optimizer
     th = mpc.theta
     groups = []
     for part in th.PARTS:
         params = list(th.terminal_cost.parameters()) if part == "terminal" else [getattr(th, part)]
         params = [p for p in params if p.requires_grad]
         if params:
-            lr = o["lr"][part] if isinstance(o["lr"], Mapping) else o["lr"]
+            lr = o.lr[part] if isinstance(o.lr, Mapping) else o.lr
             groups.append({"params": params, "lr": lr, "part": part})
     if not groups:
         raise ConfigError("theta.learn = []: nothing to learn (name at least one part)")
-    if o["name"] == "sgd":
-        return torch.optim.SGD(groups, lr=groups[0]["lr"], momentum=o["momentum"])
-    if o["name"] == "rmsprop":
-        return torch.optim.RMSprop(groups, lr=groups[0]["lr"], momentum=o["momentum"])
-    return torch.optim.Adam(groups, lr=groups[0]["lr"], betas=tuple(o["betas"]))
+    if o.name == "sgd":
+        return torch.optim.SGD(groups, lr=groups[0]["lr"], momentum=o.momentum)
+    if o.name == "rmsprop":
+        return torch.optim.RMSprop(groups, lr=groups[0]["lr"], momentum=o.momentum)
+    return torch.optim.Adam(groups, lr=groups[0]["lr"], betas=tuple(o.betas))
 
 
 @dataclass
@@ -128,11 +130,11 @@ class ScheduleFactor:
         return 1.0
 
 
-def build_scheduler(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LambdaLR:
+def build_scheduler(cfg: Config, optimizer: torch.optim.Optimizer) -> torch.optim.lr_scheduler.LambdaLR:
     """``optimizer.schedule`` as one ``LambdaLR`` with a factor per parameter group (its
     ``group["part"]``'s schedule); :class:`~trainers.trainer.Trainer` steps it per
     ``optimizer.schedule.every``."""
-    sched = cfg["optimizer"]["schedule"]
+    sched = cfg.optimizer.schedule  # a checked table: its "parts" are keyed by theta's part names
     factors = []
     for group in optimizer.param_groups:
         spec = sched["parts"].get(group.get("part"), sched)
@@ -150,77 +152,76 @@ def spsa_seed(seed: int) -> int:
     return int(np.random.SeedSequence(seed).spawn(5)[4].generate_state(1)[0])
 
 
-def _coordinates_error(err: ValueError, argument: str, field: str, cfg: Mapping[str, Any]) -> ConfigError:
+def _coordinates_error(err: ValueError, argument: str, field: str, cfg: Config) -> ConfigError:
     """A learner's ValueError about ``argument['NAME']`` as the configuration's ``field.NAME``."""
     text = re.sub(rf"^{argument}\['([^']+)'\]", rf"{field}.\1", str(err))
     if not text.startswith(field):
         text = f"{field}: {text}"
     if "is not learned" in text:
-        text += f" (theta.learn = {cfg['theta']['learn']})"
+        text += f" (theta.learn = {cfg.theta.learn})"
     return ConfigError(text)
 
 
-def build_update(cfg: Mapping[str, Any], optimizer: torch.optim.Optimizer,
-                 mpc: ScenarioTreeMPC) -> Learner:
-    """The learner of ``trainer.method``: ``q`` (:class:`~torchship.rl.QLearningUpdate`),
-    ``lstdq`` (:class:`~torchship.rl.LstdQLearningUpdate` with ``trainer.lstd``), ``dpg``
+def build_update(cfg: Config, optimizer: torch.optim.Optimizer, mpc: ScenarioTreeMPC) -> Learner:
+    """The learner of ``trainer.method``: ``pathwise`` (:class:`~torchship.rl.PathwiseUpdate`
+    with ``trainer.pathwise``), ``q`` (:class:`~torchship.rl.QLearningUpdate`), ``lstdq``
+    (:class:`~torchship.rl.LstdQLearningUpdate` with ``trainer.lstd``), ``dpg``
     (:class:`~torchship.rl.DPGUpdate` with ``trainer.dpg``) or ``spsa``
     (:class:`~torchship.rl.SPSAUpdate` with ``trainer.spsa``)."""
-    t = cfg["trainer"]
-    if t["method"] == "spsa":
+    t, clip, params = cfg.trainer, cfg.optimizer.max_grad_norm, dict(mpc.theta.named_parameters())
+    if t.method == "spsa":
         try:
-            return SPSAUpdate(optimizer, dict(mpc.theta.named_parameters()), t["spsa"]["perturbation"],
-                              project=mpc.theta.project_, seed=spsa_seed(cfg["seed"]),
-                              max_grad_norm=cfg["optimizer"]["max_grad_norm"], decay=t["spsa"]["decay"])
+            return SPSAUpdate(optimizer, params, t.spsa.perturbation, project=mpc.theta.project_,
+                              seed=spsa_seed(cfg.seed), max_grad_norm=clip, decay=t.spsa.decay)
         except ValueError as err:
             raise _coordinates_error(err, "sizes", "trainer.spsa.perturbation", cfg) from None
-    if t["method"] == "pathwise":
-        w = t["pathwise"]
-        critic = StateCritic(w["features"], trace_decay=w["trace_decay"], ridge=w["ridge"],
-                             buffer_size=w["buffer_size"])
+    if t.method == "pathwise":
+        w = t.pathwise
+        critic = StateCritic(w.features, trace_decay=w.trace_decay, ridge=w.ridge, buffer_size=w.buffer_size)
         try:
-            return PathwiseUpdate(optimizer, dict(mpc.theta.named_parameters()), w["coordinates"], critic=critic,
-                                  project=mpc.theta.project_, max_grad_norm=cfg["optimizer"]["max_grad_norm"])
+            return PathwiseUpdate(optimizer, params, w.coordinates, critic=critic, project=mpc.theta.project_,
+                                  max_grad_norm=clip)
         except ValueError as err:
             raise _coordinates_error(err, "coordinates", "trainer.pathwise.coordinates", cfg) from None
-    common = dict(project=mpc.theta.project_, gamma=t["gamma"])
-    if t["method"] == "lstdq":
-        return LstdQLearningUpdate(optimizer, seed=lstd_seed(cfg["seed"]), **common, **t["lstd"])
-    if t["method"] == "dpg":
-        d = t["dpg"]
-        return DPGUpdate(optimizer, max_grad_norm=cfg["optimizer"]["max_grad_norm"], ridge=d["ridge"],
-                         trace_decay=d["trace_decay"], batch_episodes=d["batch_missions"],
-                         batch_steps=d["batch_steps"] or None, min_samples=d["min_samples"], **common)
-    return QLearningUpdate(optimizer, max_grad_norm=cfg["optimizer"]["max_grad_norm"], **common)
+    common = dict(project=mpc.theta.project_, gamma=t.gamma)
+    if t.method == "lstdq":
+        return LstdQLearningUpdate(optimizer, seed=lstd_seed(cfg.seed), **common, **t.lstd.model_dump())
+    if t.method == "dpg":
+        d = t.dpg
+        return DPGUpdate(optimizer, max_grad_norm=clip, ridge=d.ridge, trace_decay=d.trace_decay,
+                         batch_episodes=d.batch_missions, batch_steps=d.batch_steps or None,
+                         min_samples=d.min_samples, **common)
+    return QLearningUpdate(optimizer, max_grad_norm=clip, **common)
 
 
-def build_exploration(cfg: Mapping[str, Any], mpc: ScenarioTreeMPC, dt: float):
-    e = cfg["exploration"]
-    lo, hi, seed = mpc.vessel.a_min, mpc.vessel.a_max, exploration_seed(cfg["seed"])
-    if e["kind"] == "none":
+def build_exploration(cfg: Config, mpc: ScenarioTreeMPC, dt: float) -> Exploration:
+    """The noise of ``exploration.kind`` on the MPC's thrust bounds, with its own seed."""
+    e = cfg.exploration
+    lo, hi, seed = mpc.vessel.a_min, mpc.vessel.a_max, exploration_seed(cfg.seed)
+    if e.kind == "none":
         return NoExploration(lo, hi, seed=seed)
-    kw = dict(decay=e["decay"], sigma_min=e["sigma_min"], seed=seed)
-    if e["kind"] == "ou":
-        return OrnsteinUhlenbeckExploration(lo, hi, e["sigma"], dt=dt, time_constant=e["time_constant"], **kw)
-    return GaussianExploration(lo, hi, e["sigma"], **kw)
+    kw = dict(decay=e.decay, sigma_min=e.sigma_min, seed=seed)
+    if e.kind == "ou":
+        return OrnsteinUhlenbeckExploration(lo, hi, e.sigma, dt=dt, time_constant=e.time_constant, **kw)
+    return GaussianExploration(lo, hi, e.sigma, **kw)
 
 
-def build_trainer(cfg: Mapping[str, Any], callbacks: Sequence[Any] = ()) -> tuple[Trainer, list[Mission]]:
+def build_trainer(cfg: Config, callbacks: Sequence[Any] = ()) -> tuple[Trainer, list[Mission]]:
     """The trainer on the configured training missions, and the evaluation missions."""
     train, evals = build_missions(cfg)
     mpc = build_mpc(cfg, train[0])
-    t = cfg["trainer"]
+    t = cfg.trainer
     optimizer = build_optimizer(cfg, mpc)
     trainer = Trainer(
         mpc, train, optimizer, build_exploration(cfg, mpc, train[0].dt),
         update=build_update(cfg, optimizer, mpc), lr_scheduler=build_scheduler(cfg, optimizer),
-        schedule_every=cfg["optimizer"]["schedule"]["every"],
-        gamma=t["gamma"], cost_scale=t["cost_scale"],
-        terminal_weight_scale=t["terminal_weight_scale"],
-        terminal_position_weights=np.broadcast_to(t["terminal_position_weights"], (NUM_SCENARIOS,)).tolist(),
-        observer=None if t["observer"] == "none" else t["observer"], observer_gain=t["observer_gain"],
-        observe_in_learning=t["observe_in_learning"], reuse_value_solve=t["reuse_value_solve"],
-        record_predictions=t["record_predictions"], callbacks=callbacks,
-        dpg_features=t["dpg"]["features"], pathwise_window=t["pathwise"]["window"],
+        schedule_every=cfg.optimizer.schedule["every"],
+        gamma=t.gamma, cost_scale=t.cost_scale,
+        terminal_weight_scale=t.terminal_weight_scale,
+        terminal_position_weights=np.broadcast_to(t.terminal_position_weights, (NUM_SCENARIOS,)).tolist(),
+        observer=None if t.observer == "none" else t.observer, observer_gain=t.observer_gain,
+        observe_in_learning=t.observe_in_learning, reuse_value_solve=t.reuse_value_solve,
+        record_predictions=t.record_predictions, callbacks=callbacks,
+        dpg_features=t.dpg.features, pathwise_window=t.pathwise.window,
     )
     return trainer, evals

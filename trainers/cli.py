@@ -12,14 +12,17 @@ import gc
 import os
 import sys
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 from trainers import interrupt
 
+if TYPE_CHECKING:  # the configuration (pydantic, torch) is imported when a run needs it
+    from trainers.config import Config
 
-def description(cfg: Mapping[str, Any]) -> str:
+
+def description(cfg: Config) -> str:
     """``--help``'s description of the experiment, its numbers from the configuration ``cfg``."""
-    n, k = cfg["missions"], cfg["evaluation"]["missions"]
+    n, k = cfg.missions, cfg.evaluation.missions
     return f"""\
 Q-learning of a scenario-tree robust MPC on the Cybership II model ship: the paper's
 experiment.  By default it learns theta^h (the tightening of the obstacle constraints,
@@ -65,9 +68,9 @@ def _parser() -> argparse.ArgumentParser:
                         "applied) as YAML, each key with a comment on what it means, and exit")
     p.add_argument("--seed", type=int, metavar="N",
                    help=f"seed of the missions' currents and winds and of the exploration noise "
-                        f"(default {defaults['seed']})")
+                        f"(default {defaults.seed})")
     p.add_argument("--missions", type=int, metavar="N",
-                   help=f"number of training missions (default {defaults['missions']}; with --resume it may grow)")
+                   help=f"number of training missions (default {defaults.missions}; with --resume it may grow)")
     p.add_argument("--out", type=Path, metavar="DIR",
                    help=f"run folder to create (default: {DEFAULT_OUT}); an existing run is never overwritten")
     p.add_argument("--resume", type=Path, metavar="DIR",
@@ -116,7 +119,7 @@ def _train(args: argparse.Namespace) -> int:
     try:
         overrides = {k: v for k, v in (("seed", args.seed), ("missions", args.missions)) if v is not None}
         if args.resume is not None:
-            from trainers.run import resume_config
+            from trainers.run_folder import resume_config
 
             if args.config is not None or args.seed is not None or args.overrides:
                 raise ConfigError("--resume takes the run's own configuration: --config, --set and --seed cannot "
@@ -155,7 +158,7 @@ def _train(args: argparse.Namespace) -> int:
     try:
         from trainers.report import result_text
 
-        print(result_text(summary, out, learned=cfg["theta"]["learn"]))
+        print(result_text(summary, out, learned=cfg.theta.learn))
     except KeyboardInterrupt as err:  # the run is complete: only its printed summary is cut short
         print(f"\ntorchship-train: interrupted while printing the result; the run in {out} is complete "
               f"(its summary.json)", file=sys.stderr)

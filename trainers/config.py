@@ -3,8 +3,8 @@ files; :mod:`trainers.build` makes the run's objects from it.
 
 A configuration is a nested mapping read from YAML or TOML (by suffix) over the defaults;
 :class:`Config` (pydantic models, one per section) holds every field's type, range and default,
-and :func:`validate_config` returns the checked plain dict or raises :class:`ConfigError`
-listing *every* invalid field with its path, e.g. ``optimizer.lr.theta_h: must be a number >
+and :func:`validate_config` returns the checked :class:`Config` (read by attribute:
+``cfg.mpc.horizon``) or raises :class:`ConfigError` listing *every* invalid field with its path, e.g. ``optimizer.lr.theta_h: must be a number >
 0, got -1``.  YAML numbers like ``1e-4`` (no dot) are numbers here, as in YAML 1.2 and TOML.
 
 The default is the paper's experiment: 7 missions of ``Mission.paper(seed_i)`` (same start,
@@ -607,13 +607,16 @@ def _show(value: Any) -> str:
     return repr(value)
 
 
-def validate_config(raw: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """``raw`` over the defaults, checked: a plain nested dict.  Raises :class:`ConfigError`
-    naming every invalid field (one per line when there are several)."""
+def validate_config(raw: Mapping[str, Any] | Config | None = None) -> Config:
+    """``raw`` over the defaults, checked.  A :class:`Config` is checked again (its fields may
+    have been assigned since).  Raises :class:`ConfigError` naming every invalid field (one per
+    line when there are several)."""
+    if isinstance(raw, BaseModel):
+        raw = raw.model_dump()
     if raw is not None and not isinstance(raw, Mapping):
         raise ConfigError(f"config: must be a table/mapping, got {type(raw).__name__}")
     try:
-        return Config.model_validate(dict(raw or {})).model_dump()
+        return Config.model_validate(dict(raw or {}))
     except ValidationError as err:
         lines = [_message(e) for e in err.errors()]
     if len(lines) == 1:
@@ -621,7 +624,7 @@ def validate_config(raw: Mapping[str, Any] | None = None) -> dict[str, Any]:
     raise ConfigError(f"{len(lines)} invalid configuration fields:\n  " + "\n  ".join(lines))
 
 
-def default_config() -> dict[str, Any]:
+def default_config() -> Config:
     """Every default (the paper's experiment; see the module docstring for the reasons)."""
     return validate_config()
 
@@ -635,7 +638,7 @@ _Loader.add_implicit_resolver("tag:yaml.org,2002:float",
                               list("-+0123456789"))
 
 
-def load_config(path: str | Path) -> dict[str, Any]:
+def load_config(path: str | Path) -> Config:
     """Read a YAML (.yaml/.yml) or TOML (.toml) file and validate it over the defaults."""
     raw = read_config_file(path)
     try:
@@ -675,7 +678,7 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     return raw
 
 
-def dump_config(cfg: Mapping[str, Any], comments: bool = False) -> str:
+def dump_config(cfg: Config | Mapping[str, Any], comments: bool = False) -> str:
     """YAML text of a configuration (valid input for ``--config``); with ``comments`` each key
     of the schema ends in ``# its description`` (:func:`field_descriptions`)."""
     class Dumper(yaml.SafeDumper):
@@ -684,7 +687,7 @@ def dump_config(cfg: Mapping[str, Any], comments: bool = False) -> str:
     # tables in block style, lists (vectors, weight rows) inline: one key per line
     Dumper.add_representer(list, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True))
     header = "# torchship-train configuration (YAML; TOML with the same tables works too)\n"
-    text = yaml.dump(dict(cfg), Dumper=Dumper, sort_keys=False, default_flow_style=False, width=1000)
+    text = yaml.dump(_plain(cfg), Dumper=Dumper, sort_keys=False, default_flow_style=False, width=1000)
     return header + (_commented(text, field_descriptions()) if comments else text)
 
 
@@ -731,9 +734,15 @@ def tightening_clearance(mission: Mission, theta_h: Any) -> list[dict[str, float
     return out
 
 
-def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
-    """A copy of ``base`` with ``override``'s entries (recursively for tables)."""
-    out = copy.deepcopy(dict(base))
+def _plain(cfg: Config | Mapping[str, Any]) -> dict[str, Any]:
+    """A configuration as the nested dict of its fields (what files, checkpoints and overrides hold)."""
+    return cfg.model_dump() if isinstance(cfg, BaseModel) else dict(cfg)
+
+
+def deep_merge(base: Config | Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of ``base`` (a table, or a :class:`Config` as its table) with ``override``'s
+    entries (recursively for tables); :func:`validate_config` makes it a Config again."""
+    out = copy.deepcopy(_plain(base))
     for k, v in override.items():
         out[k] = deep_merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
     return out

@@ -24,13 +24,14 @@ import torch
 from torchship.environment import Mission
 from trainers.build import build_mpc, build_trainer
 from trainers.callbacks import EvaluationProgress
+from trainers.config import Config
 from trainers.records import MissionRecord, StepRecord
 from trainers.trainer import Trainer
 
 __all__ = ["evaluate", "EvaluationPool", "warm_up_solver"]
 
 
-def evaluate(cfg: Mapping[str, Any], trainer: Trainer, missions: Sequence[Mission],
+def evaluate(cfg: Config, trainer: Trainer, missions: Sequence[Mission],
              thetas: Mapping[str, Mapping[str, torch.Tensor]], *, workers: int = 1,
              progress: bool = True, steps_per_mission: Sequence[int] = ()) -> list[list[MissionRecord]]:
     """Each theta of ``thetas`` on every mission, learning off; returns one list per theta.
@@ -68,14 +69,14 @@ class EvaluationPool:
     takes it, and :meth:`close` drops the pending missions and ends the workers.
     """
 
-    def __init__(self, cfg: Mapping[str, Any], missions: Sequence[Mission], workers: int,
+    def __init__(self, cfg: Config, missions: Sequence[Mission], workers: int,
                  start_method: str = "spawn") -> None:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
         if start_method not in ("spawn", "fork"):
             raise ValueError(f"start_method must be 'spawn' or 'fork', got {start_method!r}")
-        self.cfg, self.missions, self.workers = dict(cfg), [m.to_dict() for m in missions], int(workers)
+        self.cfg, self.missions, self.workers = cfg, [m.to_dict() for m in missions], int(workers)
         ctx = mp.get_context(start_method)
         self._steps = ctx.Queue()  # the workers' step counts, for the progress bar
         self._others = set(mp.active_children())
@@ -259,7 +260,7 @@ def _exit_with(host: int, every: float = 0.5) -> None:
     threading.Thread(target=watch, name="torchship-parent-watch", daemon=True).start()
 
 
-def warm_up_solver(cfg: Mapping[str, Any], mission: Mission) -> None:
+def warm_up_solver(cfg: Config, mission: Mission) -> None:
     """One cold V solve at ``mission``'s start on a throwaway MPC: the process's compiled QP
     structure and numba kernels are then loaded (forked workers inherit them).  The IPOPT
     fallback's solvers are left to the first failed solve: building them here (~0.65 s each)
@@ -269,7 +270,7 @@ def warm_up_solver(cfg: Mapping[str, Any], mission: Mission) -> None:
         build_mpc(cfg, mission).value(torch.as_tensor(mission.start), warm_start=None)
 
 
-def _evaluate_one(cfg: dict[str, Any], theta: dict[str, np.ndarray], mission: dict[str, Any]) -> dict[str, Any]:
+def _evaluate_one(cfg: Config, theta: dict[str, np.ndarray], mission: dict[str, Any]) -> dict[str, Any]:
     """Worker: one evaluation mission with theta (a process of its own)."""
     torch.set_num_threads(1)
     trainer, _ = build_trainer(cfg)

@@ -30,7 +30,7 @@ import torch
 
 from torchship.environment import Mission
 from torchship.plotting import paired_improvement
-from trainers.config import tightening_clearance
+from trainers.config import Config, tightening_clearance
 from trainers.records import MissionRecord
 
 __all__ = ["mean_ci", "relative_improvement", "improvement_ci", "pooled_improvement_ci", "gap_closed",
@@ -226,7 +226,7 @@ HOW_TO_READ = {
 
 
 def make_summary(
-    config: Mapping[str, Any],
+    config: Config,
     records: Sequence[MissionRecord],
     eval_initial: Sequence[MissionRecord],
     eval_final: Sequence[MissionRecord],
@@ -313,7 +313,7 @@ def make_summary(
             out[key] = [None if r.paired is None else r.paired[field] for r in records]
     if records:
         mission = Mission.from_dict(records[0].mission)
-        out["initial_tightening_clearance_m"] = tightening_clearance(mission, config["theta"]["theta_h"])
+        out["initial_tightening_clearance_m"] = tightening_clearance(mission, config.theta.theta_h)
         if out["theta_h_final"] is not None:
             out["final_tightening_clearance_m"] = tightening_clearance(mission, out["theta_h_final"])
     return out

@@ -28,7 +28,7 @@ from trainers.callbacks import (
     current_rss_mb,
     peak_rss_mb,
 )
-from trainers.config import ConfigError, dump_config, validate_config
+from trainers.config import Config, ConfigError, dump_config, validate_config
 from trainers.evaluation import EvaluationPool, evaluate, warm_up_solver
 from trainers.records import MissionRecord
 from trainers.report import make_summary
@@ -60,7 +60,7 @@ def plot_run(root: str | Path, only: Sequence[str] | None = None) -> list[Path]:
     arrays = [folder.read_mission_arrays(i) for i in range(1, len(missions) + 1)]
     ev_path = folder.metrics / "evaluation.json"
     evaluation = json.loads(ev_path.read_text()) if ev_path.exists() else None
-    theta0 = resume_config(folder.root)["theta"]["theta_h"]
+    theta0 = resume_config(folder.root).theta.theta_h
     return plotting.plot_experiment(missions, arrays, folder.figures, evaluation=evaluation,
                                     theta_h_initial=theta0, shown=PAPER_MISSIONS, only=only)
 
@@ -82,11 +82,12 @@ def solver_kernels_cached() -> bool:
     return next(root.rglob("*.nbi"), None) is not None
 
 
-def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool = False,
+def run_experiment(config: Config | Mapping[str, Any], out: str | Path, *, resume: bool = False,
                    progress: bool = True, figures: bool = True, redo_evaluation: bool = False,
                    log: Callable[[str], None] | None = None, worker_start: str = "spawn") -> dict[str, Any]:
     """Train on the configured missions, evaluate, write everything into ``out``; returns the
-    summary.
+    summary.  ``config``: a :class:`~trainers.config.Config` or a table over the defaults
+    (checked either way).
 
     ``resume``: continue ``out``'s run from its latest checkpoint (the configuration given must
     be the folder's, except ``missions``, which may grow).  A finished run (all missions and
@@ -101,7 +102,7 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     t_start = time.perf_counter()
     cfg = validate_config(config)
     folder = RunFolder(out)
-    n = cfg["missions"]
+    n = cfg.missions
     state = None
     if resume:
         state = _resume_point(cfg, folder, log)
@@ -122,17 +123,17 @@ def run_experiment(config: Mapping[str, Any], out: str | Path, *, resume: bool =
     return summary
 
 
-def _resume_point(cfg: Mapping[str, Any], folder: RunFolder, log: Callable[[str], None] | None) -> dict[str, Any] | None:
+def _resume_point(cfg: Config, folder: RunFolder, log: Callable[[str], None] | None) -> dict[str, Any] | None:
     """The checkpoint a resumed run continues from (None: from the start), checked against the
     configuration given: the folder's own, but for more ``missions``."""
     state = folder.readable_checkpoint(log)
     if state is not None:
         saved = validate_config(state["config"])
-        if {**saved, "missions": 0} != {**cfg, "missions": 0}:
+        if saved.model_dump(exclude={"missions"}) != cfg.model_dump(exclude={"missions"}):
             raise ConfigError(f"{folder.root}: the configuration differs from the one the run was started with "
                               "(only 'missions' may change on --resume)")
-        if cfg["missions"] < len(state["records"]):
-            raise ConfigError(f"missions = {cfg['missions']}: must be >= the {len(state['records'])} missions "
+        if cfg.missions < len(state["records"]):
+            raise ConfigError(f"missions = {cfg.missions}: must be >= the {len(state['records'])} missions "
                               "already run")
     return state
 
@@ -141,7 +142,7 @@ def _missions_done(state: Mapping[str, Any] | None) -> int:
     return len(state["records"]) if state else 0
 
 
-def _open_folder(folder: RunFolder, cfg: Mapping[str, Any]) -> None:
+def _open_folder(folder: RunFolder, cfg: Config) -> None:
     """The folder with the run's configuration and without a summary: a summary means
     "finished", which a run being extended or evaluated again is not."""
     folder.root.mkdir(parents=True, exist_ok=True)
@@ -165,7 +166,7 @@ class _Experiment:
     """One invocation of a run after its folder is set up: its objects, which phase it is in
     (for an interruption's message), and the steps train, evaluate, write the results."""
 
-    def __init__(self, cfg: Mapping[str, Any], folder: RunFolder, state: Mapping[str, Any] | None, *,
+    def __init__(self, cfg: Config, folder: RunFolder, state: Mapping[str, Any] | None, *,
                  progress: bool, log: Callable[[str], None] | None, worker_start: str) -> None:
         self.cfg, self.folder, self.state = cfg, folder, state
         self.progress, self.log, self.worker_start = progress, log, worker_start
@@ -194,7 +195,7 @@ class _Experiment:
                 raise
             done = self.trainer.next_mission if self.trainer is not None else _missions_done(self.state)
             raise interrupt.RunInterrupted(_signal_of(stop), self.folder.root, self._what(), done,
-                                           self.cfg["missions"]) from None
+                                           self.cfg.missions) from None
         finally:
             if self.pool is not None:
                 self.pool.close()
@@ -205,7 +206,7 @@ class _Experiment:
         if self.trainer is None:
             return "the start of the run"
         if not self.trainer.done:
-            return f"training mission {self.trainer.next_mission + 1} of {self.cfg['missions']}"
+            return f"training mission {self.trainer.next_mission + 1} of {self.cfg.missions}"
         return "the evaluation" if self.phase == "evaluation" else "writing the results"
 
     def _start(self) -> None:
@@ -217,7 +218,7 @@ class _Experiment:
         self.trainer, self.eval_missions = build_trainer(cfg)
         self.theta_initial = _theta(self.trainer)
         self.pool = self._start_pool()
-        self.bar = ProgressBar(cfg["missions"], enabled=self.progress)
+        self.bar = ProgressBar(cfg.missions, enabled=self.progress)
         # TensorBoard numbers every step of every rollout (a paired mission's theta- rollout too)
         steps_done = sum(len(r["steps"]) + (r["paired"]["steps"] if r.get("paired") else 0)
                          for r in state["records"]) if state else 0
@@ -232,7 +233,7 @@ class _Experiment:
     def _start_pool(self) -> EvaluationPool | None:
         """The evaluation's worker pool with the initial theta's missions queued, one fewer in
         flight than workers while the training holds a core; None for a serial evaluation."""
-        workers, missions = self.cfg["evaluation"]["workers"], self.eval_missions
+        workers, missions = self.cfg.evaluation.workers, self.eval_missions
         if workers <= 1 or not missions:
             return None
         if self.worker_start == "fork":
@@ -263,7 +264,7 @@ class _Experiment:
         steps = [r.num_steps for r in trainer.records]
         if self.pool is None:
             return evaluate(self.cfg, trainer, self.eval_missions, {"initial": self.theta_initial, "final": theta_final},
-                            workers=self.cfg["evaluation"]["workers"], progress=self.progress,
+                            workers=self.cfg.evaluation.workers, progress=self.progress,
                             steps_per_mission=steps)
         pool = self.pool
         pool.pump(0)  # collect the initial theta's finished missions: their times order the rest
@@ -288,7 +289,7 @@ class _Experiment:
             summary["resources"] = {"rss_mb_after_mission": self.memory.after_mission,
                                     "rss_mb_after_evaluation": current_rss_mb(),
                                     "peak_rss_mb_main_process": peak_rss_mb(),
-                                    "evaluation_workers": self.cfg["evaluation"]["workers"]}
+                                    "evaluation_workers": self.cfg.evaluation.workers}
             atomic_write_text(self.folder.summary, json_text(summary))
         return summary
 

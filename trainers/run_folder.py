@@ -42,7 +42,7 @@ import torch
 
 from trainers import interrupt
 from trainers.callbacks import MemoryMonitor
-from trainers.config import ConfigError, read_config_file, validate_config
+from trainers.config import Config, ConfigError, read_config_file, validate_config
 from trainers.records import MissionRecord
 from trainers.trainer import Trainer
 
@@ -188,7 +188,7 @@ def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
 class Checkpointer:
     """After each mission: its arrays, then the checkpoint, then the metric files."""
 
-    def __init__(self, folder: RunFolder, config: Mapping[str, Any], elapsed: float,
+    def __init__(self, folder: RunFolder, config: Config, elapsed: float,
                  memory: MemoryMonitor) -> None:
         self.folder, self.config = folder, config
         self.elapsed0, self.t0 = elapsed, time.perf_counter()
@@ -207,13 +207,13 @@ class Checkpointer:
             step.prediction = None
         self.memory.record(rec)
         state = trainer.state_dict()
-        state.update(format=CHECKPOINT_FORMAT, config=dict(self.config), train_wall_time=self.elapsed(),
+        state.update(format=CHECKPOINT_FORMAT, config=self.config.model_dump(), train_wall_time=self.elapsed(),
                      rss_mb_after_mission=dict(self.memory.after_mission))
         self.folder.save_checkpoint(state, trainer.next_mission)
         self.folder.write_metrics(trainer.records)
 
 
-def resume_config(out: str | Path) -> dict[str, Any]:
+def resume_config(out: str | Path) -> Config:
     """The configuration a run folder was started with."""
     path = RunFolder(out).config
     if not path.exists():
