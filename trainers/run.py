@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from torchship import plotting
+from torchship.environment import Mission
 from trainers import interrupt
 from trainers.build import build_trainer
 from trainers.callbacks import (
@@ -63,6 +64,7 @@ def plot_run(root: str | Path, only: Sequence[str] | None = None) -> list[Path]:
     theta0 = resume_config(folder.root).theta.theta_h
     return plotting.plot_experiment(missions, arrays, folder.figures, evaluation=evaluation,
                                     theta_h_initial=theta0, shown=PAPER_MISSIONS, only=only)
+
 
 # ---------------------------------------------------------------------- the experiment
 def _say(log: Callable[[str], None] | None, message: str) -> None:
@@ -170,11 +172,17 @@ class _Experiment:
                  progress: bool, log: Callable[[str], None] | None, worker_start: str) -> None:
         self.cfg, self.folder, self.state = cfg, folder, state
         self.progress, self.log, self.worker_start = progress, log, worker_start
-        self.trainer: Trainer | None = None
-        self.pool: EvaluationPool | None = None
-        self.tb: TensorBoardLogger | None = None
-        self.drawn: list[Path] = []  # figures drawn while the evaluation runs
         self.phase = "starting"
+        # set by _start
+        self.trainer: Trainer | None = None
+        self.eval_missions: list[Mission] = []
+        self.theta_initial: dict[str, Any] = {}
+        self.pool: EvaluationPool | None = None
+        self.bar: ProgressBar | None = None
+        self.tb: TensorBoardLogger | None = None
+        self.memory: MemoryMonitor | None = None
+        self.checkpointer: Checkpointer | None = None
+        self.drawn: list[Path] = []  # figures drawn while the evaluation runs
 
     def run(self, figures: bool, t_start: float) -> dict[str, Any]:
         """Train, evaluate, write the evaluation and the summary; returns the summary."""
