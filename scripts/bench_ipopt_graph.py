@@ -45,7 +45,8 @@ def _rss_mb() -> float:
 def closed_loop_states(steps: int, seed: int) -> list[list[float]]:
     """The states of ``steps`` steps of the experiment's MPC on ``Mission.paper(seed)``."""
     import torchship as ts
-    from trainers.config import build_mpc, default_config
+    from trainers.build import build_mpc
+    from trainers.config import default_config
 
     mission = ts.Mission.paper(seed)
     mpc = build_mpc(default_config(), mission)
@@ -65,7 +66,8 @@ def one_graph(graph: str, states: list[list[float]], seed: int) -> dict:
     """Build and solve in this process; what it added to the resident memory."""
     import torchship as ts
     from torchship.mpc.ipopt import IpoptNLP, theta_vector
-    from trainers.config import build_mpc, default_config
+    from trainers.build import build_mpc
+    from trainers.config import default_config
 
     warnings.simplefilter("ignore")
     mission = ts.Mission.paper(seed)
