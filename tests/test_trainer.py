@@ -15,17 +15,11 @@ import torchship as ts
 from torchship.mpc import SQPSettings
 from torchship.rl import GaussianExploration, Learner
 from trainers import cli
-from trainers.config import (
-    ConfigError,
-    build_missions,
-    build_mpc,
-    build_optimizer,
-    build_trainer,
-    load_config,
-    mission_seeds,
-    validate_config,
-)
-from trainers.run import RunFolder, evaluate, run_experiment
+from trainers.build import build_missions, build_mpc, build_optimizer, build_trainer, mission_seeds
+from trainers.config import Config, ConfigError, load_config, validate_config
+from trainers.evaluation import evaluate
+from trainers.run import run_experiment
+from trainers.run_folder import RunFolder
 from trainers.trainer import OBSERVERS, QLearningTrainer, Trainer, clone_mpc, sync_terminal_controller
 
 DT = torch.float64
@@ -58,23 +52,24 @@ class Crash(RuntimeError):
 def crash_in_mission_2(monkeypatch, step: int) -> None:
     """Make a run raise :class:`Crash` at ``step`` of its second mission: an interruption
     mid-mission, after mission 1's checkpoint."""
-    import trainers.run as run_mod
+    from trainers.callbacks import TensorBoardLogger
 
-    log_step = run_mod.TensorBoardLogger.on_step
+    log_step = TensorBoardLogger.on_step
 
     def crash(self, trainer, rec):
         log_step(self, trainer, rec)
         if trainer.next_mission == 1 and rec.step == step:
             raise Crash
 
-    monkeypatch.setattr(run_mod.TensorBoardLogger, "on_step", crash)
+    monkeypatch.setattr(TensorBoardLogger, "on_step", crash)
 
 
-def resume_after_crash_matches(cfg: dict, ref: Path, out: Path, monkeypatch, step: int = 3) -> dict:
+def resume_after_crash_matches(cfg: Config, ref: Path, out: Path, monkeypatch, step: int = 3) -> dict:
     """Run ``cfg`` into ``out``, crash it at ``step`` of mission 2, resume it, and assert that
     its summary, steps and missions are the uninterrupted run's in ``ref`` (but for timings);
     returns the resumed summary."""
-    from trainers.run import RunFolder, run_experiment
+    from trainers.run import run_experiment
+    from trainers.run_folder import RunFolder
 
     crash_in_mission_2(monkeypatch, step)
     with pytest.raises(Crash):
@@ -300,7 +295,7 @@ SMALL = {
 }
 
 
-def small_config(**changes) -> dict:
+def small_config(**changes) -> Config:
     return validate_config({**SMALL, **changes})
 
 
@@ -535,7 +530,7 @@ def test_the_schedule_sets_each_parts_lr_per_mission_and_survives_a_checkpoint()
 
     cfg = small_config(optimizer={"lr": {"theta_h": 1e-3, "terminal": 1e-4}, "schedule": {
         "kind": "exponential", "gamma": 0.5, "parts": {"terminal": {"kind": "step", "gamma": 0.1, "step_size": 2}}}})
-    assert cfg["optimizer"]["schedule"]["parts"]["terminal"] == {"kind": "step", "gamma": 0.1, "step_size": 2}
+    assert cfg.optimizer.schedule["parts"]["terminal"] == {"kind": "step", "gamma": 0.1, "step_size": 2}
     trainer, _ = build_trainer(cfg)
     assert _lrs(trainer) == {"theta_h": 1e-3, "terminal": 1e-4}
     trainer.train(max_missions=1)
@@ -572,7 +567,7 @@ def test_trainer_method_builds_the_learner():
     assert isinstance(upd, LstdQLearningUpdate) and upd.optimizer is trainer.optimizer
     assert (upd.buffer_size, upd.batch_size, upd.update_every, upd.ridge, upd.max_step_norm) == (64, 8, 4, 0.5, None)
     assert torch.equal(upd.generator.get_state(), build_trainer(cfg)[0].update.generator.get_state())  # seeded
-    other = build_trainer(small_config(seed=1, trainer=cfg["trainer"]))[0].update.generator.get_state()
+    other = build_trainer(small_config(seed=1, trainer=cfg.trainer.model_dump()))[0].update.generator.get_state()
     assert not torch.equal(upd.generator.get_state(), other)
     opt = torch.optim.SGD([trainer.mpc.theta.theta_h], lr=0.1)
     with pytest.raises(ValueError, match="optimizer"):
@@ -618,7 +613,7 @@ def test_a_run_evaluating_beside_its_training_equals_the_serial_run(tmp_path, st
 
 
 def test_evaluation_pool_start_method_is_checked():
-    from trainers.run import EvaluationPool
+    from trainers.evaluation import EvaluationPool
 
     with pytest.raises(ValueError, match="start_method must be 'spawn' or 'fork'"):
         EvaluationPool(small_config(missions=1), [], 2, start_method="forkserver")
@@ -629,7 +624,7 @@ def test_evaluation_pool_queues_longest_first():
     the missions it has not finished before them."""
     from types import SimpleNamespace
 
-    from trainers.run import EvaluationPool
+    from trainers.evaluation import EvaluationPool
 
     pool = EvaluationPool(small_config(missions=1), [ts.Mission.paper(s) for s in range(3)], 2)
     try:
@@ -680,7 +675,7 @@ def test_scientific_notation_reads_as_a_number_in_yaml_and_toml(tmp_path):
     (tmp_path / "c.toml").write_text("[optimizer.lr]\ntheta_h = 1e-4\nterminal = 2E-5\n[mission]\ntime_limit = 1e2\n")
     for name in ("c.yaml", "c.toml"):
         cfg = load_config(tmp_path / name)
-        assert cfg["optimizer"]["lr"] == {"theta_h": 1e-4, "terminal": 2e-5} and cfg["mission"]["time_limit"] == 100.0
+        assert cfg.optimizer.lr == {"theta_h": 1e-4, "terminal": 2e-5} and cfg.mission.time_limit == 100.0
     (tmp_path / "s.yaml").write_text("optimizer: {name: '1e-4'}\n")  # quoted: still a string
     with pytest.raises(ConfigError, match="optimizer.name: must be one of"):
         load_config(tmp_path / "s.yaml")
@@ -712,20 +707,19 @@ def test_a_missing_config_file_is_a_clear_error(tmp_path, capsys):
 
 
 def test_the_defaults_are_the_schema_models():
-    from trainers.config import Config
 
     cfg = validate_config()
-    assert cfg == Config().model_dump() and cfg["optimizer"]["lr"]["theta_h"] == 0.3
-    assert cfg["trainer"]["method"] == "pathwise" and cfg["optimizer"]["name"] == "adam"
-    assert cfg["theta"]["learn"] == ["theta_h", "terminal"] and cfg["evaluation"] == {"missions": 16, "workers": 2}
+    assert cfg == Config() and cfg.optimizer.lr["theta_h"] == 0.3
+    assert cfg.trainer.method == "pathwise" and cfg.optimizer.name == "adam"
+    assert cfg.theta.learn == ["theta_h", "terminal"] and cfg.evaluation.model_dump() == {"missions": 16, "workers": 2}
     # strict types: a quoted number, a 0/1 for a boolean are errors, an int for a real is fine
     with pytest.raises(ConfigError, match="mission.time_limit: must be a number >= 0.5, got '100'"):
         validate_config({"mission": {"time_limit": "100"}})
-    assert validate_config({"mission": {"time_limit": 100}})["mission"]["time_limit"] == 100.0
+    assert validate_config({"mission": {"time_limit": 100}}).mission.time_limit == 100.0
 
 
 def test_the_experiments_mpc_and_the_librarys_are_named_for_what_they_are():
-    from trainers.config import experiment_mpc
+    from trainers.build import experiment_mpc
 
     mission = ts.Mission.paper(0)
     exp, lib = experiment_mpc(mission), ts.ScenarioTreeMPC.paper(mission)
@@ -760,9 +754,9 @@ def test_help_takes_its_numbers_from_the_defaults(capsys):
         cli.main(["--help"])
     text = " ".join(capsys.readouterr().out.split())  # argparse rewraps nothing here, but be safe
     cfg = validate_config()
-    assert f"over {cfg['missions']} training missions" in text
-    assert f"on {cfg['evaluation']['missions']} further missions" in text
-    assert f"(default {cfg['missions']};" in text and "configs/quick.yaml" in text and "--set" in text
+    assert f"over {cfg.missions} training missions" in text
+    assert f"on {cfg.evaluation.missions} further missions" in text
+    assert f"(default {cfg.missions};" in text and "configs/quick.yaml" in text and "--set" in text
 
 
 def test_print_config_explains_every_key(capsys):
@@ -866,7 +860,7 @@ def test_the_summary_says_how_to_read_it(reference_run):
 
 
 def test_the_evaluation_bar_has_a_total_from_the_missions_steps_and_an_eta(capsys):
-    from trainers.run import EvaluationProgress
+    from trainers.callbacks import EvaluationProgress
 
     bar = EvaluationProgress(4, True, "evaluation", steps_per_mission=[40, 60], initial_steps=25)
     assert bar.bar.total == 4 * 50 and bar.bar.n == 25
@@ -933,7 +927,7 @@ def test_the_result_is_a_short_human_readable_report(reference_run):
 def test_the_training_bar_is_the_distance_to_the_target(capsys):
     from types import SimpleNamespace
 
-    from trainers.run import ProgressBar
+    from trainers.callbacks import ProgressBar
 
     m = ts.Mission.paper(0)
     bar = ProgressBar(7)

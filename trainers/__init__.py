@@ -3,8 +3,13 @@
 - :mod:`trainers.trainer`: :class:`Trainer` (the loop, the observed model, callbacks);
 - :mod:`trainers.records`: :class:`StepRecord`, :class:`MissionRecord` (what a run records);
 - :mod:`trainers.config`: the configuration (defaults = the paper's experiment, validation,
-  TOML/YAML files) and the objects it builds;
-- :mod:`trainers.run`: a run folder (metrics, TensorBoard, checkpoints, figures, summary);
+  TOML/YAML files);
+- :mod:`trainers.build`: the objects a configuration describes (missions, MPC, learner, trainer);
+- :mod:`trainers.run`: one experiment (:func:`run_experiment`): train, evaluate, write, draw;
+- :mod:`trainers.run_folder`: the run folder's files and checkpoints, each written whole;
+- :mod:`trainers.callbacks`: progress bars, TensorBoard, the memory monitor;
+- :mod:`trainers.evaluation`: the evaluation missions, serially or in worker processes;
+- :mod:`trainers.report`: summary.json, the console's result and the evaluation's statistics;
 - :mod:`trainers.cli`: ``torchship-train`` and ``torchship-plot``.
 """
 
@@ -18,7 +23,7 @@ _WHERE = {
     "ConfigError": "trainers.config", "default_config": "trainers.config", "load_config": "trainers.config",
     "validate_config": "trainers.config", "plot_run": "trainers.run", "run_experiment": "trainers.run",
     "MissionRecord": "trainers.records", "StepRecord": "trainers.records", "QLearningTrainer": "trainers.trainer",
-    "Trainer": "trainers.trainer", "experiment_mpc": "trainers.config",
+    "Trainer": "trainers.trainer", "experiment_mpc": "trainers.build",
 }
 
 
