@@ -2,8 +2,9 @@
 
 Layers, each importing only those before it: ``vessel``; ``environment`` (the plant, on the
 vessel); ``mpc`` (on the vessel; it takes obstacles by their centres and radii and never imports
-the environment); ``rl`` (pure torch, on neither: a learner sees tensors, not an MPC); and
-``plotting`` (on the environment and theta).  ``trainers`` uses them all; none imports it.
+the environment); ``rl`` (pure torch, on neither: a learner sees tensors, not an MPC);
+``metrics`` (numpy only: the evaluation's statistics); and ``plotting`` (on the environment,
+theta and the metrics).  ``trainers`` uses them all; none imports it.
 """
 
 from torchship.environment import CurrentField, Ellipse, GaussMarkovWind, Mission, ShipEnv, StageCost, stage_cost

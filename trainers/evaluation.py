@@ -10,12 +10,14 @@ beside its training.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Future
 from typing import Any
 
 import numpy as np
@@ -114,15 +116,17 @@ class EvaluationPool:
         limit = self.workers if limit is None else limit
         if len(self._running) >= limit or not self._queued:
             return
-        # a worker a submit starts inherits the mask: no Ctrl-C while it imports; SIGTERM
-        # stays deliverable (it is how workers are ended, at once, even then)
-        signal.pthread_sigmask(signal.SIG_BLOCK, (signal.SIGINT,))
-        try:
+        with _no_sigint():
             while len(self._running) < limit and self._queued:
                 name, i, theta = self._queued.pop(0)
                 self._running[self._pool.submit(_evaluate_one, self.cfg, theta, self.missions[i])] = (name, i)
-        finally:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))  # a Ctrl-C that came meanwhile is raised here
+
+    def call(self, fn: Callable[..., Any], *args: Any) -> Future:
+        """``fn(*args)`` in a worker, after the missions submitted so far (a module-level
+        function: it is pickled by name).  The run draws its figures this way, so that its
+        main process never loads matplotlib."""
+        with _no_sigint():
+            return self._pool.submit(fn, *args)
 
     @property
     def pending(self) -> int:
@@ -195,6 +199,18 @@ class EvaluationPool:
             proc.terminate()
         self._pool.shutdown(wait=True, cancel_futures=True)
         self._steps.cancel_join_thread()
+
+
+@contextlib.contextmanager
+def _no_sigint() -> Iterator[None]:
+    """SIGINT blocked: a worker a submit starts inherits the mask, so no Ctrl-C reaches it
+    while it imports; SIGTERM stays deliverable (it is how workers are ended, at once, even
+    then).  A Ctrl-C that came meanwhile is raised on leaving."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, (signal.SIGINT,))
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT,))
 
 
 _STEPS = None  # in an evaluation worker: the queue its step counts go to

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from torchship.environment import Mission
-from torchship.plotting import paired_improvement
+from torchship.metrics import paired_improvement
 from trainers.config import Config, tightening_clearance
 from trainers.records import MissionRecord
 
@@ -62,7 +62,7 @@ def improvement_ci(initial: Sequence[float], learned: Sequence[float], level: fl
                    seed: int = 0) -> tuple[float, float] | None:
     """Percentile-bootstrap interval of 1 - mean(learned) / mean(initial), missions resampled
     in pairs (fixed ``seed``: the same run prints the same interval); None for < 2 pairs.
-    Figure f draws the same interval (:func:`torchship.plotting.paired_improvement`)."""
+    Figure f draws the same interval (:func:`torchship.metrics.paired_improvement`)."""
     if len(initial) < 2 or len(initial) != len(learned):
         return None
     return paired_improvement(initial, learned, level=level, seed=seed, n_boot=BOOTSTRAP_SAMPLES)["ci"]

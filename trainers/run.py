@@ -17,7 +17,6 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from torchship import plotting
 from torchship.environment import Mission
 from trainers import interrupt
 from trainers.build import build_trainer
@@ -37,7 +36,7 @@ from trainers.run_folder import Checkpointer, RunFolder, atomic_write_text, json
 from trainers.trainer import Trainer
 
 __all__ = [
-    "run_experiment", "plot_run", "PAPER_MISSIONS", "solver_kernels_cached",
+    "run_experiment", "plot_run", "PAPER_MISSIONS", "TRAINING", "solver_kernels_cached",
     # at home in trainers.run_folder, trainers.callbacks, trainers.evaluation and trainers.report
     "RunFolder", "atomic_write_text", "resume_config", "ProgressBar", "EvaluationProgress", "TensorBoardLogger",
     "current_rss_mb", "evaluate", "EvaluationPool", "make_summary",
@@ -47,13 +46,20 @@ PAPER_MISSIONS = (1, 3, 5, 7)  # the missions the paper's figures show
 
 
 # ---------------------------------------------------------------------- figures
-#: the figures a run draws from its training missions alone, while its evaluation runs
-TRAINING_FIGURES = plotting.FIGURE_NAMES[:5]
+#: ``plot_run``'s name for the figures drawn from the training missions alone, (a)-(e): they
+#: are drawn while the evaluation runs
+TRAINING = "training"
 
 
-def plot_run(root: str | Path, only: Sequence[str] | None = None) -> list[Path]:
-    """Draw the paper's figures (a)-(f) (or those named in ``only``) from a run folder's files
-    into ``figures/``."""
+def plot_run(root: str | Path, only: Sequence[str] | str | None = None, skip: Sequence[str] = ()) -> list[Path]:
+    """Draw the paper's figures (a)-(f) from a run folder's files into ``figures/``: those named
+    in ``only`` (None: all; ``"training"``: (a)-(e)), except those named in ``skip``.
+
+    matplotlib is imported here, not with the module: a run draws its figures in an evaluation
+    worker, so its main process never loads it."""
+    from torchship import plotting
+
+    names = plotting.FIGURE_NAMES[:5] if only == TRAINING else (plotting.FIGURE_NAMES if only is None else only)
     folder = RunFolder(root)
     missions = json.loads((folder.metrics / "missions.json").read_text())
     if not missions:
@@ -63,7 +69,8 @@ def plot_run(root: str | Path, only: Sequence[str] | None = None) -> list[Path]:
     evaluation = json.loads(ev_path.read_text()) if ev_path.exists() else None
     theta0 = resume_config(folder.root).theta.theta_h
     return plotting.plot_experiment(missions, arrays, folder.figures, evaluation=evaluation,
-                                    theta_h_initial=theta0, shown=PAPER_MISSIONS, only=only)
+                                    theta_h_initial=theta0, shown=PAPER_MISSIONS,
+                                    only=[n for n in names if n not in skip])
 
 
 # ---------------------------------------------------------------------- the experiment
@@ -119,9 +126,12 @@ def run_experiment(config: Config | Mapping[str, Any], out: str | Path, *, resum
         raise ConfigError(f"{out} already holds a run (config.yaml); use --resume {out} or another --out")
     _open_folder(folder, cfg)
     experiment = _Experiment(cfg, folder, state, progress=progress, log=log, worker_start=worker_start)
-    summary = experiment.run(figures, t_start)
-    if figures:
-        _draw_figures(folder, done_already=experiment.drawn, missions=n)
+    try:
+        summary = experiment.run(figures, t_start)
+        if figures:
+            _draw_figures(folder, experiment.drawn, n, experiment.pool)
+    finally:
+        experiment.close()
     return summary
 
 
@@ -205,10 +215,13 @@ class _Experiment:
             raise interrupt.RunInterrupted(_signal_of(stop), self.folder.root, self._what(), done,
                                            self.cfg.missions) from None
         finally:
-            if self.pool is not None:
-                self.pool.close()
             if self.tb is not None:
                 self.tb.close()
+
+    def close(self) -> None:
+        """End the evaluation's workers (after the last figure, which one of them draws)."""
+        if self.pool is not None:
+            self.pool.close()
 
     def _what(self) -> str:
         if self.trainer is None:
@@ -277,10 +290,14 @@ class _Experiment:
         pool = self.pool
         pool.pump(0)  # collect the initial theta's finished missions: their times order the rest
         pool.add("final", theta_final, longest_first_by="initial")
-        pool.pump(pool.pending)  # every mission to the workers: they go on while the figures are drawn
-        if figures:
-            self.drawn = plot_run(self.folder.root, only=TRAINING_FIGURES)
-        return pool.results(["initial", "final"], progress=self.progress, steps_per_mission=steps)
+        # the training figures first, in a worker: the other one starts the learned theta's
+        # missions, and this process (which trains) never loads matplotlib
+        drawing = pool.call(plot_run, self.folder.root, TRAINING) if figures else None
+        pool.pump(pool.pending)  # every mission to the workers
+        results = pool.results(["initial", "final"], progress=self.progress, steps_per_mission=steps)
+        if drawing is not None:
+            self.drawn = drawing.result()
+        return results
 
     def _write_results(self, ev_initial: Sequence[MissionRecord], ev_final: Sequence[MissionRecord],
                        wall: dict[str, Any]) -> dict[str, Any]:
@@ -302,10 +319,16 @@ class _Experiment:
         return summary
 
 
-def _draw_figures(folder: RunFolder, done_already: Sequence[Path], missions: int) -> None:
-    """The figures not drawn during the evaluation; a Ctrl-C here leaves complete results."""
+def _draw_figures(folder: RunFolder, done_already: Sequence[Path], missions: int,
+                  pool: EvaluationPool | None) -> None:
+    """The figures not drawn during the evaluation (in a worker of ``pool`` when there is
+    one); a Ctrl-C here leaves complete results."""
+    skip = [p.name for p in done_already]
     try:
-        plot_run(folder.root, only=[f for f in plotting.FIGURE_NAMES if folder.figures / f not in done_already])
+        if pool is not None:
+            pool.call(plot_run, folder.root, None, skip).result()
+        else:
+            plot_run(folder.root, skip=skip)
     except KeyboardInterrupt as err:
         raise interrupt.RunInterrupted(_signal_of(err), folder.root, "drawing the figures", missions, missions,
                                        hint=f"the results are complete; torchship-plot {folder.root} draws the "
