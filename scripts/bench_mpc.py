@@ -79,13 +79,13 @@ def rel_diff(ours: float, ipopt: float) -> float:
 
 
 def solve_record(sol, ms: float, cpu_ms: float | None = None) -> dict:
-    t = sol.timings
-    parts = {k: 1e3 * t.get(k, 0.0) for k in ("linearise", "qp", "globalise")}
+    t = sol.stats
+    parts = {k: 1e3 * getattr(t, f"{k}_time") for k in ("linearise", "qp", "globalise")}
     return {
         "ms": ms, "cpu_ms": cpu_ms, "status": sol.status, "iterations": sol.iterations,
         "value": float(sol.value.detach()), "kkt_residual": sol.kkt_residual,
-        "qp_solves": t.get("qp_solves"), **{f"{k}_ms": v for k, v in parts.items()},
-        "untimed_ms": 1e3 * t.get("total", 0.0) - sum(parts.values()),
+        "qp_solves": t.qp_solves, **{f"{k}_ms": v for k, v in parts.items()},
+        "untimed_ms": 1e3 * t.total_time - sum(parts.values()),
     }
 
 

@@ -172,7 +172,7 @@ def closed_loop(steps: int) -> dict:
             msq = 1e3 * (time.perf_counter() - t0)
             for key, val in (("V_ms", ms), ("Q_ms", msq), ("V", float(v.value.detach())), ("Q", float(q.value.detach())),
                              ("V_iterations", v.iterations), ("Q_iterations", q.iterations),
-                             ("qp_solves", v.timings["qp_solves"] + q.timings["qp_solves"]),
+                             ("qp_solves", v.stats.qp_solves + q.stats.qp_solves),
                              ("failed", int(v.status != "converged") + int(q.status != "converged"))):
                 out[name][key].append(val)
         env.step(a.numpy())

@@ -62,7 +62,7 @@ def run(steps: int, experiment: bool, seed: int, replay: list[dict] | None = Non
         for kind, sol in (("V", v), ("Q", q)):
             rec[kind] = {
                 "status": sol.status, "iterations": int(sol.iterations),
-                "qp_solves": int(sol.timings.get("qp_solves", -1)), "value": float(sol.value.detach()),
+                "qp_solves": int(sol.stats.qp_solves), "value": float(sol.value.detach()),
                 "kkt_residual": float(sol.kkt_residual), "action": sol.action.detach().tolist(),
                 "states": sol.states.detach().numpy().ravel().tolist(),
             }

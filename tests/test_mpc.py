@@ -385,7 +385,7 @@ def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept(s, so
     assert progress < rp
     restarting = make_mpc(restart_progress=rp)
     sol = restarting.value(s, warm_start=first)
-    assert sol.timings["restart"] == 1.0 and sol.timings["restart_iterations"] >= 1
+    assert sol.stats.restart and sol.stats.restart_iterations >= 1
     # the warm start of the next solve is the solution returned
     assert np.array_equal(restarting._last["X"], sol.states.detach().numpy().reshape(-1, 6))
     best = cold if gap > 0 else warm
@@ -393,13 +393,13 @@ def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept(s, so
     assert torch.allclose(sol.value, best.value, rtol=1e-11, atol=1e-8)
     assert torch.allclose(sol.states, best.states, rtol=0, atol=1e-6)
     if differ:
-        assert sol.timings["restart_taken"] == 1.0
+        assert sol.stats.restart_taken
         return
     # a Q solve (first input fixed) and a cold V solve are never restarted
-    assert "restart" not in restarting.q_value(s, sol.action.detach(), warm_start=sol).timings
-    assert "restart" not in restarting.value(s, warm_start=None).timings
+    assert not restarting.q_value(s, sol.action.detach(), warm_start=sol).stats.restart
+    assert not restarting.value(s, warm_start=None).stats.restart
     # a plan that gets closer by more than the threshold is kept as it is
-    assert progress > 0.01 and "restart" not in make_mpc(restart_progress=0.01).value(s, warm_start=first).timings
+    assert progress > 0.01 and not make_mpc(restart_progress=0.01).value(s, warm_start=first).stats.restart
     for bad in (0.0, -1.0, float("nan"), "1", True):
         with pytest.raises(ValueError, match="restart_progress"):
             make_mpc(restart_progress=bad)

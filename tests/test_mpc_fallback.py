@@ -29,7 +29,7 @@ def test_fallback_converges_where_the_sqp_stops_and_says_so():
     mpc = forced_fallback()
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
     assert sol.status == "converged" and sol.solver == "ipopt" and sol.kkt_residual <= 1e-10
-    assert sol.timings["fallback"] > 0 and sol.timings["fallback_iterations"] >= 1
+    assert sol.stats.fallback and sol.stats.fallback_time > 0 and sol.stats.fallback_iterations >= 1
     # IPOPT's primal-dual point, mapped into the SQP's layout and signs, passes the SQP's KKT
     # test as it is: the SQP's 2 iterations, no polishing step (a sign or layout error in
     # IpoptNLP.to_result would need Newton steps to repair, or fail)
@@ -98,7 +98,7 @@ def test_when_the_fallback_fails_too_the_sqp_status_stands_and_no_gradient_flows
     with pytest.warns(MPCSolveWarning, match="max_iter"):
         sol = mpc.value(START, warm_start=None)
     assert sol.status == "max_iter" and sol.solver == "sqp" and not sol.value.requires_grad
-    assert sol.timings["fallback_iterations"] >= 1
+    assert sol.stats.fallback_iterations >= 1
 
 
 def test_fallback_bad_input_and_unsupported_terminal_cost():
@@ -110,7 +110,7 @@ def test_fallback_bad_input_and_unsupported_terminal_cost():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MPCSolveWarning)
         sol = mpc.value(START, warm_start=None)
-    assert sol.status == "max_iter" and sol.solver == "sqp" and "fallback" not in sol.timings
+    assert sol.status == "max_iter" and sol.solver == "sqp" and not sol.stats.fallback
 
 
 def _approach(mission, offset: float, speed: float) -> torch.Tensor:
@@ -274,7 +274,7 @@ def test_a_failed_warm_start_is_retried_cold_before_ipopt(monkeypatch):
     _no_ipopt(monkeypatch)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
     assert sol.status == "converged" and sol.solver == "sqp"
-    assert sol.timings["cold_retry"] == 1.0 and sol.timings["warm_iterations"] == 1.0
+    assert sol.stats.cold_retry and sol.stats.warm_iterations == 1
     assert sol.iterations == cold.iterations
     torch.testing.assert_close(sol.states, cold.states.detach(), rtol=0, atol=0)
     assert sol.value.item() == cold.value.item()
@@ -288,8 +288,8 @@ def test_a_cold_retry_is_not_solved_cold_again_by_the_stall_restart(monkeypatch)
     first = mpc.value(START, warm_start=None)
     cold_runs = _stopping_after_one_iteration(monkeypatch, warm=True)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
-    assert sol.status == "converged" and sol.timings["cold_retry_taken"] == 1.0
-    assert "restart" not in sol.timings and len(cold_runs) == 1
+    assert sol.status == "converged" and sol.stats.cold_retry_taken
+    assert not sol.stats.restart and len(cold_runs) == 1
 
 
 def test_the_stall_restarts_cold_solve_does_not_fall_back_to_ipopt(monkeypatch):
@@ -302,5 +302,5 @@ def test_the_stall_restarts_cold_solve_does_not_fall_back_to_ipopt(monkeypatch):
     _no_ipopt(monkeypatch)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
     assert sol.status == "converged" and sol.solver == "sqp"
-    assert sol.timings["restart"] == 1.0 and sol.timings["restart_taken"] == 0.0
-    assert sol.timings["restart_iterations"] == 1.0
+    assert sol.stats.restart and not sol.stats.restart_taken
+    assert sol.stats.restart_iterations == 1

@@ -166,9 +166,9 @@ def sync_terminal_controller(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale:
 
 
 def _restart_label(sol: Solution) -> str:
-    if not sol.timings.get("restart"):
+    if not sol.stats.restart:
         return ""
-    return "taken" if sol.timings.get("restart_taken") else "tried"
+    return "taken" if sol.stats.restart_taken else "tried"
 
 
 def theta_snapshot(theta: torch.nn.Module) -> dict[str, Any]:
@@ -264,9 +264,9 @@ def _step_record(mission: int, step: int, dt: float, phase: str, state: Tensor, 
         update_skipped="" if update is None else update.skipped or "",
         grad_norm=nan if update is None else update.grad_norm,
         theta_h=mpc.theta.theta_h.detach().tolist(),
-        v_status=v.status, v_iterations=int(v.iterations), v_time=float(v.timings.get("total", nan)),
+        v_status=v.status, v_iterations=int(v.iterations), v_time=float(v.stats.total_time),
         q_status="" if q is None else q.status, q_iterations=0 if q is None else int(q.iterations),
-        q_time=0.0 if q is None else float(q.timings.get("total", nan)),
+        q_time=0.0 if q is None else float(q.stats.total_time),
         solves=solves, policy_source=source,
         clearance=float(info["clearance"]), collision=bool(info["collision"]),
         prediction=v.states[..., :2].detach().tolist() if record_predictions else None,

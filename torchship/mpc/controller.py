@@ -41,7 +41,6 @@ import dataclasses
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
 from typing import Any, Literal, Sequence, Union
 
 import numpy as np
@@ -52,6 +51,7 @@ from torchship.mpc.guess import heading_rollout
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.sensitivity import attach_sensitivity
+from torchship.mpc.solution import Solution, SolveStats, _stack, duals_of
 from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
 from torchship.mpc.subproblem import SOLVERS, QPResult, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
@@ -59,7 +59,7 @@ from torchship.vessel import CyberShip2
 
 #: the QP backends ScenarioTreeMPC accepts: the cvxpy-compiled ones and the Riccati interior point
 
-__all__ = ["ScenarioTreeMPC", "Solution", "MPCSolveError", "MPCSolveWarning"]
+__all__ = ["ScenarioTreeMPC", "MPCSolveError", "MPCSolveWarning"]
 
 DTYPE = torch.float64
 _FALLBACK_GUESS_RESIDUAL = 0.1  # the largest scaled KKT residual of an SQP iterate IPOPT starts from
@@ -72,62 +72,6 @@ class MPCSolveError(RuntimeError):
 
 class MPCSolveWarning(RuntimeWarning):
     """Warned when SQP does not converge; the Solution's status says why."""
-
-
-@dataclass
-class Solution:
-    """One MPC solution (or a batch of them, with a leading B dimension on every tensor).
-
-    ``value`` has autograd to every parameter of the MPC when ``status == "converged"``; a
-    failed solve returns a detached value, so that no gradient flows from it silently.  It
-    is the Lagrangian of eq. MPC at the returned primal-dual point (Phi plus the multipliers
-    times the constraints' residuals the tolerance leaves): equal to Phi at an exact KKT
-    point, and first-order closer to the optimal value than Phi at an inexact one.
-
-    Accuracy: the value gradient is first-order accurate in the KKT residual and fine at the
-    default ``kkt_tol = 1e-6``; the sensitivities of ``states``/``inputs``/``action`` are
-    evaluated at the returned point and can be off by percent at 1e-6 (measured at one closed
-    -loop state: 7 % at 1e-6, 1e-7 relative at 1e-10).  For policy gradients, tighten
-    ``SQPSettings(kkt_tol=1e-10)`` and ``qp_tol=1e-12``.
-    """
-
-    value: Tensor
-    action: Tensor
-    states: Tensor
-    inputs: Tensor
-    slacks: Tensor
-    duals: dict[str, Tensor]
-    status: Union[str, list[str]]
-    iterations: Union[int, list[int]]
-    kkt_residual: Union[float, list[float]]
-    timings: dict[str, float] = field(default_factory=dict)
-    #: who found the returned point: ``"sqp"``, or ``"ipopt"`` (the fallback, its point
-    #: polished by the SQP's KKT check); a batch gives one entry per state
-    solver: Union[str, list[str]] = "sqp"
-
-    def __len__(self) -> int:
-        if self.states.ndim != 4:
-            raise TypeError("a single Solution has no length; batched ones (from [B, 6] states) do")
-        return self.states.shape[0]
-
-    def __getitem__(self, b: int) -> Solution:
-        """Element ``b`` of a batched Solution (autograd kept), e.g. a per-element warm start."""
-        n = len(self)
-        if not -n <= b < n:
-            raise IndexError(f"batch index {b} out of range for a batch of {n}")
-        pick = lambda v: v[b] if isinstance(v, list) else v  # noqa: E731
-        return Solution(
-            value=self.value[b], action=self.action[b], states=self.states[b], inputs=self.inputs[b],
-            slacks=self.slacks[b], duals={k: v[b] for k, v in self.duals.items()}, status=pick(self.status),
-            iterations=pick(self.iterations), kkt_residual=pick(self.kkt_residual), timings={},  # the batch's are summed
-            solver=pick(self.solver),
-        )
-
-    @property
-    def ok(self) -> bool:
-        """True when every solve converged."""
-        statuses = self.status if isinstance(self.status, list) else [self.status]
-        return all(s == "converged" for s in statuses)
 
 
 WarmStart = Union[Literal["auto"], None, Solution]
@@ -402,14 +346,14 @@ class ScenarioTreeMPC(nn.Module):
         init = self._initial_guess(problem, s_np, a_np, warm_start)
         res = self._solve_nlp(problem, init, s_np, a_np)
         # a stalled plan is solved again from the cold start, unless it already is that solve
-        if a is None and init.duals is not None and not res.timings.get("cold_retry_taken") \
+        if a is None and init.duals is not None and not res.stats.cold_retry_taken \
                 and self._stalled(problem, s_np, res):
             res = self._restart(problem, s_np, res)
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
         self._last = {"state": s_np.copy(), "X": res.X, "U": res.U, "duals": res.duals} if ok else None
-        timings = dict(res.timings, total=time.perf_counter() - t_start)
-        sol = self._make_solution(problem, s, a, res, timings)
+        stats = dataclasses.replace(res.stats, total_time=time.perf_counter() - t_start)
+        sol = self._make_solution(problem, s, a, res, stats)
         if turns:
             sol.states = sol.states + torch.tensor([0.0, 0.0, turns, 0.0, 0.0, 0.0], dtype=DTYPE)
         if res.status != "converged":
@@ -421,7 +365,7 @@ class ScenarioTreeMPC(nn.Module):
 
     def _restart(self, problem: SQPProblem, s: np.ndarray, warm: SQPResult) -> SQPResult:
         """The cold solve if it converges lower than the stalled warm one, else the warm one;
-        the timings count both (``restart_iterations``: the SQP iterations of the other).
+        the stats count both (``restart_iterations``: the SQP iterations of the other).
 
         The cold solve is the SQP's alone, without the fallback: the warm plan is a verified
         KKT point already, and the restart only looks for a lower one.  Replaying the default
@@ -432,8 +376,8 @@ class ScenarioTreeMPC(nn.Module):
         cost = lambda r: problem.cost(r.X, r.U, r.S)  # noqa: E731
         better = cold.status == "converged" and cost(cold) < cost(warm)
         kept, other = (cold, warm) if better else (warm, cold)
-        _with_timings_of(kept, kept, other)
-        kept.timings.update(restart=1.0, restart_taken=float(better), restart_iterations=float(other.iterations))
+        kept.stats = dataclasses.replace(SolveStats.summed((kept.stats, other.stats)), restart=True,
+                                         restart_taken=better, restart_iterations=other.iterations)
         return kept
 
     def _solve_nlp(self, problem: SQPProblem, init: Iterate, s: np.ndarray, a: np.ndarray | None) -> SQPResult:
@@ -446,17 +390,16 @@ class ScenarioTreeMPC(nn.Module):
             cold = run_sqp(problem, self._cold_start(problem, s, a), s, a, self.settings)
             # the converged one, else the nearer to a KKT point (the fallback's start)
             kept = cold if cold.status == "converged" or cold.kkt_residual < res.kkt_residual else res
-            warm_iterations = res.iterations
-            res = _with_timings_of(kept, cold, res)
-            res.timings.update(cold_retry=1.0, cold_retry_taken=float(kept is cold),
-                               warm_iterations=float(warm_iterations))
+            kept.stats = dataclasses.replace(SolveStats.summed((cold.stats, res.stats)), cold_retry=True,
+                                             cold_retry_taken=kept is cold, warm_iterations=res.iterations)
+            res = kept
         if res.status != "converged" and self.fallback == "ipopt":
             res = self._ipopt_fallback(problem, s, a, res)
         return res
 
     def _ipopt_fallback(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None, failed: SQPResult) -> SQPResult:
         """The NLP solved by IPOPT from the SQP's last iterate (then cold), its point verified
-        by the SQP; ``failed`` (with the attempt's timings) when neither converges."""
+        by the SQP; ``failed`` (with the attempt's stats) when neither converges."""
         from torchship.mpc.ipopt import IpoptNLP, theta_vector
         from torchship.mpc.parameters import QuadraticTerminalCost
 
@@ -477,8 +420,7 @@ class ScenarioTreeMPC(nn.Module):
         if near and np.isfinite(failed.X).all() and np.isfinite(failed.U).all():
             S = problem.slack(problem.obstacles(failed.X[:, :2])[0])
             d = failed.duals
-            arrays = () if d is None else (d.lam_dyn, d.lam_x0, d.lam_a, d.mu_obs, d.zeta, d.z_lo, d.z_hi)
-            usable = d is not None and all(v is None or np.isfinite(v).all() for v in arrays)
+            usable = d is not None and all(v is None or np.isfinite(v).all() for v in d.arrays())
             guesses.append(nlp.guess_from(failed.X, failed.U, S, d if usable else None, a))
         guesses.append(None)  # cold: the rollout guess
         result, iterations = failed, 0
@@ -495,13 +437,9 @@ class ScenarioTreeMPC(nn.Module):
             if polished.status == "converged":
                 result = dataclasses.replace(polished, solver="ipopt", iterations=failed.iterations + polished.iterations)
                 break
-        timings = dict(failed.timings)
-        for k, v in result.timings.items():
-            if result is not failed:
-                timings[k] = timings.get(k, 0.0) + v
-        timings.update(fallback=time.perf_counter() - t0, fallback_iterations=float(iterations),
-                       sqp_iterations=float(failed.iterations))
-        result.timings = timings
+        runs = (failed.stats,) if result is failed else (failed.stats, result.stats)
+        result.stats = dataclasses.replace(SolveStats.summed(runs), fallback=True, fallback_iterations=iterations,
+                                           fallback_time=time.perf_counter() - t0, sqp_iterations=failed.iterations)
         return result
 
     def _stalled(self, problem: SQPProblem, s: np.ndarray, res) -> bool:
@@ -599,19 +537,11 @@ class ScenarioTreeMPC(nn.Module):
                                    nlp.x_ref[:2], nlp.centres, nlp.radii, problem.theta_h_row[0], a)
         return Iterate(Xs.reshape(-1, 6), self.tree.to_nodes(U_sc), None)
 
-    def _make_solution(self, problem: SQPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:
+    def _make_solution(self, problem: SQPProblem, s: Tensor, a: Tensor | None, res: SQPResult,
+                       stats: SolveStats) -> Solution:
         M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
         d = res.duals
-        duals = {
-            "dynamics": torch.as_tensor(d.lam_dyn).reshape(M, N, 6),
-            "initial_state": torch.as_tensor(d.lam_x0),
-            "obstacles": torch.as_tensor(d.mu_obs).reshape(M, N + 1, No),
-            "slack_bounds": torch.as_tensor(d.zeta).reshape(M, N + 1, No),
-            "input_lower": torch.as_tensor(d.z_lo),
-            "input_upper": torch.as_tensor(d.z_hi),
-        }
-        if d.lam_a is not None:
-            duals["action"] = torch.as_tensor(d.lam_a)
+        duals = duals_of(d, M, N, No)
         X, U, S = (torch.from_numpy(t) for t in (res.X, res.U, res.S))
         converged = res.status == "converged"
         # + lam^T c of the defects c the tolerance leaves: no theta in it, and the value is then
@@ -643,7 +573,7 @@ class ScenarioTreeMPC(nn.Module):
             status=res.status,
             iterations=res.iterations,
             kkt_residual=res.kkt_residual,
-            timings=timings,
+            stats=stats,
             solver=res.solver,
         )
 
@@ -668,29 +598,7 @@ class ScenarioTreeMPC(nn.Module):
         return self.nlp.lagrangian(X, U, S, mu, self.theta.nlp_parameters(), self.theta.terminal_cost)
 
 
-def _with_timings_of(kept: SQPResult, *runs: SQPResult) -> SQPResult:
-    """``kept`` with the timings of all ``runs`` summed (the time the solve took)."""
-    keys = dict.fromkeys(k for r in runs for k in r.timings)
-    kept.timings = {k: float(sum(r.timings.get(k, 0.0) for r in runs)) for k in keys}
-    return kept
-
-
 def _whole_turns(angle: float) -> float:
     """The multiple of 2 pi nearest ``angle`` (rad)."""
     return 2.0 * np.pi * round(float(angle) / (2.0 * np.pi))
 
-
-def _stack(sols: list[Solution]) -> Solution:
-    return Solution(
-        value=torch.stack([s.value for s in sols]),
-        action=torch.stack([s.action for s in sols]),
-        states=torch.stack([s.states for s in sols]),
-        inputs=torch.stack([s.inputs for s in sols]),
-        slacks=torch.stack([s.slacks for s in sols]),
-        duals={k: torch.stack([s.duals[k] for s in sols]) for k in sols[0].duals},
-        status=[s.status for s in sols],
-        iterations=[s.iterations for s in sols],
-        kkt_residual=[s.kkt_residual for s in sols],
-        solver=[s.solver for s in sols],
-        timings={k: float(sum(s.timings.get(k, 0.0) for s in sols)) for k in dict.fromkeys(k for s in sols for k in s.timings)},
-    )

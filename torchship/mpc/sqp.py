@@ -49,7 +49,8 @@ from torchship.mpc.parameters import (
     quadratic_terminal_model_np,
     quadratic_terminal_np,
 )
-from torchship.mpc.subproblem import QPResult, QPSubproblem
+from torchship.mpc.solution import SolveStats
+from torchship.mpc.subproblem import Multipliers, QPResult, QPSubproblem
 
 __all__ = ["SQPResult", "SQPSettings", "Iterate", "run_sqp"]
 
@@ -116,19 +117,21 @@ class Iterate:
 
     X: Array  # [M*(N+1), 6]
     U: Array  # [num_nodes, 3]
-    duals: QPResult | None = None
+    duals: Multipliers | None = None
 
 
 @dataclass
 class SQPResult:
+    """What an SQP run (or the MPC's solve policy) ends with: the point, its multipliers, how."""
+
     X: Array
     U: Array
     S: Array
-    duals: QPResult
+    duals: Multipliers
     status: str
     iterations: int
     kkt_residual: float
-    timings: dict[str, float] = field(default_factory=dict)
+    stats: SolveStats = field(default_factory=SolveStats)
     solver: str = "sqp"  # who found the point: "sqp", or "ipopt" (the MPC's fallback)
 
 
@@ -381,7 +384,7 @@ class SQPProblem:
         phi = _quadratic_cost(X, self.x_ref, self.Wx, U, self.Wu_node, S, self.omega_row)
         return float(phi + self.gamma_N * self.terminal_value(X[self.sub.terminal]).sum())
 
-    def linearise(self, X: Array, U: Array, duals: QPResult | None = None, exact: bool = False) -> _Linearisation:
+    def linearise(self, X: Array, U: Array, duals: Multipliers | None = None, exact: bool = False) -> _Linearisation:
         """Dynamics, obstacles and terminal cost to first order at (X, U) -- and, in exact
         mode with multipliers, the Lagrangian's curvature from the same RK4 pass."""
         sub = self.sub
@@ -460,7 +463,7 @@ class SQPProblem:
         return float(phi)
 
     # ---------------------------------------------------------------- QP data
-    def obstacle_curvature(self, duals: QPResult) -> Array | None:
+    def obstacle_curvature(self, duals: Multipliers) -> Array | None:
         """sum_j mu_j d2h_j/dp2 on every state row [nx, 2] (h_j is a quadratic: a diagonal).
 
         Like the dynamics' curvature it is not convexified (h is concave, so this is
@@ -497,12 +500,12 @@ class SQPProblem:
         return values
 
     # ---------------------------------------------------------------- KKT of the NLP
-    def kkt_residual(self, X: Array, U: Array, S: Array, d: QPResult, lin: _Linearisation) -> float:
+    def kkt_residual(self, X: Array, U: Array, S: Array, d: Multipliers, lin: _Linearisation) -> float:
         """Scaled max-norm of the NLP's KKT residual at (X, U, S) with multipliers d."""
         parts = self.kkt_components(X, U, S, d, lin)
         return max(parts["stationarity"] / parts["scale"], parts["primal"], parts["complementarity"] / parts["scale"])
 
-    def kkt_components(self, X: Array, U: Array, S: Array, d: QPResult, lin: _Linearisation) -> dict[str, float]:
+    def kkt_components(self, X: Array, U: Array, S: Array, d: Multipliers, lin: _Linearisation) -> dict[str, float]:
         """Max-norms of the NLP's KKT conditions (eq. MPC) and the dual scale.
 
         Stationarity of the Lagrangian in x, u and sigma; primal feasibility (dynamics
@@ -661,12 +664,12 @@ def run_sqp(
     sub = problem.sub
     exact = settings.hessian == "exact"
     X, U, duals = init.X.copy(), init.U.copy(), init.duals
-    timings = {"linearise": 0.0, "qp": 0.0, "globalise": 0.0}
-    status, residual, it, qp_solves = "max_iter", float("inf"), 0, 0
+    stats = SolveStats()
+    status, residual, it = "max_iter", float("inf"), 0
     rho, grow = settings.prox, 10.0
     t0 = time.perf_counter()
     lin = problem.linearise(X, U, duals, exact=exact)
-    timings["linearise"] += time.perf_counter() - t0
+    stats.linearise_time += time.perf_counter() - t0
     S = problem.slack(lin.h)
     history: list[float] = []  # the KKT residual of every iteration, for the stall test
     for it in range(settings.max_iter + 1):
@@ -700,18 +703,18 @@ def run_sqp(
             # inexact SQP: the QP tolerance follows the NLP's residual down to qp_tol
             qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
             hess, pos_diag = _convexified(lin) if convex else (lin.H, lin.pos_diag)
-            timings["convex_qp"] = timings.get("convex_qp", 0.0) + float(convex)
+            stats.convex_qps += int(convex)
             values = problem.qp_values(X, U, lin, x0, a, rho_c if convex else rho, hess, pos_diag, relax)
             # a backend that can start from the linearisation point and its multipliers gets them
             # (with the NLP's residual there: near a solution the QP's start is near its end)
             guess = (X, U, duals, residual if duals is not None else None) if sub.accepts_guess else None
             qp = sub.solve(values, hess, pos_diag, qp_tol, guess=guess)
-            timings["qp"] += time.perf_counter() - t0
-            qp_solves += 1
+            stats.qp_time += time.perf_counter() - t0
+            stats.qp_solves += 1
             if qp.status == "solved":
                 t0 = time.perf_counter()
                 ratio, trial = _step_quality(problem, X, U, lin, qp, x0, a, exact, relax, hess, pos_diag)
-                timings["globalise"] += time.perf_counter() - t0
+                stats.globalise_time += time.perf_counter() - t0
                 if ratio >= 1e-4:
                     # Nielsen's update: after a good step the region grows gently, so rho
                     # does not fall back below a value that just failed (which made it
@@ -746,8 +749,7 @@ def run_sqp(
         S, duals = problem.slack(lin.h), qp
     if duals is None:  # the QP failed on the first iteration: no multipliers at all
         duals = qp
-    timings["qp_solves"] = qp_solves
-    return SQPResult(X, U, S, duals, status, it, residual, timings)
+    return SQPResult(X, U, S, duals, status, it, residual, stats)
 
 
 def _convexified(lin: _Linearisation) -> tuple[Array | None, Array | None]:

@@ -54,25 +54,36 @@ from numba import njit
 from torchship.mpc.backends import BACKENDS, make_backend
 from torchship.mpc.tree import ScenarioTree
 
-__all__ = ["CanonicalData", "QPSubproblem", "QPResult", "SOLVERS"]
+__all__ = ["CanonicalData", "Multipliers", "QPSubproblem", "QPResult", "SOLVERS"]
 
 SOLVERS = tuple(BACKENDS)  # ("piqp", "clarabel", "riccati")
 
 
 @dataclass
-class QPResult:
+class Multipliers:
+    """The multipliers of the NLP (and of its QPs) in the row layout, numpy, with the sign
+    convention of the module docstring; ``Solution.duals`` names them
+    (:data:`torchship.mpc.solution.DUAL_NAMES`)."""
+
+    lam_dyn: np.ndarray  # [M*N, 6] the dynamics
+    lam_x0: np.ndarray  # [M, 6] x_{k,0} = s
+    lam_a: np.ndarray | None  # [3] u_0 = a (None: the V problem)
+    mu_obs: np.ndarray  # [M*(N+1), N_o] the obstacles
+    zeta: np.ndarray  # [M*(N+1), N_o] slack bound duals
+    z_lo: np.ndarray  # [num_nodes, 3]
+    z_hi: np.ndarray  # [num_nodes, 3]
+
+    def arrays(self) -> tuple[np.ndarray | None, ...]:
+        """Every multiplier, in field order."""
+        return (self.lam_dyn, self.lam_x0, self.lam_a, self.mu_obs, self.zeta, self.z_lo, self.z_hi)
+
+@dataclass
+class QPResult(Multipliers):
     """Primal-dual solution of one subproblem (numpy, layouts as in :class:`QPSubproblem`)."""
 
     X: np.ndarray  # [M*(N+1), 6]
     U: np.ndarray  # [num_nodes, 3]
     S: np.ndarray  # [M*(N+1), N_o]
-    lam_dyn: np.ndarray  # [M*N, 6]
-    lam_x0: np.ndarray  # [M, 6]
-    lam_a: np.ndarray | None  # [3]
-    mu_obs: np.ndarray  # [M*(N+1), N_o]
-    zeta: np.ndarray  # [M*(N+1), N_o]  slack bound duals
-    z_lo: np.ndarray  # [num_nodes, 3]
-    z_hi: np.ndarray  # [num_nodes, 3]
     status: str
     iterations: int
     solve_time: float
