@@ -387,7 +387,7 @@ def test_a_stalled_warm_solve_is_restarted_cold_and_the_lower_optimum_kept(s, so
     sol = restarting.value(s, warm_start=first)
     assert sol.stats.restart and sol.stats.restart_iterations >= 1
     # the warm start of the next solve is the solution returned
-    assert np.array_equal(restarting._last["X"], sol.states.detach().numpy().reshape(-1, 6))
+    assert np.array_equal(restarting._warm.X, sol.states.detach().numpy().reshape(-1, 6))
     best = cold if gap > 0 else warm
     # the same solves, up to the QP solver objects' history (reused ones differ in the last bits)
     assert torch.allclose(sol.value, best.value, rtol=1e-11, atol=1e-8)

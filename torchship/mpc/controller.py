@@ -47,14 +47,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from torchship.mpc.guess import heading_rollout
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.sensitivity import attach_sensitivity
 from torchship.mpc.solution import Solution, SolveStats, _stack, duals_of
 from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
-from torchship.mpc.subproblem import SOLVERS, QPResult, QPSubproblem
+from torchship.mpc.subproblem import SOLVERS, Multipliers, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
+from torchship.mpc.warmstart import WarmStart, cold_start, whole_turns
 from torchship.vessel import CyberShip2
 
 #: the QP backends ScenarioTreeMPC accepts: the cvxpy-compiled ones and the Riccati interior point
@@ -74,7 +74,8 @@ class MPCSolveWarning(RuntimeWarning):
     """Warned when SQP does not converge; the Solution's status says why."""
 
 
-WarmStart = Union[Literal["auto"], None, Solution]
+#: what ``warm_start`` takes: this instance's last plan, none (the cold start) or a Solution's
+WarmStartArg = Union[Literal["auto"], None, Solution]
 
 
 _COMPILED: dict[tuple, QPSubproblem] = {}  # the process's compiled subproblems, by structure
@@ -187,7 +188,7 @@ class ScenarioTreeMPC(nn.Module):
         self.nlp = ScenarioTreeNLP.build(vessel, self.dt, tree, x_ref_t.numpy(), self.obstacles)
         self._node_index = torch.as_tensor(tree.node_index)  # [M, N] input node of (k, i)
         self._subproblems: dict[bool, QPSubproblem] = {}
-        self._last: dict[str, Any] | None = None
+        self._warm: WarmStart | None = None  # the last converged plan (warm_start="auto")
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -212,7 +213,7 @@ class ScenarioTreeMPC(nn.Module):
         return cls(vessel, tree, mission.obstacles, x_ref, dt=kwargs.pop("dt", mission.dt), theta=theta, **kwargs)
 
     # ------------------------------------------------------------------ public API
-    def value(self, state: Tensor, warm_start: WarmStart = "auto", disturbance: Tensor | None = None) -> Solution:
+    def value(self, state: Tensor, warm_start: WarmStartArg = "auto", disturbance: Tensor | None = None) -> Solution:
         """V_theta(s): the MPC without eq. action-cons; ``state`` [6] or [B, 6].
 
         ``disturbance`` d [6] (or [B, 6]): an additive term of the prediction model,
@@ -224,7 +225,7 @@ class ScenarioTreeMPC(nn.Module):
         return self._batched(state, None, warm_start, disturbance)
 
     def q_value(
-        self, state: Tensor, action: Tensor, warm_start: WarmStart = "auto", disturbance: Tensor | None = None
+        self, state: Tensor, action: Tensor, warm_start: WarmStartArg = "auto", disturbance: Tensor | None = None
     ) -> Solution:
         """Q_theta(s, a): the MPC with u_{k,0} = a for all k (eq. action-cons)."""
         return self._batched(state, action, warm_start, disturbance)
@@ -240,7 +241,7 @@ class ScenarioTreeMPC(nn.Module):
         bits; after ``reset()`` the next solves depend on (state, theta) alone, which is what
         makes a resumed training run bit-identical to an uninterrupted one.
         """
-        self._last = None
+        self._warm = None
         for sub in self._subproblems.values():
             sub.reset()
 
@@ -296,7 +297,7 @@ class ScenarioTreeMPC(nn.Module):
             self._subproblems[fix] = _COMPILED[key].copy()
         return self._subproblems[fix]
 
-    def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStart, disturbance: Tensor | None) -> Solution:
+    def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStartArg, disturbance: Tensor | None) -> Solution:
         s = self._check_state(state)
         if s.ndim == 2 and s.shape[0] == 0:  # a Solution of no solves has no shape to stack
             raise ValueError("state is an empty batch [0, 6]: give at least one state")
@@ -309,7 +310,7 @@ class ScenarioTreeMPC(nn.Module):
         # The states of a batch are not a closed loop: "auto" must not chain them (nor leave
         # the last one as this instance's warm start), so each starts cold unless told otherwise;
         # a batched Solution warm-starts each element from its own entry.
-        last = self._last
+        last = self._warm
         if isinstance(warm_start, Solution) and warm_start.states.ndim == 4:
             if len(warm_start) != s.shape[0]:
                 raise ValueError(f"warm_start has a batch of {len(warm_start)}, the states {s.shape[0]}")
@@ -320,10 +321,10 @@ class ScenarioTreeMPC(nn.Module):
             self._solve(s[b], None if acts is None else acts[b], per[b], None if d is None else d[b])
             for b in range(s.shape[0])
         ]
-        self._last = last
+        self._warm = last
         return _stack(sols)
 
-    def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStart, d: np.ndarray | None = None) -> Solution:
+    def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStartArg, d: np.ndarray | None = None) -> Solution:
         if self.num_threads is None or self.num_threads == torch.get_num_threads():
             return self._solve_unthreaded(s, a, warm_start, d)
         previous = torch.get_num_threads()
@@ -333,12 +334,12 @@ class ScenarioTreeMPC(nn.Module):
         finally:
             torch.set_num_threads(previous)
 
-    def _solve_unthreaded(self, s: Tensor, a: Tensor | None, warm_start: WarmStart, d: np.ndarray | None) -> Solution:
+    def _solve_unthreaded(self, s: Tensor, a: Tensor | None, warm_start: WarmStartArg, d: np.ndarray | None) -> Solution:
         t_start = time.perf_counter()
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.nlp_parameters().items()}
         problem = SQPProblem(self.nlp, sub, theta, self.theta.terminal_cost, d)
-        turns = _whole_turns(float(s[2].detach()) - float(self.x_ref[2]))
+        turns = whole_turns(float(s[2].detach()) - float(self.x_ref[2]))
         if turns:  # solve in the frame where psi is nearest psi_ref (module docstring)
             s = s.clone()
             s[2] -= turns
@@ -351,7 +352,7 @@ class ScenarioTreeMPC(nn.Module):
             res = self._restart(problem, s_np, res)
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
-        self._last = {"state": s_np.copy(), "X": res.X, "U": res.U, "duals": res.duals} if ok else None
+        self._warm = WarmStart.of_result(s_np, res) if ok else None
         stats = dataclasses.replace(res.stats, total_time=time.perf_counter() - t_start)
         sol = self._make_solution(problem, s, a, res, stats)
         if turns:
@@ -372,7 +373,7 @@ class ScenarioTreeMPC(nn.Module):
         run's 1312 training solves (``scripts/replay_solves.py``, 7 missions), 6 of the 18
         restarts' cold SQPs stalled; IPOPT then converged every time, never lower than the
         warm plan, and took 59 % of the restarts' time."""
-        cold = run_sqp(problem, self._cold_start(problem, s, None), s, None, self.settings)
+        cold = run_sqp(problem, cold_start(problem, s, None), s, None, self.settings)
         cost = lambda r: problem.cost(r.X, r.U, r.S)  # noqa: E731
         better = cold.status == "converged" and cost(cold) < cost(warm)
         kept, other = (cold, warm) if better else (warm, cold)
@@ -387,7 +388,7 @@ class ScenarioTreeMPC(nn.Module):
         if res.status != "converged" and init.duals is not None:
             # a warm start the iteration cannot leave (a stall or a divergence of the
             # unstable model from a plan that no longer fits): the cold start's heading rollout
-            cold = run_sqp(problem, self._cold_start(problem, s, a), s, a, self.settings)
+            cold = run_sqp(problem, cold_start(problem, s, a), s, a, self.settings)
             # the converged one, else the nearer to a KKT point (the fallback's start)
             kept = cold if cold.status == "converged" or cold.kkt_residual < res.kkt_residual else res
             kept.stats = dataclasses.replace(SolveStats.summed((cold.stats, res.stats)), cold_retry=True,
@@ -430,9 +431,10 @@ class ScenarioTreeMPC(nn.Module):
             if not sol.success:
                 continue
             parts = nlp.to_result(sol, problem.sub.dead)
-            duals = QPResult(**parts, status=sol.status, iterations=sol.iterations, solve_time=sol.seconds)
+            X, U = parts.pop("X"), parts.pop("U")
+            parts.pop("S")
             # the SQP's KKT test at IPOPT's point (a few Newton steps if it is short of it)
-            polished = run_sqp(problem, Iterate(parts["X"], parts["U"], duals), s, a,
+            polished = run_sqp(problem, Iterate(X, U, Multipliers(**parts)), s, a,
                                dataclasses.replace(self.settings, max_iter=min(self.settings.max_iter, 10)))
             if polished.status == "converged":
                 result = dataclasses.replace(polished, solver="ipopt", iterations=failed.iterations + polished.iterations)
@@ -452,90 +454,19 @@ class ScenarioTreeMPC(nn.Module):
         dN = float(np.linalg.norm(res.X[problem.sub.terminal[0], :2] - ref))
         return d0 > 2.0 * self.restart_progress and d0 - dN < self.restart_progress
 
-    def _initial_guess(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None, warm_start: WarmStart) -> Iterate:
-        sub = problem.sub
-        last = None
+    def _initial_guess(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None,
+                       warm_start: WarmStartArg) -> Iterate:
+        """The SQP's first iterate: ``warm_start``'s plan shifted (:mod:`torchship.mpc.warmstart`),
+        this instance's last plan (``"auto"``) or, without one, the cold start."""
         if isinstance(warm_start, Solution):
-            last = self._from_solution(warm_start)
+            plan = WarmStart.of_solution(warm_start, self.tree)
         elif warm_start == "auto":
-            last = self._last
+            plan = self._warm
         elif warm_start is not None:
             raise ValueError(f"warm_start must be 'auto', None or a Solution, got {warm_start!r}")
-        if last is None:
-            return self._cold_start(problem, s, a)
-        X, U, duals = last["X"].copy(), last["U"].copy(), last["duals"]
-        # the guess in this solve's heading frame (its psi nearest s's, see _solve_unthreaded)
-        turns = _whole_turns(s[2] - last["state"][2])
-        X[:, 2] += turns
-        same = turns == 0.0 and np.array_equal(last["state"], s)
-        if not same:
-            X, U = self._shift(problem, X, U)
-            duals = None if duals is None else self._shift_duals(duals)
-        X[sub.first] = s
-        if duals is not None and (duals.lam_a is None) != (a is None):
-            duals = dataclasses.replace(duals, lam_a=None if a is None else np.zeros(3))
-        if a is not None:
-            U[0] = a
-        return Iterate(X, U, duals)
-
-    def _shift(self, problem: SQPProblem, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Shift a solution one stage ahead; the last stage is extrapolated with the model."""
-        M, N = self.tree.num_scenarios, self.tree.horizon
-        Xs = X.reshape(M, N + 1, 6)
-        U_sc = U[self.tree.node_index]  # [M, N, 3]
-        U_new = np.concatenate((U_sc[:, 1:], U_sc[:, -1:]), axis=1)
-        health = self.nlp.masks[:, -1]
-        X_last = problem.step(Xs[:, -1], U_sc[:, -1] * health)
-        X_new = np.concatenate((Xs[:, 1:], X_last[:, None]), axis=1)
-        return X_new.reshape(-1, 6), self.tree.to_nodes(U_new)
-
-    def _from_solution(self, sol: Solution) -> dict[str, Any]:
-        """A warm start (primal and multipliers) from a single, unbatched Solution."""
-        if sol.states.ndim != 3:
-            raise ValueError("warm_start must be a single Solution, not a batch")
-        d = {k: v.detach().numpy() for k, v in sol.duals.items()}
-        M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
-        X = sol.states.detach().numpy().reshape(-1, 6)
-        U = self.tree.to_nodes(sol.inputs.detach().numpy())
-        duals = QPResult(
-            X=X, U=U, S=sol.slacks.detach().numpy().reshape(M * (N + 1), No),
-            lam_dyn=d["dynamics"].reshape(M * N, 6), lam_x0=d["initial_state"],
-            lam_a=d.get("action"),
-            mu_obs=d["obstacles"].reshape(M * (N + 1), No),
-            zeta=d["slack_bounds"].reshape(M * (N + 1), No),
-            z_lo=d["input_lower"], z_hi=d["input_upper"],
-            status="warm start", iterations=0, solve_time=0.0,
-        )
-        return {"state": X[0].copy(), "X": X, "U": U, "duals": duals}
-
-    def _shift_duals(self, d: QPResult) -> QPResult:
-        """Shift multipliers one stage like the primal guess: the first SQP iteration then
-        already has the Lagrangian's curvature (Gauss-Newton from a near solution overshoots)."""
-        M, N = self.tree.num_scenarios, self.tree.horizon
-
-        def shift_rows(a: np.ndarray, length: int) -> np.ndarray:
-            a = a.reshape(M, length, *a.shape[1:])
-            return np.concatenate((a[:, 1:], a[:, -1:]), axis=1).reshape(M * length, *a.shape[2:])
-
-        def shift_nodes(z: np.ndarray) -> np.ndarray:
-            per = z[self.tree.node_index]
-            return self.tree.to_nodes(np.concatenate((per[:, 1:], per[:, -1:]), axis=1))
-
-        return dataclasses.replace(
-            d,
-            lam_dyn=shift_rows(d.lam_dyn, N),
-            mu_obs=shift_rows(d.mu_obs, N + 1),
-            zeta=shift_rows(d.zeta, N + 1),
-            z_lo=shift_nodes(d.z_lo),
-            z_hi=shift_nodes(d.z_hi),
-        )
-
-    def _cold_start(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None) -> Iterate:
-        """The heading controller's rollout on every scenario's model (:mod:`torchship.mpc.guess`)."""
-        nlp = self.nlp
-        Xs, U_sc = heading_rollout(problem.step, s, self.tree.horizon, nlp.masks, nlp.a_min, nlp.a_max,
-                                   nlp.x_ref[:2], nlp.centres, nlp.radii, problem.theta_h_row[0], a)
-        return Iterate(Xs.reshape(-1, 6), self.tree.to_nodes(U_sc), None)
+        else:
+            plan = None
+        return cold_start(problem, s, a) if plan is None else plan.guess(problem, s, a)
 
     def _make_solution(self, problem: SQPProblem, s: Tensor, a: Tensor | None, res: SQPResult,
                        stats: SolveStats) -> Solution:
@@ -596,9 +527,4 @@ class ScenarioTreeMPC(nn.Module):
         """The Lagrangian of eq. MPC at a detached primal-dual point as a function of theta
         (:meth:`ScenarioTreeNLP.lagrangian`: its terms that depend on theta)."""
         return self.nlp.lagrangian(X, U, S, mu, self.theta.nlp_parameters(), self.theta.terminal_cost)
-
-
-def _whole_turns(angle: float) -> float:
-    """The multiple of 2 pi nearest ``angle`` (rad)."""
-    return 2.0 * np.pi * round(float(angle) / (2.0 * np.pi))
 
