@@ -187,7 +187,7 @@ def test_the_fallback_starts_from_the_sqp_iterate_only_near_a_kkt_point(monkeypa
     rollout guess): far from a KKT point the iterate cost IPOPT more iterations than the cold
     start (measured)."""
     starts, residuals = [], []
-    solve, run = IpoptNLP.solve, ts.mpc.controller.run_sqp
+    solve, run = IpoptNLP.solve, ts.mpc.policy.run_sqp
 
     def recording_solve(self, *args, guess=None, **kw):
         starts.append("iterate" if guess is not None else "cold")
@@ -199,7 +199,7 @@ def test_the_fallback_starts_from_the_sqp_iterate_only_near_a_kkt_point(monkeypa
         return res
 
     monkeypatch.setattr(IpoptNLP, "solve", recording_solve)
-    monkeypatch.setattr(ts.mpc.controller, "run_sqp", recording_run)
+    monkeypatch.setattr(ts.mpc.policy, "run_sqp", recording_run)
     mpc = forced_fallback()
     mpc.settings = SQPSettings(kkt_tol=1e-10, max_iter=max_iter)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
@@ -237,13 +237,13 @@ def test_a_diverging_sqp_stops_early_with_its_status(monkeypatch):
 
 
 def _stopping_after_one_iteration(monkeypatch, warm: bool) -> list[None]:
-    """The controller's SQP runs from a warm (``warm``) or a cold start stop after one
+    """The solve policy's SQP runs from a warm (``warm``) or a cold start stop after one
     iteration, not converged; returns a list that grows by one at every other run."""
     from dataclasses import replace
 
-    from torchship.mpc import controller
+    from torchship.mpc import policy
 
-    real, others = controller.run_sqp, []
+    real, others = policy.run_sqp, []
 
     def run(problem, init, x0, a, settings):
         if (init.duals is not None) == warm:
@@ -252,14 +252,12 @@ def _stopping_after_one_iteration(monkeypatch, warm: bool) -> list[None]:
             others.append(None)
         return real(problem, init, x0, a, settings)
 
-    monkeypatch.setattr(controller, "run_sqp", run)
+    monkeypatch.setattr(policy, "run_sqp", run)
     return others
 
 
 def _no_ipopt(monkeypatch) -> None:
-    from torchship.mpc import controller
-
-    monkeypatch.setattr(controller.ScenarioTreeMPC, "_ipopt_fallback", lambda *a: pytest.fail("IPOPT was called"))
+    monkeypatch.setattr(IpoptNLP, "solve", lambda *a, **kw: pytest.fail("IPOPT was called"))
 
 
 def test_a_failed_warm_start_is_retried_cold_before_ipopt(monkeypatch):

@@ -47,12 +47,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from torchship.mpc import policy
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
+from torchship.mpc.policy import FALLBACKS, Attempt
 from torchship.mpc.sensitivity import attach_sensitivity
 from torchship.mpc.solution import Solution, SolveStats, _stack, duals_of
-from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
-from torchship.mpc.subproblem import SOLVERS, Multipliers, QPSubproblem
+from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings
+from torchship.mpc.subproblem import SOLVERS, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 from torchship.mpc.warmstart import WarmStart, cold_start, whole_turns
 from torchship.vessel import CyberShip2
@@ -62,8 +64,6 @@ from torchship.vessel import CyberShip2
 __all__ = ["ScenarioTreeMPC", "MPCSolveError", "MPCSolveWarning"]
 
 DTYPE = torch.float64
-_FALLBACK_GUESS_RESIDUAL = 0.1  # the largest scaled KKT residual of an SQP iterate IPOPT starts from
-FALLBACKS = ("ipopt", None)
 
 
 class MPCSolveError(RuntimeError):
@@ -345,11 +345,8 @@ class ScenarioTreeMPC(nn.Module):
             s[2] -= turns
         s_np, a_np = s.detach().numpy(), None if a is None else a.detach().numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
-        res = self._solve_nlp(problem, init, s_np, a_np)
-        # a stalled plan is solved again from the cold start, unless it already is that solve
-        if a is None and init.duals is not None and not res.stats.cold_retry_taken \
-                and self._stalled(problem, s_np, res):
-            res = self._restart(problem, s_np, res)
+        attempt = Attempt(problem, s_np, a_np, init.duals is not None, self.settings, self.theta)
+        res = policy.solve(attempt, init, policy.default_steps(self.fallback, self.restart_progress))
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
         self._warm = WarmStart.of_result(s_np, res) if ok else None
@@ -363,96 +360,6 @@ class ScenarioTreeMPC(nn.Module):
                 raise MPCSolveError(msg)
             warnings.warn(msg, MPCSolveWarning, stacklevel=3)
         return sol
-
-    def _restart(self, problem: SQPProblem, s: np.ndarray, warm: SQPResult) -> SQPResult:
-        """The cold solve if it converges lower than the stalled warm one, else the warm one;
-        the stats count both (``restart_iterations``: the SQP iterations of the other).
-
-        The cold solve is the SQP's alone, without the fallback: the warm plan is a verified
-        KKT point already, and the restart only looks for a lower one.  Replaying the default
-        run's 1312 training solves (``scripts/replay_solves.py``, 7 missions), 6 of the 18
-        restarts' cold SQPs stalled; IPOPT then converged every time, never lower than the
-        warm plan, and took 59 % of the restarts' time."""
-        cold = run_sqp(problem, cold_start(problem, s, None), s, None, self.settings)
-        cost = lambda r: problem.cost(r.X, r.U, r.S)  # noqa: E731
-        better = cold.status == "converged" and cost(cold) < cost(warm)
-        kept, other = (cold, warm) if better else (warm, cold)
-        kept.stats = dataclasses.replace(SolveStats.summed((kept.stats, other.stats)), restart=True,
-                                         restart_taken=better, restart_iterations=other.iterations)
-        return kept
-
-    def _solve_nlp(self, problem: SQPProblem, init: Iterate, s: np.ndarray, a: np.ndarray | None) -> SQPResult:
-        """The SQP from ``init``, from the cold start where a warm start does not converge,
-        and the fallback solver where neither does."""
-        res = run_sqp(problem, init, s, a, self.settings)
-        if res.status != "converged" and init.duals is not None:
-            # a warm start the iteration cannot leave (a stall or a divergence of the
-            # unstable model from a plan that no longer fits): the cold start's heading rollout
-            cold = run_sqp(problem, cold_start(problem, s, a), s, a, self.settings)
-            # the converged one, else the nearer to a KKT point (the fallback's start)
-            kept = cold if cold.status == "converged" or cold.kkt_residual < res.kkt_residual else res
-            kept.stats = dataclasses.replace(SolveStats.summed((cold.stats, res.stats)), cold_retry=True,
-                                             cold_retry_taken=kept is cold, warm_iterations=res.iterations)
-            res = kept
-        if res.status != "converged" and self.fallback == "ipopt":
-            res = self._ipopt_fallback(problem, s, a, res)
-        return res
-
-    def _ipopt_fallback(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None, failed: SQPResult) -> SQPResult:
-        """The NLP solved by IPOPT from the SQP's last iterate (then cold), its point verified
-        by the SQP; ``failed`` (with the attempt's stats) when neither converges."""
-        from torchship.mpc.ipopt import IpoptNLP, theta_vector
-        from torchship.mpc.parameters import QuadraticTerminalCost
-
-        # the closed form only: a subclass may override forward, which CasADi would not see
-        if type(self.theta.terminal_cost) is not QuadraticTerminalCost:
-            return failed
-        t0 = time.perf_counter()
-        # shared in the process, keyed by the NLP's structure and the terminal cost's reference
-        # and smoothing (baked into the CasADi expressions), so a changed target gets its own;
-        # the MX graph: a fallback runs rarely, and its solvers then hold ~9 MB each, not ~40
-        nlp = IpoptNLP.shared(self.nlp, self.theta.terminal_cost, max_iter=500, graph="mx")
-        theta = theta_vector(self.theta)
-        guesses = []
-        # the SQP's last iterate is a start only near a KKT point: measured on the closed loops
-        # of the experiment's MPC, from iterates with a residual <= 0.1 IPOPT took 11-27
-        # iterations against 34-65 cold, from worse ones 35-282 against 24-45
-        near = np.isfinite(failed.kkt_residual) and failed.kkt_residual <= _FALLBACK_GUESS_RESIDUAL
-        if near and np.isfinite(failed.X).all() and np.isfinite(failed.U).all():
-            S = problem.slack(problem.obstacles(failed.X[:, :2])[0])
-            d = failed.duals
-            usable = d is not None and all(v is None or np.isfinite(v).all() for v in d.arrays())
-            guesses.append(nlp.guess_from(failed.X, failed.U, S, d if usable else None, a))
-        guesses.append(None)  # cold: the rollout guess
-        result, iterations = failed, 0
-        for guess in guesses:
-            sol = nlp.solve(s, theta, a, disturbance=problem.disturbance, guess=guess)
-            iterations += sol.iterations
-            if not sol.success:
-                continue
-            parts = nlp.to_result(sol, problem.sub.dead)
-            X, U = parts.pop("X"), parts.pop("U")
-            parts.pop("S")
-            # the SQP's KKT test at IPOPT's point (a few Newton steps if it is short of it)
-            polished = run_sqp(problem, Iterate(X, U, Multipliers(**parts)), s, a,
-                               dataclasses.replace(self.settings, max_iter=min(self.settings.max_iter, 10)))
-            if polished.status == "converged":
-                result = dataclasses.replace(polished, solver="ipopt", iterations=failed.iterations + polished.iterations)
-                break
-        runs = (failed.stats,) if result is failed else (failed.stats, result.stats)
-        result.stats = dataclasses.replace(SolveStats.summed(runs), fallback=True, fallback_iterations=iterations,
-                                           fallback_time=time.perf_counter() - t0, sqp_iterations=failed.iterations)
-        return result
-
-    def _stalled(self, problem: SQPProblem, s: np.ndarray, res) -> bool:
-        """A converged plan that leaves the nominal scenario about as far from X_ref as it is
-        (see ``restart_progress``)."""
-        if self.restart_progress is None or res.status != "converged":
-            return False
-        ref = problem.x_ref[:2]
-        d0 = float(np.linalg.norm(s[:2] - ref))
-        dN = float(np.linalg.norm(res.X[problem.sub.terminal[0], :2] - ref))
-        return d0 > 2.0 * self.restart_progress and d0 - dN < self.restart_progress
 
     def _initial_guess(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None,
                        warm_start: WarmStartArg) -> Iterate:
