@@ -31,7 +31,7 @@ import torch
 import torchship as ts
 from torchship.mpc import MPCSolveWarning
 from trainers.config import build_mpc, default_config, load_config, mission_seeds
-from trainers.trainer import OBSERVERS, clone_mpc, sync_terminal_controller
+from trainers.trainer import OBSERVERS, sync_terminal_controller
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
@@ -56,7 +56,7 @@ def approach(cfg: dict, mission: ts.Mission, start: list[float], terminal_positi
     learning = build_mpc(cfg, mission)
     if theta is not None:
         learning.theta.load_state_dict(theta)
-    mpc = clone_mpc(learning)  # the trainer's terminal controller, made the trainer's way
+    mpc = learning.clone()  # the trainer's terminal controller, made the trainer's way
     positions = torch.tensor(cfg["trainer"]["terminal_position_weights"], dtype=torch.float64)
     sync_terminal_controller(mpc, learning, cfg["trainer"]["terminal_weight_scale"],
                              positions.expand(learning.tree.num_scenarios) if terminal_positions else None)

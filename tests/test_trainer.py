@@ -26,7 +26,7 @@ from trainers.config import (
     validate_config,
 )
 from trainers.run import RunFolder, evaluate, run_experiment
-from trainers.trainer import OBSERVERS, QLearningTrainer, Trainer, clone_mpc, sync_terminal_controller
+from trainers.trainer import OBSERVERS, QLearningTrainer, Trainer, sync_terminal_controller
 
 DT = torch.float64
 # 6 m south-west of obstacle 1, heading north-east at 0.8 m/s: the tightened constraints are
@@ -581,7 +581,7 @@ def test_trainer_method_builds_the_learner():
 
 def test_terminal_controller_scales_terminal_and_sets_position_weights():
     mpc = build_mpc(validate_config(), ts.Mission.paper(0))
-    term = clone_mpc(mpc)
+    term = mpc.clone()
     sync_terminal_controller(term, mpc, 10.0, torch.tensor([4.0, 0.5, 0.25], dtype=DT))
     torch.testing.assert_close(term.theta.terminal_cost.weights, 10 * mpc.theta.terminal_cost.weights)
     torch.testing.assert_close(term.theta.terminal_cost.distance_weights, mpc.theta.terminal_cost.distance_weights)

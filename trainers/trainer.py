@@ -100,8 +100,8 @@ from trainers import interrupt
 from trainers.records import MissionRecord, StepRecord
 
 __all__ = [
-    "Trainer", "QLearningTrainer", "ObservedModel", "StepRecord", "MissionRecord", "Callback", "clone_mpc",
-    "sync_terminal_controller", "reset_solver_state", "theta_snapshot", "DPG_FEATURES", "dpg_features",
+    "Trainer", "QLearningTrainer", "ObservedModel", "StepRecord", "MissionRecord", "Callback",
+    "sync_terminal_controller", "theta_snapshot", "DPG_FEATURES", "dpg_features",
 ]
 
 DTYPE = torch.float64
@@ -134,25 +134,6 @@ class Callback(Protocol):
 
 
 # ---------------------------------------------------------------------- MPC helpers
-def clone_mpc(mpc: ScenarioTreeMPC, theta_state: Mapping[str, Tensor] | None = None) -> ScenarioTreeMPC:
-    """A new MPC with the same model, tree, obstacles, solver settings and a *copy* of theta
-    (optionally loaded from ``theta_state``); it has its own warm-start memory and QP solvers."""
-    theta = copy.deepcopy(mpc.theta)
-    if theta_state is not None:
-        theta.load_state_dict(theta_state)
-    return ScenarioTreeMPC(mpc.vessel, mpc.tree, mpc.obstacles, mpc.x_ref, dt=mpc.dt, theta=theta,
-                           solver=mpc.solver, qp_tol=mpc.qp_tol, sqp=mpc.settings, raise_on_failure=mpc.raise_on_failure,
-                           num_threads=mpc.num_threads, restart_progress=mpc.restart_progress, fallback=mpc.fallback)
-
-
-def reset_solver_state(mpc: ScenarioTreeMPC) -> None:
-    """Make the next solve independent of every earlier one: no warm start and fresh QP solver
-    objects (PIQP's ``update`` after a history differs from a fresh ``setup`` in the last bits).
-    A mission starting from here is a function of theta alone, which is what makes a resumed
-    run bit-identical."""
-    mpc.reset()
-
-
 @torch.no_grad()
 def sync_terminal_controller(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale: float,
                              position_weights: Tensor | None = None) -> None:
@@ -419,7 +400,7 @@ class Trainer:
         self.reuse_value_solve = bool(reuse_value_solve)
         self.record_predictions = bool(record_predictions)
         self.callbacks = list(callbacks)
-        self.terminal = clone_mpc(mpc)  # its theta is synchronised at each hand-over
+        self.terminal = mpc.clone()  # its theta is synchronised at each hand-over
         if observer is not None and observer not in OBSERVERS:
             raise ValueError(f"observer must be one of {sorted(OBSERVERS)} or None, got {observer!r}")
         self.observer, self.observer_gain = observer, observer_gain
@@ -482,8 +463,8 @@ class Trainer:
         """Closed loop with learning and exploration off, on fresh copies of the MPC with
         ``theta_state`` (default: the current theta); same hand-over to the terminal controller.
         ``callbacks`` (not the trainer's) see these missions."""
-        mpc = clone_mpc(self.mpc, theta_state)
-        term = clone_mpc(mpc)
+        mpc = self.mpc.clone(theta_state)
+        term = mpc.clone()
         out = []
         for i, m in enumerate(missions):
             _check_compatible(self.mpc, m, i)
@@ -682,8 +663,8 @@ class Trainer:
         env.reset()
         if exploration is not None:
             exploration.reset()
-        reset_solver_state(mpc)
-        reset_solver_state(term)
+        mpc.reset()
+        term.reset()
         model = self._new_model()
         counts_before = dict(self.update.counts)
         phase = "learn" if learn else "eval"
@@ -756,8 +737,8 @@ class Trainer:
         base = self.mpc.theta.state_dict()
         recs = []
         for point in (plus, minus):
-            mpc = clone_mpc(self.mpc, {**base, **point})
-            recs.append(self._rollout(mpc, clone_mpc(mpc), self.missions[index], index, "train", learn=False,
+            mpc = self.mpc.clone({**base, **point})
+            recs.append(self._rollout(mpc, mpc.clone(), self.missions[index], index, "train", learn=False,
                                       exploration=None, record_predictions=self.record_predictions,
                                       callbacks=self.callbacks, theta_of=self.mpc))
         before = dict(self.update.counts)

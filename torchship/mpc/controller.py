@@ -37,11 +37,12 @@ Gradients:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
 import warnings
-from typing import Any, Literal, Sequence, Union
+from typing import Any, Literal, Mapping, Sequence, Union
 
 import numpy as np
 import torch
@@ -233,6 +234,17 @@ class ScenarioTreeMPC(nn.Module):
     def policy(self, state: Tensor, disturbance: Tensor | None = None) -> Tensor:
         """pi_theta(s) = u*_{k,0} (detached; use ``value(s).action`` for its gradient)."""
         return self.value(state, disturbance=disturbance).action.detach()
+
+    def clone(self, theta_state: Mapping[str, Tensor] | None = None) -> ScenarioTreeMPC:
+        """A new MPC of the same model, tree, obstacles and solver settings with a *copy* of theta
+        (loaded from ``theta_state`` if given); its own warm start and QP solver objects."""
+        theta = copy.deepcopy(self.theta)
+        if theta_state is not None:
+            theta.load_state_dict(theta_state)
+        return ScenarioTreeMPC(self.vessel, self.tree, self.obstacles, self.x_ref, dt=self.dt, theta=theta,
+                               solver=self.solver, qp_tol=self.qp_tol, sqp=self.settings,
+                               raise_on_failure=self.raise_on_failure, num_threads=self.num_threads,
+                               restart_progress=self.restart_progress, fallback=self.fallback)
 
     def reset(self) -> None:
         """Forget every earlier solve: no warm start, fresh QP solver objects.
