@@ -33,7 +33,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
 import torchship as ts  # noqa: E402
-from torchship.mpc.backends.riccati import RiccatiSubproblem  # noqa: E402
+from torchship.mpc.backends.riccati import RiccatiSettings, RiccatiSubproblem  # noqa: E402
 from torchship.mpc.subproblem import QPSubproblem  # noqa: E402
 
 from test_riccati_qp import canonical_kkt, objective  # noqa: E402
@@ -92,8 +92,8 @@ def compare_qps(recorded: list[dict], tol: float, repeats: int) -> dict:
     mpc = ts.ScenarioTreeMPC.paper(ts.Mission.paper(0))
     args = (mpc.tree, len(mpc.obstacles), mpc.vessel.a_min.numpy(), mpc.vessel.a_max.numpy())
     subs = {fix: (QPSubproblem(*args, fix_first_input=fix, dead_inputs=mpc.nlp.dead_inputs(), tol=tol),
-                  RiccatiSubproblem(*args, fix_first_input=fix, dead_inputs=mpc.nlp.dead_inputs(), tol=tol, fallback=False,
-                                    riccati_max_iter=200)) for fix in (False, True)}
+                  RiccatiSubproblem(*args, fix_first_input=fix, dead_inputs=mpc.nlp.dead_inputs(), tol=tol,
+                                    settings=RiccatiSettings(rescue=False, max_iter=200))) for fix in (False, True)}
     r0 = recorded[0]
     subs[False][1].solve(r0["values"], r0["hessian"], r0["pos_diag"])  # numba: load or compile
     outcome: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)

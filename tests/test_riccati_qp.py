@@ -15,7 +15,7 @@ import torch
 
 import torchship as ts
 from torchship.mpc.backends.piqp import PIQPBackend
-from torchship.mpc.backends.riccati import RiccatiBackend, RiccatiSubproblem
+from torchship.mpc.backends.riccati import RiccatiBackend, RiccatiSettings, RiccatiSubproblem
 from torchship.mpc.subproblem import QPResult, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 
@@ -107,7 +107,7 @@ def random_qp(tree: ScenarioTree, No: int, seed: int, fix: bool) -> dict[str, np
 def pair(tree, No, fix, dead=None, tol=1e-10, **kw):
     args = (tree, No, A_MIN, A_MAX)
     ref = QPSubproblem(*args, fix_first_input=fix, dead_inputs=dead, tol=tol)
-    ric = RiccatiSubproblem(*args, fix_first_input=fix, dead_inputs=dead, tol=tol, fallback=False, **kw)
+    ric = RiccatiSubproblem(*args, fix_first_input=fix, dead_inputs=dead, tol=tol, settings=RiccatiSettings(rescue=False, **kw))
     return ref, ric
 
 
@@ -174,9 +174,9 @@ def test_a_jammed_warm_start_restarts_cold():
         z_lo=np.where(sol.z_lo > 1e-6, 0.0, 10.0), z_hi=np.where(sol.z_hi > 1e-6, 0.0, 10.0),
     )
     guess = (sol.X + 0.3, sol.U, bad)
-    ric.backend.jam_window = 0
+    ric.backend.settings = dataclasses.replace(ric.backend.settings, jam_window=0)
     blocked = ric.solve(values, guess=guess)
-    ric.backend.jam_window = 4
+    ric.backend.settings = dataclasses.replace(ric.backend.settings, jam_window=4)
     restarted = ric.solve(values, guess=guess)
     assert blocked.status == restarted.status == "solved"
     assert "restart" not in blocked.info and restarted.info["restart"] == "jammed"
@@ -196,22 +196,23 @@ def test_a_guess_near_the_nlps_solution_starts_nearer_complementarity():
     assert sol.status == "solved"
     fixed = ric.solve(values, guess=(sol.X, sol.U, sol))
     near = ric.solve(values, guess=(sol.X, sol.U, sol, 1e-6))
-    assert ric.backend._push((sol.X, sol.U, sol, 1e-6)) == pytest.approx(1e-7) and ric.backend._push((sol.X, sol.U, sol)) == ric.backend.push
+    assert ric.backend._push((sol.X, sol.U, sol, 1e-6)) == pytest.approx(1e-7) and ric.backend._push((sol.X, sol.U, sol)) == ric.backend.settings.push
     assert fixed.status == near.status == "solved"
     assert near.iterations < fixed.iterations
     np.testing.assert_allclose(near.X, sol.X, atol=1e-8)
-    ric.backend.push_scale = None
-    assert ric.backend._push((sol.X, sol.U, sol, 1e-6)) == ric.backend.push
+    ric.backend.settings = RiccatiSettings(push_scale=None)
+    assert ric.backend._push((sol.X, sol.U, sol, 1e-6)) == ric.backend.settings.push
 
 
-def test_jam_settings_are_checked():
-    tree = ScenarioTree(3, robust_horizon=1, horizon=3)
+def test_riccati_settings_are_checked():
     with pytest.raises(ValueError, match="push_scale"):
-        RiccatiSubproblem(tree, 1, A_MIN, A_MAX, push_scale=0.0)
+        RiccatiSettings(push_scale=0.0)
     with pytest.raises(ValueError, match="jam_window"):
-        RiccatiSubproblem(tree, 1, A_MIN, A_MAX, jam_window=-1)
+        RiccatiSettings(jam_window=-1)
     with pytest.raises(ValueError, match="jam_step"):
-        RiccatiSubproblem(tree, 1, A_MIN, A_MAX, jam_step=1.5)
+        RiccatiSettings(jam_step=1.5)
+    with pytest.raises(ValueError, match="max_iter"):
+        RiccatiSettings(max_iter=0)
 
 
 def test_unsupported_tree_is_a_clear_error():
@@ -325,5 +326,18 @@ def test_sqp_with_riccati_matches_piqp():
         np.testing.assert_allclose(b.action.detach().numpy(), a.action.detach().numpy(), atol=1e-6)
         s = s + 0.1
     # the controller's subproblems are the registered backend's, from make_backend
-    assert all(isinstance(sub.backend, RiccatiBackend) and isinstance(sub.backend.fallback, PIQPBackend)
+    assert all(isinstance(sub.backend, RiccatiBackend) and isinstance(sub.backend.rescue, PIQPBackend)
                for sub in ric._subproblems.values())
+
+
+def test_the_mpc_passes_its_riccati_settings_to_its_backends():
+    mission = ts.Mission.paper(0)
+    settings = RiccatiSettings(max_iter=30, rescue=False)
+    mpc = ts.ScenarioTreeMPC.paper(mission, horizon=4, riccati=settings)
+    sub = mpc._subproblem(False)
+    assert sub.backend.settings is settings and sub.backend.rescue is None
+    assert mpc.clone()._subproblem(True).backend.settings is settings
+    default = ts.ScenarioTreeMPC.paper(mission, horizon=4)._subproblem(False).backend
+    assert default.settings == RiccatiSettings() and isinstance(default.rescue, PIQPBackend)
+    with pytest.raises(ValueError, match="riccati"):
+        ts.ScenarioTreeMPC.paper(mission, horizon=4, solver="piqp", riccati=settings)

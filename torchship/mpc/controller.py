@@ -49,6 +49,7 @@ import torch
 from torch import Tensor, nn
 
 from torchship.mpc import policy
+from torchship.mpc.backends.riccati import RiccatiSettings
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.policy import FALLBACKS, Attempt
@@ -133,6 +134,10 @@ class ScenarioTreeMPC(nn.Module):
             solver found it.  Needs the paper's terminal cost
             (:class:`~torchship.mpc.parameters.QuadraticTerminalCost`); with another one the
             fallback is skipped.
+        riccati: the Riccati interior point's options
+            (:class:`~torchship.mpc.backends.riccati.RiccatiSettings`: convexify, push,
+            push_scale, max_iter, the jam rule and its PIQP rescue of a failed QP); None: its
+            defaults.  Only with ``solver="riccati"``.
     """
 
     def __init__(
@@ -150,6 +155,7 @@ class ScenarioTreeMPC(nn.Module):
         num_threads: int | None = 1,
         restart_progress: float | None = None,
         fallback: str | None = "ipopt",
+        riccati: RiccatiSettings | None = None,
     ) -> None:
         super().__init__()
         if fallback not in FALLBACKS:
@@ -182,7 +188,9 @@ class ScenarioTreeMPC(nn.Module):
                 f"got {tuple(theta.theta_h.shape)}"
             )
         self.theta = theta
-        self.solver, self.qp_tol = solver, float(qp_tol)
+        if riccati is not None and solver != "riccati":
+            raise ValueError(f"riccati settings apply to solver='riccati' only, the solver is {solver!r}")
+        self.solver, self.qp_tol, self.riccati = solver, float(qp_tol), riccati
         self.settings = sqp if sqp is not None else SQPSettings()
         self.raise_on_failure = raise_on_failure
         #: the NLP's model and data, the one definition every solver of it is built from
@@ -244,7 +252,7 @@ class ScenarioTreeMPC(nn.Module):
         return ScenarioTreeMPC(self.vessel, self.tree, self.obstacles, self.x_ref, dt=self.dt, theta=theta,
                                solver=self.solver, qp_tol=self.qp_tol, sqp=self.settings,
                                raise_on_failure=self.raise_on_failure, num_threads=self.num_threads,
-                               restart_progress=self.restart_progress, fallback=self.fallback)
+                               restart_progress=self.restart_progress, fallback=self.fallback, riccati=self.riccati)
 
     def reset(self) -> None:
         """Forget every earlier solve: no warm start, fresh QP solver objects.
@@ -306,7 +314,9 @@ class ScenarioTreeMPC(nn.Module):
             if key not in _COMPILED:
                 _COMPILED[key] = _compile_subproblem(self.tree, len(self.obstacles), lo, hi, fix, dead,
                                                      self.solver, self.qp_tol)
-            self._subproblems[fix] = _COMPILED[key].copy()
+            # the backend's options are this MPC's; the compiled structure does not depend on them
+            options = {"settings": self.riccati} if self.solver == "riccati" else None
+            self._subproblems[fix] = _COMPILED[key].copy(options)
         return self._subproblems[fix]
 
     def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStartArg, disturbance: Tensor | None) -> Solution:

@@ -108,7 +108,7 @@ class QPSubproblem:
             interior point, :mod:`torchship.mpc.backends.riccati`).
         tol: solver tolerance (absolute and relative).
         max_iter: solver iteration limit.
-        backend_options: keyword options of the backend (e.g. the Riccati backend's ``push``).
+        backend_options: keyword options of the backend (the Riccati backend's ``settings``).
     """
 
     def __init__(
@@ -339,13 +339,16 @@ class QPSubproblem:
         """Drop the solver's state: the next solve sets it up afresh."""
         self.backend.reset()
 
-    def copy(self) -> QPSubproblem:
-        """A subproblem of the same structure with its own data buffers and a fresh solver:
-        the compiled structure (cvxpy's canonicalisation, the data maps; read-only after
-        construction) is shared, so a copy costs ~0.1 ms against ~0.2 s of compiling."""
+    def copy(self, backend_options: Mapping[str, Any] | None = None) -> QPSubproblem:
+        """A subproblem of the same structure with its own data buffers and a fresh solver
+        (with ``backend_options`` if given, else this one's): the compiled structure (cvxpy's
+        canonicalisation, the data maps; read-only after construction) is shared, so a copy
+        costs ~0.1 ms against ~0.2 s of compiling."""
         new = _copy.copy(self)
         new.canonical = self.canonical.copy()
-        new.backend = make_backend(self.backend_name, new, self.max_iter, **self.backend_options)
+        if backend_options is not None:
+            new.backend_options = dict(backend_options)
+        new.backend = make_backend(new.backend_name, new, new.max_iter, **new.backend_options)
         return new
 
     def _fill_defaults(self) -> None:

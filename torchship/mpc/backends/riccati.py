@@ -81,7 +81,7 @@ shifted into the interior.  A guess can start badly centred (a multiplier far fr
 slack's mu / t): the fraction to the boundary then cuts every step to 1e-4-1e-9 and the run
 ends at its iteration limit.  Such a run stops ``"jammed"`` after ``jam_window`` short steps
 and restarts once from Mehrotra's start.  A QP this backend does not solve is handed to PIQP
-(``fallback``) unless that is switched off.
+(the rescue, ``RiccatiSettings.rescue``) unless that is switched off.
 
 Termination (absolute plus relative, as PIQP): stationarity, primal feasibility and
 complementarity y |c| of the returned point in the max-norm, each <= tol (1 + its scale), and
@@ -90,8 +90,8 @@ the interior point's mean complementarity <= tol.
 
 from __future__ import annotations
 
-import inspect
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -102,7 +102,7 @@ from torchship.mpc.backends.base import QPBackend
 from torchship.mpc.subproblem import QPResult, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 
-__all__ = ["RiccatiBackend", "RiccatiSubproblem", "STATUS", "check_tree"]
+__all__ = ["RiccatiBackend", "RiccatiSettings", "RiccatiSubproblem", "STATUS", "check_tree"]
 
 #: kernel status codes
 STATUS = ("solved", "max_iter", "saddle", "inertia_failure", "numerical_error", "jammed")
@@ -118,7 +118,7 @@ _DELTA_FIRST, _DELTA_MIN, _DELTA_MAX = 1e-4, 1e-20, 1e20
 # assumptions: NaN and inf must survive to the checks that turn them into a status
 _FAST = {"reassoc", "contract", "nsz", "arcp"}
 # numpy's floating-point rules in every kernel: a slack that reaches 0 makes inf/NaN, which the
-# iteration's finiteness check turns into "numerical_error" (and the PIQP fallback), instead of
+# iteration's finiteness check turns into "numerical_error" (and the PIQP rescue), instead of
 # Python's ZeroDivisionError escaping the solve (seen in a closed loop of the paper's RMPC)
 _NUMPY = "numpy"
 
@@ -1035,16 +1035,11 @@ def check_tree(tree: ScenarioTree) -> np.ndarray:
     return node
 
 
-class RiccatiBackend(QPBackend):
-    """The subproblem's QP solved by the Riccati interior point of this module.
-
-    It takes the structured linearisation as it comes (no canonical data), starts from the
-    SQP's guess (``accepts_guess``) and composes with a second backend: a QP it fails on is
-    solved by PIQP on the subproblem's canonical data (``fallback``).
+@dataclass(frozen=True)
+class RiccatiSettings:
+    """Options of the Riccati interior point (:class:`RiccatiBackend`).
 
     Args:
-        sub: the subproblem (its layout, bounds, tree and tolerance).
-        max_iter: the PIQP fallback's iteration limit.
         convexify: correct wrong inertia too (IPOPT's rule, delta I until every H_uu is
             positive definite) and report a converged point whose reduced Hessian is not
             positive definite as ``"saddle"``.  Off (the default), negative curvature is kept
@@ -1060,18 +1055,61 @@ class RiccatiBackend(QPBackend):
             close to complementarity needs fewer iterations: replaying 770 training solves of
             the default run (``scripts/replay_solves.py``, missions 1-4), 0.1 took 15 % fewer
             interior-point iterations and 3 % fewer SQP iterations than a fixed 1e-2.
-        fallback: solve a QP this backend fails on with PIQP (the cvxpy structure of the base
-            class); ``info["fallback"]`` then names the failure.
-        riccati_max_iter: interior-point iterations before giving up (and falling back).
+        max_iter: interior-point iterations before giving up (and handing the QP to PIQP).
         jam_window, jam_step: stop a run whose last ``jam_window`` steps were all shorter
             than ``jam_step`` (0: never) and, from a ``guess``, restart once from Mehrotra's
-            start before the fallback.  Measured on 4013 QPs of three closed-loop missions:
-            187 warm runs ended at ``riccati_max_iter`` with steps of 1e-4-1e-9 (a start the
+            start before the rescue.  Measured on 4013 QPs of three closed-loop missions:
+            187 warm runs ended at ``max_iter`` with steps of 1e-4-1e-9 (a start the
             fraction to the boundary blocks); the rule (8, 0.01) stops them after a median 13
             iterations and 6 runs that would have converged (after 23-58 iterations), and a
             cold restart solves most of them (80 of 98 in a median 19 iterations).  A
             quicker rule (4, 0.05) stopped 39 such runs, and the SQP alone then converged at
             5 fewer of the 376 hard states (``scripts/hard_states.py``: 367 against 372).
+        rescue: solve a QP this backend fails on with PIQP (on the subproblem's canonical
+            data; ``info["rescued"]`` then names the failure).  This is the QP-level rescue;
+            the NLP-level fallback is IPOPT's (``ScenarioTreeMPC(fallback="ipopt")``).
+    """
+
+    convexify: bool = False
+    prox: float = 0.0
+    push: float = 1e-2
+    push_scale: float | None = 0.1
+    max_iter: int = 60
+    jam_window: int = 8
+    jam_step: float = 0.01
+    rescue: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.prox >= 0.0:
+            raise ValueError(f"prox must be >= 0, got {self.prox!r}")
+        if not 0.0 < self.push < 1.0:
+            raise ValueError(f"push must be in (0, 1), got {self.push!r}")
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
+        if isinstance(self.jam_window, bool) or not isinstance(self.jam_window, int) or self.jam_window < 0:
+            raise ValueError(f"jam_window must be an integer >= 0, got {self.jam_window!r}")
+        if not 0.0 < self.jam_step < 1.0:
+            raise ValueError(f"jam_step must be in (0, 1), got {self.jam_step!r}")
+        if self.push_scale is not None and not self.push_scale > 0.0:
+            raise ValueError(f"push_scale must be None or > 0, got {self.push_scale!r}")
+        # the kernel's argument types (numba compiles one specialisation per type)
+        for name, kind in (("convexify", bool), ("prox", float), ("push", float), ("jam_step", float)):
+            object.__setattr__(self, name, kind(getattr(self, name)))
+        if self.push_scale is not None:
+            object.__setattr__(self, "push_scale", float(self.push_scale))
+
+
+class RiccatiBackend(QPBackend):
+    """The subproblem's QP solved by the Riccati interior point of this module.
+
+    It takes the structured linearisation as it comes (no canonical data), starts from the
+    SQP's guess (``accepts_guess``) and composes with a second backend: a QP it fails on is
+    solved by PIQP on the subproblem's canonical data (the rescue, ``settings.rescue``).
+
+    Args:
+        sub: the subproblem (its layout, bounds, tree and tolerance).
+        max_iter: the PIQP rescue's iteration limit.
+        settings: the interior point's options (:class:`RiccatiSettings`; None: the defaults).
 
     Raises:
         ValueError: for trees that share inputs beyond stage 0 (robust horizon >= 2).
@@ -1080,41 +1118,12 @@ class RiccatiBackend(QPBackend):
     name = "riccati"
     accepts_guess = True  # the SQP passes its linearisation point and multipliers to ``solve``
 
-    def __init__(
-        self,
-        sub: QPSubproblem,
-        max_iter: int,
-        *,
-        convexify: bool = False,
-        prox: float = 0.0,
-        push: float = 1e-2,
-        push_scale: float | None = 0.1,
-        fallback: bool = True,
-        riccati_max_iter: int = 60,
-        jam_window: int = 8,
-        jam_step: float = 0.01,
-    ) -> None:
+    def __init__(self, sub: QPSubproblem, max_iter: int, settings: RiccatiSettings | None = None) -> None:
         super().__init__(sub, max_iter)
-        if not prox >= 0.0:
-            raise ValueError(f"prox must be >= 0, got {prox!r}")
-        if not 0.0 < push < 1.0:
-            raise ValueError(f"push must be in (0, 1), got {push!r}")
-        if isinstance(riccati_max_iter, bool) or not isinstance(riccati_max_iter, int) or riccati_max_iter < 1:
-            raise ValueError(f"riccati_max_iter must be an integer >= 1, got {riccati_max_iter!r}")
         node = check_tree(sub.tree)
-        self.convexify = bool(convexify)
-        if isinstance(jam_window, bool) or not isinstance(jam_window, int) or jam_window < 0:
-            raise ValueError(f"jam_window must be an integer >= 0, got {jam_window!r}")
-        if not 0.0 < jam_step < 1.0:
-            raise ValueError(f"jam_step must be in (0, 1), got {jam_step!r}")
-        self.riccati_max_iter = int(riccati_max_iter)
-        self.jam_window, self.jam_step = int(jam_window), float(jam_step)
-        self.prox, self.push = float(prox), float(push)
-        if push_scale is not None and not push_scale > 0.0:
-            raise ValueError(f"push_scale must be None or > 0, got {push_scale!r}")
-        self.push_scale = None if push_scale is None else float(push_scale)
+        self.settings = RiccatiSettings() if settings is None else settings
         #: the backend that solves what this one fails on (None: report the failure)
-        self.fallback: QPBackend | None = make_backend("piqp", sub, max_iter) if fallback else None
+        self.rescue: QPBackend | None = make_backend("piqp", sub, max_iter) if self.settings.rescue else None
         self.M, self.No, self.nx, self.nd, self.nn, self.tol = sub.M, sub.No, sub.nx, sub.nd, sub.nn, sub.tol
         nn = self.nn
         self._node = np.ascontiguousarray(node, dtype=np.int64)
@@ -1128,9 +1137,9 @@ class RiccatiBackend(QPBackend):
         self._fix_first = sub.fix_first_input
 
     def reset(self) -> None:
-        """The interior point keeps nothing between solves; its fallback may."""
-        if self.fallback is not None:
-            self.fallback.reset()
+        """The interior point keeps nothing between solves; its rescue may."""
+        if self.rescue is not None:
+            self.rescue.reset()
 
     def solve(
         self,
@@ -1155,8 +1164,8 @@ class RiccatiBackend(QPBackend):
         ``final_negative_pivots`` (at the solution: > 0 is a saddle), ``factorisations``, the
         final residuals, ``trace`` (per iteration: stationarity, primal, complementarity, mu,
         step, delta), after a restart ``restart`` (the warm run's status) and
-        ``warm_iterations`` (counted in ``iterations``), and after a fallback, ``fallback``
-        (this backend's status) and ``riccati_iterations``.
+        ``warm_iterations`` (counted in ``iterations``), and after the PIQP rescue, ``rescued``
+        (this backend's status), ``riccati_iterations`` and ``riccati_time``.
         """
         res = self._solve_riccati(values, hessian, pos_diag, tol, guess)
         if res.status in ("jammed", "max_iter") and guess is not None:
@@ -1167,20 +1176,20 @@ class RiccatiBackend(QPBackend):
             res.info.update(restart=first.status, warm_iterations=first.iterations)
             res.iterations += first.iterations
             res.solve_time += first.solve_time
-        if res.status == "solved" or self.fallback is None:
+        if res.status == "solved" or self.rescue is None:
             return res
-        ref = self.fallback.solve(values, hessian, pos_diag, tol)
-
-        ref.info.update(fallback=res.status, riccati_iterations=res.iterations, riccati_time=res.solve_time)
+        ref = self.rescue.solve(values, hessian, pos_diag, tol)
+        ref.info.update(rescued=res.status, riccati_iterations=res.iterations, riccati_time=res.solve_time)
         ref.solve_time += res.solve_time
         return ref
 
     def _push(self, guess: tuple | None) -> float:
         """How far the guess is pushed inside (``push``, or ``push_scale`` times its residual)."""
+        push, scale = self.settings.push, self.settings.push_scale
         residual = guess[3] if guess is not None and len(guess) > 3 else None
-        if self.push_scale is None or residual is None or not np.isfinite(residual):
-            return self.push
-        return float(min(max(self.push_scale * residual, 1e-8), self.push))
+        if scale is None or residual is None or not np.isfinite(residual):
+            return push
+        return float(min(max(scale * residual, 1e-8), push))
 
     def _solve_riccati(self, values, hessian, pos_diag, tol, guess) -> QPResult:
         M, No, nx, nd, nn = self.M, self.No, self.nx, self.nd, self.nn
@@ -1233,15 +1242,16 @@ class RiccatiBackend(QPBackend):
         # layout (a Fortran-ordered warm start from the SQP's shifted duals cost a 17 s compile)
         X, U, S, lam, ya, yb, yh, yl = (np.ascontiguousarray(v, dtype=float) for v in (X, U, S, lam, ya, yb, yh, yl))
         ta, tb, th, tl = np.empty((nx, No)), np.empty((nx, No)), np.empty((nn, 3)), np.empty((nn, 3))
-        trace = np.zeros((self.riccati_max_iter + 1, 6))
+        opts = self.settings
+        trace = np.zeros((opts.max_iter + 1, 6))
         lam_x0, eta = np.empty((M, 6)), np.empty(3)
         t0 = time.perf_counter()
         code, iters, delta, nfact, neg_iters, final_neg, stat, prim, comp = _ipm(
             A, B, f64(values["c"], (nd, 6)), f64(values["W"], (nx, 6)), f64(values["qx"], (nx, 6)),
             f64(values["Wu"], (nn, 3)), f64(values["qu"], (nn, 3)), LtL, f64(values["x0"], (6,)),
-            G, g, om, Hs, pd, self._node, self._lb_u, self._ub_u, self._fixed, ufix, tol, self.riccati_max_iter,
-            X, U, S, lam, ya, yb, yh, yl, ta, tb, th, tl, warm, push, self.convexify, self.prox, trace, lam_x0, eta,
-            self.jam_window, self.jam_step,
+            G, g, om, Hs, pd, self._node, self._lb_u, self._ub_u, self._fixed, ufix, tol, opts.max_iter,
+            X, U, S, lam, ya, yb, yh, yl, ta, tb, th, tl, warm, push, opts.convexify, opts.prox, trace, lam_x0, eta,
+            opts.jam_window, opts.jam_step,
         )
         elapsed = time.perf_counter() - t0
         status = STATUS[code]
@@ -1257,17 +1267,12 @@ class RiccatiBackend(QPBackend):
 
 
 class RiccatiSubproblem(QPSubproblem):
-    """``QPSubproblem(..., solver="riccati")`` with :class:`RiccatiBackend`'s options as keywords.
+    """``QPSubproblem(..., solver="riccati")`` with the interior point's ``settings``.
 
-    ``RiccatiSubproblem(tree, num_obstacles, a_min, a_max, tol=..., push=...)``: the
-    subproblem's arguments, then the backend's (``convexify``, ``push``, ``fallback`` ...).
+    ``RiccatiSubproblem(tree, num_obstacles, a_min, a_max, tol=..., settings=RiccatiSettings(...))``:
+    the subproblem's arguments, then the backend's options (:class:`RiccatiSettings`).
     """
 
-    def __init__(self, tree: ScenarioTree, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, tree: ScenarioTree, *args: Any, settings: RiccatiSettings | None = None, **kwargs: Any) -> None:
         check_tree(tree)  # before the cvxpy structure is compiled
-        options = {k: kwargs.pop(k) for k in list(kwargs) if k in _OPTIONS}
-        super().__init__(tree, *args, solver="riccati", backend_options=options, **kwargs)
-
-
-#: the keyword options of :class:`RiccatiBackend`
-_OPTIONS = tuple(inspect.signature(RiccatiBackend).parameters)[2:]
+        super().__init__(tree, *args, solver="riccati", backend_options={"settings": settings}, **kwargs)
