@@ -495,7 +495,7 @@ def test_compiled_sqp_pieces_equal_the_definitions(any_mpc):
         (dh_ref,) = torch.autograd.grad(h_ref.sum(), P)
         h_ref = h_ref.detach()
         assert abs(h[:, j] - h_ref.numpy()).max() < 1e-13 and abs(dh[:, j] - dh_ref.numpy()).max() < 1e-13
-    XN = X[pb.sub.terminal]
+    XN = X[pb.sub.rows.terminal]
     # against autograd's gradient and Hessian of the module's forward (rows are separable:
     # the Hessian of the sum is block diagonal, one 6x6 block per scenario)
     vf = mpc.theta.terminal_cost
@@ -565,11 +565,11 @@ def _kkt_components_reference(problem, X, U, S, d, lin):
     At_lam = lambda M, v: np.einsum("nab,na->nb", M, v)  # noqa: E731  each row's M^T v
     lam, mu, zeta = d.lam_dyn, d.mu_obs, d.zeta
     gX = 2.0 * problem.Wx * (X - problem.x_ref)
-    gX[sub.terminal] += problem.gamma_N * lin.dVf
-    gX[sub.next] += lam
-    gX[sub.prev] -= At_lam(lin.A, lam)
+    gX[sub.rows.terminal] += problem.gamma_N * lin.dVf
+    gX[sub.rows.next] += lam
+    gX[sub.rows.prev] -= At_lam(lin.A, lam)
     gX[:, :2] += (mu[..., None] * lin.dh).sum(1)
-    gX[sub.first] = 0.0
+    gX[sub.rows.first] = 0.0
     gU = 2.0 * problem.Wu_node * U - problem.node_sum @ At_lam(lin.B, lam)
     gU += d.z_hi - d.z_lo
     if d.lam_a is not None:
@@ -583,7 +583,7 @@ def _kkt_components_reference(problem, X, U, S, d, lin):
     duals = [d.lam_dyn, d.mu_obs, d.zeta, d.z_lo, d.z_hi] + ([d.lam_a] if d.lam_a is not None else [])
     return {
         "stationarity": max(absmax(gX, gU, problem.omega_row - mu - zeta), pos(-mu, -zeta)),
-        "primal": max(absmax(X[sub.next] - lin.F), pos(viol, -S, lo - U, U - hi)),
+        "primal": max(absmax(X[sub.rows.next] - lin.F), pos(viol, -S, lo - U, U - hi)),
         "complementarity": absmax(mu / w * viol, zeta / w * S, (d.z_lo * (U - lo))[free], (d.z_hi * (hi - U))[free]),
         "mean": sum(float(np.abs(v).sum()) for v in duals) / sum(v.size for v in duals),
     }
@@ -623,20 +623,20 @@ def _qp_values_reference(problem, X, U, lin, x0, a, prox, hess=None, pos_diag=No
     from torchship.mpc.sqp import _rowwise
 
     sub = problem.sub
-    Xp, Up = X[sub.prev], U[problem.node_of_row]
+    Xp, Up = X[sub.rows.prev], U[problem.rows.node_of_step]
     c = lin.F - _rowwise(lin.A, Xp) - _rowwise(lin.B, Up)
     if relax:
-        c = c + relax * (X[sub.next] - lin.F)
+        c = c + relax * (X[sub.rows.next] - lin.F)
     rho_x = np.full_like(X, prox)
-    rho_x[sub.first] = 0.0
+    rho_x[sub.rows.first] = 0.0
     qx = -2.0 * problem.Wx * problem.x_ref - 2.0 * rho_x * X
-    qx[sub.terminal] += problem.gamma_N * (lin.dVf - _rowwise(lin.Hpsd, X[sub.terminal]))
+    qx[sub.rows.terminal] += problem.gamma_N * (lin.dVf - _rowwise(lin.Hpsd, X[sub.rows.terminal]))
     qu = -2.0 * prox * U
     if pos_diag is not None:
         qx[:, :2] -= pos_diag * X[:, :2]
     if hess is not None:
         Hz = _rowwise(hess, np.concatenate((Xp, Up), axis=1))
-        qx[sub.prev] -= Hz[:, :6]
+        qx[sub.rows.prev] -= Hz[:, :6]
         qu = qu - problem.node_sum @ Hz[:, 6:]
     out = {"c": c, "W": problem.Wx + rho_x, "qx": qx, "Wu": problem.Wu_node + prox, "qu": qu}
     if sub.No:

@@ -89,7 +89,7 @@ def test_one_definition_of_the_objective_in_numpy_torch_and_casadi():
     assert pb.cost(X, U, S) == pytest.approx(nlp.objective(X, U, S, theta, terminal_np), rel=1e-13)
     assert pb.lagrangian(X, U, S, mu) == pytest.approx(ref, rel=1e-13)
     assert abs(pb.obstacles(X[:, :2])[0] - nlp.obstacle_h(X[:, :2])).max() < 1e-12
-    assert abs(pb.terminal_value(X[pb.sub.terminal]) - terminal_np(X[pb.sub.terminal])).max() < 1e-12
+    assert abs(pb.terminal_value(X[pb.sub.rows.terminal]) - terminal_np(X[pb.sub.rows.terminal])).max() < 1e-12
 
 
 def test_the_ipopt_nlp_is_built_from_the_same_definition():
@@ -116,9 +116,9 @@ def test_the_ipopt_nlp_is_built_from_the_same_definition():
     assert f[0] == pytest.approx(phi, rel=1e-13)
     sub = mpc._subproblem(False)
     masks = nlp.health[mpc.tree.branch_index.reshape(-1)]
-    defects = X[sub.next] - nlp.step(X[sub.prev], U[sub.node_of_row] * masks) - d
+    defects = X[sub.rows.next] - nlp.step(X[sub.rows.prev], U[sub.rows.node_of_step] * masks) - d
     gE = g[ip.gE]
-    assert np.abs(gE[:, 0] - (X[sub.first] - s)).max() < 1e-12
+    assert np.abs(gE[:, 0] - (X[sub.rows.first] - s)).max() < 1e-12
     assert np.abs(gE[:, 1:].reshape(-1, 6) - defects).max() < 1e-9
-    tight = nlp.obstacle_h(X[:, :2]) + theta["theta_h"][nlp.scen_of_row] - S
+    tight = nlp.obstacle_h(X[:, :2]) + theta["theta_h"][nlp.rows.scen_of_row] - S
     assert np.abs(g[ip.gO].reshape(-1, No) - tight).max() < 1e-12

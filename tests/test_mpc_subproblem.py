@@ -22,8 +22,8 @@ def _values(sub: QPSubproblem, seed: int = 0) -> dict[str, np.ndarray]:
     xb[:, 3] = 0.5
     xb[:, 0] = torch.arange(sub.nx) % (N + 1) * 0.25
     ub = torch.tensor([0.0, 4.0, 4.0], dtype=torch.float64).repeat(sub.nd, 1)
-    xn, A, B = ship.step_jacobian(xb[sub.prev], ub, 0.5)
-    c = xn - (A @ xb[sub.prev].unsqueeze(-1)).squeeze(-1) - (B @ ub.unsqueeze(-1)).squeeze(-1)
+    xn, A, B = ship.step_jacobian(xb[sub.rows.prev], ub, 0.5)
+    c = xn - (A @ xb[sub.rows.prev].unsqueeze(-1)).squeeze(-1) - (B @ ub.unsqueeze(-1)).squeeze(-1)
     W = np.zeros((sub.nx, 6))
     W[:, :2], W[:, 3:] = 1e-2, 1e-3
     G = np.zeros((sub.No * sub.nx, 2))
@@ -69,11 +69,11 @@ def test_duals_satisfy_qp_stationarity(sub):
     r = sub.solve(vals)
     A = vals["A"].reshape(-1, 6, 6)
     B = vals["B"].reshape(-1, 6, 3)
-    node = sub.node_of_row
+    node = sub.rows.node_of_step
     # linearised dynamics and x0 hold
-    pred = np.einsum("nij,nj->ni", A, r.X[sub.prev]) + np.einsum("nij,nj->ni", B, r.U[node]) + vals["c"]
-    assert np.abs(r.X[sub.next] - pred).max() < 1e-8
-    assert np.abs(r.X[sub.first] - vals["x0"]).max() < 1e-8
+    pred = np.einsum("nij,nj->ni", A, r.X[sub.rows.prev]) + np.einsum("nij,nj->ni", B, r.U[node]) + vals["c"]
+    assert np.abs(r.X[sub.rows.next] - pred).max() < 1e-8
+    assert np.abs(r.X[sub.rows.first] - vals["x0"]).max() < 1e-8
     # stationarity in U: 2 Wu u + qu - B^T lam + z_hi - z_lo = 0
     gU = 2 * vals["Wu"] * r.U + vals["qu"] + r.z_hi - r.z_lo
     np.add.at(gU, node, -np.einsum("nji,nj->ni", B, r.lam_dyn))
@@ -91,7 +91,7 @@ def test_curvature_blocks_enter_P(sub):
     with_h = sub.solve(vals, H)
     vals2 = dict(vals)
     Wu = vals["Wu"].copy()
-    np.add.at(Wu, sub.node_of_row, 0.25)
+    np.add.at(Wu, sub.rows.node_of_step, 0.25)
     vals2["Wu"] = Wu
     ref = sub.solve(vals2)
     assert np.abs(with_h.U - ref.U).max() < 1e-7
@@ -129,7 +129,7 @@ def _cvxpy_canonical(sub: QPSubproblem, vals):
 def _scatter_blocks(sub: QPSubproblem, H, D) -> np.ndarray:
     """0.5 z^T K z of the curvature blocks and the position diagonal as a dense symmetric K."""
     K = np.zeros((sub.n_var, sub.n_var))
-    cols9 = np.concatenate((sub._xcol[sub.prev], sub._ucol[sub.node_of_row]), axis=1)
+    cols9 = np.concatenate((sub._xcol[sub.rows.prev], sub._ucol[sub.rows.node_of_step]), axis=1)
     for row in range(sub.nd):
         K[np.ix_(cols9[row], cols9[row])] += H[row]
     for i in range(2):

@@ -71,10 +71,10 @@ def objective(sub: QPSubproblem, values, hessian, pos_diag, res: QPResult) -> fl
     X, U = res.X, res.U
     f = (values["W"] * X**2).sum() + (values["qx"] * X).sum() + (values["Wu"] * U**2).sum() + (values["qu"] * U).sum()
     Lt = values["Lt"].reshape(-1, 6, 6)
-    f += sum(float(((Lt[k] @ X[sub.terminal[k]]) ** 2).sum()) for k in range(sub.M))
+    f += sum(float(((Lt[k] @ X[sub.rows.terminal[k]]) ** 2).sum()) for k in range(sub.M))
     f += (values["omega"] * res.S).sum() if sub.No else 0.0
     if hessian is not None:
-        z = np.concatenate((X[sub.prev], U[sub.node_of_row]), axis=1)
+        z = np.concatenate((X[sub.rows.prev], U[sub.rows.node_of_step]), axis=1)
         f += 0.5 * np.einsum("na,nab,nb->", z, hessian, z)
     if pos_diag is not None:
         f += 0.5 * (pos_diag * X[:, :2] ** 2).sum()

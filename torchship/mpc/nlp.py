@@ -38,14 +38,14 @@ nodes U [num_nodes, 3], the slacks S [M*(N+1), N_o] on the state rows, and M*N d
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 from numba import njit
 
 from torchship.mpc._ops import ops_of
-from torchship.mpc.tree import ScenarioTree
+from torchship.mpc.tree import RowLayout, ScenarioTree
 from torchship.vessel import CyberShip2
 
 __all__ = ["RowWeights", "ScenarioTreeNLP"]
@@ -88,15 +88,13 @@ class ScenarioTreeNLP:
     x_ref: Array
     centres: Array
     radii: Array
+    #: the tree's row layout (the QP subproblem's too)
+    rows: RowLayout = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         # 1 / R^2, taken once: h and its gradient are evaluated at every SQP iterate
         object.__setattr__(self, "inv_a2", 1.0 / (self.radii * self.radii))
-        # the tree's row layout (the QP subproblem's too), its index arrays as attributes
-        rows = self.tree.row_layout()
-        for name in ("scen_of_row", "stage_of_row", "scen_of_step", "stage_of_step", "node_of_step"):
-            object.__setattr__(self, name, getattr(rows, name))
-        object.__setattr__(self, "terminal_rows", rows.terminal)
+        object.__setattr__(self, "rows", self.tree.row_layout())
 
     @classmethod
     def build(cls, vessel: CyberShip2, dt: float, tree: ScenarioTree, x_ref: Array,
@@ -165,15 +163,15 @@ class ScenarioTreeNLP:
         [N_o], ``theta_h`` [M, N_o], ``gamma``) on the rows of the layout."""
         ops, N = ops_of(theta["state_weights"]), self.tree.horizon
         disc = ops.powers(theta["gamma"], N + 1)  # gamma^i, i = 0..N
-        running = (self.stage_of_row < N).astype(float)
-        state = ops.rows(theta["state_weights"], self.scen_of_row) * ops.outer(
-            ops.rows(disc, self.stage_of_row) * ops.const(running, running.shape), np.ones(6))
-        inputs = ops.rows(theta["input_weights"], self.scen_of_step) * ops.outer(
-            ops.rows(disc, self.stage_of_step), np.ones(3))
+        running = (self.rows.stage_of_row < N).astype(float)
+        state = ops.rows(theta["state_weights"], self.rows.scen_of_row) * ops.outer(
+            ops.rows(disc, self.rows.stage_of_row) * ops.const(running, running.shape), np.ones(6))
+        inputs = ops.rows(theta["input_weights"], self.rows.scen_of_step) * ops.outer(
+            ops.rows(disc, self.rows.stage_of_step), np.ones(3))
         slack = tightening = None
         if self.num_obstacles:
             slack = ops.outer(running, theta["omega"]) + ops.outer(1.0 - running, theta["omega_f"])
-            tightening = ops.rows(theta["theta_h"], self.scen_of_row)
+            tightening = ops.rows(theta["theta_h"], self.rows.scen_of_row)
         return RowWeights(state, inputs, slack, tightening, disc[N])
 
     def objective(self, X: Any, U: Any, S: Any, theta: Mapping[str, Any], terminal: Callable[[Any], Any]) -> Any:
@@ -184,9 +182,9 @@ class ScenarioTreeNLP:
     def _objective(self, X: Any, U: Any, S: Any, w: RowWeights, terminal: Callable[[Any], Any]) -> Any:
         ops = ops_of(X)
         e = X - ops.const(self.x_ref, X.shape)
-        u = ops.rows(U, self.node_of_step)
+        u = ops.rows(U, self.rows.node_of_step)
         phi = ops.total(w.state * e * e) + ops.total(w.input * u * u)
-        phi = phi + w.terminal_discount * ops.total(terminal(ops.rows(X, self.terminal_rows)))
+        phi = phi + w.terminal_discount * ops.total(terminal(ops.rows(X, self.rows.terminal)))
         if self.num_obstacles:
             phi = phi + ops.total(w.slack * S)
         return phi

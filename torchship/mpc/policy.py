@@ -201,5 +201,5 @@ class StallRestart:
             return False
         ref = problem.x_ref[:2]
         d0 = float(np.linalg.norm(s[:2] - ref))
-        dN = float(np.linalg.norm(res.X[problem.sub.terminal[0], :2] - ref))
+        dN = float(np.linalg.norm(res.X[problem.sub.rows.terminal[0], :2] - ref))
         return d0 > 2.0 * self.progress and d0 - dN < self.progress

@@ -81,10 +81,10 @@ class _KKTSystem:
         # Hessian of the Lagrangian: stage weights, terminal cost, input weights, curvature
         add(xi, xi, 2.0 * pb.Wx)
         gN = pb.gamma_N
-        term = xi[sub.terminal]  # [M, 6]
+        term = xi[sub.rows.terminal]  # [M, 6]
         add(np.repeat(term[:, :, None], 6, 2), np.repeat(term[:, None, :], 6, 1), gN * lin.d2Vf)
         add(ui, ui, 2.0 * pb.Wu_node)
-        cols9 = np.concatenate((xi[sub.prev], ui[sub.node_of_row]), axis=1)  # [nd, 9]
+        cols9 = np.concatenate((xi[sub.rows.prev], ui[sub.rows.node_of_step]), axis=1)  # [nd, 9]
         add(np.repeat(cols9[:, :, None], 9, 2), np.repeat(cols9[:, None, :], 9, 1), lin.H)
         if lin.pos_diag is not None:
             add(xi[:, :2], xi[:, :2], lin.pos_diag)
@@ -100,13 +100,13 @@ class _KKTSystem:
             jv.append(np.asarray(v, dtype=float).ravel())
             m += count
 
-        nd = len(sub.prev)
+        nd = len(sub.rows.prev)
         eye6 = np.arange(nd * 6).reshape(nd, 6)
         A, B = lin.A, lin.B
-        con(eye6, xi[sub.next], np.ones((nd, 6)), 0)
-        con(np.repeat(eye6[:, :, None], 6, 2), np.repeat(xi[sub.prev][:, None, :], 6, 1), -A, 0)
-        con(np.repeat(eye6[:, :, None], 3, 2), np.repeat(ui[sub.node_of_row][:, None, :], 6, 1), -B, nd * 6)
-        first = xi[sub.first].ravel()
+        con(eye6, xi[sub.rows.next], np.ones((nd, 6)), 0)
+        con(np.repeat(eye6[:, :, None], 6, 2), np.repeat(xi[sub.rows.prev][:, None, :], 6, 1), -A, 0)
+        con(np.repeat(eye6[:, :, None], 3, 2), np.repeat(ui[sub.rows.node_of_step][:, None, :], 6, 1), -B, nd * 6)
+        first = xi[sub.rows.first].ravel()
         self.x0_row0 = m  # the rows of eq. state-cons, [M, 6] in order
         con(np.arange(first.size), first, np.ones(first.size), first.size)
         fixed = np.zeros_like(self.U, dtype=bool)
@@ -175,7 +175,7 @@ class _KKTSystem:
         theta_h = self.theta_h
         for i, p in enumerate(params):
             if p is theta_h and len(self.obs_active):
-                k = self.problem.scen_of_row[self.obs_active[:, 0]]
+                k = self.problem.rows.scen_of_row[self.obs_active[:, 0]]
                 wn = torch.as_tensor(w[self.n + self.obs_row0 : self.n + self.obs_row0 + len(k)])
                 extra = torch.zeros_like(theta_h).index_put_(
                     (torch.as_tensor(k), torch.as_tensor(self.obs_active[:, 1])), wn, accumulate=True
@@ -185,7 +185,7 @@ class _KKTSystem:
 
     def state_vjp(self, w: np.ndarray) -> Tensor:
         """s-bar = sum over the scenarios of w on the rows x_{k,0} - s = 0."""
-        M = self.problem.sub.first.size
+        M = self.problem.sub.rows.first.size
         rows = w[self.n + self.x0_row0 : self.n + self.x0_row0 + 6 * M]
         return torch.as_tensor(rows.reshape(M, 6).sum(0))
 

@@ -325,13 +325,13 @@ class SQPProblem:
         tree = nlp.tree
         M, N = tree.num_scenarios, tree.horizon
         self.M, self.N = M, N
-        self.scen_of_row = nlp.scen_of_row
+        #: the row layout every array here is on (the subproblem's, the NLP's)
+        self.rows = sub.rows
         # theta on the rows (the NLP's one definition, in numpy), taken once per solve
         w = nlp.row_weights(th)
         self.gamma_N = float(w.terminal_discount)
         self.Wx = np.ascontiguousarray(w.state)
         # input weights per dynamics row, then summed onto the nodes that share them
-        self.node_of_row = np.asarray(sub.node_of_row)
         self.Wu_row = w.input
         self.node_sum = sub.node_sum  # [nn, nd] sparse: sums dynamics rows onto their input nodes
         self.Wu_node = self.node_sum @ self.Wu_row
@@ -382,13 +382,12 @@ class SQPProblem:
     def cost(self, X: Array, U: Array, S: Array) -> float:
         """Phi of eq. MPC (the same sum as :meth:`ScenarioTreeMPC.cost`, in numpy)."""
         phi = _quadratic_cost(X, self.x_ref, self.Wx, U, self.Wu_node, S, self.omega_row)
-        return float(phi + self.gamma_N * self.terminal_value(X[self.sub.terminal]).sum())
+        return float(phi + self.gamma_N * self.terminal_value(X[self.rows.terminal]).sum())
 
     def linearise(self, X: Array, U: Array, duals: Multipliers | None = None, exact: bool = False) -> _Linearisation:
         """Dynamics, obstacles and terminal cost to first order at (X, U) -- and, in exact
         mode with multipliers, the Lagrangian's curvature from the same RK4 pass."""
-        sub = self.sub
-        Xp, Up = X[sub.prev], U[self.node_of_row] * self.mask_row
+        Xp, Up = X[self.rows.prev], U[self.rows.node_of_step] * self.mask_row
         curvature = exact and duals is not None
         F, A, B, H = self.nlp.step_derivatives(Xp, Up, duals.lam_dyn if curvature else None)
         pos_diag = None
@@ -399,7 +398,7 @@ class SQPProblem:
         B = B * self.mask_row[:, None, :]
         F = F + self.disturbance
         h, dh = self.obstacles(X[:, :2])
-        Vf, dVf, d2Vf = self.terminal(X[sub.terminal])
+        Vf, dVf, d2Vf = self.terminal(X[self.rows.terminal])
         if self._vf_weights is not None:  # diagonal and PSD by the weights' sign
             Hpsd, Lt = d2Vf, self._Lt_quadratic
         elif self._vf_arrays is not None:  # the closed form's Hessian is PSD by construction
@@ -426,8 +425,8 @@ class SQPProblem:
         zero at a feasible point and independent of theta.  At a point the SQP accepts to
         ``kkt_tol`` it is the value's first-order correction for the defects left (measured:
         at kkt_tol 1e-6 a value 4.3e-8 off the converged limit, 3.8e-11 with the term)."""
-        F = self.step(X[self.sub.prev], U[self.node_of_row] * self.mask_row)
-        return float(_defect_terms(X, self.sub.next, F, lam)[0])
+        F = self.step(X[self.rows.prev], U[self.rows.node_of_step] * self.mask_row)
+        return float(_defect_terms(X, self.rows.next, F, lam)[0])
 
     def model_cost(self, X: Array, U: Array, S: Array, Xbar: Array, lin: _Linearisation) -> float:
         """Cost of the convex model at a QP point: Phi with the terminal cost replaced by its
@@ -435,8 +434,8 @@ class SQPProblem:
         phi = self.cost(X, U, S)
         if self._vf_weights is not None:
             return phi
-        XN = X[self.sub.terminal]
-        dx = XN - Xbar[self.sub.terminal]
+        XN = X[self.rows.terminal]
+        dx = XN - Xbar[self.rows.terminal]
         Vm = lin.Vf + (lin.dVf * dx).sum(-1) + 0.5 * (dx * _rowwise(lin.Hpsd, dx)).sum(-1)
         return phi + self.gamma_N * float((Vm - self.terminal_value(XN)).sum())
 
@@ -456,7 +455,7 @@ class SQPProblem:
         shrinks and the iteration converges linearly (measured there: 50 iterations to a
         residual of 1.6e-5 without the term, convergence in 20 with it).
         """
-        lam_c, c2 = _defect_terms(X, self.sub.next, lin.F, lam)
+        lam_c, c2 = _defect_terms(X, self.rows.next, lin.F, lam)
         phi = self.cost(X, U, self.slack(lin.h)) + lam_c + 0.5 * penalty * c2
         if mu is not None and self.sub.No:
             phi += _inactive_part(lin.h, self.theta_h_row, mu)
@@ -485,8 +484,8 @@ class SQPProblem:
         has_h, has_p = hess is not None, pos_diag is not None
         c, W, qx, Wu, qu = _qp_arrays(
             X, U, lin.F, lin.A, lin.B, lin.dVf, lin.Hpsd, self.Wx, self.x_ref, self.gamma_N, self.Wu_node,
-            self.node_of_row, float(prox), float(relax), hess if has_h else _NO_HESSIAN, has_h,
-            pos_diag if has_p else _NO_POS_DIAG, has_p, sub.prev, sub.next, sub.terminal, sub.first,
+            self.rows.node_of_step, float(prox), float(relax), hess if has_h else _NO_HESSIAN, has_h,
+            pos_diag if has_p else _NO_POS_DIAG, has_p, self.rows.prev, self.rows.next, self.rows.terminal, self.rows.first,
         )
         values = {
             "A": lin.A.reshape(-1, 36), "B": lin.B.reshape(-1, 18), "c": c, "W": W, "qx": qx,
@@ -512,14 +511,13 @@ class SQPProblem:
         defects, tightened obstacle constraints, bounds, sigma >= 0); complementarity of the
         obstacle, slack and input-bound multipliers, which must be >= 0.
         """
-        sub = self.sub
         has_a = d.lam_a is not None
         # without obstacles the obstacle arrays are [nx, 0]: the kernel's loops over them are empty
         stat, prim, comp, mean = _kkt_kernel(
             X, U, S, d.lam_dyn, d.mu_obs, d.zeta, d.z_lo, d.z_hi, d.lam_a if has_a else _NO_ACTION, has_a,
             lin.A, lin.B, lin.F, lin.h, lin.dh, lin.dVf, self.Wx, self.x_ref, self.gamma_N, self.Wu_node,
-            self.node_of_row, self.omega_row, self.theta_h_row, self.a_min, self.a_max,
-            sub.prev, sub.next, sub.terminal, sub.first,
+            self.rows.node_of_step, self.omega_row, self.theta_h_row, self.a_min, self.a_max,
+            self.rows.prev, self.rows.next, self.rows.terminal, self.rows.first,
         )
         return {"stationarity": stat, "primal": prim, "complementarity": comp, "scale": max(100.0, mean) / 100.0}
 
@@ -768,7 +766,7 @@ def _clean(problem: SQPProblem, qp: QPResult, x0: Array, a: Array | None) -> tup
     solver's tolerance (a slack of 1e-11 against its multiplier omega = 1e3 alone is a 1e-8
     residual): x_{k,0} = s, u_0 = a, the bounds (the slacks follow from X at their optimum)."""
     Xq = qp.X.copy()
-    Xq[problem.sub.first] = x0
+    Xq[problem.rows.first] = x0
     Uq = np.clip(qp.U, problem.a_min, problem.a_max)
     if a is not None:
         Uq[0] = a
@@ -802,13 +800,13 @@ def _ratio(problem: SQPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq,
     phi1 = problem.merit(Xq, Uq, lam, penalty, lin_q, qp.mu_obs)
     model1 = problem.model_cost(Xq, Uq, qp.S, X, lin)
     if hess is not None:
-        dz = np.concatenate((Xq[problem.sub.prev] - X[problem.sub.prev], (Uq - U)[problem.node_of_row]), axis=1)
+        dz = np.concatenate((Xq[problem.rows.prev] - X[problem.rows.prev], (Uq - U)[problem.rows.node_of_step]), axis=1)
         model1 += 0.5 * float((dz * _rowwise(hess, dz)).sum())
     if pos_diag is not None:
         dp = Xq[:, :2] - X[:, :2]
         model1 += 0.5 * float((pos_diag * dp * dp).sum())
     if relax:
-        kept = relax * (X[problem.sub.next] - lin.F)
+        kept = relax * (X[problem.rows.next] - lin.F)
         model1 += float((lam * kept).sum() + 0.5 * penalty * (kept * kept).sum())
     predicted = phi0 - model1
     noise = 1e-9 * max(1.0, abs(phi0))

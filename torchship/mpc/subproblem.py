@@ -133,14 +133,11 @@ class QPSubproblem:
         self.M, self.N, self.No = M, N, No
         nx, nd, nn = M * (N + 1), M * N, tree.num_nodes
         self.nx, self.nd, self.nn = nx, nd, nn
-        # rows of X: scenario k, stage i -> k*(N+1) + i (the tree's layout, as the NLP's)
-        rows = tree.row_layout()
-        self.prev, self.next, self.first, self.terminal = rows.prev, rows.next, rows.first, rows.terminal
-        #: input node of each dynamics row (k, i)
-        self.node_of_row = rows.node_of_step
+        #: the tree's row layout (the NLP's): state rows k(N+1) + i, dynamics rows kN + i
+        self.rows = tree.row_layout()
         #: [num_nodes, M*N] sparse: sums per-row quantities onto the input nodes that share them
         self.node_sum = sp.csr_matrix(
-            (np.ones(nd), (self.node_of_row, np.arange(nd))), shape=(tree.num_nodes, nd)
+            (np.ones(nd), (self.rows.node_of_step, np.arange(nd))), shape=(tree.num_nodes, nd)
         )
 
         dead = np.zeros((nn, 3), dtype=bool) if dead_inputs is None else np.asarray(dead_inputs, dtype=bool)
@@ -172,13 +169,13 @@ class QPSubproblem:
             P["G"] = cp.Parameter((No * nx, 2), name="G")
             P["g"] = cp.Parameter((nx, No), name="g")
             P["omega"] = cp.Parameter((nx, No), name="omega", nonneg=True)
-        Xp, Up = X[self.prev, :], U[self.node_of_row, :]
+        Xp, Up = X[self.rows.prev, :], U[self.rows.node_of_step, :]
         dyn = []
         for r in range(6):
             rhs = sum(cp.multiply(P["A"][:, 6 * r + j], Xp[:, j]) for j in range(6))
             rhs = rhs + sum(cp.multiply(P["B"][:, 3 * r + j], Up[:, j]) for j in range(3))
-            dyn.append(X[self.next, r] - rhs - P["c"][:, r] == 0)
-        x0 = X[self.first, :] - np.ones((M, 1)) @ cp.reshape(P["x0"], (1, 6), order="C") == 0
+            dyn.append(X[self.rows.next, r] - rhs - P["c"][:, r] == 0)
+        x0 = X[self.rows.first, :] - np.ones((M, 1)) @ cp.reshape(P["x0"], (1, 6), order="C") == 0
         obs = []
         for j in range(No):
             Gj = P["G"][j * nx : (j + 1) * nx, :]
@@ -198,7 +195,7 @@ class QPSubproblem:
             + cp.sum(cp.multiply(P["qx"], X))
             + cp.sum(cp.multiply(P["Wu"], cp.square(U)))
             + cp.sum(cp.multiply(P["qu"], U))
-            + sum(cp.sum_squares(P["Lt"][6 * k : 6 * k + 6, :] @ X[self.terminal[k], :]) for k in range(M))
+            + sum(cp.sum_squares(P["Lt"][6 * k : 6 * k + 6, :] @ X[self.rows.terminal[k], :]) for k in range(M))
         )
         if No:
             cost = cost + cp.sum(cp.multiply(P["omega"], S))
@@ -294,7 +291,7 @@ class QPSubproblem:
         indices, indptr, shape = self._prog.reduced_P.problem_data_index
         nnzP = self._prog.reduced_P.reduced_mat.shape[0]
         P0 = sp.csc_matrix((np.ones(nnzP), indices, indptr), shape=shape).tocoo()  # cvxpy's data order
-        cols9 = np.concatenate((self._xcol[self.prev], self._ucol[self.node_of_row]), axis=1)  # [nd, 9]
+        cols9 = np.concatenate((self._xcol[self.rows.prev], self._ucol[self.rows.node_of_step]), axis=1)  # [nd, 9]
         rb = np.repeat(cols9[:, :, None], 9, axis=2).ravel()
         cb = np.repeat(cols9[:, None, :], 9, axis=1).ravel()
         # and the (x, y) diagonal of every state row, for the obstacles' curvature

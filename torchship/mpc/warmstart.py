@@ -73,7 +73,7 @@ class WarmStart:
         if not same:
             X, U = _shift(problem, X, U)
             duals = None if duals is None else _shift_duals(problem.nlp.tree, duals)
-        X[problem.sub.first] = s
+        X[problem.sub.rows.first] = s
         if duals is not None and (duals.lam_a is None) != (a is None):
             duals = dataclasses.replace(duals, lam_a=None if a is None else np.zeros(3))
         if a is not None:

@@ -100,7 +100,7 @@ from numba import njit
 from torchship.mpc.backends import make_backend
 from torchship.mpc.backends.base import QPBackend
 from torchship.mpc.subproblem import QPResult, QPSubproblem
-from torchship.mpc.tree import ScenarioTree
+from torchship.mpc.tree import RowLayout, ScenarioTree
 
 __all__ = ["RiccatiBackend", "RiccatiSettings", "RiccatiSubproblem", "STATUS", "check_tree"]
 
@@ -1035,6 +1035,18 @@ def check_tree(tree: ScenarioTree) -> np.ndarray:
     return node
 
 
+def check_layout(rows: RowLayout, M: int, N: int) -> None:
+    """The kernels' loops index state row k(N+1) + i and dynamics row kN + i by arithmetic on
+    (k, i), the tree's :class:`~torchship.mpc.tree.RowLayout` by definition: a layout that ever
+    differs must fail here, not give wrong steps."""
+    k, i = np.divmod(np.arange(M * N), N)
+    start = np.arange(M) * (N + 1)
+    same = (np.array_equal(rows.prev, k * (N + 1) + i) and np.array_equal(rows.next, k * (N + 1) + i + 1)
+            and np.array_equal(rows.first, start) and np.array_equal(rows.terminal, start + N))
+    if not same:  # pragma: no cover - a structural bug, not user input
+        raise RuntimeError("the tree's row layout is not the one the Riccati kernels index")
+
+
 @dataclass(frozen=True)
 class RiccatiSettings:
     """Options of the Riccati interior point (:class:`RiccatiBackend`).
@@ -1121,6 +1133,7 @@ class RiccatiBackend(QPBackend):
     def __init__(self, sub: QPSubproblem, max_iter: int, settings: RiccatiSettings | None = None) -> None:
         super().__init__(sub, max_iter)
         node = check_tree(sub.tree)
+        check_layout(sub.rows, sub.M, sub.N)
         self.settings = RiccatiSettings() if settings is None else settings
         #: the backend that solves what this one fails on (None: report the failure)
         self.rescue: QPBackend | None = make_backend("piqp", sub, max_iter) if self.settings.rescue else None
