@@ -228,10 +228,8 @@ def test_backends_solve_the_reference_data(sub, solver):
 def test_a_subproblem_copy_solves_like_a_fresh_compilation_and_keeps_its_own_data():
     """QPSubproblem.copy shares the compiled structure, not the data buffers or the solver: a
     copy's solve equals the original's bit for bit, and filling one leaves the other's data."""
-    from torchship.mpc.controller import _compile_subproblem
-
     for solver in ("riccati", "piqp"):
-        sub = _compile_subproblem(ScenarioTree(3, 1, 20), 2, A_MIN, A_MAX, False, None, solver, 1e-9)
+        sub = QPSubproblem(ScenarioTree(3, 1, 20), 2, A_MIN, A_MAX, solver=solver, tol=1e-9)
         twin = sub.copy()
         assert twin.canonical is not sub.canonical and twin.backend is not sub.backend
         values = _values(sub, seed=3)

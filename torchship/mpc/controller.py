@@ -19,20 +19,9 @@ this is the same problem with a periodic heading cost) and returns its predictio
 to the caller's psi.  Without it a learned heading weight made the ship unwind its turns
 (measured: loops after psi had grown to 12 rad in a training mission).
 
-Gradients:
-
-* ``Solution.value`` is the Lagrangian of eq. MPC evaluated in torch at the SQP's converged
-  primal-dual point, with the point detached: its value is the optimal cost (complementarity)
-  and its gradient is :math:`\nabla_\theta Q = \nabla_\theta \mathcal{L}_\theta(s, a, y^\star)`
-  (the paper's sensitivity, envelope theorem) -- no backward solve, and it works for any
-  parametrisation, a neural terminal cost included.
-* ``Solution.states`` / ``inputs`` / ``action`` carry autograd through
-  :mod:`torchship.mpc.sensitivity`: implicit differentiation of the NLP's KKT conditions at
-  the converged point (one sparse LU of the KKT matrix, only when backward is called).
-* In the state and the action (a ``state`` or ``action`` with ``requires_grad``): the value's
-  gradient is the multipliers of eq. state-cons and action-cons,
-  :math:`\nabla_s V = -\sum_k \lambda_{x_{k,0}}` and :math:`\nabla_a Q = -\lambda_a`, and
-  d pi / ds, d x* / ds, d x* / da come from the same KKT factorisation as d pi / d theta.
+The value and its gradients (in theta, s and a) are :mod:`torchship.mpc.solution`'s; a solve's
+start is :mod:`torchship.mpc.warmstart`'s, what follows a failed or stalled SQP
+:mod:`torchship.mpc.policy`'s.
 """
 
 from __future__ import annotations
@@ -53,15 +42,12 @@ from torchship.mpc.backends.riccati import RiccatiSettings
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
 from torchship.mpc.policy import FALLBACKS, Attempt
-from torchship.mpc.sensitivity import attach_sensitivity
-from torchship.mpc.solution import Solution, SolveStats, _stack, duals_of
-from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings
+from torchship.mpc.solution import Solution, assemble, stack
+from torchship.mpc.sqp import Iterate, SQPProblem, SQPSettings
 from torchship.mpc.subproblem import SOLVERS, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
 from torchship.mpc.warmstart import WarmStart, cold_start, whole_turns
 from torchship.vessel import CyberShip2
-
-#: the QP backends ScenarioTreeMPC accepts: the cvxpy-compiled ones and the Riccati interior point
 
 __all__ = ["ScenarioTreeMPC", "MPCSolveError", "MPCSolveWarning"]
 
@@ -78,15 +64,6 @@ class MPCSolveWarning(RuntimeWarning):
 
 #: what ``warm_start`` takes: this instance's last plan, none (the cold start) or a Solution's
 WarmStartArg = Union[Literal["auto"], None, Solution]
-
-
-_COMPILED: dict[tuple, QPSubproblem] = {}  # the process's compiled subproblems, by structure
-
-
-def _compile_subproblem(tree: ScenarioTree, num_obstacles: int, a_min: np.ndarray, a_max: np.ndarray, fix: bool,
-                        dead: np.ndarray, solver: str, tol: float) -> QPSubproblem:
-    return QPSubproblem(tree, num_obstacles, a_min, a_max, fix_first_input=fix, dead_inputs=dead, solver=solver,
-                        tol=tol)
 
 
 class ScenarioTreeMPC(nn.Module):
@@ -115,22 +92,17 @@ class ScenarioTreeMPC(nn.Module):
             torch's setting alone.  The SQP works on tiny tensors (its hot loop on numpy), so
             one thread costs little, and it keeps a solve from oversubscribing a loaded
             2-core machine (see the README's design notes for what was measured).
-        restart_progress: metres (> 0), or None (the default: off).  When a warm-started V
-            solve converges to a plan whose nominal scenario gets less than this much closer
-            to X_ref's position over the horizon (while farther than twice this from it), the
-            NLP is also solved from the cold start (by the SQP, without the fallback) and the
-            lower optimum is kept: a stalled plan of this unstable ship (stopped, pointing
-            away, the current unknown) is a local minimum the warm start cannot leave, while
-            the cold start's heading controller turns to the target.  Both are KKT points, so V's gradients hold either way; the
-            lower value is the better approximation of V's global minimum.
-        fallback: ``"ipopt"`` (default) or None.  A warm-started SQP that does not converge
-            is first run once more from the cold start (measured on four evaluation missions
-            of the experiment: the cold SQP converged at 12 of 14 such states, at a fraction
-            of IPOPT's time).  When the SQP still does not converge, the same NLP
-            is solved by IPOPT through CasADi (:mod:`torchship.mpc.ipopt`), warm-started from
-            the SQP's last iterate and, if that fails, cold; its primal-dual point is then
-            checked (and polished) by the SQP's own KKT test, so the value gradient and the
-            sensitivities are those of a verified KKT point.  ``Solution.solver`` says which
+        restart_progress: metres (> 0), or None (the default: off).  A converged warm V plan
+            that gets the nominal scenario less than this much closer to X_ref (while farther
+            than twice this from it) is solved again from the cold start and the lower optimum
+            kept (:class:`~torchship.mpc.policy.StallRestart`): a stalled plan of this unstable
+            ship is a local minimum the warm start cannot leave.  Both are KKT points, so V's
+            gradients hold either way.
+        fallback: ``"ipopt"`` (default) or None.  An SQP that does not converge (a warm one
+            after its cold retry, :class:`~torchship.mpc.policy.ColdRetry`) hands the NLP to
+            IPOPT through CasADi, whose point the SQP's own KKT test then verifies, so the
+            gradients are those of a verified KKT point
+            (:class:`~torchship.mpc.policy.IpoptFallback`); ``Solution.solver`` says which
             solver found it.  Needs the paper's terminal cost
             (:class:`~torchship.mpc.parameters.QuadraticTerminalCost`); with another one the
             fallback is skipped.
@@ -195,7 +167,6 @@ class ScenarioTreeMPC(nn.Module):
         self.raise_on_failure = raise_on_failure
         #: the NLP's model and data, the one definition every solver of it is built from
         self.nlp = ScenarioTreeNLP.build(vessel, self.dt, tree, x_ref_t.numpy(), self.obstacles)
-        self._node_index = torch.as_tensor(tree.node_index)  # [M, N] input node of (k, i)
         self._subproblems: dict[bool, QPSubproblem] = {}
         self._warm: WarmStart | None = None  # the last converged plan (warm_start="auto")
 
@@ -304,19 +275,12 @@ class ScenarioTreeMPC(nn.Module):
         return a + (torch.minimum(torch.maximum(a, lo), hi) - a).detach()  # clipped by <= 1e-9, gradient 1
 
     def _subproblem(self, fix: bool) -> QPSubproblem:
-        """This controller's QP subproblem (V: ``fix`` False, Q: True), a copy of the process's
-        compiled one of the same structure: every MPC copy of a run (evaluation missions,
-        the terminal controller) would otherwise compile the same cvxpy problem again."""
+        """This controller's QP subproblem (V: ``fix`` False, Q: True), with its own solver objects."""
         if fix not in self._subproblems:
-            lo, hi, dead = self.vessel.a_min.numpy(), self.vessel.a_max.numpy(), self.nlp.dead_inputs()
-            key = (self.solver, self.tree.node_index.tobytes(), self.tree.node_index.shape, len(self.obstacles),
-                   lo.tobytes(), hi.tobytes(), dead.tobytes(), bool(fix), self.qp_tol)
-            if key not in _COMPILED:
-                _COMPILED[key] = _compile_subproblem(self.tree, len(self.obstacles), lo, hi, fix, dead,
-                                                     self.solver, self.qp_tol)
-            # the backend's options are this MPC's; the compiled structure does not depend on them
+            lo, hi = self.vessel.a_min.numpy(), self.vessel.a_max.numpy()
             options = {"settings": self.riccati} if self.solver == "riccati" else None
-            self._subproblems[fix] = _COMPILED[key].copy(options)
+            self._subproblems[fix] = QPSubproblem.shared(self.tree, len(self.obstacles), lo, hi, fix,
+                                                         self.nlp.dead_inputs(), self.solver, self.qp_tol, options)
         return self._subproblems[fix]
 
     def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStartArg, disturbance: Tensor | None) -> Solution:
@@ -344,7 +308,7 @@ class ScenarioTreeMPC(nn.Module):
             for b in range(s.shape[0])
         ]
         self._warm = last
-        return _stack(sols)
+        return stack(sols)
 
     def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStartArg, d: np.ndarray | None = None) -> Solution:
         if self.num_threads is None or self.num_threads == torch.get_num_threads():
@@ -373,7 +337,7 @@ class ScenarioTreeMPC(nn.Module):
         ok = res.status == "converged"
         self._warm = WarmStart.of_result(s_np, res) if ok else None
         stats = dataclasses.replace(res.stats, total_time=time.perf_counter() - t_start)
-        sol = self._make_solution(problem, s, a, res, stats)
+        sol = assemble(problem, res, s, a, self.theta, self.cost, stats)
         if turns:
             sol.states = sol.states + torch.tensor([0.0, 0.0, turns, 0.0, 0.0, 0.0], dtype=DTYPE)
         if res.status != "converged":
@@ -397,63 +361,7 @@ class ScenarioTreeMPC(nn.Module):
             plan = None
         return cold_start(problem, s, a) if plan is None else plan.guess(problem, s, a)
 
-    def _make_solution(self, problem: SQPProblem, s: Tensor, a: Tensor | None, res: SQPResult,
-                       stats: SolveStats) -> Solution:
-        M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
-        d = res.duals
-        duals = duals_of(d, M, N, No)
-        X, U, S = (torch.from_numpy(t) for t in (res.X, res.U, res.S))
-        converged = res.status == "converged"
-        # + lam^T c of the defects c the tolerance leaves: no theta in it, and the value is then
-        # the Lagrangian's at the returned point, first-order closer to the optimal value
-        defects = problem.dynamics_term(res.X, res.U, d.lam_dyn)
-        if not np.isfinite(defects):  # a failed solve's wild iterate: its value is Phi's, detached
-            defects = 0.0
-        if torch.is_grad_enabled():
-            value = self._lagrangian(X, U, S, duals["obstacles"].reshape(M * (N + 1), No)) + defects
-            if converged and (s.requires_grad or (a is not None and a.requires_grad)):
-                value = value + self._boundary_term(s, a, duals)  # zero; its gradient is dV/ds, dQ/da
-            if not converged:
-                value = value.detach()
-        else:  # no gradient wanted: the same value without torch's per-operation cost
-            value = torch.tensor(problem.lagrangian(res.X, res.U, res.S, d.mu_obs) + defects, dtype=DTYPE)
-        wants = (s.requires_grad or (a is not None and a.requires_grad)
-                 or any(p.requires_grad for p in self.theta.parameters()))
-        if converged and torch.is_grad_enabled() and wants:
-            X, U = attach_sensitivity(problem, res, a is not None, self.theta, self.cost, s, a)
-        states = X.reshape(M, N + 1, 6)
-        inputs = U[self._node_index]
-        return Solution(
-            value=value,
-            action=inputs[0, 0],
-            states=states,
-            inputs=inputs,
-            slacks=S.reshape(M, N + 1, No),
-            duals=duals,
-            status=res.status,
-            iterations=res.iterations,
-            kkt_residual=res.kkt_residual,
-            stats=stats,
-            solver=res.solver,
-        )
-
-    @staticmethod
-    def _boundary_term(s: Tensor, a: Tensor | None, duals: dict[str, Tensor]) -> Tensor:
-        """lam_x0^T (x_0 - s) + lam_a^T (u_0 - a) of eq. state-cons and action-cons: zero at the
-        solution (x_0 = s, u_0 = a hold exactly), its gradient dV/ds = -sum_k lam_{x,k,0} and
-        dQ/da = -lam_a (envelope theorem)."""
-        term = -(duals["initial_state"].sum(0) * (s - s.detach())).sum()
-        if a is not None:
-            term = term - (duals["action"] * (a - a.detach())).sum()
-        return term
-
     def cost(self, X: Tensor, U: Tensor, S: Tensor) -> Tensor:
         """The objective Phi of eq. MPC (cost) at X [M*(N+1), 6], input nodes U, slacks S,
         differentiable in theta and in (X, U, S) (:meth:`ScenarioTreeNLP.objective`)."""
         return self.nlp.objective(X, U, S, self.theta.nlp_parameters(), self.theta.terminal_cost)
-
-    def _lagrangian(self, X: Tensor, U: Tensor, S: Tensor, mu: Tensor) -> Tensor:
-        """The Lagrangian of eq. MPC at a detached primal-dual point as a function of theta
-        (:meth:`ScenarioTreeNLP.lagrangian`: its terms that depend on theta)."""
-        return self.nlp.lagrangian(X, U, S, mu, self.theta.nlp_parameters(), self.theta.terminal_cost)
-

@@ -1,26 +1,45 @@
-r"""What one MPC solve returns: :class:`Solution` and its :class:`SolveStats`.
+r"""What one MPC solve returns: :class:`Solution`, its :class:`SolveStats`, and its assembly
+from the solver's result with the gradients of eq. MPC (:func:`assemble`).
 
-A Solution holds the optimal value of eq. MPC (V_theta(s) or Q_theta(s, a)) with autograd to
-theta, the predicted trajectories, slacks and the multipliers of eq. MPC in the scenarios'
-shapes.  The solvers keep the same multipliers in their row layout
+* ``Solution.value`` is the Lagrangian of eq. MPC evaluated in torch at the SQP's converged
+  primal-dual point, with the point detached: its value is the optimal cost (complementarity)
+  and its gradient is :math:`\nabla_\theta Q = \nabla_\theta \mathcal{L}_\theta(s, a, y^\star)`
+  (the paper's sensitivity, envelope theorem) -- no backward solve, and it works for any
+  parametrisation, a neural terminal cost included.
+* ``Solution.states`` / ``inputs`` / ``action`` carry autograd through
+  :mod:`torchship.mpc.sensitivity`: implicit differentiation of the NLP's KKT conditions at
+  the converged point (one sparse LU of the KKT matrix, only when backward is called).
+* In the state and the action (a ``state`` or ``action`` with ``requires_grad``): the value's
+  gradient is the multipliers of eq. state-cons and action-cons,
+  :math:`\nabla_s V = -\sum_k \lambda_{x_{k,0}}` and :math:`\nabla_a Q = -\lambda_a`, and
+  d pi / ds, d x* / ds, d x* / da come from the same KKT factorisation as d pi / d theta.
+
+The solvers keep the multipliers in their row layout
 (:class:`~torchship.mpc.subproblem.Multipliers`, the sign convention of
-:mod:`torchship.mpc.subproblem`); :data:`DUAL_NAMES` is the one naming of both, and
-:func:`duals_of` / :func:`multipliers_of` convert between them.
+:mod:`torchship.mpc.subproblem`), a Solution in the scenarios' shapes; :data:`DUAL_NAMES` is
+the one naming of both, and :func:`duals_of` / :func:`multipliers_of` convert between them.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Iterable, Union
+from typing import TYPE_CHECKING, Callable, Iterable, Union
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from torchship.mpc.sensitivity import attach_sensitivity
 from torchship.mpc.subproblem import Multipliers
 
-__all__ = ["DUAL_NAMES", "Solution", "SolveStats", "duals_of", "multipliers_of"]
+if TYPE_CHECKING:  # pragma: no cover
+    from torchship.mpc.parameters import MPCParameters
+    from torchship.mpc.sqp import SQPProblem, SQPResult
+
+__all__ = ["DUAL_NAMES", "Solution", "SolveStats", "assemble", "duals_of", "multipliers_of"]
+
+DTYPE = torch.float64
 
 #: the solvers' multiplier (a :class:`Multipliers` field) -> its key in ``Solution.duals``:
 #: eq. con-e, state-cons, con-si1i/con-si2i, sigma >= 0, the input bounds, action-cons (Q only)
@@ -175,7 +194,7 @@ class Solution:
         return all(s == "converged" for s in statuses)
 
 
-def _stack(sols: list[Solution]) -> Solution:
+def stack(sols: list[Solution]) -> Solution:
     """One batched Solution of single ones."""
     return Solution(
         value=torch.stack([s.value for s in sols]),
@@ -190,3 +209,56 @@ def _stack(sols: list[Solution]) -> Solution:
         solver=[s.solver for s in sols],
         stats=SolveStats.summed(s.stats for s in sols),
     )
+
+
+def assemble(problem: SQPProblem, res: SQPResult, s: Tensor, a: Tensor | None, theta: MPCParameters,
+             objective: Callable[[Tensor, Tensor, Tensor], Tensor], stats: SolveStats) -> Solution:
+    """The Solution of a solve's result: its value (and gradients, module docstring) at the
+    point ``res`` of ``problem`` from s (and a); ``objective``: Phi(X, U, S) in torch, for the
+    sensitivities' backward."""
+    tree = problem.nlp.tree
+    M, N, No = tree.num_scenarios, tree.horizon, problem.nlp.num_obstacles
+    duals = duals_of(res.duals, M, N, No)
+    X, U, S = (torch.from_numpy(t) for t in (res.X, res.U, res.S))
+    mu = duals["obstacles"].reshape(M * (N + 1), No)  # the obstacles' multipliers on the rows
+    value = _value(problem, res, X, U, S, mu, s, a, theta, duals)
+    wants = (s.requires_grad or (a is not None and a.requires_grad)
+             or any(p.requires_grad for p in theta.parameters()))
+    if res.status == "converged" and torch.is_grad_enabled() and wants:
+        X, U = attach_sensitivity(problem, res, a is not None, theta, objective, s, a)
+    inputs = U[torch.as_tensor(tree.node_index)]
+    return Solution(
+        value=value, action=inputs[0, 0], states=X.reshape(M, N + 1, 6), inputs=inputs,
+        slacks=S.reshape(M, N + 1, No), duals=duals, status=res.status, iterations=res.iterations,
+        kkt_residual=res.kkt_residual, stats=stats, solver=res.solver,
+    )
+
+
+def _value(problem: SQPProblem, res: SQPResult, X: Tensor, U: Tensor, S: Tensor, mu: Tensor, s: Tensor,
+           a: Tensor | None, theta: MPCParameters, duals: dict[str, Tensor]) -> Tensor:
+    """The Lagrangian of eq. MPC at the detached point, with autograd to theta (and s, a) when
+    the solve converged and a gradient is wanted."""
+    d = res.duals
+    # + lam^T c of the defects c the tolerance leaves: no theta in it, and the value is then
+    # the Lagrangian's at the returned point, first-order closer to the optimal value
+    defects = problem.dynamics_term(res.X, res.U, d.lam_dyn)
+    if not np.isfinite(defects):  # a failed solve's wild iterate: its value is Phi's, detached
+        defects = 0.0
+    if not torch.is_grad_enabled():  # no gradient wanted: the same value without torch's per-operation cost
+        return torch.tensor(problem.lagrangian(res.X, res.U, res.S, d.mu_obs) + defects, dtype=DTYPE)
+    # the Lagrangian's terms that depend on theta (ScenarioTreeNLP.lagrangian), in torch
+    value = problem.nlp.lagrangian(X, U, S, mu, theta.nlp_parameters(), theta.terminal_cost) + defects
+    converged = res.status == "converged"
+    if converged and (s.requires_grad or (a is not None and a.requires_grad)):
+        value = value + _boundary_term(s, a, duals)  # zero; its gradient is dV/ds, dQ/da
+    return value if converged else value.detach()
+
+
+def _boundary_term(s: Tensor, a: Tensor | None, duals: dict[str, Tensor]) -> Tensor:
+    """lam_x0^T (x_0 - s) + lam_a^T (u_0 - a) of eq. state-cons and action-cons: zero at the
+    solution (x_0 = s, u_0 = a hold exactly), its gradient dV/ds = -sum_k lam_{x,k,0} and
+    dQ/da = -lam_a (envelope theorem)."""
+    term = -(duals["initial_state"].sum(0) * (s - s.detach())).sum()
+    if a is not None:
+        term = term - (duals["action"] * (a - a.detach())).sum()
+    return term

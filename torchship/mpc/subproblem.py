@@ -90,6 +90,9 @@ class QPResult(Multipliers):
     info: dict = field(default_factory=dict)
 
 
+_COMPILED: dict[tuple, QPSubproblem] = {}  # the process's compiled subproblems, by structure
+
+
 class QPSubproblem:
     """One compiled QP structure: a tree, N_o obstacles, input bounds, with/without u_0 = a.
 
@@ -331,6 +334,20 @@ class QPSubproblem:
         reference of :class:`CanonicalData` (same patterns), not used on the hot path."""
         P_data, q, A, b, F, g = self._problem_data(values)
         return self._assemble_P(P_data, hessian, pos_diag), q, A, b, F, g
+
+    @classmethod
+    def shared(cls, tree: ScenarioTree, num_obstacles: int, a_min: np.ndarray, a_max: np.ndarray,
+               fix_first_input: bool, dead_inputs: np.ndarray, solver: str, tol: float,
+               backend_options: Mapping[str, Any] | None = None) -> QPSubproblem:
+        """A :meth:`copy` (with ``backend_options``) of the process's one compiled subproblem of
+        this structure: every MPC copy of a run (evaluation missions, the terminal controller)
+        would otherwise compile the same cvxpy problem again."""
+        key = (solver, tree.node_index.tobytes(), tree.node_index.shape, num_obstacles, a_min.tobytes(),
+               a_max.tobytes(), dead_inputs.tobytes(), bool(fix_first_input), tol)
+        if key not in _COMPILED:
+            _COMPILED[key] = cls(tree, num_obstacles, a_min, a_max, fix_first_input=fix_first_input,
+                                 dead_inputs=dead_inputs, solver=solver, tol=tol)
+        return _COMPILED[key].copy(backend_options)
 
     def reset(self) -> None:
         """Drop the solver's state: the next solve sets it up afresh."""
