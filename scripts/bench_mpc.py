@@ -486,7 +486,8 @@ def code_fingerprint() -> dict:
     import subprocess
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    files = ["torchship/mpc/controller.py", "torchship/mpc/sqp.py", "torchship/mpc/subproblem.py",
+    files = ["torchship/mpc/controller.py", "torchship/mpc/policy.py", "torchship/mpc/warmstart.py",
+             "torchship/mpc/solution.py", "torchship/mpc/sqp.py", "torchship/mpc/subproblem.py",
              "torchship/mpc/parameters.py", "torchship/mpc/tree.py", "torchship/vessel/model.py"]
     h = hashlib.sha256()
     for f in files:
