@@ -29,7 +29,7 @@ def test_fallback_converges_where_the_sqp_stops_and_says_so():
     mpc = forced_fallback()
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
     assert sol.status == "converged" and sol.solver == "ipopt" and sol.kkt_residual <= 1e-10
-    assert sol.timings["fallback"] > 0 and sol.timings["fallback_iterations"] >= 1
+    assert sol.stats.fallback and sol.stats.fallback_time > 0 and sol.stats.fallback_iterations >= 1
     # IPOPT's primal-dual point, mapped into the SQP's layout and signs, passes the SQP's KKT
     # test as it is: the SQP's 2 iterations, no polishing step (a sign or layout error in
     # IpoptNLP.to_result would need Newton steps to repair, or fail)
@@ -98,7 +98,7 @@ def test_when_the_fallback_fails_too_the_sqp_status_stands_and_no_gradient_flows
     with pytest.warns(MPCSolveWarning, match="max_iter"):
         sol = mpc.value(START, warm_start=None)
     assert sol.status == "max_iter" and sol.solver == "sqp" and not sol.value.requires_grad
-    assert sol.timings["fallback_iterations"] >= 1
+    assert sol.stats.fallback_iterations >= 1
 
 
 def test_fallback_bad_input_and_unsupported_terminal_cost():
@@ -110,7 +110,7 @@ def test_fallback_bad_input_and_unsupported_terminal_cost():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MPCSolveWarning)
         sol = mpc.value(START, warm_start=None)
-    assert sol.status == "max_iter" and sol.solver == "sqp" and "fallback" not in sol.timings
+    assert sol.status == "max_iter" and sol.solver == "sqp" and not sol.stats.fallback
 
 
 def _approach(mission, offset: float, speed: float) -> torch.Tensor:
@@ -187,7 +187,7 @@ def test_the_fallback_starts_from_the_sqp_iterate_only_near_a_kkt_point(monkeypa
     rollout guess): far from a KKT point the iterate cost IPOPT more iterations than the cold
     start (measured)."""
     starts, residuals = [], []
-    solve, run = IpoptNLP.solve, ts.mpc.controller.run_sqp
+    solve, run = IpoptNLP.solve, ts.mpc.policy.run_sqp
 
     def recording_solve(self, *args, guess=None, **kw):
         starts.append("iterate" if guess is not None else "cold")
@@ -199,7 +199,7 @@ def test_the_fallback_starts_from_the_sqp_iterate_only_near_a_kkt_point(monkeypa
         return res
 
     monkeypatch.setattr(IpoptNLP, "solve", recording_solve)
-    monkeypatch.setattr(ts.mpc.controller, "run_sqp", recording_run)
+    monkeypatch.setattr(ts.mpc.policy, "run_sqp", recording_run)
     mpc = forced_fallback()
     mpc.settings = SQPSettings(kkt_tol=1e-10, max_iter=max_iter)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=None)
@@ -237,13 +237,13 @@ def test_a_diverging_sqp_stops_early_with_its_status(monkeypatch):
 
 
 def _stopping_after_one_iteration(monkeypatch, warm: bool) -> list[None]:
-    """The controller's SQP runs from a warm (``warm``) or a cold start stop after one
+    """The solve policy's SQP runs from a warm (``warm``) or a cold start stop after one
     iteration, not converged; returns a list that grows by one at every other run."""
     from dataclasses import replace
 
-    from torchship.mpc import controller
+    from torchship.mpc import policy
 
-    real, others = controller.run_sqp, []
+    real, others = policy.run_sqp, []
 
     def run(problem, init, x0, a, settings):
         if (init.duals is not None) == warm:
@@ -252,14 +252,12 @@ def _stopping_after_one_iteration(monkeypatch, warm: bool) -> list[None]:
             others.append(None)
         return real(problem, init, x0, a, settings)
 
-    monkeypatch.setattr(controller, "run_sqp", run)
+    monkeypatch.setattr(policy, "run_sqp", run)
     return others
 
 
 def _no_ipopt(monkeypatch) -> None:
-    from torchship.mpc import controller
-
-    monkeypatch.setattr(controller.ScenarioTreeMPC, "_ipopt_fallback", lambda *a: pytest.fail("IPOPT was called"))
+    monkeypatch.setattr(IpoptNLP, "solve", lambda *a, **kw: pytest.fail("IPOPT was called"))
 
 
 def test_a_failed_warm_start_is_retried_cold_before_ipopt(monkeypatch):
@@ -274,7 +272,7 @@ def test_a_failed_warm_start_is_retried_cold_before_ipopt(monkeypatch):
     _no_ipopt(monkeypatch)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
     assert sol.status == "converged" and sol.solver == "sqp"
-    assert sol.timings["cold_retry"] == 1.0 and sol.timings["warm_iterations"] == 1.0
+    assert sol.stats.cold_retry and sol.stats.warm_iterations == 1
     assert sol.iterations == cold.iterations
     torch.testing.assert_close(sol.states, cold.states.detach(), rtol=0, atol=0)
     assert sol.value.item() == cold.value.item()
@@ -288,8 +286,8 @@ def test_a_cold_retry_is_not_solved_cold_again_by_the_stall_restart(monkeypatch)
     first = mpc.value(START, warm_start=None)
     cold_runs = _stopping_after_one_iteration(monkeypatch, warm=True)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
-    assert sol.status == "converged" and sol.timings["cold_retry_taken"] == 1.0
-    assert "restart" not in sol.timings and len(cold_runs) == 1
+    assert sol.status == "converged" and sol.stats.cold_retry_taken
+    assert not sol.stats.restart and len(cold_runs) == 1
 
 
 def test_the_stall_restarts_cold_solve_does_not_fall_back_to_ipopt(monkeypatch):
@@ -302,5 +300,5 @@ def test_the_stall_restarts_cold_solve_does_not_fall_back_to_ipopt(monkeypatch):
     _no_ipopt(monkeypatch)
     sol = mpc.value(NEAR_OBSTACLE, warm_start=first)
     assert sol.status == "converged" and sol.solver == "sqp"
-    assert sol.timings["restart"] == 1.0 and sol.timings["restart_taken"] == 0.0
-    assert sol.timings["restart_iterations"] == 1.0
+    assert sol.stats.restart and not sol.stats.restart_taken
+    assert sol.stats.restart_iterations == 1

@@ -19,51 +19,39 @@ this is the same problem with a periodic heading cost) and returns its predictio
 to the caller's psi.  Without it a learned heading weight made the ship unwind its turns
 (measured: loops after psi had grown to 12 rad in a training mission).
 
-Gradients:
-
-* ``Solution.value`` is the Lagrangian of eq. MPC evaluated in torch at the SQP's converged
-  primal-dual point, with the point detached: its value is the optimal cost (complementarity)
-  and its gradient is :math:`\nabla_\theta Q = \nabla_\theta \mathcal{L}_\theta(s, a, y^\star)`
-  (the paper's sensitivity, envelope theorem) -- no backward solve, and it works for any
-  parametrisation, a neural terminal cost included.
-* ``Solution.states`` / ``inputs`` / ``action`` carry autograd through
-  :mod:`torchship.mpc.sensitivity`: implicit differentiation of the NLP's KKT conditions at
-  the converged point (one sparse LU of the KKT matrix, only when backward is called).
-* In the state and the action (a ``state`` or ``action`` with ``requires_grad``): the value's
-  gradient is the multipliers of eq. state-cons and action-cons,
-  :math:`\nabla_s V = -\sum_k \lambda_{x_{k,0}}` and :math:`\nabla_a Q = -\lambda_a`, and
-  d pi / ds, d x* / ds, d x* / da come from the same KKT factorisation as d pi / d theta.
+The value and its gradients (in theta, s and a) are :mod:`torchship.mpc.solution`'s; a solve's
+start is :mod:`torchship.mpc.warmstart`'s, what follows a failed or stalled SQP
+:mod:`torchship.mpc.policy`'s.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
-from typing import Any, Literal, Sequence, Union
+from typing import Any, Literal, Mapping, Sequence, Union
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from torchship.mpc.guess import heading_rollout
+from torchship.mpc import policy
+from torchship.mpc.backends.riccati import RiccatiSettings
 from torchship.mpc.nlp import ScenarioTreeNLP
 from torchship.mpc.parameters import MPCParameters
-from torchship.mpc.sensitivity import attach_sensitivity
-from torchship.mpc.sqp import Iterate, SQPProblem, SQPResult, SQPSettings, run_sqp
-from torchship.mpc.subproblem import SOLVERS, QPResult, QPSubproblem
+from torchship.mpc.policy import FALLBACKS, Attempt
+from torchship.mpc.solution import Solution, assemble, stack
+from torchship.mpc.sqp import Iterate, SQPProblem, SQPSettings
+from torchship.mpc.subproblem import SOLVERS, QPSubproblem
 from torchship.mpc.tree import ScenarioTree
+from torchship.mpc.warmstart import WarmStart, cold_start, whole_turns
 from torchship.vessel import CyberShip2
 
-#: the QP backends ScenarioTreeMPC accepts: the cvxpy-compiled ones and the Riccati interior point
-
-__all__ = ["ScenarioTreeMPC", "Solution", "MPCSolveError", "MPCSolveWarning"]
+__all__ = ["ScenarioTreeMPC", "MPCSolveError", "MPCSolveWarning"]
 
 DTYPE = torch.float64
-_FALLBACK_GUESS_RESIDUAL = 0.1  # the largest scaled KKT residual of an SQP iterate IPOPT starts from
-FALLBACKS = ("ipopt", None)
 
 
 class MPCSolveError(RuntimeError):
@@ -74,72 +62,8 @@ class MPCSolveWarning(RuntimeWarning):
     """Warned when SQP does not converge; the Solution's status says why."""
 
 
-@dataclass
-class Solution:
-    """One MPC solution (or a batch of them, with a leading B dimension on every tensor).
-
-    ``value`` has autograd to every parameter of the MPC when ``status == "converged"``; a
-    failed solve returns a detached value, so that no gradient flows from it silently.  It
-    is the Lagrangian of eq. MPC at the returned primal-dual point (Phi plus the multipliers
-    times the constraints' residuals the tolerance leaves): equal to Phi at an exact KKT
-    point, and first-order closer to the optimal value than Phi at an inexact one.
-
-    Accuracy: the value gradient is first-order accurate in the KKT residual and fine at the
-    default ``kkt_tol = 1e-6``; the sensitivities of ``states``/``inputs``/``action`` are
-    evaluated at the returned point and can be off by percent at 1e-6 (measured at one closed
-    -loop state: 7 % at 1e-6, 1e-7 relative at 1e-10).  For policy gradients, tighten
-    ``SQPSettings(kkt_tol=1e-10)`` and ``qp_tol=1e-12``.
-    """
-
-    value: Tensor
-    action: Tensor
-    states: Tensor
-    inputs: Tensor
-    slacks: Tensor
-    duals: dict[str, Tensor]
-    status: Union[str, list[str]]
-    iterations: Union[int, list[int]]
-    kkt_residual: Union[float, list[float]]
-    timings: dict[str, float] = field(default_factory=dict)
-    #: who found the returned point: ``"sqp"``, or ``"ipopt"`` (the fallback, its point
-    #: polished by the SQP's KKT check); a batch gives one entry per state
-    solver: Union[str, list[str]] = "sqp"
-
-    def __len__(self) -> int:
-        if self.states.ndim != 4:
-            raise TypeError("a single Solution has no length; batched ones (from [B, 6] states) do")
-        return self.states.shape[0]
-
-    def __getitem__(self, b: int) -> Solution:
-        """Element ``b`` of a batched Solution (autograd kept), e.g. a per-element warm start."""
-        n = len(self)
-        if not -n <= b < n:
-            raise IndexError(f"batch index {b} out of range for a batch of {n}")
-        pick = lambda v: v[b] if isinstance(v, list) else v  # noqa: E731
-        return Solution(
-            value=self.value[b], action=self.action[b], states=self.states[b], inputs=self.inputs[b],
-            slacks=self.slacks[b], duals={k: v[b] for k, v in self.duals.items()}, status=pick(self.status),
-            iterations=pick(self.iterations), kkt_residual=pick(self.kkt_residual), timings={},  # the batch's are summed
-            solver=pick(self.solver),
-        )
-
-    @property
-    def ok(self) -> bool:
-        """True when every solve converged."""
-        statuses = self.status if isinstance(self.status, list) else [self.status]
-        return all(s == "converged" for s in statuses)
-
-
-WarmStart = Union[Literal["auto"], None, Solution]
-
-
-_COMPILED: dict[tuple, QPSubproblem] = {}  # the process's compiled subproblems, by structure
-
-
-def _compile_subproblem(tree: ScenarioTree, num_obstacles: int, a_min: np.ndarray, a_max: np.ndarray, fix: bool,
-                        dead: np.ndarray, solver: str, tol: float) -> QPSubproblem:
-    return QPSubproblem(tree, num_obstacles, a_min, a_max, fix_first_input=fix, dead_inputs=dead, solver=solver,
-                        tol=tol)
+#: what ``warm_start`` takes: this instance's last plan, none (the cold start) or a Solution's
+WarmStartArg = Union[Literal["auto"], None, Solution]
 
 
 class ScenarioTreeMPC(nn.Module):
@@ -168,25 +92,24 @@ class ScenarioTreeMPC(nn.Module):
             torch's setting alone.  The SQP works on tiny tensors (its hot loop on numpy), so
             one thread costs little, and it keeps a solve from oversubscribing a loaded
             2-core machine (see the README's design notes for what was measured).
-        restart_progress: metres (> 0), or None (the default: off).  When a warm-started V
-            solve converges to a plan whose nominal scenario gets less than this much closer
-            to X_ref's position over the horizon (while farther than twice this from it), the
-            NLP is also solved from the cold start (by the SQP, without the fallback) and the
-            lower optimum is kept: a stalled plan of this unstable ship (stopped, pointing
-            away, the current unknown) is a local minimum the warm start cannot leave, while
-            the cold start's heading controller turns to the target.  Both are KKT points, so V's gradients hold either way; the
-            lower value is the better approximation of V's global minimum.
-        fallback: ``"ipopt"`` (default) or None.  A warm-started SQP that does not converge
-            is first run once more from the cold start (measured on four evaluation missions
-            of the experiment: the cold SQP converged at 12 of 14 such states, at a fraction
-            of IPOPT's time).  When the SQP still does not converge, the same NLP
-            is solved by IPOPT through CasADi (:mod:`torchship.mpc.ipopt`), warm-started from
-            the SQP's last iterate and, if that fails, cold; its primal-dual point is then
-            checked (and polished) by the SQP's own KKT test, so the value gradient and the
-            sensitivities are those of a verified KKT point.  ``Solution.solver`` says which
+        restart_progress: metres (> 0), or None (the default: off).  A converged warm V plan
+            that gets the nominal scenario less than this much closer to X_ref (while farther
+            than twice this from it) is solved again from the cold start and the lower optimum
+            kept (:class:`~torchship.mpc.policy.StallRestart`): a stalled plan of this unstable
+            ship is a local minimum the warm start cannot leave.  Both are KKT points, so V's
+            gradients hold either way.
+        fallback: ``"ipopt"`` (default) or None.  An SQP that does not converge (a warm one
+            after its cold retry, :class:`~torchship.mpc.policy.ColdRetry`) hands the NLP to
+            IPOPT through CasADi, whose point the SQP's own KKT test then verifies, so the
+            gradients are those of a verified KKT point
+            (:class:`~torchship.mpc.policy.IpoptFallback`); ``Solution.solver`` says which
             solver found it.  Needs the paper's terminal cost
             (:class:`~torchship.mpc.parameters.QuadraticTerminalCost`); with another one the
             fallback is skipped.
+        riccati: the Riccati interior point's options
+            (:class:`~torchship.mpc.backends.riccati.RiccatiSettings`: convexify, push,
+            push_scale, max_iter, the jam rule and its PIQP rescue of a failed QP); None: its
+            defaults.  Only with ``solver="riccati"``.
     """
 
     def __init__(
@@ -204,6 +127,7 @@ class ScenarioTreeMPC(nn.Module):
         num_threads: int | None = 1,
         restart_progress: float | None = None,
         fallback: str | None = "ipopt",
+        riccati: RiccatiSettings | None = None,
     ) -> None:
         super().__init__()
         if fallback not in FALLBACKS:
@@ -236,14 +160,15 @@ class ScenarioTreeMPC(nn.Module):
                 f"got {tuple(theta.theta_h.shape)}"
             )
         self.theta = theta
-        self.solver, self.qp_tol = solver, float(qp_tol)
+        if riccati is not None and solver != "riccati":
+            raise ValueError(f"riccati settings apply to solver='riccati' only, the solver is {solver!r}")
+        self.solver, self.qp_tol, self.riccati = solver, float(qp_tol), riccati
         self.settings = sqp if sqp is not None else SQPSettings()
         self.raise_on_failure = raise_on_failure
         #: the NLP's model and data, the one definition every solver of it is built from
         self.nlp = ScenarioTreeNLP.build(vessel, self.dt, tree, x_ref_t.numpy(), self.obstacles)
-        self._node_index = torch.as_tensor(tree.node_index)  # [M, N] input node of (k, i)
         self._subproblems: dict[bool, QPSubproblem] = {}
-        self._last: dict[str, Any] | None = None
+        self._warm: WarmStart | None = None  # the last converged plan (warm_start="auto")
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -268,7 +193,7 @@ class ScenarioTreeMPC(nn.Module):
         return cls(vessel, tree, mission.obstacles, x_ref, dt=kwargs.pop("dt", mission.dt), theta=theta, **kwargs)
 
     # ------------------------------------------------------------------ public API
-    def value(self, state: Tensor, warm_start: WarmStart = "auto", disturbance: Tensor | None = None) -> Solution:
+    def value(self, state: Tensor, warm_start: WarmStartArg = "auto", disturbance: Tensor | None = None) -> Solution:
         """V_theta(s): the MPC without eq. action-cons; ``state`` [6] or [B, 6].
 
         ``disturbance`` d [6] (or [B, 6]): an additive term of the prediction model,
@@ -280,7 +205,7 @@ class ScenarioTreeMPC(nn.Module):
         return self._batched(state, None, warm_start, disturbance)
 
     def q_value(
-        self, state: Tensor, action: Tensor, warm_start: WarmStart = "auto", disturbance: Tensor | None = None
+        self, state: Tensor, action: Tensor, warm_start: WarmStartArg = "auto", disturbance: Tensor | None = None
     ) -> Solution:
         """Q_theta(s, a): the MPC with u_{k,0} = a for all k (eq. action-cons)."""
         return self._batched(state, action, warm_start, disturbance)
@@ -289,6 +214,17 @@ class ScenarioTreeMPC(nn.Module):
         """pi_theta(s) = u*_{k,0} (detached; use ``value(s).action`` for its gradient)."""
         return self.value(state, disturbance=disturbance).action.detach()
 
+    def clone(self, theta_state: Mapping[str, Tensor] | None = None) -> ScenarioTreeMPC:
+        """A new MPC of the same model, tree, obstacles and solver settings with a *copy* of theta
+        (loaded from ``theta_state`` if given); its own warm start and QP solver objects."""
+        theta = copy.deepcopy(self.theta)
+        if theta_state is not None:
+            theta.load_state_dict(theta_state)
+        return ScenarioTreeMPC(self.vessel, self.tree, self.obstacles, self.x_ref, dt=self.dt, theta=theta,
+                               solver=self.solver, qp_tol=self.qp_tol, sqp=self.settings,
+                               raise_on_failure=self.raise_on_failure, num_threads=self.num_threads,
+                               restart_progress=self.restart_progress, fallback=self.fallback, riccati=self.riccati)
+
     def reset(self) -> None:
         """Forget every earlier solve: no warm start, fresh QP solver objects.
 
@@ -296,7 +232,7 @@ class ScenarioTreeMPC(nn.Module):
         bits; after ``reset()`` the next solves depend on (state, theta) alone, which is what
         makes a resumed training run bit-identical to an uninterrupted one.
         """
-        self._last = None
+        self._warm = None
         for sub in self._subproblems.values():
             sub.reset()
 
@@ -339,20 +275,15 @@ class ScenarioTreeMPC(nn.Module):
         return a + (torch.minimum(torch.maximum(a, lo), hi) - a).detach()  # clipped by <= 1e-9, gradient 1
 
     def _subproblem(self, fix: bool) -> QPSubproblem:
-        """This controller's QP subproblem (V: ``fix`` False, Q: True), a copy of the process's
-        compiled one of the same structure: every MPC copy of a run (evaluation missions,
-        the terminal controller) would otherwise compile the same cvxpy problem again."""
+        """This controller's QP subproblem (V: ``fix`` False, Q: True), with its own solver objects."""
         if fix not in self._subproblems:
-            lo, hi, dead = self.vessel.a_min.numpy(), self.vessel.a_max.numpy(), self.nlp.dead_inputs()
-            key = (self.solver, self.tree.node_index.tobytes(), self.tree.node_index.shape, len(self.obstacles),
-                   lo.tobytes(), hi.tobytes(), dead.tobytes(), bool(fix), self.qp_tol)
-            if key not in _COMPILED:
-                _COMPILED[key] = _compile_subproblem(self.tree, len(self.obstacles), lo, hi, fix, dead,
-                                                     self.solver, self.qp_tol)
-            self._subproblems[fix] = _COMPILED[key].copy()
+            lo, hi = self.vessel.a_min.numpy(), self.vessel.a_max.numpy()
+            options = {"settings": self.riccati} if self.solver == "riccati" else None
+            self._subproblems[fix] = QPSubproblem.shared(self.tree, len(self.obstacles), lo, hi, fix,
+                                                         self.nlp.dead_inputs(), self.solver, self.qp_tol, options)
         return self._subproblems[fix]
 
-    def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStart, disturbance: Tensor | None) -> Solution:
+    def _batched(self, state: Tensor, action: Tensor | None, warm_start: WarmStartArg, disturbance: Tensor | None) -> Solution:
         s = self._check_state(state)
         if s.ndim == 2 and s.shape[0] == 0:  # a Solution of no solves has no shape to stack
             raise ValueError("state is an empty batch [0, 6]: give at least one state")
@@ -365,7 +296,7 @@ class ScenarioTreeMPC(nn.Module):
         # The states of a batch are not a closed loop: "auto" must not chain them (nor leave
         # the last one as this instance's warm start), so each starts cold unless told otherwise;
         # a batched Solution warm-starts each element from its own entry.
-        last = self._last
+        last = self._warm
         if isinstance(warm_start, Solution) and warm_start.states.ndim == 4:
             if len(warm_start) != s.shape[0]:
                 raise ValueError(f"warm_start has a batch of {len(warm_start)}, the states {s.shape[0]}")
@@ -376,10 +307,10 @@ class ScenarioTreeMPC(nn.Module):
             self._solve(s[b], None if acts is None else acts[b], per[b], None if d is None else d[b])
             for b in range(s.shape[0])
         ]
-        self._last = last
-        return _stack(sols)
+        self._warm = last
+        return stack(sols)
 
-    def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStart, d: np.ndarray | None = None) -> Solution:
+    def _solve(self, s: Tensor, a: Tensor | None, warm_start: WarmStartArg, d: np.ndarray | None = None) -> Solution:
         if self.num_threads is None or self.num_threads == torch.get_num_threads():
             return self._solve_unthreaded(s, a, warm_start, d)
         previous = torch.get_num_threads()
@@ -389,27 +320,24 @@ class ScenarioTreeMPC(nn.Module):
         finally:
             torch.set_num_threads(previous)
 
-    def _solve_unthreaded(self, s: Tensor, a: Tensor | None, warm_start: WarmStart, d: np.ndarray | None) -> Solution:
+    def _solve_unthreaded(self, s: Tensor, a: Tensor | None, warm_start: WarmStartArg, d: np.ndarray | None) -> Solution:
         t_start = time.perf_counter()
         sub = self._subproblem(a is not None)
         theta = {k: v.detach() for k, v in self.theta.nlp_parameters().items()}
         problem = SQPProblem(self.nlp, sub, theta, self.theta.terminal_cost, d)
-        turns = _whole_turns(float(s[2].detach()) - float(self.x_ref[2]))
+        turns = whole_turns(float(s[2].detach()) - float(self.x_ref[2]))
         if turns:  # solve in the frame where psi is nearest psi_ref (module docstring)
             s = s.clone()
             s[2] -= turns
         s_np, a_np = s.detach().numpy(), None if a is None else a.detach().numpy()
         init = self._initial_guess(problem, s_np, a_np, warm_start)
-        res = self._solve_nlp(problem, init, s_np, a_np)
-        # a stalled plan is solved again from the cold start, unless it already is that solve
-        if a is None and init.duals is not None and not res.timings.get("cold_retry_taken") \
-                and self._stalled(problem, s_np, res):
-            res = self._restart(problem, s_np, res)
+        attempt = Attempt(problem, s_np, a_np, init.duals is not None, self.settings, self.theta)
+        res = policy.solve(attempt, init, policy.default_steps(self.fallback, self.restart_progress))
         # a failed solve is no warm start: the next one starts cold
         ok = res.status == "converged"
-        self._last = {"state": s_np.copy(), "X": res.X, "U": res.U, "duals": res.duals} if ok else None
-        timings = dict(res.timings, total=time.perf_counter() - t_start)
-        sol = self._make_solution(problem, s, a, res, timings)
+        self._warm = WarmStart.of_result(s_np, res) if ok else None
+        stats = dataclasses.replace(res.stats, total_time=time.perf_counter() - t_start)
+        sol = assemble(problem, res, s, a, self.theta, self.cost, stats)
         if turns:
             sol.states = sol.states + torch.tensor([0.0, 0.0, turns, 0.0, 0.0, 0.0], dtype=DTYPE)
         if res.status != "converged":
@@ -419,278 +347,21 @@ class ScenarioTreeMPC(nn.Module):
             warnings.warn(msg, MPCSolveWarning, stacklevel=3)
         return sol
 
-    def _restart(self, problem: SQPProblem, s: np.ndarray, warm: SQPResult) -> SQPResult:
-        """The cold solve if it converges lower than the stalled warm one, else the warm one;
-        the timings count both (``restart_iterations``: the SQP iterations of the other).
-
-        The cold solve is the SQP's alone, without the fallback: the warm plan is a verified
-        KKT point already, and the restart only looks for a lower one.  Replaying the default
-        run's 1312 training solves (``scripts/replay_solves.py``, 7 missions), 6 of the 18
-        restarts' cold SQPs stalled; IPOPT then converged every time, never lower than the
-        warm plan, and took 59 % of the restarts' time."""
-        cold = run_sqp(problem, self._cold_start(problem, s, None), s, None, self.settings)
-        cost = lambda r: problem.cost(r.X, r.U, r.S)  # noqa: E731
-        better = cold.status == "converged" and cost(cold) < cost(warm)
-        kept, other = (cold, warm) if better else (warm, cold)
-        _with_timings_of(kept, kept, other)
-        kept.timings.update(restart=1.0, restart_taken=float(better), restart_iterations=float(other.iterations))
-        return kept
-
-    def _solve_nlp(self, problem: SQPProblem, init: Iterate, s: np.ndarray, a: np.ndarray | None) -> SQPResult:
-        """The SQP from ``init``, from the cold start where a warm start does not converge,
-        and the fallback solver where neither does."""
-        res = run_sqp(problem, init, s, a, self.settings)
-        if res.status != "converged" and init.duals is not None:
-            # a warm start the iteration cannot leave (a stall or a divergence of the
-            # unstable model from a plan that no longer fits): the cold start's heading rollout
-            cold = run_sqp(problem, self._cold_start(problem, s, a), s, a, self.settings)
-            # the converged one, else the nearer to a KKT point (the fallback's start)
-            kept = cold if cold.status == "converged" or cold.kkt_residual < res.kkt_residual else res
-            warm_iterations = res.iterations
-            res = _with_timings_of(kept, cold, res)
-            res.timings.update(cold_retry=1.0, cold_retry_taken=float(kept is cold),
-                               warm_iterations=float(warm_iterations))
-        if res.status != "converged" and self.fallback == "ipopt":
-            res = self._ipopt_fallback(problem, s, a, res)
-        return res
-
-    def _ipopt_fallback(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None, failed: SQPResult) -> SQPResult:
-        """The NLP solved by IPOPT from the SQP's last iterate (then cold), its point verified
-        by the SQP; ``failed`` (with the attempt's timings) when neither converges."""
-        from torchship.mpc.ipopt import IpoptNLP, theta_vector
-        from torchship.mpc.parameters import QuadraticTerminalCost
-
-        # the closed form only: a subclass may override forward, which CasADi would not see
-        if type(self.theta.terminal_cost) is not QuadraticTerminalCost:
-            return failed
-        t0 = time.perf_counter()
-        # shared in the process, keyed by the NLP's structure and the terminal cost's reference
-        # and smoothing (baked into the CasADi expressions), so a changed target gets its own;
-        # the MX graph: a fallback runs rarely, and its solvers then hold ~9 MB each, not ~40
-        nlp = IpoptNLP.shared(self.nlp, self.theta.terminal_cost, max_iter=500, graph="mx")
-        theta = theta_vector(self.theta)
-        guesses = []
-        # the SQP's last iterate is a start only near a KKT point: measured on the closed loops
-        # of the experiment's MPC, from iterates with a residual <= 0.1 IPOPT took 11-27
-        # iterations against 34-65 cold, from worse ones 35-282 against 24-45
-        near = np.isfinite(failed.kkt_residual) and failed.kkt_residual <= _FALLBACK_GUESS_RESIDUAL
-        if near and np.isfinite(failed.X).all() and np.isfinite(failed.U).all():
-            S = problem.slack(problem.obstacles(failed.X[:, :2])[0])
-            d = failed.duals
-            arrays = () if d is None else (d.lam_dyn, d.lam_x0, d.lam_a, d.mu_obs, d.zeta, d.z_lo, d.z_hi)
-            usable = d is not None and all(v is None or np.isfinite(v).all() for v in arrays)
-            guesses.append(nlp.guess_from(failed.X, failed.U, S, d if usable else None, a))
-        guesses.append(None)  # cold: the rollout guess
-        result, iterations = failed, 0
-        for guess in guesses:
-            sol = nlp.solve(s, theta, a, disturbance=problem.disturbance, guess=guess)
-            iterations += sol.iterations
-            if not sol.success:
-                continue
-            parts = nlp.to_result(sol, problem.sub.dead)
-            duals = QPResult(**parts, status=sol.status, iterations=sol.iterations, solve_time=sol.seconds)
-            # the SQP's KKT test at IPOPT's point (a few Newton steps if it is short of it)
-            polished = run_sqp(problem, Iterate(parts["X"], parts["U"], duals), s, a,
-                               dataclasses.replace(self.settings, max_iter=min(self.settings.max_iter, 10)))
-            if polished.status == "converged":
-                result = dataclasses.replace(polished, solver="ipopt", iterations=failed.iterations + polished.iterations)
-                break
-        timings = dict(failed.timings)
-        for k, v in result.timings.items():
-            if result is not failed:
-                timings[k] = timings.get(k, 0.0) + v
-        timings.update(fallback=time.perf_counter() - t0, fallback_iterations=float(iterations),
-                       sqp_iterations=float(failed.iterations))
-        result.timings = timings
-        return result
-
-    def _stalled(self, problem: SQPProblem, s: np.ndarray, res) -> bool:
-        """A converged plan that leaves the nominal scenario about as far from X_ref as it is
-        (see ``restart_progress``)."""
-        if self.restart_progress is None or res.status != "converged":
-            return False
-        ref = problem.x_ref[:2]
-        d0 = float(np.linalg.norm(s[:2] - ref))
-        dN = float(np.linalg.norm(res.X[problem.sub.terminal[0], :2] - ref))
-        return d0 > 2.0 * self.restart_progress and d0 - dN < self.restart_progress
-
-    def _initial_guess(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None, warm_start: WarmStart) -> Iterate:
-        sub = problem.sub
-        last = None
+    def _initial_guess(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None,
+                       warm_start: WarmStartArg) -> Iterate:
+        """The SQP's first iterate: ``warm_start``'s plan shifted (:mod:`torchship.mpc.warmstart`),
+        this instance's last plan (``"auto"``) or, without one, the cold start."""
         if isinstance(warm_start, Solution):
-            last = self._from_solution(warm_start)
+            plan = WarmStart.of_solution(warm_start, self.tree)
         elif warm_start == "auto":
-            last = self._last
+            plan = self._warm
         elif warm_start is not None:
             raise ValueError(f"warm_start must be 'auto', None or a Solution, got {warm_start!r}")
-        if last is None:
-            return self._cold_start(problem, s, a)
-        X, U, duals = last["X"].copy(), last["U"].copy(), last["duals"]
-        # the guess in this solve's heading frame (its psi nearest s's, see _solve_unthreaded)
-        turns = _whole_turns(s[2] - last["state"][2])
-        X[:, 2] += turns
-        same = turns == 0.0 and np.array_equal(last["state"], s)
-        if not same:
-            X, U = self._shift(problem, X, U)
-            duals = None if duals is None else self._shift_duals(duals)
-        X[sub.first] = s
-        if duals is not None and (duals.lam_a is None) != (a is None):
-            duals = dataclasses.replace(duals, lam_a=None if a is None else np.zeros(3))
-        if a is not None:
-            U[0] = a
-        return Iterate(X, U, duals)
-
-    def _shift(self, problem: SQPProblem, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Shift a solution one stage ahead; the last stage is extrapolated with the model."""
-        M, N = self.tree.num_scenarios, self.tree.horizon
-        Xs = X.reshape(M, N + 1, 6)
-        U_sc = U[self.tree.node_index]  # [M, N, 3]
-        U_new = np.concatenate((U_sc[:, 1:], U_sc[:, -1:]), axis=1)
-        health = self.nlp.masks[:, -1]
-        X_last = problem.step(Xs[:, -1], U_sc[:, -1] * health)
-        X_new = np.concatenate((Xs[:, 1:], X_last[:, None]), axis=1)
-        return X_new.reshape(-1, 6), self.tree.to_nodes(U_new)
-
-    def _from_solution(self, sol: Solution) -> dict[str, Any]:
-        """A warm start (primal and multipliers) from a single, unbatched Solution."""
-        if sol.states.ndim != 3:
-            raise ValueError("warm_start must be a single Solution, not a batch")
-        d = {k: v.detach().numpy() for k, v in sol.duals.items()}
-        M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
-        X = sol.states.detach().numpy().reshape(-1, 6)
-        U = self.tree.to_nodes(sol.inputs.detach().numpy())
-        duals = QPResult(
-            X=X, U=U, S=sol.slacks.detach().numpy().reshape(M * (N + 1), No),
-            lam_dyn=d["dynamics"].reshape(M * N, 6), lam_x0=d["initial_state"],
-            lam_a=d.get("action"),
-            mu_obs=d["obstacles"].reshape(M * (N + 1), No),
-            zeta=d["slack_bounds"].reshape(M * (N + 1), No),
-            z_lo=d["input_lower"], z_hi=d["input_upper"],
-            status="warm start", iterations=0, solve_time=0.0,
-        )
-        return {"state": X[0].copy(), "X": X, "U": U, "duals": duals}
-
-    def _shift_duals(self, d: QPResult) -> QPResult:
-        """Shift multipliers one stage like the primal guess: the first SQP iteration then
-        already has the Lagrangian's curvature (Gauss-Newton from a near solution overshoots)."""
-        M, N = self.tree.num_scenarios, self.tree.horizon
-
-        def shift_rows(a: np.ndarray, length: int) -> np.ndarray:
-            a = a.reshape(M, length, *a.shape[1:])
-            return np.concatenate((a[:, 1:], a[:, -1:]), axis=1).reshape(M * length, *a.shape[2:])
-
-        def shift_nodes(z: np.ndarray) -> np.ndarray:
-            per = z[self.tree.node_index]
-            return self.tree.to_nodes(np.concatenate((per[:, 1:], per[:, -1:]), axis=1))
-
-        return dataclasses.replace(
-            d,
-            lam_dyn=shift_rows(d.lam_dyn, N),
-            mu_obs=shift_rows(d.mu_obs, N + 1),
-            zeta=shift_rows(d.zeta, N + 1),
-            z_lo=shift_nodes(d.z_lo),
-            z_hi=shift_nodes(d.z_hi),
-        )
-
-    def _cold_start(self, problem: SQPProblem, s: np.ndarray, a: np.ndarray | None) -> Iterate:
-        """The heading controller's rollout on every scenario's model (:mod:`torchship.mpc.guess`)."""
-        nlp = self.nlp
-        Xs, U_sc = heading_rollout(problem.step, s, self.tree.horizon, nlp.masks, nlp.a_min, nlp.a_max,
-                                   nlp.x_ref[:2], nlp.centres, nlp.radii, problem.theta_h_row[0], a)
-        return Iterate(Xs.reshape(-1, 6), self.tree.to_nodes(U_sc), None)
-
-    def _make_solution(self, problem: SQPProblem, s: Tensor, a: Tensor | None, res, timings) -> Solution:
-        M, N, No = self.tree.num_scenarios, self.tree.horizon, len(self.obstacles)
-        d = res.duals
-        duals = {
-            "dynamics": torch.as_tensor(d.lam_dyn).reshape(M, N, 6),
-            "initial_state": torch.as_tensor(d.lam_x0),
-            "obstacles": torch.as_tensor(d.mu_obs).reshape(M, N + 1, No),
-            "slack_bounds": torch.as_tensor(d.zeta).reshape(M, N + 1, No),
-            "input_lower": torch.as_tensor(d.z_lo),
-            "input_upper": torch.as_tensor(d.z_hi),
-        }
-        if d.lam_a is not None:
-            duals["action"] = torch.as_tensor(d.lam_a)
-        X, U, S = (torch.from_numpy(t) for t in (res.X, res.U, res.S))
-        converged = res.status == "converged"
-        # + lam^T c of the defects c the tolerance leaves: no theta in it, and the value is then
-        # the Lagrangian's at the returned point, first-order closer to the optimal value
-        defects = problem.dynamics_term(res.X, res.U, d.lam_dyn)
-        if not np.isfinite(defects):  # a failed solve's wild iterate: its value is Phi's, detached
-            defects = 0.0
-        if torch.is_grad_enabled():
-            value = self._lagrangian(X, U, S, duals["obstacles"].reshape(M * (N + 1), No)) + defects
-            if converged and (s.requires_grad or (a is not None and a.requires_grad)):
-                value = value + self._boundary_term(s, a, duals)  # zero; its gradient is dV/ds, dQ/da
-            if not converged:
-                value = value.detach()
-        else:  # no gradient wanted: the same value without torch's per-operation cost
-            value = torch.tensor(problem.lagrangian(res.X, res.U, res.S, d.mu_obs) + defects, dtype=DTYPE)
-        wants = (s.requires_grad or (a is not None and a.requires_grad)
-                 or any(p.requires_grad for p in self.theta.parameters()))
-        if converged and torch.is_grad_enabled() and wants:
-            X, U = attach_sensitivity(problem, res, a is not None, self.theta, self.cost, s, a)
-        states = X.reshape(M, N + 1, 6)
-        inputs = U[self._node_index]
-        return Solution(
-            value=value,
-            action=inputs[0, 0],
-            states=states,
-            inputs=inputs,
-            slacks=S.reshape(M, N + 1, No),
-            duals=duals,
-            status=res.status,
-            iterations=res.iterations,
-            kkt_residual=res.kkt_residual,
-            timings=timings,
-            solver=res.solver,
-        )
-
-    @staticmethod
-    def _boundary_term(s: Tensor, a: Tensor | None, duals: dict[str, Tensor]) -> Tensor:
-        """lam_x0^T (x_0 - s) + lam_a^T (u_0 - a) of eq. state-cons and action-cons: zero at the
-        solution (x_0 = s, u_0 = a hold exactly), its gradient dV/ds = -sum_k lam_{x,k,0} and
-        dQ/da = -lam_a (envelope theorem)."""
-        term = -(duals["initial_state"].sum(0) * (s - s.detach())).sum()
-        if a is not None:
-            term = term - (duals["action"] * (a - a.detach())).sum()
-        return term
+        else:
+            plan = None
+        return cold_start(problem, s, a) if plan is None else plan.guess(problem, s, a)
 
     def cost(self, X: Tensor, U: Tensor, S: Tensor) -> Tensor:
         """The objective Phi of eq. MPC (cost) at X [M*(N+1), 6], input nodes U, slacks S,
         differentiable in theta and in (X, U, S) (:meth:`ScenarioTreeNLP.objective`)."""
         return self.nlp.objective(X, U, S, self.theta.nlp_parameters(), self.theta.terminal_cost)
-
-    def _lagrangian(self, X: Tensor, U: Tensor, S: Tensor, mu: Tensor) -> Tensor:
-        """The Lagrangian of eq. MPC at a detached primal-dual point as a function of theta
-        (:meth:`ScenarioTreeNLP.lagrangian`: its terms that depend on theta)."""
-        return self.nlp.lagrangian(X, U, S, mu, self.theta.nlp_parameters(), self.theta.terminal_cost)
-
-
-def _with_timings_of(kept: SQPResult, *runs: SQPResult) -> SQPResult:
-    """``kept`` with the timings of all ``runs`` summed (the time the solve took)."""
-    keys = dict.fromkeys(k for r in runs for k in r.timings)
-    kept.timings = {k: float(sum(r.timings.get(k, 0.0) for r in runs)) for k in keys}
-    return kept
-
-
-def _whole_turns(angle: float) -> float:
-    """The multiple of 2 pi nearest ``angle`` (rad)."""
-    return 2.0 * np.pi * round(float(angle) / (2.0 * np.pi))
-
-
-def _stack(sols: list[Solution]) -> Solution:
-    return Solution(
-        value=torch.stack([s.value for s in sols]),
-        action=torch.stack([s.action for s in sols]),
-        states=torch.stack([s.states for s in sols]),
-        inputs=torch.stack([s.inputs for s in sols]),
-        slacks=torch.stack([s.slacks for s in sols]),
-        duals={k: torch.stack([s.duals[k] for s in sols]) for k in sols[0].duals},
-        status=[s.status for s in sols],
-        iterations=[s.iterations for s in sols],
-        kkt_residual=[s.kkt_residual for s in sols],
-        solver=[s.solver for s in sols],
-        timings={k: float(sum(s.timings.get(k, 0.0) for s in sols)) for k in dict.fromkeys(k for s in sols for k in s.timings)},
-    )

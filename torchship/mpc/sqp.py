@@ -49,7 +49,8 @@ from torchship.mpc.parameters import (
     quadratic_terminal_model_np,
     quadratic_terminal_np,
 )
-from torchship.mpc.subproblem import QPResult, QPSubproblem
+from torchship.mpc.solution import SolveStats
+from torchship.mpc.subproblem import Multipliers, QPResult, QPSubproblem
 
 __all__ = ["SQPResult", "SQPSettings", "Iterate", "run_sqp"]
 
@@ -116,19 +117,21 @@ class Iterate:
 
     X: Array  # [M*(N+1), 6]
     U: Array  # [num_nodes, 3]
-    duals: QPResult | None = None
+    duals: Multipliers | None = None
 
 
 @dataclass
 class SQPResult:
+    """What an SQP run (or the MPC's solve policy) ends with: the point, its multipliers, how."""
+
     X: Array
     U: Array
     S: Array
-    duals: QPResult
+    duals: Multipliers
     status: str
     iterations: int
     kkt_residual: float
-    timings: dict[str, float] = field(default_factory=dict)
+    stats: SolveStats = field(default_factory=SolveStats)
     solver: str = "sqp"  # who found the point: "sqp", or "ipopt" (the MPC's fallback)
 
 
@@ -322,13 +325,13 @@ class SQPProblem:
         tree = nlp.tree
         M, N = tree.num_scenarios, tree.horizon
         self.M, self.N = M, N
-        self.scen_of_row = nlp.scen_of_row
+        #: the row layout every array here is on (the subproblem's, the NLP's)
+        self.rows = sub.rows
         # theta on the rows (the NLP's one definition, in numpy), taken once per solve
         w = nlp.row_weights(th)
         self.gamma_N = float(w.terminal_discount)
         self.Wx = np.ascontiguousarray(w.state)
         # input weights per dynamics row, then summed onto the nodes that share them
-        self.node_of_row = np.asarray(sub.node_of_row)
         self.Wu_row = w.input
         self.node_sum = sub.node_sum  # [nn, nd] sparse: sums dynamics rows onto their input nodes
         self.Wu_node = self.node_sum @ self.Wu_row
@@ -379,13 +382,12 @@ class SQPProblem:
     def cost(self, X: Array, U: Array, S: Array) -> float:
         """Phi of eq. MPC (the same sum as :meth:`ScenarioTreeMPC.cost`, in numpy)."""
         phi = _quadratic_cost(X, self.x_ref, self.Wx, U, self.Wu_node, S, self.omega_row)
-        return float(phi + self.gamma_N * self.terminal_value(X[self.sub.terminal]).sum())
+        return float(phi + self.gamma_N * self.terminal_value(X[self.rows.terminal]).sum())
 
-    def linearise(self, X: Array, U: Array, duals: QPResult | None = None, exact: bool = False) -> _Linearisation:
+    def linearise(self, X: Array, U: Array, duals: Multipliers | None = None, exact: bool = False) -> _Linearisation:
         """Dynamics, obstacles and terminal cost to first order at (X, U) -- and, in exact
         mode with multipliers, the Lagrangian's curvature from the same RK4 pass."""
-        sub = self.sub
-        Xp, Up = X[sub.prev], U[self.node_of_row] * self.mask_row
+        Xp, Up = X[self.rows.prev], U[self.rows.node_of_step] * self.mask_row
         curvature = exact and duals is not None
         F, A, B, H = self.nlp.step_derivatives(Xp, Up, duals.lam_dyn if curvature else None)
         pos_diag = None
@@ -396,7 +398,7 @@ class SQPProblem:
         B = B * self.mask_row[:, None, :]
         F = F + self.disturbance
         h, dh = self.obstacles(X[:, :2])
-        Vf, dVf, d2Vf = self.terminal(X[sub.terminal])
+        Vf, dVf, d2Vf = self.terminal(X[self.rows.terminal])
         if self._vf_weights is not None:  # diagonal and PSD by the weights' sign
             Hpsd, Lt = d2Vf, self._Lt_quadratic
         elif self._vf_arrays is not None:  # the closed form's Hessian is PSD by construction
@@ -423,8 +425,8 @@ class SQPProblem:
         zero at a feasible point and independent of theta.  At a point the SQP accepts to
         ``kkt_tol`` it is the value's first-order correction for the defects left (measured:
         at kkt_tol 1e-6 a value 4.3e-8 off the converged limit, 3.8e-11 with the term)."""
-        F = self.step(X[self.sub.prev], U[self.node_of_row] * self.mask_row)
-        return float(_defect_terms(X, self.sub.next, F, lam)[0])
+        F = self.step(X[self.rows.prev], U[self.rows.node_of_step] * self.mask_row)
+        return float(_defect_terms(X, self.rows.next, F, lam)[0])
 
     def model_cost(self, X: Array, U: Array, S: Array, Xbar: Array, lin: _Linearisation) -> float:
         """Cost of the convex model at a QP point: Phi with the terminal cost replaced by its
@@ -432,8 +434,8 @@ class SQPProblem:
         phi = self.cost(X, U, S)
         if self._vf_weights is not None:
             return phi
-        XN = X[self.sub.terminal]
-        dx = XN - Xbar[self.sub.terminal]
+        XN = X[self.rows.terminal]
+        dx = XN - Xbar[self.rows.terminal]
         Vm = lin.Vf + (lin.dVf * dx).sum(-1) + 0.5 * (dx * _rowwise(lin.Hpsd, dx)).sum(-1)
         return phi + self.gamma_N * float((Vm - self.terminal_value(XN)).sum())
 
@@ -453,14 +455,14 @@ class SQPProblem:
         shrinks and the iteration converges linearly (measured there: 50 iterations to a
         residual of 1.6e-5 without the term, convergence in 20 with it).
         """
-        lam_c, c2 = _defect_terms(X, self.sub.next, lin.F, lam)
+        lam_c, c2 = _defect_terms(X, self.rows.next, lin.F, lam)
         phi = self.cost(X, U, self.slack(lin.h)) + lam_c + 0.5 * penalty * c2
         if mu is not None and self.sub.No:
             phi += _inactive_part(lin.h, self.theta_h_row, mu)
         return float(phi)
 
     # ---------------------------------------------------------------- QP data
-    def obstacle_curvature(self, duals: QPResult) -> Array | None:
+    def obstacle_curvature(self, duals: Multipliers) -> Array | None:
         """sum_j mu_j d2h_j/dp2 on every state row [nx, 2] (h_j is a quadratic: a diagonal).
 
         Like the dynamics' curvature it is not convexified (h is concave, so this is
@@ -482,8 +484,8 @@ class SQPProblem:
         has_h, has_p = hess is not None, pos_diag is not None
         c, W, qx, Wu, qu = _qp_arrays(
             X, U, lin.F, lin.A, lin.B, lin.dVf, lin.Hpsd, self.Wx, self.x_ref, self.gamma_N, self.Wu_node,
-            self.node_of_row, float(prox), float(relax), hess if has_h else _NO_HESSIAN, has_h,
-            pos_diag if has_p else _NO_POS_DIAG, has_p, sub.prev, sub.next, sub.terminal, sub.first,
+            self.rows.node_of_step, float(prox), float(relax), hess if has_h else _NO_HESSIAN, has_h,
+            pos_diag if has_p else _NO_POS_DIAG, has_p, self.rows.prev, self.rows.next, self.rows.terminal, self.rows.first,
         )
         values = {
             "A": lin.A.reshape(-1, 36), "B": lin.B.reshape(-1, 18), "c": c, "W": W, "qx": qx,
@@ -497,26 +499,25 @@ class SQPProblem:
         return values
 
     # ---------------------------------------------------------------- KKT of the NLP
-    def kkt_residual(self, X: Array, U: Array, S: Array, d: QPResult, lin: _Linearisation) -> float:
+    def kkt_residual(self, X: Array, U: Array, S: Array, d: Multipliers, lin: _Linearisation) -> float:
         """Scaled max-norm of the NLP's KKT residual at (X, U, S) with multipliers d."""
         parts = self.kkt_components(X, U, S, d, lin)
         return max(parts["stationarity"] / parts["scale"], parts["primal"], parts["complementarity"] / parts["scale"])
 
-    def kkt_components(self, X: Array, U: Array, S: Array, d: QPResult, lin: _Linearisation) -> dict[str, float]:
+    def kkt_components(self, X: Array, U: Array, S: Array, d: Multipliers, lin: _Linearisation) -> dict[str, float]:
         """Max-norms of the NLP's KKT conditions (eq. MPC) and the dual scale.
 
         Stationarity of the Lagrangian in x, u and sigma; primal feasibility (dynamics
         defects, tightened obstacle constraints, bounds, sigma >= 0); complementarity of the
         obstacle, slack and input-bound multipliers, which must be >= 0.
         """
-        sub = self.sub
         has_a = d.lam_a is not None
         # without obstacles the obstacle arrays are [nx, 0]: the kernel's loops over them are empty
         stat, prim, comp, mean = _kkt_kernel(
             X, U, S, d.lam_dyn, d.mu_obs, d.zeta, d.z_lo, d.z_hi, d.lam_a if has_a else _NO_ACTION, has_a,
             lin.A, lin.B, lin.F, lin.h, lin.dh, lin.dVf, self.Wx, self.x_ref, self.gamma_N, self.Wu_node,
-            self.node_of_row, self.omega_row, self.theta_h_row, self.a_min, self.a_max,
-            sub.prev, sub.next, sub.terminal, sub.first,
+            self.rows.node_of_step, self.omega_row, self.theta_h_row, self.a_min, self.a_max,
+            self.rows.prev, self.rows.next, self.rows.terminal, self.rows.first,
         )
         return {"stationarity": stat, "primal": prim, "complementarity": comp, "scale": max(100.0, mean) / 100.0}
 
@@ -661,12 +662,12 @@ def run_sqp(
     sub = problem.sub
     exact = settings.hessian == "exact"
     X, U, duals = init.X.copy(), init.U.copy(), init.duals
-    timings = {"linearise": 0.0, "qp": 0.0, "globalise": 0.0}
-    status, residual, it, qp_solves = "max_iter", float("inf"), 0, 0
+    stats = SolveStats()
+    status, residual, it = "max_iter", float("inf"), 0
     rho, grow = settings.prox, 10.0
     t0 = time.perf_counter()
     lin = problem.linearise(X, U, duals, exact=exact)
-    timings["linearise"] += time.perf_counter() - t0
+    stats.linearise_time += time.perf_counter() - t0
     S = problem.slack(lin.h)
     history: list[float] = []  # the KKT residual of every iteration, for the stall test
     for it in range(settings.max_iter + 1):
@@ -700,18 +701,18 @@ def run_sqp(
             # inexact SQP: the QP tolerance follows the NLP's residual down to qp_tol
             qp_tol = min(1e-6, 1e-2 * residual**2) if settings.inexact_qp and np.isfinite(residual) else None
             hess, pos_diag = _convexified(lin) if convex else (lin.H, lin.pos_diag)
-            timings["convex_qp"] = timings.get("convex_qp", 0.0) + float(convex)
+            stats.convex_qps += int(convex)
             values = problem.qp_values(X, U, lin, x0, a, rho_c if convex else rho, hess, pos_diag, relax)
             # a backend that can start from the linearisation point and its multipliers gets them
             # (with the NLP's residual there: near a solution the QP's start is near its end)
             guess = (X, U, duals, residual if duals is not None else None) if sub.accepts_guess else None
             qp = sub.solve(values, hess, pos_diag, qp_tol, guess=guess)
-            timings["qp"] += time.perf_counter() - t0
-            qp_solves += 1
+            stats.qp_time += time.perf_counter() - t0
+            stats.qp_solves += 1
             if qp.status == "solved":
                 t0 = time.perf_counter()
                 ratio, trial = _step_quality(problem, X, U, lin, qp, x0, a, exact, relax, hess, pos_diag)
-                timings["globalise"] += time.perf_counter() - t0
+                stats.globalise_time += time.perf_counter() - t0
                 if ratio >= 1e-4:
                     # Nielsen's update: after a good step the region grows gently, so rho
                     # does not fall back below a value that just failed (which made it
@@ -746,8 +747,7 @@ def run_sqp(
         S, duals = problem.slack(lin.h), qp
     if duals is None:  # the QP failed on the first iteration: no multipliers at all
         duals = qp
-    timings["qp_solves"] = qp_solves
-    return SQPResult(X, U, S, duals, status, it, residual, timings)
+    return SQPResult(X, U, S, duals, status, it, residual, stats)
 
 
 def _convexified(lin: _Linearisation) -> tuple[Array | None, Array | None]:
@@ -766,7 +766,7 @@ def _clean(problem: SQPProblem, qp: QPResult, x0: Array, a: Array | None) -> tup
     solver's tolerance (a slack of 1e-11 against its multiplier omega = 1e3 alone is a 1e-8
     residual): x_{k,0} = s, u_0 = a, the bounds (the slacks follow from X at their optimum)."""
     Xq = qp.X.copy()
-    Xq[problem.sub.first] = x0
+    Xq[problem.rows.first] = x0
     Uq = np.clip(qp.U, problem.a_min, problem.a_max)
     if a is not None:
         Uq[0] = a
@@ -800,13 +800,13 @@ def _ratio(problem: SQPProblem, X, U, lin: _Linearisation, qp: QPResult, Xq, Uq,
     phi1 = problem.merit(Xq, Uq, lam, penalty, lin_q, qp.mu_obs)
     model1 = problem.model_cost(Xq, Uq, qp.S, X, lin)
     if hess is not None:
-        dz = np.concatenate((Xq[problem.sub.prev] - X[problem.sub.prev], (Uq - U)[problem.node_of_row]), axis=1)
+        dz = np.concatenate((Xq[problem.rows.prev] - X[problem.rows.prev], (Uq - U)[problem.rows.node_of_step]), axis=1)
         model1 += 0.5 * float((dz * _rowwise(hess, dz)).sum())
     if pos_diag is not None:
         dp = Xq[:, :2] - X[:, :2]
         model1 += 0.5 * float((pos_diag * dp * dp).sum())
     if relax:
-        kept = relax * (X[problem.sub.next] - lin.F)
+        kept = relax * (X[problem.rows.next] - lin.F)
         model1 += float((lam * kept).sum() + 0.5 * penalty * (kept * kept).sum())
     predicted = phi0 - model1
     noise = 1e-9 * max(1.0, abs(phi0))

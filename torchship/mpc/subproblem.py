@@ -54,29 +54,43 @@ from numba import njit
 from torchship.mpc.backends import BACKENDS, make_backend
 from torchship.mpc.tree import ScenarioTree
 
-__all__ = ["CanonicalData", "QPSubproblem", "QPResult", "SOLVERS"]
+__all__ = ["CanonicalData", "Multipliers", "QPSubproblem", "QPResult", "SOLVERS"]
 
 SOLVERS = tuple(BACKENDS)  # ("piqp", "clarabel", "riccati")
 
 
 @dataclass
-class QPResult:
+class Multipliers:
+    """The multipliers of the NLP (and of its QPs) in the row layout, numpy, with the sign
+    convention of the module docstring; ``Solution.duals`` names them
+    (:data:`torchship.mpc.solution.DUAL_NAMES`)."""
+
+    lam_dyn: np.ndarray  # [M*N, 6] the dynamics
+    lam_x0: np.ndarray  # [M, 6] x_{k,0} = s
+    lam_a: np.ndarray | None  # [3] u_0 = a (None: the V problem)
+    mu_obs: np.ndarray  # [M*(N+1), N_o] the obstacles
+    zeta: np.ndarray  # [M*(N+1), N_o] slack bound duals
+    z_lo: np.ndarray  # [num_nodes, 3]
+    z_hi: np.ndarray  # [num_nodes, 3]
+
+    def arrays(self) -> tuple[np.ndarray | None, ...]:
+        """Every multiplier, in field order."""
+        return (self.lam_dyn, self.lam_x0, self.lam_a, self.mu_obs, self.zeta, self.z_lo, self.z_hi)
+
+@dataclass
+class QPResult(Multipliers):
     """Primal-dual solution of one subproblem (numpy, layouts as in :class:`QPSubproblem`)."""
 
     X: np.ndarray  # [M*(N+1), 6]
     U: np.ndarray  # [num_nodes, 3]
     S: np.ndarray  # [M*(N+1), N_o]
-    lam_dyn: np.ndarray  # [M*N, 6]
-    lam_x0: np.ndarray  # [M, 6]
-    lam_a: np.ndarray | None  # [3]
-    mu_obs: np.ndarray  # [M*(N+1), N_o]
-    zeta: np.ndarray  # [M*(N+1), N_o]  slack bound duals
-    z_lo: np.ndarray  # [num_nodes, 3]
-    z_hi: np.ndarray  # [num_nodes, 3]
     status: str
     iterations: int
     solve_time: float
     info: dict = field(default_factory=dict)
+
+
+_COMPILED: dict[tuple, QPSubproblem] = {}  # the process's compiled subproblems, by structure
 
 
 class QPSubproblem:
@@ -97,7 +111,7 @@ class QPSubproblem:
             interior point, :mod:`torchship.mpc.backends.riccati`).
         tol: solver tolerance (absolute and relative).
         max_iter: solver iteration limit.
-        backend_options: keyword options of the backend (e.g. the Riccati backend's ``push``).
+        backend_options: keyword options of the backend (the Riccati backend's ``settings``).
     """
 
     def __init__(
@@ -122,14 +136,11 @@ class QPSubproblem:
         self.M, self.N, self.No = M, N, No
         nx, nd, nn = M * (N + 1), M * N, tree.num_nodes
         self.nx, self.nd, self.nn = nx, nd, nn
-        # rows of X: scenario k, stage i -> k*(N+1) + i (the tree's layout, as the NLP's)
-        rows = tree.row_layout()
-        self.prev, self.next, self.first, self.terminal = rows.prev, rows.next, rows.first, rows.terminal
-        #: input node of each dynamics row (k, i)
-        self.node_of_row = rows.node_of_step
+        #: the tree's row layout (the NLP's): state rows k(N+1) + i, dynamics rows kN + i
+        self.rows = tree.row_layout()
         #: [num_nodes, M*N] sparse: sums per-row quantities onto the input nodes that share them
         self.node_sum = sp.csr_matrix(
-            (np.ones(nd), (self.node_of_row, np.arange(nd))), shape=(tree.num_nodes, nd)
+            (np.ones(nd), (self.rows.node_of_step, np.arange(nd))), shape=(tree.num_nodes, nd)
         )
 
         dead = np.zeros((nn, 3), dtype=bool) if dead_inputs is None else np.asarray(dead_inputs, dtype=bool)
@@ -161,13 +172,13 @@ class QPSubproblem:
             P["G"] = cp.Parameter((No * nx, 2), name="G")
             P["g"] = cp.Parameter((nx, No), name="g")
             P["omega"] = cp.Parameter((nx, No), name="omega", nonneg=True)
-        Xp, Up = X[self.prev, :], U[self.node_of_row, :]
+        Xp, Up = X[self.rows.prev, :], U[self.rows.node_of_step, :]
         dyn = []
         for r in range(6):
             rhs = sum(cp.multiply(P["A"][:, 6 * r + j], Xp[:, j]) for j in range(6))
             rhs = rhs + sum(cp.multiply(P["B"][:, 3 * r + j], Up[:, j]) for j in range(3))
-            dyn.append(X[self.next, r] - rhs - P["c"][:, r] == 0)
-        x0 = X[self.first, :] - np.ones((M, 1)) @ cp.reshape(P["x0"], (1, 6), order="C") == 0
+            dyn.append(X[self.rows.next, r] - rhs - P["c"][:, r] == 0)
+        x0 = X[self.rows.first, :] - np.ones((M, 1)) @ cp.reshape(P["x0"], (1, 6), order="C") == 0
         obs = []
         for j in range(No):
             Gj = P["G"][j * nx : (j + 1) * nx, :]
@@ -187,7 +198,7 @@ class QPSubproblem:
             + cp.sum(cp.multiply(P["qx"], X))
             + cp.sum(cp.multiply(P["Wu"], cp.square(U)))
             + cp.sum(cp.multiply(P["qu"], U))
-            + sum(cp.sum_squares(P["Lt"][6 * k : 6 * k + 6, :] @ X[self.terminal[k], :]) for k in range(M))
+            + sum(cp.sum_squares(P["Lt"][6 * k : 6 * k + 6, :] @ X[self.rows.terminal[k], :]) for k in range(M))
         )
         if No:
             cost = cost + cp.sum(cp.multiply(P["omega"], S))
@@ -283,7 +294,7 @@ class QPSubproblem:
         indices, indptr, shape = self._prog.reduced_P.problem_data_index
         nnzP = self._prog.reduced_P.reduced_mat.shape[0]
         P0 = sp.csc_matrix((np.ones(nnzP), indices, indptr), shape=shape).tocoo()  # cvxpy's data order
-        cols9 = np.concatenate((self._xcol[self.prev], self._ucol[self.node_of_row]), axis=1)  # [nd, 9]
+        cols9 = np.concatenate((self._xcol[self.rows.prev], self._ucol[self.rows.node_of_step]), axis=1)  # [nd, 9]
         rb = np.repeat(cols9[:, :, None], 9, axis=2).ravel()
         cb = np.repeat(cols9[:, None, :], 9, axis=1).ravel()
         # and the (x, y) diagonal of every state row, for the obstacles' curvature
@@ -324,17 +335,34 @@ class QPSubproblem:
         P_data, q, A, b, F, g = self._problem_data(values)
         return self._assemble_P(P_data, hessian, pos_diag), q, A, b, F, g
 
+    @classmethod
+    def shared(cls, tree: ScenarioTree, num_obstacles: int, a_min: np.ndarray, a_max: np.ndarray,
+               fix_first_input: bool, dead_inputs: np.ndarray, solver: str, tol: float,
+               backend_options: Mapping[str, Any] | None = None) -> QPSubproblem:
+        """A :meth:`copy` (with ``backend_options``) of the process's one compiled subproblem of
+        this structure: every MPC copy of a run (evaluation missions, the terminal controller)
+        would otherwise compile the same cvxpy problem again."""
+        key = (solver, tree.node_index.tobytes(), tree.node_index.shape, num_obstacles, a_min.tobytes(),
+               a_max.tobytes(), dead_inputs.tobytes(), bool(fix_first_input), tol)
+        if key not in _COMPILED:
+            _COMPILED[key] = cls(tree, num_obstacles, a_min, a_max, fix_first_input=fix_first_input,
+                                 dead_inputs=dead_inputs, solver=solver, tol=tol)
+        return _COMPILED[key].copy(backend_options)
+
     def reset(self) -> None:
         """Drop the solver's state: the next solve sets it up afresh."""
         self.backend.reset()
 
-    def copy(self) -> QPSubproblem:
-        """A subproblem of the same structure with its own data buffers and a fresh solver:
-        the compiled structure (cvxpy's canonicalisation, the data maps; read-only after
-        construction) is shared, so a copy costs ~0.1 ms against ~0.2 s of compiling."""
+    def copy(self, backend_options: Mapping[str, Any] | None = None) -> QPSubproblem:
+        """A subproblem of the same structure with its own data buffers and a fresh solver
+        (with ``backend_options`` if given, else this one's): the compiled structure (cvxpy's
+        canonicalisation, the data maps; read-only after construction) is shared, so a copy
+        costs ~0.1 ms against ~0.2 s of compiling."""
         new = _copy.copy(self)
         new.canonical = self.canonical.copy()
-        new.backend = make_backend(self.backend_name, new, self.max_iter, **self.backend_options)
+        if backend_options is not None:
+            new.backend_options = dict(backend_options)
+        new.backend = make_backend(new.backend_name, new, new.max_iter, **new.backend_options)
         return new
 
     def _fill_defaults(self) -> None:
