@@ -958,3 +958,16 @@ def test_resuming_a_finished_run_does_nothing_unless_asked(reference_run, tmp_pa
                            log=said.append)
     assert said == [f"resuming {out}: all 2 training missions done: the evaluation only"]
     assert _no_wall_time(again) == _no_wall_time(json.loads(before))
+
+
+def test_the_riccati_options_reach_the_mpc_and_its_qp_backend():
+    cfg = validate_config({"mpc": {"horizon": 6, "riccati": {"max_iter": 7, "jam_window": 0, "rescue": False}}})
+    mpc = build_mpc(cfg, ts.Mission.paper(0))
+    assert (mpc.riccati.max_iter, mpc.riccati.jam_window, mpc.riccati.rescue) == (7, 0, False)
+    assert mpc.riccati.push == validate_config().mpc.riccati.push  # the rest: the settings' defaults
+    with torch.no_grad():
+        mpc.value(torch.zeros(6, dtype=torch.float64))
+    (sub,) = mpc._subproblems.values()
+    assert sub.backend.settings == mpc.riccati and sub.backend.rescue is None
+    with pytest.raises(ConfigError, match=r"mpc\.riccati\.max_iter"):
+        validate_config({"mpc": {"riccati": {"max_iter": 0}}})

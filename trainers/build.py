@@ -20,6 +20,7 @@ import torch
 
 from torchship.environment import Mission
 from torchship.mpc import ScenarioTreeMPC, SQPSettings
+from torchship.mpc.backends.riccati import RiccatiSettings
 from torchship.rl import (
     DPGUpdate,
     Exploration,
@@ -73,9 +74,10 @@ def build_mpc(cfg: Config, mission: Mission) -> ScenarioTreeMPC:
     theta_kwargs["terminal_smoothing"] = th.terminal_smoothing
     theta_kwargs["learn"] = tuple(th.learn)
     sqp = SQPSettings(kkt_tol=m.kkt_tol, max_iter=m.max_iter, stall_iter=m.stall_iter)
+    riccati = RiccatiSettings(**m.riccati.model_dump()) if m.solver == "riccati" else None
     return ScenarioTreeMPC.paper(mission, horizon=m.horizon, solver=m.solver, qp_tol=m.qp_tol, sqp=sqp,
                                  restart_progress=m.restart_progress, theta_kwargs=theta_kwargs,
-                                 fallback=None if m.fallback == "none" else m.fallback)
+                                 fallback=None if m.fallback == "none" else m.fallback, riccati=riccati)
 
 
 def experiment_mpc(mission: Mission) -> ScenarioTreeMPC:

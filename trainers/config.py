@@ -80,6 +80,7 @@ from pydantic_core import PydanticCustomError
 
 from torchship.environment import Mission
 from torchship.mpc import MPCParameters
+from torchship.mpc.backends.riccati import RiccatiSettings
 from torchship.mpc.parameters import Bound, tightening_scale
 from torchship.rl.pathwise import CRITIC_FEATURES
 from trainers.trainer import DPG_FEATURES
@@ -267,6 +268,30 @@ class MissionConfig(_Section):
     """d of L's obstacle term c^T max(0, h + d): the danger zone around each inflated obstacle"""
 
 
+_RICCATI = RiccatiSettings()  # the defaults: one home, the settings object's
+
+
+class RiccatiConfig(_Section):
+    """The Riccati interior point's options (:class:`~torchship.mpc.backends.riccati.RiccatiSettings`)."""
+
+    convexify: Boolean = _RICCATI.convexify
+    """correct wrong inertia too (report a saddle) instead of keeping negative curvature in the step"""
+    prox: Real(ge=0.0) = _RICCATI.prox
+    """a proximal delta added to every Newton matrix"""
+    push: Real(gt=0.0, le=1.0) = _RICCATI.push
+    """how far a warm start's slacks and multipliers are pushed inside their bounds"""
+    push_scale: OptionalReal(0.0) = _RICCATI.push_scale
+    """the push as this times the NLP's KKT residual at the guess, within [1e-8, push] (null: always push)"""
+    max_iter: Integer(1) = _RICCATI.max_iter
+    """interior-point iterations per QP before the rescue"""
+    jam_window: Integer(0) = _RICCATI.jam_window
+    """stop a run whose last this many steps were all shorter than jam_step (0: never), restart once cold"""
+    jam_step: Real(gt=0.0, le=1.0) = _RICCATI.jam_step
+    """the step length below which a step counts as short"""
+    rescue: Boolean = _RICCATI.rescue
+    """solve a QP the interior point fails on with PIQP"""
+
+
 class MPCConfig(_Section):
     """The scenario-tree RMPC's horizon and solver."""
 
@@ -286,6 +311,8 @@ class MPCConfig(_Section):
     """solver of the NLP where the SQP fails: ipopt (through CasADi) or none"""
     restart_progress: OptionalReal(0.0, unit="(metres)") = 1.0
     """metres of planned progress below which a warm V solve is also solved cold (null: never)"""
+    riccati: RiccatiConfig = RiccatiConfig()
+    """options of solver riccati"""
 
 
 class ThetaConfig(_Section):

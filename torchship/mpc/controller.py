@@ -180,7 +180,7 @@ class ScenarioTreeMPC(nn.Module):
         omega 1000, a quadratic terminal cost) unless ``theta`` or ``theta_kwargs`` say
         otherwise, the SQP :class:`SQPSettings`'s (kkt_tol 1e-6).  The MPC the experiment
         (``torchship-train``) learns with is this problem with its configuration's theta and
-        settings: ``trainers.config.experiment_mpc(mission)``.
+        settings: ``trainers.build.experiment_mpc(mission)``.
         """
         theta_kwargs = kwargs.pop("theta_kwargs", {})
         vessel = kwargs.pop("vessel", None) or CyberShip2(abs_smoothing=0.01)
