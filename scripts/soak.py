@@ -10,7 +10,11 @@ Two parts, each in this one process:
   memory after each mission, the failed solves and wall time per chunk.
 
 It prints one JSON object; ``rss_flat`` compares the memory after the first ``--settle``
-missions with the largest later value (a leak grows it mission by mission).
+missions with the largest later value (a leak grows it mission by mission).  Before the
+evaluation's first mission the IPOPT fallback's two solvers are built (one cold and one warm
+solve), as a process holds them after its first fallbacks: the MPC builds them on first use,
+some tens of missions in, and that one step of ~20 MB is not growth (``--no-prebuild`` measures
+it; each row's ``fallback_solvers_built`` says when it came).
 
     python scripts/soak.py [--config FILE] [--eval-missions 200] [--learn-missions 50]
                            [--resume-every 10] [--out runs/soak] [--json soak.json]
@@ -29,10 +33,13 @@ from pathlib import Path
 from typing import Any
 
 from torchship.environment import Mission
+from torchship.mpc.ipopt import IpoptNLP, theta_vector
+from torchship.mpc.policy import IpoptFallback
 from trainers.build import build_trainer, mission_seeds
 from trainers.callbacks import current_rss_mb
 from trainers.config import Config, deep_merge, load_config, validate_config
 from trainers.run import run_experiment
+from trainers.trainer import Trainer
 
 from _report import emit_json  # scripts/ is on sys.path when a script runs
 
@@ -46,18 +53,33 @@ def flatness(rss: Sequence[float | None], settle: int) -> dict[str, Any] | None:
     return {"after_settle_mb": base, "max_later_mb": top, "growth": top / base - 1.0}
 
 
-def soak_evaluation(cfg: Config, missions: int) -> dict[str, Any]:
+def build_fallback(trainer: Trainer, mission: Mission) -> IpoptNLP:
+    """The IPOPT fallback's NLP with both its solvers built (a cold solve at the mission's
+    start, a warm one from it): what a process holds after its first fallbacks."""
+    mpc = trainer.mpc
+    nlp = IpoptFallback.nlp(mpc.nlp, mpc.theta.terminal_cost)
+    theta, s = theta_vector(mpc.theta), mission.start.numpy()
+    nlp.solve(s, theta, warm=nlp.solve(s, theta))
+    return nlp
+
+
+def soak_evaluation(cfg: Config, missions: int, prebuild: bool) -> dict[str, Any]:
     """``missions`` evaluation-style missions in this process, one after the other."""
     trainer, _ = build_trainer(cfg)
     # the run's evaluation missions, continued in their own stream of seeds
     seeds = mission_seeds(cfg.seed, cfg.missions, missions)[1]
+    first = Mission.paper(seeds[0], **cfg.mission.model_dump())
+    fallback = build_fallback(trainer, first) if prebuild else IpoptFallback.nlp(trainer.mpc.nlp,
+                                                                                 trainer.mpc.theta.terminal_cost)
     rows = []
     for seed in seeds:
         t0 = time.perf_counter()
         (rec,) = trainer.evaluate([Mission.paper(seed, **cfg.mission.model_dump())])
         rows.append({"seed": seed, "J": rec.cost, "steps": rec.num_steps, "failed_solves": rec.solve_failures,
-                     "wall_s": time.perf_counter() - t0, "rss_mb": current_rss_mb()})
-    return {"missions": rows, "failed_solves": sum(r["failed_solves"] for r in rows)}
+                     "wall_s": time.perf_counter() - t0, "rss_mb": current_rss_mb(),
+                     "fallback_solvers_built": fallback.solvers_built})
+    return {"missions": rows, "failed_solves": sum(r["failed_solves"] for r in rows),
+            "fallback_prebuilt": prebuild}
 
 
 def soak_learning(cfg: Config, missions: int, every: int, out: Path) -> dict[str, Any]:
@@ -86,11 +108,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--settle", type=int, default=10, help="missions before the memory is expected flat")
     ap.add_argument("--out", type=Path, default=Path("runs/soak"), help="the learning part's run folder")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--no-prebuild", action="store_true",
+                    help="build the IPOPT fallback's solvers on first use, not before the evaluation's first mission")
     args = ap.parse_args(argv)
     cfg = load_config(args.config) if args.config else validate_config()
     result: dict[str, Any] = {"config": str(args.config or "default")}
     if args.eval_missions > 0:
-        ev = soak_evaluation(cfg, args.eval_missions)
+        ev = soak_evaluation(cfg, args.eval_missions, prebuild=not args.no_prebuild)
         ev["rss_flat"] = flatness([r["rss_mb"] for r in ev["missions"]], min(args.settle, args.eval_missions))
         result["evaluation"] = ev
     if args.learn_missions > 0:

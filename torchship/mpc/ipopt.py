@@ -423,6 +423,11 @@ class IpoptNLP:
         return _SHARED[key]
 
     @property
+    def solvers_built(self) -> int:
+        """How many of its IPOPT solvers (cold, warm) exist: each holds its derivative functions."""
+        return len(self._solvers)
+
+    @property
     def solver_cold(self) -> Any:
         return self._solver("mpc_cold")
 

@@ -36,6 +36,7 @@ from torchship.mpc.warmstart import cold_start
 
 if TYPE_CHECKING:
     from torchship.mpc.ipopt import IpoptNLP
+    from torchship.mpc.nlp import ScenarioTreeNLP
 
 __all__ = ["Attempt", "ColdRetry", "IpoptFallback", "StallRestart", "Step", "default_steps", "solve"]
 
@@ -120,17 +121,24 @@ class IpoptFallback:
     CasADi would not see); with another one the failed result stands.
     """
 
+    @staticmethod
+    def nlp(nlp: ScenarioTreeNLP, terminal_cost: QuadraticTerminalCost) -> IpoptNLP:
+        """The fallback's IPOPT NLP for ``nlp``: shared in the process, keyed by the NLP's
+        structure and the terminal cost's reference and smoothing (baked into the CasADi
+        expressions), so a changed target gets its own; the MX graph, since a fallback runs
+        rarely and its solvers then hold ~10 MB each, not ~45 (``scripts/bench_ipopt_graph.py``)."""
+        from torchship.mpc.ipopt import IpoptNLP  # CasADi loads only when needed
+
+        return IpoptNLP.shared(nlp, terminal_cost, max_iter=500, graph="mx")
+
     def __call__(self, attempt: Attempt, failed: SQPResult) -> SQPResult:
-        from torchship.mpc.ipopt import IpoptNLP, theta_vector  # CasADi loads only when needed
+        from torchship.mpc.ipopt import theta_vector
 
         if failed.status == "converged" or type(attempt.theta.terminal_cost) is not QuadraticTerminalCost:
             return failed
         problem, s, a, settings = attempt.problem, attempt.s, attempt.a, attempt.settings
         t0 = time.perf_counter()
-        # shared in the process, keyed by the NLP's structure and the terminal cost's reference
-        # and smoothing (baked into the CasADi expressions), so a changed target gets its own;
-        # the MX graph: a fallback runs rarely, and its solvers then hold ~9 MB each, not ~40
-        nlp = IpoptNLP.shared(problem.nlp, attempt.theta.terminal_cost, max_iter=500, graph="mx")
+        nlp = self.nlp(problem.nlp, attempt.theta.terminal_cost)
         theta = theta_vector(attempt.theta)
         guesses = [] if (guess := self._guess(nlp, problem, failed, a)) is None else [guess]
         guesses.append(None)  # cold: the rollout guess
