@@ -1,5 +1,5 @@
 r"""QP backends of :class:`~torchship.mpc.subproblem.QPSubproblem`: one interface, one file
-per solver.
+per solver (the Riccati interior point's numba kernels in two private modules beside its own).
 
 A backend solves the subproblem of one compiled structure,
 
