@@ -488,8 +488,9 @@ def code_fingerprint() -> dict:
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     files = ["torchship/mpc/controller.py", "torchship/mpc/policy.py", "torchship/mpc/warmstart.py",
-             "torchship/mpc/solution.py", "torchship/mpc/sqp.py", "torchship/mpc/subproblem.py",
-             "torchship/mpc/parameters.py", "torchship/mpc/tree.py", "torchship/vessel/model.py"]
+             "torchship/mpc/solution.py", "torchship/mpc/sqp.py", "torchship/mpc/sqp_problem.py",
+             "torchship/mpc/subproblem.py", "torchship/mpc/parameters.py", "torchship/mpc/tree.py",
+             "torchship/vessel/model.py"]
     h = hashlib.sha256()
     for f in files:
         with open(os.path.join(root, f), "rb") as fh:
