@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from matplotlib.lines import Line2D
 
 from torchship import plotting
 from torchship.environment import Mission
@@ -179,7 +180,7 @@ def test_learning_mission_draws_the_tightened_obstacles_and_explains_everything(
     # the failure scenarios' dashed prediction has its own legend entry
     leg = ax.get_legend()
     dashed = {text.get_text(): (h.get_color(), h.get_linestyle())
-              for h, text in zip(leg.legend_handles, leg.get_texts()) if isinstance(h, plotting.Line2D)}
+              for h, text in zip(leg.legend_handles, leg.get_texts()) if isinstance(h, Line2D)}
     assert dashed["failure predictions where learning stopped"] == ("tab:red", "--")
     assert dashed["nominal prediction where learning stopped"] == ("tab:green", "--")
 

@@ -1,246 +1,53 @@
-r"""Figures: the mission map and the paper's figures of a learning run (Figs. "result1" .. "result5").
+"""The paper's figures of a learning run, (a)-(f) (Figs. "result1" .. "result5"), and the TD
+errors' figure of ``scripts/run_stats.py``, each from plain arrays of the run's missions.
 
-- :func:`plot_mission`: the mission map (current, obstacles, start, target, paths);
-- :func:`plot_learning_mission` (a, Fig. result1): a mission's path over its current map, the
-  nominal (green) and failure (red) predictions while learning, the prediction where learning
-  stopped (dashed) and the tightened obstacles the MPC keeps out of;
-- :func:`plot_paths` (b, Fig. result2): several missions' paths and their tightened obstacles,
-  coloured from early (light) to late (dark);
-- :func:`plot_velocities` (c, Fig. result3): u, v, r and the sideslip angle beta = atan2(v, u),
-  masked where the ship is nearly at rest;
-- :func:`plot_thrusts` (d, Fig. result4): f1, f2, f3 with their bounds, one mission per column;
-- :func:`plot_theta_h` (e, Fig. result4.5): the tightening theta^h over the whole learning run;
-- :func:`plot_performance` (f, Fig. result5): closed-loop cost J per training mission, and the
-  paired comparison of the initial and the learned theta on the evaluation missions;
-- :func:`plot_experiment`: all six from a run's records.
-
-The tightening: the MPC's obstacle constraint is h(p) + theta^h <= 0 with
-h = 1 - |z|^2, z the position in the inflated ellipse's axes (radii r + r_o), so the tightened
-obstacle is the inflated ellipse scaled by sqrt(1 + theta^h) (:func:`tightened_radii`).
-
-The figures take plain arrays (no trainer types), so ``torchship`` never imports ``trainers``.
-Ship-plot convention: north x is the vertical axis, east y the horizontal one, so a trajectory
-is drawn as ``ax.plot(y, x)`` (:func:`to_plot_coords`).  Every data artist carries a ``gid``
-equal to the legend (or colour-bar) entry that explains it, so a test can check that nothing
-drawn goes unexplained.
-
-No pyplot: figures are built with ``matplotlib.figure.Figure`` and rendered by the Agg
-canvas, so nothing touches pyplot's global state or the user's backend, and figures are freed
-with their last reference.
+One function per figure, each drawing a whole figure (and writing it if given a path); the
+maps among them are composed from :mod:`torchship.plotting.maps`' layers, and
+:func:`~torchship.plotting.experiment.plot_experiment` draws them all from a run's records.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
-import torch
-from matplotlib import colormaps
 from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.colors import LinearSegmentedColormap
 from matplotlib.figure import Figure
 from matplotlib.legend_handler import HandlerTuple
 from matplotlib.lines import Line2D
-from matplotlib.patches import Circle, Patch, Rectangle
-from matplotlib.patches import Ellipse as EllipsePatch
-from torch import Tensor
+from matplotlib.patches import Patch, Rectangle
 
-from torchship.environment import CurrentField, Mission
+from torchship.environment import Mission
 from torchship.metrics import paired_improvement
-from torchship.mpc.parameters import tightened_radii as _tightened_radii
 from torchship.mpc.parameters import tightening_scale
+from torchship.plotting._base import (
+    ArrayLike,
+    _finish,
+    _np,
+    _proxy,
+    _tag,
+    _theta_text,
+    _trim_width,
+    mission_colors,
+    new_figure,
+    sideslip_deg,
+    to_plot_coords,
+)
+from torchship.plotting.maps import (
+    _draw_path,
+    _extent,
+    _legend_below,
+    _map_axes,
+    draw_current,
+    draw_obstacles,
+    draw_start_target,
+    draw_tightened,
+)
 
-__all__ = [
-    "plot_td_errors",
-    "new_figure",
-    "save_figure",
-    "to_plot_coords",
-    "tightened_radii",
-    "sideslip_deg",
-    "paired_improvement",
-    "draw_obstacles",
-    "draw_tightened",
-    "draw_current",
-    "draw_start_target",
-    "draw_trajectories",
-    "plot_mission",
-    "plot_learning_mission",
-    "plot_paths",
-    "plot_velocities",
-    "plot_thrusts",
-    "plot_theta_h",
-    "plot_performance",
-    "plot_experiment",
-    "mission_colors",
-    "FIGURE_NAMES",
-]
-
-ArrayLike = Union[Tensor, np.ndarray, Sequence[Sequence[float]]]
-Trajectories = Union[None, ArrayLike, Sequence[ArrayLike], Mapping[str, ArrayLike]]
-
-_OBSTACLE_COLOR = "0.45"
-_TIGHTENED_COLOR = "tab:purple"
-_ARROW_COLOR = "#08306b"  # dark navy: current arrows read on the light speed map
-# the speed map: Blues' light half, so the map stays a background for paths and arrows
-_SPEED_CMAP = LinearSegmentedColormap.from_list("current_speed", colormaps["Blues"](np.linspace(0.0, 0.45, 256)))
-_TRAJECTORY_COLORS = ("black", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 _NOMINAL_COLOR, _FAILURE_COLOR = "tab:green", "tab:red"
 SCENARIO_NAMES = ("nominal", "f2 failed", "f3 failed")
-#: the figure files :func:`plot_experiment` writes, in the paper's order (a)-(f)
-FIGURE_NAMES = ("a_mission1_predictions.png", "b_paths.png", "c_velocities.png", "d_thrusts.png",
-                "e_theta_h.png", "f_performance.png")
-
-
-# ---------------------------------------------------------------------- figure plumbing
-def new_figure(width: float = 6.4, height: float = 6.4, nrows: int = 1, ncols: int = 1, **kw: Any) -> tuple[Figure, Any]:
-    """A pyplot-free figure with an Agg canvas and its axes (one Axes or an array of them);
-    ``kw`` goes to ``Figure.subplots`` (e.g. ``sharey=True``)."""
-    fig = Figure(figsize=(width, height), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, ncols, squeeze=True, **kw)
-    return fig, axes
-
-
-def save_figure(fig: Figure, path: str | Path, dpi: int = 150) -> Path:
-    """Write ``fig`` (format from the suffix, e.g. .png), creating parent folders."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    return path
-
-
-def _covered_width(fig: Figure) -> float:
-    """Inches of the figure's width under some axes (labels included), legend or colour bar:
-    the rest is empty margin."""
-    fig.canvas.draw()  # the constrained layout places everything
-    renderer = fig.canvas.get_renderer()
-    boxes = [ax.get_tightbbox(renderer) for ax in fig.axes] + [leg.get_window_extent(renderer) for leg in fig.legends]
-    spans = sorted((b.x0, b.x1) for b in boxes if b is not None and b.width > 0)
-    covered, end = 0.0, -np.inf
-    for x0, x1 in spans:
-        x0 = max(x0, end)
-        if x1 > x0:
-            covered += x1 - x0
-            end = x1
-    return covered / fig.dpi
-
-
-def _trim_width(fig: Figure, pad: float = 0.25, rounds: int = 3) -> None:
-    """Narrow a figure of equal-aspect maps to what they fill.  A map's width follows from its
-    height (metres are square), so a wider figure only adds empty bands beside the map and
-    between it and its colour bar; each round takes the empty width off."""
-    for _ in range(rounds):
-        width, height = fig.get_size_inches()
-        spare = width - _covered_width(fig) - pad
-        if spare < 0.05:
-            return
-        fig.set_size_inches(width - spare, height)
-
-
-def _finish(fig: Figure, path: str | Path | None) -> Figure:
-    if path is not None:
-        save_figure(fig, path)
-    return fig
-
-
-def _np(a: ArrayLike) -> np.ndarray:
-    return a.detach().cpu().numpy() if isinstance(a, Tensor) else np.asarray(a, dtype=float)
-
-
-def _tag(artists: Any, gid: str) -> None:
-    """Name what explains these artists (their legend entry); see the module docstring."""
-    for a in artists if isinstance(artists, (list, tuple)) else [artists]:
-        a.set_gid(gid)
-
-
-def _proxy(ax: Axes, gid: str, **line: Any) -> Line2D:
-    """An empty line that only carries a legend entry (for groups drawn without labels)."""
-    (h,) = ax.plot([], [], label=gid, **line)
-    h.set_gid(gid)
-    return h
-
-
-def to_plot_coords(points: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-    """(east, north) arrays from positions or states [..., >=2] = [x north, y east, ...]."""
-    a = _np(points)
-    if a.ndim < 1 or a.shape[-1] < 2:
-        raise ValueError(f"points must have shape [..., >=2] (x north, y east first), got {a.shape}")
-    return a[..., 1], a[..., 0]
-
-
-def mission_colors(n: int) -> list[tuple[float, float, float, float]]:
-    """n colours of a sequential map (plasma), light orange for the first mission to dark
-    blue-purple for the last: their lightness falls monotonically, so order reads at a glance."""
-    cmap = colormaps["plasma"]
-    return [cmap(0.8 * (1.0 - i / (n - 1)) if n > 1 else 0.0) for i in range(n)]
-
-
-# ---------------------------------------------------------------------- small computations
-def tightened_radii(mission: Mission, theta_h: ArrayLike | float) -> np.ndarray:
-    """Semi-axes [N_o, 2] (north, east) of the tightened obstacles h(p) + theta^h <= 0.
-
-    h = 1 - |z|^2 with z the position in the inflated ellipse's axes (radii r + r_o), so the
-    tightened boundary is |z|^2 = 1 + theta^h: the inflated radii times sqrt(1 + theta^h).
-    ``theta_h`` is a number, one per obstacle [N_o], or per scenario and obstacle [M, N_o]
-    (then the nominal scenario's row 0 is used).
-    """
-    th = _np(theta_h)
-    n_o = len(mission.obstacles)
-    if th.ndim == 2:
-        th = th[0]
-    th = np.broadcast_to(th, (n_o,))
-    inflated = np.array([o.inflated_radii.tolist() for o in mission.obstacles], dtype=float).reshape(n_o, 2)
-    return _tightened_radii(inflated, th)
-
-
-def sideslip_deg(states: ArrayLike, min_speed: float = 0.1) -> np.ndarray:
-    """The sideslip angle beta = atan2(v, u) in degrees per state [T, >=5], NaN where the speed
-    sqrt(u^2 + v^2) is below ``min_speed`` (m/s): at rest the angle of two near-zero speeds
-    is noise and swings by tens of degrees."""
-    s = _np(states)
-    beta = np.degrees(np.arctan2(s[:, 4], s[:, 3]))
-    return np.where(np.hypot(s[:, 3], s[:, 4]) < min_speed, np.nan, beta)
-
-
-# ---------------------------------------------------------------------- map layers
-def draw_obstacles(ax: Axes, mission: Mission) -> None:
-    """Each ellipse as the solid obstacle (radii r), the constraint boundary (r + r_o, dashed;
-    eq. obs) and the edge of the danger zone (h + d = 0, dotted, where L's penalty starts)."""
-    grow = math.sqrt(1.0 + mission.danger_distance)  # h + d = 0 <=> |z|^2 = 1 + d
-    names = ("obstacle", "obstacle + vessel radius", f"danger zone of L (d = {mission.danger_distance:g})")
-    for j, obs in enumerate(mission.obstacles):
-        (cx, cy), (rx, ry) = obs.center.tolist(), obs.radii.tolist()
-        first = j == 0
-        ix, iy = obs.inflated_radii.tolist()
-        # patches take (east, north) centre, width along east (2 r_y), height along north (2 r_x)
-        patches = (
-            EllipsePatch((cy, cx), 2 * ry, 2 * rx, facecolor=_OBSTACLE_COLOR, edgecolor="0.2", alpha=0.8, zorder=2),
-            EllipsePatch((cy, cx), 2 * iy, 2 * ix, fill=False, edgecolor="0.2", linestyle="--", zorder=2),
-            EllipsePatch((cy, cx), 2 * iy * grow, 2 * ix * grow, fill=False, edgecolor="tab:red", linestyle=":",
-                         linewidth=1.0, zorder=2),
-        )
-        for p, name in zip(patches, names):
-            p.set_label(name if first else None)
-            p.set_gid(name)
-            ax.add_patch(p)
-        ax.annotate(f"{j + 1}", (cy, cx), ha="center", va="center", color="white", fontsize=9, zorder=3)
-
-
-def draw_tightened(ax: Axes, mission: Mission, theta_h: ArrayLike | float, label: str,
-                   color: Any = _TIGHTENED_COLOR, linewidth: float = 1.4, legend: bool = True) -> None:
-    """The tightened obstacles h + theta^h <= 0 (:func:`tightened_radii`), solid ``color``;
-    ``legend=False`` tags them with ``label`` without adding a legend entry (one proxy for a
-    group drawn by the caller)."""
-    for j, (obs, (rx, ry)) in enumerate(zip(mission.obstacles, tightened_radii(mission, theta_h))):
-        cx, cy = obs.center.tolist()
-        p = EllipsePatch((cy, cx), 2 * ry, 2 * rx, fill=False, edgecolor=color, linewidth=linewidth, zorder=3,
-                         label=label if (j == 0 and legend) else None)
-        p.set_gid(label)
-        ax.add_patch(p)
 
 
 def _break_at_wraps(t: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -252,158 +59,6 @@ def _break_at_wraps(t: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, n
     if not jumps.size:
         return t, angle_deg
     return np.insert(t, jumps, 0.5 * (t[jumps - 1] + t[jumps])), np.insert(angle_deg, jumps, np.nan)
-
-
-def _round_up(v: float) -> float:
-    """The smallest of 1, 2, 2.5, 5 x 10^k that is >= v > 0."""
-    exp = 10.0 ** math.floor(math.log10(v))
-    return min(m * exp for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * exp >= v * (1 - 1e-12))
-
-
-def draw_current(ax: Axes, current: CurrentField, extent: tuple[float, float, float, float],
-                 n: int = 11, colorbar: bool = True) -> None:
-    """The current v_c over extent = (east_min, east_max, north_min, north_max): its speed as a
-    light background map (colour bar) and arrows on a square grid with n arrows across the
-    narrower side, on a round scale (the legend's "1 m of arrow = ... m/s") that keeps the
-    fastest within 90 % of a cell."""
-    if current.n == 0:
-        return
-    e0, e1, n0, n1 = extent
-    # the speed map, fine
-    ge, gn = np.meshgrid(np.linspace(e0, e1, 120), np.linspace(n0, n1, 240))
-    v = current.velocity(torch.as_tensor(np.stack((gn, ge), axis=-1), dtype=torch.float64)).numpy()
-    speed = np.hypot(v[..., 0], v[..., 1])
-    top = max(float(speed.max()), 1e-12)
-    im = ax.imshow(speed, extent=(e0, e1, n0, n1), origin="lower", cmap=_SPEED_CMAP, vmin=0.0, vmax=top,
-                   interpolation="bilinear", zorder=0, aspect="auto")
-    im.set_gid("current speed [m/s]")
-    # the arrows, coarse and square
-    spacing = min(e1 - e0, n1 - n0) / max(n, 1)
-    east, north = np.meshgrid(np.arange(e0 + spacing / 2, e1, spacing), np.arange(n0 + spacing / 2, n1, spacing))
-    va = current.velocity(torch.as_tensor(np.stack((north, east), axis=-1), dtype=torch.float64)).numpy()
-    scale = _round_up(top / (0.9 * spacing))  # m/s per m of arrow
-    q = ax.quiver(east, north, va[..., 1], va[..., 0], color=_ARROW_COLOR, angles="xy", scale_units="xy",
-                  scale=scale, width=0.005, headwidth=3.5, headlength=4, zorder=1)
-    label = f"current $v_c$ (1 m of arrow = {scale:g} m/s)"
-    q.set_gid(label)
-    _proxy(ax, label, color=_ARROW_COLOR, marker=r"$\rightarrow$", markersize=12, linestyle="none")
-    if colorbar:
-        # beside the map itself: a colour bar of the layout would sit beside the map's slot,
-        # which an equal-aspect map fills in height only, leaving an empty band between them
-        cax = ax.inset_axes((1.04, 0.2, 0.045, 0.6))
-        ax.figure.colorbar(im, cax=cax, label="current speed [m/s]")
-
-
-def draw_start_target(ax: Axes, mission: Mission) -> None:
-    """Start (with its heading) and the target disc."""
-    x0, y0, psi0 = mission.start[:3].tolist()
-    (h,) = ax.plot([y0], [x0], marker="o", color="tab:green", markersize=7, linestyle="none", zorder=4, label="start")
-    h.set_gid("start")
-    arrow = 2.5  # m, just long enough to read the heading
-    ax.annotate("", xy=(y0 + arrow * math.sin(psi0), x0 + arrow * math.cos(psi0)), xytext=(y0, x0),
-                arrowprops=dict(arrowstyle="->", color="tab:green", lw=1.5), zorder=4)
-    tx, ty = mission.target.tolist()
-    name = f"target (r = {mission.target_radius:g} m)"
-    disc = Circle((ty, tx), mission.target_radius, facecolor="gold", edgecolor="darkgoldenrod", alpha=0.7,
-                  zorder=3, label=name)
-    disc.set_gid(name)
-    ax.add_patch(disc)
-    (star,) = ax.plot([ty], [tx], marker="*", color="darkgoldenrod", markersize=10, linestyle="none", zorder=4)
-    star.set_gid(name)
-
-
-def _as_named(trajectories: Trajectories) -> list[tuple[str, ArrayLike]]:
-    if trajectories is None:
-        return []
-    if isinstance(trajectories, Mapping):
-        return [(str(k), v) for k, v in trajectories.items()]
-    single = isinstance(trajectories, (Tensor, np.ndarray)) or (
-        isinstance(trajectories, Sequence) and len(trajectories) > 0
-        and isinstance(trajectories[0], Sequence) and not isinstance(trajectories[0][0], Sequence)
-    )
-    if single:
-        return [("trajectory", trajectories)]  # type: ignore[list-item]
-    items = list(trajectories)  # type: ignore[arg-type]
-    return [(f"trajectory {i + 1}", t) for i, t in enumerate(items)]
-
-
-def _draw_path(ax: Axes, states: ArrayLike, label: str, color: Any, linewidth: float = 1.6) -> None:
-    east, north = to_plot_coords(states)
-    (line,) = ax.plot(east, north, color=color, linewidth=linewidth, zorder=5, label=label)
-    (end,) = ax.plot(east[-1:], north[-1:], marker="s", markersize=4, color=color, zorder=5)
-    _tag([line, end], label)
-
-
-def draw_trajectories(ax: Axes, trajectories: Trajectories) -> None:
-    """One path or several: an array [T, >=2] (states or positions), a list of them, or a
-    {label: array} mapping; each ends in a square."""
-    for i, (label, traj) in enumerate(_as_named(trajectories)):
-        _draw_path(ax, traj, label, _TRAJECTORY_COLORS[i % len(_TRAJECTORY_COLORS)])
-
-
-def _extent(mission: Mission, trajectories: Trajectories, margin: float = 4.0) -> tuple[float, float, float, float]:
-    """(east_min, east_max, north_min, north_max) covering everything drawn, plus a margin."""
-    pts = [mission.start[:2].numpy()[None], mission.target.numpy()[None]]
-    for obs in mission.obstacles:
-        c, r = obs.center.numpy(), obs.inflated_radii.numpy() * math.sqrt(2.0 + mission.danger_distance)
-        pts.append(np.stack((c - r, c + r)))
-    for _, traj in _as_named(trajectories):
-        east, north = to_plot_coords(traj)
-        pts.append(np.stack((north.ravel(), east.ravel()), axis=-1))
-    allp = np.concatenate(pts)
-    lo, hi = allp.min(0) - margin, allp.max(0) + margin
-    return float(lo[1]), float(hi[1]), float(lo[0]), float(hi[0])
-
-
-def _map_axes(ax: Axes, extent: tuple[float, float, float, float], title: str) -> None:
-    ax.set_xlim(extent[0], extent[1])
-    ax.set_ylim(extent[2], extent[3])
-    ax.set_aspect("equal")
-    ax.set_xlabel("East y [m]")
-    ax.set_ylabel("North x [m]")
-    ax.set_title(title)
-    ax.grid(True, linewidth=0.3, alpha=0.5)
-
-
-def _legend_below(ax: Axes, ncol: int = 2) -> None:
-    # below the map: inside it would hide the target or a path on some missions
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=ncol, fontsize=8, frameon=False)
-
-
-# ---------------------------------------------------------------------- figures
-def plot_mission(
-    mission: Mission,
-    trajectories: Trajectories = None,
-    path: str | Path | None = None,
-    ax: Axes | None = None,
-    title: str | None = None,
-    theta_h: ArrayLike | float | None = None,
-) -> Figure:
-    """The mission map: the current (speed map and arrows), the obstacles (with and without the
-    vessel radius, the danger zone; tightened by ``theta_h`` if given), start and heading,
-    target disc, trajectories; East y horizontal, North x vertical.  Draws into ``ax`` if given
-    (its figure is returned), writes the figure if ``path``."""
-    if ax is None:
-        fig, ax = new_figure()
-    else:
-        fig = ax.figure
-    extent = _extent(mission, trajectories)
-    draw_current(ax, mission.current, extent)
-    draw_obstacles(ax, mission)
-    if theta_h is not None:
-        th = np.broadcast_to(_np(theta_h), (len(mission.obstacles),)) if _np(theta_h).ndim < 2 else _np(theta_h)
-        draw_tightened(ax, mission, theta_h, f"tightened obstacle, $\\theta^h$ = {_theta_text(th)}")
-    draw_start_target(ax, mission)
-    draw_trajectories(ax, trajectories)
-    _map_axes(ax, extent, title if title is not None else f"mission (seed {mission.seed})")
-    _legend_below(ax)
-    return _finish(fig, path)
-
-
-def _theta_text(theta_h: ArrayLike) -> str:
-    th = _np(theta_h)
-    th = th[0] if th.ndim == 2 else th.reshape(-1)
-    return " / ".join(f"{t:.3f}" for t in th)
 
 
 def plot_learning_mission(
@@ -826,83 +481,3 @@ def plot_performance(costs: Sequence[float], path: str | Path | None = None,
                    frameon=False)
         ax2.grid(True, axis="y", linewidth=0.3, alpha=0.6)
     return _finish(fig, path)
-
-
-# ---------------------------------------------------------------------- a whole run
-def plot_experiment(
-    missions: Sequence[Mapping[str, Any]],
-    arrays: Sequence[Mapping[str, np.ndarray]],
-    out_dir: str | Path,
-    evaluation: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
-    theta_h_initial: ArrayLike | float | None = None,
-    a_min: ArrayLike | None = None,
-    a_max: ArrayLike | None = None,
-    shown: Sequence[int] = (1, 3, 5, 7),
-    only: Collection[str] | None = None,
-) -> list[Path]:
-    """The paper's figures (a)-(f) of a learning run into ``out_dir`` (:data:`FIGURE_NAMES`);
-    returns the paths drawn.
-
-    Args:
-        missions: per training mission, in order: a mapping with ``mission`` (the
-            :meth:`Mission.to_dict`), ``cost`` (J), ``learning_stop_step`` (int or None) and
-            ``theta_end`` (with ``theta_h`` [M, N_o]); a run folder's ``metrics/missions.json``.
-        arrays: per training mission, in order: ``states`` [T+1, 6], ``actions`` [T, 3],
-            ``theta_h`` [T, M, N_o] (after each step's update), optionally ``predictions``
-            [T, M, N+1, 2] and ``stop_prediction`` [M, N+1, 2]; a run's ``records/mission_*.npz``.
-        evaluation: ``{"initial": [...], "final": [...]}``, per evaluation mission a mapping
-            with ``cost``; a run's ``metrics/evaluation.json``.
-        theta_h_initial: theta^h before the first update (the configuration's ``theta.theta_h``).
-        a_min, a_max: the thrust bounds (default: Cybership II's).
-        shown: the missions (numbered from 1) drawn in (b)-(d); the paper shows 1, 3, 5, 7.
-        only: the names of :data:`FIGURE_NAMES` to draw (None: all).  (a)-(e) need the
-            training missions alone, (f) also the evaluation: a run draws (a)-(e) while its
-            evaluation runs.
-    """
-    unknown = set(only or ()) - set(FIGURE_NAMES)
-    if unknown:
-        raise ValueError(f"only: unknown figure names {sorted(unknown)}; the figures are {FIGURE_NAMES}")
-    if not missions or len(missions) != len(arrays):
-        raise ValueError(f"need one arrays entry per mission, got {len(missions)} missions and {len(arrays)} arrays")
-    if a_min is None or a_max is None:
-        from torchship.vessel import CyberShip2
-
-        vessel = CyberShip2()
-        a_min, a_max = vessel.a_min, vessel.a_max
-    out = Path(out_dir)
-    paths = [out / name for name in FIGURE_NAMES]
-    n = len(missions)
-    colors = mission_colors(n)
-    chosen = [i for i in shown if 1 <= i <= n] or [1]
-    label = {i: f"mission {i}" for i in range(1, n + 1)}
-    stop = {label[i]: missions[i - 1].get("learning_stop_step") for i in range(1, n + 1)}
-    mission1 = Mission.from_dict(missions[0]["mission"])
-    dt = mission1.dt
-
-    a1, s1 = arrays[0], stop[label[1]]
-    th1 = a1["theta_h"]
-    theta_at_stop = th1[min(s1, len(th1)) - 1] if (s1 is not None and s1 > 0) else (
-        th1[-1] if len(th1) else theta_h_initial)
-    drawn = [p for p in paths if only is None or p.name in only]
-    if paths[0] in drawn:
-        plot_learning_mission(mission1, a1["states"], a1.get("predictions"), s1, a1.get("stop_prediction"),
-                              path=paths[0], theta_h=theta_at_stop, theta_h_initial=theta_h_initial)
-    sub = lambda key: {label[i]: arrays[i - 1][key] for i in chosen}  # noqa: E731
-    sub_colors = [colors[i - 1] for i in chosen]
-    if paths[1] in drawn:
-        plot_paths(mission1, sub("states"), path=paths[1], colors=sub_colors,
-                   theta_h={label[i]: missions[i - 1]["theta_end"]["theta_h"] for i in chosen})
-    if paths[2] in drawn:
-        plot_velocities(sub("states"), dt, path=paths[2], stop_steps=stop, colors=sub_colors)
-    if paths[3] in drawn:
-        plot_thrusts(sub("actions"), dt, a_min, a_max, path=paths[3], stop_steps=stop, colors=sub_colors)
-    if paths[4] in drawn:
-        plot_theta_h({label[i]: arrays[i - 1]["theta_h"] for i in range(1, n + 1)}, path=paths[4],
-                     initial=theta_h_initial, stop_steps=stop, colors=colors)
-    if paths[5] in drawn:
-        ev = None
-        if evaluation and evaluation.get("initial") and evaluation.get("final"):
-            ev = {"initial theta": [r["cost"] for r in evaluation["initial"]],
-                  "learned theta": [r["cost"] for r in evaluation["final"]]}
-        plot_performance([m["cost"] for m in missions], path=paths[5], evaluation=ev, dt=dt)
-    return drawn
