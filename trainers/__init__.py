@@ -2,8 +2,10 @@
 
 - :mod:`trainers.trainer`: :class:`Trainer` (the loop, the observed model, callbacks);
 - :mod:`trainers.records`: :class:`StepRecord`, :class:`MissionRecord` (what a run records);
-- :mod:`trainers.config`: the configuration (defaults = the paper's experiment, validation,
-  TOML/YAML files);
+- :mod:`trainers.schema`: the configuration's sections (every field's type, range, default =
+  the paper's experiment, and description);
+- :mod:`trainers.config`: the configuration's files (TOML/YAML), ``--set`` overrides,
+  validation and ``--print-config``;
 - :mod:`trainers.build`: the objects a configuration describes (missions, MPC, learner, trainer);
 - :mod:`trainers.run`: one experiment (:func:`run_experiment`): train, evaluate, write, draw;
 - :mod:`trainers.run_folder`: the run folder's files and checkpoints, each written whole;

@@ -1,11 +1,11 @@
 """The objects a configuration describes: the missions, the learning MPC, the optimiser and
 its schedule, the learner, the exploration and the trainer.
 
-:mod:`trainers.config` says what a configuration may hold and checks it; this module turns a
+:mod:`trainers.schema` says what a configuration may hold, :mod:`trainers.config` checks it; this module turns a
 checked one into the run's objects.  Every random stream (the missions' currents and winds,
 the exploration noise, the LSTD and SPSA learners' generators) is its own spawn of the
 configuration's ``seed``, so changing one part of a run leaves the others' draws alone.  The
-builders take the checked :class:`~trainers.config.Config` (:func:`~trainers.config.validate_config`).
+builders take the checked :class:`~trainers.schema.Config` (:func:`~trainers.config.validate_config`).
 """
 
 from __future__ import annotations
