@@ -1,6 +1,9 @@
 """Trainers built on torchship (Q-learning over missions); torchship never imports this.
 
-- :mod:`trainers.trainer`: :class:`Trainer` (the loop, the observed model, callbacks);
+- :mod:`trainers.trainer`: :class:`Trainer` (the loop, callbacks);
+- :mod:`trainers.observed_model`, :mod:`trainers.terminal`, :mod:`trainers.pathwise_window`: the
+  loop's helpers (the MPCs' model of the current, the hand-over to the terminal controller, the
+  pathwise learner's window);
 - :mod:`trainers.records`: :class:`StepRecord`, :class:`MissionRecord` (what a run records);
 - :mod:`trainers.schema`: the configuration's sections (every field's type, range, default =
   the paper's experiment, and description);

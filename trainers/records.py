@@ -1,6 +1,8 @@
 """What a run records: one :class:`StepRecord` per control step and one :class:`MissionRecord`
 per mission (training or evaluation).  Plain dataclasses of Python numbers and lists, so a
-checkpoint stores them as dicts and a resumed run rebuilds them exactly (``from_dict``).
+checkpoint stores them as dicts and a resumed run rebuilds them exactly (``from_dict``);
+:func:`step_record` makes a step's record from its solves and update (the loop's only
+conversion from tensors to these numbers).
 
 Numbering: every file and message numbers missions from 1, as the paper and the progress
 bars do (``steps.csv``'s ``mission``, ``missions.csv``'s ``number``, ``records/mission_001.npz``
@@ -10,13 +12,20 @@ is the first mission); in Python, ``MissionRecord.index`` and ``StepRecord.missi
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-__all__ = ["StepRecord", "MissionRecord"]
+if TYPE_CHECKING:  # the step's solves and update, by their types only: records stay plain data
+    from torch import Tensor
+
+    from torchship.mpc import ScenarioTreeMPC, Solution
+    from torchship.rl import UpdateResult
+
+__all__ = ["StepRecord", "MissionRecord", "step_record"]
 
 
 @dataclass
@@ -163,3 +172,35 @@ class MissionRecord:
         d = dict(d)
         d["steps"] = [StepRecord(**s) for s in d["steps"]]
         return cls(**d)
+
+
+def _restart_label(sol: Solution) -> str:
+    if not sol.stats.restart:
+        return ""
+    return "taken" if sol.stats.restart_taken else "tried"
+
+
+def step_record(mission: int, step: int, dt: float, phase: str, state: Tensor, pi: Tensor, action: Tensor,
+                info: Mapping[str, Any], v: Solution, q: Solution | None, update: UpdateResult | None,
+                mpc: ScenarioTreeMPC, solves: int, source: str, record_predictions: bool) -> StepRecord:
+    """The record of step k: s_k, pi(s_k), a_k, L(s_k, a_k), the acting V solve (``v``), the
+    learning step's Q solve and update (None outside the learning phase), theta^h after it."""
+    nan = math.nan
+    cost = info["cost"]
+    return StepRecord(
+        mission=mission, step=step, time=step * dt, phase=phase, state=state.tolist(),
+        policy_action=pi.tolist(), action=action.tolist(), cost=cost["total"], cost_power=cost["power"],
+        cost_time=cost["time"], cost_obstacle=cost["obstacle"],
+        delta=nan if update is None else update.delta,
+        update_applied=False if update is None else update.applied,
+        update_skipped="" if update is None else update.skipped or "",
+        grad_norm=nan if update is None else update.grad_norm,
+        theta_h=mpc.theta.theta_h.detach().tolist(),
+        v_status=v.status, v_iterations=int(v.iterations), v_time=float(v.stats.total_time),
+        q_status="" if q is None else q.status, q_iterations=0 if q is None else int(q.iterations),
+        q_time=0.0 if q is None else float(q.stats.total_time),
+        solves=solves, policy_source=source,
+        clearance=float(info["clearance"]), collision=bool(info["collision"]),
+        prediction=v.states[..., :2].detach().tolist() if record_predictions else None,
+        v_restart=_restart_label(v),
+    )

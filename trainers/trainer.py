@@ -69,13 +69,16 @@ learning-rate schedule state, the learner's state -- an LSTD learner's buffer an
 SPSA learner's sign generator --,
 exploration state, mission) alone; checkpoints are therefore taken between missions and a
 resumed run is bit-identical to an uninterrupted one.
+
+This module is the loop; its helpers have modules of their own: :mod:`trainers.observed_model`
+(the MPCs' model of the current, the solve counts), :mod:`trainers.terminal` (when and how the
+terminal controller takes over), :mod:`trainers.pathwise_window` (the pathwise learner's
+window) and :mod:`trainers.records` (the step and mission records).
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
-import dataclasses
 import math
 import time
 import warnings
@@ -86,28 +89,21 @@ import torch
 from torch import Tensor
 
 from torchship.environment import Mission, ShipEnv
-from torchship.environment.cost import stage_cost
-from torchship.mpc import (
-    CurrentObserver,
-    MPCSolveWarning,
-    PredictionErrorObserver,
-    QuadraticTerminalCost,
-    ScenarioTreeMPC,
-    Solution,
-)
+from torchship.mpc import PredictionErrorObserver, ScenarioTreeMPC, Solution
 from torchship.rl import Exploration, Learner, NoExploration, QLearningUpdate, Transition, UpdateResult
-from trainers import interrupt
-from trainers.records import MissionRecord, StepRecord
+from trainers.observed_model import OBSERVERS, ObservedModel
+from trainers.pathwise_window import PathwiseWindow
+from trainers.records import MissionRecord, StepRecord, step_record
+from trainers.terminal import hand_over, predicts_target, sync_terminal_controller
 
+# ObservedModel, OBSERVERS, sync_terminal_controller and the records have their own modules;
+# they are importable from here too, where the loop that uses them lives
 __all__ = [
-    "Trainer", "QLearningTrainer", "ObservedModel", "StepRecord", "MissionRecord", "Callback",
+    "Trainer", "QLearningTrainer", "ObservedModel", "OBSERVERS", "StepRecord", "MissionRecord", "Callback",
     "sync_terminal_controller", "theta_snapshot", "DPG_FEATURES", "dpg_features",
 ]
 
 DTYPE = torch.float64
-
-#: the models of the current the MPCs can predict with (``Trainer(observer=...)``)
-OBSERVERS = {"current": CurrentObserver, "additive": PredictionErrorObserver}
 
 #: when ``Trainer(lr_scheduler=...)`` steps: after each training mission or each applied update
 SCHEDULE_UNITS = ("missions", "updates")
@@ -134,24 +130,6 @@ class Callback(Protocol):
 
 
 # ---------------------------------------------------------------------- MPC helpers
-@torch.no_grad()
-def sync_terminal_controller(term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, scale: float,
-                             position_weights: Tensor | None = None) -> None:
-    """The terminal controller: the learned theta, quadratic terminal weights times ``scale``
-    and, if given, the stage position weights (x, y) of scenario k set to ``position_weights[k]``."""
-    term.theta.load_state_dict(mpc.theta.state_dict())
-    if scale != 1.0 and isinstance(term.theta.terminal_cost, QuadraticTerminalCost):
-        term.theta.terminal_cost.weights.mul_(scale)
-    if position_weights is not None:
-        term.theta.state_weights[:, :2] = position_weights[:, None]
-
-
-def _restart_label(sol: Solution) -> str:
-    if not sol.stats.restart:
-        return ""
-    return "taken" if sol.stats.restart_taken else "tried"
-
-
 def theta_snapshot(theta: torch.nn.Module) -> dict[str, Any]:
     """All of theta as nested lists, named as in ``theta.named_parameters()``."""
     return {name: p.detach().tolist() for name, p in theta.named_parameters()}
@@ -169,116 +147,6 @@ def _check_compatible(mpc: ScenarioTreeMPC, mission: Mission, index: int) -> Non
 
 
 # ---------------------------------------------------------------------- the observed model
-class ObservedModel:
-    """The prediction model the MPCs solve with, behind one call: ``value(mpc, s, phase)``.
-
-    With an observer (:class:`~torchship.mpc.CurrentObserver` or
-    :class:`~torchship.mpc.PredictionErrorObserver`) a solve from the plant state s is made
-    from the observer's model state of s with its disturbance estimate; without one, or in the
-    learning phase and the evaluation when ``observe_in_learning`` is off, from s with the
-    plain model.  :meth:`observe` feeds the observer every transition of the mission, whichever
-    controller acted.  The object also counts the mission's solves by kind (``"value"``,
-    ``"q"``, ``"terminal"``) and the failed ones.
-    """
-
-    def __init__(self, observer: CurrentObserver | PredictionErrorObserver | None, observe_in_learning: bool) -> None:
-        self.observer = observer
-        self.observe_in_learning = bool(observe_in_learning)
-        self.solves = {"value": 0, "q": 0, "terminal": 0}
-        self.failures = 0
-
-    @property
-    def num_solves(self) -> int:
-        return sum(self.solves.values())
-
-    def model(self, state: Tensor, phase: str) -> tuple[Tensor, Tensor | None]:
-        """The state a solve in ``phase`` starts from and the disturbance its model adds."""
-        if self.observer is None or (phase != "terminal" and not self.observe_in_learning):
-            return state, None
-        return self.observer.model_state(state), self.observer.disturbance
-
-    def value(self, mpc: ScenarioTreeMPC, state: Tensor, phase: str, warm_start: Any = "auto") -> Solution:
-        """V(s) of ``mpc`` with the model of ``phase`` (a terminal solve in the terminal phase).
-
-        ``"auto"`` is the MPC's own warm start: its previous converged solve, shifted, with its
-        multipliers; cold after a failed one (docs/design.md, "The training loop").
-        """
-        ms, md = self.model(state, phase)
-        acting = phase in ("eval", "terminal")  # acting only: no graph to theta, no KKT sensitivity
-        with torch.no_grad() if acting else contextlib.nullcontext():
-            return self._counted("terminal" if phase == "terminal" else "value",
-                                 lambda: mpc.value(ms, warm_start, md))
-
-    def q_value(self, mpc: ScenarioTreeMPC, state: Tensor, action: Tensor) -> Solution:
-        """Q(s, a) of the learning MPC, warm from its last solve (V(s), the same model)."""
-        ms, md = self.model(state, "learn")
-        return self._counted("q", lambda: mpc.q_value(ms, action, "auto", md))
-
-    def observe(self, state: Tensor, action: Tensor, next_state: Tensor) -> None:
-        """One plant transition s --a--> s+ (the observer's filter update)."""
-        if self.observer is not None:
-            self.observer.update(state, action, next_state)
-
-    def _counted(self, kind: str, solve: Any) -> Solution:
-        with warnings.catch_warnings():  # a failed solve is counted and handled, not a warning
-            warnings.simplefilter("ignore", MPCSolveWarning)
-            sol = solve()
-        self.solves[kind] += 1
-        self.failures += not sol.ok
-        interrupt.check()  # a Ctrl-C that was swallowed inside the solve stops the run here
-        return sol
-
-
-def _step_record(mission: int, step: int, dt: float, phase: str, state: Tensor, pi: Tensor, action: Tensor,
-                 info: Mapping[str, Any], v: Solution, q: Solution | None, update: UpdateResult | None,
-                 mpc: ScenarioTreeMPC, solves: int, source: str, record_predictions: bool) -> StepRecord:
-    """The record of step k: s_k, pi(s_k), a_k, L(s_k, a_k), the acting V solve (``v``), the
-    learning step's Q solve and update (None outside the learning phase), theta^h after it."""
-    nan = math.nan
-    cost = info["cost"]
-    return StepRecord(
-        mission=mission, step=step, time=step * dt, phase=phase, state=state.tolist(),
-        policy_action=pi.tolist(), action=action.tolist(), cost=cost["total"], cost_power=cost["power"],
-        cost_time=cost["time"], cost_obstacle=cost["obstacle"],
-        delta=nan if update is None else update.delta,
-        update_applied=False if update is None else update.applied,
-        update_skipped="" if update is None else update.skipped or "",
-        grad_norm=nan if update is None else update.grad_norm,
-        theta_h=mpc.theta.theta_h.detach().tolist(),
-        v_status=v.status, v_iterations=int(v.iterations), v_time=float(v.stats.total_time),
-        q_status="" if q is None else q.status, q_iterations=0 if q is None else int(q.iterations),
-        q_time=0.0 if q is None else float(q.stats.total_time),
-        solves=solves, policy_source=source,
-        clearance=float(info["clearance"]), collision=bool(info["collision"]),
-        prediction=v.states[..., :2].detach().tolist() if record_predictions else None,
-        v_restart=_restart_label(v),
-    )
-
-
-class _Window:
-    """A pathwise learner's open window: the summed stage costs with their graph, the state
-    s_k with its graph (None at the window's start: ds/dtheta = 0 there), the steps, and the
-    first reason its gradient cannot be trusted (a failed acting solve, a non-finite plant
-    Jacobian), None while there is none."""
-
-    def __init__(self) -> None:
-        self.reset()
-
-    def reset(self) -> None:
-        self.cost: Tensor = torch.zeros((), dtype=DTYPE)
-        self.state: Tensor | None = None
-        self.length, self.failure = 0, None
-
-    def add(self, cost: Tensor, failure: str | None) -> None:
-        self.cost = self.cost + cost
-        self.length += 1
-        if failure is not None:
-            self.fail(failure)
-
-    def fail(self, reason: str) -> None:
-        self.failure = self.failure or reason
-
-
 # ---------------------------------------------------------------------- the trainer
 class Trainer:
     """Learning of the MPC's theta over a list of missions by any learner (see the module docstring).
@@ -559,13 +427,6 @@ class Trainer:
                 a, source = 0.5 * (lo + hi), "mid-range"
         return torch.minimum(torch.maximum(a, lo), hi), source, plan, age
 
-    def _hand_over(self, term: ScenarioTreeMPC, mpc: ScenarioTreeMPC, model: ObservedModel, state: Tensor,
-                   v: Solution) -> Solution:
-        """Learning stops: the terminal controller gets the learned theta (terminal weights
-        scaled, position weights set) and solves V(s_k) warm from the learning MPC's plan."""
-        sync_terminal_controller(term, mpc, self.terminal_weight_scale, self.terminal_position_weights)
-        return model.value(term, state, "terminal", warm_start=v)
-
     def _learning_step(self, mpc: ScenarioTreeMPC, model: ObservedModel, mission: Mission, v: Solution,
                        q: Solution | None, pi: Tensor, action: Tensor, cost: float, state: Tensor,
                        next_state: Tensor, terminated: bool, truncated: bool) -> tuple[Solution | None, UpdateResult]:
@@ -580,7 +441,7 @@ class Trainer:
         v_next = None if terminated else model.value(mpc, next_state, "learn")  # on the target set V = 0
         solved = v if q is None else q  # the solve the learner differentiates
         ok = solved.ok and (v_next is None or v_next.ok)
-        ends = terminated or truncated or (v_next is not None and v_next.ok and self._predicts_target(v_next, mission))
+        ends = terminated or truncated or (v_next is not None and v_next.ok and predicts_target(v_next, mission))
         phi = dpg_features(self.dpg_features, state, v.value, mission.target)
         phi_next = (torch.zeros_like(phi) if v_next is None
                     else dpg_features(self.dpg_features, next_state, v_next.value, mission.target))
@@ -602,53 +463,6 @@ class Trainer:
         if self.update.resolve_after_update:
             return result.applied and not ends
         return not self.reuse_value_solve
-
-    def _critic_step(self, mission: Mission, s: Tensor, cost: float, s_next: Tensor, terminated: bool,
-                     truncated: bool, update: UpdateResult | None) -> UpdateResult:
-        """The transition into the pathwise learner's critic; the step record's delta is the
-        critic's TD error of it (``update``: an update closed at this step, if any)."""
-        critic = self.update.critic
-        td = critic.td_error(s, mission.target, cost, s_next, terminal=terminated)
-        critic.add(s, mission.target, cost, s_next, terminal=terminated, truncated=truncated)
-        if update is None:
-            return UpdateResult(td, False, None, math.nan, False)
-        return dataclasses.replace(update, delta=td)
-
-    def _pathwise_step(self, mpc: ScenarioTreeMPC, model: ObservedModel, mission: Mission, env: ShipEnv,
-                       window: _Window, v: Solution, source: str, pi: Tensor, a: Tensor, s: Tensor, s_next: Tensor,
-                       info: Mapping[str, Any], terminated: bool, truncated: bool,
-                       update: UpdateResult) -> tuple[Solution | None, UpdateResult]:
-        """The transition s_k -> s_{k+1} with autograd (the MPC's action, the plant's Jacobians,
-        L) into the window; at its end the learner's step on the window's cost with the critic's
-        tail.  Returns the solve that acts at s_{k+1} (from s_{k+1} with its graph) and the step's
-        update record."""
-        lo, hi = mpc.vessel.a_min, mpc.vessel.a_max
-        s_g = s if window.state is None else window.state
-        # the MPC's action with its graph (the applied one's values: a - pi is exploration)
-        a_g = torch.minimum(torch.maximum(v.action, lo), hi) + (a - pi) if source == "solve" else a
-        window.add(stage_cost(s_g, a_g, mission, env.vessel).total, None if source == "solve" else "solve_failed")
-        F_s, F_a = env.transition_jacobians(s, a, info["tau_wind"])
-        if bool(torch.isfinite(F_s).all() and torch.isfinite(F_a).all()):
-            s_next_g = s_next + F_s @ (s_g - s_g.detach()) + F_a @ (a_g - a_g.detach())
-        else:  # NaN * 0 is NaN: a non-finite Jacobian would poison the state's values, so no chain
-            s_next_g = s_next
-            window.fail("nonfinite_jacobian")
-        full = self.pathwise_window and window.length >= self.pathwise_window
-        if terminated or truncated or full:
-            closed = self._close_window(window, s_next_g, mission, terminal=terminated)
-            update = dataclasses.replace(closed, delta=update.delta)
-        else:
-            window.state = s_next_g
-        if terminated or truncated:
-            return None, update
-        return model.value(mpc, s_next if window.state is None else window.state, "learn"), update
-
-    def _close_window(self, window: _Window, end_state: Tensor, mission: Mission, *, terminal: bool) -> UpdateResult:
-        """The pathwise learner's step on the window (its graph then released)."""
-        result = self.update.learn_window(window.cost, end_state, mission.target, terminal=terminal,
-                                          ok=window.failure is None, failure=window.failure or "solve_failed")
-        window.reset()
-        return result
 
     def _rollout(self, mpc: ScenarioTreeMPC, term: ScenarioTreeMPC, mission: Mission, index: int, kind: str,
                  *, learn: bool, exploration: Exploration | None, record_predictions: bool,
@@ -674,17 +488,17 @@ class Trainer:
         terminated = truncated = False
         s = env.state
         v = model.value(mpc, s, phase, warm_start=None)  # cold: nothing carries over from the last mission
-        window = _Window() if learn and self.pathwise else None
+        window = PathwiseWindow(self.update, self.pathwise_window) if learn and self.pathwise else None
         k = 0
         while not (terminated or truncated):
             solves_before = model.num_solves if k else 0  # step 0 counts the first solve too
             update = None
-            if phase != "terminal" and v.ok and self._predicts_target(v, mission):  # learning stops
+            if phase != "terminal" and v.ok and predicts_target(v, mission):  # learning stops
                 stop_step, stop_prediction = k, v.states[..., :2].detach().tolist()
                 phase = "terminal"
                 if window is not None and window.length:  # the pathwise window ends at the hand-over
-                    update = self._close_window(window, window.state, mission, terminal=False)
-                v = self._hand_over(term, mpc, model, s, v)
+                    update = window.close(window.state, mission, terminal=False)
+                v = hand_over(term, mpc, model, s, v, self.terminal_weight_scale, self.terminal_position_weights)
             ctrl = term if phase == "terminal" else mpc
             # 1. pi_theta(s_k) from V(s_k); a_k with exploration noise when learning
             pi, source, plan, plan_age = self._act(v, plan, plan_age)
@@ -699,19 +513,19 @@ class Trainer:
             # 4-5. V(s_{k+1}) and the learner's step (the TD error and the update, the transition into
             # a batch, or into the window of a windowed learner); else just V(s_{k+1}) for the next action
             if window is not None:  # the critic sees every transition, the terminal phase's too
-                update = self._critic_step(mission, s, cost["total"], s_next, terminated, truncated, update)
+                update = window.critic_step(mission, s, cost["total"], s_next, terminated, truncated, update)
             if phase == "learn" and window is not None:
-                v_next, update = self._pathwise_step(mpc, model, mission, env, window, v, source, pi, a, s, s_next,
-                                                     info, terminated, truncated, update)
+                v_next, update = window.step(mpc, model, mission, env, v, source, pi, a, s, s_next, info, terminated,
+                                             truncated, update)
             elif phase == "learn":
                 v_next, update = self._learning_step(mpc, model, mission, v, q, pi, a, cost["total"], s, s_next,
                                                      terminated, truncated)
             else:
                 v_next = None if (terminated or truncated) else model.value(ctrl, s_next, phase)
             self._after_update(update)
-            rec = _step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update,
-                               mpc if theta_of is None else theta_of,
-                               model.num_solves - solves_before, source, record_predictions)
+            rec = step_record(index, k, mission.dt, phase, s, pi, a, info, v, q, update,
+                              mpc if theta_of is None else theta_of,
+                              model.num_solves - solves_before, source, record_predictions)
             steps.append(rec)
             self._emit("on_step", rec, callbacks=callbacks)
             s = s_next
@@ -750,13 +564,6 @@ class Trainer:
         rec.paired = {k: v for k, v in recs[1].summary().items() if k not in own}
         rec.wall_time = recs[0].wall_time + recs[1].wall_time
         return rec
-
-    @staticmethod
-    def _predicts_target(sol: Solution, mission: Mission) -> bool:
-        """The nominal scenario's terminal position lies within the target radius."""
-        p = sol.states[0, -1, :2].detach()
-        return float(torch.linalg.vector_norm(p - mission.target)) < mission.target_radius
-
 
 #: the former name of :class:`Trainer`
 QLearningTrainer = Trainer
