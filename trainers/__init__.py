@@ -1,9 +1,14 @@
 """Trainers built on torchship (Q-learning over missions); torchship never imports this.
 
-- :mod:`trainers.trainer`: :class:`Trainer` (the loop, the observed model, callbacks);
+- :mod:`trainers.trainer`: :class:`Trainer` (the loop, callbacks);
+- :mod:`trainers.observed_model`, :mod:`trainers.terminal`, :mod:`trainers.pathwise_window`: the
+  loop's helpers (the MPCs' model of the current, the hand-over to the terminal controller, the
+  pathwise learner's window);
 - :mod:`trainers.records`: :class:`StepRecord`, :class:`MissionRecord` (what a run records);
-- :mod:`trainers.config`: the configuration (defaults = the paper's experiment, validation,
-  TOML/YAML files);
+- :mod:`trainers.schema`: the configuration's sections (every field's type, range, default =
+  the paper's experiment, and description);
+- :mod:`trainers.config`: the configuration's files (TOML/YAML), ``--set`` overrides,
+  validation and ``--print-config``;
 - :mod:`trainers.build`: the objects a configuration describes (missions, MPC, learner, trainer);
 - :mod:`trainers.run`: one experiment (:func:`run_experiment`): train, evaluate, write, draw;
 - :mod:`trainers.run_folder`: the run folder's files and checkpoints, each written whole;
