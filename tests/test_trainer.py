@@ -971,3 +971,26 @@ def test_the_riccati_options_reach_the_mpc_and_its_qp_backend():
     assert sub.backend.settings == mpc.riccati and sub.backend.rescue is None
     with pytest.raises(ConfigError, match=r"mpc\.riccati\.max_iter"):
         validate_config({"mpc": {"riccati": {"max_iter": 0}}})
+
+
+def test_a_run_with_workers_draws_its_figures_there_and_never_loads_matplotlib(tmp_path):
+    """With evaluation workers, figures (a)-(e) are drawn in one of them while the other
+    evaluates and (f) after the summary: all six are there, and the run's own process has not
+    imported matplotlib (a fresh interpreter, as torchship-train is)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    code = (
+        "import json, sys\n"
+        "from trainers.run import run_experiment\n"
+        f"cfg = {{**json.loads({json.dumps(json.dumps(SMALL))}), 'evaluation': {{'missions': 2, 'workers': 2}}}}\n"
+        f"run_experiment(cfg, {str(out)!r}, progress=False, worker_start='fork')\n"
+        "print('matplotlib' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "False"
+    from torchship.plotting import FIGURE_NAMES
+
+    assert sorted(p.name for p in (out / "figures").glob("*.png")) == sorted(FIGURE_NAMES)
