@@ -69,7 +69,7 @@ def run(out: Path, args: list[str], interval: float = 0.1) -> dict:
             if mb is not None and mb > peaks.get(pid, (0.0, 0.0))[0]:
                 peaks[pid] = (mb, time.perf_counter() - t0)
         time.sleep(interval)
-    wall = time.perf_counter() - t0
+    wall, ended = time.perf_counter() - t0, time.time()
     if child.returncode:
         raise SystemExit(f"torchship-train exited with {child.returncode}: {child.stderr.read().decode()[-2000:]}")
     summary = json.loads((out / "summary.json").read_text())
@@ -77,7 +77,7 @@ def run(out: Path, args: list[str], interval: float = 0.1) -> dict:
     inside = clocks["this_invocation_s"]
     # the summary is written at the end of run_experiment; what follows it is the last figure
     # and the exit, what precedes run_experiment the interpreter and the imports
-    after = _after_summary_s(out, t0, wall)
+    after = max(ended - (out / "summary.json").stat().st_mtime, 0.0)
     before = max(wall - inside - after, 0.0)
     build_train = inside - clocks["eval_s"]
 
@@ -100,13 +100,6 @@ def run(out: Path, args: list[str], interval: float = 0.1) -> dict:
         },
         "improvement_eval": summary.get("improvement_eval"),
     }
-
-
-def _after_summary_s(out: Path, t0_perf: float, wall: float) -> float:
-    """Seconds from the summary's writing to the exit, from the file's modification time."""
-    written = (out / "summary.json").stat().st_mtime
-    ended = time.time() - (time.perf_counter() - t0_perf - wall)  # the epoch time of the exit
-    return max(ended - written, 0.0)
 
 
 def main() -> None:

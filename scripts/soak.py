@@ -53,14 +53,11 @@ def flatness(rss: Sequence[float | None], settle: int) -> dict[str, Any] | None:
     return {"after_settle_mb": base, "max_later_mb": top, "growth": top / base - 1.0}
 
 
-def build_fallback(trainer: Trainer, mission: Mission) -> IpoptNLP:
-    """The IPOPT fallback's NLP with both its solvers built (a cold solve at the mission's
-    start, a warm one from it): what a process holds after its first fallbacks."""
-    mpc = trainer.mpc
-    nlp = IpoptFallback.nlp(mpc.nlp, mpc.theta.terminal_cost)
-    theta, s = theta_vector(mpc.theta), mission.start.numpy()
+def build_solvers(nlp: IpoptNLP, trainer: Trainer, mission: Mission) -> None:
+    """Both of the fallback NLP's solvers built (a cold solve at the mission's start, a warm one
+    from it): what a process holds after its first fallbacks."""
+    theta, s = theta_vector(trainer.mpc.theta), mission.start.numpy()
     nlp.solve(s, theta, warm=nlp.solve(s, theta))
-    return nlp
 
 
 def soak_evaluation(cfg: Config, missions: int, prebuild: bool) -> dict[str, Any]:
@@ -68,9 +65,9 @@ def soak_evaluation(cfg: Config, missions: int, prebuild: bool) -> dict[str, Any
     trainer, _ = build_trainer(cfg)
     # the run's evaluation missions, continued in their own stream of seeds
     seeds = mission_seeds(cfg.seed, cfg.missions, missions)[1]
-    first = Mission.paper(seeds[0], **cfg.mission.model_dump())
-    fallback = build_fallback(trainer, first) if prebuild else IpoptFallback.nlp(trainer.mpc.nlp,
-                                                                                 trainer.mpc.theta.terminal_cost)
+    fallback = IpoptFallback.nlp(trainer.mpc.nlp, trainer.mpc.theta.terminal_cost)
+    if prebuild:
+        build_solvers(fallback, trainer, Mission.paper(seeds[0], **cfg.mission.model_dump()))
     rows = []
     for seed in seeds:
         t0 = time.perf_counter()

@@ -36,7 +36,7 @@ from trainers.run_folder import Checkpointer, RunFolder, atomic_write_text, json
 from trainers.trainer import Trainer
 
 __all__ = [
-    "run_experiment", "plot_run", "PAPER_MISSIONS", "TRAINING", "solver_kernels_cached",
+    "run_experiment", "plot_run", "PAPER_MISSIONS", "plot_training_figures", "solver_kernels_cached",
     # at home in trainers.run_folder, trainers.callbacks, trainers.evaluation and trainers.report
     "RunFolder", "atomic_write_text", "resume_config", "ProgressBar", "EvaluationProgress", "TensorBoardLogger",
     "current_rss_mb", "evaluate", "EvaluationPool", "make_summary",
@@ -46,20 +46,15 @@ PAPER_MISSIONS = (1, 3, 5, 7)  # the missions the paper's figures show
 
 
 # ---------------------------------------------------------------------- figures
-#: ``plot_run``'s name for the figures drawn from the training missions alone, (a)-(e): they
-#: are drawn while the evaluation runs
-TRAINING = "training"
-
-
-def plot_run(root: str | Path, only: Sequence[str] | str | None = None, skip: Sequence[str] = ()) -> list[Path]:
+def plot_run(root: str | Path, only: Sequence[str] | None = None, skip: Sequence[str] = ()) -> list[Path]:
     """Draw the paper's figures (a)-(f) from a run folder's files into ``figures/``: those named
-    in ``only`` (None: all; ``"training"``: (a)-(e)), except those named in ``skip``.
+    in ``only`` (None: all), except those named in ``skip``.
 
     matplotlib is imported here, not with the module: a run draws its figures in an evaluation
     worker, so its main process never loads it."""
     from torchship import plotting
 
-    names = plotting.FIGURE_NAMES[:5] if only == TRAINING else (plotting.FIGURE_NAMES if only is None else only)
+    names = plotting.FIGURE_NAMES if only is None else only
     folder = RunFolder(root)
     missions = json.loads((folder.metrics / "missions.json").read_text())
     if not missions:
@@ -71,6 +66,13 @@ def plot_run(root: str | Path, only: Sequence[str] | str | None = None, skip: Se
     return plotting.plot_experiment(missions, arrays, folder.figures, evaluation=evaluation,
                                     theta_h_initial=theta0, shown=PAPER_MISSIONS,
                                     only=[n for n in names if n not in skip])
+
+
+def plot_training_figures(root: str | Path) -> list[Path]:
+    """Figures (a)-(e), which need no evaluation: drawn while the evaluation runs."""
+    from torchship import plotting
+
+    return plot_run(root, only=plotting.TRAINING_FIGURES)
 
 
 # ---------------------------------------------------------------------- the experiment
@@ -292,7 +294,7 @@ class _Experiment:
         pool.add("final", theta_final, longest_first_by="initial")
         # the training figures first, in a worker: the other one starts the learned theta's
         # missions, and this process (which trains) never loads matplotlib
-        drawing = pool.call(plot_run, self.folder.root, TRAINING) if figures else None
+        drawing = pool.call(plot_training_figures, self.folder.root) if figures else None
         pool.pump(pool.pending)  # every mission to the workers
         results = pool.results(["initial", "final"], progress=self.progress, steps_per_mission=steps)
         if drawing is not None:

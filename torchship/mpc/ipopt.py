@@ -11,18 +11,18 @@ s.t. :math:`x_{k,0} = s`, :math:`x_{k,i+1} = \mathrm{RK4}(x_{k,i}, u_{n(k,i)} \o
 smoothed-|z| model, multiple shooting, d the optional additive disturbance),
 :math:`h_j(p_{k,i}) + \theta^h_{k,j} \le \sigma_{k,i,j}`, :math:`\sigma \ge 0`,
 :math:`a_{min} \le u \le a_{max}` and, for Q(s, a), :math:`u_0 = a` (fixed variable bounds).
-Non-anticipativity by shared input nodes, as the MPC.  Exact Hessian, IPOPT with MUMPS.  The
-graph is either SX with every stage's RK4 step written out (``graph="sx"``: the fastest
-iterations, the benchmarks' peer) or MX calling the one SX step function per stage
-(``graph="mx"``: the MPC's fallback, which runs rarely and whose solver objects then hold a
-fraction of the memory; ``scripts/bench_ipopt_graph.py`` measures both).  (s, theta, d) are NLP parameters; the gradient of the optimal value w.r.t. theta is
+Non-anticipativity by shared input nodes, as the MPC.  Exact Hessian, IPOPT with MUMPS.
+(s, theta, d) are NLP parameters; the gradient of the optimal value w.r.t. theta is
 :math:`\partial_\theta (f + \lambda_g^\top g)` at the solution (envelope theorem; the bounds do
-not depend on theta).
+not depend on theta).  The graph is either SX with every stage's RK4 step written out
+(``graph="sx"``: the fastest iterations, the benchmarks' peer) or MX calling the one SX step
+function per stage (``graph="mx"``: the MPC's fallback, which runs rarely; its solvers then hold
+a quarter of the memory, ``scripts/bench_ipopt_graph.py``).
 
 The objective and the obstacle constraints are the NLP's one definition
 (:meth:`ScenarioTreeNLP.objective <torchship.mpc.nlp.ScenarioTreeNLP.objective>`,
-``obstacle_h``, :func:`~torchship.mpc.parameters.quadratic_terminal`) evaluated on CasADi symbols, the
-vessel's forces the model's own code (``hydrodynamic_forces``, generic over torch and SX);
+``obstacle_h``, :func:`~torchship.mpc.parameters.quadratic_terminal`) evaluated on CasADi
+symbols, the vessel's forces the model's own code (``hydrodynamic_forces``, generic over torch and SX);
 :func:`verify_model` checks the CasADi RK4 step against ``CyberShip2.step``.
 :meth:`IpoptNLP.to_result` turns IPOPT's primal-dual point into the SQP's layout and sign
 convention, so the MPC's envelope gradient and KKT sensitivities work on it unchanged.

@@ -43,7 +43,7 @@ from torchship.plotting._base import (
     tightened_radii,
     to_plot_coords,
 )
-from torchship.plotting.experiment import FIGURE_NAMES, plot_experiment
+from torchship.plotting.experiment import FIGURE_NAMES, TRAINING_FIGURES, plot_experiment
 from torchship.plotting.figures import (
     SCENARIO_NAMES,
     plot_learning_mission,
@@ -86,5 +86,6 @@ __all__ = [
     "plot_experiment",
     "mission_colors",
     "FIGURE_NAMES",
+    "TRAINING_FIGURES",
     "SCENARIO_NAMES",
 ]

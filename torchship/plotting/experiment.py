@@ -27,6 +27,8 @@ from torchship.plotting.figures import (
 #: the figure files :func:`plot_experiment` writes, in the paper's order (a)-(f)
 FIGURE_NAMES = ("a_mission1_predictions.png", "b_paths.png", "c_velocities.png", "d_thrusts.png",
                 "e_theta_h.png", "f_performance.png")
+#: the figures drawn from the training missions alone, (a)-(e): (f) needs the evaluation
+TRAINING_FIGURES = FIGURE_NAMES[:5]
 
 
 def plot_experiment(
